@@ -1,0 +1,9 @@
+//! One module per subcommand: each has `Args` (clap) and `run(Args) -> anyhow::Result<()>`.
+
+pub mod bench;
+pub mod eval_depth;
+pub mod eval_pose;
+pub mod export_trajectory;
+pub mod infer;
+pub mod synth;
+pub mod train;

@@ -1,0 +1,54 @@
+//! `vo`: unsupervised monocular visual odometry and depth with compositional re-estimation.
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Unsupervised monocular visual odometry and depth (compositional re-estimation).
+#[derive(Parser)]
+#[command(name = "vo", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render the synthetic driving world in KITTI odometry and raw layouts.
+    Synth(cmd::synth::Args),
+    /// Train depth and pose networks from video (photometric view synthesis).
+    Train(cmd::train::Args),
+    /// Evaluate a trajectory (files) or a trained model (--seq) against ground truth.
+    EvalPose(cmd::eval_pose::Args),
+    /// Evaluate predicted depth on the Eigen split (or another split file).
+    EvalDepth(cmd::eval_depth::Args),
+    /// Write a trained model's chained trajectory (KITTI or TUM) and an optional plot.
+    ExportTrajectory(cmd::export_trajectory::Args),
+    /// Predict depth and poses for a folder of your own frames.
+    Infer(cmd::infer::Args),
+    /// Time a training step, inference and the loader; report peak memory.
+    Bench(cmd::bench::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(args) => cmd::synth::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::EvalPose(args) => cmd::eval_pose::run(args),
+        Command::EvalDepth(args) => cmd::eval_depth::run(args),
+        Command::ExportTrajectory(args) => cmd::export_trajectory::run(args),
+        Command::Infer(args) => cmd::infer::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
+    };
+    if let Err(err) = result {
+        eprintln!("error: {err}");
+        for cause in err.chain().skip(1) {
+            eprintln!("  caused by: {cause}");
+        }
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,1 @@
+//! vo-metrics: trajectory I/O and the evaluation protocols of PROTOCOLS.md §7–8.

@@ -1,0 +1,4 @@
+//! End-to-end tests: run the `vo` binary on generated data and shared real files.
+//! One module per area; each helper function lives in `common`.
+
+mod common;
