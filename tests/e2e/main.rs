@@ -2,3 +2,5 @@
 //! One module per area; each helper function lives in `common`.
 
 mod common;
+mod eval_pose_files;
+mod synth;

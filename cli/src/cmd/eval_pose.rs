@@ -1,10 +1,133 @@
-//! `vo eval-pose`.
+//! `vo eval-pose`: evaluates a trajectory against ground truth with every pose protocol of
+//! PROTOCOLS.md §7 (snippet ATE, full ATE, KITTI drift, RPE). File mode compares two trajectory
+//! files (KITTI 12/13 columns or TUM); the report itself lives in `vo_metrics::report`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use clap::ValueEnum;
+use vo_metrics::traj::TUM_MAX_DT;
+use vo_metrics::{
+    associate, evaluate, read_trajectory, Alignment, EvalOptions, FormatHint, RpeUnit,
+};
+
+/// Trajectory file format (`--format`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// 12 numbers a line (3×4 row-major), or 13 with a leading frame index.
+    Kitti,
+    /// `t tx ty tz qx qy qz qw`.
+    Tum,
+}
+
+/// Alignment of the estimate before ATE, KITTI drift and RPE (`--align`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AlignArg {
+    /// Umeyama rotation, translation and scale (monocular default).
+    Sim3,
+    /// Umeyama rotation and translation.
+    Se3,
+    /// First poses coincide, then the least-squares scale.
+    Scale,
+    /// First poses coincide.
+    Origin,
+    /// No alignment (the KITTI devkit itself).
+    None,
+}
+
+impl From<AlignArg> for Alignment {
+    fn from(a: AlignArg) -> Self {
+        match a {
+            AlignArg::Sim3 => Alignment::Sim3,
+            AlignArg::Se3 => Alignment::Se3,
+            AlignArg::Scale => Alignment::Scale,
+            AlignArg::Origin => Alignment::Origin,
+            AlignArg::None => Alignment::None,
+        }
+    }
+}
+
+/// Unit of the RPE delta (`--rpe-unit`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum RpeUnitArg {
+    /// Pairs `delta` frames apart.
+    Frames,
+    /// Pairs `delta` metres of ground-truth path apart.
+    #[value(alias = "meters")]
+    Metres,
+}
+
+impl From<RpeUnitArg> for RpeUnit {
+    fn from(u: RpeUnitArg) -> Self {
+        match u {
+            RpeUnitArg::Frames => RpeUnit::Frames,
+            RpeUnitArg::Metres => RpeUnit::Metres,
+        }
+    }
+}
 
 /// Arguments of `vo eval-pose`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Ground-truth trajectory file (KITTI or TUM).
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Estimated trajectory file to evaluate (KITTI, KITTI with frame index, or TUM).
+    #[arg(long)]
+    pub pred: Option<PathBuf>,
+    /// Force the file format of both files (default: detected from 12 / 13 / 8 columns).
+    #[arg(long, value_enum)]
+    pub format: Option<FormatArg>,
+    /// Alignment of the estimate before the full ATE, the KITTI drift and the RPE.
+    #[arg(long, value_enum, default_value_t = AlignArg::Sim3)]
+    pub align: AlignArg,
+    /// Window length of the snippet ATE, in frames.
+    #[arg(long, default_value_t = 5)]
+    pub snippet_len: usize,
+    /// RPE delta between the two poses of a pair.
+    #[arg(long, default_value_t = 1.0)]
+    pub rpe_delta: f64,
+    /// Unit of the RPE delta.
+    #[arg(long, value_enum, default_value_t = RpeUnitArg::Frames)]
+    pub rpe_unit: RpeUnitArg,
+    /// Also write the report as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
 
 /// Runs `vo eval-pose`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("eval-pose is being built")
+pub fn run(args: Args) -> Result<()> {
+    match (&args.gt, &args.pred) {
+        (Some(gt), Some(pred)) => run_files(gt, pred, &args),
+        _ => bail!("give --gt and --pred (the ground-truth and estimated trajectory files)"),
+    }
+}
+
+/// File mode: associate two trajectory files and print (and optionally save) the report.
+fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
+    let hint = match args.format {
+        None => FormatHint::Auto,
+        Some(FormatArg::Kitti) => FormatHint::Kitti,
+        Some(FormatArg::Tum) => FormatHint::Tum,
+    };
+    // Metric errors already name the file (and line, column): no extra context, so the
+    // message stays on one line.
+    let gt = read_trajectory(gt_path, hint)?;
+    let pred = read_trajectory(pred_path, hint)?;
+    let assoc = associate(&gt, &pred, TUM_MAX_DT)?;
+    let opts = EvalOptions {
+        alignment: args.align.into(),
+        snippet_len: args.snippet_len,
+        rpe_delta: args.rpe_delta,
+        rpe_unit: args.rpe_unit.into(),
+    };
+    let mut report = evaluate(&assoc, &opts)?;
+    report.gt = Some(gt_path.display().to_string());
+    report.pred = Some(pred_path.display().to_string());
+    print!("{}", report.table());
+    if let Some(out) = &args.json {
+        report.write_json(out)?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
 }

@@ -1,10 +1,415 @@
-//! `vo train`.
+//! `vo train`: trains the depth and pose networks by view synthesis (PROTOCOLS.md §2, §5), in a
+//! run directory holding `config.json`, `metrics.csv`, `validation.csv` and `checkpoint/`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use vo_data::synth::{generate, Preset};
+use vo_models::DepthArch;
+use vo_train::config::StaticRemovalConfig;
+use vo_train::{resolve_data_root, train_run, RunOptions, RunStart, TrainConfig, PRESETS};
+
+/// Where `vo train` without `--data` finds (or renders) the synthetic world.
+const DEFAULT_SYNTH_DIR: &str = "data/synth/demo";
 
 /// Arguments of `vo train`.
-#[derive(clap::Args, Debug)]
-pub struct Args {}
+#[derive(clap::Args, Debug, Default)]
+#[command(after_help = "\
+Presets: paper (128x416, batch 4, 3 frames, r = 2, DispNet-VGG, the paper's loss weights),
+paper-resnet (ResNet50 depth), paper-5frame (5-frame snippets), tiny (32x104, thin networks, \
+200 steps; for the demo and tests).
+A config file (JSON) may hold any subset of the fields of a run's config.json; they are merged over
+the preset, and the flags below override both.
+
+Examples:
+  vo train --preset tiny --steps 200                 # synthetic world under data/synth/demo
+  vo train --data kitti/odometry --preset paper --static-list splits/static_frames.txt
+  vo train --resume runs/2026-12-13_170501_tiny --steps 400")]
+pub struct Args {
+    /// Training data: a synthetic world (from `vo synth`) or a KITTI odometry root (with
+    /// `sequences/` and `poses/`). Default: data/synth/demo, rendered on first use.
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+    /// Starting configuration: paper, paper-resnet, paper-5frame or tiny [default: tiny, or the
+    /// config file's `preset`].
+    #[arg(long, value_name = "P")]
+    pub preset: Option<String>,
+    /// JSON file whose fields override the preset (same layout as a run's config.json).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Total optimiser steps (with --resume: the new total).
+    #[arg(long, value_name = "N")]
+    pub steps: Option<u64>,
+    /// Run directory to create [default: runs/DATE_TIME_PRESET].
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue the run in RUN_DIR from its last checkpoint, exactly as if never interrupted.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Seed of the weight init and of the batch order / augmentation.
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+    /// Snippets per batch.
+    #[arg(long, value_name = "B")]
+    pub batch_size: Option<usize>,
+    /// Input height in pixels.
+    #[arg(long, value_name = "H")]
+    pub height: Option<usize>,
+    /// Input width in pixels.
+    #[arg(long, value_name = "W")]
+    pub width: Option<usize>,
+    /// AMSGrad learning rate.
+    #[arg(long, value_name = "LR")]
+    pub lr: Option<f64>,
+    /// Compositional re-estimation steps r.
+    #[arg(long = "reest-steps", visible_alias = "steps-reest", value_name = "R")]
+    pub reest_steps: Option<usize>,
+    /// Frames per snippet (3 or 5).
+    #[arg(long, value_name = "N")]
+    pub frames: Option<usize>,
+    /// Channel multiplier of both networks (1.0 = the published sizes).
+    #[arg(long, value_name = "M")]
+    pub width_mult: Option<f64>,
+    /// Channel multiplier of the depth network only.
+    #[arg(long, value_name = "M")]
+    pub depth_width_mult: Option<f64>,
+    /// Channel multiplier of the pose network only.
+    #[arg(long, value_name = "M")]
+    pub pose_width_mult: Option<f64>,
+    /// Depth architecture: dispnet or resnet50.
+    #[arg(long, value_name = "ARCH")]
+    pub depth_arch: Option<String>,
+    /// Train without the explainability-mask decoder (E = 1, no mask loss).
+    #[arg(long)]
+    pub no_mask: bool,
+    /// Write a checkpoint every N steps (0 = only at the end).
+    #[arg(long, value_name = "N")]
+    pub checkpoint_every: Option<u64>,
+    /// Validate (snippet ATE) every N steps (0 = never).
+    #[arg(long, value_name = "N")]
+    pub validate_every: Option<u64>,
+    /// Held-out sequence for validation.
+    #[arg(long, value_name = "SEQ")]
+    pub validation_seq: Option<String>,
+    /// At most this many validation windows (0 = all).
+    #[arg(long, value_name = "N")]
+    pub validation_windows: Option<usize>,
+    /// Abort after K consecutive non-finite steps (each is skipped).
+    #[arg(long, value_name = "K")]
+    pub nan_patience: Option<usize>,
+    /// Training sequences, comma-separated (e.g. 00,01,02).
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub train_seqs: Option<Vec<String>>,
+    /// Loader threads (0 = decode on the training thread).
+    #[arg(long, value_name = "N")]
+    pub workers: Option<usize>,
+    /// Disable the random scale-and-crop augmentation.
+    #[arg(long)]
+    pub no_augment: bool,
+    /// Enable random horizontal flips.
+    #[arg(long)]
+    pub flip: bool,
+    /// Remove the static frames listed in FILE (SfMLearner's list).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["static_motion", "keep_static"])]
+    pub static_list: Option<PathBuf>,
+    /// Remove frames that moved less than M metres (needs GT poses).
+    #[arg(long, value_name = "M", conflicts_with = "keep_static")]
+    pub static_motion: Option<f64>,
+    /// Keep every frame (no static-frame removal).
+    #[arg(long)]
+    pub keep_static: bool,
+    /// Do not draw the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl Args {
+    /// True when any flag other than --steps / --quiet would change the configuration.
+    fn has_overrides(&self) -> bool {
+        self.data.is_some()
+            || self.preset.is_some()
+            || self.config.is_some()
+            || self.seed.is_some()
+            || self.batch_size.is_some()
+            || self.height.is_some()
+            || self.width.is_some()
+            || self.lr.is_some()
+            || self.reest_steps.is_some()
+            || self.frames.is_some()
+            || self.width_mult.is_some()
+            || self.depth_width_mult.is_some()
+            || self.pose_width_mult.is_some()
+            || self.depth_arch.is_some()
+            || self.no_mask
+            || self.checkpoint_every.is_some()
+            || self.validate_every.is_some()
+            || self.validation_seq.is_some()
+            || self.validation_windows.is_some()
+            || self.nan_patience.is_some()
+            || self.train_seqs.is_some()
+            || self.workers.is_some()
+            || self.no_augment
+            || self.flip
+            || self.static_list.is_some()
+            || self.static_motion.is_some()
+            || self.keep_static
+    }
+
+    /// Applies the flags to a configuration.
+    fn apply(&self, c: &mut TrainConfig) -> anyhow::Result<()> {
+        if let Some(v) = self.steps {
+            c.steps = v;
+        }
+        if let Some(v) = self.seed {
+            c.seed = v;
+        }
+        if let Some(v) = self.batch_size {
+            c.loader.batch_size = v;
+        }
+        if let Some(v) = self.height {
+            c.loader.height = v;
+        }
+        if let Some(v) = self.width {
+            c.loader.width = v;
+        }
+        if let Some(v) = self.lr {
+            c.optimizer.lr = v;
+        }
+        if let Some(v) = self.reest_steps {
+            c.model.steps = v;
+        }
+        if let Some(v) = self.frames {
+            c.loader.num_frames = v;
+            c.model.pose.num_frames = v;
+        }
+        if let Some(v) = self.width_mult {
+            c.model.depth.width_mult = v;
+            c.model.pose.width_mult = v;
+        }
+        if let Some(v) = self.depth_width_mult {
+            c.model.depth.width_mult = v;
+        }
+        if let Some(v) = self.pose_width_mult {
+            c.model.pose.width_mult = v;
+        }
+        if let Some(a) = &self.depth_arch {
+            c.model.depth.arch = match a.as_str() {
+                "dispnet" => DepthArch::DispNet,
+                "resnet50" => DepthArch::ResNet50,
+                other => bail!("unknown --depth-arch '{other}' (expected dispnet or resnet50)"),
+            };
+        }
+        if self.no_mask {
+            c.model.pose.mask = false;
+        }
+        if let Some(v) = self.checkpoint_every {
+            c.checkpoint_every = v;
+        }
+        if let Some(v) = self.validate_every {
+            c.validate_every = v;
+        }
+        if let Some(v) = &self.validation_seq {
+            c.validation.sequence = v.clone();
+        }
+        if let Some(v) = self.validation_windows {
+            c.validation.max_windows = v;
+        }
+        if let Some(v) = self.nan_patience {
+            c.nan_patience = v;
+        }
+        if let Some(v) = &self.train_seqs {
+            c.train_sequences = v.iter().map(|s| s.trim().to_string()).collect();
+        }
+        if let Some(v) = self.workers {
+            c.loader.workers = v;
+            c.loader.prefetch = 2 * v;
+        }
+        if self.no_augment {
+            c.loader.augment = false;
+        }
+        if self.flip {
+            c.loader.flip = true;
+        }
+        if let Some(p) = &self.static_list {
+            c.static_removal = StaticRemovalConfig::List { path: p.clone() };
+        }
+        if let Some(m) = self.static_motion {
+            c.static_removal = StaticRemovalConfig::Motion { min_m: m };
+        }
+        if self.keep_static {
+            c.static_removal = StaticRemovalConfig::None;
+        }
+        Ok(())
+    }
+}
+
+/// Days since 1970-01-01 → (year, month, day) in the proleptic Gregorian calendar.
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    (y, m, d)
+}
+
+/// `runs/YYYY-MM-DD_HHMMSS_PRESET` (UTC), with a numeric suffix if it exists already.
+fn default_run_dir(preset: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    let (y, mo, d) = civil_from_days(secs.div_euclid(86_400));
+    let t = secs.rem_euclid(86_400);
+    let base = format!(
+        "{y:04}-{mo:02}-{d:02}_{:02}{:02}{:02}_{preset}",
+        t / 3600,
+        (t / 60) % 60,
+        t % 60
+    );
+    let mut dir = Path::new("runs").join(&base);
+    let mut n = 2;
+    while dir.exists() {
+        dir = Path::new("runs").join(format!("{base}-{n}"));
+        n += 1;
+    }
+    dir
+}
+
+/// The data root to train on: `--data`, or the default synthetic world (rendered if absent).
+fn data_root(arg: Option<&Path>, quiet: bool) -> anyhow::Result<PathBuf> {
+    let dir = match arg {
+        Some(d) => {
+            if !d.exists() {
+                bail!("--data {}: no such folder", d.display());
+            }
+            d.to_path_buf()
+        }
+        None => {
+            let d = PathBuf::from(DEFAULT_SYNTH_DIR);
+            if !d.join("synth.json").is_file() {
+                eprintln!(
+                    "no --data given: rendering the synthetic 'demo' world into {} (once)",
+                    d.display()
+                );
+                generate(&d, &Preset::Demo.config(0), !quiet)
+                    .with_context(|| format!("rendering the synthetic world into {}", d.display()))?;
+            }
+            d
+        }
+    };
+    resolve_data_root(&dir).map_err(|m| anyhow::anyhow!(m))
+}
 
 /// Runs `vo train`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("train is being built")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (run_dir, start) = match &args.resume {
+        Some(dir) => {
+            if args.has_overrides() {
+                bail!(
+                    "--resume continues a run with its saved configuration: only --steps (and \
+                     --quiet) may be given with it"
+                );
+            }
+            (dir.clone(), RunStart::Resume { steps: args.steps })
+        }
+        None => {
+            let default_preset = args.preset.as_deref().unwrap_or("tiny");
+            if !PRESETS.contains(&default_preset) {
+                bail!(
+                    "unknown preset '{default_preset}' (expected one of: {})",
+                    PRESETS.join(", ")
+                );
+            }
+            let mut config = match &args.config {
+                Some(f) => {
+                    let mut c = TrainConfig::from_file(f, default_preset)?;
+                    if let Some(p) = &args.preset {
+                        if &c.preset != p {
+                            bail!(
+                                "--preset {p} contradicts the config file's preset '{}' ({})",
+                                c.preset,
+                                f.display()
+                            );
+                        }
+                    }
+                    c
+                }
+                None => TrainConfig::preset(default_preset)?,
+            };
+            args.apply(&mut config)?;
+            if args.data.is_some() || config.data_root.is_none() {
+                config.data_root = Some(data_root(args.data.as_deref(), args.quiet)?);
+            }
+            config.validate()?;
+            let dir = args.out.clone().unwrap_or_else(|| default_run_dir(&config.preset));
+            (dir, RunStart::New(Box::new(config)))
+        }
+    };
+    println!(
+        "{} run {}",
+        if args.resume.is_some() { "resuming" } else { "training" },
+        run_dir.display()
+    );
+    let summary = train_run(RunOptions {
+        run_dir: run_dir.clone(),
+        start,
+        progress: !args.quiet,
+        device: Device::Cpu,
+    })
+    .with_context(|| format!("training run {}", run_dir.display()))?;
+    let fmt = |l: &vo_train::LossValues| {
+        format!(
+            "total {:.5} (photometric {:.5}, ssim {:.5}, smoothness {:.5}, mask {:.5})",
+            l.total, l.photometric, l.ssim, l.smoothness, l.mask
+        )
+    };
+    println!(
+        "steps {}..{} in {:.3} s/step ({:.1} s waiting for data), {} skipped",
+        summary.start_step,
+        summary.end_step,
+        summary.mean_step_s,
+        summary.data_wait_s,
+        summary.skipped
+    );
+    if let Some(l) = &summary.first_loss {
+        println!("first loss: {}", fmt(l));
+    }
+    if let Some(l) = &summary.last_loss {
+        println!("final loss: {}", fmt(l));
+    }
+    if let Some(m) = summary.last_mean_total {
+        println!("final loss (mean of the last 10 steps): {m:.5}");
+    }
+    if let Some(v) = &summary.validation {
+        println!(
+            "validation snippet ATE on {} ({}, {} windows of {} frames): {:.4} ± {:.4}",
+            v.sequence,
+            v.method.name(),
+            v.ate.count(),
+            v.ate.len,
+            v.ate.mean.unwrap_or(f64::NAN),
+            v.ate.std.unwrap_or(f64::NAN)
+        );
+    }
+    println!("checkpoint: {}", summary.checkpoint.display());
+    println!("run directory: {}", summary.run_dir.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(19_723), (2024, 1, 1));
+        assert_eq!(civil_from_days(20_800), (2026, 12, 13));
+    }
 }

@@ -1,6 +1,23 @@
 //! vo-geometry: SE(3), the 6-vector pose convention, pinhole intrinsics, projection and the
 //! differentiable inverse warp (PROTOCOLS.md §1–3), plus small shared utilities (`.npy` I/O,
 //! a seedable RNG) that every other crate builds on.
+//!
+//! - `se3`: rigid transforms in f64 (compose, inverse, exp/log, KITTI rows) — §1.
+//! - `pose_vec`: the network's `(tx, ty, tz, rx, ry, rz)` vector, `R = Rx·Ry·Rz` — §1.
+//! - `quat`: rotation ↔ quaternion `(qx, qy, qz, qw)` for TUM files — §8.
+//! - `intrinsics`: `Intrinsics` and its resize / crop / flip / pyramid updates — §3, §5, §6.
+//! - `warp`: batched candle ops (f32 and f64): `pose_vec_to_mat`, `compose_mats`, projection,
+//!   a fused bilinear sampler with its own backward, and `inverse_warp` — §2, §3.
 
+pub mod error;
+pub mod intrinsics;
 pub mod npy;
+pub mod pose_vec;
+pub mod quat;
 pub mod rng;
+pub mod se3;
+pub mod warp;
+
+pub use error::GeometryError;
+pub use intrinsics::Intrinsics;
+pub use se3::Se3;

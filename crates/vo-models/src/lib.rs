@@ -1,1 +1,27 @@
-//! vo-models: the networks of PROTOCOLS.md §4 and the compositional re-estimation of §2.
+//! vo-models: the networks of PROTOCOLS.md §4 (DispNet-VGG, ResNet50 depth, the pose network
+//! with its mask decoder) and the compositional re-estimation of §2, plus the candle workaround
+//! ops (CANDLE_NOTES.md) that every network uses for convolution, pooling and upsampling, and a
+//! seedable variable store for deterministic initialisation.
+pub mod fastconv;
+
+pub mod depth;
+pub mod dispnet;
+pub mod error;
+pub mod init;
+pub mod layers;
+pub mod model;
+pub mod ops;
+pub mod posenet;
+pub mod reestimation;
+pub mod resnet;
+#[cfg(test)]
+pub(crate) mod testutil;
+
+pub use depth::{DepthArch, DepthNet, DepthNetConfig, DepthOutput};
+pub use dispnet::{DispNet, DispNetConfig};
+pub use error::{ModelError, Result};
+pub use init::{seeded_var_builder, trainable_param_count, trainable_vars};
+pub use model::{VoForward, VoModel, VoModelConfig};
+pub use posenet::{PoseNet, PoseNetConfig, PoseOutput};
+pub use reestimation::{compositional_reestimation, ReestimationOutput};
+pub use resnet::{ResNet50Depth, ResNetDepthConfig};

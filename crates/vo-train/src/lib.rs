@@ -1,1 +1,24 @@
-//! vo-train: the losses and optimiser of PROTOCOLS.md §5, the trainer and run directories.
+//! vo-train: the losses and optimiser of PROTOCOLS.md §5, the trainer, crash-safe checkpoints,
+//! resume and run directories, and periodic snippet-ATE validation (§7).
+//!
+//! - `losses`: masked photometric L1, DSSIM, edge-aware smoothness, mask BCE, multi-scale — §5.
+//! - `amsgrad`: AMSGrad as a `candle_nn::Optimizer` with savable state — §5.
+//! - `config`: `TrainConfig` and its presets (`paper`, `paper-resnet`, `paper-5frame`, `tiny`).
+//! - `checkpoint`, `rundir`: atomic checkpoints, `config.json`, `metrics.csv`, `validation.csv`.
+//! - `trainer`: one guarded training step on a `Device`; `run`: the whole loop and resume.
+//! - `validation`: snippet ATE on a held-out sequence (native or chained 3-frame poses) — §7.
+
+pub mod amsgrad;
+pub mod checkpoint;
+pub mod config;
+pub mod losses;
+pub mod run;
+pub mod rundir;
+pub mod trainer;
+pub mod validation;
+
+pub use amsgrad::{AmsGrad, AmsGradConfig};
+pub use config::{TrainConfig, PRESETS};
+pub use losses::{LossTerms, LossValues, LossWeights};
+pub use run::{resolve_data_root, train_run, RunOptions, RunStart, RunSummary};
+pub use trainer::{TrainError, TrainState, Trainer};

@@ -1,0 +1,108 @@
+//! The one error type of this crate: every variant names the file it is about (and the line,
+//! where there is one), so a user can fix the input without reading the code.
+
+use std::path::PathBuf;
+
+/// Result alias used throughout `vo-data`.
+pub type Result<T> = std::result::Result<T, DataError>;
+
+/// Everything that can go wrong while reading or preparing data.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// A file or directory could not be opened, listed or read.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file could not be written.
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A line of a text file is malformed.
+    #[error("{}:{line}: {msg}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A calibration file lacks a key.
+    #[error("{}: missing key `{key}`", path.display())]
+    MissingKey {
+        /// The file.
+        path: PathBuf,
+        /// The key that was expected.
+        key: String,
+    },
+    /// A PNG could not be decoded or encoded.
+    #[error("cannot decode image {}: {msg}", path.display())]
+    Image {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's message.
+        msg: String,
+    },
+    /// A velodyne `.bin` is not a whole number of float32 N×4 records.
+    #[error("{}: size {size} bytes is not a multiple of 16 (velodyne scans are float32 N×4)", path.display())]
+    VelodyneSize {
+        /// The file.
+        path: PathBuf,
+        /// Its size in bytes.
+        size: u64,
+    },
+    /// A data set is inconsistent (e.g. fewer images than poses) or cannot be used as asked.
+    #[error("{}: {msg}", path.display())]
+    Invalid {
+        /// The file or directory the problem is about.
+        path: PathBuf,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A configuration or argument is not usable (no file involved).
+    #[error("{0}")]
+    Config(String),
+    /// Building a tensor failed.
+    #[error("tensor: {0}")]
+    Tensor(#[from] candle_core::Error),
+    /// A background loader thread stopped without sending its batch.
+    #[error("loader worker {0} stopped unexpectedly")]
+    WorkerGone(usize),
+}
+
+impl DataError {
+    /// Wraps an I/O error with the path it happened on.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// A parse error at a 1-based line of a file.
+    pub fn parse(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
+        DataError::Parse {
+            path: path.into(),
+            line,
+            msg: msg.into(),
+        }
+    }
+
+    /// An inconsistency in a file or directory.
+    pub fn invalid(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        DataError::Invalid {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+}

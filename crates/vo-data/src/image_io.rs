@@ -1,0 +1,399 @@
+//! Images: PNG → f32 RGB planar in [0, 1], resizing (area average when shrinking, bilinear with
+//! half-pixel centres when enlarging), crop and flip; 16-bit depth PNGs (value = depth·256,
+//! 0 = no value, PROTOCOLS.md §8).
+
+use std::path::Path;
+
+use crate::error::{DataError, Result};
+
+/// An RGB image, planar C×H×W (`data[c*h*w + y*w + x]`), values in [0, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Planar channel data, length 3·H·W.
+    pub data: Vec<f32>,
+}
+
+/// A depth map in metres, row-major H×W; 0 means "no value".
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthMap {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Row-major depths, length H·W.
+    pub data: Vec<f32>,
+}
+
+impl DepthMap {
+    /// An all-empty (zero) map.
+    pub fn zeros(height: usize, width: usize) -> Self {
+        DepthMap {
+            width,
+            height,
+            data: vec![0.0; height * width],
+        }
+    }
+
+    /// Depth at (row y, column x).
+    pub fn get(&self, y: usize, x: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+}
+
+fn image_err(path: &Path, e: impl std::fmt::Display) -> DataError {
+    DataError::Image {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    }
+}
+
+fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    let reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
+    let reader = reader
+        .with_guessed_format()
+        .map_err(|e| DataError::io(path, e))?;
+    reader.decode().map_err(|e| image_err(path, e))
+}
+
+/// The (width, height) of an image file, read from its header only.
+pub fn image_size(path: &Path) -> Result<(usize, usize)> {
+    let (w, h) = image::image_dimensions(path).map_err(|e| match e {
+        image::ImageError::IoError(io) => DataError::io(path, io),
+        other => image_err(path, other),
+    })?;
+    Ok((w as usize, h as usize))
+}
+
+/// Decodes a PNG (grey, RGB or RGBA, 8 or 16 bit) into planar RGB in [0, 1].
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    let rgb = open_image(path)?.to_rgb32f();
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let raw = rgb.into_raw();
+    let mut data = vec![0.0f32; 3 * w * h];
+    for (i, px) in raw.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            data[c * w * h + i] = px[c];
+        }
+    }
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+/// Writes a planar RGB image as an 8-bit PNG (values clamped to [0, 1]).
+pub fn save_rgb(path: &Path, img: &RgbImage) -> Result<()> {
+    let (w, h) = (img.width, img.height);
+    let mut raw = vec![0u8; 3 * w * h];
+    for i in 0..w * h {
+        for c in 0..3 {
+            raw[3 * i + c] = (img.data[c * w * h + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
+    let buf = image::RgbImage::from_raw(w as u32, h as u32, raw)
+        .ok_or_else(|| image_err(path, "buffer size does not match the image size"))?;
+    buf.save(path).map_err(|e| image_err(path, e))
+}
+
+/// Per output index, the (source index, weight) pairs of a 1-D resampling from `n_in` to `n_out`.
+fn axis_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = n_in as f64 / n_out as f64;
+    (0..n_out)
+        .map(|o| {
+            if scale <= 1.0 {
+                // Enlarging: bilinear with half-pixel centres, clamped at the border.
+                let src = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (n_in - 1) as f64);
+                let i0 = src.floor() as usize;
+                let a = src - i0 as f64;
+                let i1 = (i0 + 1).min(n_in - 1);
+                vec![(i0, (1.0 - a) as f32), (i1, a as f32)]
+            } else {
+                // Shrinking: average of the source pixels the output pixel covers (area filter), so
+                // that no input pixel is skipped and high frequencies do not alias.
+                let lo = o as f64 * scale;
+                let hi = (lo + scale).min(n_in as f64);
+                let mut w = Vec::new();
+                let mut j = lo.floor() as usize;
+                while (j as f64) < hi && j < n_in {
+                    let overlap = (hi.min(j as f64 + 1.0) - lo.max(j as f64)).max(0.0);
+                    if overlap > 0.0 {
+                        w.push((j, (overlap / scale) as f32));
+                    }
+                    j += 1;
+                }
+                w
+            }
+        })
+        .collect()
+}
+
+/// Resamples planar `channels`×`h`×`w` data to `out_h`×`out_w` (separable filter).
+pub fn resize_planar(
+    data: &[f32],
+    channels: usize,
+    h: usize,
+    w: usize,
+    out_h: usize,
+    out_w: usize,
+) -> Vec<f32> {
+    let wx = axis_weights(w, out_w);
+    let wy = axis_weights(h, out_h);
+    let mut tmp = vec![0.0f32; channels * h * out_w];
+    for c in 0..channels {
+        for y in 0..h {
+            let row = &data[(c * h + y) * w..(c * h + y + 1) * w];
+            let out = &mut tmp[(c * h + y) * out_w..(c * h + y + 1) * out_w];
+            for (o, ws) in out.iter_mut().zip(&wx) {
+                *o = ws.iter().map(|&(j, k)| row[j] * k).sum();
+            }
+        }
+    }
+    let mut out = vec![0.0f32; channels * out_h * out_w];
+    for c in 0..channels {
+        for (oy, ws) in wy.iter().enumerate() {
+            let dst = &mut out[(c * out_h + oy) * out_w..(c * out_h + oy + 1) * out_w];
+            for &(j, k) in ws {
+                let src = &tmp[(c * h + j) * out_w..(c * h + j + 1) * out_w];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += s * k;
+                }
+            }
+        }
+    }
+    out
+}
+
+impl RgbImage {
+    /// Value of channel `c` at (row y, column x).
+    pub fn get(&self, c: usize, y: usize, x: usize) -> f32 {
+        self.data[(c * self.height + y) * self.width + x]
+    }
+
+    /// Resized to `height`×`width` (area average when shrinking, bilinear when enlarging).
+    pub fn resized(&self, height: usize, width: usize) -> RgbImage {
+        if height == self.height && width == self.width {
+            return self.clone();
+        }
+        RgbImage {
+            width,
+            height,
+            data: resize_planar(&self.data, 3, self.height, self.width, height, width),
+        }
+    }
+
+    /// The `height`×`width` window whose top-left corner is (row `oy`, column `ox`);
+    /// `None` when it does not fit.
+    pub fn cropped(&self, ox: usize, oy: usize, width: usize, height: usize) -> Option<RgbImage> {
+        if ox + width > self.width || oy + height > self.height {
+            return None;
+        }
+        let mut data = Vec::with_capacity(3 * width * height);
+        for c in 0..3 {
+            for y in oy..oy + height {
+                let start = (c * self.height + y) * self.width + ox;
+                data.extend_from_slice(&self.data[start..start + width]);
+            }
+        }
+        Some(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// Mirrored left–right.
+    pub fn flipped_horizontally(&self) -> RgbImage {
+        let mut out = self.clone();
+        for row in out.data.chunks_exact_mut(self.width) {
+            row.reverse();
+        }
+        out
+    }
+}
+
+/// Reads a 16-bit depth PNG: depth = value / 256, 0 = no value.
+pub fn read_depth_png(path: &Path) -> Result<DepthMap> {
+    let img = open_image(path)?;
+    let grey = match img {
+        image::DynamicImage::ImageLuma16(g) => g,
+        other => {
+            return Err(image_err(
+                path,
+                format!(
+                    "expected a 16-bit grey depth PNG, found {:?}",
+                    other.color()
+                ),
+            ))
+        }
+    };
+    let (w, h) = (grey.width() as usize, grey.height() as usize);
+    let data = grey.into_raw().iter().map(|&v| v as f32 / 256.0).collect();
+    Ok(DepthMap {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+/// Writes a 16-bit depth PNG (value = round(depth·256), clamped to 65535; ≤ 0 or NaN → 0).
+pub fn write_depth_png(path: &Path, depth: &DepthMap) -> Result<()> {
+    let raw: Vec<u16> = depth
+        .data
+        .iter()
+        .map(|&d| {
+            if d.is_nan() || d <= 0.0 {
+                0
+            } else {
+                (d as f64 * 256.0).round().min(65535.0) as u16
+            }
+        })
+        .collect();
+    let buf = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+        depth.width as u32,
+        depth.height as u32,
+        raw,
+    )
+    .ok_or_else(|| image_err(path, "buffer size does not match the depth map size"))?;
+    buf.save(path).map_err(|e| DataError::Write {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(h: usize, w: usize) -> RgbImage {
+        let mut data = vec![0.0; 3 * h * w];
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    data[(c * h + y) * w + x] = (x + 10 * y + 100 * c) as f32 / 1000.0;
+                }
+            }
+        }
+        RgbImage {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    #[test]
+    fn png_round_trip_is_planar_rgb() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.png");
+        let mut buf = image::RgbImage::new(3, 2);
+        buf.put_pixel(2, 1, image::Rgb([255, 0, 51]));
+        buf.save(&p).unwrap();
+        let img = load_rgb(&p).unwrap();
+        assert_eq!((img.width, img.height, img.data.len()), (3, 2, 18));
+        assert_eq!(img.get(0, 1, 2), 1.0);
+        assert_eq!(img.get(1, 1, 2), 0.0);
+        assert!((img.get(2, 1, 2) - 0.2).abs() < 1e-6);
+        assert_eq!(img.get(0, 0, 0), 0.0);
+        let q = dir.path().join("b.png");
+        save_rgb(&q, &img).unwrap();
+        assert_eq!(load_rgb(&q).unwrap(), img);
+        assert_eq!(image_size(&q).unwrap(), (3, 2));
+    }
+
+    #[test]
+    fn corrupt_and_missing_png_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("broken.png");
+        std::fs::write(&p, b"\x89PNG\r\n\x1a\nthis is not a png").unwrap();
+        let msg = load_rgb(&p).unwrap_err().to_string();
+        assert!(
+            msg.contains("broken.png") && msg.contains("cannot decode"),
+            "{msg}"
+        );
+        let msg = read_depth_png(&p).unwrap_err().to_string();
+        assert!(msg.contains("broken.png"), "{msg}");
+        let msg = load_rgb(&dir.path().join("gone.png"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("gone.png") && msg.contains("cannot read"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn area_downscale_averages_blocks() {
+        let img = ramp(4, 6);
+        let small = img.resized(2, 3);
+        for c in 0..3 {
+            for y in 0..2 {
+                for x in 0..3 {
+                    let mean: f32 = (0..2)
+                        .flat_map(|dy| (0..2).map(move |dx| (dy, dx)))
+                        .map(|(dy, dx)| img.get(c, 2 * y + dy, 2 * x + dx))
+                        .sum::<f32>()
+                        / 4.0;
+                    assert!((small.get(c, y, x) - mean).abs() < 1e-6);
+                }
+            }
+        }
+        // Non-integer factor keeps the mean of a ramp's rows and a constant stays constant.
+        let k = RgbImage {
+            width: 7,
+            height: 5,
+            data: vec![0.25; 105],
+        };
+        assert!(k.resized(3, 4).data.iter().all(|v| (v - 0.25).abs() < 1e-6));
+    }
+
+    #[test]
+    fn bilinear_upscale_matches_half_pixel_formula() {
+        let img = ramp(2, 3);
+        let big = img.resized(4, 6);
+        // Output column 1: src = 1.5·0.5 − 0.5 = 0.25; row 2: src = 2.5·0.5 − 0.5 = 0.75.
+        let expect = img.get(1, 0, 0) * 0.75 * 0.25
+            + img.get(1, 0, 1) * 0.25 * 0.25
+            + img.get(1, 1, 0) * 0.75 * 0.75
+            + img.get(1, 1, 1) * 0.25 * 0.75;
+        assert!((big.get(1, 2, 1) - expect).abs() < 1e-6);
+        // Border clamps.
+        assert!((big.get(0, 0, 0) - img.get(0, 0, 0)).abs() < 1e-6);
+        assert_eq!(img.resized(2, 3), img);
+    }
+
+    #[test]
+    fn crop_and_flip() {
+        let img = ramp(4, 5);
+        let c = img.cropped(1, 2, 3, 2).unwrap();
+        assert_eq!((c.width, c.height), (3, 2));
+        assert_eq!(c.get(2, 1, 2), img.get(2, 3, 3));
+        assert!(img.cropped(3, 0, 3, 1).is_none());
+        let f = img.flipped_horizontally();
+        assert_eq!(f.get(1, 2, 0), img.get(1, 2, 4));
+        assert_eq!(f.flipped_horizontally(), img);
+    }
+
+    #[test]
+    fn depth_png_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("d.png");
+        let mut d = DepthMap::zeros(2, 3);
+        d.data = vec![0.0, 1.5, 80.0, 255.99609375, -1.0, 300.0];
+        write_depth_png(&p, &d).unwrap();
+        let r = read_depth_png(&p).unwrap();
+        assert_eq!((r.width, r.height), (3, 2));
+        assert_eq!(
+            r.data,
+            vec![0.0, 1.5, 80.0, 255.99609375, 0.0, 65535.0 / 256.0]
+        );
+        // An 8-bit PNG is not a depth map.
+        let q = dir.path().join("rgb.png");
+        image::RgbImage::new(2, 2).save(&q).unwrap();
+        let msg = read_depth_png(&q).unwrap_err().to_string();
+        assert!(msg.contains("rgb.png") && msg.contains("16-bit"), "{msg}");
+    }
+}

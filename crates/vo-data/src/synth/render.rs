@@ -1,0 +1,242 @@
+//! The camera ray caster (colour + dense depth) and the 64-beam scanner.
+
+use super::texture::{mix, smoothstep, Rgb};
+use super::world::{Hit, World, GROUND};
+use nalgebra::{Matrix3, Matrix4, Vector3};
+
+/// Pinhole camera of the rendered (rectified colour) images.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Camera {
+    /// Focal length x (px).
+    pub fx: f64,
+    /// Focal length y (px).
+    pub fy: f64,
+    /// Principal point x (px, integer pixel centres).
+    pub cx: f64,
+    /// Principal point y (px).
+    pub cy: f64,
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+}
+
+/// One rendered frame.
+#[derive(Debug, Clone)]
+pub(crate) struct Frame {
+    /// sRGB, row-major, 3 bytes per pixel.
+    pub rgb: Vec<u8>,
+    /// KITTI depth convention: camera z · 256, 0 = none (sky).
+    pub depth: Vec<u16>,
+}
+
+/// Nothing farther than this is rendered (fits the 16-bit depth PNG: 255.99 m).
+pub(crate) const MAX_DEPTH: f64 = 200.0;
+/// Sun direction (world, unit, towards the sun).
+const SUN: [f64; 3] = [0.4523, -0.3015, 0.8393];
+const HORIZON: Rgb = [0.70, 0.76, 0.86];
+const ZENITH: Rgb = [0.28, 0.43, 0.75];
+const TILE: usize = 16;
+
+/// Sky colour for a unit world direction: a gradient with the height of the direction only, so
+/// it is consistent across frames as a scene at infinity.
+fn sky(d: &[f64; 3]) -> Rgb {
+    let e = d[2] as f32;
+    mix(HORIZON, ZENITH, smoothstep(0.0, 0.6, e))
+}
+
+/// Lambert shading under the fixed sun with sky ambient, then haze towards the horizon colour.
+fn shade(albedo: Rgb, hit: &Hit, dist: f64) -> Rgb {
+    let n = hit.normal;
+    let lambert = (n[0] * SUN[0] + n[1] * SUN[1] + n[2] * SUN[2]).max(0.0) as f32;
+    let light = 0.42 + 0.78 * lambert;
+    let c = [albedo[0] * light, albedo[1] * light * 0.99, albedo[2] * light * 0.96];
+    // Haze: weak everywhere, complete at the render limit so that the far cut is invisible.
+    let fog = (1.0 - (-dist / 600.0).exp()).max(smoothstep(130.0, MAX_DEPTH as f32, dist as f32) as f64);
+    mix(c, HORIZON, fog as f32)
+}
+
+/// Linear [0, 1] → sRGB byte (gamma 2.2).
+#[inline]
+fn to_byte(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0 + 0.5) as u8
+}
+
+/// Primitive indices per screen tile whose projected bounding box overlaps the tile.
+fn tile_lists(world: &World, cam: &Camera, rot: &Matrix3<f64>, o: &Vector3<f64>) -> (usize, Vec<Vec<u32>>) {
+    let tx = cam.width.div_ceil(TILE);
+    let ty = cam.height.div_ceil(TILE);
+    let mut tiles = vec![Vec::new(); tx * ty];
+    let rt = rot.transpose();
+    const NEAR: f64 = 0.05;
+    const EDGES: [(usize, usize); 12] =
+        [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)];
+    for (i, p) in world.prims.iter().enumerate() {
+        let (c, r) = p.sphere();
+        let dc = Vector3::new(c[0], c[1], c[2]) - o;
+        if dc.norm() - r > MAX_DEPTH {
+            continue;
+        }
+        let cam_pts: Vec<Vector3<f64>> =
+            p.corners().iter().map(|q| rt * (Vector3::new(q[0], q[1], q[2]) - o)).collect();
+        let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        let mut add = |q: &Vector3<f64>| {
+            let u = cam.fx * q.x / q.z + cam.cx;
+            let v = cam.fy * q.y / q.z + cam.cy;
+            umin = umin.min(u);
+            umax = umax.max(u);
+            vmin = vmin.min(v);
+            vmax = vmax.max(v);
+        };
+        let mut any = false;
+        for q in &cam_pts {
+            if q.z >= NEAR {
+                add(q);
+                any = true;
+            }
+        }
+        // Where an edge crosses the near plane the clipped box reaches its crossing point.
+        for &(a, b) in &EDGES {
+            let (pa, pb) = (&cam_pts[a], &cam_pts[b]);
+            if (pa.z - NEAR) * (pb.z - NEAR) < 0.0 {
+                let t = (NEAR - pa.z) / (pb.z - pa.z);
+                add(&(pa + (pb - pa) * t));
+                any = true;
+            }
+        }
+        if !any {
+            continue;
+        }
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        if umax < -1.0 || vmax < -1.0 || umin > w || vmin > h {
+            continue;
+        }
+        let u0 = ((umin - 1.0).max(0.0) as usize / TILE).min(tx - 1);
+        let u1 = ((umax + 1.0).min(w - 1.0).max(0.0) as usize / TILE).min(tx - 1);
+        let v0 = ((vmin - 1.0).max(0.0) as usize / TILE).min(ty - 1);
+        let v1 = ((vmax + 1.0).min(h - 1.0).max(0.0) as usize / TILE).min(ty - 1);
+        for tj in v0..=v1 {
+            for ti in u0..=u1 {
+                tiles[tj * tx + ti].push(i as u32);
+            }
+        }
+    }
+    (tx, tiles)
+}
+
+/// Renders the colour image and dense depth seen by a camera at `t_world_cam`.
+pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Matrix4<f64>) -> Frame {
+    let rot: Matrix3<f64> = t_world_cam.fixed_view::<3, 3>(0, 0).into_owned();
+    let o = Vector3::new(t_world_cam[(0, 3)], t_world_cam[(1, 3)], t_world_cam[(2, 3)]);
+    let (tx, tiles) = tile_lists(world, cam, &rot, &o);
+    let (w, h) = (cam.width, cam.height);
+    let mut rgb = vec![0u8; w * h * 3];
+    let mut depth = vec![0u16; w * h];
+    let pixel_angle = 1.0 / cam.fx.min(cam.fy);
+    let oa = [o.x, o.y, o.z];
+    for v in 0..h {
+        for u in 0..w {
+            let dc = Vector3::new((u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy, 1.0);
+            let dw = rot * dc;
+            let d = [dw.x, dw.y, dw.z];
+            let len = dw.norm();
+            let cand = &tiles[(v / TILE) * tx + u / TILE];
+            // The camera ray has unit z in camera coordinates: its parameter is the depth.
+            let hit = world.trace(&oa, &d, MAX_DEPTH, cand);
+            let colour = match hit {
+                Some(hit) => {
+                    let dist = hit.t * len;
+                    let n = hit.normal;
+                    let cos = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
+                    let fp = dist * pixel_angle / cos.max(0.04).sqrt();
+                    depth[v * w + u] = (hit.t * 256.0).round().clamp(1.0, 65535.0) as u16;
+                    shade(world.albedo(&hit, fp), &hit, dist)
+                }
+                None => sky(&[d[0] / len, d[1] / len, d[2] / len]),
+            };
+            let k = (v * w + u) * 3;
+            rgb[k] = to_byte(colour[0]);
+            rgb[k + 1] = to_byte(colour[1]);
+            rgb[k + 2] = to_byte(colour[2]);
+        }
+    }
+    Frame { rgb, depth }
+}
+
+/// A 64-beam rotating scanner (HDL-64E-like beam elevations).
+#[derive(Debug, Clone)]
+pub(crate) struct Scanner {
+    /// Beam elevations (rad), top to bottom.
+    pub elevations: Vec<f64>,
+    /// Firings per revolution.
+    pub azimuth_steps: usize,
+    /// Maximum range (m).
+    pub max_range: f64,
+    /// Minimum range (m).
+    pub min_range: f64,
+}
+
+impl Scanner {
+    /// 32 beams from +2° to −8.33° in 1/3° steps, 32 from −8.83° to −24.33° in 1/2° steps.
+    pub(crate) fn hdl64(azimuth_steps: usize) -> Scanner {
+        let mut elevations = Vec::with_capacity(64);
+        for i in 0..32 {
+            elevations.push((2.0 - i as f64 / 3.0).to_radians());
+        }
+        for i in 0..32 {
+            elevations.push((-8.83 - 0.5 * i as f64).to_radians());
+        }
+        Scanner { elevations, azimuth_steps, max_range: 120.0, min_range: 0.9 }
+    }
+
+    /// One revolution from `t_world_velo` (velodyne x forward, y left, z up): float32 quadruples
+    /// (x, y, z, reflectance) in velodyne coordinates, azimuth-major.
+    pub(crate) fn scan(&self, world: &World, t_world_velo: &Matrix4<f64>) -> Vec<f32> {
+        let rot: Matrix3<f64> = t_world_velo.fixed_view::<3, 3>(0, 0).into_owned();
+        let o = Vector3::new(t_world_velo[(0, 3)], t_world_velo[(1, 3)], t_world_velo[(2, 3)]);
+        let n = self.azimuth_steps;
+        let step = std::f64::consts::TAU / n as f64;
+        // Azimuth bins: a ray hits a sphere only if its ground-plane projection hits the disk.
+        let mut bins: Vec<Vec<u32>> = vec![Vec::new(); n];
+        let rt = rot.transpose();
+        for (i, p) in world.prims.iter().enumerate() {
+            let (c, r) = p.sphere();
+            let cv = rt * (Vector3::new(c[0], c[1], c[2]) - o);
+            let dxy = cv.x.hypot(cv.y);
+            if dxy - r > self.max_range {
+                continue;
+            }
+            if dxy <= r {
+                bins.iter_mut().for_each(|b| b.push(i as u32));
+                continue;
+            }
+            let centre = cv.y.atan2(cv.x);
+            let half = (r / dxy).asin();
+            let j0 = ((centre - half) / step).floor() as i64;
+            let j1 = ((centre + half) / step).ceil() as i64;
+            for j in j0..=j1 {
+                bins[j.rem_euclid(n as i64) as usize].push(i as u32);
+            }
+        }
+        let oa = [o.x, o.y, o.z];
+        let mut out = Vec::with_capacity(n * self.elevations.len() * 4);
+        for (j, bin) in bins.iter().enumerate() {
+            let az = j as f64 * step;
+            for &el in &self.elevations {
+                let dv = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+                let dw = rot * dv;
+                let d = [dw.x, dw.y, dw.z];
+                if let Some(hit) = world.trace(&oa, &d, self.max_range, bin) {
+                    if hit.t < self.min_range {
+                        continue;
+                    }
+                    let a = world.albedo(&hit, hit.t * step);
+                    let refl = if hit.prim == GROUND { 0.8 } else { 1.0 } * (0.3 * a[0] + 0.59 * a[1] + 0.11 * a[2]);
+                    let p = dv * hit.t;
+                    out.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32, refl.clamp(0.0, 1.0)]);
+                }
+            }
+        }
+        out
+    }
+}

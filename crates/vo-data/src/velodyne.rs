@@ -1,0 +1,373 @@
+//! Velodyne scans and the published ground-truth depth protocol of the Eigen split
+//! (PROTOCOLS.md §7), with an on-disk cache so a split's GT maps are computed once.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::calib::RawCalib;
+use crate::error::{DataError, Result};
+use crate::image_io::{image_size, DepthMap};
+use crate::splits::TestFrame;
+
+/// Reads a velodyne `.bin`: little-endian float32 records (x forward, y left, z up, reflectance).
+pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    if bytes.len() % 16 != 0 {
+        return Err(DataError::VelodyneSize {
+            path: path.to_path_buf(),
+            size: bytes.len() as u64,
+        });
+    }
+    Ok(bytes
+        .chunks_exact(16)
+        .map(|r| {
+            let f =
+                |i: usize| f32::from_le_bytes([r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]]);
+            [f(0), f(1), f(2), f(3)]
+        })
+        .collect())
+}
+
+/// Writes points as a velodyne `.bin` (for fixtures and tools).
+pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<()> {
+    let bytes: Vec<u8> = points
+        .iter()
+        .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes()))
+        .collect();
+    std::fs::write(path, bytes).map_err(|e| DataError::Write {
+        path: path.to_path_buf(),
+        source: e,
+    })
+}
+
+/// Projects a scan into camera `cam`'s rectified image, exactly as the published Eigen protocol:
+/// `P = P_rect_0cam · R_rect_00 · [R|T]`, points with velodyne x ≥ 0, depth = velodyne x,
+/// pixel = round(u) − 1, round(v) − 1 (ties to even, as numpy), inside the image, smallest depth wins.
+pub fn depth_from_velodyne(
+    points: &[[f32; 4]],
+    calib: &RawCalib,
+    cam: usize,
+    height: usize,
+    width: usize,
+) -> Result<DepthMap> {
+    let p = calib
+        .velo_to_image(cam)
+        .ok_or_else(|| DataError::Config(format!("camera index {cam} is not 0..=3")))?;
+    let mut depth = DepthMap::zeros(height, width);
+    for pt in points {
+        if pt[0] < 0.0 {
+            continue;
+        }
+        // The reference sets reflectance to 1 (homogeneous coordinate) and works in float64.
+        let x = [pt[0] as f64, pt[1] as f64, pt[2] as f64, 1.0];
+        let row = |i: usize| (0..4).map(|j| p[4 * i + j] * x[j]).sum::<f64>();
+        let (a, b, c) = (row(0), row(1), row(2));
+        let u = (a / c).round_ties_even() - 1.0;
+        let v = (b / c).round_ties_even() - 1.0;
+        // NaN/inf (c = 0) fail these comparisons and are dropped, as in the reference.
+        if !(u >= 0.0 && v >= 0.0 && u < width as f64 && v < height as f64) {
+            continue;
+        }
+        let idx = v as usize * width + u as usize;
+        let d = pt[0];
+        let cur = &mut depth.data[idx];
+        if *cur == 0.0 || d < *cur {
+            *cur = d;
+        }
+    }
+    Ok(depth)
+}
+
+/// GT depth maps of a test list, in list order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GtDepths {
+    /// One map per test frame, at that frame's image size.
+    pub maps: Vec<DepthMap>,
+    /// True when the maps were read from the cache instead of computed.
+    pub from_cache: bool,
+    /// The cache file that was read or written.
+    pub cache_file: PathBuf,
+}
+
+const CACHE_MAGIC: &[u8; 8] = b"VOGTD001";
+/// Bumped whenever the projection protocol changes, so stale caches are not reused.
+const PROTOCOL_TAG: &str = "eigen-velodyne-x-round-minus-1-min-v1";
+
+fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+/// The cache file for a list of frames: `<cache_dir>/gt_depth_<hash>.bin`.
+pub fn gt_cache_path(cache_dir: &Path, frames: &[TestFrame]) -> PathBuf {
+    let mut h = fnv1a(PROTOCOL_TAG.as_bytes(), 0xcbf29ce484222325);
+    for f in frames {
+        h = fnv1a(f.velodyne_path().to_string_lossy().as_bytes(), h);
+        h = fnv1a(&[f.camera as u8, b'\n'], h);
+    }
+    cache_dir.join(format!("gt_depth_{h:016x}.bin"))
+}
+
+fn read_cache(path: &Path, n: usize) -> Option<Vec<DepthMap>> {
+    let bytes = std::fs::read(path).ok()?;
+    if bytes.len() < 16 || &bytes[..8] != CACHE_MAGIC {
+        return None;
+    }
+    let count = u64::from_le_bytes(bytes[8..16].try_into().ok()?) as usize;
+    if count != n {
+        return None;
+    }
+    let mut pos = 16;
+    let mut maps = Vec::with_capacity(n);
+    for _ in 0..n {
+        let hdr = bytes.get(pos..pos + 8)?;
+        let h = u32::from_le_bytes(hdr[..4].try_into().ok()?) as usize;
+        let w = u32::from_le_bytes(hdr[4..].try_into().ok()?) as usize;
+        pos += 8;
+        let body = bytes.get(pos..pos + 4 * h * w)?;
+        pos += 4 * h * w;
+        let data = body
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        maps.push(DepthMap {
+            width: w,
+            height: h,
+            data,
+        });
+    }
+    (pos == bytes.len()).then_some(maps)
+}
+
+fn write_cache(path: &Path, maps: &[DepthMap]) -> Result<()> {
+    let werr = |p: &Path, e: std::io::Error| DataError::Write {
+        path: p.to_path_buf(),
+        source: e,
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| werr(dir, e))?;
+    }
+    let tmp = path.with_extension("bin.tmp");
+    let mut out = Vec::new();
+    out.extend_from_slice(CACHE_MAGIC);
+    out.extend_from_slice(&(maps.len() as u64).to_le_bytes());
+    for m in maps {
+        out.extend_from_slice(&(m.height as u32).to_le_bytes());
+        out.extend_from_slice(&(m.width as u32).to_le_bytes());
+        for v in &m.data {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let mut f = std::fs::File::create(&tmp).map_err(|e| werr(&tmp, e))?;
+    f.write_all(&out).map_err(|e| werr(&tmp, e))?;
+    drop(f);
+    // Rename so that a reader never sees a half-written cache.
+    std::fs::rename(&tmp, path).map_err(|e| werr(path, e))
+}
+
+/// GT depth for every frame of a test list under `raw_root`, cached in `cache_dir`
+/// (default `<raw_root>/.vo-cache`). The map size is the test image's size (read from its
+/// header), or `S_rect` of the camera when the image is absent. A missing or unreadable
+/// cache is recomputed and rewritten.
+pub fn gt_depths(
+    raw_root: &Path,
+    frames: &[TestFrame],
+    cache_dir: Option<&Path>,
+) -> Result<GtDepths> {
+    let cache_dir = cache_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| raw_root.join(".vo-cache"));
+    let cache_file = gt_cache_path(&cache_dir, frames);
+    if let Some(maps) = read_cache(&cache_file, frames.len()) {
+        return Ok(GtDepths {
+            maps,
+            from_cache: true,
+            cache_file,
+        });
+    }
+    let mut calibs: HashMap<String, RawCalib> = HashMap::new();
+    for f in frames {
+        if !calibs.contains_key(&f.date) {
+            calibs.insert(f.date.clone(), RawCalib::read(&raw_root.join(&f.date))?);
+        }
+    }
+    let maps = frames
+        .par_iter()
+        .map(|f| {
+            let calib = &calibs[&f.date];
+            let img = raw_root.join(f.image_path());
+            let (w, h) = if img.exists() {
+                image_size(&img)?
+            } else {
+                let s = calib.cam_to_cam.cams[f.camera].s_rect;
+                (s[0] as usize, s[1] as usize)
+            };
+            let pts = read_velodyne(&raw_root.join(f.velodyne_path()))?;
+            depth_from_velodyne(&pts, calib, f.camera, h, w)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    write_cache(&cache_file, &maps)?;
+    Ok(GtDepths {
+        maps,
+        from_cache: false,
+        cache_file,
+    })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::calib::{CamToCam, CameraCalib, VeloToCam};
+
+    /// A calibration whose velodyne → image map is the KITTI axis swap with f = 10, c = (5, 4):
+    /// camera (x, y, z) = (−y_v, −z_v, x_v).
+    pub(crate) fn simple_calib() -> RawCalib {
+        let ident9 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let cam = CameraCalib {
+            s: [12.0, 8.0],
+            k: ident9,
+            d: [0.0; 5],
+            r: ident9,
+            t: [0.0; 3],
+            s_rect: [12.0, 8.0],
+            r_rect: ident9,
+            p_rect: [10.0, 0.0, 5.0, 0.0, 0.0, 10.0, 4.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        };
+        RawCalib {
+            cam_to_cam: CamToCam {
+                calib_time: "now".into(),
+                corner_dist: 0.1,
+                cams: [cam; 4],
+            },
+            velo_to_cam: VeloToCam {
+                r: [0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0],
+                t: [0.0; 3],
+            },
+        }
+    }
+
+    #[test]
+    fn projection_round_minus_one_and_smallest_wins() {
+        let calib = simple_calib();
+        // u = 10·(−y)/x + 5, v = 10·(−z)/x + 4.
+        let pts = [
+            [10.0, 0.0, 0.0, 0.3],   // u = 5, v = 4 → pixel (4, 3), depth 10
+            [5.0, 0.0, 0.0, 0.3],    // same pixel, closer: wins
+            [20.0, 0.0, 0.0, 0.3],   // same pixel, farther: loses
+            [10.0, -2.0, -1.0, 0.0], // u = 7, v = 5 → (6, 4)
+            [10.0, -0.46, 0.0, 0.0], // u = 5.46 → round 5 → column 4
+            [10.0, -0.56, 0.0, 0.0], // u = 5.56 → round 6 → column 5
+            [10.0, -0.25, 0.0, 0.0], // u = 5.25: column 4, loses to depth 5
+            [-10.0, 0.0, 0.0, 0.0],  // behind: dropped
+            [10.0, 5.0, 0.0, 0.0],   // u = 0 → column −1: outside
+            [10.0, -7.0, 0.0, 0.0],  // u = 12 → column 11: inside (width 12)
+            [9.0, -6.75, 0.0, 0.0],  // u = 12.5 → ties to even 12 → column 11, depth 9 wins
+            [1.0, -1.0, 0.0, 0.0],   // u = 15 → column 14: outside
+            [0.0, 0.0, 0.0, 0.0],    // x = 0 kept, divides by zero: dropped
+        ];
+        let d = depth_from_velodyne(&pts, &calib, 2, 8, 12).unwrap();
+        assert_eq!((d.height, d.width), (8, 12));
+        assert_eq!(d.get(3, 4), 5.0);
+        assert_eq!(d.get(4, 6), 10.0);
+        assert_eq!(d.get(3, 5), 10.0);
+        assert_eq!(d.get(3, 11), 9.0);
+        let nonzero = d.data.iter().filter(|&&v| v > 0.0).count();
+        assert_eq!(nonzero, 4);
+        // Depth is velodyne x, not camera z: tilt the rectified frame about x (cos 0.8, sin 0.6).
+        let mut tilted = calib.clone();
+        tilted.cam_to_cam.cams[0].r_rect = [1.0, 0.0, 0.0, 0.0, 0.8, -0.6, 0.0, 0.6, 0.8];
+        // Velodyne (10, 0, −7.5) → cam (0, 7.5, 10) → rect (0, 0, 12.5): u = 5, v = 4, camera z 12.5.
+        let d4 = depth_from_velodyne(&[[10.0, 0.0, -7.5, 1.0]], &tilted, 2, 8, 12).unwrap();
+        assert_eq!(d4.get(3, 4), 10.0);
+        let msg = depth_from_velodyne(&pts, &calib, 5, 8, 12)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("camera index 5"), "{msg}");
+    }
+
+    #[test]
+    fn bin_round_trip_and_bad_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("0000000000.bin");
+        let pts = vec![[1.0, -2.0, 3.5, 0.25], [4.0, 5.0, 6.0, 0.0]];
+        write_velodyne(&p, &pts).unwrap();
+        assert_eq!(std::fs::metadata(&p).unwrap().len(), 32);
+        assert_eq!(read_velodyne(&p).unwrap(), pts);
+        let bad = dir.path().join("0000000001.bin");
+        std::fs::write(&bad, [0u8; 20]).unwrap();
+        let msg = read_velodyne(&bad).unwrap_err().to_string();
+        assert!(
+            msg.contains("0000000001.bin") && msg.contains("multiple of 16"),
+            "{msg}"
+        );
+        let msg = read_velodyne(&dir.path().join("x.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("x.bin"), "{msg}");
+    }
+
+    fn write_calib_files(date_dir: &Path) {
+        let mut c2c = String::from("calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n");
+        for i in 0..4 {
+            c2c += &format!(
+                "S_{i:02}: 12 8\nK_{i:02}: 1 0 0 0 1 0 0 0 1\nD_{i:02}: 0 0 0 0 0\nR_{i:02}: 1 0 0 0 1 0 0 0 1\n\
+T_{i:02}: 0 0 0\nS_rect_{i:02}: 12 8\nR_rect_{i:02}: 1 0 0 0 1 0 0 0 1\nP_rect_{i:02}: 10 0 5 0 0 10 4 0 0 0 1 0\n"
+            );
+        }
+        std::fs::write(date_dir.join("calib_cam_to_cam.txt"), c2c).unwrap();
+        std::fs::write(
+            date_dir.join("calib_velo_to_cam.txt"),
+            "calib_time: 15-Mar-2012 11:37:16\nR: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 0\ndelta_f: 0 0\ndelta_c: 0 0\n",
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn gt_cache_is_written_once_and_reread() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let date = root.join("2011_09_26");
+        let drive = date.join("2011_09_26_drive_0001_sync");
+        std::fs::create_dir_all(drive.join("velodyne_points/data")).unwrap();
+        write_calib_files(&date);
+        let frames: Vec<TestFrame> = (0..2)
+            .map(|i| TestFrame {
+                date: "2011_09_26".into(),
+                drive: "2011_09_26_drive_0001_sync".into(),
+                camera: 2,
+                frame: i,
+            })
+            .collect();
+        for (i, f) in frames.iter().enumerate() {
+            let x = 10.0 + i as f32;
+            write_velodyne(
+                &root.join(f.velodyne_path()),
+                &[[x, 0.0, 0.0, 1.0], [x, -2.0, -1.0, 1.0]],
+            )
+            .unwrap();
+        }
+        let first = gt_depths(root, &frames, None).unwrap();
+        assert!(!first.from_cache);
+        assert!(first.cache_file.starts_with(root.join(".vo-cache")));
+        assert_eq!(first.maps.len(), 2);
+        assert_eq!(first.maps[1].get(3, 4), 11.0);
+        assert_eq!((first.maps[0].height, first.maps[0].width), (8, 12));
+        // Remove the scans: the second call can only succeed by reading the cache.
+        std::fs::remove_dir_all(drive.join("velodyne_points")).unwrap();
+        let second = gt_depths(root, &frames, None).unwrap();
+        assert!(second.from_cache);
+        assert_eq!(second.maps, first.maps);
+        // A different list has a different cache and is recomputed (and fails on missing scans).
+        let msg = gt_depths(root, &frames[..1], None).unwrap_err().to_string();
+        assert!(msg.contains("0000000000.bin"), "{msg}");
+        // A corrupt cache is not trusted.
+        std::fs::write(&first.cache_file, b"VOGTD001garbage").unwrap();
+        assert!(gt_depths(root, &frames, None).is_err());
+    }
+}

@@ -1,0 +1,278 @@
+//! Rigid transforms SE(3) in f64 (PROTOCOLS.md §1): `T = [[R, t], [0, 0, 0, 1]]`, acting on
+//! column vectors, `X' = R·X + t`. Names follow the frame convention `t_dst_src`.
+
+use crate::quat::rotation_to_quaternion;
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector6};
+use std::ops::Mul;
+
+/// A rigid transform: rotation matrix and translation vector.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Se3 {
+    /// Rotation part `R` (orthonormal, det +1).
+    pub rotation: Matrix3<f64>,
+    /// Translation part `t`.
+    pub translation: Vector3<f64>,
+}
+
+/// Skew-symmetric matrix `[v]×` with `[v]× w = v × w`.
+fn hat(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Below this angle the closed forms lose digits to cancellation: use Taylor series instead.
+const SMALL_ANGLE: f64 = 1e-4;
+
+impl Default for Se3 {
+    fn default() -> Self {
+        Self::identity()
+    }
+}
+
+impl Se3 {
+    /// The identity transform.
+    pub fn identity() -> Self {
+        Self { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+    }
+
+    /// A transform from its rotation and translation.
+    pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
+        Self { rotation, translation }
+    }
+
+    /// The transform in the top 3×4 block of a homogeneous 4×4 matrix (the last row is ignored).
+    pub fn from_matrix4(m: &Matrix4<f64>) -> Self {
+        Self {
+            rotation: m.fixed_view::<3, 3>(0, 0).into_owned(),
+            translation: m.fixed_view::<3, 1>(0, 3).into_owned(),
+        }
+    }
+
+    /// The homogeneous 4×4 matrix `[[R, t], [0, 0, 0, 1]]`.
+    pub fn to_matrix4(&self) -> Matrix4<f64> {
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.rotation);
+        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
+        m
+    }
+
+    /// The transform of a KITTI pose line: 12 numbers, the 3×4 matrix `[R | t]` row-major.
+    pub fn from_kitti_row(row: &[f64; 12]) -> Self {
+        let rotation = Matrix3::new(
+            row[0], row[1], row[2], row[4], row[5], row[6], row[8], row[9], row[10],
+        );
+        Self { rotation, translation: Vector3::new(row[3], row[7], row[11]) }
+    }
+
+    /// The 12 numbers of a KITTI pose line (3×4 `[R | t]`, row-major).
+    pub fn to_kitti_row(&self) -> [f64; 12] {
+        let r = &self.rotation;
+        let t = &self.translation;
+        [
+            r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y, r[(2, 0)],
+            r[(2, 1)], r[(2, 2)], t.z,
+        ]
+    }
+
+    /// The product `self · other` (apply `other` first): `t_a_c = t_a_b.compose(&t_b_c)`.
+    pub fn compose(&self, other: &Se3) -> Se3 {
+        Se3 {
+            rotation: self.rotation * other.rotation,
+            translation: self.rotation * other.translation + self.translation,
+        }
+    }
+
+    /// The inverse transform `[[Rᵀ, −Rᵀt], [0, 1]]`.
+    pub fn inverse(&self) -> Se3 {
+        let rt = self.rotation.transpose();
+        Se3 { rotation: rt, translation: -(rt * self.translation) }
+    }
+
+    /// The exponential map of a twist `ξ = (ρ, φ)`: translation part first, then rotation vector.
+    pub fn exp(xi: &Vector6<f64>) -> Se3 {
+        let rho = Vector3::new(xi[0], xi[1], xi[2]);
+        let phi = Vector3::new(xi[3], xi[4], xi[5]);
+        let theta = phi.norm();
+        let w = hat(&phi);
+        let w2 = w * w;
+        let (a, b, c) = if theta < SMALL_ANGLE {
+            let t2 = theta * theta;
+            // sinθ/θ, (1−cosθ)/θ², (θ−sinθ)/θ³ to O(θ⁴).
+            (1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0)
+        } else {
+            let (s, co) = theta.sin_cos();
+            (s / theta, (1.0 - co) / (theta * theta), (theta - s) / (theta * theta * theta))
+        };
+        let rotation = Matrix3::identity() + w * a + w2 * b;
+        let v = Matrix3::identity() + w * b + w2 * c;
+        Se3 { rotation, translation: v * rho }
+    }
+
+    /// The logarithm map: the twist `(ρ, φ)` with `exp(log(T)) = T`, `|φ| ≤ π`.
+    pub fn log(&self) -> Vector6<f64> {
+        let phi = rotation_log(&self.rotation);
+        let theta = phi.norm();
+        let w = hat(&phi);
+        let w2 = w * w;
+        // V⁻¹ = I − ½[φ]× + k[φ]×², k = (1 − θ sinθ / (2(1 − cosθ))) / θ².
+        let k = if theta < SMALL_ANGLE {
+            let t2 = theta * theta;
+            1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+        } else {
+            let (s, c) = theta.sin_cos();
+            (1.0 - theta * s / (2.0 * (1.0 - c))) / (theta * theta)
+        };
+        let v_inv = Matrix3::identity() - w * 0.5 + w2 * k;
+        let rho = v_inv * self.translation;
+        Vector6::new(rho.x, rho.y, rho.z, phi.x, phi.y, phi.z)
+    }
+
+    /// `R·p + t`.
+    pub fn transform_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p + self.translation
+    }
+
+    /// Euclidean length of the translation.
+    pub fn translation_norm(&self) -> f64 {
+        self.translation.norm()
+    }
+
+    /// Rotation angle in radians, `acos((trace(R) − 1)/2)` with the argument clamped to [−1, 1].
+    pub fn rotation_angle(&self) -> f64 {
+        let c = (self.rotation.trace() - 1.0) / 2.0;
+        c.clamp(-1.0, 1.0).acos()
+    }
+}
+
+/// Rotation vector (axis · angle) of a rotation matrix, through the quaternion so it stays
+/// accurate at both small angles and angles near π.
+fn rotation_log(r: &Matrix3<f64>) -> Vector3<f64> {
+    let q = rotation_to_quaternion(r);
+    let v = Vector3::new(q[0], q[1], q[2]);
+    let s = v.norm();
+    if s < 1e-12 {
+        // θ ≈ 2|v| and the axis is v/|v|: φ ≈ 2v (first order, exact to double precision here).
+        return v * 2.0;
+    }
+    let theta = 2.0 * s.atan2(q[3]);
+    v * (theta / s)
+}
+
+impl Mul for Se3 {
+    type Output = Se3;
+    /// `a * b = a.compose(&b)`.
+    fn mul(self, rhs: Se3) -> Se3 {
+        self.compose(&rhs)
+    }
+}
+
+impl Mul<&Se3> for &Se3 {
+    type Output = Se3;
+    /// `&a * &b = a.compose(&b)`.
+    fn mul(self, rhs: &Se3) -> Se3 {
+        self.compose(rhs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Pcg32;
+    use std::f64::consts::PI;
+
+    fn random_twist(rng: &mut Pcg32, max_angle: f64) -> Vector6<f64> {
+        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let phi = axis * rng.range(0.0, max_angle);
+        Vector6::new(rng.normal(), rng.normal(), rng.normal(), phi.x, phi.y, phi.z)
+    }
+
+    fn max_diff(a: &Se3, b: &Se3) -> f64 {
+        (a.to_matrix4() - b.to_matrix4()).abs().max()
+    }
+
+    #[test]
+    fn group_axioms() {
+        let mut rng = Pcg32::new(1, 2);
+        for _ in 0..100 {
+            let a = Se3::exp(&random_twist(&mut rng, 3.0));
+            let b = Se3::exp(&random_twist(&mut rng, 3.0));
+            let c = Se3::exp(&random_twist(&mut rng, 3.0));
+            assert!(max_diff(&((a * b) * c), &(a * (b * c))) < 1e-12);
+            assert!(max_diff(&(a * Se3::identity()), &a) < 1e-15);
+            assert!(max_diff(&(Se3::identity() * a), &a) < 1e-15);
+            assert!(max_diff(&(a * a.inverse()), &Se3::identity()) < 1e-12);
+            assert!(max_diff(&(a.inverse() * a), &Se3::identity()) < 1e-12);
+            assert!(((a * b).to_matrix4() - a.to_matrix4() * b.to_matrix4()).abs().max() < 1e-12);
+            assert!(max_diff(&(&a * &b), &a.compose(&b)) < 1e-15);
+        }
+    }
+
+    #[test]
+    fn exp_log_round_trip_general_small_and_near_pi() {
+        let mut rng = Pcg32::new(3, 4);
+        let mut twists: Vec<Vector6<f64>> = (0..100).map(|_| random_twist(&mut rng, 3.0)).collect();
+        twists.extend((0..20).map(|_| random_twist(&mut rng, 1e-6)));
+        twists.extend((0..20).map(|_| random_twist(&mut rng, 2e-4)));
+        for _ in 0..20 {
+            let mut xi = random_twist(&mut rng, 1.0);
+            let phi = Vector3::new(xi[3], xi[4], xi[5]).normalize() * (PI - rng.range(1e-9, 1e-3));
+            xi[3] = phi.x;
+            xi[4] = phi.y;
+            xi[5] = phi.z;
+            twists.push(xi);
+        }
+        twists.push(Vector6::zeros());
+        twists.push(Vector6::new(1.0, -2.0, 3.0, 0.0, 0.0, 0.0));
+        for xi in twists {
+            let t = Se3::exp(&xi);
+            let back = t.log();
+            assert!((back - xi).abs().max() < 1e-9, "twist {xi:?} came back as {back:?}");
+            assert!(max_diff(&Se3::exp(&back), &t) < 1e-12);
+            let r = t.rotation;
+            assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
+            assert!((r.determinant() - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn log_exactly_pi_gives_a_valid_twist() {
+        let t = Se3::new(Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0), Vector3::new(0.5, 1.0, 2.0));
+        let xi = t.log();
+        assert!((Vector3::new(xi[3], xi[4], xi[5]).norm() - PI).abs() < 1e-12);
+        assert!(max_diff(&Se3::exp(&xi), &t) < 1e-12);
+    }
+
+    #[test]
+    fn exp_matches_hand_computation() {
+        // 90° about z with ρ = (1, 0, 0): R maps x → y; V·ρ = (sinθ/θ, (1−cosθ)/θ, 0) = (2/π, 2/π, 0).
+        let t = Se3::exp(&Vector6::new(1.0, 0.0, 0.0, 0.0, 0.0, PI / 2.0));
+        let p = t.transform_point(&Vector3::new(1.0, 0.0, 0.0));
+        let expected = Vector3::new(2.0 / PI, 2.0 / PI + 1.0, 0.0);
+        assert!((p - expected).norm() < 1e-12, "{p}");
+        assert!((t.rotation_angle() - PI / 2.0).abs() < 1e-12);
+        assert!((t.translation_norm() - (2.0f64.sqrt() * 2.0 / PI)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn kitti_row_and_matrix4_round_trip() {
+        let row = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0];
+        let t = Se3::from_kitti_row(&row);
+        assert_eq!(t.translation, Vector3::new(4.0, 8.0, 12.0));
+        assert_eq!(t.rotation[(1, 0)], 5.0);
+        assert_eq!(t.rotation[(0, 2)], 3.0);
+        assert_eq!(t.to_kitti_row(), row);
+        let m = t.to_matrix4();
+        assert_eq!(m[(2, 3)], 12.0);
+        assert_eq!(m[(3, 3)], 1.0);
+        assert_eq!(m[(3, 0)], 0.0);
+        assert_eq!(Se3::from_matrix4(&m), t);
+    }
+
+    #[test]
+    fn rotation_angle_is_clamped() {
+        // A slightly non-orthonormal identity: (trace − 1)/2 > 1 must not give NaN.
+        let t = Se3::new(Matrix3::identity() * (1.0 + 1e-12), Vector3::zeros());
+        assert_eq!(t.rotation_angle(), 0.0);
+        let flip = Se3::new(Matrix3::new(-1.0 - 1e-12, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0), Vector3::zeros());
+        assert!((flip.rotation_angle() - PI).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,194 @@
+//! KITTI odometry devkit drift (PROTOCOLS.md §7): translation (%) and rotation (deg/100 m) errors
+//! over 100..800 m segments starting every 10th frame, averaged over all segments.
+
+use nalgebra::Matrix4;
+use serde::Serialize;
+
+use crate::error::{MetricsError, Result};
+use crate::traj::{rotation, translation};
+
+/// The devkit's segment lengths in metres.
+pub const KITTI_LENGTHS: [f64; 8] = [100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0];
+/// The devkit's step between first frames.
+pub const KITTI_STEP: usize = 10;
+
+/// One segment's errors.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Segment {
+    /// First frame (position in the paired list).
+    pub first: usize,
+    /// Last frame.
+    pub last: usize,
+    /// Segment length (metres).
+    pub length_m: f64,
+    /// Translation error per metre.
+    pub t_err: f64,
+    /// Rotation error in radians per metre.
+    pub r_err: f64,
+}
+
+/// Mean drift over the segments of one length.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LengthDrift {
+    /// Segment length (metres).
+    pub length_m: f64,
+    /// Number of segments of this length.
+    pub segments: usize,
+    /// Mean translation error (%); None without segments.
+    pub t_err_pct: Option<f64>,
+    /// Mean rotation error (deg/100 m); None without segments.
+    pub r_err_deg_per_100m: Option<f64>,
+}
+
+/// Devkit drift over all segments, with the per-length table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiDrift {
+    /// Every evaluated segment.
+    pub segments: Vec<Segment>,
+    /// Mean translation error over all segments (%); None without segments.
+    pub t_err_pct: Option<f64>,
+    /// Mean rotation error over all segments (deg/100 m); None without segments.
+    pub r_err_deg_per_100m: Option<f64>,
+    /// One row per segment length.
+    pub per_length: Vec<LengthDrift>,
+}
+
+fn to_pct(t_err: f64) -> f64 {
+    t_err * 100.0
+}
+
+fn to_deg_per_100m(r_err: f64) -> f64 {
+    r_err.to_degrees() * 100.0
+}
+
+fn means(segs: &[&Segment]) -> (Option<f64>, Option<f64>) {
+    if segs.is_empty() {
+        return (None, None);
+    }
+    let n = segs.len() as f64;
+    let t = segs.iter().map(|s| s.t_err).sum::<f64>() / n;
+    let r = segs.iter().map(|s| s.r_err).sum::<f64>() / n;
+    (Some(to_pct(t)), Some(to_deg_per_100m(r)))
+}
+
+/// General 4×4 inverse, as the devkit uses: files store rotations that are orthonormal only to
+/// ~1e-6, and near-identity segment errors (1 − cos θ ≈ 1e-5) are sensitive to that difference.
+fn inverse(m: &Matrix4<f64>) -> Result<Matrix4<f64>> {
+    m.try_inverse()
+        .ok_or_else(|| MetricsError::input("KITTI drift: a pose matrix is singular"))
+}
+
+/// The devkit's drift of paired poses (the devkit itself does no alignment: align beforehand to
+/// get the kitti-odom-eval variants).
+pub fn kitti_drift(
+    t_world_cam_gt: &[Matrix4<f64>],
+    t_world_cam_pred: &[Matrix4<f64>],
+) -> Result<KittiDrift> {
+    if t_world_cam_gt.len() != t_world_cam_pred.len() {
+        return Err(MetricsError::input(format!(
+            "KITTI drift needs paired poses ({} and {})",
+            t_world_cam_gt.len(),
+            t_world_cam_pred.len()
+        )));
+    }
+    let n = t_world_cam_gt.len();
+    let mut dist = Vec::with_capacity(n);
+    let mut acc = 0.0;
+    for i in 0..n {
+        if i > 0 {
+            acc += (translation(&t_world_cam_gt[i]) - translation(&t_world_cam_gt[i - 1])).norm();
+        }
+        dist.push(acc);
+    }
+    let mut segments = Vec::new();
+    for first in (0..n).step_by(KITTI_STEP) {
+        for &len in &KITTI_LENGTHS {
+            // dist is non-decreasing: the first index beyond dist[first] + len.
+            let target = dist[first] + len;
+            let last = first + dist[first..].partition_point(|&d| d <= target);
+            if last >= n {
+                continue;
+            }
+            let delta_gt = inverse(&t_world_cam_gt[first])? * t_world_cam_gt[last];
+            let delta_pred = inverse(&t_world_cam_pred[first])? * t_world_cam_pred[last];
+            let e = inverse(&delta_pred)? * delta_gt;
+            let cos = ((rotation(&e).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+            segments.push(Segment {
+                first,
+                last,
+                length_m: len,
+                t_err: translation(&e).norm() / len,
+                r_err: cos.acos() / len,
+            });
+        }
+    }
+    let all: Vec<&Segment> = segments.iter().collect();
+    let (t_err_pct, r_err_deg_per_100m) = means(&all);
+    let per_length = KITTI_LENGTHS
+        .iter()
+        .map(|&len| {
+            let of_len: Vec<&Segment> = segments.iter().filter(|s| s.length_m == len).collect();
+            let (t, r) = means(&of_len);
+            LengthDrift {
+                length_m: len,
+                segments: of_len.len(),
+                t_err_pct: t,
+                r_err_deg_per_100m: r,
+            }
+        })
+        .collect();
+    Ok(KittiDrift {
+        segments,
+        t_err_pct,
+        r_err_deg_per_100m,
+        per_length,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::traj::pose_from_rt;
+    use nalgebra::{Matrix3, Vector3};
+
+    fn line(n: usize, step: f64) -> Vec<Matrix4<f64>> {
+        (0..n)
+            .map(|k| {
+                pose_from_rt(
+                    &Matrix3::identity(),
+                    &Vector3::new(0.0, 0.0, step * k as f64),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn scaled_straight_line_has_known_drift_and_segments() {
+        // 1 m per frame over 251 frames (250 m): 100 m segments need last > first + 100.
+        let gt = line(251, 1.0);
+        let pred = line(251, 1.1);
+        let d = kitti_drift(&gt, &pred).unwrap();
+        // 100 m: first 0..=140 step 10 → 15; 200 m: first 0..=40 → 5.
+        assert_eq!(d.per_length[0].segments, 15);
+        assert_eq!(d.per_length[1].segments, 5);
+        assert_eq!(d.segments.len(), 20);
+        assert_eq!(d.per_length[2].segments, 0);
+        assert!(d.per_length[2].t_err_pct.is_none());
+        // Each segment spans len + 1 frames: error 0.1·(len+1)/len.
+        let want100 = 0.1 * 101.0 / 100.0 * 100.0;
+        assert!((d.per_length[0].t_err_pct.unwrap() - want100).abs() < 1e-9);
+        assert!(d.r_err_deg_per_100m.unwrap().abs() < 1e-9);
+        let seg = d.segments[0];
+        assert_eq!((seg.first, seg.last), (0, 101));
+    }
+
+    #[test]
+    fn short_trajectory_has_no_segments_and_mismatch_is_an_error() {
+        let d = kitti_drift(&line(20, 1.0), &line(20, 1.0)).unwrap();
+        assert!(d.segments.is_empty() && d.t_err_pct.is_none());
+        let e = kitti_drift(&line(3, 1.0), &line(2, 1.0))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("3 and 2"), "{e}");
+    }
+}

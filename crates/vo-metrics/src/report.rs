@@ -1,0 +1,361 @@
+//! The pose-evaluation report shared by `vo eval-pose` on files and on a model: one struct tree
+//! that serialises to the documented JSON and prints as one readable table (PROTOCOLS.md §7).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde::{Serialize, Serializer};
+
+use crate::align::Alignment;
+use crate::ate::{ate, snippet_ate, SnippetAte};
+use crate::error::{MetricsError, Result};
+use crate::kitti::{kitti_drift, LengthDrift, KITTI_LENGTHS};
+use crate::rpe::{rpe, RpeUnit};
+use crate::traj::Associated;
+
+/// What [`evaluate`] computes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalOptions {
+    /// Alignment of the full-trajectory ATE, the KITTI drift and the RPE.
+    pub alignment: Alignment,
+    /// Window length of the snippet ATE (frames).
+    pub snippet_len: usize,
+    /// RPE delta.
+    pub rpe_delta: f64,
+    /// Unit of the RPE delta.
+    pub rpe_unit: RpeUnit,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            alignment: Alignment::Sim3,
+            snippet_len: 5,
+            rpe_delta: 1.0,
+            rpe_unit: RpeUnit::Frames,
+        }
+    }
+}
+
+/// Snippet ATE section (`"snippet_ate"`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SnippetAteReport {
+    /// Window length in frames.
+    pub len: usize,
+    /// Number of windows.
+    pub count: usize,
+    /// Mean over windows (null without windows).
+    pub mean: Option<f64>,
+    /// Population std over windows (null without windows).
+    pub std: Option<f64>,
+    /// Where the windows come from (trajectory windows, a 5-frame model, chained 3-frame poses…).
+    pub source: String,
+}
+
+impl SnippetAteReport {
+    /// Builds the section from computed windows and a description of their source.
+    pub fn new(s: &SnippetAte, source: impl Into<String>) -> Self {
+        SnippetAteReport {
+            len: s.len,
+            count: s.count(),
+            mean: s.mean,
+            std: s.std,
+            source: source.into(),
+        }
+    }
+}
+
+/// Full-trajectory ATE section (`"ate"`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AteReport {
+    /// Alignment used.
+    pub align: Alignment,
+    /// True RMSE of the position errors (metres).
+    pub rmse: f64,
+    /// Mean position error.
+    pub mean: f64,
+    /// Median position error.
+    pub median: f64,
+    /// Population std of the position errors.
+    pub std: f64,
+    /// Smallest position error.
+    pub min: f64,
+    /// Largest position error.
+    pub max: f64,
+    /// Fitted scale (1 for none, origin, se3).
+    pub scale: f64,
+    /// Fitted rotation, row-major.
+    pub rotation: [[f64; 3]; 3],
+    /// Fitted translation.
+    pub translation: [f64; 3],
+    /// RMSE of the orientation error after alignment (degrees).
+    pub rot_rmse_deg: f64,
+    /// Number of poses.
+    pub count: usize,
+}
+
+/// KITTI devkit drift section (`"kitti"`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct KittiReport {
+    /// Alignment applied before the devkit metric (`none` is the devkit itself).
+    pub align: Alignment,
+    /// Mean translation drift (%); null without segments.
+    pub t_err_pct: Option<f64>,
+    /// Mean rotation drift (deg/100 m); null without segments.
+    pub r_err_deg_per_100m: Option<f64>,
+    /// Number of (first frame, length) segments.
+    pub segments: usize,
+    /// One row per segment length 100..800 m.
+    pub per_length: Vec<LengthDrift>,
+}
+
+fn integral_as_int<S: Serializer>(v: &f64, s: S) -> std::result::Result<S::Ok, S::Error> {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        s.serialize_i64(*v as i64)
+    } else {
+        s.serialize_f64(*v)
+    }
+}
+
+/// Relative pose error section (`"rpe"`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RpeReport {
+    /// Delta between the poses of a pair (an integer for frames).
+    #[serde(serialize_with = "integral_as_int")]
+    pub delta: f64,
+    /// Unit of `delta`.
+    pub unit: RpeUnit,
+    /// Alignment applied first (only its scale matters for relative poses).
+    pub align: Alignment,
+    /// Translation RMSE (metres); null without pairs.
+    pub trans_rmse: Option<f64>,
+    /// Rotation RMSE (degrees); null without pairs.
+    pub rot_rmse_deg: Option<f64>,
+    /// Mean translation error (metres); null without pairs.
+    pub trans_mean: Option<f64>,
+    /// Mean rotation error (degrees); null without pairs.
+    pub rot_mean_deg: Option<f64>,
+    /// Number of pairs.
+    pub pairs: usize,
+}
+
+/// Every pose protocol's result for one trajectory.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseReport {
+    /// Ground-truth source (a file name, a sequence…).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gt: Option<String>,
+    /// Estimate source.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pred: Option<String>,
+    /// Number of associated pose pairs.
+    pub pairs: usize,
+    /// SfMLearner snippet ATE.
+    pub snippet_ate: SnippetAteReport,
+    /// Full-trajectory ATE.
+    pub ate: AteReport,
+    /// KITTI devkit drift.
+    pub kitti: KittiReport,
+    /// Relative pose error.
+    pub rpe: RpeReport,
+}
+
+/// Runs every pose protocol on associated poses (snippet windows taken from the trajectory).
+pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
+    if assoc.len() < 2 {
+        return Err(MetricsError::input(format!(
+            "only {} associated pose pair(s): need at least 2",
+            assoc.len()
+        )));
+    }
+    let snip = snippet_ate(assoc, opts.snippet_len)?;
+    let a = ate(assoc, opts.alignment)?;
+    let aligned = a.sim3.apply_poses(&assoc.t_world_cam_pred);
+    let drift = kitti_drift(&assoc.t_world_cam_gt, &aligned)?;
+    let r = rpe(
+        &assoc.t_world_cam_gt,
+        &aligned,
+        opts.rpe_delta,
+        opts.rpe_unit,
+    )?;
+    let m = a.sim3.rotation;
+    Ok(PoseReport {
+        gt: None,
+        pred: None,
+        pairs: assoc.len(),
+        snippet_ate: SnippetAteReport::new(
+            &snip,
+            "trajectory windows, each re-based to its first frame",
+        ),
+        ate: AteReport {
+            align: a.alignment,
+            rmse: a.stats.rmse,
+            mean: a.stats.mean,
+            median: a.stats.median,
+            std: a.stats.std,
+            min: a.stats.min,
+            max: a.stats.max,
+            scale: a.sim3.scale,
+            rotation: [
+                [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+                [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+                [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+            ],
+            translation: [
+                a.sim3.translation.x,
+                a.sim3.translation.y,
+                a.sim3.translation.z,
+            ],
+            rot_rmse_deg: a.rot_rmse_deg,
+            count: a.stats.count,
+        },
+        kitti: KittiReport {
+            align: opts.alignment,
+            t_err_pct: drift.t_err_pct,
+            r_err_deg_per_100m: drift.r_err_deg_per_100m,
+            segments: drift.segments.len(),
+            per_length: drift.per_length,
+        },
+        rpe: RpeReport {
+            delta: opts.rpe_delta,
+            unit: opts.rpe_unit,
+            align: opts.alignment,
+            trans_rmse: r.trans.map(|s| s.rmse),
+            rot_rmse_deg: r.rot_deg.map(|s| s.rmse),
+            trans_mean: r.trans.map(|s| s.mean),
+            rot_mean_deg: r.rot_deg.map(|s| s.mean),
+            pairs: r.pairs.len(),
+        },
+    })
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) => format!("{x:.digits$}"),
+        None => "n/a".to_string(),
+    }
+}
+
+impl PoseReport {
+    /// The report as pretty-printed JSON.
+    pub fn to_json(&self) -> String {
+        // Serialising plain structs of numbers and strings cannot fail.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Writes the JSON report to a file.
+    pub fn write_json(&self, path: &Path) -> Result<()> {
+        std::fs::write(path, self.to_json() + "\n").map_err(|source| MetricsError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    /// One readable table: every protocol with its name, its alignment and the fitted scale.
+    pub fn table(&self) -> String {
+        let mut out = String::new();
+        if let (Some(g), Some(p)) = (&self.gt, &self.pred) {
+            let _ = writeln!(out, "ground truth: {g}");
+            let _ = writeln!(out, "estimate:     {p}");
+        }
+        let _ = writeln!(out, "associated pose pairs: {}", self.pairs);
+        let rows: Vec<[String; 3]> = {
+            let s = &self.snippet_ate;
+            let a = &self.ate;
+            let k = &self.kitti;
+            let r = &self.rpe;
+            let delta = if r.delta.fract() == 0.0 {
+                format!("{}", r.delta as i64)
+            } else {
+                format!("{}", r.delta)
+            };
+            vec![
+                [
+                    format!("snippet ATE, {} frames (SfMLearner, sqrt(SSE)/n)", s.len),
+                    "per-window LS scale".to_string(),
+                    format!(
+                        "mean {} ± {} m over {} windows ({})",
+                        opt(s.mean, 4),
+                        opt(s.std, 4),
+                        s.count,
+                        s.source
+                    ),
+                ],
+                [
+                    "ATE, full trajectory (RMSE)".to_string(),
+                    format!("{} (scale {:.6})", a.align, a.scale),
+                    format!(
+                        "rmse {:.6} m, mean {:.6}, median {:.6}, std {:.6}, min {:.6}, max {:.6}; \
+                         rotation rmse {:.4} deg",
+                        a.rmse, a.mean, a.median, a.std, a.min, a.max, a.rot_rmse_deg
+                    ),
+                ],
+                [
+                    "KITTI drift (devkit, 100..800 m)".to_string(),
+                    format!("{} (scale {:.6})", k.align, a.scale),
+                    format!(
+                        "t_err {} %, r_err {} deg/100 m over {} segments",
+                        opt(k.t_err_pct, 4),
+                        opt(k.r_err_deg_per_100m, 4),
+                        k.segments
+                    ),
+                ],
+                [
+                    format!("RPE, delta {delta} {} (evo)", r.unit),
+                    format!("{} (scale {:.6})", r.align, a.scale),
+                    format!(
+                        "trans rmse {} m, rot rmse {} deg over {} pairs",
+                        opt(r.trans_rmse, 6),
+                        opt(r.rot_rmse_deg, 4),
+                        r.pairs
+                    ),
+                ],
+            ]
+        };
+        let w0 = rows
+            .iter()
+            .map(|r| r[0].chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(8);
+        let w1 = rows
+            .iter()
+            .map(|r| r[1].chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(9);
+        let _ = writeln!(out, "{:<w0$}  {:<w1$}  result", "protocol", "alignment");
+        let _ = writeln!(
+            out,
+            "{}  {}  {}",
+            "-".repeat(w0),
+            "-".repeat(w1),
+            "-".repeat(6)
+        );
+        for r in &rows {
+            let _ = writeln!(out, "{:<w0$}  {:<w1$}  {}", r[0], r[1], r[2]);
+        }
+        if self.kitti.segments > 0 {
+            let _ = writeln!(out, "KITTI drift per segment length:");
+            let _ = writeln!(out, "  length  segments  t_err %  r_err deg/100m");
+            for row in &self.kitti.per_length {
+                let _ = writeln!(
+                    out,
+                    "  {:>4} m  {:>8}  {:>7}  {:>14}",
+                    row.length_m,
+                    row.segments,
+                    opt(row.t_err_pct, 4),
+                    opt(row.r_err_deg_per_100m, 4)
+                );
+            }
+        } else {
+            let _ = writeln!(
+                out,
+                "KITTI drift: no segment of {}..{} m fits in this trajectory",
+                KITTI_LENGTHS[0],
+                KITTI_LENGTHS[KITTI_LENGTHS.len() - 1]
+            );
+        }
+        out
+    }
+}

@@ -1,0 +1,142 @@
+//! The depth network chosen by configuration (DispNet-VGG or ResNet50) and its output.
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::dispnet::{DispNet, DispNetConfig};
+use crate::error::Result;
+use crate::resnet::{ResNet50Depth, ResNetDepthConfig};
+
+/// Multi-scale disparity prediction of a depth network.
+#[derive(Debug, Clone)]
+pub struct DepthOutput {
+    /// Disparities (1/depth), finest first: scales 1, 1/2, 1/4, 1/8, each `[B,1,h_s,w_s]` with
+    /// `h_s = ⌈H/2^s⌉`.
+    pub disparities: Vec<Tensor>,
+}
+
+impl DepthOutput {
+    /// Depth `1/disp` at scale `s` (0 = full resolution).
+    pub fn depth(&self, s: usize) -> Result<Tensor> {
+        let d = self.disparities.get(s).ok_or_else(|| {
+            crate::error::ModelError::Input(format!(
+                "depth scale {s} requested but only {} scales exist",
+                self.disparities.len()
+            ))
+        })?;
+        Ok(d.recip()?)
+    }
+}
+
+/// Which depth architecture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthArch {
+    /// DispNet-VGG (SfMLearner), `10·sigmoid + 0.01` heads.
+    DispNet,
+    /// ResNet50 with BatchNorm (GeoNet), `5·sigmoid + 0.01` heads.
+    ResNet50,
+}
+
+/// Depth network choice and size (3-channel input).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthNetConfig {
+    /// Architecture.
+    pub arch: DepthArch,
+    /// Multiplies every channel count (1.0 = the published network).
+    pub width_mult: f64,
+}
+
+impl Default for DepthNetConfig {
+    fn default() -> Self {
+        DepthNetConfig {
+            arch: DepthArch::DispNet,
+            width_mult: 1.0,
+        }
+    }
+}
+
+/// A depth network of either architecture.
+#[derive(Debug, Clone)]
+pub enum DepthNet {
+    /// DispNet-VGG.
+    DispNet(DispNet),
+    /// ResNet50 (GeoNet variant).
+    ResNet50(ResNet50Depth),
+}
+
+impl DepthNet {
+    /// Builds the configured network under `vb`.
+    pub fn new(cfg: &DepthNetConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(match cfg.arch {
+            DepthArch::DispNet => DepthNet::DispNet(DispNet::new(
+                &DispNetConfig {
+                    width_mult: cfg.width_mult,
+                    in_channels: 3,
+                },
+                vb,
+            )?),
+            DepthArch::ResNet50 => DepthNet::ResNet50(ResNet50Depth::new(
+                &ResNetDepthConfig {
+                    width_mult: cfg.width_mult,
+                    in_channels: 3,
+                },
+                vb,
+            )?),
+        })
+    }
+
+    /// Multi-scale disparities of `x [B,3,H,W]`; `train` matters only for BatchNorm (ResNet50).
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<DepthOutput> {
+        match self {
+            DepthNet::DispNet(n) => n.forward(x),
+            DepthNet::ResNet50(n) => n.forward(x, train),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::seeded_var_builder;
+    use crate::testutil::{assert_close, rand_tensor};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn config_roundtrip_and_both_archs() {
+        let cfg: DepthNetConfig =
+            serde_json::from_str(r#"{"arch":"resnet50","width_mult":0.0625}"#).unwrap();
+        assert_eq!(cfg.arch, DepthArch::ResNet50);
+        let s = serde_json::to_string(&DepthNetConfig::default()).unwrap();
+        assert_eq!(s, r#"{"arch":"dispnet","width_mult":1.0}"#);
+        let e = serde_json::from_str::<DepthNetConfig>(r#"{"arch":"vgg","width_mult":1}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown variant"), "{e}");
+        let x = rand_tensor(&[2, 3, 16, 24], 1, &Device::Cpu)
+            .to_dtype(DType::F32)
+            .unwrap();
+        for arch in [DepthArch::DispNet, DepthArch::ResNet50] {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu);
+            let net = DepthNet::new(
+                &DepthNetConfig {
+                    arch,
+                    width_mult: 0.0625,
+                },
+                vb,
+            )
+            .unwrap();
+            let out = net.forward(&x, false).unwrap();
+            assert_eq!(out.disparities[3].dims(), &[2, 1, 2, 3]);
+            let depth = out.depth(0).unwrap();
+            let prod = (depth * &out.disparities[0]).unwrap();
+            assert_close(&prod, &prod.ones_like().unwrap(), 1e-6);
+            let e = out.depth(4).unwrap_err().to_string();
+            assert!(e.contains("only 4 scales"), "{e}");
+        }
+    }
+}

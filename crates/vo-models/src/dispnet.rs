@@ -1,0 +1,300 @@
+//! DispNet (VGG encoder–decoder) depth network, PROTOCOLS.md §4.
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::depth::DepthOutput;
+use crate::error::{ModelError, Result};
+use crate::layers::{check_width_mult, disp_activation, scaled_channels, Conv2d, ConvTranspose2d};
+use crate::ops;
+
+/// Encoder stages: (kernel, channels); each stage is a stride-2 conv then a stride-1 conv.
+const ENCODER: [(usize, usize); 7] = [
+    (7, 32),
+    (5, 64),
+    (3, 128),
+    (3, 256),
+    (3, 512),
+    (3, 512),
+    (3, 512),
+];
+/// Decoder channels of levels 7, 6, …, 1.
+const DECODER: [usize; 7] = [512, 512, 256, 128, 64, 32, 16];
+/// `disp = DISP_SCALE · sigmoid + 0.01`.
+const DISP_SCALE: f64 = 10.0;
+
+/// Size of a DispNet.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DispNetConfig {
+    /// Multiplies every channel count (1.0 = the published network).
+    pub width_mult: f64,
+    /// Input image channels (3 for RGB).
+    pub in_channels: usize,
+}
+
+impl Default for DispNetConfig {
+    fn default() -> Self {
+        DispNetConfig {
+            width_mult: 1.0,
+            in_channels: 3,
+        }
+    }
+}
+
+/// DispNet-VGG: weights `enc{1..7}{a,b}`, `upconv{7..1}`, `iconv{7..1}`, `disp{4..1}`.
+#[derive(Debug, Clone)]
+pub struct DispNet {
+    encoder: Vec<(Conv2d, Conv2d)>,
+    upconv: Vec<ConvTranspose2d>,
+    iconv: Vec<Conv2d>,
+    disp: Vec<Conv2d>,
+    in_channels: usize,
+}
+
+impl DispNet {
+    /// Builds the network under `vb` (Xavier-uniform weights, zero biases for new variables).
+    pub fn new(cfg: &DispNetConfig, vb: VarBuilder) -> Result<Self> {
+        check_width_mult(cfg.width_mult)?;
+        if cfg.in_channels == 0 {
+            return Err(ModelError::Config(
+                "DispNet in_channels must be at least 1".into(),
+            ));
+        }
+        let ch = |c| scaled_channels(c, cfg.width_mult);
+        let mut encoder = Vec::with_capacity(7);
+        let mut c_in = cfg.in_channels;
+        let mut enc_ch = Vec::with_capacity(7);
+        for (i, &(k, c)) in ENCODER.iter().enumerate() {
+            let c = ch(c);
+            let a = Conv2d::new(vb.pp(format!("enc{}a", i + 1)), c_in, c, k, 2, true)?;
+            let b = Conv2d::new(vb.pp(format!("enc{}b", i + 1)), c, c, k, 1, true)?;
+            encoder.push((a, b));
+            enc_ch.push(c);
+            c_in = c;
+        }
+        let mut upconv = Vec::with_capacity(7);
+        let mut iconv = Vec::with_capacity(7);
+        let mut disp = Vec::with_capacity(4);
+        for (i, &c) in DECODER.iter().enumerate() {
+            let level = 7 - i;
+            let c = ch(c);
+            upconv.push(ConvTranspose2d::new(
+                vb.pp(format!("upconv{level}")),
+                c_in,
+                c,
+                3,
+                2,
+                1,
+                1,
+            )?);
+            // Level L's skip is encoder stage L−1; levels 3..1 also take the coarser disparity.
+            let skip = if level > 1 { enc_ch[level - 2] } else { 0 };
+            let up_disp = usize::from(level <= 3);
+            iconv.push(Conv2d::new(
+                vb.pp(format!("iconv{level}")),
+                c + skip + up_disp,
+                c,
+                3,
+                1,
+                true,
+            )?);
+            if level <= 4 {
+                disp.push(Conv2d::new(
+                    vb.pp(format!("disp{level}")),
+                    c,
+                    1,
+                    3,
+                    1,
+                    true,
+                )?);
+            }
+            c_in = c;
+        }
+        Ok(DispNet {
+            encoder,
+            upconv,
+            iconv,
+            disp,
+            in_channels: cfg.in_channels,
+        })
+    }
+
+    /// Disparities at scales 1, 1/2, 1/4, 1/8 (finest first), each `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`.
+    pub fn forward(&self, x: &Tensor) -> Result<DepthOutput> {
+        let (_, c, h, w) = x.dims4().map_err(|_| {
+            ModelError::Input(format!(
+                "DispNet expects a [B, C, H, W] image, got {:?}",
+                x.dims()
+            ))
+        })?;
+        if c != self.in_channels {
+            return Err(ModelError::Input(format!(
+                "DispNet expects {} input channels, got {c}",
+                self.in_channels
+            )));
+        }
+        if h < 2 || w < 2 {
+            return Err(ModelError::Input(format!(
+                "DispNet input {h}x{w} is too small (at least 2x2)"
+            )));
+        }
+        let mut skips = Vec::with_capacity(7);
+        let mut feat = x.clone();
+        for (a, b) in &self.encoder {
+            feat = a.forward(&feat)?.relu()?;
+            feat = b.forward(&feat)?.relu()?;
+            skips.push(feat.clone());
+        }
+        let mut disparities = Vec::with_capacity(4);
+        let mut coarser: Option<Tensor> = None;
+        let mut heads = self.disp.iter();
+        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
+            let level = 7 - i;
+            let skip = (level > 1).then(|| &skips[level - 2]);
+            let (th, tw) = match skip {
+                Some(s) => (s.dim(2)?, s.dim(3)?),
+                None => (h, w),
+            };
+            let u = ops::crop_to(&up.forward(&feat)?.relu()?, th, tw)?;
+            let mut parts = vec![u];
+            if let Some(s) = skip {
+                parts.push(s.clone());
+            }
+            if let Some(d) = &coarser {
+                parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
+            }
+            feat = icv.forward(&Tensor::cat(&parts, 1)?)?.relu()?;
+            if level <= 4 {
+                let head = heads
+                    .next()
+                    .ok_or_else(|| ModelError::Config("DispNet lost a disparity head".into()))?;
+                let d = disp_activation(&head.forward(&feat)?, DISP_SCALE)?;
+                disparities.push(d.clone());
+                coarser = Some(d);
+            }
+        }
+        disparities.reverse();
+        Ok(DepthOutput { disparities })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::{seeded_var_builder, trainable_param_count};
+    use crate::testutil::{rand_tensor, values};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn full_width_parameter_count() {
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu);
+        DispNet::new(&DispNetConfig::default(), vb.pp("depth")).unwrap();
+        assert_eq!(trainable_param_count(&vm), 31_596_900);
+        let d = vm.data().lock().unwrap();
+        assert!(d.contains_key("depth.enc1a.weight"));
+        assert!(d.contains_key("depth.upconv7.bias"));
+        assert!(d.contains_key("depth.iconv1.weight"));
+        assert!(d.contains_key("depth.disp4.weight"));
+    }
+
+    fn check_shapes(width_mult: f64, h: usize, w: usize) {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 3, DType::F32, &dev);
+        let cfg = DispNetConfig {
+            width_mult,
+            in_channels: 3,
+        };
+        let net = DispNet::new(&cfg, vb).unwrap();
+        let x = rand_tensor(&[1, 3, h, w], 1, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let out = net.forward(&x).unwrap();
+        assert_eq!(out.disparities.len(), 4);
+        let (mut eh, mut ew) = (h, w);
+        for d in &out.disparities {
+            assert_eq!(d.dims(), &[1, 1, eh, ew]);
+            let v = values(d);
+            assert!(v.iter().all(|&x| (0.01..=10.01).contains(&x)), "{v:?}");
+            eh = eh.div_ceil(2);
+            ew = ew.div_ceil(2);
+        }
+    }
+
+    #[test]
+    fn forward_shapes_128x416() {
+        check_shapes(0.0625, 128, 416);
+    }
+
+    #[test]
+    fn forward_shapes_odd_small() {
+        check_shapes(0.125, 40, 136);
+        check_shapes(0.125, 37, 51);
+    }
+
+    #[test]
+    fn gradients_reach_the_first_layer() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 3, DType::F32, &dev);
+        let cfg = DispNetConfig {
+            width_mult: 0.125,
+            in_channels: 3,
+        };
+        let net = DispNet::new(&cfg, vb).unwrap();
+        let x = rand_tensor(&[2, 3, 20, 36], 2, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let out = net.forward(&x).unwrap();
+        let mut loss = out.disparities[0].mean_all().unwrap();
+        for d in &out.disparities[1..] {
+            loss = (loss + d.mean_all().unwrap()).unwrap();
+        }
+        let grads = loss.backward().unwrap();
+        let d = vm.data().lock().unwrap();
+        for name in [
+            "enc1a.weight",
+            "enc7b.weight",
+            "iconv1.weight",
+            "disp4.bias",
+        ] {
+            let g = grads.get(d.get(name).unwrap().as_tensor()).unwrap();
+            assert!(
+                values(g).iter().any(|v| *v != 0.0),
+                "{name} has zero gradient"
+            );
+        }
+    }
+
+    #[test]
+    fn bad_config_and_input_errors() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 3, DType::F32, &dev);
+        let e = DispNet::new(
+            &DispNetConfig {
+                width_mult: 0.0,
+                in_channels: 3,
+            },
+            vb.clone(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("width_mult"), "{e}");
+        let cfg = DispNetConfig {
+            width_mult: 0.0625,
+            in_channels: 3,
+        };
+        let net = DispNet::new(&cfg, vb).unwrap();
+        let x = Tensor::zeros((1, 4, 8, 8), DType::F32, &dev).unwrap();
+        let e = net.forward(&x).unwrap_err().to_string();
+        assert!(e.contains("3 input channels, got 4"), "{e}");
+        let x = Tensor::zeros((3, 8, 8), DType::F32, &dev).unwrap();
+        let e = net.forward(&x).unwrap_err().to_string();
+        assert!(e.contains("[B, C, H, W]"), "{e}");
+    }
+}

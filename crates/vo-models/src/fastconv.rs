@@ -1,0 +1,1123 @@
+//! Fast CPU `conv2d` / `conv_transpose2d` with correct gradients (issue 8; CANDLE_NOTES.md "Cost").
+//!
+//! Both are an im2col / col2im `CustomOp1` (hand-written, rayon-parallel over (batch, channel)
+//! planes) around a stock batched `matmul`, so candle's fast gemm does the arithmetic and autograd
+//! differentiates the product. im2col's backward is col2im and vice versa, which also removes the
+//! stock stride-2 odd-parity backward failure: every H/W parity works at every stride.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+    WithDType,
+};
+use rayon::prelude::*;
+
+/// Geometry shared by im2col and col2im: image `[B, C, H, W]` <-> columns `[B, C·kh·kw, ho·wo]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Geom {
+    batch: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    padding: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geom {
+    fn image_len(&self) -> usize {
+        self.h * self.w
+    }
+
+    fn cols_len(&self) -> usize {
+        self.kh * self.kw * self.ho * self.wo
+    }
+
+    fn image_shape(&self) -> Shape {
+        Shape::from((self.batch, self.c, self.h, self.w))
+    }
+
+    /// Output columns `[lo, hi)` whose input column `ow·s + j − p` lies inside `[0, w)`.
+    fn valid_cols(&self, j: usize) -> (usize, usize) {
+        let (s, p) = (self.stride, self.padding);
+        let lo = if p > j { (p - j).div_ceil(s) } else { 0 };
+        let hi = if self.w + p > j {
+            ((self.w + p - j - 1) / s + 1).min(self.wo)
+        } else {
+            0
+        };
+        (lo.min(hi), hi)
+    }
+
+    /// Input row of output row `oh` at kernel row `i`, if inside the image.
+    fn input_row(&self, oh: usize, i: usize) -> Option<usize> {
+        let r = oh * self.stride + i;
+        (r >= self.padding && r - self.padding < self.h).then(|| r - self.padding)
+    }
+}
+
+/// Unfolds one `[H, W]` plane into its `kh·kw` rows of `ho·wo` columns.
+fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], dst: &mut [T]) {
+    let l = g.ho * g.wo;
+    for i in 0..g.kh {
+        for j in 0..g.kw {
+            let row = &mut dst[(i * g.kw + j) * l..(i * g.kw + j + 1) * l];
+            let (lo, hi) = g.valid_cols(j);
+            for oh in 0..g.ho {
+                let out = &mut row[oh * g.wo..(oh + 1) * g.wo];
+                let Some(ih) = g.input_row(oh, i) else {
+                    out.fill(T::zero());
+                    continue;
+                };
+                let src_row = &src[ih * g.w..(ih + 1) * g.w];
+                out[..lo].fill(T::zero());
+                out[hi..].fill(T::zero());
+                if lo < hi {
+                    let first = lo * g.stride + j - g.padding;
+                    if g.stride == 1 {
+                        out[lo..hi].copy_from_slice(&src_row[first..first + hi - lo]);
+                    } else {
+                        for (o, v) in out[lo..hi]
+                            .iter_mut()
+                            .zip(src_row[first..].iter().step_by(g.stride))
+                        {
+                            *o = *v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Folds `kh·kw` rows of `ho·wo` columns onto one `[H, W]` plane filled with `init`, summing overlaps.
+fn col2im_plane<T: WithDType>(g: &Geom, src: &[T], init: T, dst: &mut [T]) {
+    dst.fill(init);
+    let l = g.ho * g.wo;
+    for i in 0..g.kh {
+        for j in 0..g.kw {
+            let row = &src[(i * g.kw + j) * l..(i * g.kw + j + 1) * l];
+            let (lo, hi) = g.valid_cols(j);
+            if lo >= hi {
+                continue;
+            }
+            let first = lo * g.stride + j - g.padding;
+            for oh in 0..g.ho {
+                let Some(ih) = g.input_row(oh, i) else {
+                    continue;
+                };
+                let dst_row = &mut dst[ih * g.w..(ih + 1) * g.w];
+                let col = &row[oh * g.wo + lo..oh * g.wo + hi];
+                if g.stride == 1 {
+                    for (d, v) in dst_row[first..first + hi - lo].iter_mut().zip(col) {
+                        *d += *v;
+                    }
+                } else {
+                    for (d, v) in dst_row[first..].iter_mut().step_by(g.stride).zip(col) {
+                        *d += *v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn contiguous_slice<'a, T: WithDType>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [T]> {
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        bail!("{op}: argument must be contiguous");
+    };
+    Ok(&storage.as_slice::<T>()?[start..end])
+}
+
+/// A strided read-only matrix view for gemm.
+#[derive(Clone, Copy)]
+struct MatRef<'a, T> {
+    data: &'a [T],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a, T> MatRef<'a, T> {
+    fn row_major(data: &'a [T], rows: usize, cols: usize) -> Self {
+        Self {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    fn t(self) -> Self {
+        Self {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+
+    fn fits(&self) -> bool {
+        self.rows == 0
+            || self.cols == 0
+            || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `dst (row-major m×n) = [dst +] lhs · rhs` with candle's gemm, threaded over rayon's pool.
+fn gemm_into<T: WithDType>(dst: &mut [T], accumulate: bool, lhs: MatRef<T>, rhs: MatRef<T>) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    assert!(
+        rhs.rows == k && dst.len() == m * n && lhs.fits() && rhs.fits(),
+        "gemm_into shapes"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst.fill(T::zero());
+        }
+        return;
+    }
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above keep every index gemm forms for these strides inside the slices,
+    // and dst is a distinct mutable borrow.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            if accumulate { T::one() } else { T::zero() },
+            T::one(),
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+impl Geom {
+    /// 1x1, stride 1, no padding: the columns are the image itself.
+    fn is_identity(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.padding == 0
+    }
+
+    fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+
+    fn l(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// The `[K, L]` columns of one image, borrowing the image when im2col is the identity.
+    fn columns<'a, T: WithDType>(&self, img: &'a [T], buf: &'a mut [T]) -> &'a [T] {
+        if self.is_identity() {
+            return img;
+        }
+        buf.par_chunks_mut(self.cols_len().max(1))
+            .zip(img.par_chunks(self.image_len().max(1)))
+            .for_each(|(out, plane)| im2col_plane(self, plane, out));
+        buf
+    }
+
+    /// Folds `[K, L]` columns onto one image whose planes start at `init[c]`.
+    fn fold<T: WithDType>(&self, cols: &[T], init: &[T], img: &mut [T]) {
+        img.par_chunks_mut(self.image_len().max(1))
+            .zip(cols.par_chunks(self.cols_len().max(1)))
+            .zip(init.par_iter())
+            .for_each(|((plane, col), &v)| col2im_plane(self, col, v, plane));
+    }
+
+    fn cols_buffer<T: WithDType>(&self) -> Vec<T> {
+        if self.is_identity() {
+            Vec::new()
+        } else {
+            vec![T::zero(); self.k() * self.l()]
+        }
+    }
+}
+
+/// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
+fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
+    let (k, l) = (g.k(), g.l());
+    let mut out = vec![T::zero(); g.batch * m * l];
+    let mut buf = g.cols_buffer::<T>();
+    let img_len = g.c * g.image_len();
+    for (out_b, img_b) in out
+        .chunks_mut((m * l).max(1))
+        .zip(img.chunks(img_len.max(1)))
+    {
+        for (row, &v) in out_b.chunks_mut(l.max(1)).zip(bias) {
+            row.fill(v);
+        }
+        let cols = g.columns(img_b, &mut buf);
+        gemm_into(
+            out_b,
+            true,
+            MatRef::row_major(w, m, k),
+            MatRef::row_major(cols, k, l),
+        );
+    }
+    out
+}
+
+/// Per image: `img_b = col2im(wᵀ [K, m] · src_b [m, L]) + bias` (a deconv; a conv's input grad).
+fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]) -> Vec<T> {
+    let (k, l) = (g.k(), g.l());
+    let img_len = g.c * g.image_len();
+    let mut out = vec![T::zero(); g.batch * img_len];
+    let mut buf = g.cols_buffer::<T>();
+    for (img_b, src_b) in out
+        .chunks_mut(img_len.max(1))
+        .zip(src.chunks((m * l).max(1)))
+    {
+        let wt = MatRef::row_major(w, m, k).t();
+        let src_b = MatRef::row_major(src_b, m, l);
+        if g.is_identity() {
+            for (row, &v) in img_b.chunks_mut(l.max(1)).zip(bias) {
+                row.fill(v);
+            }
+            gemm_into(img_b, true, wt, src_b);
+        } else {
+            gemm_into(&mut buf, false, wt, src_b);
+            g.fold(&buf, bias, img_b);
+        }
+    }
+    out
+}
+
+/// `Σ_b src_b [m, L] · im2col(img_b)ᵀ [L, K]`: the weight gradient of both conv kinds.
+fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
+    let (k, l) = (g.k(), g.l());
+    let mut out = vec![T::zero(); m * k];
+    let mut buf = g.cols_buffer::<T>();
+    let img_len = g.c * g.image_len();
+    for (src_b, img_b) in src.chunks((m * l).max(1)).zip(img.chunks(img_len.max(1))) {
+        let cols = g.columns(img_b, &mut buf);
+        gemm_into(
+            &mut out,
+            true,
+            MatRef::row_major(src_b, m, l),
+            MatRef::row_major(cols, k, l).t(),
+        );
+    }
+    out
+}
+
+/// Sum of `[B, C, N]` over B and N: the bias gradient.
+fn channel_sum<T: WithDType>(batch: usize, c: usize, src: &[T]) -> Vec<T> {
+    let n = src.len().checked_div(batch * c).unwrap_or(0);
+    (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let mut acc = T::zero();
+            for b in 0..batch {
+                for &v in &src[(b * c + ci) * n..(b * c + ci + 1) * n] {
+                    acc += v;
+                }
+            }
+            acc
+        })
+        .collect()
+}
+
+/// Which of the two adjoint products an op computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    /// `[B, c, H, W]` image -> `[B, m, ho, wo]` (conv2d forward).
+    Conv,
+    /// `[B, m, ho, wo]` -> `[B, c, H, W]` image (conv_transpose2d forward).
+    Adjoint,
+}
+
+/// `(input, weight [m, K], bias)` -> output of `kind`, differentiable in all three.
+struct FusedConv {
+    g: Geom,
+    m: usize,
+    kind: Kind,
+}
+
+/// The weight gradient `(src [B, m, L], img [B, c, H, W])` -> `[m, K]` (not differentiable).
+struct FilterGrad {
+    g: Geom,
+    m: usize,
+}
+
+/// The bias gradient `[B, C, …]` -> `[C]` (not differentiable).
+struct ChannelSum;
+
+macro_rules! dispatch {
+    ($op:expr, $storage:expr, |$t:ident| $body:expr) => {
+        match $storage {
+            CpuStorage::F32(_) => {
+                type $t = f32;
+                $body
+            }
+            CpuStorage::F64(_) => {
+                type $t = f64;
+                $body
+            }
+            other => bail!("{}: unsupported dtype {:?}", $op, other.dtype()),
+        }
+    };
+}
+
+impl FusedConv {
+    fn in_shape(&self) -> Shape {
+        match self.kind {
+            Kind::Conv => self.g.image_shape(),
+            Kind::Adjoint => Shape::from((self.g.batch, self.m, self.g.ho, self.g.wo)),
+        }
+    }
+
+    fn out_shape(&self) -> Shape {
+        match self.kind {
+            Kind::Conv => Shape::from((self.g.batch, self.m, self.g.ho, self.g.wo)),
+            Kind::Adjoint => self.g.image_shape(),
+        }
+    }
+}
+
+impl CustomOp3 for FusedConv {
+    fn name(&self) -> &'static str {
+        match self.kind {
+            Kind::Conv => "fastconv-conv2d",
+            Kind::Adjoint => "fastconv-conv-transpose2d",
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, m) = (&self.g, self.m);
+        let bias_len = match self.kind {
+            Kind::Conv => m,
+            Kind::Adjoint => g.c,
+        };
+        if l1.shape() != &self.in_shape()
+            || l2.shape().dims() != [m, g.k()]
+            || l3.shape().dims() != [bias_len]
+        {
+            bail!(
+                "{}: argument shapes {:?} {:?} {:?} do not match {self:?}",
+                self.name(),
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let out = dispatch!(self.name(), s1, |T| {
+            let x = contiguous_slice::<T>(s1, l1, self.name())?;
+            let w = contiguous_slice::<T>(s2, l2, self.name())?;
+            let b = contiguous_slice::<T>(s3, l3, self.name())?;
+            T::to_cpu_storage_owned(match self.kind {
+                Kind::Conv => conv_like(g, m, x, w, b),
+                Kind::Adjoint => adjoint_like(g, m, x, w, b),
+            })
+        });
+        Ok((out, self.out_shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let other = match self.kind {
+            Kind::Conv => Kind::Adjoint,
+            Kind::Adjoint => Kind::Conv,
+        };
+        // Leaves that are not variables (the input image, an absent bias) need no gradient.
+        let gx = if x.track_op() {
+            let zeros = Tensor::zeros(x.dims()[1], x.dtype(), x.device())?;
+            let op = FusedConv {
+                g: self.g,
+                m: self.m,
+                kind: other,
+            };
+            Some(grad.apply_op3_no_bwd(w, &zeros, &op)?)
+        } else {
+            None
+        };
+        let gw = if w.track_op() {
+            let op = FilterGrad {
+                g: self.g,
+                m: self.m,
+            };
+            Some(match self.kind {
+                Kind::Conv => grad.apply_op2_no_bwd(x, &op)?,
+                Kind::Adjoint => x.contiguous()?.apply_op2_no_bwd(&grad, &op)?,
+            })
+        } else {
+            None
+        };
+        let gb = if bias.track_op() {
+            Some(grad.apply_op1_no_bwd(&ChannelSum)?)
+        } else {
+            None
+        };
+        Ok((gx, gw, gb))
+    }
+}
+
+impl std::fmt::Debug for FusedConv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?} m={} {:?}", self.kind, self.m, self.g)
+    }
+}
+
+impl CustomOp2 for FilterGrad {
+    fn name(&self) -> &'static str {
+        "fastconv-filter-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, m) = (&self.g, self.m);
+        if l1.shape().elem_count() != g.batch * m * g.l() || l2.shape() != &g.image_shape() {
+            bail!(
+                "{}: argument shapes {:?} {:?} do not match",
+                self.name(),
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let out = dispatch!(self.name(), s1, |T| {
+            let src = contiguous_slice::<T>(s1, l1, self.name())?;
+            let img = contiguous_slice::<T>(s2, l2, self.name())?;
+            T::to_cpu_storage_owned(filter_like(g, m, src, img))
+        });
+        Ok((out, Shape::from((m, g.k()))))
+    }
+}
+
+impl CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "fastconv-channel-sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = layout.shape().dims();
+        if dims.len() < 2 {
+            bail!("{}: need at least 2 dimensions, got {dims:?}", self.name());
+        }
+        let (batch, c) = (dims[0], dims[1]);
+        let out = dispatch!(self.name(), storage, |T| {
+            let src = contiguous_slice::<T>(storage, layout, self.name())?;
+            T::to_cpu_storage_owned(channel_sum(batch, c, src))
+        });
+        Ok((out, Shape::from(c)))
+    }
+}
+
+/// Checks that every tensor is a CPU f32/f64 tensor of one dtype (the stock op is the fallback).
+fn check_device_dtype(op: &str, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<()> {
+    for (name, t) in [("input", Some(x)), ("weight", Some(weight)), ("bias", bias)] {
+        let Some(t) = t else { continue };
+        if !t.device().is_cpu() {
+            bail!(
+                "{op}: {name} is on {:?}; the fast path is CPU only, use the stock op",
+                t.device()
+            );
+        }
+        if !matches!(t.dtype(), DType::F32 | DType::F64) {
+            bail!(
+                "{op}: {name} has dtype {:?}; the fast path supports f32 and f64 only",
+                t.dtype()
+            );
+        }
+        if t.dtype() != x.dtype() {
+            bail!(
+                "{op}: {name} has dtype {:?} but the input is {:?}",
+                t.dtype(),
+                x.dtype()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn dims4(op: &str, name: &str, t: &Tensor) -> Result<(usize, usize, usize, usize)> {
+    match t.dims() {
+        &[a, b, c, d] => Ok((a, b, c, d)),
+        dims => bail!("{op}: {name} must have 4 dimensions, got shape {dims:?}"),
+    }
+}
+
+/// The bias as a contiguous `[channels]` tensor; zeros (not a variable, so no gradient) if absent.
+fn bias_or_zeros(op: &str, bias: Option<&Tensor>, channels: usize, x: &Tensor) -> Result<Tensor> {
+    match bias {
+        None => Tensor::zeros(channels, x.dtype(), x.device()),
+        Some(b) if b.dims() == [channels] => b.contiguous(),
+        Some(b) => bail!(
+            "{op}: bias must have shape [{channels}], got {:?}",
+            b.dims()
+        ),
+    }
+}
+
+/// 2-D convolution, `x [B,Cin,H,W]` * `weight [Cout,Cin,kh,kw]` (+ `bias [Cout]`), as candle's `conv2d`.
+pub fn conv2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    const OP: &str = "fastconv conv2d";
+    check_device_dtype(OP, x, weight, bias)?;
+    let (batch, cin, h, w) = dims4(OP, "input", x)?;
+    let (cout, wcin, kh, kw) = dims4(OP, "weight", weight)?;
+    if stride == 0 {
+        bail!("{OP}: stride must be at least 1");
+    }
+    if wcin != cin {
+        bail!("{OP}: weight expects {wcin} input channels but the input has {cin}");
+    }
+    if kh == 0 || kw == 0 || h + 2 * padding < kh || w + 2 * padding < kw {
+        bail!("{OP}: kernel {kh}x{kw} does not fit the input {h}x{w} padded by {padding}");
+    }
+    let g = Geom {
+        batch,
+        c: cin,
+        h,
+        w,
+        kh,
+        kw,
+        stride,
+        padding,
+        ho: (h + 2 * padding - kh) / stride + 1,
+        wo: (w + 2 * padding - kw) / stride + 1,
+    };
+    let bias = bias_or_zeros(OP, bias, cout, x)?;
+    let op = FusedConv {
+        g,
+        m: cout,
+        kind: Kind::Conv,
+    };
+    x.contiguous()?
+        .apply_op3(&weight.reshape((cout, g.k()))?, &bias, op)
+}
+
+/// Transposed 2-D convolution, `x [B,Cin,H,W]`, `weight [Cin,Cout,kh,kw]` (+ `bias [Cout]`),
+/// as candle's `conv_transpose2d` (dilation 1): output `(H−1)·s − 2p + kh + output_padding`.
+pub fn conv_transpose2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+) -> Result<Tensor> {
+    const OP: &str = "fastconv conv_transpose2d";
+    check_device_dtype(OP, x, weight, bias)?;
+    let (batch, cin, h, w) = dims4(OP, "input", x)?;
+    let (wcin, cout, kh, kw) = dims4(OP, "weight", weight)?;
+    if stride == 0 {
+        bail!("{OP}: stride must be at least 1");
+    }
+    if output_padding >= stride {
+        bail!("{OP}: output_padding {output_padding} must be smaller than stride {stride}");
+    }
+    if wcin != cin {
+        bail!("{OP}: weight expects {wcin} input channels but the input has {cin}");
+    }
+    if h == 0 || w == 0 || kh == 0 || kw == 0 {
+        bail!("{OP}: empty input {h}x{w} or kernel {kh}x{kw}");
+    }
+    let full_h = (h - 1) * stride + kh + output_padding;
+    let full_w = (w - 1) * stride + kw + output_padding;
+    if full_h <= 2 * padding || full_w <= 2 * padding {
+        bail!("{OP}: padding {padding} leaves no output for input {h}x{w} and kernel {kh}x{kw}");
+    }
+    // The transposed conv is the adjoint of a conv over the output image, whose columns are
+    // exactly the input's h·w positions.
+    let g = Geom {
+        batch,
+        c: cout,
+        h: full_h - 2 * padding,
+        w: full_w - 2 * padding,
+        kh,
+        kw,
+        stride,
+        padding,
+        ho: h,
+        wo: w,
+    };
+    let bias = bias_or_zeros(OP, bias, cout, x)?;
+    let op = FusedConv {
+        g,
+        m: cin,
+        kind: Kind::Adjoint,
+    };
+    x.contiguous()?
+        .apply_op3(&weight.reshape((cin, g.k()))?, &bias, op)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use vo_geometry::rng::Pcg32;
+
+    fn rand_tensor(rng: &mut Pcg32, dims: &[usize], dtype: DType) -> Tensor {
+        let n: usize = dims.iter().product();
+        let data: Vec<f64> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+        Tensor::from_vec(data, dims, &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    fn max_abs(t: &Tensor) -> f64 {
+        t.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    /// Max |a − b| relative to max |b| (floored at 1e-12 so zero references still compare).
+    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+        assert_eq!(a.dims(), b.dims());
+        max_abs(&(a - b).unwrap()) / max_abs(b).max(1e-12)
+    }
+
+    #[test]
+    fn conv2d_forward_matches_stock() {
+        let mut rng = Pcg32::new(1, 1);
+        let mut cases = 0;
+        for &(h, w) in &[(9, 12), (8, 11), (7, 7)] {
+            for k in [1, 3, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in 0..=3 {
+                        if h + 2 * padding < k || w + 2 * padding < k {
+                            continue;
+                        }
+                        let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F32);
+                        let wt = rand_tensor(&mut rng, &[4, 3, k, k], DType::F32);
+                        let b = rand_tensor(&mut rng, &[4], DType::F32);
+                        let fast = conv2d(&x, &wt, Some(&b), stride, padding).unwrap();
+                        let stock = x
+                            .conv2d(&wt, padding, stride, 1, 1)
+                            .unwrap()
+                            .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                            .unwrap();
+                        let e = rel_err(&fast, &stock);
+                        assert!(
+                            e <= 1e-5,
+                            "h{h} w{w} k{k} s{stride} p{padding}: rel err {e}"
+                        );
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        assert!(cases > 80, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn conv2d_forward_f64_and_non_contiguous_input() {
+        let mut rng = Pcg32::new(2, 1);
+        // A transposed view exercises the contiguous() copy before im2col.
+        let x = rand_tensor(&mut rng, &[2, 3, 6, 5], DType::F64)
+            .transpose(2, 3)
+            .unwrap();
+        let wt = rand_tensor(&mut rng, &[2, 3, 3, 3], DType::F64);
+        let fast = conv2d(&x, &wt, None, 2, 1).unwrap();
+        let stock = x.contiguous().unwrap().conv2d(&wt, 1, 2, 1, 1).unwrap();
+        assert_eq!(fast.dtype(), DType::F64);
+        assert!(rel_err(&fast, &stock) < 1e-12);
+    }
+
+    struct Grads {
+        x: Tensor,
+        w: Tensor,
+        b: Tensor,
+    }
+
+    /// Gradients of `sum(out · r)` for a conv computed by `f`.
+    fn grads_of(
+        f: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        r: &Tensor,
+    ) -> Grads {
+        let (xv, wv, bv) = (
+            Var::from_tensor(x).unwrap(),
+            Var::from_tensor(w).unwrap(),
+            Var::from_tensor(b).unwrap(),
+        );
+        let out = f(xv.as_tensor(), wv.as_tensor(), bv.as_tensor());
+        let loss = (out * r).unwrap().sum_all().unwrap();
+        let g = loss.backward().unwrap();
+        Grads {
+            x: g.get(xv.as_tensor()).unwrap().clone(),
+            w: g.get(wv.as_tensor()).unwrap().clone(),
+            b: g.get(bv.as_tensor()).unwrap().clone(),
+        }
+    }
+
+    fn assert_grads_close(a: &Grads, b: &Grads, tol: f64, what: &str) {
+        for (n, ga, gb) in [("x", &a.x, &b.x), ("w", &a.w, &b.w), ("b", &a.b, &b.b)] {
+            let e = rel_err(ga, gb);
+            assert!(e <= tol, "{what}: grad {n} rel err {e}");
+        }
+    }
+
+    #[test]
+    fn conv2d_gradients_match_stock_autograd() {
+        let mut rng = Pcg32::new(3, 1);
+        let mut cases = 0;
+        // Stride 1 at any parity, stride 2 only where H and W share parity (stock is right there).
+        for &(h, w, stride) in &[(7, 10, 1), (8, 8, 1), (8, 12, 2), (9, 7, 2)] {
+            for k in [1, 3, 5] {
+                for padding in [0, 1, 2] {
+                    let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F64);
+                    let wt = rand_tensor(&mut rng, &[4, 3, k, k], DType::F64);
+                    let b = rand_tensor(&mut rng, &[4], DType::F64);
+                    let r = rand_tensor(
+                        &mut rng,
+                        conv2d(&x, &wt, None, stride, padding).unwrap().dims(),
+                        DType::F64,
+                    );
+                    let fast = grads_of(
+                        |x, w, b| conv2d(x, w, Some(b), stride, padding).unwrap(),
+                        &x,
+                        &wt,
+                        &b,
+                        &r,
+                    );
+                    let stock = grads_of(
+                        |x, w, b| {
+                            x.conv2d(w, padding, stride, 1, 1)
+                                .unwrap()
+                                .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                                .unwrap()
+                        },
+                        &x,
+                        &wt,
+                        &b,
+                        &r,
+                    );
+                    assert_grads_close(
+                        &fast,
+                        &stock,
+                        1e-10,
+                        &format!("h{h} w{w} k{k} s{stride} p{padding}"),
+                    );
+                    cases += 1;
+                }
+            }
+        }
+        assert_eq!(cases, 36);
+    }
+
+    /// Central-difference gradient of `sum(f(..) · r)` with respect to input number `which`.
+    fn finite_diff(
+        f: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        inputs: [&Tensor; 3],
+        which: usize,
+        r: &Tensor,
+    ) -> Tensor {
+        let eps = 1e-6;
+        let base: Vec<f64> = inputs[which].flatten_all().unwrap().to_vec1().unwrap();
+        let shape = inputs[which].dims().to_vec();
+        let loss = |v: &[f64]| -> f64 {
+            let t = Tensor::from_vec(v.to_vec(), shape.as_slice(), &Device::Cpu).unwrap();
+            let mut args = [inputs[0].clone(), inputs[1].clone(), inputs[2].clone()];
+            args[which] = t;
+            (f(&args[0], &args[1], &args[2]) * r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let mut grad = vec![0.0; base.len()];
+        let mut v = base.clone();
+        for (i, g) in grad.iter_mut().enumerate() {
+            v[i] = base[i] + eps;
+            let up = loss(&v);
+            v[i] = base[i] - eps;
+            let down = loss(&v);
+            v[i] = base[i];
+            *g = (up - down) / (2.0 * eps);
+        }
+        Tensor::from_vec(grad, shape.as_slice(), &Device::Cpu).unwrap()
+    }
+
+    fn check_finite_diff(
+        f: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        what: &str,
+    ) {
+        let mut rng = Pcg32::new(5, 5);
+        let out_dims = f(x, w, b).dims().to_vec();
+        let r = rand_tensor(&mut rng, &out_dims, DType::F64);
+        let analytic = grads_of(f, x, w, b, &r);
+        let numeric = Grads {
+            x: finite_diff(f, [x, w, b], 0, &r),
+            w: finite_diff(f, [x, w, b], 1, &r),
+            b: finite_diff(f, [x, w, b], 2, &r),
+        };
+        assert_grads_close(&analytic, &numeric, 1e-7, what);
+    }
+
+    #[test]
+    fn conv2d_stride2_mixed_parity_gradients_match_finite_differences() {
+        let mut rng = Pcg32::new(4, 1);
+        // DispNet's 4x13 -> 2x7 kind of shape, where stock backward fails.
+        for &(h, w, k, padding) in &[(4, 13, 3, 1), (5, 8, 3, 1), (7, 6, 5, 2), (6, 9, 1, 0)] {
+            let x = rand_tensor(&mut rng, &[2, 2, h, w], DType::F64);
+            let wt = rand_tensor(&mut rng, &[3, 2, k, k], DType::F64);
+            let b = rand_tensor(&mut rng, &[3], DType::F64);
+            check_finite_diff(
+                &|x, w, b| conv2d(x, w, Some(b), 2, padding).unwrap(),
+                &x,
+                &wt,
+                &b,
+                &format!("h{h} w{w} k{k} p{padding}"),
+            );
+        }
+    }
+
+    #[test]
+    fn conv_transpose2d_forward_matches_stock() {
+        let mut rng = Pcg32::new(6, 1);
+        let mut cases = 0;
+        for &(h, w) in &[(4, 13), (5, 6), (3, 3)] {
+            for &(k, stride, padding, op) in &[
+                (3, 2, 1, 1),
+                (4, 2, 1, 0),
+                (3, 1, 1, 0),
+                (1, 1, 0, 0),
+                (5, 2, 2, 1),
+                (3, 2, 0, 0),
+                (7, 2, 3, 1),
+            ] {
+                let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F32);
+                let wt = rand_tensor(&mut rng, &[3, 4, k, k], DType::F32);
+                let b = rand_tensor(&mut rng, &[4], DType::F32);
+                let fast = conv_transpose2d(&x, &wt, Some(&b), stride, padding, op).unwrap();
+                let stock = x
+                    .conv_transpose2d(&wt, padding, op, stride, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                    .unwrap();
+                let e = rel_err(&fast, &stock);
+                assert!(
+                    e <= 1e-5,
+                    "h{h} w{w} k{k} s{stride} p{padding} op{op}: rel err {e}"
+                );
+                cases += 1;
+            }
+        }
+        assert_eq!(cases, 21);
+    }
+
+    #[test]
+    fn conv_transpose2d_gradients_match_stock_and_finite_differences() {
+        let mut rng = Pcg32::new(7, 1);
+        // The decoder shapes: k3 s2 p1 op1 (DispNet) and k4 s2 p1 (mask decoder).
+        for &(h, w, k, padding, op) in &[(4, 13, 3, 1, 1), (3, 5, 4, 1, 0), (2, 3, 3, 1, 1)] {
+            let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F64);
+            let wt = rand_tensor(&mut rng, &[3, 2, k, k], DType::F64);
+            let b = rand_tensor(&mut rng, &[2], DType::F64);
+            let f = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                conv_transpose2d(x, w, Some(b), 2, padding, op).unwrap()
+            };
+            let what = format!("h{h} w{w} k{k} p{padding} op{op}");
+            let r = rand_tensor(&mut rng, f(&x, &wt, &b).dims(), DType::F64);
+            let fast = grads_of(f, &x, &wt, &b, &r);
+            let stock = grads_of(
+                |x, w, b| {
+                    x.conv_transpose2d(w, padding, op, 2, 1)
+                        .unwrap()
+                        .broadcast_add(&b.reshape((1, 2, 1, 1)).unwrap())
+                        .unwrap()
+                },
+                &x,
+                &wt,
+                &b,
+                &r,
+            );
+            assert_grads_close(&fast, &stock, 1e-10, &what);
+            if h * w <= 15 {
+                check_finite_diff(&f, &x, &wt, &b, &what);
+            }
+        }
+    }
+
+    #[test]
+    fn chained_layers_and_constant_input_match_stock_gradients() {
+        let mut rng = Pcg32::new(11, 1);
+        // The image is a constant (no input gradient is computed) and the bias is absent;
+        // the gradient must still reach the first layer's weight through the second layer.
+        let x = rand_tensor(&mut rng, &[2, 3, 9, 13], DType::F64);
+        let w1 = Var::from_tensor(&rand_tensor(&mut rng, &[4, 3, 3, 3], DType::F64)).unwrap();
+        let w2 = Var::from_tensor(&rand_tensor(&mut rng, &[3, 4, 3, 3], DType::F64)).unwrap();
+        let w3 = Var::from_tensor(&rand_tensor(&mut rng, &[3, 2, 3, 3], DType::F64)).unwrap();
+        let run = |fast: bool| -> Vec<Tensor> {
+            let (h1, h2, h3) = if fast {
+                let h1 = conv2d(&x, w1.as_tensor(), None, 2, 1)
+                    .unwrap()
+                    .relu()
+                    .unwrap();
+                let h2 = conv2d(&h1, w2.as_tensor(), None, 1, 1).unwrap();
+                let h3 = conv_transpose2d(&h2, w3.as_tensor(), None, 2, 1, 1).unwrap();
+                (h1, h2, h3)
+            } else {
+                let h1 = x
+                    .conv2d(w1.as_tensor(), 1, 2, 1, 1)
+                    .unwrap()
+                    .relu()
+                    .unwrap();
+                let h2 = h1.conv2d(w2.as_tensor(), 1, 1, 1, 1).unwrap();
+                let h3 = h2.conv_transpose2d(w3.as_tensor(), 1, 1, 2, 1).unwrap();
+                (h1, h2, h3)
+            };
+            let _ = (h1, h2);
+            let loss = h3.sqr().unwrap().sum_all().unwrap();
+            let g = loss.backward().unwrap();
+            assert!(g.get(&x).is_none(), "a constant input got a gradient");
+            [&w1, &w2, &w3]
+                .iter()
+                .map(|w| g.get(w.as_tensor()).unwrap().clone())
+                .collect()
+        };
+        let (fast, stock) = (run(true), run(false));
+        for (i, (a, b)) in fast.iter().zip(&stock).enumerate() {
+            let e = rel_err(a, b);
+            assert!(e < 1e-10, "layer {i}: weight grad rel err {e}");
+        }
+    }
+
+    fn err_of(r: Result<Tensor>) -> String {
+        match r {
+            Ok(t) => panic!("expected an error, got a tensor of shape {:?}", t.dims()),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_typed_errors() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((1, 3, 5, 5), DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((2, 3, 3, 3), DType::F32, &dev).unwrap();
+        let cases: Vec<(Result<Tensor>, &str)> = vec![
+            (
+                conv2d(&x.to_dtype(DType::BF16).unwrap(), &w, None, 1, 1),
+                "supports f32 and f64 only",
+            ),
+            (
+                conv2d(&x, &w.to_dtype(DType::F64).unwrap(), None, 1, 1),
+                "weight has dtype F64",
+            ),
+            (
+                conv2d(&x.flatten_all().unwrap(), &w, None, 1, 1),
+                "input must have 4 dimensions",
+            ),
+            (conv2d(&x, &w, None, 0, 1), "stride must be at least 1"),
+            (
+                conv2d(&x.narrow(1, 0, 2).unwrap(), &w, None, 1, 1),
+                "weight expects 3 input channels but the input has 2",
+            ),
+            (
+                conv2d(&x.narrow(2, 0, 1).unwrap(), &w, None, 1, 0),
+                "kernel 3x3 does not fit the input 1x5",
+            ),
+            (
+                conv2d(
+                    &x,
+                    &w,
+                    Some(&Tensor::zeros(3, DType::F32, &dev).unwrap()),
+                    1,
+                    1,
+                ),
+                "bias must have shape [2]",
+            ),
+            (
+                conv_transpose2d(&x, &w.transpose(0, 1).unwrap(), None, 2, 1, 2),
+                "output_padding 2 must be smaller than stride 2",
+            ),
+            (
+                conv_transpose2d(&x, &w, None, 2, 1, 1),
+                "weight expects 2 input channels but the input has 3",
+            ),
+            (
+                conv_transpose2d(
+                    &x.narrow(2, 0, 1).unwrap(),
+                    &w.transpose(0, 1).unwrap(),
+                    None,
+                    1,
+                    2,
+                    0,
+                ),
+                "padding 2 leaves no output",
+            ),
+            (
+                conv_transpose2d(&x, &w.transpose(0, 1).unwrap(), None, 0, 0, 0),
+                "stride must be at least 1",
+            ),
+        ];
+        for (r, want) in cases {
+            let msg = err_of(r);
+            assert!(
+                msg.contains(want),
+                "error {msg:?} does not mention {want:?}"
+            );
+        }
+    }
+}

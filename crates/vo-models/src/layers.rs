@@ -1,0 +1,163 @@
+//! Conv building blocks over [`crate::ops`]: every convolution of every network goes through
+//! `ops::conv2d` / `ops::conv_transpose2d`.
+
+use candle_core::Tensor;
+use candle_nn::{BatchNorm, Init, ModuleT, VarBuilder};
+
+use crate::error::{ModelError, Result};
+use crate::init::xavier_uniform;
+use crate::ops;
+
+/// Channel count scaled by `width_mult`: `max(4, round(c · m))` (exact at m = 1).
+pub fn scaled_channels(c: usize, width_mult: f64) -> usize {
+    ((c as f64 * width_mult).round() as usize).max(4)
+}
+
+/// Checks a width multiplier (finite and positive).
+pub fn check_width_mult(width_mult: f64) -> Result<()> {
+    if !(width_mult.is_finite() && width_mult > 0.0) {
+        return Err(ModelError::Config(format!(
+            "width_mult must be a positive finite number, got {width_mult}"
+        )));
+    }
+    Ok(())
+}
+
+/// A square 2-D convolution with "same"-style padding `(k − 1)/2`, Xavier-uniform weights
+/// (`weight [Cout,Cin,k,k]`) and an optional zero-initialised bias (`bias [Cout]`).
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: usize,
+    padding: usize,
+}
+
+impl Conv2d {
+    /// Creates `vb.weight` (and `vb.bias` when `bias`).
+    pub fn new(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (c_out, c_in, kernel, kernel),
+            "weight",
+            xavier_uniform(c_in, c_out, kernel, kernel),
+        )?;
+        let bias = if bias {
+            Some(vb.get_with_hints(c_out, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Conv2d {
+            weight,
+            bias,
+            stride,
+            padding: (kernel - 1) / 2,
+        })
+    }
+
+    /// Applies the convolution (no activation).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(ops::conv2d(
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            self.stride,
+            self.padding,
+        )?)
+    }
+
+    /// The weight tensor `[Cout, Cin, k, k]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+/// A square transposed convolution (`weight [Cin,Cout,k,k]`, `bias [Cout]`), Xavier-uniform.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose2d {
+    weight: Tensor,
+    bias: Tensor,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+}
+
+impl ConvTranspose2d {
+    /// Creates `vb.weight` and `vb.bias`.
+    pub fn new(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        output_padding: usize,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (c_in, c_out, kernel, kernel),
+            "weight",
+            xavier_uniform(c_in, c_out, kernel, kernel),
+        )?;
+        let bias = vb.get_with_hints(c_out, "bias", Init::Const(0.0))?;
+        Ok(ConvTranspose2d {
+            weight,
+            bias,
+            stride,
+            padding,
+            output_padding,
+        })
+    }
+
+    /// Applies the transposed convolution (no activation).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(ops::conv_transpose2d(
+            x,
+            &self.weight,
+            Some(&self.bias),
+            self.stride,
+            self.padding,
+            self.output_padding,
+        )?)
+    }
+}
+
+/// Conv (no bias) + BatchNorm, optionally followed by ReLU; BN state lives under `vb.bn`.
+#[derive(Debug, Clone)]
+pub struct ConvBn {
+    conv: Conv2d,
+    bn: BatchNorm,
+    relu: bool,
+}
+
+impl ConvBn {
+    /// Creates `vb.conv.weight` and `vb.bn.{weight,bias,running_mean,running_var}`.
+    pub fn new(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        relu: bool,
+    ) -> Result<Self> {
+        let conv = Conv2d::new(vb.pp("conv"), c_in, c_out, kernel, stride, false)?;
+        let bn = candle_nn::batch_norm(c_out, 1e-5, vb.pp("bn"))?;
+        Ok(ConvBn { conv, bn, relu })
+    }
+
+    /// Conv → BN (batch statistics and running-stat update when `train`) → optional ReLU.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.bn.forward_t(&self.conv.forward(x)?, train)?;
+        Ok(if self.relu { y.relu()? } else { y })
+    }
+}
+
+/// `scale · sigmoid(x) + 0.01`: the disparity heads of DispNet (10) and ResNet50 (5).
+pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
+    Ok(candle_nn::ops::sigmoid(x)?.affine(scale, 0.01)?)
+}

@@ -1,0 +1,223 @@
+//! The whole model (depth + pose networks, re-estimation steps) built from one config, with
+//! stable weight names `depth.*` and `pose.*`.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::depth::{DepthNet, DepthNetConfig, DepthOutput};
+use crate::error::{ModelError, Result};
+use crate::init::seeded_var_builder;
+use crate::posenet::{PoseNet, PoseNetConfig};
+use crate::reestimation::{compositional_reestimation, ReestimationOutput};
+
+/// Configuration of the full model (serialised into checkpoints and run configs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoModelConfig {
+    /// Depth network.
+    pub depth: DepthNetConfig,
+    /// Pose network.
+    pub pose: PoseNetConfig,
+    /// Re-estimation steps r (the paper trains with 2).
+    pub steps: usize,
+}
+
+impl Default for VoModelConfig {
+    fn default() -> Self {
+        VoModelConfig {
+            depth: DepthNetConfig::default(),
+            pose: PoseNetConfig::default(),
+            steps: 2,
+        }
+    }
+}
+
+/// Output of [`VoModel::forward`] on one batch of snippets.
+#[derive(Debug, Clone)]
+pub struct VoForward {
+    /// Multi-scale target disparities.
+    pub depth: DepthOutput,
+    /// Poses, increments, masks and final warps of the re-estimation loop.
+    pub reestimation: ReestimationOutput,
+}
+
+/// Depth network (under `depth.`) and pose network (under `pose.`).
+#[derive(Debug, Clone)]
+pub struct VoModel {
+    /// The depth network.
+    pub depth: DepthNet,
+    /// The pose network (shared by all re-estimation steps).
+    pub pose: PoseNet,
+    /// The configuration it was built from.
+    pub config: VoModelConfig,
+}
+
+impl VoModel {
+    /// Builds both networks under `vb.pp("depth")` and `vb.pp("pose")`.
+    pub fn new(cfg: &VoModelConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.steps == 0 {
+            return Err(ModelError::Config(
+                "steps (re-estimation steps) must be at least 1".into(),
+            ));
+        }
+        Ok(VoModel {
+            depth: DepthNet::new(&cfg.depth, vb.pp("depth"))?,
+            pose: PoseNet::new(&cfg.pose, vb.pp("pose"))?,
+            config: *cfg,
+        })
+    }
+
+    /// Builds a fresh model with weights drawn deterministically from `seed`; the returned
+    /// `VarMap` holds every variable (save / load checkpoints through it).
+    pub fn new_seeded(
+        cfg: &VoModelConfig,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(VarMap, Self)> {
+        let varmap = VarMap::new();
+        let model = VoModel::new(cfg, seeded_var_builder(&varmap, seed, dtype, device))?;
+        Ok((varmap, model))
+    }
+
+    /// Depth once on the target, then `config.steps` re-estimation steps with the
+    /// full-resolution depth; `train` matters only for BatchNorm.
+    pub fn forward(
+        &self,
+        target: &Tensor,
+        sources: &[Tensor],
+        intrinsics: &Tensor,
+        train: bool,
+    ) -> Result<VoForward> {
+        let depth = self.depth.forward(target, train)?;
+        let target_depth = depth.depth(0)?;
+        let reestimation = compositional_reestimation(
+            &self.pose,
+            target,
+            sources,
+            &target_depth,
+            intrinsics,
+            self.config.steps,
+        )?;
+        Ok(VoForward {
+            depth,
+            reestimation,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth::DepthArch;
+    use crate::init::named_vars;
+    use crate::testutil::{rand_tensor, values};
+
+    fn small_cfg() -> VoModelConfig {
+        VoModelConfig {
+            depth: DepthNetConfig {
+                arch: DepthArch::DispNet,
+                width_mult: 0.0625,
+            },
+            pose: PoseNetConfig {
+                num_frames: 3,
+                width_mult: 0.0625,
+                mask: true,
+            },
+            steps: 2,
+        }
+    }
+
+    #[test]
+    fn config_json_roundtrip() {
+        let cfg = small_cfg();
+        let s = serde_json::to_string(&cfg).unwrap();
+        let back: VoModelConfig = serde_json::from_str(&s).unwrap();
+        assert_eq!(back, cfg);
+        let e = serde_json::from_str::<VoModelConfig>(
+            r#"{"depth":{"arch":"dispnet","width_mult":1.0}}"#,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("missing field"), "{e}");
+    }
+
+    #[test]
+    fn seeded_models_match_and_forward_runs() {
+        let dev = Device::Cpu;
+        let cfg = small_cfg();
+        let (vm_a, model) = VoModel::new_seeded(&cfg, 42, DType::F32, &dev).unwrap();
+        let (vm_b, _) = VoModel::new_seeded(&cfg, 42, DType::F32, &dev).unwrap();
+        let (vm_c, _) = VoModel::new_seeded(&cfg, 43, DType::F32, &dev).unwrap();
+        let (a, b, c) = (named_vars(&vm_a), named_vars(&vm_b), named_vars(&vm_c));
+        assert_eq!(a.len(), b.len());
+        assert!(a
+            .iter()
+            .all(|(n, _)| n.starts_with("depth.") || n.starts_with("pose.")));
+        assert!(a.iter().any(|(n, _)| n == "depth.enc1a.weight"));
+        assert!(a.iter().any(|(n, _)| n == "pose.mask.deconv5.weight"));
+        for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+            assert_eq!(na, nb);
+            assert_eq!(values(va.as_tensor()), values(vb.as_tensor()), "{na}");
+        }
+        let (_, wa) = a.iter().find(|(n, _)| n == "pose.conv1.weight").unwrap();
+        let (_, wc) = c.iter().find(|(n, _)| n == "pose.conv1.weight").unwrap();
+        assert_ne!(values(wa.as_tensor()), values(wc.as_tensor()));
+
+        let img = |seed| {
+            rand_tensor(&[1, 3, 16, 32], seed, &dev)
+                .to_dtype(DType::F32)
+                .unwrap()
+        };
+        let k = Tensor::from_vec(
+            vec![20f32, 0., 16., 0., 20., 8., 0., 0., 1.],
+            (1, 3, 3),
+            &dev,
+        )
+        .unwrap();
+        let out = model.forward(&img(1), &[img(2), img(3)], &k, true).unwrap();
+        assert_eq!(out.depth.disparities.len(), 4);
+        assert_eq!(out.reestimation.t_tgt_to_src.len(), 2);
+        assert_eq!(out.reestimation.warped[1].dims(), &[1, 3, 16, 32]);
+        assert_eq!(out.reestimation.masks.as_ref().unwrap().len(), 4);
+        assert_eq!(out.reestimation.final_t_tgt_to_src().len(), 2);
+    }
+
+    #[test]
+    fn checkpoint_roundtrip_keeps_weights_and_bn_stats() {
+        let dev = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.depth.arch = DepthArch::ResNet50;
+        let (vm_a, model_a) = VoModel::new_seeded(&cfg, 5, DType::F32, &dev).unwrap();
+        let x = rand_tensor(&[2, 3, 16, 24], 4, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        // A training-mode pass moves the running statistics away from their init.
+        model_a.depth.forward(&x, true).unwrap();
+        let path =
+            std::env::temp_dir().join(format!("vo-models-ckpt-{}.safetensors", std::process::id()));
+        vm_a.save(&path).unwrap();
+        let (mut vm_b, model_b) = VoModel::new_seeded(&cfg, 6, DType::F32, &dev).unwrap();
+        vm_b.load(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        for ((na, va), (nb, vb)) in named_vars(&vm_a).iter().zip(&named_vars(&vm_b)) {
+            assert_eq!(na, nb);
+            assert_eq!(values(va.as_tensor()), values(vb.as_tensor()), "{na}");
+        }
+        let da = model_a.depth.forward(&x, false).unwrap();
+        let db = model_b.depth.forward(&x, false).unwrap();
+        assert_eq!(values(&da.disparities[0]), values(&db.disparities[0]));
+    }
+
+    #[test]
+    fn zero_steps_is_a_config_error() {
+        let mut cfg = small_cfg();
+        cfg.steps = 0;
+        let e = match VoModel::new_seeded(&cfg, 1, DType::F32, &Device::Cpu) {
+            Ok(_) => panic!("zero steps accepted"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains("steps"), "{e}");
+    }
+}

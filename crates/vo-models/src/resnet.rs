@@ -1,0 +1,346 @@
+//! ResNet50 depth network (GeoNet variant), PROTOCOLS.md §4.
+//!
+//! GeoNet's quirks are kept: the stride-2 bottleneck is the LAST unit of each block and every
+//! unit has a 1×1 projection shortcut. Convs feeding a BatchNorm have no bias.
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::depth::DepthOutput;
+use crate::error::{ModelError, Result};
+use crate::layers::{check_width_mult, disp_activation, scaled_channels, Conv2d, ConvBn};
+use crate::ops;
+
+/// (bottleneck width, units) of the four blocks; each unit outputs 4× its width.
+const BLOCKS: [(usize, usize); 4] = [(64, 3), (128, 4), (256, 6), (512, 3)];
+/// Decoder channels of levels 6, 5, …, 1.
+const DECODER: [usize; 6] = [512, 256, 128, 64, 32, 16];
+/// `disp = DISP_SCALE · sigmoid + 0.01`.
+const DISP_SCALE: f64 = 5.0;
+
+/// Size of a ResNet50 depth network.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResNetDepthConfig {
+    /// Multiplies every channel count (1.0 = the published network).
+    pub width_mult: f64,
+    /// Input image channels (3 for RGB).
+    pub in_channels: usize,
+}
+
+impl Default for ResNetDepthConfig {
+    fn default() -> Self {
+        ResNetDepthConfig {
+            width_mult: 1.0,
+            in_channels: 3,
+        }
+    }
+}
+
+/// One bottleneck unit: 1×1 → 3×3 (stride) → 1×1 (×4, no ReLU) plus a projection shortcut.
+#[derive(Debug, Clone)]
+struct Bottleneck {
+    conv1: ConvBn,
+    conv2: ConvBn,
+    conv3: ConvBn,
+    shortcut: ConvBn,
+}
+
+impl Bottleneck {
+    fn new(vb: VarBuilder, c_in: usize, width: usize, stride: usize) -> Result<Self> {
+        Ok(Bottleneck {
+            conv1: ConvBn::new(vb.pp("conv1"), c_in, width, 1, 1, true)?,
+            conv2: ConvBn::new(vb.pp("conv2"), width, width, 3, stride, true)?,
+            conv3: ConvBn::new(vb.pp("conv3"), width, 4 * width, 1, 1, false)?,
+            shortcut: ConvBn::new(vb.pp("shortcut"), c_in, 4 * width, 1, stride, false)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.conv1.forward(x, train)?;
+        let y = self.conv2.forward(&y, train)?;
+        let y = self.conv3.forward(&y, train)?;
+        Ok((y + self.shortcut.forward(x, train)?)?.relu()?)
+    }
+}
+
+/// ResNet50 encoder + upsample/conv decoder; weights `conv1`, `block{1..4}.unit{1..}`,
+/// `upconv{6..1}`, `iconv{6..1}`, `disp{4..1}`, BatchNorm state under each `…bn`.
+#[derive(Debug, Clone)]
+pub struct ResNet50Depth {
+    conv1: ConvBn,
+    blocks: Vec<Vec<Bottleneck>>,
+    upconv: Vec<ConvBn>,
+    iconv: Vec<ConvBn>,
+    disp: Vec<Conv2d>,
+    in_channels: usize,
+}
+
+impl ResNet50Depth {
+    /// Builds the network under `vb` (Xavier-uniform convs; BN weight 1, bias 0, stats 0/1).
+    pub fn new(cfg: &ResNetDepthConfig, vb: VarBuilder) -> Result<Self> {
+        check_width_mult(cfg.width_mult)?;
+        if cfg.in_channels == 0 {
+            return Err(ModelError::Config(
+                "ResNet50 in_channels must be at least 1".into(),
+            ));
+        }
+        let ch = |c| scaled_channels(c, cfg.width_mult);
+        let c1 = ch(64);
+        let conv1 = ConvBn::new(vb.pp("conv1"), cfg.in_channels, c1, 7, 2, true)?;
+        // Skip channels: conv1, pool1, then each block's output.
+        let mut skip_ch = vec![c1, c1];
+        let mut blocks = Vec::with_capacity(4);
+        let mut c_in = c1;
+        for (bi, &(width, units)) in BLOCKS.iter().enumerate() {
+            let width = ch(width);
+            let mut block = Vec::with_capacity(units);
+            for u in 0..units {
+                let stride = if u + 1 == units { 2 } else { 1 };
+                let vbu = vb
+                    .pp(format!("block{}", bi + 1))
+                    .pp(format!("unit{}", u + 1));
+                block.push(Bottleneck::new(vbu, c_in, width, stride)?);
+                c_in = 4 * width;
+            }
+            blocks.push(block);
+            skip_ch.push(c_in);
+        }
+        // skip_ch = [conv1, pool1, conv2, conv3, conv4, conv5]; level L's skip is skip_ch[L−2].
+        let mut upconv = Vec::with_capacity(6);
+        let mut iconv = Vec::with_capacity(6);
+        let mut disp = Vec::with_capacity(4);
+        for (i, &c) in DECODER.iter().enumerate() {
+            let level = 6 - i;
+            let c = ch(c);
+            upconv.push(ConvBn::new(
+                vb.pp(format!("upconv{level}")),
+                c_in,
+                c,
+                3,
+                1,
+                true,
+            )?);
+            let skip = if level > 1 { skip_ch[level - 2] } else { 0 };
+            let up_disp = usize::from(level <= 3);
+            iconv.push(ConvBn::new(
+                vb.pp(format!("iconv{level}")),
+                c + skip + up_disp,
+                c,
+                3,
+                1,
+                true,
+            )?);
+            if level <= 4 {
+                disp.push(Conv2d::new(
+                    vb.pp(format!("disp{level}")),
+                    c,
+                    1,
+                    3,
+                    1,
+                    true,
+                )?);
+            }
+            c_in = c;
+        }
+        Ok(ResNet50Depth {
+            conv1,
+            blocks,
+            upconv,
+            iconv,
+            disp,
+            in_channels: cfg.in_channels,
+        })
+    }
+
+    /// Disparities at scales 1, 1/2, 1/4, 1/8 (finest first), each `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`.
+    /// `train` selects batch statistics (and updates the running ones) in every BatchNorm.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<DepthOutput> {
+        let (_, c, h, w) = x.dims4().map_err(|_| {
+            ModelError::Input(format!(
+                "ResNet50 depth expects a [B, C, H, W] image, got {:?}",
+                x.dims()
+            ))
+        })?;
+        if c != self.in_channels {
+            return Err(ModelError::Input(format!(
+                "ResNet50 depth expects {} input channels, got {c}",
+                self.in_channels
+            )));
+        }
+        let conv1 = self.conv1.forward(x, train)?;
+        let pool1 = ops::max_pool2d(&conv1, 3, 2, 1)?;
+        let mut skips = vec![conv1, pool1.clone()];
+        let mut feat = pool1;
+        for block in &self.blocks {
+            for unit in block {
+                feat = unit.forward(&feat, train)?;
+            }
+            skips.push(feat.clone());
+        }
+        let mut disparities = Vec::with_capacity(4);
+        let mut coarser: Option<Tensor> = None;
+        let mut heads = self.disp.iter();
+        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
+            let level = 6 - i;
+            let skip = (level > 1).then(|| &skips[level - 2]);
+            let (th, tw) = match skip {
+                Some(s) => (s.dim(2)?, s.dim(3)?),
+                None => (h, w),
+            };
+            let u = up.forward(&ops::upsample_nearest2x(&feat)?, train)?;
+            let mut parts = vec![ops::crop_to(&u, th, tw)?];
+            if let Some(s) = skip {
+                parts.push(s.clone());
+            }
+            if let Some(d) = &coarser {
+                parts.push(ops::crop_to(&ops::upsample_nearest2x(d)?, th, tw)?);
+            }
+            feat = icv.forward(&Tensor::cat(&parts, 1)?, train)?;
+            if level <= 4 {
+                let head = heads
+                    .next()
+                    .ok_or_else(|| ModelError::Config("ResNet50 lost a disparity head".into()))?;
+                let d = disp_activation(&head.forward(&feat)?, DISP_SCALE)?;
+                disparities.push(d.clone());
+                coarser = Some(d);
+            }
+        }
+        disparities.reverse();
+        Ok(DepthOutput { disparities })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::{named_vars, seeded_var_builder, trainable_param_count};
+    use crate::testutil::{rand_tensor, values};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    /// Parameter count from the architecture description (independent of the builder code).
+    fn expected_params() -> usize {
+        let conv = |ci: usize, co: usize, k: usize| ci * co * k * k;
+        let bn = |c: usize| 2 * c;
+        let mut n = conv(3, 64, 7) + bn(64);
+        let mut c_in = 64;
+        for &(w, units) in &BLOCKS {
+            for _ in 0..units {
+                n += conv(c_in, w, 1) + bn(w) + conv(w, w, 3) + bn(w);
+                n += conv(w, 4 * w, 1) + bn(4 * w) + conv(c_in, 4 * w, 1) + bn(4 * w);
+                c_in = 4 * w;
+            }
+        }
+        let skips = [0, 64, 64, 256, 512, 1024];
+        for (i, &c) in DECODER.iter().enumerate() {
+            let level = 6 - i;
+            n += conv(c_in, c, 3) + bn(c);
+            n += conv(c + skips[level - 1] + usize::from(level <= 3), c, 3) + bn(c);
+            if level <= 4 {
+                n += conv(c, 1, 3) + 1;
+            }
+            c_in = c;
+        }
+        n
+    }
+
+    #[test]
+    fn full_width_parameter_count() {
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu);
+        ResNet50Depth::new(&ResNetDepthConfig::default(), vb.pp("depth")).unwrap();
+        assert_eq!(trainable_param_count(&vm), expected_params());
+        let d = vm.data().lock().unwrap();
+        assert!(d.contains_key("depth.block4.unit3.shortcut.bn.running_var"));
+        assert!(d.contains_key("depth.conv1.conv.weight"));
+    }
+
+    fn small_net(vm: &VarMap) -> ResNet50Depth {
+        let vb = seeded_var_builder(vm, 5, DType::F32, &Device::Cpu);
+        let cfg = ResNetDepthConfig {
+            width_mult: 0.0625,
+            in_channels: 3,
+        };
+        ResNet50Depth::new(&cfg, vb).unwrap()
+    }
+
+    #[test]
+    fn forward_shapes_train_and_eval() {
+        let vm = VarMap::new();
+        let net = small_net(&vm);
+        for &(h, w) in &[(64usize, 96usize), (37, 51)] {
+            let x = rand_tensor(&[2, 3, h, w], 1, &Device::Cpu)
+                .to_dtype(DType::F32)
+                .unwrap();
+            for train in [true, false] {
+                let out = net.forward(&x, train).unwrap();
+                let (mut eh, mut ew) = (h, w);
+                for d in &out.disparities {
+                    assert_eq!(d.dims(), &[2, 1, eh, ew]);
+                    assert!(values(d).iter().all(|&v| (0.01..=5.01).contains(&v)));
+                    eh = eh.div_ceil(2);
+                    ew = ew.div_ceil(2);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn batchnorm_running_stats_update_in_train_only() {
+        let vm = VarMap::new();
+        let net = small_net(&vm);
+        let stat = |vm: &VarMap| {
+            named_vars(vm)
+                .into_iter()
+                .find(|(n, _)| n == "conv1.bn.running_mean")
+                .map(|(_, v)| values(v.as_tensor()))
+                .unwrap()
+        };
+        let before = stat(&vm);
+        let x = rand_tensor(&[2, 3, 32, 48], 2, &Device::Cpu)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let e1 = net.forward(&x, false).unwrap();
+        assert_eq!(stat(&vm), before);
+        net.forward(&x, true).unwrap();
+        let after = stat(&vm);
+        assert_ne!(after, before);
+        // Eval is deterministic and now uses the updated statistics.
+        let e2 = net.forward(&x, false).unwrap();
+        let e3 = net.forward(&x, false).unwrap();
+        assert_eq!(values(&e2.disparities[0]), values(&e3.disparities[0]));
+        assert_ne!(values(&e1.disparities[0]), values(&e2.disparities[0]));
+    }
+
+    #[test]
+    fn gradients_reach_encoder_and_bn() {
+        let vm = VarMap::new();
+        let net = small_net(&vm);
+        let x = rand_tensor(&[2, 3, 32, 48], 3, &Device::Cpu)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let out = net.forward(&x, true).unwrap();
+        let loss = out.disparities[0].mean_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, v) in named_vars(&vm) {
+            if name == "conv1.conv.weight" || name == "block1.unit1.conv1.bn.weight" {
+                let g = grads.get(v.as_tensor()).unwrap();
+                assert!(values(g).iter().any(|v| *v != 0.0), "{name}");
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_channels_error() {
+        let vm = VarMap::new();
+        let net = small_net(&vm);
+        let x = Tensor::zeros((1, 1, 16, 16), DType::F32, &Device::Cpu).unwrap();
+        let e = net.forward(&x, false).unwrap_err().to_string();
+        assert!(
+            e.contains("ResNet50 depth expects 3 input channels, got 1"),
+            "{e}"
+        );
+    }
+}

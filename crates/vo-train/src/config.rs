@@ -1,0 +1,407 @@
+//! The training configuration (`config.json` of a run) and its named presets.
+//!
+//! A configuration is a preset with any field overridden: from a JSON file (a partial object is
+//! merged over the preset, so `{"steps": 10, "loader": {"batch_size": 2}}` is a valid file) and
+//! then from command-line flags.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use vo_data::loader::{LoaderConfig, StaticRemoval};
+use vo_models::{DepthArch, DepthNetConfig, PoseNetConfig, VoModelConfig};
+
+use crate::amsgrad::AmsGradConfig;
+use crate::losses::LossWeights;
+
+/// Errors of configuration files and presets.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The preset name is unknown.
+    #[error("unknown preset '{0}' (expected one of: {list})", list = PRESETS.join(", "))]
+    UnknownPreset(String),
+    /// The config file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The config file is not valid JSON or does not describe a configuration.
+    #[error("config file {path}: {msg}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong (with line and column for syntax errors).
+        msg: String,
+    },
+    /// The configuration is inconsistent.
+    #[error("invalid training configuration: {0}")]
+    Invalid(String),
+}
+
+/// Result alias for configurations.
+pub type Result<T> = std::result::Result<T, ConfigError>;
+
+/// The preset names.
+pub const PRESETS: [&str; 4] = ["paper", "paper-resnet", "paper-5frame", "tiny"];
+
+/// How static frames are removed before snippets are formed (PROTOCOLS.md §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", deny_unknown_fields)]
+pub enum StaticRemovalConfig {
+    /// Keep every frame.
+    None,
+    /// SfMLearner's static-frame list (`DATE DRIVE FRAME` lines).
+    List {
+        /// The list file.
+        path: PathBuf,
+    },
+    /// Drop frames that moved less than `min_m` metres from the last kept one (GT poses).
+    Motion {
+        /// Minimum motion in metres.
+        min_m: f64,
+    },
+}
+
+impl StaticRemovalConfig {
+    /// The loader's form.
+    pub fn to_loader(&self) -> StaticRemoval {
+        match self {
+            StaticRemovalConfig::None => StaticRemoval::None,
+            StaticRemovalConfig::List { path } => StaticRemoval::List(path.clone()),
+            StaticRemovalConfig::Motion { min_m } => StaticRemoval::MotionThreshold(*min_m),
+        }
+    }
+}
+
+/// Periodic validation: snippet ATE on a held-out sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValidationConfig {
+    /// Odometry sequence (needs GT poses), e.g. `09`.
+    pub sequence: String,
+    /// Window length of the snippet ATE (5 in the published tables); a 3-frame model chains its
+    /// pairwise poses to cover it.
+    pub window: usize,
+    /// At most this many windows, evenly spaced over the sequence (0 = all), to bound its cost.
+    pub max_windows: usize,
+}
+
+/// Everything a training run needs; serialised as the run's `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The preset this configuration started from.
+    pub preset: String,
+    /// Depth and pose networks and the number of re-estimation steps r.
+    pub model: VoModelConfig,
+    /// Image size, snippet length, batch size, augmentation and prefetching.
+    pub loader: LoaderConfig,
+    /// Static-frame removal.
+    pub static_removal: StaticRemovalConfig,
+    /// Loss weights.
+    pub loss: LossWeights,
+    /// AMSGrad hyper-parameters.
+    pub optimizer: AmsGradConfig,
+    /// Total optimiser steps of the run.
+    pub steps: u64,
+    /// Seed of the weight init and of the loader (batch k is a function of seed and k).
+    pub seed: u64,
+    /// Write a checkpoint every this many steps (and always at the end); 0 = only at the end.
+    pub checkpoint_every: u64,
+    /// Validate every this many steps (and at the end); 0 = never.
+    pub validate_every: u64,
+    /// Validation sequence and window.
+    pub validation: ValidationConfig,
+    /// Abort after this many consecutive non-finite steps (K); each one is skipped.
+    pub nan_patience: usize,
+    /// KITTI odometry root (holding `sequences/` and `poses/`); `None` = the synthetic world.
+    pub data_root: Option<PathBuf>,
+    /// Training sequences.
+    pub train_sequences: Vec<String>,
+}
+
+fn kitti_train_sequences() -> Vec<String> {
+    (0..=8).map(|i| format!("{i:02}")).collect()
+}
+
+impl TrainConfig {
+    /// The named preset.
+    pub fn preset(name: &str) -> Result<Self> {
+        let paper = TrainConfig {
+            preset: name.to_string(),
+            model: VoModelConfig {
+                depth: DepthNetConfig {
+                    arch: DepthArch::DispNet,
+                    width_mult: 1.0,
+                },
+                pose: PoseNetConfig {
+                    num_frames: 3,
+                    width_mult: 1.0,
+                    mask: true,
+                },
+                steps: 2,
+            },
+            loader: LoaderConfig {
+                height: 128,
+                width: 416,
+                num_frames: 3,
+                batch_size: 4,
+                augment: true,
+                flip: false,
+                prefetch: 4,
+                workers: 2,
+            },
+            static_removal: StaticRemovalConfig::None,
+            loss: LossWeights::default(),
+            optimizer: AmsGradConfig::default(),
+            steps: 200_000,
+            seed: 0,
+            checkpoint_every: 5_000,
+            validate_every: 5_000,
+            validation: ValidationConfig {
+                sequence: "09".into(),
+                window: 5,
+                max_windows: 200,
+            },
+            nan_patience: 20,
+            data_root: None,
+            train_sequences: kitti_train_sequences(),
+        };
+        Ok(match name {
+            "paper" => paper,
+            "paper-resnet" => {
+                let mut c = paper;
+                c.model.depth.arch = DepthArch::ResNet50;
+                c
+            }
+            "paper-5frame" => {
+                let mut c = paper;
+                c.model.pose.num_frames = 5;
+                c.loader.num_frames = 5;
+                c
+            }
+            "tiny" => {
+                let mut c = paper;
+                c.model.depth.width_mult = 0.125;
+                c.model.pose.width_mult = 0.25;
+                c.loader.height = 32;
+                c.loader.width = 104;
+                c.loader.prefetch = 2;
+                c.loader.workers = 1;
+                c.static_removal = StaticRemovalConfig::Motion { min_m: 0.1 };
+                c.steps = 200;
+                c.checkpoint_every = 50;
+                c.validate_every = 100;
+                c.validation.max_windows = 32;
+                c.nan_patience = 5;
+                c
+            }
+            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        })
+    }
+
+    /// The preset named in `file` (key `preset`, else `default_preset`) with the file's fields
+    /// merged over it.
+    pub fn from_file(path: &Path, default_preset: &str) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_json_str(&text, default_preset).map_err(|e| match e {
+            ConfigError::Parse { msg, .. } => ConfigError::Parse {
+                path: path.to_path_buf(),
+                msg,
+            },
+            other => other,
+        })
+    }
+
+    /// As [`TrainConfig::from_file`], from JSON text.
+    pub fn from_json_str(text: &str, default_preset: &str) -> Result<Self> {
+        let parse = |msg: String| ConfigError::Parse {
+            path: PathBuf::from("<json>"),
+            msg,
+        };
+        let patch: serde_json::Value = serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
+        let obj = patch
+            .as_object()
+            .ok_or_else(|| parse("expected a JSON object at the top level".into()))?;
+        let preset = match obj.get("preset") {
+            None => default_preset.to_string(),
+            Some(serde_json::Value::String(s)) => s.clone(),
+            Some(other) => return Err(parse(format!("`preset` must be a string, got {other}"))),
+        };
+        let base = Self::preset(&preset)?;
+        let mut value = serde_json::to_value(&base).map_err(|e| parse(e.to_string()))?;
+        merge_json(&mut value, &patch, "").map_err(parse)?;
+        let cfg: TrainConfig = serde_json::from_value(value).map_err(|e| parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks the fields fit together (frames, sizes, weights).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        if self.model.pose.num_frames != self.loader.num_frames {
+            return bad(format!(
+                "model.pose.num_frames = {} but loader.num_frames = {}",
+                self.model.pose.num_frames, self.loader.num_frames
+            ));
+        }
+        if self.loader.num_frames < 3 || self.loader.num_frames % 2 == 0 {
+            return bad(format!(
+                "loader.num_frames must be odd and ≥ 3, got {}",
+                self.loader.num_frames
+            ));
+        }
+        if self.model.steps == 0 {
+            return bad("model.steps (re-estimation steps r) must be ≥ 1".into());
+        }
+        // Below 16 pixels the 1/8 scale of the loss has at most one pixel per row or column.
+        if self.loader.height < 16 || self.loader.width < 16 {
+            return bad(format!(
+                "images must be at least 16×16, got {}×{}",
+                self.loader.height, self.loader.width
+            ));
+        }
+        if self.loader.batch_size == 0 {
+            return bad("loader.batch_size must be ≥ 1".into());
+        }
+        if !(self.optimizer.lr > 0.0 && self.optimizer.lr.is_finite()) {
+            return bad(format!("optimizer.lr must be > 0, got {}", self.optimizer.lr));
+        }
+        let w = self.loss;
+        if [w.photometric, w.ssim, w.smoothness, w.mask]
+            .iter()
+            .any(|x| !(x.is_finite() && *x >= 0.0))
+        {
+            return bad(format!("loss weights must be finite and ≥ 0, got {w:?}"));
+        }
+        if self.model.depth.width_mult <= 0.0 || self.model.pose.width_mult <= 0.0 {
+            return bad("width multipliers must be > 0".into());
+        }
+        if self.nan_patience == 0 {
+            return bad("nan_patience must be ≥ 1".into());
+        }
+        if self.train_sequences.is_empty() {
+            return bad("train_sequences is empty".into());
+        }
+        if self.validate_every > 0 && self.validation.window < 2 {
+            return bad(format!(
+                "validation.window must be ≥ 2, got {}",
+                self.validation.window
+            ));
+        }
+        Ok(())
+    }
+
+    /// Pretty JSON (the run's `config.json`).
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("TrainConfig serialises")
+    }
+}
+
+/// Merges `patch` into `base` recursively (objects merge, everything else replaces); a key that
+/// `base` lacks is an error naming its path, so typos are caught.
+fn merge_json(
+    base: &mut serde_json::Value,
+    patch: &serde_json::Value,
+    path: &str,
+) -> std::result::Result<(), String> {
+    match (base, patch) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+            for (k, v) in p {
+                let sub = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                match b.get_mut(k) {
+                    Some(slot) if slot.is_object() && v.is_object() => merge_json(slot, v, &sub)?,
+                    Some(slot) => *slot = v.clone(),
+                    None => {
+                        let known: Vec<&str> = b.keys().map(|s| s.as_str()).collect();
+                        return Err(format!(
+                            "unknown field `{sub}` (known here: {})",
+                            known.join(", ")
+                        ));
+                    }
+                }
+            }
+            Ok(())
+        }
+        (b, p) => {
+            *b = p.clone();
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_distinct() {
+        for name in PRESETS {
+            let c = TrainConfig::preset(name).unwrap();
+            c.validate().unwrap();
+            assert_eq!(c.preset, name);
+            let back: TrainConfig = serde_json::from_str(&c.to_json()).unwrap();
+            assert_eq!(back, c);
+        }
+        let p = TrainConfig::preset("paper").unwrap();
+        assert_eq!((p.loader.height, p.loader.width, p.loader.batch_size), (128, 416, 4));
+        assert_eq!((p.loader.num_frames, p.model.steps), (3, 2));
+        assert_eq!(p.optimizer.lr, 2e-4);
+        assert_eq!(p.loss.ssim, 0.85);
+        assert_eq!(
+            TrainConfig::preset("paper-resnet").unwrap().model.depth.arch,
+            DepthArch::ResNet50
+        );
+        let five = TrainConfig::preset("paper-5frame").unwrap();
+        assert_eq!((five.loader.num_frames, five.model.pose.num_frames), (5, 5));
+        let err = TrainConfig::preset("huge").unwrap_err().to_string();
+        assert!(err.contains("unknown preset 'huge'") && err.contains("paper-resnet"), "{err}");
+    }
+
+    #[test]
+    fn partial_file_merges_over_the_preset() {
+        let c = TrainConfig::from_json_str(
+            r#"{"preset": "tiny", "steps": 7, "loader": {"batch_size": 2}, "seed": 3}"#,
+            "paper",
+        )
+        .unwrap();
+        assert_eq!((c.steps, c.loader.batch_size, c.seed), (7, 2, 3));
+        assert_eq!(c.loader.height, 32);
+        let c = TrainConfig::from_json_str(r#"{"steps": 7}"#, "paper").unwrap();
+        assert_eq!((c.preset.as_str(), c.loader.height), ("paper", 128));
+    }
+
+    #[test]
+    fn bad_files_are_clear_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bad.json");
+        std::fs::write(&p, "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}").unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("bad.json") && err.contains("line 3"), "{err}");
+        std::fs::write(&p, r#"{"loader": {"batchsize": 2}}"#).unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("unknown field `loader.batchsize`"), "{err}");
+        std::fs::write(&p, r#"{"steps": "many"}"#).unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("bad.json") && err.contains("invalid type"), "{err}");
+        std::fs::write(&p, r#"{"loader": {"num_frames": 5}}"#).unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("loader.num_frames = 5"), "{err}");
+        std::fs::write(&p, "[1]").unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("JSON object"), "{err}");
+        let err = TrainConfig::from_file(&dir.path().join("none.json"), "tiny")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("cannot read config file") && err.contains("none.json"), "{err}");
+    }
+}

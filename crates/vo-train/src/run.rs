@@ -1,0 +1,342 @@
+//! A whole training run: run directory, loader, the step loop with its progress bar, metrics,
+//! periodic checkpoints and validation, and resume.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use vo_data::loader::{Loader, SnippetDataset};
+
+use crate::checkpoint::{load_checkpoint, write_atomic};
+use crate::config::TrainConfig;
+use crate::losses::LossValues;
+use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
+use crate::trainer::{Result, TrainError, TrainState, Trainer};
+use crate::validation::{validate, ValidationResult};
+
+/// Where a run starts from.
+#[derive(Debug, Clone)]
+pub enum RunStart {
+    /// A new run with this configuration (its `data_root` must be set).
+    New(Box<TrainConfig>),
+    /// Continue the run in the directory; `steps` (if given) replaces the total step count.
+    Resume {
+        /// New total number of steps, if it changes.
+        steps: Option<u64>,
+    },
+}
+
+/// How to run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run directory (created for a new run; must hold a checkpoint to resume).
+    pub run_dir: PathBuf,
+    /// New run or resume.
+    pub start: RunStart,
+    /// Draw a progress bar on stderr.
+    pub progress: bool,
+    /// Where the networks live.
+    pub device: Device,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// The final checkpoint folder.
+    pub checkpoint: PathBuf,
+    /// Step the run started from (0 for a new run).
+    pub start_step: u64,
+    /// Step the run ended at.
+    pub end_step: u64,
+    /// Loss of the first step this invocation ran.
+    pub first_loss: Option<LossValues>,
+    /// Loss of the last step this invocation ran.
+    pub last_loss: Option<LossValues>,
+    /// Mean of the last min(10, n) finite totals (a less noisy "final loss").
+    pub last_mean_total: Option<f64>,
+    /// Steps skipped by the NaN/Inf guard.
+    pub skipped: u64,
+    /// Mean seconds per step (forward + backward + update).
+    pub mean_step_s: f64,
+    /// Total seconds spent waiting for data.
+    pub data_wait_s: f64,
+    /// The last validation, if any ran.
+    pub validation: Option<ValidationResult>,
+}
+
+fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+    let style = ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar());
+    pb.set_style(style);
+    pb.set_position(start);
+    pb.reset_eta();
+    pb
+}
+
+/// Runs (or resumes) training to the configured number of steps.
+pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
+    let root = &opts.run_dir;
+    let (mut trainer, mut run, next_batch) = match &opts.start {
+        RunStart::New(config) => {
+            let config = (**config).clone();
+            config.validate()?;
+            if config.data_root.is_none() {
+                return Err(TrainError::Resume {
+                    path: root.clone(),
+                    msg: "the configuration has no data_root".into(),
+                });
+            }
+            let run = RunDir::create(root, &config.to_json())?;
+            let trainer = Trainer::new(config, opts.device.clone())?;
+            (trainer, run, 0)
+        }
+        RunStart::Resume { steps } => {
+            let mut ck = load_checkpoint::<TrainState>(root)?;
+            if let Some(s) = steps {
+                if *s < ck.state.step {
+                    return Err(TrainError::Resume {
+                        path: root.clone(),
+                        msg: format!(
+                            "--steps {s} is below the checkpoint's step {}",
+                            ck.state.step
+                        ),
+                    });
+                }
+                ck.state.config.steps = *s;
+            }
+            let trainer = Trainer::from_checkpoint(&ck, opts.device.clone())?;
+            write_atomic(&root.join(CONFIG_FILE), trainer.config().to_json().as_bytes())?;
+            let run = RunDir::reopen(root, ck.state.step)?;
+            (trainer, run, ck.state.next_batch)
+        }
+    };
+    let cfg = trainer.config().clone();
+    let data_root = cfg.data_root.clone().ok_or_else(|| TrainError::Resume {
+        path: root.clone(),
+        msg: "the configuration has no data_root".into(),
+    })?;
+    let dataset = SnippetDataset::from_odometry(
+        &data_root,
+        &cfg.train_sequences,
+        cfg.loader.num_frames,
+        &cfg.static_removal.to_loader(),
+    )?;
+    let mut loader = Loader::new(
+        Arc::new(dataset),
+        cfg.loader.clone(),
+        cfg.seed,
+        next_batch,
+        opts.device.clone(),
+    )?;
+
+    let start_step = trainer.step();
+    let pb = progress_bar(opts.progress, start_step, cfg.steps);
+    let mut first_loss = None;
+    let mut last_loss = None;
+    let mut recent: Vec<f64> = Vec::new();
+    let mut skipped = 0u64;
+    let mut step_time_total = 0.0;
+    let mut validation = None;
+    let mut checkpoint_dir = None;
+    while trainer.step() < cfg.steps {
+        let wait0 = loader.wait_seconds();
+        let batch = loader.next_batch()?;
+        let data_wait = loader.wait_seconds() - wait0;
+        let t0 = Instant::now();
+        let outcome = trainer.train_step(&batch);
+        let step_time = t0.elapsed().as_secs_f64();
+        let outcome = match outcome {
+            Ok(o) => o,
+            Err(e) => {
+                pb.abandon();
+                return Err(e);
+            }
+        };
+        step_time_total += step_time;
+        let step = trainer.step();
+        run.log_metrics(&MetricsRow {
+            step,
+            loss: outcome.loss,
+            lr: trainer.learning_rate(),
+            step_time_s: step_time,
+            data_wait_s: data_wait,
+            skipped: outcome.skipped,
+        })?;
+        if outcome.skipped {
+            skipped += 1;
+            pb.println(format!(
+                "step {step}: non-finite loss or gradient, update skipped ({} in a row)",
+                trainer.nan_streak()
+            ));
+        } else {
+            first_loss.get_or_insert(outcome.loss);
+            last_loss = Some(outcome.loss);
+            recent.push(outcome.loss.total);
+            if recent.len() > 10 {
+                recent.remove(0);
+            }
+        }
+        pb.set_message(format!("loss {:.4}", outcome.loss.total));
+        pb.set_position(step);
+        let at_end = step >= cfg.steps;
+        if at_end || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) {
+            checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
+        }
+        if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
+            let v = validate(&trainer, &data_root)?;
+            run.log_validation(&v.csv_line(step))?;
+            pb.println(format!(
+                "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
+                v.sequence,
+                v.method.name(),
+                v.ate.count(),
+                v.ate.len,
+                v.ate.mean.unwrap_or(f64::NAN),
+                v.ate.std.unwrap_or(f64::NAN)
+            ));
+            validation = Some(v);
+        }
+    }
+    pb.finish_and_clear();
+    // A resume with nothing left to do still reports the existing checkpoint.
+    let checkpoint = match checkpoint_dir {
+        Some(d) => d,
+        None => load_checkpoint::<TrainState>(root)?.dir,
+    };
+    let ran = trainer.step() - start_step;
+    Ok(RunSummary {
+        run_dir: root.clone(),
+        checkpoint,
+        start_step,
+        end_step: trainer.step(),
+        first_loss,
+        last_loss,
+        last_mean_total: (!recent.is_empty())
+            .then(|| recent.iter().sum::<f64>() / recent.len() as f64),
+        skipped,
+        mean_step_s: if ran > 0 {
+            step_time_total / ran as f64
+        } else {
+            0.0
+        },
+        data_wait_s: loader.wait_seconds(),
+        validation,
+    })
+}
+
+/// Resolves a `--data` folder: a synthetic world (holding `synth.json`) trains on its
+/// `odometry/` folder; anything else must be a KITTI odometry root (holding `sequences/`).
+pub fn resolve_data_root(dir: &Path) -> std::result::Result<PathBuf, String> {
+    if dir.join("synth.json").is_file() {
+        return Ok(dir.join("odometry"));
+    }
+    if dir.join("sequences").is_dir() {
+        return Ok(dir.to_path_buf());
+    }
+    if dir.join("odometry").join("sequences").is_dir() {
+        return Ok(dir.join("odometry"));
+    }
+    Err(format!(
+        "{} is neither a synthetic world (synth.json) nor a KITTI odometry root (sequences/)",
+        dir.display()
+    ))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::rundir::{read_metrics, METRICS_FILE};
+    use std::sync::OnceLock;
+    use vo_data::synth::{generate, Preset};
+
+    /// The tiny synthetic world, rendered once per test binary.
+    pub(crate) fn tiny_world() -> &'static Path {
+        static WORLD: OnceLock<PathBuf> = OnceLock::new();
+        WORLD.get_or_init(|| {
+            let dir = std::env::temp_dir().join(format!("vo-train-tiny-world-{}", std::process::id()));
+            generate(&dir, &Preset::Tiny.config(0), false).expect("render the tiny world");
+            dir.join("odometry")
+        })
+    }
+
+    pub(crate) fn tiny_config(steps: u64) -> TrainConfig {
+        let mut c = TrainConfig::preset("tiny").unwrap();
+        c.steps = steps;
+        c.checkpoint_every = 3;
+        c.validate_every = 0;
+        c.data_root = Some(tiny_world().to_path_buf());
+        c
+    }
+
+    fn run(dir: &Path, start: RunStart) -> Result<RunSummary> {
+        train_run(RunOptions {
+            run_dir: dir.to_path_buf(),
+            start,
+            progress: false,
+            device: Device::Cpu,
+        })
+    }
+
+    #[test]
+    fn resumed_run_matches_an_uninterrupted_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+        let a = run(&straight, RunStart::New(Box::new(tiny_config(6)))).unwrap();
+        assert_eq!((a.start_step, a.end_step), (0, 6));
+        let b = run(&split, RunStart::New(Box::new(tiny_config(3)))).unwrap();
+        assert_eq!(b.end_step, 3);
+        let c = run(&split, RunStart::Resume { steps: Some(6) }).unwrap();
+        assert_eq!((c.start_step, c.end_step), (3, 6));
+        let ra = read_metrics(&straight.join(METRICS_FILE)).unwrap();
+        let rb = read_metrics(&split.join(METRICS_FILE)).unwrap();
+        assert_eq!(ra.len(), 6);
+        assert_eq!(rb.len(), 6);
+        for (x, y) in ra.iter().zip(&rb) {
+            assert_eq!(x.step, y.step);
+            assert_eq!(x.loss, y.loss, "step {}", x.step);
+        }
+        // The run really trains: the losses are not all equal.
+        assert!(ra.windows(2).any(|w| w[0].loss.total != w[1].loss.total));
+        // Resuming a finished run is a no-op that reports its checkpoint.
+        let d = run(&split, RunStart::Resume { steps: None }).unwrap();
+        assert_eq!((d.start_step, d.end_step), (6, 6));
+        assert!(d.checkpoint.ends_with("checkpoint"));
+        let err = run(&split, RunStart::Resume { steps: Some(2) }).unwrap_err().to_string();
+        assert!(err.contains("below the checkpoint's step 6"), "{err}");
+    }
+
+    #[test]
+    fn resume_without_checkpoint_and_reused_out_are_errors() {
+        let tmp = tempfile::tempdir().unwrap();
+        let err = run(tmp.path(), RunStart::Resume { steps: None }).unwrap_err().to_string();
+        assert!(err.contains("no usable checkpoint"), "{err}");
+        let dir = tmp.path().join("r");
+        run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap();
+        let err = run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap_err().to_string();
+        assert!(err.contains("already holds a run"), "{err}");
+        let mut bad = tiny_config(1);
+        bad.data_root = Some(tmp.path().join("nowhere"));
+        let err = run(&tmp.path().join("x"), RunStart::New(Box::new(bad))).unwrap_err().to_string();
+        assert!(err.contains("nowhere"), "{err}");
+    }
+
+    #[test]
+    fn data_root_resolution() {
+        let world = tiny_world().parent().unwrap();
+        assert_eq!(resolve_data_root(world).unwrap(), world.join("odometry"));
+        assert_eq!(resolve_data_root(tiny_world()).unwrap(), tiny_world());
+        let tmp = tempfile::tempdir().unwrap();
+        let err = resolve_data_root(tmp.path()).unwrap_err();
+        assert!(err.contains("neither a synthetic world"), "{err}");
+    }
+}

@@ -1,0 +1,333 @@
+//! The run directory: `config.json`, `metrics.csv`, `validation.csv` and the checkpoint folder.
+//!
+//! Metric rows are appended and flushed one per step, so a killed run keeps its log; on resume the
+//! rows past the checkpoint's step are dropped (they belong to steps that will be redone).
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use crate::checkpoint::write_atomic;
+use crate::losses::LossValues;
+
+/// The run configuration file.
+pub const CONFIG_FILE: &str = "config.json";
+/// Per-step training metrics.
+pub const METRICS_FILE: &str = "metrics.csv";
+/// Periodic validation results.
+pub const VALIDATION_FILE: &str = "validation.csv";
+
+/// Header of `metrics.csv`.
+pub const METRICS_HEADER: &str =
+    "step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped";
+/// Header of `validation.csv`.
+pub const VALIDATION_HEADER: &str = "step,sequence,windows,frames,method,ate_mean,ate_std";
+
+/// Errors of run-directory files.
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    /// A file-system operation failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A log file exists but is not one of ours.
+    #[error("{path}, line {line}: {msg}")]
+    Malformed {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        msg: String,
+    },
+    /// Writing a checkpoint-style file failed.
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
+}
+
+/// Result alias for the run directory.
+pub type Result<T> = std::result::Result<T, RunDirError>;
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunDirError + '_ {
+    move |source| RunDirError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// One row of `metrics.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MetricsRow {
+    /// The step number (1-based: the row after the first update is step 1).
+    pub step: u64,
+    /// The loss terms of this step's batch.
+    pub loss: LossValues,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Wall time of forward + backward + update, seconds.
+    pub step_time_s: f64,
+    /// Time spent waiting for the batch, seconds.
+    pub data_wait_s: f64,
+    /// True when the NaN/Inf guard skipped the update.
+    pub skipped: bool,
+}
+
+impl MetricsRow {
+    /// The CSV line (no newline); floats print in Rust's shortest exact form, so they round-trip.
+    pub fn to_csv(&self) -> String {
+        let l = &self.loss;
+        format!(
+            "{},{},{},{},{},{},{},{:.6},{:.6},{}",
+            self.step,
+            l.total,
+            l.photometric,
+            l.ssim,
+            l.smoothness,
+            l.mask,
+            self.lr,
+            self.step_time_s,
+            self.data_wait_s,
+            u8::from(self.skipped)
+        )
+    }
+
+    /// Parses a line written by [`MetricsRow::to_csv`].
+    pub fn from_csv(line: &str) -> std::result::Result<Self, String> {
+        let f: Vec<&str> = line.trim().split(',').collect();
+        if f.len() != 10 {
+            return Err(format!("expected 10 fields, found {}", f.len()));
+        }
+        let num = |i: usize| -> std::result::Result<f64, String> {
+            f[i].parse::<f64>()
+                .map_err(|_| format!("field {} ({:?}) is not a number", i + 1, f[i]))
+        };
+        Ok(MetricsRow {
+            step: f[0]
+                .parse()
+                .map_err(|_| format!("field 1 ({:?}) is not a step number", f[0]))?,
+            loss: LossValues {
+                total: num(1)?,
+                photometric: num(2)?,
+                ssim: num(3)?,
+                smoothness: num(4)?,
+                mask: num(5)?,
+            },
+            lr: num(6)?,
+            step_time_s: num(7)?,
+            data_wait_s: num(8)?,
+            skipped: match f[9] {
+                "0" => false,
+                "1" => true,
+                other => return Err(format!("field 10 ({other:?}) is not 0 or 1")),
+            },
+        })
+    }
+}
+
+/// Reads every row of a `metrics.csv`.
+pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
+    let f = File::open(path).map_err(io_err(path))?;
+    let mut rows = Vec::new();
+    for (i, line) in BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(io_err(path))?;
+        if i == 0 {
+            if line.trim() != METRICS_HEADER {
+                return Err(RunDirError::Malformed {
+                    path: path.to_path_buf(),
+                    line: 1,
+                    msg: format!("header {line:?}, expected {METRICS_HEADER:?}"),
+                });
+            }
+            continue;
+        }
+        if line.trim().is_empty() {
+            continue;
+        }
+        let row = MetricsRow::from_csv(&line).map_err(|msg| RunDirError::Malformed {
+            path: path.to_path_buf(),
+            line: i + 1,
+            msg,
+        })?;
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+/// An open run directory.
+#[derive(Debug)]
+pub struct RunDir {
+    root: PathBuf,
+    metrics: File,
+}
+
+impl RunDir {
+    /// Creates `root` (and parents) for a new run; refuses a folder that already holds a run.
+    pub fn create(root: &Path, config_json: &str) -> Result<Self> {
+        fs::create_dir_all(root).map_err(io_err(root))?;
+        let metrics_path = root.join(METRICS_FILE);
+        if metrics_path.exists() || crate::checkpoint::has_checkpoint(root) {
+            return Err(RunDirError::Io {
+                path: root.to_path_buf(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "already holds a run (use --resume to continue it, or choose another --out)",
+                ),
+            });
+        }
+        write_atomic(&root.join(CONFIG_FILE), config_json.as_bytes())?;
+        let mut metrics = File::create(&metrics_path).map_err(io_err(&metrics_path))?;
+        writeln!(metrics, "{METRICS_HEADER}").map_err(io_err(&metrics_path))?;
+        metrics.flush().map_err(io_err(&metrics_path))?;
+        Ok(RunDir {
+            root: root.to_path_buf(),
+            metrics,
+        })
+    }
+
+    /// Reopens an existing run to continue after `step`: rows with a larger step are dropped.
+    pub fn reopen(root: &Path, step: u64) -> Result<Self> {
+        let metrics_path = root.join(METRICS_FILE);
+        let rows = if metrics_path.exists() {
+            read_metrics(&metrics_path)?
+        } else {
+            Vec::new()
+        };
+        let mut text = String::from(METRICS_HEADER);
+        text.push('\n');
+        for r in rows.iter().filter(|r| r.step <= step) {
+            text.push_str(&r.to_csv());
+            text.push('\n');
+        }
+        write_atomic(&metrics_path, text.as_bytes())?;
+        let val_path = root.join(VALIDATION_FILE);
+        if val_path.exists() {
+            let content = fs::read_to_string(&val_path).map_err(io_err(&val_path))?;
+            let mut kept = String::new();
+            for (i, line) in content.lines().enumerate() {
+                let keep = i == 0
+                    || line
+                        .split(',')
+                        .next()
+                        .and_then(|s| s.parse::<u64>().ok())
+                        .is_some_and(|s| s <= step);
+                if keep {
+                    kept.push_str(line);
+                    kept.push('\n');
+                }
+            }
+            write_atomic(&val_path, kept.as_bytes())?;
+        }
+        let metrics = OpenOptions::new()
+            .append(true)
+            .open(&metrics_path)
+            .map_err(io_err(&metrics_path))?;
+        Ok(RunDir {
+            root: root.to_path_buf(),
+            metrics,
+        })
+    }
+
+    /// The run directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Appends one metrics row and flushes it.
+    pub fn log_metrics(&mut self, row: &MetricsRow) -> Result<()> {
+        let path = self.root.join(METRICS_FILE);
+        writeln!(self.metrics, "{}", row.to_csv()).map_err(io_err(&path))?;
+        self.metrics.flush().map_err(io_err(&path))
+    }
+
+    /// Appends one line (fields already formatted) to `validation.csv`, creating it with its header.
+    pub fn log_validation(&mut self, line: &str) -> Result<()> {
+        let path = self.root.join(VALIDATION_FILE);
+        let new = !path.exists();
+        let mut f = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        if new {
+            writeln!(f, "{VALIDATION_HEADER}").map_err(io_err(&path))?;
+        }
+        writeln!(f, "{line}").map_err(io_err(&path))?;
+        f.flush().map_err(io_err(&path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(step: u64, total: f64) -> MetricsRow {
+        MetricsRow {
+            step,
+            loss: LossValues {
+                total,
+                photometric: total / 3.0,
+                ssim: 0.1 + total,
+                smoothness: 1e-9,
+                mask: 0.0,
+            },
+            lr: 2e-4,
+            step_time_s: 0.25,
+            data_wait_s: 0.001,
+            skipped: step == 2,
+        }
+    }
+
+    #[test]
+    fn rows_round_trip_exactly() {
+        let r = row(7, 0.123456789012345678);
+        let back = MetricsRow::from_csv(&r.to_csv()).unwrap();
+        assert_eq!(back.loss, r.loss);
+        assert_eq!(back.step, 7);
+    }
+
+    #[test]
+    fn reopen_drops_rows_past_the_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::create(dir.path(), "{}").unwrap();
+        for s in 1..=5 {
+            run.log_metrics(&row(s, s as f64)).unwrap();
+        }
+        run.log_validation("2,09,10,5,chained,0.1,0.01").unwrap();
+        run.log_validation("4,09,10,5,chained,0.1,0.01").unwrap();
+        drop(run);
+        let mut run = RunDir::reopen(dir.path(), 3).unwrap();
+        run.log_metrics(&row(4, 40.0)).unwrap();
+        let rows = read_metrics(&dir.path().join(METRICS_FILE)).unwrap();
+        let steps: Vec<u64> = rows.iter().map(|r| r.step).collect();
+        assert_eq!(steps, vec![1, 2, 3, 4]);
+        assert_eq!(rows[3].loss.total, 40.0);
+        let val = fs::read_to_string(dir.path().join(VALIDATION_FILE)).unwrap();
+        assert_eq!(val.lines().count(), 2, "{val}");
+    }
+
+    #[test]
+    fn create_refuses_an_existing_run() {
+        let dir = tempfile::tempdir().unwrap();
+        RunDir::create(dir.path(), "{}").unwrap();
+        let err = RunDir::create(dir.path(), "{}").unwrap_err().to_string();
+        assert!(err.contains("already holds a run"), "{err}");
+    }
+
+    #[test]
+    fn malformed_metrics_name_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join(METRICS_FILE);
+        fs::write(&p, format!("{METRICS_HEADER}\n1,2,3\n")).unwrap();
+        let err = read_metrics(&p).unwrap_err().to_string();
+        assert!(err.contains("metrics.csv, line 2: expected 10 fields"), "{err}");
+        fs::write(&p, "step,loss\n").unwrap();
+        let err = read_metrics(&p).unwrap_err().to_string();
+        assert!(err.contains("line 1: header"), "{err}");
+        let err = read_metrics(&dir.path().join("nope.csv")).unwrap_err().to_string();
+        assert!(err.contains("nope.csv"), "{err}");
+    }
+}

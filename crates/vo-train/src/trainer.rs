@@ -1,0 +1,374 @@
+//! The trainer: model + AMSGrad + loss on a `Device`, the NaN/Inf guard, checkpoints and resume.
+//!
+//! A step is `batch → forward (depth once, r pose steps) → multi-scale loss on the final Tʳ →
+//! backward → guard → update`. Weight init is seeded ([`vo_models::seeded_var_builder`]) and
+//! batch k is a function of (seed, k), so a run resumed from a checkpoint computes exactly the
+//! losses the uninterrupted run would have.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, VarMap};
+use serde::{Deserialize, Serialize};
+use vo_data::loader::Batch;
+use vo_models::{seeded_var_builder, trainable_vars, VoModel};
+
+use crate::amsgrad::AmsGrad;
+use crate::checkpoint::{self, LoadedCheckpoint};
+use crate::config::TrainConfig;
+use crate::losses::{multiscale_loss, LossValues, MultiScaleInputs};
+
+/// Errors of the trainer.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// Building or running the networks failed.
+    #[error("model: {0}")]
+    Model(#[from] vo_models::ModelError),
+    /// A tensor op failed.
+    #[error("tensor op: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The loss could not be computed.
+    #[error(transparent)]
+    Loss(#[from] crate::losses::LossError),
+    /// Reading or writing a checkpoint failed.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// The optimiser state could not be saved or restored.
+    #[error(transparent)]
+    Optimizer(#[from] crate::amsgrad::AmsGradError),
+    /// The model weights in a checkpoint do not fit the model.
+    #[error("model weights {path}: {msg}")]
+    Weights {
+        /// The weights file.
+        path: PathBuf,
+        /// What went wrong.
+        msg: String,
+    },
+    /// The data could not be loaded.
+    #[error("data: {0}")]
+    Data(#[from] vo_data::DataError),
+    /// Too many consecutive non-finite steps.
+    #[error(
+        "training diverged: {count} consecutive steps (up to step {step}) had a non-finite loss or \
+         gradient; the last finite parameters are kept (try a lower --lr)"
+    )]
+    Diverged {
+        /// Consecutive skipped steps.
+        count: usize,
+        /// The step at which training stopped.
+        step: u64,
+    },
+    /// Run-directory I/O failed.
+    #[error(transparent)]
+    RunDir(#[from] crate::rundir::RunDirError),
+    /// The run to resume does not match this build or request.
+    #[error("cannot resume {path}: {msg}")]
+    Resume {
+        /// The run directory.
+        path: PathBuf,
+        /// Why.
+        msg: String,
+    },
+    /// Validation failed.
+    #[error("validation: {0}")]
+    Validation(String),
+}
+
+/// Result alias for the trainer.
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+/// What the checkpoint's `state.json` holds besides the file digests.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Optimiser steps taken (skipped steps included): the next step is `step + 1`.
+    pub step: u64,
+    /// Index of the next batch the loader yields (batch k is a function of seed and k).
+    pub next_batch: u64,
+    /// Consecutive non-finite steps at save time.
+    pub nan_streak: usize,
+    /// The configuration of the run.
+    pub config: TrainConfig,
+}
+
+/// The outcome of one training step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// The loss terms of the step's batch (before the update).
+    pub loss: LossValues,
+    /// True when the NaN/Inf guard skipped the update.
+    pub skipped: bool,
+}
+
+/// Depth and pose networks with their optimiser.
+pub struct Trainer {
+    config: TrainConfig,
+    device: Device,
+    varmap: VarMap,
+    model: VoModel,
+    optimizer: AmsGrad,
+    step: u64,
+    nan_streak: usize,
+}
+
+impl std::fmt::Debug for Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trainer")
+            .field("step", &self.step)
+            .field("nan_streak", &self.nan_streak)
+            .field("preset", &self.config.preset)
+            .finish_non_exhaustive()
+    }
+}
+
+/// True when every element of `t` is finite (NaN or ±Inf make the sum non-finite).
+fn all_finite(t: &Tensor) -> Result<bool> {
+    let s = t.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    Ok(s.is_finite())
+}
+
+impl Trainer {
+    /// A trainer with freshly (deterministically, from `config.seed`) initialised networks.
+    pub fn new(config: TrainConfig, device: Device) -> Result<Self> {
+        config.validate()?;
+        let varmap = VarMap::new();
+        let vb = seeded_var_builder(&varmap, config.seed, DType::F32, &device);
+        let model = VoModel::new(&config.model, vb)?;
+        let optimizer = AmsGrad::new_named(trainable_vars(&varmap), config.optimizer)?;
+        Ok(Trainer {
+            config,
+            device,
+            varmap,
+            model,
+            optimizer,
+            step: 0,
+            nan_streak: 0,
+        })
+    }
+
+    /// A trainer continuing from a verified checkpoint (weights, optimiser state, step).
+    pub fn from_checkpoint(ck: &LoadedCheckpoint<TrainState>, device: Device) -> Result<Self> {
+        let mut t = Trainer::new(ck.state.config.clone(), device)?;
+        t.load_weights(&ck.model_path())?;
+        t.optimizer.load(&ck.optimizer_path())?;
+        t.step = ck.state.step;
+        t.nan_streak = ck.state.nan_streak;
+        Ok(t)
+    }
+
+    /// Loads model weights (every variable must be present with its shape).
+    pub fn load_weights(&mut self, path: &Path) -> Result<()> {
+        let err = |msg: String| TrainError::Weights {
+            path: path.to_path_buf(),
+            msg,
+        };
+        let tensors = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| err(e.to_string()))?;
+        let data = self.varmap.data().lock().map_err(|_| err("variable store poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| err(format!("missing variable `{name}`")))?;
+            if t.dims() != var.dims() {
+                return Err(err(format!(
+                    "`{name}` has shape {:?}, the model expects {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(&t.to_dtype(var.dtype())?).map_err(|e| err(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// The device the networks live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The networks.
+    pub fn model(&self) -> &VoModel {
+        &self.model
+    }
+
+    /// Every variable (weights and BatchNorm statistics).
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Steps taken so far.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// The current learning rate.
+    pub fn learning_rate(&self) -> f64 {
+        self.optimizer.learning_rate()
+    }
+
+    /// Consecutive non-finite steps so far.
+    pub fn nan_streak(&self) -> usize {
+        self.nan_streak
+    }
+
+    /// The loss of a batch with the current weights (training-mode forward, no update).
+    pub fn loss(&self, batch: &Batch) -> Result<crate::losses::LossTerms> {
+        let out = self
+            .model
+            .forward(&batch.target, &batch.sources, &batch.intrinsics, true)?;
+        let last = out.reestimation.final_t_tgt_to_src();
+        let masks = out.reestimation.masks.as_deref();
+        Ok(multiscale_loss(
+            self.config.loss,
+            &MultiScaleInputs {
+                target: &batch.target,
+                sources: &batch.sources,
+                intrinsics: &batch.intrinsics,
+                disparities: &out.depth.disparities,
+                t_tgt_to_src: last,
+                masks,
+            },
+        )?)
+    }
+
+    /// One step: loss, backward, and the update unless the loss or a gradient is not finite
+    /// (then nothing changes but the streak; `nan_patience` such steps in a row is an error).
+    pub fn train_step(&mut self, batch: &Batch) -> Result<StepOutcome> {
+        let terms = self.loss(batch)?;
+        let loss = terms.values()?;
+        let mut finite = loss.is_finite();
+        let grads = if finite {
+            Some(terms.total.backward()?)
+        } else {
+            None
+        };
+        if let Some(g) = &grads {
+            for (_, var) in trainable_vars(&self.varmap) {
+                if let Some(gr) = g.get(&var) {
+                    if !all_finite(gr)? {
+                        finite = false;
+                        break;
+                    }
+                }
+            }
+        }
+        self.step += 1;
+        if finite {
+            self.optimizer.step(grads.as_ref().expect("finite loss has gradients"))?;
+            self.nan_streak = 0;
+        } else {
+            self.nan_streak += 1;
+            if self.nan_streak >= self.config.nan_patience {
+                return Err(TrainError::Diverged {
+                    count: self.nan_streak,
+                    step: self.step,
+                });
+            }
+        }
+        Ok(StepOutcome {
+            loss,
+            skipped: !finite,
+        })
+    }
+
+    /// Writes a crash-safe checkpoint into `run_dir` (see [`crate::checkpoint`]).
+    pub fn save_checkpoint(&self, run_dir: &Path, next_batch: u64) -> Result<PathBuf> {
+        let state = TrainState {
+            step: self.step,
+            next_batch,
+            nan_streak: self.nan_streak,
+            config: self.config.clone(),
+        };
+        Ok(checkpoint::save_checkpoint(
+            run_dir,
+            &state,
+            |p| self.varmap.save(p).map_err(|e| e.to_string()),
+            |p| self.optimizer.save(p).map_err(|e| e.to_string()),
+        )?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::tests::{tiny_config, tiny_world};
+    use std::sync::Arc;
+    use vo_data::loader::{batch_at, SnippetDataset};
+
+    fn first_batch(cfg: &TrainConfig) -> Batch {
+        let ds = SnippetDataset::from_odometry(
+            tiny_world(),
+            &cfg.train_sequences,
+            cfg.loader.num_frames,
+            &cfg.static_removal.to_loader(),
+        )
+        .unwrap();
+        batch_at(&Arc::new(ds), &cfg.loader, cfg.seed, 0, &Device::Cpu).unwrap()
+    }
+
+    fn weights(t: &Trainer) -> Vec<f32> {
+        trainable_vars(t.varmap())
+            .iter()
+            .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn nan_guard_skips_updates_then_aborts() {
+        let mut cfg = tiny_config(10);
+        cfg.nan_patience = 3;
+        let mut t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let good = first_batch(&cfg);
+        let mut bad = good.clone();
+        bad.target = (bad.target.clone() * f64::NAN).unwrap();
+        let w0 = weights(&t);
+        let o = t.train_step(&bad).unwrap();
+        assert!(o.skipped && !o.loss.is_finite());
+        assert_eq!(weights(&t), w0, "a skipped step must not change the parameters");
+        assert_eq!((t.step(), t.nan_streak()), (1, 1));
+        // A finite step resets the streak and updates.
+        let o = t.train_step(&good).unwrap();
+        assert!(!o.skipped && o.loss.is_finite());
+        assert_ne!(weights(&t), w0);
+        assert_eq!(t.nan_streak(), 0);
+        t.train_step(&bad).unwrap();
+        t.train_step(&bad).unwrap();
+        let err = t.train_step(&bad).unwrap_err().to_string();
+        assert!(err.contains("3 consecutive steps") && err.contains("step 5"), "{err}");
+    }
+
+    #[test]
+    fn same_seed_same_init_and_loss() {
+        let cfg = tiny_config(1);
+        let a = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let b = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        assert_eq!(weights(&a), weights(&b));
+        let batch = first_batch(&cfg);
+        let la = a.loss(&batch).unwrap().values().unwrap();
+        let lb = b.loss(&batch).unwrap().values().unwrap();
+        assert_eq!(la, lb);
+        assert!(la.total > 0.0 && la.photometric > 0.0 && la.ssim > 0.0 && la.mask > 0.0);
+        let mut other = cfg;
+        other.seed = 1;
+        assert_ne!(weights(&Trainer::new(other, Device::Cpu).unwrap()), weights(&a));
+    }
+
+    #[test]
+    fn weights_file_mismatch_is_a_clear_error() {
+        let cfg = tiny_config(1);
+        let mut t = Trainer::new(cfg, Device::Cpu).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("w.safetensors");
+        let one = Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&[("x".to_string(), one)].into_iter().collect(), &p).unwrap();
+        let err = t.load_weights(&p).unwrap_err().to_string();
+        assert!(err.contains("w.safetensors") && err.contains("missing variable"), "{err}");
+    }
+}

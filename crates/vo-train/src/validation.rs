@@ -1,0 +1,284 @@
+//! Periodic validation: the snippet ATE (PROTOCOLS.md §7) on a held-out odometry sequence.
+//!
+//! A model whose snippet length equals the window is evaluated natively (one snippet centred in
+//! each window). A 3-frame model covers an odd window by chaining its pairwise poses from the
+//! snippets centred at the window's 2nd, 4th, … frames: with `T_{c→k}` the final re-estimated
+//! pose, `T_{first←c} = T_{first←c−1}·T_{c→c−1}` and `T_{first←c+1} = T_{first←c}·T_{c→c+1}⁻¹`.
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor};
+use nalgebra::{Matrix4, Vector3};
+use vo_data::odometry::OdometrySequence;
+use vo_metrics::{snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte};
+
+use crate::trainer::{Result, TrainError, Trainer};
+
+/// How a window's poses were obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ValidationMethod {
+    /// One snippet as long as the window.
+    Native,
+    /// Chained pairwise poses of a 3-frame model.
+    Chained,
+}
+
+impl ValidationMethod {
+    /// The name written to `validation.csv`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ValidationMethod::Native => "native",
+            ValidationMethod::Chained => "chained-3frame",
+        }
+    }
+}
+
+/// The result of one validation pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidationResult {
+    /// The sequence.
+    pub sequence: String,
+    /// How poses were obtained.
+    pub method: ValidationMethod,
+    /// The snippet ATE over the evaluated windows.
+    pub ate: SnippetAte,
+}
+
+impl ValidationResult {
+    /// The `validation.csv` line for `step` (see [`crate::rundir::VALIDATION_HEADER`]).
+    pub fn csv_line(&self, step: u64) -> String {
+        format!(
+            "{step},{},{},{},{},{},{}",
+            self.sequence,
+            self.ate.count(),
+            self.ate.len,
+            self.method.name(),
+            self.ate.mean.unwrap_or(f64::NAN),
+            self.ate.std.unwrap_or(f64::NAN)
+        )
+    }
+}
+
+fn mat4_from_rows(p: &[f64; 12]) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    for r in 0..3 {
+        for c in 0..4 {
+            m[(r, c)] = p[4 * r + c];
+        }
+    }
+    m
+}
+
+fn vinvalid(msg: String) -> TrainError {
+    TrainError::Validation(msg)
+}
+
+/// First frames of the windows to evaluate: all, or `max` evenly spaced.
+fn window_starts(n_frames: usize, window: usize, max: usize) -> Vec<usize> {
+    if n_frames < window {
+        return Vec::new();
+    }
+    let all = n_frames - window + 1;
+    if max == 0 || all <= max {
+        return (0..all).collect();
+    }
+    (0..max).map(|i| i * (all - 1) / (max - 1).max(1)).collect()
+}
+
+/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
+pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
+    let cfg = trainer.config();
+    let vcfg = &cfg.validation;
+    let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
+    let gt = seq.gt_poses().ok_or_else(|| {
+        vinvalid(format!(
+            "sequence {} has no ground-truth poses ({})",
+            vcfg.sequence,
+            seq.poses_path().display()
+        ))
+    })?;
+    let n_model = cfg.model.pose.num_frames;
+    let window = vcfg.window;
+    let method = if n_model == window {
+        ValidationMethod::Native
+    } else if n_model == 3 && window % 2 == 1 && window >= 3 {
+        ValidationMethod::Chained
+    } else {
+        return Err(vinvalid(format!(
+            "a {n_model}-frame model cannot give {window}-frame windows (use window {n_model}, \
+             or an odd window with a 3-frame model)"
+        )));
+    };
+    let (h, w) = (cfg.loader.height, cfg.loader.width);
+    let device = trainer.device();
+    let k_full = seq.intrinsics();
+    let starts = window_starts(seq.len(), window, vcfg.max_windows);
+    if starts.is_empty() {
+        return Err(vinvalid(format!(
+            "sequence {} has {} frames, fewer than one {window}-frame window",
+            vcfg.sequence,
+            seq.len()
+        )));
+    }
+    // Every snippet needed: (window index, centre frame).
+    let half = n_model / 2;
+    let mut snippets: Vec<(usize, usize)> = Vec::new();
+    for (wi, &a) in starts.iter().enumerate() {
+        match method {
+            ValidationMethod::Native => snippets.push((wi, a + window / 2)),
+            ValidationMethod::Chained => {
+                for c in (a + 1..a + window - 1).step_by(2) {
+                    snippets.push((wi, c));
+                }
+            }
+        }
+    }
+    let mut frame_cache: std::collections::HashMap<usize, Tensor> = Default::default();
+    let mut load = |i: usize| -> Result<Tensor> {
+        if let Some(t) = frame_cache.get(&i) {
+            return Ok(t.clone());
+        }
+        let img = seq.load_image(i)?.resized(h, w);
+        let data: Vec<f32> = img.data.iter().map(|v| 2.0 * v - 1.0).collect();
+        let t = Tensor::from_vec(data, (1, 3, h, w), device)?;
+        frame_cache.insert(i, t.clone());
+        Ok(t)
+    };
+    // T_{c→k} for every source k of every snippet, as f64 matrices.
+    let mut poses: Vec<Vec<Matrix4<f64>>> = Vec::with_capacity(snippets.len());
+    const CHUNK: usize = 8;
+    for chunk in snippets.chunks(CHUNK) {
+        let mut targets = Vec::with_capacity(chunk.len());
+        let mut sources: Vec<Vec<Tensor>> = vec![Vec::with_capacity(chunk.len()); n_model - 1];
+        for &(_, c) in chunk {
+            targets.push(load(c)?);
+            let mut j = 0;
+            for f in c - half..=c + half {
+                if f != c {
+                    sources[j].push(load(f)?);
+                    j += 1;
+                }
+            }
+        }
+        let target = Tensor::cat(&targets, 0)?;
+        let sources: Vec<Tensor> = sources
+            .iter()
+            .map(|s| Tensor::cat(s, 0))
+            .collect::<candle_core::Result<_>>()?;
+        let sx = w as f64 / seq_width(&seq)? as f64;
+        let sy = h as f64 / seq_height(&seq)? as f64;
+        let k = k_full.scaled(sx, sy).to_tensor(device)?;
+        let k = k.unsqueeze(0)?.repeat((chunk.len(), 1, 1))?;
+        let out = trainer.model().forward(&target, &sources, &k, false)?;
+        let last = out.reestimation.final_t_tgt_to_src();
+        let mats: Vec<Vec<Vec<Vec<f64>>>> = last
+            .iter()
+            .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
+            .collect::<candle_core::Result<_>>()?;
+        for b in 0..chunk.len() {
+            let per_src: Vec<Matrix4<f64>> = mats
+                .iter()
+                .map(|m| Matrix4::from_fn(|r, c| m[b][r][c]))
+                .collect();
+            poses.push(per_src);
+        }
+    }
+    let mut errors = Vec::with_capacity(starts.len());
+    let mut cursor = 0;
+    for (wi, &a) in starts.iter().enumerate() {
+        let gt_w: Vec<Matrix4<f64>> = (a..a + window).map(|i| mat4_from_rows(&gt[i])).collect();
+        let g = window_positions(&gt_w);
+        let p: Vec<Vector3<f64>> = match method {
+            ValidationMethod::Native => {
+                let src = &poses[cursor];
+                cursor += 1;
+                // Window order with the identity at the target (middle).
+                let mut all = Vec::with_capacity(window);
+                all.extend_from_slice(&src[..half]);
+                all.push(Matrix4::identity());
+                all.extend_from_slice(&src[half..]);
+                window_positions_from_pose_tgt_to_src(&all)
+            }
+            ValidationMethod::Chained => {
+                let mut t_first_k = vec![Matrix4::identity()];
+                while cursor < snippets.len() && snippets[cursor].0 == wi {
+                    let src = &poses[cursor];
+                    let (t_c_prev, t_c_next) = (src[0], src[1]);
+                    let prev = *t_first_k.last().expect("starts with the identity");
+                    let t_first_c = prev * t_c_prev;
+                    let inv_next = t_c_next.try_inverse().ok_or_else(|| {
+                        vinvalid("the model predicted a singular transform".into())
+                    })?;
+                    t_first_k.push(t_first_c);
+                    t_first_k.push(t_first_c * inv_next);
+                    cursor += 1;
+                }
+                t_first_k
+                    .iter()
+                    .map(|m| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]))
+                    .collect()
+            }
+        };
+        let e = snippet_ate_window(&g, &p).map_err(|e| vinvalid(e.to_string()))?;
+        errors.push(e);
+    }
+    Ok(ValidationResult {
+        sequence: vcfg.sequence.clone(),
+        method,
+        ate: SnippetAte::from_window_errors(window, errors),
+    })
+}
+
+fn seq_width(seq: &OdometrySequence) -> Result<usize> {
+    Ok(vo_data::image_io::image_size(&seq.image_path(0))?.0)
+}
+
+fn seq_height(seq: &OdometrySequence) -> Result<usize> {
+    Ok(vo_data::image_io::image_size(&seq.image_path(0))?.1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_starts_cover_or_subsample() {
+        assert_eq!(window_starts(7, 5, 0), vec![0, 1, 2]);
+        assert_eq!(window_starts(4, 5, 0), Vec::<usize>::new());
+        assert_eq!(window_starts(105, 5, 3), vec![0, 50, 100]);
+        assert_eq!(window_starts(6, 5, 10), vec![0, 1]);
+    }
+}
+
+#[cfg(test)]
+mod world_tests {
+    use super::*;
+    use crate::run::tests::{tiny_config, tiny_world};
+    use candle_core::Device;
+
+    #[test]
+    fn chained_and_native_validation_on_the_tiny_world() {
+        let mut cfg = tiny_config(1);
+        cfg.validation.max_windows = 4;
+        let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let v = validate(&t, tiny_world()).unwrap();
+        assert_eq!(v.method, ValidationMethod::Chained);
+        assert_eq!((v.ate.count(), v.ate.len), (4, 5));
+        assert!(v.ate.per_window.iter().all(|e| e.is_finite() && *e >= 0.0));
+        assert!(v.csv_line(7).starts_with("7,09,4,5,chained-3frame,"));
+        cfg.model.pose.num_frames = 5;
+        cfg.loader.num_frames = 5;
+        let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let v = validate(&t, tiny_world()).unwrap();
+        assert_eq!(v.method, ValidationMethod::Native);
+        assert_eq!(v.ate.count(), 4);
+        cfg.validation.window = 3;
+        let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let err = validate(&t, tiny_world()).unwrap_err().to_string();
+        assert!(err.contains("5-frame model cannot give 3-frame windows"), "{err}");
+        cfg.validation.sequence = "77".into();
+        let t = Trainer::new(cfg, Device::Cpu).unwrap();
+        let err = validate(&t, tiny_world()).unwrap_err().to_string();
+        assert!(err.contains("77"), "{err}");
+    }
+}
