@@ -4,3 +4,4 @@
 mod common;
 mod eval_pose_files;
 mod synth;
+mod train;

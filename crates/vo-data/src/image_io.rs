@@ -70,13 +70,24 @@ pub fn image_size(path: &Path) -> Result<(usize, usize)> {
 
 /// Decodes a PNG (grey, RGB or RGBA, 8 or 16 bit) into planar RGB in [0, 1].
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let rgb = open_image(path)?.to_rgb32f();
-    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    let raw = rgb.into_raw();
+    let img = open_image(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
     let mut data = vec![0.0f32; 3 * w * h];
-    for (i, px) in raw.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            data[c * w * h + i] = px[c];
+    let (r, rest) = data.split_at_mut(w * h);
+    let (g, b) = rest.split_at_mut(w * h);
+    // KITTI frames are 8-bit RGB: convert straight to planar without an interleaved f32 copy.
+    if let image::DynamicImage::ImageRgb8(buf) = &img {
+        const INV: f32 = 1.0 / 255.0;
+        for (i, px) in buf.as_raw().chunks_exact(3).enumerate() {
+            r[i] = px[0] as f32 * INV;
+            g[i] = px[1] as f32 * INV;
+            b[i] = px[2] as f32 * INV;
+        }
+    } else {
+        for (i, px) in img.to_rgb32f().as_raw().chunks_exact(3).enumerate() {
+            r[i] = px[0];
+            g[i] = px[1];
+            b[i] = px[2];
         }
     }
     Ok(RgbImage {
@@ -382,14 +393,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("d.png");
         let mut d = DepthMap::zeros(2, 3);
-        d.data = vec![0.0, 1.5, 80.0, 255.99609375, -1.0, 300.0];
+        d.data = vec![0.0, 1.5, 80.0, 100.25, -1.0, 300.0];
         write_depth_png(&p, &d).unwrap();
         let r = read_depth_png(&p).unwrap();
         assert_eq!((r.width, r.height), (3, 2));
-        assert_eq!(
-            r.data,
-            vec![0.0, 1.5, 80.0, 255.99609375, 0.0, 65535.0 / 256.0]
-        );
+        assert_eq!(r.data, vec![0.0, 1.5, 80.0, 100.25, 0.0, 65535.0 / 256.0]);
         // An 8-bit PNG is not a depth map.
         let q = dir.path().join("rgb.png");
         image::RgbImage::new(2, 2).save(&q).unwrap();

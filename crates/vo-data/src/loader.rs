@@ -167,7 +167,7 @@ impl SnippetDataset {
         num_frames: usize,
         static_removal: &StaticRemoval,
     ) -> Result<Self> {
-        if num_frames < 3 || num_frames % 2 == 0 {
+        if num_frames < 3 || num_frames & 1 == 0 {
             return Err(DataError::Config(format!(
                 "snippets need an odd number of frames ≥ 3 (target in the middle), got {num_frames}"
             )));

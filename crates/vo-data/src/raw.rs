@@ -23,6 +23,32 @@ pub fn drive_folder_name(date: &str, drive: &str) -> String {
     }
 }
 
+/// Every synchronised drive under a raw root (`DATE/DATE_drive_DDDD_sync`), sorted by name.
+pub fn list_drives(root: &Path) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    let dates = std::fs::read_dir(root).map_err(|e| DataError::io(root, e))?;
+    for date in dates {
+        let date = date.map_err(|e| DataError::io(root, e))?;
+        let Some(name) = date.file_name().to_str().map(str::to_string) else {
+            continue;
+        };
+        let path = date.path();
+        if name.len() != 10 || !path.is_dir() {
+            continue;
+        }
+        for drive in std::fs::read_dir(&path).map_err(|e| DataError::io(&path, e))? {
+            let drive = drive.map_err(|e| DataError::io(&path, e))?;
+            if let Some(d) = drive.file_name().to_str() {
+                if d.starts_with(&name) && d.contains("_drive_") && d.ends_with("_sync") {
+                    out.push(d.to_string());
+                }
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
 /// One synchronised raw drive, read through its left colour camera (`image_02`).
 #[derive(Debug, Clone)]
 pub struct RawDrive {
@@ -190,6 +216,15 @@ T: -4.0e-03 -7.6e-02 -2.7e-01\ndelta_f: 0 0\ndelta_c: 0 0\n",
             assert_eq!(d.drive(), "2011_09_26_drive_0001_sync");
             assert_eq!(d.len(), 3);
         }
+        write_drive(dir.path(), "2011_09_28_drive_0002_sync", 1, 6, 4);
+        assert_eq!(
+            list_drives(dir.path()).unwrap(),
+            vec!["2011_09_26_drive_0001_sync", "2011_09_28_drive_0002_sync"]
+        );
+        let msg = list_drives(&dir.path().join("nowhere"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("nowhere"), "{msg}");
         let d = RawDrive::open_named(dir.path(), "2011_09_26_drive_0001_sync").unwrap();
         assert_eq!(d.scene(), "2011_09_26_drive_0001");
         assert_eq!(d.date(), "2011_09_26");

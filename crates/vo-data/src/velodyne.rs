@@ -205,8 +205,10 @@ pub fn gt_depths(
             let (w, h) = if img.exists() {
                 image_size(&img)?
             } else {
-                let s = calib.cam_to_cam.cams[f.camera].s_rect;
-                (s[0] as usize, s[1] as usize)
+                let cam = calib.cam_to_cam.cams.get(f.camera).ok_or_else(|| {
+                    DataError::Config(format!("camera index {} is not 0..=3", f.camera))
+                })?;
+                (cam.s_rect[0] as usize, cam.s_rect[1] as usize)
             };
             let pts = read_velodyne(&raw_root.join(f.velodyne_path()))?;
             depth_from_velodyne(&pts, calib, f.camera, h, w)

@@ -6,7 +6,9 @@ use thiserror::Error;
 #[derive(Debug, Error, PartialEq)]
 pub enum GeometryError {
     /// A quaternion with zero (or non-finite) norm cannot be normalised into a rotation.
-    #[error("quaternion (qx, qy, qz, qw) = {0:?} has zero or non-finite norm; it is not a rotation")]
+    #[error(
+        "quaternion (qx, qy, qz, qw) = {0:?} has zero or non-finite norm; it is not a rotation"
+    )]
     DegenerateQuaternion([f64; 4]),
     /// A 3×3 intrinsics matrix that cannot be inverted.
     #[error("intrinsics matrix is singular or non-finite: {0:?}")]

@@ -27,23 +27,40 @@ impl Intrinsics {
 
     /// `K = P[:3, :3]` of a KITTI 3×4 projection matrix given row-major (skew is dropped).
     pub fn from_projection(p: &[f64; 12]) -> Self {
-        Self { fx: p[0], fy: p[5], cx: p[2], cy: p[6] }
+        Self {
+            fx: p[0],
+            fy: p[5],
+            cx: p[2],
+            cy: p[6],
+        }
     }
 
     /// After resizing the image by `sx` along x and `sy` along y: `fx·sx, fy·sy, cx·sx, cy·sy`.
     pub fn scaled(&self, sx: f64, sy: f64) -> Self {
-        Self { fx: self.fx * sx, fy: self.fy * sy, cx: self.cx * sx, cy: self.cy * sy }
+        Self {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: self.cx * sx,
+            cy: self.cy * sy,
+        }
     }
 
     /// After cropping `off_x` columns from the left and `off_y` rows from the top.
     pub fn cropped(&self, off_x: f64, off_y: f64) -> Self {
-        Self { cx: self.cx - off_x, cy: self.cy - off_y, ..*self }
+        Self {
+            cx: self.cx - off_x,
+            cy: self.cy - off_y,
+            ..*self
+        }
     }
 
     /// After a horizontal flip of an image `width` pixels wide: `cx → width − cx`
     /// (the SfMLearner convention of PROTOCOLS.md §5).
     pub fn flipped(&self, width: f64) -> Self {
-        Self { cx: width - self.cx, ..*self }
+        Self {
+            cx: width - self.cx,
+            ..*self
+        }
     }
 
     /// At pyramid scale `s` (image downsampled by 2^s): all four values divided by 2^s.
@@ -60,12 +77,16 @@ impl Intrinsics {
     /// `K⁻¹ = [[1/fx, 0, −cx/fx], [0, 1/fy, −cy/fy], [0, 0, 1]]`; an error if a focal length is
     /// zero or a value is not finite.
     pub fn inverse_matrix(&self) -> Result<Matrix3<f64>, GeometryError> {
-        let ok = [self.fx, self.fy, self.cx, self.cy].iter().all(|v| v.is_finite())
+        let ok = [self.fx, self.fy, self.cx, self.cy]
+            .iter()
+            .all(|v| v.is_finite())
             && self.fx != 0.0
             && self.fy != 0.0;
         if !ok {
             let m = self.matrix();
-            return Err(GeometryError::SingularIntrinsics(m.transpose().as_slice().try_into().expect("9 values")));
+            return Err(GeometryError::SingularIntrinsics(
+                m.transpose().as_slice().try_into().expect("9 values"),
+            ));
         }
         Ok(Matrix3::new(
             1.0 / self.fx,
@@ -83,7 +104,9 @@ impl Intrinsics {
     /// `K` as an f32 tensor of shape [3, 3] on `device` (stack per batch item for `[B, 3, 3]`).
     pub fn to_tensor(&self, device: &Device) -> candle_core::Result<Tensor> {
         let m = self.matrix();
-        let rows: Vec<f32> = (0..3).flat_map(|r| (0..3).map(move |c| m[(r, c)] as f32)).collect();
+        let rows: Vec<f32> = (0..3)
+            .flat_map(|r| (0..3).map(move |c| m[(r, c)] as f32))
+            .collect();
         Tensor::from_vec(rows, (3, 3), device)
     }
 }
@@ -95,7 +118,17 @@ mod tests {
     fn kitti_p2() -> [f64; 12] {
         // KITTI odometry sequence 00, P2.
         [
-            718.856, 0.0, 607.1928, 45.38225, 0.0, 718.856, 185.2157, -0.1130887, 0.0, 0.0, 1.0,
+            718.856,
+            0.0,
+            607.1928,
+            45.38225,
+            0.0,
+            718.856,
+            185.2157,
+            -0.1130887,
+            0.0,
+            0.0,
+            1.0,
             0.003779761,
         ]
     }
@@ -137,9 +170,13 @@ mod tests {
 
     #[test]
     fn singular_intrinsics_is_an_error() {
-        let err = Intrinsics::new(0.0, 400.0, 320.0, 240.0).inverse_matrix().unwrap_err();
+        let err = Intrinsics::new(0.0, 400.0, 320.0, 240.0)
+            .inverse_matrix()
+            .unwrap_err();
         assert!(err.to_string().contains("singular"), "{err}");
-        let err = Intrinsics::new(f64::NAN, 400.0, 320.0, 240.0).inverse_matrix().unwrap_err();
+        let err = Intrinsics::new(f64::NAN, 400.0, 320.0, 240.0)
+            .inverse_matrix()
+            .unwrap_err();
         assert!(err.to_string().contains("non-finite"), "{err}");
     }
 
@@ -150,6 +187,13 @@ mod tests {
         assert_eq!(t.dims(), &[3, 3]);
         assert_eq!(t.dtype(), candle_core::DType::F32);
         let v: Vec<Vec<f32>> = t.to_vec2().unwrap();
-        assert_eq!(v, vec![vec![500.0, 0.0, 320.0], vec![0.0, 400.0, 240.0], vec![0.0, 0.0, 1.0]]);
+        assert_eq!(
+            v,
+            vec![
+                vec![500.0, 0.0, 320.0],
+                vec![0.0, 400.0, 240.0],
+                vec![0.0, 0.0, 1.0]
+            ]
+        );
     }
 }

@@ -79,9 +79,7 @@ fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
         }
         v => return Err(format!("unsupported .npy version {v}")),
     };
-    let header = bytes
-        .get(hstart..hstart + hlen)
-        .ok_or("truncated header")?;
+    let header = bytes.get(hstart..hstart + hlen).ok_or("truncated header")?;
     let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
     let descr = header_value(header, "descr").ok_or("header has no 'descr'")?;
     let elem = if descr.starts_with("'<f4'") {
@@ -107,7 +105,10 @@ fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
         if p.is_empty() {
             continue;
         }
-        shape.push(p.parse::<usize>().map_err(|_| format!("bad shape entry '{p}'"))?);
+        shape.push(
+            p.parse::<usize>()
+                .map_err(|_| format!("bad shape entry '{p}'"))?,
+        );
     }
     let count: usize = shape.iter().product();
     let body = &bytes[hstart + hlen..];
@@ -137,7 +138,12 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), N
     if count != data.len() {
         return Err(fmt_err(
             path,
-            format!("shape {:?} needs {} values, got {}", shape, count, data.len()),
+            format!(
+                "shape {:?} needs {} values, got {}",
+                shape,
+                count,
+                data.len()
+            ),
         ));
     }
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();

@@ -46,7 +46,14 @@ pub fn pose_vec_to_se3(pose_vec: &[f64; 6]) -> Se3 {
 /// The pose vector `(tx, ty, tz, rx, ry, rz)` of a transform (inverse of `pose_vec_to_se3`).
 pub fn se3_to_pose_vec(t: &Se3) -> [f64; 6] {
     let [rx, ry, rz] = rotation_to_euler(&t.rotation);
-    [t.translation.x, t.translation.y, t.translation.z, rx, ry, rz]
+    [
+        t.translation.x,
+        t.translation.y,
+        t.translation.z,
+        rx,
+        ry,
+        rz,
+    ]
 }
 
 #[cfg(test)]
@@ -60,11 +67,26 @@ mod tests {
         let a: f64 = 0.3;
         let (s, c) = a.sin_cos();
         let rz = euler_to_rotation(0.0, 0.0, a);
-        assert!((rz - Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)).abs().max() < 1e-15);
+        assert!(
+            (rz - Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0))
+                .abs()
+                .max()
+                < 1e-15
+        );
         let ry = euler_to_rotation(0.0, a, 0.0);
-        assert!((ry - Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)).abs().max() < 1e-15);
+        assert!(
+            (ry - Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c))
+                .abs()
+                .max()
+                < 1e-15
+        );
         let rx = euler_to_rotation(a, 0.0, 0.0);
-        assert!((rx - Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)).abs().max() < 1e-15);
+        assert!(
+            (rx - Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c))
+                .abs()
+                .max()
+                < 1e-15
+        );
     }
 
     #[test]
@@ -84,7 +106,11 @@ mod tests {
     fn euler_round_trip() {
         let mut rng = Pcg32::new(11, 3);
         for _ in 0..500 {
-            let e = [rng.range(-3.1, 3.1), rng.range(-1.55, 1.55), rng.range(-3.1, 3.1)];
+            let e = [
+                rng.range(-3.1, 3.1),
+                rng.range(-1.55, 1.55),
+                rng.range(-3.1, 3.1),
+            ];
             let r = euler_to_rotation(e[0], e[1], e[2]);
             let back = rotation_to_euler(&r);
             for k in 0..3 {

@@ -93,7 +93,10 @@ mod tests {
         for (axis, angle) in [
             (Vector3::x(), std::f64::consts::PI),
             (Vector3::y(), std::f64::consts::PI - 1e-9),
-            (Vector3::new(1.0, 2.0, -3.0).normalize(), std::f64::consts::PI),
+            (
+                Vector3::new(1.0, 2.0, -3.0).normalize(),
+                std::f64::consts::PI,
+            ),
             (Vector3::z(), 0.0),
             (Vector3::z(), 1e-10),
         ] {

@@ -20,7 +20,7 @@ fn hat(v: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 /// Below this angle the closed forms lose digits to cancellation: use Taylor series instead.
-const SMALL_ANGLE: f64 = 1e-4;
+const SMALL_ANGLE: f64 = 0.03;
 
 impl Default for Se3 {
     fn default() -> Self {
@@ -31,12 +31,18 @@ impl Default for Se3 {
 impl Se3 {
     /// The identity transform.
     pub fn identity() -> Self {
-        Self { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+        Self {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
     }
 
     /// A transform from its rotation and translation.
     pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
-        Self { rotation, translation }
+        Self {
+            rotation,
+            translation,
+        }
     }
 
     /// The transform in the top 3×4 block of a homogeneous 4×4 matrix (the last row is ignored).
@@ -60,7 +66,10 @@ impl Se3 {
         let rotation = Matrix3::new(
             row[0], row[1], row[2], row[4], row[5], row[6], row[8], row[9], row[10],
         );
-        Self { rotation, translation: Vector3::new(row[3], row[7], row[11]) }
+        Self {
+            rotation,
+            translation: Vector3::new(row[3], row[7], row[11]),
+        }
     }
 
     /// The 12 numbers of a KITTI pose line (3×4 `[R | t]`, row-major).
@@ -68,8 +77,18 @@ impl Se3 {
         let r = &self.rotation;
         let t = &self.translation;
         [
-            r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y, r[(2, 0)],
-            r[(2, 1)], r[(2, 2)], t.z,
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t.x,
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t.y,
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t.z,
         ]
     }
 
@@ -84,7 +103,10 @@ impl Se3 {
     /// The inverse transform `[[Rᵀ, −Rᵀt], [0, 1]]`.
     pub fn inverse(&self) -> Se3 {
         let rt = self.rotation.transpose();
-        Se3 { rotation: rt, translation: -(rt * self.translation) }
+        Se3 {
+            rotation: rt,
+            translation: -(rt * self.translation),
+        }
     }
 
     /// The exponential map of a twist `ξ = (ρ, φ)`: translation part first, then rotation vector.
@@ -96,15 +118,28 @@ impl Se3 {
         let w2 = w * w;
         let (a, b, c) = if theta < SMALL_ANGLE {
             let t2 = theta * theta;
-            // sinθ/θ, (1−cosθ)/θ², (θ−sinθ)/θ³ to O(θ⁴).
-            (1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0)
+            let t4 = t2 * t2;
+            let t6 = t4 * t2;
+            // sinθ/θ, (1−cosθ)/θ², (θ−sinθ)/θ³ to O(θ⁸).
+            (
+                1.0 - t2 / 6.0 + t4 / 120.0 - t6 / 5040.0,
+                0.5 - t2 / 24.0 + t4 / 720.0 - t6 / 40320.0,
+                1.0 / 6.0 - t2 / 120.0 + t4 / 5040.0 - t6 / 362880.0,
+            )
         } else {
             let (s, co) = theta.sin_cos();
-            (s / theta, (1.0 - co) / (theta * theta), (theta - s) / (theta * theta * theta))
+            (
+                s / theta,
+                (1.0 - co) / (theta * theta),
+                (theta - s) / (theta * theta * theta),
+            )
         };
         let rotation = Matrix3::identity() + w * a + w2 * b;
         let v = Matrix3::identity() + w * b + w2 * c;
-        Se3 { rotation, translation: v * rho }
+        Se3 {
+            rotation,
+            translation: v * rho,
+        }
     }
 
     /// The logarithm map: the twist `(ρ, φ)` with `exp(log(T)) = T`, `|φ| ≤ π`.
@@ -116,7 +151,7 @@ impl Se3 {
         // V⁻¹ = I − ½[φ]× + k[φ]×², k = (1 − θ sinθ / (2(1 − cosθ))) / θ².
         let k = if theta < SMALL_ANGLE {
             let t2 = theta * theta;
-            1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+            1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 * t2 * t2 / 1209600.0
         } else {
             let (s, c) = theta.sin_cos();
             (1.0 - theta * s / (2.0 * (1.0 - c))) / (theta * theta)
@@ -182,7 +217,14 @@ mod tests {
     fn random_twist(rng: &mut Pcg32, max_angle: f64) -> Vector6<f64> {
         let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
         let phi = axis * rng.range(0.0, max_angle);
-        Vector6::new(rng.normal(), rng.normal(), rng.normal(), phi.x, phi.y, phi.z)
+        Vector6::new(
+            rng.normal(),
+            rng.normal(),
+            rng.normal(),
+            phi.x,
+            phi.y,
+            phi.z,
+        )
     }
 
     fn max_diff(a: &Se3, b: &Se3) -> f64 {
@@ -201,7 +243,12 @@ mod tests {
             assert!(max_diff(&(Se3::identity() * a), &a) < 1e-15);
             assert!(max_diff(&(a * a.inverse()), &Se3::identity()) < 1e-12);
             assert!(max_diff(&(a.inverse() * a), &Se3::identity()) < 1e-12);
-            assert!(((a * b).to_matrix4() - a.to_matrix4() * b.to_matrix4()).abs().max() < 1e-12);
+            assert!(
+                ((a * b).to_matrix4() - a.to_matrix4() * b.to_matrix4())
+                    .abs()
+                    .max()
+                    < 1e-12
+            );
             assert!(max_diff(&(&a * &b), &a.compose(&b)) < 1e-15);
         }
     }
@@ -225,8 +272,12 @@ mod tests {
         for xi in twists {
             let t = Se3::exp(&xi);
             let back = t.log();
-            assert!((back - xi).abs().max() < 1e-9, "twist {xi:?} came back as {back:?}");
-            assert!(max_diff(&Se3::exp(&back), &t) < 1e-12);
+            assert!(
+                (back - xi).abs().max() < 1e-9,
+                "twist {xi:?} came back as {back:?}"
+            );
+            let d = max_diff(&Se3::exp(&back), &t);
+            assert!(d < 1e-12, "exp(log(T)) differs by {d:e} for {xi:?}");
             let r = t.rotation;
             assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
             assert!((r.determinant() - 1.0).abs() < 1e-12);
@@ -235,7 +286,10 @@ mod tests {
 
     #[test]
     fn log_exactly_pi_gives_a_valid_twist() {
-        let t = Se3::new(Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0), Vector3::new(0.5, 1.0, 2.0));
+        let t = Se3::new(
+            Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
+            Vector3::new(0.5, 1.0, 2.0),
+        );
         let xi = t.log();
         assert!((Vector3::new(xi[3], xi[4], xi[5]).norm() - PI).abs() < 1e-12);
         assert!(max_diff(&Se3::exp(&xi), &t) < 1e-12);
@@ -254,7 +308,9 @@ mod tests {
 
     #[test]
     fn kitti_row_and_matrix4_round_trip() {
-        let row = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0];
+        let row = [
+            1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0,
+        ];
         let t = Se3::from_kitti_row(&row);
         assert_eq!(t.translation, Vector3::new(4.0, 8.0, 12.0));
         assert_eq!(t.rotation[(1, 0)], 5.0);
@@ -272,7 +328,10 @@ mod tests {
         // A slightly non-orthonormal identity: (trace − 1)/2 > 1 must not give NaN.
         let t = Se3::new(Matrix3::identity() * (1.0 + 1e-12), Vector3::zeros());
         assert_eq!(t.rotation_angle(), 0.0);
-        let flip = Se3::new(Matrix3::new(-1.0 - 1e-12, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0), Vector3::zeros());
+        let flip = Se3::new(
+            Matrix3::new(-1.0 - 1e-12, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0),
+            Vector3::zeros(),
+        );
         assert!((flip.rotation_angle() - PI).abs() < 1e-12);
     }
 }

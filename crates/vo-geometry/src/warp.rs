@@ -15,13 +15,17 @@ use rayon::prelude::*;
 /// The projection clamps camera depth to at least this, so points behind the camera stay finite.
 pub const MIN_PROJECTED_DEPTH: f64 = 1e-3;
 
+/// Sample points this far (in pixels) outside `[0, W−1] × [0, H−1]` still count as valid, so
+/// f32 round-off in `K·K⁻¹` does not drop the border pixels of an identity warp.
+pub const VALID_TOLERANCE_PX: f64 = 1e-3;
+
 /// Output of `bilinear_sample`.
 #[derive(Clone, Debug)]
 pub struct SampleOutput {
     /// The sampled image, `[B, C, H, W]` (H, W of the coordinate grid).
     pub sampled: Tensor,
-    /// `[B, 1, H, W]`: 1.0 where the sample point lies in `[0, W_img−1] × [0, H_img−1]`, else 0.0;
-    /// a constant (no gradient).
+    /// `[B, 1, H, W]`: 1.0 where the sample point lies in `[0, W_img−1] × [0, H_img−1]` (within
+    /// `VALID_TOLERANCE_PX`), else 0.0; a constant (no gradient).
     pub valid: Tensor,
 }
 
@@ -43,7 +47,11 @@ fn check_float(name: &str, t: &Tensor) -> Result<()> {
 
 fn check_same_dtype(name_a: &str, a: &Tensor, name_b: &str, b: &Tensor) -> Result<()> {
     if a.dtype() != b.dtype() {
-        bail!("{name_a} has dtype {:?} but {name_b} has dtype {:?}", a.dtype(), b.dtype());
+        bail!(
+            "{name_a} has dtype {:?} but {name_b} has dtype {:?}",
+            a.dtype(),
+            b.dtype()
+        );
     }
     Ok(())
 }
@@ -95,7 +103,11 @@ pub fn compose_mats(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let [ba, ra, ca] = dims_n::<3>("compose_mats lhs", a, "[B, 4, 4]")?;
     let [bb, rb, cb] = dims_n::<3>("compose_mats rhs", b, "[B, 4, 4]")?;
     if (ra, ca, rb, cb) != (4, 4, 4, 4) || ba != bb {
-        bail!("compose_mats: expected two [B, 4, 4] tensors, got {:?} and {:?}", a.dims(), b.dims());
+        bail!(
+            "compose_mats: expected two [B, 4, 4] tensors, got {:?} and {:?}",
+            a.dims(),
+            b.dims()
+        );
     }
     check_same_dtype("compose_mats lhs", a, "compose_mats rhs", b)?;
     a.contiguous()?.matmul(&b.contiguous()?)
@@ -139,7 +151,11 @@ pub fn cam_to_pixel(points: &Tensor, proj: &Tensor, height: usize, width: usize)
     check_same_dtype("points", points, "proj", proj)?;
     let [b, three, n] = dims_n::<3>("points", points, "[B, 3, N]")?;
     if three != 3 || n != height * width {
-        bail!("points: expected shape [B, 3, {}] for a {height}×{width} grid, got {:?}", height * width, points.dims());
+        bail!(
+            "points: expected shape [B, 3, {}] for a {height}×{width} grid, got {:?}",
+            height * width,
+            points.dims()
+        );
     }
     let [bp, r, c] = dims_n::<3>("proj", proj, "[B, 3, 4]")?;
     if (bp, r, c) != (b, 3, 4) {
@@ -152,7 +168,9 @@ pub fn cam_to_pixel(points: &Tensor, proj: &Tensor, height: usize, width: usize)
     let y = cam.narrow(1, 1, 1)?;
     let z = cam.narrow(1, 2, 1)?.maximum(MIN_PROJECTED_DEPTH)?;
     let uv = Tensor::cat(&[&(x / &z)?, &(y / &z)?], 1)?; // [B, 2, N]
-    uv.transpose(1, 2)?.contiguous()?.reshape((b, height, width, 2))
+    uv.transpose(1, 2)?
+        .contiguous()?
+        .reshape((b, height, width, 2))
 }
 
 /// 1.0 where the sample point is inside `[0, W−1] × [0, H−1]`, as `[B, 1, Ho, Wo]` (constant).
@@ -160,10 +178,14 @@ fn validity_mask(coords: &Tensor, height: usize, width: usize) -> Result<Tensor>
     let c = coords.detach();
     let x = c.narrow(3, 0, 1)?;
     let y = c.narrow(3, 1, 1)?;
-    let inside = (x.ge(0.0)? * x.le((width as f64) - 1.0)?)?;
-    let inside = (inside * y.ge(0.0)?)?;
-    let inside = (inside * y.le((height as f64) - 1.0)?)?;
-    inside.to_dtype(coords.dtype())?.permute((0, 3, 1, 2))?.contiguous()
+    let tol = VALID_TOLERANCE_PX;
+    let inside = (x.ge(-tol)? * x.le((width as f64) - 1.0 + tol)?)?;
+    let inside = (inside * y.ge(-tol)?)?;
+    let inside = (inside * y.le((height as f64) - 1.0 + tol)?)?;
+    inside
+        .to_dtype(coords.dtype())?
+        .permute((0, 3, 1, 2))?
+        .contiguous()
 }
 
 fn check_sample_inputs(image: &Tensor, coords: &Tensor) -> Result<([usize; 4], [usize; 4])> {
@@ -172,7 +194,11 @@ fn check_sample_inputs(image: &Tensor, coords: &Tensor) -> Result<([usize; 4], [
     let di = dims_n::<4>("image", image, "[B, C, H, W]")?;
     let dc = dims_n::<4>("coords", coords, "[B, H, W, 2]")?;
     if dc[3] != 2 || dc[0] != di[0] {
-        bail!("coords: expected shape [{}, H, W, 2], got {:?}", di[0], coords.dims());
+        bail!(
+            "coords: expected shape [{}, H, W, 2], got {:?}",
+            di[0],
+            coords.dims()
+        );
     }
     if image.device().location() != coords.device().location() {
         bail!("image and coords are on different devices");
@@ -275,11 +301,17 @@ pub fn inverse_warp_with_source_k(
     let [b, _, _, _] = dims_n::<4>("source", source, "[B, C, H, W]")?;
     let [bd, one, h, w] = dims_n::<4>("target_depth", target_depth, "[B, 1, H, W]")?;
     if bd != b || one != 1 {
-        bail!("target_depth: expected shape [{b}, 1, H, W], got {:?}", target_depth.dims());
+        bail!(
+            "target_depth: expected shape [{b}, 1, H, W], got {:?}",
+            target_depth.dims()
+        );
     }
     let [bt, r, c] = dims_n::<3>("t_tgt_to_src", t_tgt_to_src, "[B, 4, 4]")?;
     if (bt, r, c) != (b, 4, 4) {
-        bail!("t_tgt_to_src: expected shape [{b}, 4, 4], got {:?}", t_tgt_to_src.dims());
+        bail!(
+            "t_tgt_to_src: expected shape [{b}, 4, 4], got {:?}",
+            t_tgt_to_src.dims()
+        );
     }
     for (name, k) in [("k_tgt", k_tgt), ("k_src", k_src)] {
         let [bk, r, c] = dims_n::<3>(name, k, "[B, 3, 3]")?;
@@ -297,7 +329,10 @@ pub fn inverse_warp_with_source_k(
     let proj = k_src.contiguous()?.matmul(&rt)?;
     let coords = cam_to_pixel(&points, &proj, h, w)?;
     let s = bilinear_sample(source, &coords)?;
-    Ok(WarpOutput { warped: s.sampled, valid: s.valid })
+    Ok(WarpOutput {
+        warped: s.sampled,
+        valid: s.valid,
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -376,7 +411,10 @@ fn contiguous_slice<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> Result
 fn dims4(layout: &Layout, what: &str) -> Result<[usize; 4]> {
     match <[usize; 4]>::try_from(layout.shape().dims()) {
         Ok(d) => Ok(d),
-        Err(_) => bail!("bilinear sampler: {what} must have rank 4, got {:?}", layout.shape()),
+        Err(_) => bail!(
+            "bilinear sampler: {what} must have rank 4, got {:?}",
+            layout.shape()
+        ),
     }
 }
 
@@ -387,25 +425,28 @@ fn sample_fwd<T: Real>(img: &[T], coords: &[T], di: [usize; 4], dc: [usize; 4]) 
     let [_, c, hi, wi] = di;
     let [_, ho, wo, _] = dc;
     let mut out = vec![T::from_f64(0.0); di[0] * c * ho * wo];
-    out.par_chunks_mut(wo.max(1)).enumerate().for_each(|(k, row_out)| {
-        let bi = k / (c * ho);
-        let ci = (k / ho) % c;
-        let row = k % ho;
-        let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
-        let crow = &coords[(bi * ho + row) * wo * 2..(bi * ho + row + 1) * wo * 2];
-        for (col, o) in row_out.iter_mut().enumerate() {
-            let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi) else {
-                continue;
-            };
-            let mut acc = 0.0;
-            for j in 0..4 {
-                if let Some(idx) = t.index[j] {
-                    acc += t.weight[j] * plane[idx].to_f64();
+    out.par_chunks_mut(wo.max(1))
+        .enumerate()
+        .for_each(|(k, row_out)| {
+            let bi = k / (c * ho);
+            let ci = (k / ho) % c;
+            let row = k % ho;
+            let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
+            let crow = &coords[(bi * ho + row) * wo * 2..(bi * ho + row + 1) * wo * 2];
+            for (col, o) in row_out.iter_mut().enumerate() {
+                let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi)
+                else {
+                    continue;
+                };
+                let mut acc = 0.0;
+                for j in 0..4 {
+                    if let Some(idx) = t.index[j] {
+                        acc += t.weight[j] * plane[idx].to_f64();
+                    }
                 }
+                *o = T::from_f64(acc);
             }
-            *o = T::from_f64(acc);
-        }
-    });
+        });
     out
 }
 
@@ -414,7 +455,13 @@ impl CustomOp2 for BilinearSample {
         "bilinear-sample"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let di = dims4(l1, "image")?;
         let dc = dims4(l2, "coords")?;
         let out_shape = Shape::from((di[0], di[1], dc[1], dc[2]));
@@ -436,10 +483,22 @@ impl CustomOp2 for BilinearSample {
         Ok((out, out_shape))
     }
 
-    fn bwd(&self, image: &Tensor, coords: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        image: &Tensor,
+        coords: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let [_, _, hi, wi] = dims_n::<4>("image", image, "[B, C, H, W]")?;
         let grad_res = grad_res.contiguous()?;
-        let grad_image = grad_res.apply_op2_no_bwd(coords, &BilinearGradImage { height: hi, width: wi })?;
+        let grad_image = grad_res.apply_op2_no_bwd(
+            coords,
+            &BilinearGradImage {
+                height: hi,
+                width: wi,
+            },
+        )?;
         let grad_coords = image.apply_op3_no_bwd(coords, &grad_res, &BilinearGradCoords)?;
         Ok((Some(grad_image), Some(grad_coords)))
     }
@@ -456,29 +515,31 @@ fn grad_image<T: Real>(grad: &[T], coords: &[T], dg: [usize; 4], hi: usize, wi: 
     let [b, c, ho, wo] = dg;
     let mut out = vec![T::from_f64(0.0); b * c * hi * wi];
     // One task per (batch, channel) plane: each owns its output, so the scatter needs no locks.
-    out.par_chunks_mut((hi * wi).max(1)).enumerate().for_each(|(k, plane)| {
-        let bi = k / c;
-        let g = &grad[k * ho * wo..(k + 1) * ho * wo];
-        let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
-        let mut acc = vec![0.0f64; hi * wi];
-        for p in 0..ho * wo {
-            let gv = g[p].to_f64();
-            if gv == 0.0 {
-                continue;
-            }
-            let Some(t) = taps(cb[2 * p].to_f64(), cb[2 * p + 1].to_f64(), hi, wi) else {
-                continue;
-            };
-            for j in 0..4 {
-                if let Some(idx) = t.index[j] {
-                    acc[idx] += t.weight[j] * gv;
+    out.par_chunks_mut((hi * wi).max(1))
+        .enumerate()
+        .for_each(|(k, plane)| {
+            let bi = k / c;
+            let g = &grad[k * ho * wo..(k + 1) * ho * wo];
+            let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
+            let mut acc = vec![0.0f64; hi * wi];
+            for p in 0..ho * wo {
+                let gv = g[p].to_f64();
+                if gv == 0.0 {
+                    continue;
+                }
+                let Some(t) = taps(cb[2 * p].to_f64(), cb[2 * p + 1].to_f64(), hi, wi) else {
+                    continue;
+                };
+                for j in 0..4 {
+                    if let Some(idx) = t.index[j] {
+                        acc[idx] += t.weight[j] * gv;
+                    }
                 }
             }
-        }
-        for (o, v) in plane.iter_mut().zip(acc) {
-            *o = T::from_f64(v);
-        }
-    });
+            for (o, v) in plane.iter_mut().zip(acc) {
+                *o = T::from_f64(v);
+            }
+        });
     out
 }
 
@@ -487,7 +548,13 @@ impl CustomOp2 for BilinearGradImage {
         "bilinear-sample-grad-image"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let dg = dims4(l1, "output gradient")?;
         let shape = Shape::from((dg[0], dg[1], self.height, self.width));
         let out = match (s1, s2) {
@@ -514,30 +581,40 @@ impl CustomOp2 for BilinearGradImage {
 /// Backward to the coordinates: `(image, coords, grad_out)` → `[B,Ho,Wo,2]`.
 struct BilinearGradCoords;
 
-fn grad_coords<T: Real>(img: &[T], coords: &[T], grad: &[T], di: [usize; 4], dc: [usize; 4]) -> Vec<T> {
+fn grad_coords<T: Real>(
+    img: &[T],
+    coords: &[T],
+    grad: &[T],
+    di: [usize; 4],
+    dc: [usize; 4],
+) -> Vec<T> {
     let [_, c, hi, wi] = di;
     let [b, ho, wo, _] = dc;
     let mut out = vec![T::from_f64(0.0); b * ho * wo * 2];
-    out.par_chunks_mut((wo * 2).max(1)).enumerate().for_each(|(k, row_out)| {
-        let bi = k / ho;
-        let row = k % ho;
-        let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
-        for col in 0..wo {
-            let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi) else {
-                continue;
-            };
-            let (mut gx, mut gy) = (0.0, 0.0);
-            for ci in 0..c {
-                let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
-                let g = grad[((bi * c + ci) * ho + row) * wo + col].to_f64();
-                let v: [f64; 4] = std::array::from_fn(|j| t.index[j].map_or(0.0, |i| plane[i].to_f64()));
-                gx += g * ((1.0 - t.b) * (v[1] - v[0]) + t.b * (v[3] - v[2]));
-                gy += g * ((1.0 - t.a) * (v[2] - v[0]) + t.a * (v[3] - v[1]));
+    out.par_chunks_mut((wo * 2).max(1))
+        .enumerate()
+        .for_each(|(k, row_out)| {
+            let bi = k / ho;
+            let row = k % ho;
+            let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
+            for col in 0..wo {
+                let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi)
+                else {
+                    continue;
+                };
+                let (mut gx, mut gy) = (0.0, 0.0);
+                for ci in 0..c {
+                    let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
+                    let g = grad[((bi * c + ci) * ho + row) * wo + col].to_f64();
+                    let v: [f64; 4] =
+                        std::array::from_fn(|j| t.index[j].map_or(0.0, |i| plane[i].to_f64()));
+                    gx += g * ((1.0 - t.b) * (v[1] - v[0]) + t.b * (v[3] - v[2]));
+                    gy += g * ((1.0 - t.a) * (v[2] - v[0]) + t.a * (v[3] - v[1]));
+                }
+                row_out[2 * col] = T::from_f64(gx);
+                row_out[2 * col + 1] = T::from_f64(gy);
             }
-            row_out[2 * col] = T::from_f64(gx);
-            row_out[2 * col + 1] = T::from_f64(gy);
-        }
-    });
+        });
     out
 }
 
@@ -559,20 +636,24 @@ impl CustomOp3 for BilinearGradCoords {
         let dc = dims4(l2, "coords")?;
         let shape = Shape::from((dc[0], dc[1], dc[2], 2));
         let out = match (s1, s2, s3) {
-            (CpuStorage::F32(i), CpuStorage::F32(c), CpuStorage::F32(g)) => f32::into_storage(grad_coords(
-                contiguous_slice(i, l1, "image")?,
-                contiguous_slice(c, l2, "coords")?,
-                contiguous_slice(g, l3, "output gradient")?,
-                di,
-                dc,
-            )),
-            (CpuStorage::F64(i), CpuStorage::F64(c), CpuStorage::F64(g)) => f64::into_storage(grad_coords(
-                contiguous_slice(i, l1, "image")?,
-                contiguous_slice(c, l2, "coords")?,
-                contiguous_slice(g, l3, "output gradient")?,
-                di,
-                dc,
-            )),
+            (CpuStorage::F32(i), CpuStorage::F32(c), CpuStorage::F32(g)) => {
+                f32::into_storage(grad_coords(
+                    contiguous_slice(i, l1, "image")?,
+                    contiguous_slice(c, l2, "coords")?,
+                    contiguous_slice(g, l3, "output gradient")?,
+                    di,
+                    dc,
+                ))
+            }
+            (CpuStorage::F64(i), CpuStorage::F64(c), CpuStorage::F64(g)) => {
+                f64::into_storage(grad_coords(
+                    contiguous_slice(i, l1, "image")?,
+                    contiguous_slice(c, l2, "coords")?,
+                    contiguous_slice(g, l3, "output gradient")?,
+                    di,
+                    dc,
+                ))
+            }
             _ => bail!("bilinear sampler backward: mixed dtypes"),
         };
         Ok((out, shape))

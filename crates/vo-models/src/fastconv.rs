@@ -1,9 +1,12 @@
 //! Fast CPU `conv2d` / `conv_transpose2d` with correct gradients (issue 8; CANDLE_NOTES.md "Cost").
 //!
-//! Both are an im2col / col2im `CustomOp1` (hand-written, rayon-parallel over (batch, channel)
-//! planes) around a stock batched `matmul`, so candle's fast gemm does the arithmetic and autograd
-//! differentiates the product. im2col's backward is col2im and vice versa, which also removes the
-//! stock stride-2 odd-parity backward failure: every H/W parity works at every stride.
+//! Each is one fused `CustomOp3` on (input, weight, bias) whose own backward calls the adjoint
+//! kernels: a conv is, per image, `W · im2col(x)`; its input gradient is `col2im(Wᵀ · g)` (which
+//! is also the transposed conv's forward) and its weight gradient `Σ_b g_b · im2col(x_b)ᵀ`.
+//! im2col / col2im are hand-written and rayon-parallel over channels, built in cache-sized
+//! chunks of output rows, and the products go straight to candle's gemm (no copies, no
+//! full-batch column tensor, no autograd temporaries). Every H/W parity works at every stride,
+//! unlike the stock stride-2 backward. f32 and f64 on CPU; other devices/dtypes are errors.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{
@@ -11,6 +14,7 @@ use candle_core::{
     WithDType,
 };
 use rayon::prelude::*;
+use std::ops::Range;
 
 /// Geometry shared by im2col and col2im: image `[B, C, H, W]` <-> columns `[B, C·kh·kw, ho·wo]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -25,15 +29,13 @@ struct Geom {
     padding: usize,
     ho: usize,
     wo: usize,
+    /// Target element count of one column chunk (tests shrink it to exercise chunking).
+    chunk: usize,
 }
 
 impl Geom {
     fn image_len(&self) -> usize {
         self.h * self.w
-    }
-
-    fn cols_len(&self) -> usize {
-        self.kh * self.kw * self.ho * self.wo
     }
 
     fn image_shape(&self) -> Shape {
@@ -59,15 +61,14 @@ impl Geom {
     }
 }
 
-/// Unfolds one `[H, W]` plane into its `kh·kw` rows of `ho·wo` columns.
-fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], dst: &mut [T]) {
-    let l = g.ho * g.wo;
+/// Unfolds output rows `rows` of one `[H, W]` plane into `kh·kw` rows of `rows.len()·wo` columns.
+fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut [T]) {
+    let lc = rows.len() * g.wo;
     for i in 0..g.kh {
         for j in 0..g.kw {
-            let row = &mut dst[(i * g.kw + j) * l..(i * g.kw + j + 1) * l];
+            let row = &mut dst[(i * g.kw + j) * lc..(i * g.kw + j + 1) * lc];
             let (lo, hi) = g.valid_cols(j);
-            for oh in 0..g.ho {
-                let out = &mut row[oh * g.wo..(oh + 1) * g.wo];
+            for (out, oh) in row.chunks_mut(g.wo).zip(rows.clone()) {
                 let Some(ih) = g.input_row(oh, i) else {
                     out.fill(T::zero());
                     continue;
@@ -93,24 +94,23 @@ fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], dst: &mut [T]) {
     }
 }
 
-/// Folds `kh·kw` rows of `ho·wo` columns onto one `[H, W]` plane filled with `init`, summing overlaps.
-fn col2im_plane<T: WithDType>(g: &Geom, src: &[T], init: T, dst: &mut [T]) {
-    dst.fill(init);
-    let l = g.ho * g.wo;
+/// Adds `kh·kw` rows of `rows.len()·wo` columns (output rows `rows`) onto one `[H, W]` plane.
+fn col2im_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut [T]) {
+    let lc = rows.len() * g.wo;
     for i in 0..g.kh {
         for j in 0..g.kw {
-            let row = &src[(i * g.kw + j) * l..(i * g.kw + j + 1) * l];
+            let row = &src[(i * g.kw + j) * lc..(i * g.kw + j + 1) * lc];
             let (lo, hi) = g.valid_cols(j);
             if lo >= hi {
                 continue;
             }
             let first = lo * g.stride + j - g.padding;
-            for oh in 0..g.ho {
+            for (col_row, oh) in row.chunks(g.wo).zip(rows.clone()) {
                 let Some(ih) = g.input_row(oh, i) else {
                     continue;
                 };
                 let dst_row = &mut dst[ih * g.w..(ih + 1) * g.w];
-                let col = &row[oh * g.wo + lo..oh * g.wo + hi];
+                let col = &col_row[lo..hi];
                 if g.stride == 1 {
                     for (d, v) in dst_row[first..first + hi - lo].iter_mut().zip(col) {
                         *d += *v;
@@ -136,6 +136,25 @@ fn contiguous_slice<'a, T: WithDType>(
     Ok(&storage.as_slice::<T>()?[start..end])
 }
 
+/// Columns are built in chunks of about this many elements (4 MiB of f32), so that im2col's
+/// output is still in cache when gemm reads it.
+const COLS_CHUNK: usize = 1 << 20;
+
+#[cfg(test)]
+thread_local! {
+    /// Test override of [`COLS_CHUNK`].
+    static TEST_CHUNK: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+}
+
+/// The chunk size in force: [`COLS_CHUNK`], or a test's override.
+fn cols_chunk() -> usize {
+    #[cfg(test)]
+    if let Some(c) = TEST_CHUNK.with(|c| c.get()) {
+        return c;
+    }
+    COLS_CHUNK
+}
+
 /// A strided read-only matrix view for gemm.
 #[derive(Clone, Copy)]
 struct MatRef<'a, T> {
@@ -157,6 +176,17 @@ impl<'a, T> MatRef<'a, T> {
         }
     }
 
+    /// Columns `off..off + cols` of a row-major matrix whose rows are `rs` long.
+    fn sub(data: &'a [T], rows: usize, cols: usize, rs: usize, off: usize) -> Self {
+        Self {
+            data: &data[off..],
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        }
+    }
+
     fn t(self) -> Self {
         Self {
             data: self.data,
@@ -174,11 +204,18 @@ impl<'a, T> MatRef<'a, T> {
     }
 }
 
-/// `dst (row-major m×n) = [dst +] lhs · rhs` with candle's gemm, threaded over rayon's pool.
-fn gemm_into<T: WithDType>(dst: &mut [T], accumulate: bool, lhs: MatRef<T>, rhs: MatRef<T>) {
+/// `dst (m×n, rows dst_rs apart) = [dst +] lhs · rhs` with candle's gemm on rayon's pool.
+fn gemm_into<T: WithDType>(
+    dst: &mut [T],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: MatRef<T>,
+    rhs: MatRef<T>,
+) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    let dst_fits = m == 0 || n == 0 || ((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs);
     assert!(
-        rhs.rows == k && dst.len() == m * n && lhs.fits() && rhs.fits(),
+        rhs.rows == k && dst_fits && lhs.fits() && rhs.fits(),
         "gemm_into shapes"
     );
     if m == 0 || n == 0 {
@@ -186,7 +223,9 @@ fn gemm_into<T: WithDType>(dst: &mut [T], accumulate: bool, lhs: MatRef<T>, rhs:
     }
     if k == 0 {
         if !accumulate {
-            dst.fill(T::zero());
+            dst.chunks_mut(dst_rs)
+                .take(m)
+                .for_each(|r| r[..n].fill(T::zero()));
         }
         return;
     }
@@ -205,7 +244,7 @@ fn gemm_into<T: WithDType>(dst: &mut [T], accumulate: bool, lhs: MatRef<T>, rhs:
             k,
             dst.as_mut_ptr(),
             1,
-            n as isize,
+            dst_rs as isize,
             accumulate,
             lhs.data.as_ptr(),
             lhs.cs as isize,
@@ -237,31 +276,60 @@ impl Geom {
         self.ho * self.wo
     }
 
-    /// The `[K, L]` columns of one image, borrowing the image when im2col is the identity.
-    fn columns<'a, T: WithDType>(&self, img: &'a [T], buf: &'a mut [T]) -> &'a [T] {
-        if self.is_identity() {
-            return img;
-        }
-        buf.par_chunks_mut(self.cols_len().max(1))
-            .zip(img.par_chunks(self.image_len().max(1)))
-            .for_each(|(out, plane)| im2col_plane(self, plane, out));
-        buf
+    /// Output-row chunks whose columns stay cache-sized (about `chunk` elements).
+    fn row_chunks(&self) -> Vec<Range<usize>> {
+        let per = if self.is_identity() {
+            self.ho.max(1)
+        } else {
+            (self.chunk / (self.k() * self.wo).max(1)).clamp(1, self.ho.max(1))
+        };
+        (0..self.ho)
+            .step_by(per)
+            .map(|r| r..(r + per).min(self.ho))
+            .collect()
     }
 
-    /// Folds `[K, L]` columns onto one image whose planes start at `init[c]`.
-    fn fold<T: WithDType>(&self, cols: &[T], init: &[T], img: &mut [T]) {
+    /// The `[K, rows·wo]` columns of output rows `rows` of one image (the image itself if 1x1).
+    fn columns<'a, T: WithDType>(
+        &self,
+        img: &'a [T],
+        rows: Range<usize>,
+        buf: &'a mut [T],
+    ) -> MatRef<'a, T> {
+        let lc = rows.len() * self.wo;
+        if self.is_identity() {
+            return MatRef::sub(img, self.k(), lc, self.l(), rows.start * self.wo);
+        }
+        let kk = self.kh * self.kw;
+        let buf = &mut buf[..self.k() * lc];
+        buf.par_chunks_mut((kk * lc).max(1))
+            .zip(img.par_chunks(self.image_len().max(1)))
+            .for_each(|(out, plane)| im2col_plane(self, plane, rows.clone(), out));
+        MatRef::row_major(buf, self.k(), lc)
+    }
+
+    /// Adds the `[K, rows·wo]` columns of output rows `rows` onto one image.
+    fn fold<T: WithDType>(&self, cols: &[T], rows: Range<usize>, img: &mut [T]) {
+        let kk_lc = self.kh * self.kw * rows.len() * self.wo;
         img.par_chunks_mut(self.image_len().max(1))
-            .zip(cols.par_chunks(self.cols_len().max(1)))
-            .zip(init.par_iter())
-            .for_each(|((plane, col), &v)| col2im_plane(self, col, v, plane));
+            .zip(cols.par_chunks(kk_lc.max(1)))
+            .for_each(|(plane, col)| col2im_plane(self, col, rows.clone(), plane));
     }
 
     fn cols_buffer<T: WithDType>(&self) -> Vec<T> {
         if self.is_identity() {
             Vec::new()
         } else {
-            vec![T::zero(); self.k() * self.l()]
+            let rows = self.row_chunks().first().map_or(0, |r| r.len());
+            vec![T::zero(); self.k() * rows * self.wo]
         }
+    }
+}
+
+/// Fills each `len`-long run of `dst` (one per channel, repeating over the batch) with its bias.
+fn fill_bias<T: WithDType>(dst: &mut [T], len: usize, bias: &[T]) {
+    for (run, &v) in dst.chunks_mut(len.max(1)).zip(bias.iter().cycle()) {
+        run.fill(v);
     }
 }
 
@@ -269,22 +337,18 @@ impl Geom {
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
     let (k, l) = (g.k(), g.l());
     let mut out = vec![T::zero(); g.batch * m * l];
+    fill_bias(&mut out, l, bias);
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
     for (out_b, img_b) in out
         .chunks_mut((m * l).max(1))
         .zip(img.chunks(img_len.max(1)))
     {
-        for (row, &v) in out_b.chunks_mut(l.max(1)).zip(bias) {
-            row.fill(v);
+        for rows in g.row_chunks() {
+            let off = rows.start * g.wo;
+            let cols = g.columns(img_b, rows, &mut buf);
+            gemm_into(&mut out_b[off..], l, true, MatRef::row_major(w, m, k), cols);
         }
-        let cols = g.columns(img_b, &mut buf);
-        gemm_into(
-            out_b,
-            true,
-            MatRef::row_major(w, m, k),
-            MatRef::row_major(cols, k, l),
-        );
     }
     out
 }
@@ -294,21 +358,22 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
     let mut out = vec![T::zero(); g.batch * img_len];
+    fill_bias(&mut out, g.image_len(), bias);
     let mut buf = g.cols_buffer::<T>();
+    let wt = MatRef::row_major(w, m, k).t();
     for (img_b, src_b) in out
         .chunks_mut(img_len.max(1))
         .zip(src.chunks((m * l).max(1)))
     {
-        let wt = MatRef::row_major(w, m, k).t();
-        let src_b = MatRef::row_major(src_b, m, l);
         if g.is_identity() {
-            for (row, &v) in img_b.chunks_mut(l.max(1)).zip(bias) {
-                row.fill(v);
-            }
-            gemm_into(img_b, true, wt, src_b);
-        } else {
-            gemm_into(&mut buf, false, wt, src_b);
-            g.fold(&buf, bias, img_b);
+            gemm_into(img_b, l, true, wt, MatRef::row_major(src_b, m, l));
+            continue;
+        }
+        for rows in g.row_chunks() {
+            let lc = rows.len() * g.wo;
+            let src_c = MatRef::sub(src_b, m, lc, l, rows.start * g.wo);
+            gemm_into(&mut buf[..k * lc], lc, false, wt, src_c);
+            g.fold(&buf[..k * lc], rows, img_b);
         }
     }
     out
@@ -321,13 +386,17 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
     for (src_b, img_b) in src.chunks((m * l).max(1)).zip(img.chunks(img_len.max(1))) {
-        let cols = g.columns(img_b, &mut buf);
-        gemm_into(
-            &mut out,
-            true,
-            MatRef::row_major(src_b, m, l),
-            MatRef::row_major(cols, k, l).t(),
-        );
+        for rows in g.row_chunks() {
+            let (lc, off) = (rows.len() * g.wo, rows.start * g.wo);
+            let cols = g.columns(img_b, rows, &mut buf);
+            gemm_into(
+                &mut out,
+                k,
+                true,
+                MatRef::sub(src_b, m, lc, l, off),
+                cols.t(),
+            );
+        }
     }
     out
 }
@@ -631,6 +700,7 @@ pub fn conv2d(
         padding,
         ho: (h + 2 * padding - kh) / stride + 1,
         wo: (w + 2 * padding - kw) / stride + 1,
+        chunk: cols_chunk(),
     };
     let bias = bias_or_zeros(OP, bias, cout, x)?;
     let op = FusedConv {
@@ -686,6 +756,7 @@ pub fn conv_transpose2d(
         padding,
         ho: h,
         wo: w,
+        chunk: cols_chunk(),
     };
     let bias = bias_or_zeros(OP, bias, cout, x)?;
     let op = FusedConv {
@@ -1010,14 +1081,13 @@ mod tests {
         let w2 = Var::from_tensor(&rand_tensor(&mut rng, &[3, 4, 3, 3], DType::F64)).unwrap();
         let w3 = Var::from_tensor(&rand_tensor(&mut rng, &[3, 2, 3, 3], DType::F64)).unwrap();
         let run = |fast: bool| -> Vec<Tensor> {
-            let (h1, h2, h3) = if fast {
+            let h3 = if fast {
                 let h1 = conv2d(&x, w1.as_tensor(), None, 2, 1)
                     .unwrap()
                     .relu()
                     .unwrap();
                 let h2 = conv2d(&h1, w2.as_tensor(), None, 1, 1).unwrap();
-                let h3 = conv_transpose2d(&h2, w3.as_tensor(), None, 2, 1, 1).unwrap();
-                (h1, h2, h3)
+                conv_transpose2d(&h2, w3.as_tensor(), None, 2, 1, 1).unwrap()
             } else {
                 let h1 = x
                     .conv2d(w1.as_tensor(), 1, 2, 1, 1)
@@ -1025,13 +1095,14 @@ mod tests {
                     .relu()
                     .unwrap();
                 let h2 = h1.conv2d(w2.as_tensor(), 1, 1, 1, 1).unwrap();
-                let h3 = h2.conv_transpose2d(w3.as_tensor(), 1, 1, 2, 1).unwrap();
-                (h1, h2, h3)
+                h2.conv_transpose2d(w3.as_tensor(), 1, 1, 2, 1).unwrap()
             };
-            let _ = (h1, h2);
             let loss = h3.sqr().unwrap().sum_all().unwrap();
             let g = loss.backward().unwrap();
-            assert!(g.get(&x).is_none(), "a constant input got a gradient");
+            // Stock conv computes it anyway; the fast path skips the wasted work.
+            if fast {
+                assert!(g.get(&x).is_none(), "a constant input got a gradient");
+            }
             [&w1, &w2, &w3]
                 .iter()
                 .map(|w| g.get(w.as_tensor()).unwrap().clone())
@@ -1042,6 +1113,65 @@ mod tests {
             let e = rel_err(a, b);
             assert!(e < 1e-10, "layer {i}: weight grad rel err {e}");
         }
+    }
+
+    #[test]
+    fn one_row_column_chunks_match_stock() {
+        // Production chunks only split large layers; one output row per chunk here runs the
+        // chunked im2col / col2im / gemm offsets on small tensors.
+        TEST_CHUNK.with(|c| c.set(Some(1)));
+        let mut rng = Pcg32::new(12, 1);
+        for &(h, w, k, stride, padding) in &[(9, 13, 3, 1, 1), (8, 10, 5, 2, 2), (7, 9, 1, 2, 0)] {
+            let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F64);
+            let wt = rand_tensor(&mut rng, &[4, 3, k, k], DType::F64);
+            let b = rand_tensor(&mut rng, &[4], DType::F64);
+            let f = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                conv2d(x, w, Some(b), stride, padding).unwrap()
+            };
+            let r = rand_tensor(&mut rng, f(&x, &wt, &b).dims(), DType::F64);
+            let stock = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                x.conv2d(w, padding, stride, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                    .unwrap()
+            };
+            let what = format!("conv h{h} w{w} k{k} s{stride} p{padding}");
+            assert!(
+                rel_err(&f(&x, &wt, &b), &stock(&x, &wt, &b)) < 1e-12,
+                "{what}"
+            );
+            let (gf, gs) = (
+                grads_of(f, &x, &wt, &b, &r),
+                grads_of(stock, &x, &wt, &b, &r),
+            );
+            assert_grads_close(&gf, &gs, 1e-10, &what);
+        }
+        for &(h, w, k, padding, op) in &[(4, 7, 3, 1, 1), (5, 6, 4, 1, 0)] {
+            let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F64);
+            let wt = rand_tensor(&mut rng, &[3, 2, k, k], DType::F64);
+            let b = rand_tensor(&mut rng, &[2], DType::F64);
+            let f = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                conv_transpose2d(x, w, Some(b), 2, padding, op).unwrap()
+            };
+            let stock = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                x.conv_transpose2d(w, padding, op, 2, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, 2, 1, 1)).unwrap())
+                    .unwrap()
+            };
+            let r = rand_tensor(&mut rng, f(&x, &wt, &b).dims(), DType::F64);
+            let what = format!("deconv h{h} w{w} k{k} p{padding} op{op}");
+            assert!(
+                rel_err(&f(&x, &wt, &b), &stock(&x, &wt, &b)) < 1e-12,
+                "{what}"
+            );
+            let (gf, gs) = (
+                grads_of(f, &x, &wt, &b, &r),
+                grads_of(stock, &x, &wt, &b, &r),
+            );
+            assert_grads_close(&gf, &gs, 1e-10, &what);
+        }
+        TEST_CHUNK.with(|c| c.set(None));
     }
 
     fn err_of(r: Result<Tensor>) -> String {

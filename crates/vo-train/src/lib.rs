@@ -9,8 +9,10 @@
 //! - `validation`: snippet ATE on a held-out sequence (native or chained 3-frame poses) — §7.
 
 pub mod amsgrad;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod inference;
 pub mod losses;
 pub mod run;
 pub mod rundir;

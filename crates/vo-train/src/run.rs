@@ -14,7 +14,7 @@ use crate::config::TrainConfig;
 use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
 use crate::trainer::{Result, TrainError, TrainState, Trainer};
-use crate::validation::{validate, ValidationResult};
+use crate::validation::{check_validation_data, validate, ValidationResult};
 
 /// Where a run starts from.
 #[derive(Debug, Clone)]
@@ -86,19 +86,13 @@ fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
 /// Runs (or resumes) training to the configured number of steps.
 pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
     let root = &opts.run_dir;
-    let (mut trainer, mut run, next_batch) = match &opts.start {
+    // Everything that can fail on user input (config, data, model) is checked before the run
+    // directory is created, so a failed start leaves nothing behind.
+    let (mut trainer, next_batch, resume_step) = match &opts.start {
         RunStart::New(config) => {
             let config = (**config).clone();
             config.validate()?;
-            if config.data_root.is_none() {
-                return Err(TrainError::Resume {
-                    path: root.clone(),
-                    msg: "the configuration has no data_root".into(),
-                });
-            }
-            let run = RunDir::create(root, &config.to_json())?;
-            let trainer = Trainer::new(config, opts.device.clone())?;
-            (trainer, run, 0)
+            (Trainer::new(config, opts.device.clone())?, 0, None)
         }
         RunStart::Resume { steps } => {
             let mut ck = load_checkpoint::<TrainState>(root)?;
@@ -115,9 +109,7 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
                 ck.state.config.steps = *s;
             }
             let trainer = Trainer::from_checkpoint(&ck, opts.device.clone())?;
-            write_atomic(&root.join(CONFIG_FILE), trainer.config().to_json().as_bytes())?;
-            let run = RunDir::reopen(root, ck.state.step)?;
-            (trainer, run, ck.state.next_batch)
+            (trainer, ck.state.next_batch, Some(ck.state.step))
         }
     };
     let cfg = trainer.config().clone();
@@ -138,6 +130,16 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         next_batch,
         opts.device.clone(),
     )?;
+    if cfg.validate_every > 0 {
+        check_validation_data(&data_root, &cfg)?;
+    }
+    let mut run = match resume_step {
+        None => RunDir::create(root, &cfg.to_json())?,
+        Some(step) => {
+            write_atomic(&root.join(CONFIG_FILE), cfg.to_json().as_bytes())?;
+            RunDir::reopen(root, step)?
+        }
+    };
 
     let start_step = trainer.step();
     let pb = progress_bar(opts.progress, start_step, cfg.steps);

@@ -85,6 +85,20 @@ fn window_starts(n_frames: usize, window: usize, max: usize) -> Vec<usize> {
     (0..max).map(|i| i * (all - 1) / (max - 1).max(1)).collect()
 }
 
+/// Checks that the validation sequence exists and has GT poses (before a run starts).
+pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig) -> Result<()> {
+    let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
+    if seq.gt_poses().is_none() {
+        return Err(vinvalid(format!(
+            "sequence {} has no ground-truth poses ({}); choose another --validation-seq or \
+             --validate-every 0",
+            cfg.validation.sequence,
+            seq.poses_path().display()
+        )));
+    }
+    Ok(())
+}
+
 /// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
 pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
     let cfg = trainer.config();

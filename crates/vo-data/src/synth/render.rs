@@ -124,40 +124,88 @@ fn tile_lists(world: &World, cam: &Camera, rot: &Matrix3<f64>, o: &Vector3<f64>)
     (tx, tiles)
 }
 
-/// Renders the colour image and dense depth seen by a camera at `t_world_cam`.
+/// Surface identity of a sample (primitive and face), to find pixels on edges.
+fn surface_key(hit: &Option<Hit>) -> u64 {
+    match hit {
+        None => u64::MAX,
+        Some(h) => {
+            let q = |x: f64| ((x * 2.0).round() + 2.0) as u64;
+            ((h.prim as u64) << 8) | (q(h.normal[0]) * 25 + q(h.normal[1]) * 5 + q(h.normal[2]))
+        }
+    }
+}
+
+/// Renders the colour image and dense depth seen by a camera at `t_world_cam`. Depth is the
+/// pixel centre's; colour is anti-aliased by texture filtering everywhere and, on pixels whose
+/// neighbours see another surface, by averaging a rotated 4-sample pattern.
 pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Matrix4<f64>) -> Frame {
     let rot: Matrix3<f64> = t_world_cam.fixed_view::<3, 3>(0, 0).into_owned();
     let o = Vector3::new(t_world_cam[(0, 3)], t_world_cam[(1, 3)], t_world_cam[(2, 3)]);
     let (tx, tiles) = tile_lists(world, cam, &rot, &o);
     let (w, h) = (cam.width, cam.height);
-    let mut rgb = vec![0u8; w * h * 3];
-    let mut depth = vec![0u16; w * h];
     let pixel_angle = 1.0 / cam.fx.min(cam.fy);
     let oa = [o.x, o.y, o.z];
+    // One ray through image point (x, y); the candidates are those of pixel (u, v)'s tile,
+    // which were gathered with a one-pixel margin.
+    let sample = |x: f64, y: f64, u: usize, v: usize| -> (Rgb, Option<Hit>) {
+        let dw = rot * Vector3::new((x - cam.cx) / cam.fx, (y - cam.cy) / cam.fy, 1.0);
+        let d = [dw.x, dw.y, dw.z];
+        let len = dw.norm();
+        let cand = &tiles[(v / TILE) * tx + u / TILE];
+        // The camera ray has unit z in camera coordinates: its parameter is the depth.
+        let hit = world.trace(&oa, &d, MAX_DEPTH, cand);
+        let colour = match &hit {
+            Some(hit) => {
+                let dist = hit.t * len;
+                let n = hit.normal;
+                let cos = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
+                // A filter 1.5 pixels wide: sharp texture edges stay smooth enough to resample.
+                let fp = 1.5 * dist * pixel_angle / cos.max(0.04).sqrt();
+                shade(world.albedo(hit, fp), hit, dist)
+            }
+            None => sky(&[d[0] / len, d[1] / len, d[2] / len]),
+        };
+        (colour, hit)
+    };
+    let mut colour = vec![[0.0f32; 3]; w * h];
+    let mut keys = vec![0u64; w * h];
+    let mut depth = vec![0u16; w * h];
     for v in 0..h {
         for u in 0..w {
-            let dc = Vector3::new((u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy, 1.0);
-            let dw = rot * dc;
-            let d = [dw.x, dw.y, dw.z];
-            let len = dw.norm();
-            let cand = &tiles[(v / TILE) * tx + u / TILE];
-            // The camera ray has unit z in camera coordinates: its parameter is the depth.
-            let hit = world.trace(&oa, &d, MAX_DEPTH, cand);
-            let colour = match hit {
-                Some(hit) => {
-                    let dist = hit.t * len;
-                    let n = hit.normal;
-                    let cos = ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / len).abs();
-                    let fp = dist * pixel_angle / cos.max(0.04).sqrt();
-                    depth[v * w + u] = (hit.t * 256.0).round().clamp(1.0, 65535.0) as u16;
-                    shade(world.albedo(&hit, fp), &hit, dist)
+            let (c, hit) = sample(u as f64, v as f64, u, v);
+            let i = v * w + u;
+            colour[i] = c;
+            keys[i] = surface_key(&hit);
+            if let Some(hit) = hit {
+                depth[i] = (hit.t * 256.0).round().clamp(1.0, 65535.0) as u16;
+            }
+        }
+    }
+    const PATTERN: [(f64, f64); 4] = [(-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)];
+    let mut rgb = vec![0u8; w * h * 3];
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            let k = keys[i];
+            let edge = (u > 0 && keys[i - 1] != k)
+                || (u + 1 < w && keys[i + 1] != k)
+                || (v > 0 && keys[i - w] != k)
+                || (v + 1 < h && keys[i + w] != k);
+            let c = if edge {
+                let mut acc = [0.0f32; 3];
+                for &(dx, dy) in &PATTERN {
+                    let (s, _) = sample(u as f64 + dx, v as f64 + dy, u, v);
+                    for ch in 0..3 {
+                        acc[ch] += 0.25 * s[ch];
+                    }
                 }
-                None => sky(&[d[0] / len, d[1] / len, d[2] / len]),
+                acc
+            } else {
+                colour[i]
             };
-            let k = (v * w + u) * 3;
-            rgb[k] = to_byte(colour[0]);
-            rgb[k + 1] = to_byte(colour[1]);
-            rgb[k + 2] = to_byte(colour[2]);
+            rgb[3 * i] = to_byte(c[0]);
+            rgb[3 * i + 1] = to_byte(c[1]);
+            rgb[3 * i + 2] = to_byte(c[2]);
         }
     }
     Frame { rgb, depth }

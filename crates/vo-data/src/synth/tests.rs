@@ -107,10 +107,33 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
                 if valid[i] < 0.5 || depth.data[i] <= 0.0 {
                     continue;
                 }
+                if std::env::var("SYNTH_SMOOTH").is_ok() {
+                    let (y, x) = (i / w, i % w);
+                    if y == 0 || x == 0 || y + 1 == h || x + 1 == w { continue; }
+                    let mut lo = f32::MAX; let mut hi = 0.0f32;
+                    for dy in 0..3 { for dx in 0..3 { let d = depth.data[(y + dy - 1) * w + x + dx - 1]; lo = lo.min(d); hi = hi.max(d); } }
+                    if lo <= 0.0 || hi / lo > 1.05 { continue; }
+                }
                 for c in 0..3 {
                     let j = c * h * w + i;
                     warped_err += (tgt.data[j] - warped[j]).abs() as f64;
                     plain_err += (tgt.data[j] - src.data[j]).abs() as f64;
+                }
+            }
+            if let Ok(dump) = std::env::var("SYNTH_ERRMAP") {
+                if s.id == "03" && t == 4 {
+                    let mut img = vec![0u8; h * w * 3 * 3];
+                    for i in 0..h * w {
+                        for c in 0..3 {
+                            let j = c * h * w + i;
+                            let (y, x) = (i / w, i % w);
+                            img[(y * w + x) * 3 + c] = (tgt.data[j] * 255.0) as u8;
+                            img[((y + h) * w + x) * 3 + c] = (warped[j] * 255.0) as u8;
+                            let e = if valid[i] > 0.5 && depth.data[i] > 0.0 { (tgt.data[j] - warped[j]).abs() * 4.0 } else { 0.0 };
+                            img[((y + 2 * h) * w + x) * 3 + c] = (e.min(1.0) * 255.0) as u8;
+                        }
+                    }
+                    image::save_buffer(&dump, &img, w as u32, 3 * h as u32, image::ExtendedColorType::Rgb8).unwrap();
                 }
             }
             pairs += 1;
@@ -326,4 +349,13 @@ fn calibration_text_has_every_kitti_field() {
     // The velodyne x axis is the colour camera's z axis and the offset has no z component.
     let t = t_cam2_cam0() * t_cam0_velo();
     assert_eq!(t.fixed_view::<1, 4>(2, 0).into_owned(), nalgebra::RowVector4::new(1.0, 0.0, 0.0, 0.0));
+}
+
+#[test]
+fn zz_debug_dump() {
+    if let Ok(p) = std::env::var("SYNTH_DUMP") {
+        let mut c = Preset::Tiny.config(0);
+        if std::env::var("SYNTH_DEMO").is_ok() { c = Preset::Demo.config(0); c.sequences.truncate(1); c.sequences[0].frames = 30; }
+        generate(Path::new(&p), &c, false).unwrap();
+    }
 }

@@ -125,7 +125,9 @@ pub(crate) fn ground(x: f32, y: f32, lat: f32, s: f32, fp: f32, seed: u32) -> Rg
     let n = fbm(x, y, seed, 6.0, 7, fp);
     let grain = fbm(x, y, seed ^ 0x55, 0.15, 3, fp);
     // Asphalt with patches and fine grain.
-    let g = 0.17 + 0.10 * n + 0.08 * grain;
+    // Repaired patches: darker tar with sharp-ish borders at metre scale.
+    let tar = smoothstep(0.04, 0.12, fbm(x, y, seed ^ 0x2f, 3.0, 3, fp));
+    let g = 0.18 + 0.16 * n + 0.10 * grain - 0.06 * tar;
     let mut asphalt = [g, g, g * 1.04];
     let lines = band(lat, -1.9, 0.075, fp)
         + band(lat, 5.3, 0.075, fp)
@@ -139,7 +141,7 @@ pub(crate) fn ground(x: f32, y: f32, lat: f32, s: f32, fp: f32, seed: u32) -> Rg
     // Verge: grass with dirt patches.
     let patch = smoothstep(-0.1, 0.15, fbm(x, y, seed ^ 0xa1, 10.0, 3, fp));
     let grass = mix([0.10, 0.19, 0.06], [0.27, 0.21, 0.13], patch);
-    let verge = offset(grass, 0.09 * n + 0.06 * grain);
+    let verge = offset(grass, 0.12 * n + 0.08 * grain);
     let w_asphalt = band(lat, 0.5, 5.1, fp);
     let w_paving = band(lat, -5.8, 1.2, fp) + band(lat, 6.8, 1.2, fp);
     let w_verge = (1.0 - w_asphalt - w_paving).max(0.0);

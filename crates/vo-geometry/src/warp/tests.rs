@@ -13,7 +13,10 @@ fn cpu() -> Device {
 fn random_tensor(rng: &mut Pcg32, shape: &[usize], lo: f64, hi: f64, dtype: DType) -> Tensor {
     let n: usize = shape.iter().product();
     let data: Vec<f64> = (0..n).map(|_| rng.range(lo, hi)).collect();
-    Tensor::from_vec(data, shape, &cpu()).unwrap().to_dtype(dtype).unwrap()
+    Tensor::from_vec(data, shape, &cpu())
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
 }
 
 /// A smooth image: a sum of low-frequency sinusoids per channel.
@@ -30,13 +33,19 @@ fn smooth_image(b: usize, c: usize, h: usize, w: usize, dtype: DType) -> Tensor 
             }
         }
     }
-    Tensor::from_vec(data, (b, c, h, w), &cpu()).unwrap().to_dtype(dtype).unwrap()
+    Tensor::from_vec(data, (b, c, h, w), &cpu())
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
 }
 
 fn intrinsics_batch(b: usize, fx: f64, fy: f64, cx: f64, cy: f64, dtype: DType) -> Tensor {
     let k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
     let data: Vec<f64> = (0..b).flat_map(|_| k).collect();
-    Tensor::from_vec(data, (b, 3, 3), &cpu()).unwrap().to_dtype(dtype).unwrap()
+    Tensor::from_vec(data, (b, 3, 3), &cpu())
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
@@ -55,7 +64,12 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 fn flat_f64(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }
 
 #[test]
@@ -119,8 +133,13 @@ fn pixel_to_cam_and_back_is_identity() {
     assert!((p[0][1][idx] - z * 0.5 / 3.0).abs() < 1e-14);
     assert!((p[0][2][idx] - z).abs() < 1e-14);
     // Project back with K·[I | 0]: integer pixel centres come back.
-    let eye = Tensor::eye(4, DType::F64, &cpu()).unwrap().narrow(0, 0, 3).unwrap();
-    let proj = k.matmul(&eye.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap()).unwrap();
+    let eye = Tensor::eye(4, DType::F64, &cpu())
+        .unwrap()
+        .narrow(0, 0, 3)
+        .unwrap();
+    let proj = k
+        .matmul(&eye.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap())
+        .unwrap();
     let uv = cam_to_pixel(&pts, &proj, h, w).unwrap();
     assert_eq!(uv.dims(), &[b, h, w, 2]);
     let uvf = flat_f64(&uv);
@@ -146,7 +165,10 @@ fn cam_to_pixel_clamps_depth() {
         .unsqueeze(0)
         .unwrap();
     let uv = flat_f64(&cam_to_pixel(&pts, &proj, 1, 1).unwrap());
-    assert_eq!(uv, vec![1.0 / MIN_PROJECTED_DEPTH, 2.0 / MIN_PROJECTED_DEPTH]);
+    assert_eq!(
+        uv,
+        vec![1.0 / MIN_PROJECTED_DEPTH, 2.0 / MIN_PROJECTED_DEPTH]
+    );
 }
 
 fn random_coords(rng: &mut Pcg32, b: usize, ho: usize, wo: usize, hi: usize, wi: usize) -> Tensor {
@@ -183,7 +205,9 @@ fn fused_sampler_matches_reference_forward_and_gradients() {
     let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
     for dtype in [DType::F64, DType::F32] {
         let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, dtype);
-        let coords = random_coords(&mut rng, b, ho, wo, hi, wi).to_dtype(dtype).unwrap();
+        let coords = random_coords(&mut rng, b, ho, wo, hi, wi)
+            .to_dtype(dtype)
+            .unwrap();
         let upstream = random_tensor(&mut rng, &[b, c, ho, wo], -1.0, 1.0, dtype);
         let (s1, gi1, gc1) = sampler_grads(bilinear_sample, &image, &coords, &upstream);
         let (s2, gi2, gc2) = sampler_grads(bilinear_sample_reference, &image, &coords, &upstream);
@@ -191,7 +215,11 @@ fn fused_sampler_matches_reference_forward_and_gradients() {
         assert_eq!(s1.dtype(), dtype);
         assert_eq!(gi1.dims(), image.dims());
         assert_eq!(gc1.dims(), coords.dims());
-        let (tol_fwd, tol) = if dtype == DType::F64 { (1e-12, 1e-12) } else { (1e-6, 1e-5) };
+        let (tol_fwd, tol) = if dtype == DType::F64 {
+            (1e-12, 1e-12)
+        } else {
+            (1e-6, 1e-5)
+        };
         assert!(max_abs_diff(&s1, &s2) <= tol_fwd, "forward {dtype:?}");
         assert!(max_abs_diff(&gi1, &gi2) <= tol, "image grad {dtype:?}");
         assert!(max_abs_diff(&gc1, &gc2) <= tol, "coords grad {dtype:?}");
@@ -207,8 +235,20 @@ fn fused_sampler_matches_reference_forward_and_gradients() {
 #[test]
 fn sampler_hand_computed_values_and_validity() {
     // 1×1×2×3 image [[0, 1, 2], [10, 11, 12]].
-    let image = Tensor::from_vec(vec![0.0f64, 1.0, 2.0, 10.0, 11.0, 12.0], (1, 1, 2, 3), &cpu()).unwrap();
-    let pts = [(0.5, 0.5), (2.0, 1.0), (2.5, 0.0), (-0.5, 0.0), (1.25, 0.75), (0.0, 0.0)];
+    let image = Tensor::from_vec(
+        vec![0.0f64, 1.0, 2.0, 10.0, 11.0, 12.0],
+        (1, 1, 2, 3),
+        &cpu(),
+    )
+    .unwrap();
+    let pts = [
+        (0.5, 0.5),
+        (2.0, 1.0),
+        (2.5, 0.0),
+        (-0.5, 0.0),
+        (1.25, 0.75),
+        (0.0, 0.0),
+    ];
     let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
     let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
     let out = bilinear_sample(&image, &coords).unwrap();
@@ -225,7 +265,12 @@ fn sampler_hand_computed_values_and_validity() {
 #[test]
 fn sampler_ignores_non_finite_coordinates() {
     let image = Tensor::ones((1, 2, 3, 3), DType::F32, &cpu()).unwrap();
-    let coords = Tensor::from_vec(vec![f32::NAN, 1.0, 1.0, f32::INFINITY, 1.0, 1.0], (1, 1, 3, 2), &cpu()).unwrap();
+    let coords = Tensor::from_vec(
+        vec![f32::NAN, 1.0, 1.0, f32::INFINITY, 1.0, 1.0],
+        (1, 1, 3, 2),
+        &cpu(),
+    )
+    .unwrap();
     let out = bilinear_sample(&image, &coords).unwrap();
     assert_eq!(flat_f64(&out.sampled), vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
     assert_eq!(flat_f64(&out.valid), vec![0.0, 0.0, 1.0]);
@@ -269,7 +314,9 @@ fn full_warp_gradients_match_finite_differences_f64() {
     let image = smooth_image(b, c, h, w, DType::F64);
     let depth = random_tensor(&mut rng, &[b, 1, h, w], 2.0, 4.0, DType::F64);
     let pose = Tensor::from_vec(
-        vec![0.05, -0.03, 0.1, 0.02, -0.04, 0.03, -0.06, 0.04, -0.08, -0.03, 0.05, -0.02],
+        vec![
+            0.05, -0.03, 0.1, 0.02, -0.04, 0.03, -0.06, 0.04, -0.08, -0.03, 0.05, -0.02,
+        ],
         (b, 6),
         &cpu(),
     )
@@ -280,10 +327,18 @@ fn full_warp_gradients_match_finite_differences_f64() {
     // No sample point may sit on an integer coordinate (bilinear is not differentiable there).
     let t = pose_vec_to_mat(&pose).unwrap();
     let k_inv = batched_inverse_3x3(&k).unwrap();
-    let proj = k.matmul(&t.narrow(1, 0, 3).unwrap().contiguous().unwrap()).unwrap();
+    let proj = k
+        .matmul(&t.narrow(1, 0, 3).unwrap().contiguous().unwrap())
+        .unwrap();
     let uv = flat_f64(&cam_to_pixel(&pixel_to_cam(&depth, &k_inv).unwrap(), &proj, h, w).unwrap());
-    let min_frac = uv.iter().map(|v| (v - v.round()).abs()).fold(1.0f64, f64::min);
-    assert!(min_frac > 1e-4, "sample point too close to an integer: {min_frac}");
+    let min_frac = uv
+        .iter()
+        .map(|v| (v - v.round()).abs())
+        .fold(1.0f64, f64::min);
+    assert!(
+        min_frac > 1e-4,
+        "sample point too close to an integer: {min_frac}"
+    );
 
     let iv = Var::from_tensor(&image).unwrap();
     let dv = Var::from_tensor(&depth).unwrap();
@@ -294,9 +349,15 @@ fn full_warp_gradients_match_finite_differences_f64() {
     let g_depth = grads.get(dv.as_tensor()).unwrap();
     let g_pose = grads.get(pv.as_tensor()).unwrap();
 
-    check_fd("pose", &pose, g_pose, |p| scalar(&warp_loss(&image, &depth, p, &k, &r)));
-    check_fd("depth", &depth, g_depth, |d| scalar(&warp_loss(&image, d, &pose, &k, &r)));
-    check_fd("image", &image, g_image, |i| scalar(&warp_loss(i, &depth, &pose, &k, &r)));
+    check_fd("pose", &pose, g_pose, |p| {
+        scalar(&warp_loss(&image, &depth, p, &k, &r))
+    });
+    check_fd("depth", &depth, g_depth, |d| {
+        scalar(&warp_loss(&image, d, &pose, &k, &r))
+    });
+    check_fd("image", &image, g_image, |i| {
+        scalar(&warp_loss(i, &depth, &pose, &k, &r))
+    });
 }
 
 #[test]
@@ -306,7 +367,12 @@ fn identity_pose_reproduces_the_source() {
     for dtype in [DType::F32, DType::F64] {
         let image = random_tensor(&mut rng, &[b, c, h, w], -1.0, 1.0, dtype);
         let depth = random_tensor(&mut rng, &[b, 1, h, w], 0.5, 50.0, dtype);
-        let t = Tensor::eye(4, dtype, &cpu()).unwrap().unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap();
+        let t = Tensor::eye(4, dtype, &cpu())
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap()
+            .repeat((b, 1, 1))
+            .unwrap();
         let k = intrinsics_batch(b, 5.0, 4.0, 3.0, 2.0, dtype);
         let out = inverse_warp(&image, &depth, &t, &k).unwrap();
         let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
@@ -350,42 +416,92 @@ fn bad_inputs_are_errors_with_messages() {
     let dev = cpu();
     let img = Tensor::zeros((1, 3, 4, 5), DType::F32, &dev).unwrap();
     let depth = Tensor::ones((1, 1, 4, 5), DType::F32, &dev).unwrap();
-    let t = Tensor::eye(4, DType::F32, &dev).unwrap().unsqueeze(0).unwrap();
+    let t = Tensor::eye(4, DType::F32, &dev)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
     let k = intrinsics_batch(1, 5.0, 5.0, 2.0, 2.0, DType::F32);
 
     let err = pose_vec_to_mat(&Tensor::zeros((2, 5), DType::F32, &dev).unwrap()).unwrap_err();
-    assert!(err.to_string().contains("pose_vec: expected shape [B, 6]"), "{err}");
+    assert!(
+        err.to_string().contains("pose_vec: expected shape [B, 6]"),
+        "{err}"
+    );
     let err = pose_vec_to_mat(&Tensor::zeros((2, 6), DType::U32, &dev).unwrap()).unwrap_err();
-    assert!(err.to_string().contains("expected dtype f32 or f64"), "{err}");
+    assert!(
+        err.to_string().contains("expected dtype f32 or f64"),
+        "{err}"
+    );
     let err = compose_mats(&t, &Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap()).unwrap_err();
     assert!(err.to_string().contains("compose_mats"), "{err}");
 
     let bad_depth = Tensor::ones((1, 2, 4, 5), DType::F32, &dev).unwrap();
     let err = inverse_warp(&img, &bad_depth, &t, &k).unwrap_err();
-    assert!(err.to_string().contains("target_depth: expected shape [1, 1, H, W]"), "{err}");
-    let err = inverse_warp(&img, &depth, &Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap(), &k).unwrap_err();
-    assert!(err.to_string().contains("t_tgt_to_src: expected shape [1, 4, 4]"), "{err}");
-    let err = inverse_warp(&img, &depth, &t, &Tensor::zeros((2, 3, 3), DType::F32, &dev).unwrap()).unwrap_err();
-    assert!(err.to_string().contains("k_tgt: expected shape [1, 3, 3]"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("target_depth: expected shape [1, 1, H, W]"),
+        "{err}"
+    );
+    let err = inverse_warp(
+        &img,
+        &depth,
+        &Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap(),
+        &k,
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("t_tgt_to_src: expected shape [1, 4, 4]"),
+        "{err}"
+    );
+    let err = inverse_warp(
+        &img,
+        &depth,
+        &t,
+        &Tensor::zeros((2, 3, 3), DType::F32, &dev).unwrap(),
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("k_tgt: expected shape [1, 3, 3]"),
+        "{err}"
+    );
     let err = inverse_warp(&img, &depth.to_dtype(DType::F64).unwrap(), &t, &k).unwrap_err();
     assert!(err.to_string().contains("dtype"), "{err}");
     let singular = Tensor::zeros((1, 3, 3), DType::F32, &dev).unwrap();
     let err = inverse_warp(&img, &depth, &t, &singular).unwrap_err();
-    assert!(err.to_string().contains("intrinsics[0] is singular"), "{err}");
+    assert!(
+        err.to_string().contains("intrinsics[0] is singular"),
+        "{err}"
+    );
     let err = inverse_warp(&img.flatten_all().unwrap(), &depth, &t, &k).unwrap_err();
-    assert!(err.to_string().contains("source: expected shape [B, C, H, W]"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("source: expected shape [B, C, H, W]"),
+        "{err}"
+    );
 
     let coords = Tensor::zeros((1, 4, 5, 3), DType::F32, &dev).unwrap();
     let err = bilinear_sample(&img, &coords).unwrap_err();
-    assert!(err.to_string().contains("coords: expected shape [1, H, W, 2]"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("coords: expected shape [1, H, W, 2]"),
+        "{err}"
+    );
     let err = bilinear_sample_reference(&img, &coords).unwrap_err();
     assert!(err.to_string().contains("coords"), "{err}");
     let points = Tensor::zeros((1, 3, 7), DType::F32, &dev).unwrap();
     let proj = Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap();
     let err = cam_to_pixel(&points, &proj, 2, 3).unwrap_err();
-    assert!(err.to_string().contains("points: expected shape [B, 3, 6]"), "{err}");
-    let err = pixel_to_cam(&depth, &Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap()).unwrap_err();
-    assert!(err.to_string().contains("k_inv: expected shape [1, 3, 3]"), "{err}");
+    assert!(
+        err.to_string().contains("points: expected shape [B, 3, 6]"),
+        "{err}"
+    );
+    let err =
+        pixel_to_cam(&depth, &Tensor::zeros((1, 3, 4), DType::F32, &dev).unwrap()).unwrap_err();
+    assert!(
+        err.to_string().contains("k_inv: expected shape [1, 3, 3]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -393,9 +509,24 @@ fn bad_inputs_are_errors_with_messages() {
 fn timing_forward_backward_kitti_size() {
     let (b, c, h, w) = (4, 3, 128, 416);
     let mut rng = Pcg32::new(9, 9);
-    let image = Var::from_tensor(&random_tensor(&mut rng, &[b, c, h, w], -1.0, 1.0, DType::F32)).unwrap();
-    let depth = Var::from_tensor(&random_tensor(&mut rng, &[b, 1, h, w], 1.0, 50.0, DType::F32)).unwrap();
-    let pose = Var::from_tensor(&random_tensor(&mut rng, &[b, 6], -0.05, 0.05, DType::F32)).unwrap();
+    let image = Var::from_tensor(&random_tensor(
+        &mut rng,
+        &[b, c, h, w],
+        -1.0,
+        1.0,
+        DType::F32,
+    ))
+    .unwrap();
+    let depth = Var::from_tensor(&random_tensor(
+        &mut rng,
+        &[b, 1, h, w],
+        1.0,
+        50.0,
+        DType::F32,
+    ))
+    .unwrap();
+    let pose =
+        Var::from_tensor(&random_tensor(&mut rng, &[b, 6], -0.05, 0.05, DType::F32)).unwrap();
     let k = intrinsics_batch(b, 240.0, 240.0, 208.0, 64.0, DType::F32);
     for _ in 0..2 {
         let t0 = std::time::Instant::now();
@@ -406,17 +537,25 @@ fn timing_forward_backward_kitti_size() {
         let _ = loss.backward().unwrap();
         let total = t0.elapsed();
         println!("inverse_warp 4×3×128×416 f32: forward {fwd:?}, forward+backward {total:?}");
-        let t1 = std::time::Instant::now();
-        let coords = random_coords(&mut rng, b, h, w, h, w).to_dtype(DType::F32).unwrap();
+        let coords = random_coords(&mut rng, b, h, w, h, w)
+            .to_dtype(DType::F32)
+            .unwrap();
         let cv = Var::from_tensor(&coords).unwrap();
+        let t1 = std::time::Instant::now();
         let s = bilinear_sample(image.as_tensor(), cv.as_tensor()).unwrap();
         let f1 = t1.elapsed();
         let _ = s.sampled.sum_all().unwrap().backward().unwrap();
-        println!("fused sampler: forward {f1:?}, forward+backward {:?}", t1.elapsed());
+        println!(
+            "fused sampler: forward {f1:?}, forward+backward {:?}",
+            t1.elapsed()
+        );
         let t2 = std::time::Instant::now();
         let s = bilinear_sample_reference(image.as_tensor(), cv.as_tensor()).unwrap();
         let f2 = t2.elapsed();
         let _ = s.sampled.sum_all().unwrap().backward().unwrap();
-        println!("reference sampler: forward {f2:?}, forward+backward {:?}", t2.elapsed());
+        println!(
+            "reference sampler: forward {f2:?}, forward+backward {:?}",
+            t2.elapsed()
+        );
     }
 }

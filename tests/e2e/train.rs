@@ -1,0 +1,114 @@
+//! `vo train` end to end: a tiny synthetic world, three steps, the run directory's files,
+//! resume, and clear errors for bad configuration files and flags.
+
+use crate::common::run_vo;
+use std::path::Path;
+
+fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn stdout(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn tiny_world(dir: &Path) -> String {
+    let world = dir.join("world");
+    let o = run_vo(&["synth", "--preset", "tiny", "--out", world.to_str().unwrap(), "--quiet"]);
+    assert!(o.status.success(), "vo synth failed: {}", stderr(&o));
+    world.to_str().unwrap().to_string()
+}
+
+#[test]
+fn train_three_steps_writes_a_well_formed_run_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tiny_world(tmp.path());
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let o = run_vo(&[
+        "train", "--data", &world, "--preset", "tiny", "--steps", "3", "--out", run_s,
+        "--validate-every", "3", "--validation-windows", "3", "--quiet",
+    ]);
+    assert!(o.status.success(), "vo train failed: {}\n{}", stderr(&o), stdout(&o));
+    let out = stdout(&o);
+    assert!(out.contains("final loss: total"), "{out}");
+    assert!(out.contains("checkpoint: ") && out.contains("validation snippet ATE"), "{out}");
+
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["preset"], "tiny");
+    assert_eq!(config["steps"], 3);
+    assert_eq!(config["loader"]["height"], 32);
+
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let lines: Vec<&str> = metrics.lines().collect();
+    assert_eq!(
+        lines[0],
+        "step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped"
+    );
+    assert_eq!(lines.len(), 4, "{metrics}");
+    for (i, l) in lines[1..].iter().enumerate() {
+        let f: Vec<&str> = l.split(',').collect();
+        assert_eq!(f.len(), 10, "{l}");
+        assert_eq!(f[0], (i + 1).to_string());
+        let total: f64 = f[1].parse().unwrap();
+        let parts: f64 = f[2..6].iter().map(|x| x.parse::<f64>().unwrap()).sum();
+        assert!(total.is_finite() && total > 0.0);
+        assert!((total - parts).abs() < 1e-5 * total, "{l}");
+    }
+    let val = std::fs::read_to_string(run.join("validation.csv")).unwrap();
+    assert!(val.lines().nth(1).unwrap().starts_with("3,09,3,5,chained-3frame,"), "{val}");
+
+    let ck = run.join("checkpoint");
+    for f in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        assert!(ck.join(f).is_file(), "missing {f}");
+    }
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["state"]["step"], 3);
+
+    // Resume to 4 steps: one more row, step 4.
+    let o = run_vo(&["train", "--resume", run_s, "--steps", "4", "--quiet"]);
+    assert!(o.status.success(), "resume failed: {}", stderr(&o));
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 5);
+    assert!(metrics.lines().last().unwrap().starts_with("4,"));
+
+    // Overrides other than --steps are refused on resume.
+    let o = run_vo(&["train", "--resume", run_s, "--lr", "0.1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("only --steps"), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_config_file_and_flags_are_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("bad.json");
+    std::fs::write(&cfg, "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}\n").unwrap();
+    let run = tmp.path().join("run");
+    let o = run_vo(&[
+        "train", "--config", cfg.to_str().unwrap(), "--data", tmp.path().to_str().unwrap(),
+        "--out", run.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.starts_with("error: ") && e.contains("bad.json") && e.contains("line 3"), "{e}");
+
+    std::fs::write(&cfg, r#"{"optimiser": {"lr": 1e-3}}"#).unwrap();
+    let o = run_vo(&["train", "--config", cfg.to_str().unwrap(), "--out", run.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown field `optimiser`"), "{}", stderr(&o));
+
+    let o = run_vo(&["train", "--preset", "huge", "--out", run.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown preset 'huge'"), "{}", stderr(&o));
+
+    let o = run_vo(&["train", "--data", tmp.path().join("nope").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no such folder"), "{}", stderr(&o));
+
+    let o = run_vo(&["train", "--resume", tmp.path().to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no usable checkpoint"), "{}", stderr(&o));
+    assert!(!run.exists(), "a failed start must not leave a run directory");
+}
