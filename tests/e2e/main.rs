@@ -1,6 +1,7 @@
 //! End-to-end tests: run the `vo` binary on generated data and shared real files.
 //! One module per area; each helper function lives in `common`.
 
+mod bench;
 mod common;
 mod eval_pose_files;
 mod synth;

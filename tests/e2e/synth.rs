@@ -7,8 +7,14 @@ fn synth_tiny_writes_both_layouts() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("world");
     let out_s = out.to_str().unwrap();
-    let res = run_vo(&["synth", "--out", out_s, "--preset", "tiny", "--seed", "3", "--quiet"]);
-    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
+    let res = run_vo(&[
+        "synth", "--out", out_s, "--preset", "tiny", "--seed", "3", "--quiet",
+    ]);
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
     let stdout = String::from_utf8_lossy(&res.stdout);
     assert!(stdout.contains("'tiny' world (seed 3)"), "{stdout}");
     let summary: serde_json::Value =
@@ -28,14 +34,26 @@ fn synth_tiny_writes_both_layouts() {
         assert_eq!(poses.lines().count(), frames);
         assert!(poses.lines().all(|l| l.split(' ').count() == 12));
         let drive = out.join("raw").join(s["raw_drive"].as_str().unwrap());
-        assert!(drive.join(format!("image_02/data/{:010}.png", frames - 1)).is_file());
-        assert!(drive.join(format!("velodyne_points/data/{:010}.bin", frames - 1)).is_file());
-        assert!(drive.join(format!("proj_depth/groundtruth/image_02/{:010}.png", frames - 1)).is_file());
+        assert!(drive
+            .join(format!("image_02/data/{:010}.png", frames - 1))
+            .is_file());
+        assert!(drive
+            .join(format!("velodyne_points/data/{:010}.bin", frames - 1))
+            .is_file());
+        assert!(drive
+            .join(format!(
+                "proj_depth/groundtruth/image_02/{:010}.png",
+                frames - 1
+            ))
+            .is_file());
     }
     for date in ["2000_01_01", "2000_01_02"] {
-        let cam = std::fs::read_to_string(out.join("raw").join(date).join("calib_cam_to_cam.txt")).unwrap();
+        let cam = std::fs::read_to_string(out.join("raw").join(date).join("calib_cam_to_cam.txt"))
+            .unwrap();
         assert!(cam.contains("P_rect_02: ") && cam.contains("R_rect_00: "));
-        let velo = std::fs::read_to_string(out.join("raw").join(date).join("calib_velo_to_cam.txt")).unwrap();
+        let velo =
+            std::fs::read_to_string(out.join("raw").join(date).join("calib_velo_to_cam.txt"))
+                .unwrap();
         assert!(velo.contains("\nR: ") && velo.contains("\nT: "));
     }
     let split = std::fs::read_to_string(out.join("splits/test_files_eigen.txt")).unwrap();
@@ -46,10 +64,19 @@ fn synth_tiny_writes_both_layouts() {
 #[test]
 fn synth_rejects_an_unknown_preset() {
     let dir = tempfile::tempdir().unwrap();
-    let res = run_vo(&["synth", "--out", dir.path().to_str().unwrap(), "--preset", "huge"]);
+    let res = run_vo(&[
+        "synth",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--preset",
+        "huge",
+    ]);
     assert!(!res.status.success());
     let stderr = String::from_utf8_lossy(&res.stderr);
-    assert!(stderr.contains("unknown preset 'huge' (expected one of: demo, tiny)"), "{stderr}");
+    assert!(
+        stderr.contains("unknown preset 'huge' (expected one of: demo, tiny)"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -58,9 +85,22 @@ fn synth_reports_an_unwritable_output_folder() {
     let file = dir.path().join("plain_file");
     std::fs::write(&file, b"x").unwrap();
     let out = file.join("world");
-    let res = run_vo(&["synth", "--out", out.to_str().unwrap(), "--preset", "tiny", "--quiet"]);
+    let res = run_vo(&[
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--quiet",
+    ]);
     assert_eq!(res.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&res.stderr);
-    assert!(stderr.starts_with("error: generating the 'tiny' synthetic world"), "{stderr}");
-    assert!(stderr.contains("caused by: cannot write") && stderr.contains("plain_file"), "{stderr}");
+    assert!(
+        stderr.starts_with("error: generating the 'tiny' synthetic world"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("caused by: cannot write") && stderr.contains("plain_file"),
+        "{stderr}"
+    );
 }

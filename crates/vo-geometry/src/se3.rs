@@ -232,6 +232,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::op_ref)] // the by-reference `Mul` impl is under test
     fn group_axioms() {
         let mut rng = Pcg32::new(1, 2);
         for _ in 0..100 {

@@ -141,7 +141,10 @@ impl Preset {
                 sequences: [400, 380, 360, 420, 340, 380, 360, 400, 380, 420, 320]
                     .iter()
                     .enumerate()
-                    .map(|(id, &frames)| SequenceSpec { id: id as u32, frames })
+                    .map(|(id, &frames)| SequenceSpec {
+                        id: id as u32,
+                        frames,
+                    })
                     .collect(),
                 lidar_azimuth_steps: 512,
                 stop_spacing: 250.0,
@@ -155,7 +158,10 @@ impl Preset {
                 width: 208,
                 height: 64,
                 sequences: (0..=10u32)
-                    .map(|id| SequenceSpec { id, frames: if HELD_OUT.contains(&id) { 14 } else { 10 } })
+                    .map(|id| SequenceSpec {
+                        id,
+                        frames: if HELD_OUT.contains(&id) { 14 } else { 10 },
+                    })
                     .collect(),
                 lidar_azimuth_steps: 256,
                 stop_spacing: 25.0,
@@ -218,7 +224,10 @@ impl SynthConfig {
     pub fn validate(&self) -> Result<(), SynthError> {
         let bad = |m: String| Err(SynthError::Config(m));
         if self.width < 16 || self.height < 16 || self.width > 4096 || self.height > 4096 {
-            return bad(format!("image size {}x{} outside 16..=4096", self.width, self.height));
+            return bad(format!(
+                "image size {}x{} outside 16..=4096",
+                self.width, self.height
+            ));
         }
         if self.sequences.is_empty() {
             return bad("no sequences".into());
@@ -229,13 +238,22 @@ impl SynthConfig {
                 return bad(format!("sequence id {} repeated or above 99", s.id));
             }
             if s.frames < 2 || s.frames > 100_000 {
-                return bad(format!("sequence {:02} has {} frames (2..=100000)", s.id, s.frames));
+                return bad(format!(
+                    "sequence {:02} has {} frames (2..=100000)",
+                    s.id, s.frames
+                ));
             }
         }
         if self.lidar_azimuth_steps < 8 {
-            return bad(format!("lidar_azimuth_steps {} < 8", self.lidar_azimuth_steps));
+            return bad(format!(
+                "lidar_azimuth_steps {} < 8",
+                self.lidar_azimuth_steps
+            ));
         }
-        if self.stop_spacing.is_nan() || self.stop_spacing <= 0.0 || self.stop_hold.0 > self.stop_hold.1 {
+        if self.stop_spacing.is_nan()
+            || self.stop_spacing <= 0.0
+            || self.stop_hold.0 > self.stop_hold.1
+        {
             return bad("stop settings must have stop_spacing > 0 and hold min <= max".into());
         }
         if self.test_stride == 0 {
@@ -248,7 +266,12 @@ impl SynthConfig {
     /// view (fx ≈ 0.5855·W), square pixels, principal point at the image centre.
     pub fn intrinsics(&self) -> (f64, f64, f64, f64) {
         let f = (0.5855 * self.width as f64 * 1000.0).round() / 1000.0;
-        (f, f, (self.width as f64 - 1.0) / 2.0, (self.height as f64 - 1.0) / 2.0)
+        (
+            f,
+            f,
+            (self.width as f64 - 1.0) / 2.0,
+            (self.height as f64 - 1.0) / 2.0,
+        )
     }
 }
 
@@ -319,10 +342,14 @@ pub struct SynthSummary {
 impl SynthSummary {
     /// Reads `synth.json`.
     pub fn read(path: &Path) -> Result<SynthSummary, SynthError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SynthError::Summary { path: path.to_path_buf(), message: e.to_string() })?;
-        serde_json::from_str(&text)
-            .map_err(|e| SynthError::Summary { path: path.to_path_buf(), message: e.to_string() })
+        let text = std::fs::read_to_string(path).map_err(|e| SynthError::Summary {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        serde_json::from_str(&text).map_err(|e| SynthError::Summary {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
     }
 }
 
@@ -334,7 +361,10 @@ struct Scene {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
-    move |source| SynthError::Io { path: path.to_path_buf(), source }
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn mkdir(path: &Path) -> Result<(), SynthError> {
@@ -365,7 +395,11 @@ fn sci(x: f64, digits: usize) -> String {
 }
 
 fn sci_line(values: &[f64], digits: usize) -> String {
-    values.iter().map(|&v| sci(v, digits)).collect::<Vec<_>>().join(" ")
+    values
+        .iter()
+        .map(|&v| sci(v, digits))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Row-major 3×4 of a rigid transform.
@@ -397,7 +431,11 @@ fn r_cam_velo() -> Matrix3<f64> {
 fn t_cam0_velo() -> Matrix4<f64> {
     rigid(
         &r_cam_velo(),
-        [VELO_IN_CAM2[0] - B2[0], VELO_IN_CAM2[1] - B2[1], VELO_IN_CAM2[2] - B2[2]],
+        [
+            VELO_IN_CAM2[0] - B2[0],
+            VELO_IN_CAM2[1] - B2[1],
+            VELO_IN_CAM2[2] - B2[2],
+        ],
     )
 }
 
@@ -409,7 +447,20 @@ fn t_cam2_cam0() -> Matrix4<f64> {
 /// 3×4 row-major `P_rect_0i = K [I | b_i]`.
 fn projection(config: &SynthConfig, cam: usize) -> [f64; 12] {
     let (fx, fy, cx, cy) = config.intrinsics();
-    [fx, 0.0, cx, fx * BASELINES[cam], 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    [
+        fx,
+        0.0,
+        cx,
+        fx * BASELINES[cam],
+        0.0,
+        fy,
+        cy,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        0.0,
+    ]
 }
 
 fn odometry_calib(config: &SynthConfig) -> String {
@@ -435,7 +486,11 @@ fn cam_to_cam_calib(config: &SynthConfig) -> String {
         let _ = writeln!(s, "T_0{cam}: {}", sci_line(&[BASELINES[cam], 0.0, 0.0], 6));
         let _ = writeln!(s, "S_rect_0{cam}: {}", sci_line(&size, 6));
         let _ = writeln!(s, "R_rect_0{cam}: {}", sci_line(&eye, 6));
-        let _ = writeln!(s, "P_rect_0{cam}: {}", sci_line(&projection(config, cam), 12));
+        let _ = writeln!(
+            s,
+            "P_rect_0{cam}: {}",
+            sci_line(&projection(config, cam), 12)
+        );
     }
     s
 }
@@ -459,7 +514,14 @@ fn raw_timestamp(date: &str, k: usize) -> String {
     let secs = ns_total / 1_000_000_000;
     let ns = ns_total % 1_000_000_000;
     let (h, m, s) = (12 + secs / 3600, (secs / 60) % 60, secs % 60);
-    format!("{} {:02}:{:02}:{:02}.{:09}", date.replace('_', "-"), h, m, s, ns)
+    format!(
+        "{} {:02}:{:02}:{:02}.{:09}",
+        date.replace('_', "-"),
+        h,
+        m,
+        s,
+        ns
+    )
 }
 
 fn build_scene(config: &SynthConfig, spec: SequenceSpec) -> Scene {
@@ -479,13 +541,22 @@ fn build_scene(config: &SynthConfig, spec: SequenceSpec) -> Scene {
     let centre = path::Path::generate(&mut rng, s_from - 10.0, s_to + 10.0);
     let world = world::World::generate(&mut rng, &centre, s_from, s_to);
     let trajectory = path::trajectory(&mut rng, &centre, s);
-    Scene { spec, world, trajectory }
+    Scene {
+        spec,
+        world,
+        trajectory,
+    }
 }
 
 /// Camera-0 poses of a scene relative to its first frame (`T_{0←i}`).
 fn cam0_poses(scene: &Scene) -> Vec<Matrix4<f64>> {
     let c2c0 = t_cam2_cam0();
-    let g: Vec<Matrix4<f64>> = scene.trajectory.t_world_cam.iter().map(|t| t * c2c0).collect();
+    let g: Vec<Matrix4<f64>> = scene
+        .trajectory
+        .t_world_cam
+        .iter()
+        .map(|t| t * c2c0)
+        .collect();
     let inv0 = g[0].try_inverse().unwrap_or_else(Matrix4::identity);
     g.iter().map(|gi| inv0 * gi).collect()
 }
@@ -501,26 +572,52 @@ fn static_frames(scene: &Scene) -> Vec<usize> {
         .collect();
     (0..pos.len())
         .filter(|&k| {
-            let (a, b) = if k == 0 { (0, 1.min(pos.len() - 1)) } else { (k - 1, k) };
+            let (a, b) = if k == 0 {
+                (0, 1.min(pos.len() - 1))
+            } else {
+                (k - 1, k)
+            };
             (pos[b] - pos[a]).norm() < STATIC_THRESHOLD_M
         })
         .collect()
 }
 
-fn encode_png(path: &Path, bytes: &[u8], w: usize, h: usize, color: image::ExtendedColorType) -> Result<Vec<u8>, SynthError> {
+fn encode_png(
+    path: &Path,
+    bytes: &[u8],
+    w: usize,
+    h: usize,
+    color: image::ExtendedColorType,
+) -> Result<Vec<u8>, SynthError> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     use image::ImageEncoder;
     let mut out = Vec::new();
     PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
         .write_image(bytes, w as u32, h as u32, color)
-        .map_err(|e| SynthError::Encode { path: path.to_path_buf(), message: e.to_string() })?;
+        .map_err(|e| SynthError::Encode {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     Ok(out)
 }
 
 /// Renders and writes one frame in both layouts.
-fn write_frame(out: &Path, config: &SynthConfig, scene: &Scene, k: usize, scanner: &render::Scanner) -> Result<(), SynthError> {
+fn write_frame(
+    out: &Path,
+    config: &SynthConfig,
+    scene: &Scene,
+    k: usize,
+    scanner: &render::Scanner,
+) -> Result<(), SynthError> {
     let (fx, fy, cx, cy) = config.intrinsics();
-    let cam = render::Camera { fx, fy, cx, cy, width: config.width, height: config.height };
+    let cam = render::Camera {
+        fx,
+        fy,
+        cx,
+        cy,
+        width: config.width,
+        height: config.height,
+    };
     let t_world_cam = &scene.trajectory.t_world_cam[k];
     let frame = render::render(&scene.world, &cam, t_world_cam);
     let id = scene.spec.id;
@@ -528,28 +625,55 @@ fn write_frame(out: &Path, config: &SynthConfig, scene: &Scene, k: usize, scanne
     let drive_dir = out.join("raw").join(raw_date(id)).join(raw_drive(id));
 
     let img_path = seq_dir.join("image_2").join(format!("{k:06}.png"));
-    let png = encode_png(&img_path, &frame.rgb, config.width, config.height, image::ExtendedColorType::Rgb8)?;
+    let png = encode_png(
+        &img_path,
+        &frame.rgb,
+        config.width,
+        config.height,
+        image::ExtendedColorType::Rgb8,
+    )?;
     write_file(&img_path, &png)?;
-    link_or_write(&img_path, &drive_dir.join("image_02/data").join(format!("{k:010}.png")), &png)?;
+    link_or_write(
+        &img_path,
+        &drive_dir.join("image_02/data").join(format!("{k:010}.png")),
+        &png,
+    )?;
 
     let depth_path = seq_dir.join("depth_2").join(format!("{k:06}.png"));
     let depth_bytes: Vec<u8> = frame.depth.iter().flat_map(|d| d.to_ne_bytes()).collect();
-    let dpng = encode_png(&depth_path, &depth_bytes, config.width, config.height, image::ExtendedColorType::L16)?;
+    let dpng = encode_png(
+        &depth_path,
+        &depth_bytes,
+        config.width,
+        config.height,
+        image::ExtendedColorType::L16,
+    )?;
     write_file(&depth_path, &dpng)?;
     link_or_write(
         &depth_path,
-        &drive_dir.join("proj_depth/groundtruth/image_02").join(format!("{k:010}.png")),
+        &drive_dir
+            .join("proj_depth/groundtruth/image_02")
+            .join(format!("{k:010}.png")),
         &dpng,
     )?;
 
     let t_cam2_velo = rigid(&r_cam_velo(), VELO_IN_CAM2);
     let points = scanner.scan(&scene.world, &(t_world_cam * t_cam2_velo));
     let bin: Vec<u8> = points.iter().flat_map(|v| v.to_le_bytes()).collect();
-    write_file(&drive_dir.join("velodyne_points/data").join(format!("{k:010}.bin")), &bin)
+    write_file(
+        &drive_dir
+            .join("velodyne_points/data")
+            .join(format!("{k:010}.bin")),
+        &bin,
+    )
 }
 
 /// Writes the per-sequence text files and returns the sequence's summary entry.
-fn write_sequence_text(out: &Path, config: &SynthConfig, scene: &Scene) -> Result<(SequenceSummary, Vec<usize>), SynthError> {
+fn write_sequence_text(
+    out: &Path,
+    config: &SynthConfig,
+    scene: &Scene,
+) -> Result<(SequenceSummary, Vec<usize>), SynthError> {
     let id = scene.spec.id;
     let seq_dir = out.join("odometry/sequences").join(format!("{id:02}"));
     let drive_dir = out.join("raw").join(raw_date(id)).join(raw_drive(id));
@@ -562,22 +686,45 @@ fn write_sequence_text(out: &Path, config: &SynthConfig, scene: &Scene) -> Resul
     ] {
         mkdir(&d)?;
     }
-    write_file(&seq_dir.join("calib.txt"), odometry_calib(config).as_bytes())?;
+    write_file(
+        &seq_dir.join("calib.txt"),
+        odometry_calib(config).as_bytes(),
+    )?;
     let n = scene.spec.frames;
-    let times: String = (0..n).map(|k| sci(k as f64 / FRAME_RATE_HZ, 6) + "\n").collect();
+    let times: String = (0..n)
+        .map(|k| sci(k as f64 / FRAME_RATE_HZ, 6) + "\n")
+        .collect();
     write_file(&seq_dir.join("times.txt"), times.as_bytes())?;
-    let poses: String = cam0_poses(scene).iter().map(|p| sci_line(&row_major_3x4(p), 9) + "\n").collect();
-    write_file(&out.join("odometry/poses").join(format!("{id:02}.txt")), poses.as_bytes())?;
-    let stamps: String = (0..n).map(|k| raw_timestamp(raw_date(id), k) + "\n").collect();
-    write_file(&drive_dir.join("image_02/timestamps.txt"), stamps.as_bytes())?;
-    write_file(&drive_dir.join("velodyne_points/timestamps.txt"), stamps.as_bytes())?;
+    let poses: String = cam0_poses(scene)
+        .iter()
+        .map(|p| sci_line(&row_major_3x4(p), 9) + "\n")
+        .collect();
+    write_file(
+        &out.join("odometry/poses").join(format!("{id:02}.txt")),
+        poses.as_bytes(),
+    )?;
+    let stamps: String = (0..n)
+        .map(|k| raw_timestamp(raw_date(id), k) + "\n")
+        .collect();
+    write_file(
+        &drive_dir.join("image_02/timestamps.txt"),
+        stamps.as_bytes(),
+    )?;
+    write_file(
+        &drive_dir.join("velodyne_points/timestamps.txt"),
+        stamps.as_bytes(),
+    )?;
 
     let statics = static_frames(scene);
     let t = &scene.trajectory.t_world_cam;
     let length: f64 = t
         .windows(2)
         .map(|w| {
-            let d = Vector3::new(w[1][(0, 3)] - w[0][(0, 3)], w[1][(1, 3)] - w[0][(1, 3)], w[1][(2, 3)] - w[0][(2, 3)]);
+            let d = Vector3::new(
+                w[1][(0, 3)] - w[0][(0, 3)],
+                w[1][(1, 3)] - w[0][(1, 3)],
+                w[1][(2, 3)] - w[0][(2, 3)],
+            );
             d.norm()
         })
         .sum();
@@ -592,7 +739,12 @@ fn write_sequence_text(out: &Path, config: &SynthConfig, scene: &Scene) -> Resul
         SequenceSummary {
             id: format!("{id:02}"),
             frames: n,
-            split: if HELD_OUT.contains(&id) { "test" } else { "train" }.into(),
+            split: if HELD_OUT.contains(&id) {
+                "test"
+            } else {
+                "train"
+            }
+            .into(),
             raw_drive: format!("{}/{}", raw_date(id), raw_drive(id)),
             static_frames: statics.len(),
             path_length_m: (length * 1000.0).round() / 1000.0,
@@ -605,12 +757,20 @@ fn write_sequence_text(out: &Path, config: &SynthConfig, scene: &Scene) -> Resul
 
 /// Generates the world of `config` under `out` (created if needed; existing files of the same
 /// names are replaced). With `show_progress`, draws a progress bar on stderr.
-pub fn generate(out: &Path, config: &SynthConfig, show_progress: bool) -> Result<SynthSummary, SynthError> {
+pub fn generate(
+    out: &Path,
+    config: &SynthConfig,
+    show_progress: bool,
+) -> Result<SynthSummary, SynthError> {
     config.validate()?;
     mkdir(out)?;
     mkdir(&out.join("odometry/poses"))?;
     mkdir(&out.join("splits"))?;
-    let scenes: Vec<Scene> = config.sequences.par_iter().map(|&spec| build_scene(config, spec)).collect();
+    let scenes: Vec<Scene> = config
+        .sequences
+        .par_iter()
+        .map(|&spec| build_scene(config, spec))
+        .collect();
 
     let mut dates: Vec<&str> = config.sequences.iter().map(|s| raw_date(s.id)).collect();
     dates.sort_unstable();
@@ -618,8 +778,14 @@ pub fn generate(out: &Path, config: &SynthConfig, show_progress: bool) -> Result
     for date in dates {
         let dir = out.join("raw").join(date);
         mkdir(&dir)?;
-        write_file(&dir.join("calib_cam_to_cam.txt"), cam_to_cam_calib(config).as_bytes())?;
-        write_file(&dir.join("calib_velo_to_cam.txt"), velo_to_cam_calib().as_bytes())?;
+        write_file(
+            &dir.join("calib_cam_to_cam.txt"),
+            cam_to_cam_calib(config).as_bytes(),
+        )?;
+        write_file(
+            &dir.join("calib_velo_to_cam.txt"),
+            velo_to_cam_calib().as_bytes(),
+        )?;
     }
     let mut summaries = Vec::new();
     let mut static_lines = String::new();
@@ -636,21 +802,45 @@ pub fn generate(out: &Path, config: &SynthConfig, show_progress: bool) -> Result
             let _ = writeln!(scene_lines, "{}", raw_drive(id).trim_end_matches("_sync"));
             let mut k = (config.test_stride / 2).max(1);
             while k + 1 < scene.spec.frames {
-                let _ = writeln!(test_lines, "{}/{}/image_02/data/{:010}.png", raw_date(id), raw_drive(id), k);
+                let _ = writeln!(
+                    test_lines,
+                    "{}/{}/image_02/data/{:010}.png",
+                    raw_date(id),
+                    raw_drive(id),
+                    k
+                );
                 test_frames += 1;
                 k += config.test_stride;
             }
         }
         summaries.push(summary);
     }
-    write_file(&out.join("splits/static_frames.txt"), static_lines.as_bytes())?;
-    write_file(&out.join("splits/test_files_eigen.txt"), test_lines.as_bytes())?;
-    write_file(&out.join("splits/test_scenes_eigen.txt"), scene_lines.as_bytes())?;
+    write_file(
+        &out.join("splits/static_frames.txt"),
+        static_lines.as_bytes(),
+    )?;
+    write_file(
+        &out.join("splits/test_files_eigen.txt"),
+        test_lines.as_bytes(),
+    )?;
+    write_file(
+        &out.join("splits/test_scenes_eigen.txt"),
+        scene_lines.as_bytes(),
+    )?;
 
-    let jobs: Vec<(usize, usize)> =
-        scenes.iter().enumerate().flat_map(|(i, s)| (0..s.spec.frames).map(move |k| (i, k))).collect();
-    let bar = if show_progress { ProgressBar::new(jobs.len() as u64) } else { ProgressBar::hidden() };
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} frames (eta {eta})") {
+    let jobs: Vec<(usize, usize)> = scenes
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| (0..s.spec.frames).map(move |k| (i, k)))
+        .collect();
+    let bar = if show_progress {
+        ProgressBar::new(jobs.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(style) = ProgressStyle::with_template(
+        "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} frames (eta {eta})",
+    ) {
         bar.set_style(style);
     }
     bar.set_message("rendering");
@@ -677,8 +867,10 @@ pub fn generate(out: &Path, config: &SynthConfig, show_progress: bool) -> Result
         test_frames,
         sequences: summaries,
     };
-    let json = serde_json::to_string_pretty(&summary)
-        .map_err(|e| SynthError::Summary { path: out.join("synth.json"), message: e.to_string() })?;
+    let json = serde_json::to_string_pretty(&summary).map_err(|e| SynthError::Summary {
+        path: out.join("synth.json"),
+        message: e.to_string(),
+    })?;
     write_file(&out.join("synth.json"), (json + "\n").as_bytes())?;
     Ok(summary)
 }

@@ -61,7 +61,11 @@ impl Path {
                 *cursor += 1;
             }
             let (s0, len, k0, k1) = segs[*cursor];
-            let a = if len > 0.0 { ((s - s0) / len).clamp(0.0, 1.0) } else { 1.0 };
+            let a = if len > 0.0 {
+                ((s - s0) / len).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
             k0 + (k1 - k0) * a
         };
         // Integrate forward from s = 0 and backward to s_begin so that s = 0 is the origin.
@@ -72,8 +76,9 @@ impl Path {
         let mut y = vec![0.0; n];
         let mut psi = vec![0.0; n];
         let mut cursor = 0;
-        let kappas: Vec<f64> =
-            (0..n).map(|i| kappa_at(s_begin + i as f64 * PATH_STEP, &mut cursor)).collect();
+        let kappas: Vec<f64> = (0..n)
+            .map(|i| kappa_at(s_begin + i as f64 * PATH_STEP, &mut cursor))
+            .collect();
         for i in i0 + 1..n {
             // Midpoint rule on heading keeps arcs accurate at this step.
             let dpsi = 0.5 * (kappas[i - 1] + kappas[i]) * PATH_STEP;
@@ -157,8 +162,16 @@ pub(crate) struct Trajectory {
 pub(crate) fn speed_profile(rng: &mut Pcg32, frames: usize, cfg: &SpeedSettings) -> Vec<f64> {
     let tau = std::f64::consts::TAU;
     let base = rng.range(0.7, 1.15);
-    let (a1, p1, f1) = (rng.range(0.15, 0.35), rng.range(60.0, 200.0), rng.range(0.0, 6.3));
-    let (a2, p2, f2) = (rng.range(0.05, 0.15), rng.range(15.0, 40.0), rng.range(0.0, 6.3));
+    let (a1, p1, f1) = (
+        rng.range(0.15, 0.35),
+        rng.range(60.0, 200.0),
+        rng.range(0.0, 6.3),
+    );
+    let (a2, p2, f2) = (
+        rng.range(0.05, 0.15),
+        rng.range(15.0, 40.0),
+        rng.range(0.0, 6.3),
+    );
     let mut v: Vec<f64> = (0..frames)
         .map(|k| {
             let k = k as f64;
@@ -172,7 +185,8 @@ pub(crate) fn speed_profile(rng: &mut Pcg32, frames: usize, cfg: &SpeedSettings)
     }
     let r = cfg.stop_ramp;
     for _ in 0..stops {
-        let hold = cfg.stop_hold.0 + rng.below((cfg.stop_hold.1 - cfg.stop_hold.0 + 1) as u64) as usize;
+        let hold =
+            cfg.stop_hold.0 + rng.below((cfg.stop_hold.1 - cfg.stop_hold.0 + 1) as u64) as usize;
         let span = 2 * r + hold;
         if span + 2 > frames {
             continue;
@@ -255,7 +269,11 @@ mod tests {
 
     #[test]
     fn speeds_stay_in_range_and_stops_reach_zero() {
-        let cfg = SpeedSettings { stop_spacing: 200.0, stop_ramp: 15, stop_hold: (8, 12) };
+        let cfg = SpeedSettings {
+            stop_spacing: 200.0,
+            stop_ramp: 15,
+            stop_hold: (8, 12),
+        };
         let mut rng = Pcg32::new(9, 2);
         let v = speed_profile(&mut rng, 800, &cfg);
         assert!(v.iter().all(|&x| (0.0..=1.5).contains(&x)));

@@ -50,9 +50,14 @@ fn shade(albedo: Rgb, hit: &Hit, dist: f64) -> Rgb {
     let n = hit.normal;
     let lambert = (n[0] * SUN[0] + n[1] * SUN[1] + n[2] * SUN[2]).max(0.0) as f32;
     let light = 0.42 + 0.78 * lambert;
-    let c = [albedo[0] * light, albedo[1] * light * 0.99, albedo[2] * light * 0.96];
+    let c = [
+        albedo[0] * light,
+        albedo[1] * light * 0.99,
+        albedo[2] * light * 0.96,
+    ];
     // Haze: weak everywhere, complete at the render limit so that the far cut is invisible.
-    let fog = (1.0 - (-dist / 600.0).exp()).max(smoothstep(130.0, MAX_DEPTH as f32, dist as f32) as f64);
+    let fog =
+        (1.0 - (-dist / 600.0).exp()).max(smoothstep(130.0, MAX_DEPTH as f32, dist as f32) as f64);
     mix(c, HORIZON, fog as f32)
 }
 
@@ -63,22 +68,42 @@ fn to_byte(x: f32) -> u8 {
 }
 
 /// Primitive indices per screen tile whose projected bounding box overlaps the tile.
-fn tile_lists(world: &World, cam: &Camera, rot: &Matrix3<f64>, o: &Vector3<f64>) -> (usize, Vec<Vec<u32>>) {
+fn tile_lists(
+    world: &World,
+    cam: &Camera,
+    rot: &Matrix3<f64>,
+    o: &Vector3<f64>,
+) -> (usize, Vec<Vec<u32>>) {
     let tx = cam.width.div_ceil(TILE);
     let ty = cam.height.div_ceil(TILE);
     let mut tiles = vec![Vec::new(); tx * ty];
     let rt = rot.transpose();
     const NEAR: f64 = 0.05;
-    const EDGES: [(usize, usize); 12] =
-        [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)];
+    const EDGES: [(usize, usize); 12] = [
+        (0, 1),
+        (1, 2),
+        (2, 3),
+        (3, 0),
+        (4, 5),
+        (5, 6),
+        (6, 7),
+        (7, 4),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
+    ];
     for (i, p) in world.prims.iter().enumerate() {
         let (c, r) = p.sphere();
         let dc = Vector3::new(c[0], c[1], c[2]) - o;
         if dc.norm() - r > MAX_DEPTH {
             continue;
         }
-        let cam_pts: Vec<Vector3<f64>> =
-            p.corners().iter().map(|q| rt * (Vector3::new(q[0], q[1], q[2]) - o)).collect();
+        let cam_pts: Vec<Vector3<f64>> = p
+            .corners()
+            .iter()
+            .map(|q| rt * (Vector3::new(q[0], q[1], q[2]) - o))
+            .collect();
         let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
         let mut add = |q: &Vector3<f64>| {
             let u = cam.fx * q.x / q.z + cam.cx;
@@ -140,7 +165,11 @@ fn surface_key(hit: &Option<Hit>) -> u64 {
 /// neighbours see another surface, by averaging a rotated 4-sample pattern.
 pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Matrix4<f64>) -> Frame {
     let rot: Matrix3<f64> = t_world_cam.fixed_view::<3, 3>(0, 0).into_owned();
-    let o = Vector3::new(t_world_cam[(0, 3)], t_world_cam[(1, 3)], t_world_cam[(2, 3)]);
+    let o = Vector3::new(
+        t_world_cam[(0, 3)],
+        t_world_cam[(1, 3)],
+        t_world_cam[(2, 3)],
+    );
     let (tx, tiles) = tile_lists(world, cam, &rot, &o);
     let (w, h) = (cam.width, cam.height);
     let pixel_angle = 1.0 / cam.fx.min(cam.fy);
@@ -181,7 +210,12 @@ pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Matrix4<f64>) ->
             }
         }
     }
-    const PATTERN: [(f64, f64); 4] = [(-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)];
+    const PATTERN: [(f64, f64); 4] = [
+        (-0.125, -0.375),
+        (0.375, -0.125),
+        (0.125, 0.375),
+        (-0.375, 0.125),
+    ];
     let mut rgb = vec![0u8; w * h * 3];
     for v in 0..h {
         for u in 0..w {
@@ -234,14 +268,23 @@ impl Scanner {
         for i in 0..32 {
             elevations.push((-8.83 - 0.5 * i as f64).to_radians());
         }
-        Scanner { elevations, azimuth_steps, max_range: 120.0, min_range: 0.9 }
+        Scanner {
+            elevations,
+            azimuth_steps,
+            max_range: 120.0,
+            min_range: 0.9,
+        }
     }
 
     /// One revolution from `t_world_velo` (velodyne x forward, y left, z up): float32 quadruples
     /// (x, y, z, reflectance) in velodyne coordinates, azimuth-major.
     pub(crate) fn scan(&self, world: &World, t_world_velo: &Matrix4<f64>) -> Vec<f32> {
         let rot: Matrix3<f64> = t_world_velo.fixed_view::<3, 3>(0, 0).into_owned();
-        let o = Vector3::new(t_world_velo[(0, 3)], t_world_velo[(1, 3)], t_world_velo[(2, 3)]);
+        let o = Vector3::new(
+            t_world_velo[(0, 3)],
+            t_world_velo[(1, 3)],
+            t_world_velo[(2, 3)],
+        );
         let n = self.azimuth_steps;
         let step = std::f64::consts::TAU / n as f64;
         // Azimuth bins: a ray hits a sphere only if its ground-plane projection hits the disk.
@@ -279,9 +322,15 @@ impl Scanner {
                         continue;
                     }
                     let a = world.albedo(&hit, hit.t * step);
-                    let refl = if hit.prim == GROUND { 0.8 } else { 1.0 } * (0.3 * a[0] + 0.59 * a[1] + 0.11 * a[2]);
+                    let refl = if hit.prim == GROUND { 0.8 } else { 1.0 }
+                        * (0.3 * a[0] + 0.59 * a[1] + 0.11 * a[2]);
                     let p = dv * hit.t;
-                    out.extend_from_slice(&[p.x as f32, p.y as f32, p.z as f32, refl.clamp(0.0, 1.0)]);
+                    out.extend_from_slice(&[
+                        p.x as f32,
+                        p.y as f32,
+                        p.z as f32,
+                        refl.clamp(0.0, 1.0),
+                    ]);
                 }
             }
         }

@@ -35,7 +35,10 @@ fn mat(p: &[f64; 12]) -> Matrix4<f64> {
 fn tiny_layout_is_read_by_the_odometry_and_raw_readers() {
     let (dir, summary) = tiny();
     let root = dir.path();
-    assert_eq!(SynthSummary::read(&root.join("synth.json")).unwrap(), *summary);
+    assert_eq!(
+        SynthSummary::read(&root.join("synth.json")).unwrap(),
+        *summary
+    );
     assert_eq!(summary.sequences.len(), 11);
     let (fx, fy, cx, cy) = Preset::Tiny.config(0).intrinsics();
     for s in &summary.sequences {
@@ -49,7 +52,10 @@ fn tiny_layout_is_read_by_the_odometry_and_raw_readers() {
         let raw = RawDrive::open(&root.join("raw"), date, drive).expect("raw drive");
         assert_eq!(raw.len(), s.frames);
         let img = raw.load_image(0).unwrap();
-        assert_eq!((img.width, img.height), (summary.image_width, summary.image_height));
+        assert_eq!(
+            (img.width, img.height),
+            (summary.image_width, summary.image_height)
+        );
         assert!(!raw.load_velodyne(0).unwrap().is_empty());
         // Raw and odometry frames are the same bytes.
         let a = std::fs::read(seq.image_path(1)).unwrap();
@@ -63,7 +69,10 @@ fn tiny_layout_is_read_by_the_odometry_and_raw_readers() {
         assert!(root.join("raw").join(line).is_file(), "{line}");
     }
     let scenes = std::fs::read_to_string(root.join("splits/test_scenes_eigen.txt")).unwrap();
-    assert_eq!(scenes.lines().collect::<Vec<_>>(), ["2000_01_02_drive_0009", "2000_01_02_drive_0010"]);
+    assert_eq!(
+        scenes.lines().collect::<Vec<_>>(),
+        ["2000_01_02_drive_0009", "2000_01_02_drive_0010"]
+    );
     // Odometry calib: P2 is the colour camera with its 6 cm offset.
     let calib = OdometryCalib::read(&root.join("odometry/sequences/00/calib.txt")).unwrap();
     let p2 = calib.projection(2).unwrap();
@@ -80,7 +89,9 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
         let seq_dir = odo.join("sequences").join(&s.id);
         let calib = OdometryCalib::read(&seq_dir.join("calib.txt")).unwrap();
         let p2 = calib.projection(2).unwrap();
-        let k = [p2[0], p2[1], p2[2], p2[4], p2[5], p2[6], p2[8], p2[9], p2[10]];
+        let k = [
+            p2[0], p2[1], p2[2], p2[4], p2[5], p2[6], p2[8], p2[9], p2[10],
+        ];
         let b = rigid(&Matrix3::identity(), [p2[3] / p2[0], 0.0, 0.0]);
         let b_inv = b.try_inverse().unwrap();
         let poses = read_kitti_poses(&odo.join("poses").join(format!("{}.txt", s.id))).unwrap();
@@ -97,9 +108,16 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
             let (h, w) = (tgt.height, tgt.width);
             let src_t = Tensor::from_vec(src.data.clone(), (1, 3, h, w), &dev).unwrap();
             let depth_t = Tensor::from_vec(depth.data.clone(), (1, 1, h, w), &dev).unwrap();
-            let pose: Vec<f32> = (0..16).map(|i| t_tgt_to_src[(i / 4, i % 4)] as f32).collect();
+            let pose: Vec<f32> = (0..16)
+                .map(|i| t_tgt_to_src[(i / 4, i % 4)] as f32)
+                .collect();
             let pose_t = Tensor::from_vec(pose, (1, 4, 4), &dev).unwrap();
-            let k_t = Tensor::from_vec(k.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 3, 3), &dev).unwrap();
+            let k_t = Tensor::from_vec(
+                k.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+                (1, 3, 3),
+                &dev,
+            )
+            .unwrap();
             let out = vo_geometry::warp::inverse_warp(&src_t, &depth_t, &pose_t, &k_t).unwrap();
             let warped: Vec<f32> = out.warped.flatten_all().unwrap().to_vec1().unwrap();
             let valid: Vec<f32> = out.valid.flatten_all().unwrap().to_vec1().unwrap();
@@ -107,33 +125,10 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
                 if valid[i] < 0.5 || depth.data[i] <= 0.0 {
                     continue;
                 }
-                if std::env::var("SYNTH_SMOOTH").is_ok() {
-                    let (y, x) = (i / w, i % w);
-                    if y == 0 || x == 0 || y + 1 == h || x + 1 == w { continue; }
-                    let mut lo = f32::MAX; let mut hi = 0.0f32;
-                    for dy in 0..3 { for dx in 0..3 { let d = depth.data[(y + dy - 1) * w + x + dx - 1]; lo = lo.min(d); hi = hi.max(d); } }
-                    if lo <= 0.0 || hi / lo > 1.05 { continue; }
-                }
                 for c in 0..3 {
                     let j = c * h * w + i;
                     warped_err += (tgt.data[j] - warped[j]).abs() as f64;
                     plain_err += (tgt.data[j] - src.data[j]).abs() as f64;
-                }
-            }
-            if let Ok(dump) = std::env::var("SYNTH_ERRMAP") {
-                if s.id == "03" && t == 4 {
-                    let mut img = vec![0u8; h * w * 3 * 3];
-                    for i in 0..h * w {
-                        for c in 0..3 {
-                            let j = c * h * w + i;
-                            let (y, x) = (i / w, i % w);
-                            img[(y * w + x) * 3 + c] = (tgt.data[j] * 255.0) as u8;
-                            img[((y + h) * w + x) * 3 + c] = (warped[j] * 255.0) as u8;
-                            let e = if valid[i] > 0.5 && depth.data[i] > 0.0 { (tgt.data[j] - warped[j]).abs() * 4.0 } else { 0.0 };
-                            img[((y + 2 * h) * w + x) * 3 + c] = (e.min(1.0) * 255.0) as u8;
-                        }
-                    }
-                    image::save_buffer(&dump, &img, w as u32, 3 * h as u32, image::ExtendedColorType::Rgb8).unwrap();
                 }
             }
             pairs += 1;
@@ -156,7 +151,10 @@ fn velodyne_ground_truth_matches_dense_depth() {
     for line in tests.lines() {
         let date = &line[..10];
         let calib = RawCalib::read(&raw.join(date)).unwrap();
-        let velo = raw.join(line.replace("image_02/data", "velodyne_points/data").replace(".png", ".bin"));
+        let velo = raw.join(
+            line.replace("image_02/data", "velodyne_points/data")
+                .replace(".png", ".bin"),
+        );
         let dense_path = raw.join(line.replace("image_02/data", "proj_depth/groundtruth/image_02"));
         let gt = depth_from_velodyne(&read_velodyne(&velo).unwrap(), &calib, 2, h, w).unwrap();
         let dense = read_depth_png(&dense_path).unwrap();
@@ -196,15 +194,23 @@ fn velodyne_ground_truth_matches_dense_depth() {
 fn kitti_pose_files_parse_with_the_metrics_reader() {
     let (dir, summary) = tiny();
     for s in &summary.sequences {
-        let path = dir.path().join("odometry/poses").join(format!("{}.txt", s.id));
-        let traj = vo_metrics::traj::read_trajectory(&path, vo_metrics::traj::FormatHint::Kitti).unwrap();
+        let path = dir
+            .path()
+            .join("odometry/poses")
+            .join(format!("{}.txt", s.id));
+        let traj =
+            vo_metrics::traj::read_trajectory(&path, vo_metrics::traj::FormatHint::Kitti).unwrap();
         assert_eq!(traj.len(), s.frames);
         assert!((traj.t_world_cam[0] - Matrix4::identity()).norm() < 1e-9);
         // Camera z points along the direction of travel over the sequence (forward driving).
         let p = traj.positions();
         let moved = p[s.frames - 1] - p[0];
         assert!(moved.norm() > 1.0);
-        assert!(moved.z > 0.0, "sequence {} moves backwards: {moved:?}", s.id);
+        assert!(
+            moved.z > 0.0,
+            "sequence {} moves backwards: {moved:?}",
+            s.id
+        );
         for t in &traj.t_world_cam {
             let r = t.fixed_view::<3, 3>(0, 0).into_owned();
             assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-6);
@@ -218,7 +224,10 @@ fn micro(seed: u64) -> SynthConfig {
         seed,
         width: 64,
         height: 24,
-        sequences: vec![SequenceSpec { id: 0, frames: 4 }, SequenceSpec { id: 9, frames: 4 }],
+        sequences: vec![
+            SequenceSpec { id: 0, frames: 4 },
+            SequenceSpec { id: 9, frames: 4 },
+        ],
         lidar_azimuth_steps: 64,
         stop_spacing: 10.0,
         stop_ramp: 1,
@@ -251,7 +260,11 @@ fn same_seed_same_bytes_different_seed_different_world() {
     generate(dirs[0].path(), &micro(5), false).unwrap();
     generate(dirs[1].path(), &micro(5), false).unwrap();
     generate(dirs[2].path(), &micro(6), false).unwrap();
-    let (a, b, c) = (all_files(dirs[0].path()), all_files(dirs[1].path()), all_files(dirs[2].path()));
+    let (a, b, c) = (
+        all_files(dirs[0].path()),
+        all_files(dirs[1].path()),
+        all_files(dirs[2].path()),
+    );
     assert!(a.len() > 20);
     assert!(a == b, "two generations with seed 5 differ");
     let names = |v: &[(PathBuf, Vec<u8>)]| v.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
@@ -304,7 +317,10 @@ fn demo_preset_drives_like_a_car() {
 #[test]
 fn bad_configurations_and_outputs_are_typed_errors() {
     let e = "huge".parse::<Preset>().unwrap_err();
-    assert_eq!(e.to_string(), "unknown preset 'huge' (expected one of: demo, tiny)");
+    assert_eq!(
+        e.to_string(),
+        "unknown preset 'huge' (expected one of: demo, tiny)"
+    );
     let mut c = micro(1);
     c.width = 4;
     assert!(generate(Path::new("/nonexistent-unused"), &c, false)
@@ -313,23 +329,44 @@ fn bad_configurations_and_outputs_are_typed_errors() {
         .contains("image size 4x24 outside 16..=4096"));
     let mut c = micro(1);
     c.sequences.push(SequenceSpec { id: 0, frames: 3 });
-    assert!(c.validate().unwrap_err().to_string().contains("sequence id 0 repeated"));
+    assert!(c
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("sequence id 0 repeated"));
     let mut c = micro(1);
     c.sequences[0].frames = 1;
-    assert!(c.validate().unwrap_err().to_string().contains("sequence 00 has 1 frames"));
+    assert!(c
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("sequence 00 has 1 frames"));
     let mut c = micro(1);
     c.test_stride = 0;
-    assert!(c.validate().unwrap_err().to_string().contains("test_stride"));
+    assert!(c
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("test_stride"));
     // Output below a regular file.
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("a_file");
     std::fs::write(&file, b"x").unwrap();
-    let e = generate(&file.join("world"), &micro(1), false).unwrap_err().to_string();
-    assert!(e.starts_with("cannot write ") && e.contains("a_file"), "{e}");
-    let e = SynthSummary::read(&dir.path().join("missing.json")).unwrap_err().to_string();
+    let e = generate(&file.join("world"), &micro(1), false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("cannot write ") && e.contains("a_file"),
+        "{e}"
+    );
+    let e = SynthSummary::read(&dir.path().join("missing.json"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing.json"), "{e}");
     std::fs::write(dir.path().join("bad.json"), b"{").unwrap();
-    let e = SynthSummary::read(&dir.path().join("bad.json")).unwrap_err().to_string();
+    let e = SynthSummary::read(&dir.path().join("bad.json"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("bad.json") && e.contains("line 1"), "{e}");
 }
 
@@ -348,14 +385,17 @@ fn calibration_text_has_every_kitti_field() {
     assert_eq!(sci(0.0, 2), "0.00e+00");
     // The velodyne x axis is the colour camera's z axis and the offset has no z component.
     let t = t_cam2_cam0() * t_cam0_velo();
-    assert_eq!(t.fixed_view::<1, 4>(2, 0).into_owned(), nalgebra::RowVector4::new(1.0, 0.0, 0.0, 0.0));
+    assert_eq!(
+        t.fixed_view::<1, 4>(2, 0).into_owned(),
+        nalgebra::RowVector4::new(1.0, 0.0, 0.0, 0.0)
+    );
 }
 
 #[test]
-fn zz_debug_dump() {
-    if let Ok(p) = std::env::var("SYNTH_DUMP") {
-        let mut c = Preset::Tiny.config(0);
-        if std::env::var("SYNTH_DEMO").is_ok() { c = Preset::Demo.config(0); c.sequences.truncate(1); c.sequences[0].frames = 30; }
-        generate(Path::new(&p), &c, false).unwrap();
+fn zz_demo_timing() {
+    if let Ok(p) = std::env::var("SYNTH_DEMO_OUT") {
+        let t = std::time::Instant::now();
+        let s = generate(Path::new(&p), &Preset::Demo.config(0), false).unwrap();
+        eprintln!("DEMO {} frames in {:.1} s", s.total_frames, t.elapsed().as_secs_f64());
     }
 }

@@ -134,8 +134,10 @@ pub(crate) fn ground(x: f32, y: f32, lat: f32, s: f32, fp: f32, seed: u32) -> Rg
         + band(lat, 1.8, 0.06, fp) * pulses(s, 9.0, 0.0, 3.0, fp);
     asphalt = mix(asphalt, [0.78, 0.78, 0.74], lines.min(1.0));
     // Paving slabs: light stone with darker joints.
-    let joints = 1.0 - (1.0 - pulses(s, 0.6, 0.0, 0.03, fp)) * (1.0 - pulses(lat, 0.6, 0.0, 0.03, fp));
-    let slab_var = 0.05 * (hash2((s / 0.6).floor() as i32, (lat / 0.6).floor() as i32, seed) - 0.5)
+    let joints =
+        1.0 - (1.0 - pulses(s, 0.6, 0.0, 0.03, fp)) * (1.0 - pulses(lat, 0.6, 0.0, 0.03, fp));
+    let slab_var = 0.05
+        * (hash2((s / 0.6).floor() as i32, (lat / 0.6).floor() as i32, seed) - 0.5)
         * resolve(fp, 0.6);
     let paving = offset([0.44, 0.42, 0.39], 0.06 * n + slab_var - 0.18 * joints);
     // Verge: grass with dirt patches.
@@ -191,7 +193,8 @@ pub(crate) fn facade(f: &Facade, u: f32, z: f32, fp: f32) -> Rgb {
             let mh = pulses(z, 0.075, 0.0, 0.012, fp);
             let mv = pulses(u2, 0.22, 0.0, 0.012, fp);
             let mortar = 1.0 - (1.0 - mh) * (1.0 - mv);
-            let var = (hash2(row, (u2 / 0.22).floor() as i32, f.seed) - 0.5) * 0.12 * resolve(fp, 0.2);
+            let var =
+                (hash2(row, (u2 / 0.22).floor() as i32, f.seed) - 0.5) * 0.12 * resolve(fp, 0.2);
             c = offset(c, var);
             c = mix(c, [0.62, 0.60, 0.56], mortar * 0.8);
         }
@@ -200,7 +203,8 @@ pub(crate) fn facade(f: &Facade, u: f32, z: f32, fp: f32) -> Rgb {
             c = offset(c, 0.12 * stain);
         }
         FacadeStyle::Panels => {
-            let joints = 1.0 - (1.0 - pulses(u, 2.4, 0.0, 0.04, fp)) * (1.0 - pulses(z, 1.6, 0.0, 0.04, fp));
+            let joints =
+                1.0 - (1.0 - pulses(u, 2.4, 0.0, 0.04, fp)) * (1.0 - pulses(z, 1.6, 0.0, 0.04, fp));
             c = offset(c, -0.15 * joints);
         }
     }
@@ -274,7 +278,10 @@ mod tests {
                 acc += if (0.0..3.0).contains(&r) { 1.0 } else { 0.0 };
             }
             let brute = (acc / n as f64) as f32;
-            assert!((pulses(x, 9.0, 0.0, 3.0, fp) - brute).abs() < 1e-3, "x {x} fp {fp}");
+            assert!(
+                (pulses(x, 9.0, 0.0, 3.0, fp) - brute).abs() < 1e-3,
+                "x {x} fp {fp}"
+            );
         }
     }
 

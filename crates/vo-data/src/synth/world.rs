@@ -100,8 +100,14 @@ impl Prim {
                 let ax = [b.ux * b.hx, b.uy * b.hx];
                 let ay = [-b.uy * b.hy, b.ux * b.hy];
                 let mut p = [[0.0; 2]; 4];
-                for (k, (sx, sy)) in [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)].iter().enumerate() {
-                    p[k] = [b.cx + sx * ax[0] + sy * ay[0], b.cy + sx * ax[1] + sy * ay[1]];
+                for (k, (sx, sy)) in [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)]
+                    .iter()
+                    .enumerate()
+                {
+                    p[k] = [
+                        b.cx + sx * ax[0] + sy * ay[0],
+                        b.cy + sx * ax[1] + sy * ay[1],
+                    ];
                 }
                 (p, b.z0, b.z1)
             }
@@ -124,7 +130,10 @@ impl Prim {
         match self.shape {
             Shape::Box(b) => {
                 let hz = 0.5 * (b.z1 - b.z0);
-                ([b.cx, b.cy, b.z0 + hz], (b.hx * b.hx + b.hy * b.hy + hz * hz).sqrt())
+                (
+                    [b.cx, b.cy, b.z0 + hz],
+                    (b.hx * b.hx + b.hy * b.hy + hz * hz).sqrt(),
+                )
             }
             Shape::Cyl(c) => {
                 let hz = 0.5 * (c.z1 - c.z0);
@@ -135,7 +144,14 @@ impl Prim {
 
     /// Nearest hit with parameter in (t_min, t_max) of the ray `o + t·d`.
     #[inline]
-    pub(crate) fn intersect(&self, o: &[f64; 3], d: &[f64; 3], t_min: f64, t_max: f64, idx: u32) -> Option<Hit> {
+    pub(crate) fn intersect(
+        &self,
+        o: &[f64; 3],
+        d: &[f64; 3],
+        t_min: f64,
+        t_max: f64,
+        idx: u32,
+    ) -> Option<Hit> {
         match self.shape {
             Shape::Box(b) => {
                 let dx = o[0] - b.cx;
@@ -157,7 +173,11 @@ impl Prim {
                     }
                     let inv = 1.0 / ld[a];
                     let (t0, t1) = ((lo_b[a] - lo[a]) * inv, (hi_b[a] - lo[a]) * inv);
-                    let (ta, tb, entering_low) = if t0 < t1 { (t0, t1, true) } else { (t1, t0, false) };
+                    let (ta, tb, entering_low) = if t0 < t1 {
+                        (t0, t1, true)
+                    } else {
+                        (t1, t0, false)
+                    };
                     if ta > t_near {
                         t_near = ta;
                         axis = a;
@@ -171,11 +191,28 @@ impl Prim {
                 let t = t_near;
                 let s = if neg { -1.0 } else { 1.0 };
                 let (normal, u, v, top) = match axis {
-                    0 => ([s * b.ux, s * b.uy, 0.0], lo[1] + t * ld[1], o[2] + t * d[2], false),
-                    1 => ([-s * b.uy, s * b.ux, 0.0], lo[0] + t * ld[0], o[2] + t * d[2], false),
+                    0 => (
+                        [s * b.ux, s * b.uy, 0.0],
+                        lo[1] + t * ld[1],
+                        o[2] + t * d[2],
+                        false,
+                    ),
+                    1 => (
+                        [-s * b.uy, s * b.ux, 0.0],
+                        lo[0] + t * ld[0],
+                        o[2] + t * d[2],
+                        false,
+                    ),
                     _ => ([0.0, 0.0, s], o[0] + t * d[0], o[1] + t * d[1], true),
                 };
-                Some(Hit { t, normal, prim: idx, u, v, top })
+                Some(Hit {
+                    t,
+                    normal,
+                    prim: idx,
+                    u,
+                    v,
+                    top,
+                })
             }
             Shape::Cyl(c) => {
                 let dx = o[0] - c.cx;
@@ -195,7 +232,14 @@ impl Prim {
                             let nx = (dx + t * d[0]) / c.r;
                             let ny = (dy + t * d[1]) / c.r;
                             let u = ny.atan2(nx) * c.r;
-                            return Some(Hit { t, normal: [nx, ny, 0.0], prim: idx, u, v: z, top: false });
+                            return Some(Hit {
+                                t,
+                                normal: [nx, ny, 0.0],
+                                prim: idx,
+                                u,
+                                v: z,
+                                top: false,
+                            });
                         }
                     }
                 }
@@ -276,7 +320,15 @@ impl RoadMap {
                 }
             }
         }
-        RoadMap { x0, y0, cell, nx, ny, lat, s }
+        RoadMap {
+            x0,
+            y0,
+            cell,
+            nx,
+            ny,
+            lat,
+            s,
+        }
     }
 
     /// (lateral offset, arc length) at a ground point; far from the road the offset is huge.
@@ -290,12 +342,24 @@ impl RoadMap {
         let (i, j) = (fx as usize, fy as usize);
         let (a, b) = ((fx - i as f64) as f32, (fy - j as f64) as f32);
         let idx = j * self.nx + i;
-        let l = [self.lat[idx], self.lat[idx + 1], self.lat[idx + self.nx], self.lat[idx + self.nx + 1]];
+        let l = [
+            self.lat[idx],
+            self.lat[idx + 1],
+            self.lat[idx + self.nx],
+            self.lat[idx + self.nx + 1],
+        ];
         if l.iter().any(|v| v.abs() >= FAR_LAT) {
             return (FAR_LAT, 0.0);
         }
-        let s = [self.s[idx], self.s[idx + 1], self.s[idx + self.nx], self.s[idx + self.nx + 1]];
-        let bil = |v: [f32; 4]| (v[0] * (1.0 - a) + v[1] * a) * (1.0 - b) + (v[2] * (1.0 - a) + v[3] * a) * b;
+        let s = [
+            self.s[idx],
+            self.s[idx + 1],
+            self.s[idx + self.nx],
+            self.s[idx + self.nx + 1],
+        ];
+        let bil = |v: [f32; 4]| {
+            (v[0] * (1.0 - a) + v[1] * a) * (1.0 - b) + (v[2] * (1.0 - a) + v[3] * a) * b
+        };
         (bil(l), bil(s))
     }
 }
@@ -353,9 +417,20 @@ impl World {
                         let mut a = s;
                         while a < s + len {
                             let piece = (s + len - a).min(8.0);
-                            let b = place_box(path, a + 0.5 * piece, lat, 0.5 * piece + 0.05, 0.15, 0.0, height);
+                            let b = place_box(
+                                path,
+                                a + 0.5 * piece,
+                                lat,
+                                0.5 * piece + 0.05,
+                                0.15,
+                                0.0,
+                                height,
+                            );
                             if clear_of(&road, &b, CLEAR_BUILDINGS) {
-                                prims.push(Prim { shape: Shape::Box(b), material: Material::Wall { seed: wall_seed } });
+                                prims.push(Prim {
+                                    shape: Shape::Box(b),
+                                    material: Material::Wall { seed: wall_seed },
+                                });
                             }
                             a += piece;
                         }
@@ -375,16 +450,31 @@ impl World {
                         _ => FacadeStyle::Panels,
                     },
                     colour: FACADE_COLOURS[rng.below(FACADE_COLOURS.len() as u64) as usize],
-                    glass: [0.06 + 0.06 * rng.uniform() as f32, 0.09, 0.12 + 0.06 * rng.uniform() as f32],
+                    glass: [
+                        0.06 + 0.06 * rng.uniform() as f32,
+                        0.09,
+                        0.12 + 0.06 * rng.uniform() as f32,
+                    ],
                     floor_height: rng.range(2.9, 3.6) as f32,
                     window_period: rng.range(2.4, 4.0) as f32,
                     window_width: rng.range(1.0, 1.8) as f32,
                     height: height as f32,
                     seed: rng.next_u32(),
                 };
-                let b = place_box(path, s + 0.5 * len, lat, 0.5 * len, 0.5 * depth, 0.0, height);
+                let b = place_box(
+                    path,
+                    s + 0.5 * len,
+                    lat,
+                    0.5 * len,
+                    0.5 * depth,
+                    0.0,
+                    height,
+                );
                 if clear_of(&road, &b, CLEAR_BUILDINGS) {
-                    prims.push(Prim { shape: Shape::Box(b), material: Material::Building(facade) });
+                    prims.push(Prim {
+                        shape: Shape::Box(b),
+                        material: Material::Building(facade),
+                    });
                 }
                 s += len + rng.range(0.5, 8.0);
             }
@@ -394,13 +484,32 @@ impl World {
         while s < s_to {
             let len = rng.range(3.9, 4.7);
             let lat = if rng.uniform() < 0.12 { 3.7 } else { -3.5 };
-            let b = place_box(path, s + 0.5 * len, lat, 0.5 * len, rng.range(0.85, 0.95), 0.0, rng.range(1.4, 1.6));
+            let b = place_box(
+                path,
+                s + 0.5 * len,
+                lat,
+                0.5 * len,
+                rng.range(0.85, 0.95),
+                0.0,
+                rng.range(1.4, 1.6),
+            );
             let body = CAR_COLOURS[rng.below(CAR_COLOURS.len() as u64) as usize];
             let car_seed = rng.next_u32();
             if clear_of(&road, &b, (-2.4, 2.6)) {
-                prims.push(Prim { shape: Shape::Box(b), material: Material::Car { body, seed: car_seed } });
+                prims.push(Prim {
+                    shape: Shape::Box(b),
+                    material: Material::Car {
+                        body,
+                        seed: car_seed,
+                    },
+                });
             }
-            s += len + if rng.uniform() < 0.3 { rng.range(12.0, 40.0) } else { rng.range(0.8, 3.0) };
+            s += len
+                + if rng.uniform() < 0.3 {
+                    rng.range(12.0, 40.0)
+                } else {
+                    rng.range(0.8, 3.0)
+                };
         }
         // Poles and posts on both sidewalks.
         for lat in [6.1f64, -5.0] {
@@ -416,20 +525,38 @@ impl World {
                 let (l, _) = road.lookup(cx, cy);
                 if (l as f64 - lat).abs() < 0.5 {
                     prims.push(Prim {
-                        shape: Shape::Cyl(Cyl { cx, cy, r, z0: 0.0, z1: h }),
-                        material: Material::Pole { seed: rng.next_u32() },
+                        shape: Shape::Cyl(Cyl {
+                            cx,
+                            cy,
+                            r,
+                            z0: 0.0,
+                            z1: h,
+                        }),
+                        material: Material::Pole {
+                            seed: rng.next_u32(),
+                        },
                     });
                 }
                 s += rng.range(10.0, 35.0);
             }
         }
         let ground_seed = rng.next_u32();
-        World { prims, road, ground_seed }
+        World {
+            prims,
+            road,
+            ground_seed,
+        }
     }
 
     /// Nearest hit along `o + t·d` among the ground and the listed primitives.
     #[inline]
-    pub(crate) fn trace(&self, o: &[f64; 3], d: &[f64; 3], t_max: f64, candidates: &[u32]) -> Option<Hit> {
+    pub(crate) fn trace(
+        &self,
+        o: &[f64; 3],
+        d: &[f64; 3],
+        t_max: f64,
+        candidates: &[u32],
+    ) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         let mut t_best = t_max;
         if d[2] < 0.0 {
@@ -489,7 +616,16 @@ impl World {
 fn place_box(path: &Path, s: f64, lat: f64, hx: f64, hy: f64, z0: f64, z1: f64) -> OBox {
     let (x, y, psi) = path.at(s);
     let (ux, uy) = (psi.cos(), psi.sin());
-    OBox { cx: x - lat * uy, cy: y + lat * ux, ux, uy, hx, hy, z0, z1 }
+    OBox {
+        cx: x - lat * uy,
+        cy: y + lat * ux,
+        ux,
+        uy,
+        hx,
+        hy,
+        z0,
+        z1,
+    }
 }
 
 /// True when no point of the box's footprint (sampled every ≤ 1 m) lies in the lateral band.
@@ -517,7 +653,16 @@ mod tests {
     fn unit_box() -> Prim {
         let a = 0.3f64;
         Prim {
-            shape: Shape::Box(OBox { cx: 10.0, cy: 2.0, ux: a.cos(), uy: a.sin(), hx: 2.0, hy: 1.0, z0: 0.0, z1: 3.0 }),
+            shape: Shape::Box(OBox {
+                cx: 10.0,
+                cy: 2.0,
+                ux: a.cos(),
+                uy: a.sin(),
+                hx: 2.0,
+                hy: 1.0,
+                z0: 0.0,
+                z1: 3.0,
+            }),
             material: Material::Wall { seed: 1 },
         }
     }
@@ -531,7 +676,9 @@ mod tests {
         let h = b.intersect(&o, &d, 0.0, 1e9, 0).expect("hit");
         let p = [o[0] + h.t * d[0], o[1] + h.t * d[1], o[2] + h.t * d[2]];
         // The hit is on the boundary: local |x| = hx or |y| = hy.
-        let Shape::Box(bx) = b.shape else { unreachable!() };
+        let Shape::Box(bx) = b.shape else {
+            unreachable!()
+        };
         let (dx, dy) = (p[0] - bx.cx, p[1] - bx.cy);
         let lx = dx * bx.ux + dy * bx.uy;
         let ly = -dx * bx.uy + dy * bx.ux;
@@ -546,14 +693,25 @@ mod tests {
 
     #[test]
     fn cylinder_hit_is_at_radius() {
-        let c = Prim { shape: Shape::Cyl(Cyl { cx: 5.0, cy: 0.3, r: 0.2, z0: 0.0, z1: 4.0 }), material: Material::Pole { seed: 2 } };
+        let c = Prim {
+            shape: Shape::Cyl(Cyl {
+                cx: 5.0,
+                cy: 0.3,
+                r: 0.2,
+                z0: 0.0,
+                z1: 4.0,
+            }),
+            material: Material::Pole { seed: 2 },
+        };
         let o = [0.0, 0.0, 1.0];
         let d = [1.0, 0.05, 0.1];
         let h = c.intersect(&o, &d, 0.0, 1e9, 0).expect("hit");
         let p = [o[0] + h.t * d[0], o[1] + h.t * d[1]];
         assert!(((p[0] - 5.0).hypot(p[1] - 0.3) - 0.2).abs() < 1e-9);
         // Above the top, looking level: miss.
-        assert!(c.intersect(&[0.0, 0.0, 5.0], &[1.0, 0.06, 0.0], 0.0, 1e9, 0).is_none());
+        assert!(c
+            .intersect(&[0.0, 0.0, 5.0], &[1.0, 0.06, 0.0], 0.0, 1e9, 0)
+            .is_none());
     }
 
     #[test]
@@ -563,7 +721,10 @@ mod tests {
         let road = RoadMap::new(&path, 0.5);
         // The generated path starts with a straight along +x through the origin.
         let (lat, s) = road.lookup(2.3, -3.1);
-        assert!((lat + 3.1).abs() < 1e-3 && (s - 2.3).abs() < 1e-3, "lat {lat} s {s}");
+        assert!(
+            (lat + 3.1).abs() < 1e-3 && (s - 2.3).abs() < 1e-3,
+            "lat {lat} s {s}"
+        );
         assert_eq!(road.lookup(2.3, 400.0).0, FAR_LAT);
     }
 }
