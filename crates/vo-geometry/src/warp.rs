@@ -422,31 +422,44 @@ fn dims4(layout: &Layout, what: &str) -> Result<[usize; 4]> {
 struct BilinearSample;
 
 fn sample_fwd<T: Real>(img: &[T], coords: &[T], di: [usize; 4], dc: [usize; 4]) -> Vec<T> {
-    let [_, c, hi, wi] = di;
+    let [b, c, hi, wi] = di;
     let [_, ho, wo, _] = dc;
-    let mut out = vec![T::from_f64(0.0); di[0] * c * ho * wo];
-    out.par_chunks_mut(wo.max(1))
-        .enumerate()
-        .for_each(|(k, row_out)| {
-            let bi = k / (c * ho);
-            let ci = (k / ho) % c;
-            let row = k % ho;
-            let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
-            let crow = &coords[(bi * ho + row) * wo * 2..(bi * ho + row + 1) * wo * 2];
-            for (col, o) in row_out.iter_mut().enumerate() {
+    // One task per (batch, output row): the taps are computed once and reused for every channel;
+    // each task fills a [C, Wo] block that is then copied into the channel planes.
+    let rows: Vec<Vec<T>> = (0..b * ho)
+        .into_par_iter()
+        .map(|k| {
+            let bi = k / ho;
+            let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
+            let planes = &img[bi * c * hi * wi..(bi + 1) * c * hi * wi];
+            let mut block = vec![T::from_f64(0.0); c * wo];
+            for col in 0..wo {
                 let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi)
                 else {
                     continue;
                 };
-                let mut acc = 0.0;
-                for j in 0..4 {
-                    if let Some(idx) = t.index[j] {
-                        acc += t.weight[j] * plane[idx].to_f64();
+                for ci in 0..c {
+                    let plane = &planes[ci * hi * wi..(ci + 1) * hi * wi];
+                    let mut acc = 0.0;
+                    for j in 0..4 {
+                        if let Some(idx) = t.index[j] {
+                            acc += t.weight[j] * plane[idx].to_f64();
+                        }
                     }
+                    block[ci * wo + col] = T::from_f64(acc);
                 }
-                *o = T::from_f64(acc);
             }
-        });
+            block
+        })
+        .collect();
+    let mut out = vec![T::from_f64(0.0); b * c * ho * wo];
+    for (k, block) in rows.iter().enumerate() {
+        let (bi, row) = (k / ho, k % ho);
+        for ci in 0..c {
+            let dst = ((bi * c + ci) * ho + row) * wo;
+            out[dst..dst + wo].copy_from_slice(&block[ci * wo..(ci + 1) * wo]);
+        }
+    }
     out
 }
 
@@ -514,29 +527,29 @@ struct BilinearGradImage {
 fn grad_image<T: Real>(grad: &[T], coords: &[T], dg: [usize; 4], hi: usize, wi: usize) -> Vec<T> {
     let [b, c, ho, wo] = dg;
     let mut out = vec![T::from_f64(0.0); b * c * hi * wi];
-    // One task per (batch, channel) plane: each owns its output, so the scatter needs no locks.
-    out.par_chunks_mut((hi * wi).max(1))
+    // One task per batch item: each owns its C output planes, so the scatter needs no locks,
+    // and the taps of a pixel are computed once for all channels.
+    out.par_chunks_mut((c * hi * wi).max(1))
         .enumerate()
-        .for_each(|(k, plane)| {
-            let bi = k / c;
-            let g = &grad[k * ho * wo..(k + 1) * ho * wo];
+        .for_each(|(bi, planes)| {
+            let g = &grad[bi * c * ho * wo..(bi + 1) * c * ho * wo];
             let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
-            let mut acc = vec![0.0f64; hi * wi];
+            let mut acc = vec![0.0f64; c * hi * wi];
             for p in 0..ho * wo {
-                let gv = g[p].to_f64();
-                if gv == 0.0 {
-                    continue;
-                }
                 let Some(t) = taps(cb[2 * p].to_f64(), cb[2 * p + 1].to_f64(), hi, wi) else {
                     continue;
                 };
-                for j in 0..4 {
-                    if let Some(idx) = t.index[j] {
-                        acc[idx] += t.weight[j] * gv;
+                for ci in 0..c {
+                    let gv = g[ci * ho * wo + p].to_f64();
+                    let plane = &mut acc[ci * hi * wi..(ci + 1) * hi * wi];
+                    for j in 0..4 {
+                        if let Some(idx) = t.index[j] {
+                            plane[idx] += t.weight[j] * gv;
+                        }
                     }
                 }
             }
-            for (o, v) in plane.iter_mut().zip(acc) {
+            for (o, v) in planes.iter_mut().zip(acc) {
                 *o = T::from_f64(v);
             }
         });

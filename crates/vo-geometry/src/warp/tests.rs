@@ -552,12 +552,18 @@ fn timing_forward_backward_kitti_size() {
         let mut f3 = std::time::Duration::MAX;
         for _ in 0..5 {
             let t = std::time::Instant::now();
-            let _ = image.as_tensor().apply_op2_no_bwd(&coords, &BilinearSample).unwrap();
+            let _ = image
+                .as_tensor()
+                .apply_op2_no_bwd(&coords, &BilinearSample)
+                .unwrap();
             f3 = f3.min(t.elapsed());
         }
         let t3 = std::time::Instant::now();
         let _ = validity_mask(&coords, h, w).unwrap();
-        println!("  kernel alone (best of 5) {f3:?}, validity mask {:?}", t3.elapsed());
+        println!(
+            "  kernel alone (best of 5) {f3:?}, validity mask {:?}",
+            t3.elapsed()
+        );
         let t2 = std::time::Instant::now();
         let s = bilinear_sample_reference(image.as_tensor(), cv.as_tensor()).unwrap();
         let f2 = t2.elapsed();
