@@ -1,10 +1,277 @@
-//! `vo eval-depth`.
+//! `vo eval-depth`: the Eigen depth metrics of PROTOCOLS.md §7 for a trained model or a
+//! SfMLearner-style prediction file (N×h×w float32 `.npy` in split order, §8), against GT
+//! from the velodyne scans (cached).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use vo_data::splits::read_test_files;
+use vo_data::velodyne::gt_depths;
+use vo_geometry::npy::read_npy;
+use vo_metrics::{depth_errors, resize_bilinear, DepthAccumulator, DepthEvalOptions};
+use vo_train::inference::{predict_depth_files, RunOptions};
+
+use super::eval_model::{self, BUILTIN_WORLD};
 
 /// Arguments of `vo eval-depth`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Test split: reads SPLITS/test_files_<SPLIT>.txt, where SPLITS is the `splits/` folder
+    /// beside the raw folder (as `vo synth` and scripts/fetch_kitti.sh lay them out).
+    #[arg(long, default_value = "eigen")]
+    pub split: String,
+    /// Test list to use instead of --split (lines `DATE/DRIVE/image_0X/data/NNNNNNNNNN.png`).
+    #[arg(long, value_name = "FILE")]
+    pub split_file: Option<PathBuf>,
+    /// KITTI raw root (DATE/DATE_drive_DDDD_sync/…) or a synthetic world [default: the raw
+    /// folder beside the model's training data, else data/synth/demo/raw].
+    #[arg(long, value_name = "RAW_DIR")]
+    pub data: Option<PathBuf>,
+    /// Model to evaluate: run directory, checkpoint folder or .safetensors file [default: the
+    /// latest run under runs/, unless --pred-depth is given].
+    #[arg(long, value_name = "RUN_DIR|FILE", conflicts_with = "pred_depth")]
+    pub checkpoint: Option<PathBuf>,
+    /// Score a prediction file instead of a model: N×h×w float32 depth .npy in split order
+    /// (SfMLearner's output format).
+    #[arg(long, value_name = "PRED.npy")]
+    pub pred_depth: Option<PathBuf>,
+    /// Images per forward pass.
+    #[arg(long, value_name = "B", default_value_t = 8)]
+    pub batch_size: usize,
+    /// Do not median-scale the prediction (for metric-scale predictions).
+    #[arg(long)]
+    pub no_median_scaling: bool,
+    /// Where the velodyne GT cache lives [default: RAW_DIR/.vo-cache].
+    #[arg(long, value_name = "DIR")]
+    pub cache_dir: Option<PathBuf>,
+    /// Also write the metrics as JSON to this file.
+    #[arg(long, value_name = "OUT")]
+    pub json: Option<PathBuf>,
+}
+
+/// The JSON written with `--json`.
+#[derive(Debug, Serialize)]
+struct DepthReport {
+    split: String,
+    split_file: String,
+    prediction: String,
+    count: usize,
+    skipped: usize,
+    abs_rel: f64,
+    sq_rel: f64,
+    rmse: f64,
+    rmse_log: f64,
+    a1: f64,
+    a2: f64,
+    a3: f64,
+    median_scaling: bool,
+    mean_scale: f64,
+    pixels: usize,
+}
+
+/// A raw folder: a synthetic world's (or a fetch_kitti.sh target's) `raw/`, or the folder itself.
+fn raw_of(dir: &Path) -> PathBuf {
+    let raw = dir.join("raw");
+    if raw.is_dir() && (dir.join("synth.json").is_file() || dir.join("splits").is_dir()) {
+        raw
+    } else {
+        dir.to_path_buf()
+    }
+}
+
+/// The raw folder for a model trained on `data_root` (an odometry root beside `raw/`).
+fn raw_beside(data_root: &Path) -> Option<PathBuf> {
+    let parent = data_root.parent()?;
+    let raw = parent.join("raw");
+    if raw.is_dir() {
+        return Some(raw);
+    }
+    // fetch_kitti.sh puts the odometry root at TARGET/odometry/dataset.
+    let up = parent.parent()?.join("raw");
+    up.is_dir().then_some(up)
+}
+
+fn split_file(args: &Args, raw: &Path) -> Result<PathBuf> {
+    if let Some(f) = &args.split_file {
+        if !f.is_file() {
+            bail!("split file {} does not exist", f.display());
+        }
+        return Ok(f.clone());
+    }
+    let base = raw.parent().unwrap_or(Path::new("."));
+    let f = base.join("splits").join(format!("test_files_{}.txt", args.split));
+    if !f.is_file() {
+        bail!(
+            "no split file for --split {} at {} (pass --split-file FILE, or fetch the splits with \
+             scripts/fetch_kitti.sh)",
+            args.split,
+            f.display()
+        );
+    }
+    Ok(f)
+}
 
 /// Runs `vo eval-depth`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("eval-depth is being built")
+pub fn run(args: Args) -> Result<()> {
+    if args.batch_size == 0 {
+        bail!("--batch-size must be at least 1");
+    }
+    let model = match &args.pred_depth {
+        Some(_) => None,
+        None => Some(eval_model::load(&eval_model::ModelSource {
+            checkpoint: args.checkpoint.clone(),
+            steps: None,
+            batch_size: args.batch_size,
+        })?),
+    };
+    let raw = match &args.data {
+        Some(d) => raw_of(d),
+        None => model
+            .as_ref()
+            .and_then(|m| m.config.data_root.as_deref())
+            .and_then(raw_beside)
+            .unwrap_or_else(|| Path::new(BUILTIN_WORLD).join("raw")),
+    };
+    if !raw.is_dir() {
+        bail!(
+            "raw data folder {} does not exist (pass --data with a KITTI raw root or a world from \
+             `vo synth`)",
+            raw.display()
+        );
+    }
+    let split_path = split_file(&args, &raw)?;
+    let frames = read_test_files(&split_path)?;
+    if frames.is_empty() {
+        bail!("{}: the split lists no images", split_path.display());
+    }
+    eprintln!(
+        "split {}: {} images; GT from velodyne scans under {}",
+        split_path.display(),
+        frames.len(),
+        raw.display()
+    );
+    let gt = gt_depths(&raw, &frames, args.cache_dir.as_deref())
+        .context("computing GT depth from the velodyne scans")?;
+    eprintln!(
+        "GT depth {} {}",
+        if gt.from_cache { "read from" } else { "cached in" },
+        gt.cache_file.display()
+    );
+
+    // Predictions as (h, w, row-major depths), one per test image.
+    let (preds, source): (Vec<(usize, usize, Vec<f32>)>, String) = match (&args.pred_depth, &model) {
+        (Some(npy), _) => {
+            let arr = read_npy(npy)?;
+            if arr.shape.len() != 3 || arr.shape[0] != frames.len() {
+                bail!(
+                    "{}: shape {:?}, but the split {} has {} images: expected an N×h×w float32 \
+                     array with N = {} (one depth map per test image, in split order)",
+                    npy.display(),
+                    arr.shape,
+                    split_path.display(),
+                    frames.len(),
+                    frames.len()
+                );
+            }
+            let (h, w) = (arr.shape[1], arr.shape[2]);
+            if h == 0 || w == 0 {
+                bail!("{}: shape {:?} has an empty depth map", npy.display(), arr.shape);
+            }
+            let maps = arr.data.chunks_exact(h * w).map(|c| (h, w, c.to_vec())).collect();
+            (maps, npy.display().to_string())
+        }
+        (None, Some(m)) => {
+            let paths: Vec<PathBuf> = frames.iter().map(|f| raw.join(f.image_path())).collect();
+            let opts = RunOptions {
+                steps: 1,
+                batch_size: args.batch_size,
+                progress: true,
+            };
+            let maps = predict_depth_files(m, &paths, &opts)?
+                .into_iter()
+                .map(|d| (d.height, d.width, d.data))
+                .collect();
+            (maps, m.weights.display().to_string())
+        }
+        (None, None) => bail!("give --checkpoint or --pred-depth"),
+    };
+
+    let opts = DepthEvalOptions {
+        median_scaling: !args.no_median_scaling,
+        ..DepthEvalOptions::default()
+    };
+    let mut acc = DepthAccumulator::new();
+    let mut skipped = Vec::new();
+    for ((f, g), (h, w, p)) in frames.iter().zip(&gt.maps).zip(&preds) {
+        let resized = resize_bilinear(p, *h, *w, g.height, g.width)?;
+        match depth_errors(&g.data, &resized, g.height, g.width, &opts) {
+            Ok(e) => acc.add(&e),
+            // An image whose scan leaves no valid pixel in the crop cannot be scored.
+            Err(vo_metrics::MetricsError::Input(msg)) if msg.contains("no valid ground-truth") => {
+                skipped.push(f.image_path().display().to_string())
+            }
+            Err(e) => {
+                return Err(e).with_context(|| format!("scoring {}", f.image_path().display()))
+            }
+        }
+    }
+    let Some(m) = acc.mean() else {
+        bail!("no test image has valid GT depth in the evaluated area");
+    };
+    if !skipped.is_empty() {
+        eprintln!(
+            "note: {} image(s) without valid GT in the crop were skipped (first: {})",
+            skipped.len(),
+            skipped[0]
+        );
+    }
+    println!(
+        "{} images ({}), {}Garg crop, {} < gt < {}",
+        acc.images(),
+        args.split_file
+            .as_ref()
+            .map(|_| split_path.display().to_string())
+            .unwrap_or_else(|| format!("split {}", args.split)),
+        if opts.median_scaling {
+            format!("median scaling (mean factor {:.4}), ", m.scale)
+        } else {
+            String::new()
+        },
+        opts.min_depth,
+        opts.max_depth
+    );
+    let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
+    let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
+    println!(
+        "{}",
+        names.iter().map(|n| format!("{n:>9}")).collect::<Vec<_>>().join(" |")
+    );
+    println!(
+        "{}",
+        vals.iter().map(|v| format!("{v:>9.4}")).collect::<Vec<_>>().join(" |")
+    );
+    if let Some(out) = &args.json {
+        let report = DepthReport {
+            split: args.split.clone(),
+            split_file: split_path.display().to_string(),
+            prediction: source,
+            count: acc.images(),
+            skipped: skipped.len(),
+            abs_rel: m.abs_rel,
+            sq_rel: m.sq_rel,
+            rmse: m.rmse,
+            rmse_log: m.rmse_log,
+            a1: m.a1,
+            a2: m.a2,
+            a3: m.a3,
+            median_scaling: opts.median_scaling,
+            mean_scale: m.scale,
+            pixels: m.pixels,
+        };
+        let text = serde_json::to_string_pretty(&report)? + "\n";
+        std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
 }

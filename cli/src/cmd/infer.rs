@@ -1,10 +1,336 @@
-//! `vo infer`.
+//! `vo infer`: depth maps, relative poses and the chained trajectory for a folder of the user's
+//! own frames (PROTOCOLS.md §2, §7, §8). Frames of any size are resized to the network's input
+//! with the intrinsics scaled to match.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use vo_data::calib::{CamToCam, OdometryCalib};
+use vo_data::image_io::{image_size, write_depth_png, save_rgb};
+use vo_data::{DepthMap, RgbImage};
+use vo_geometry::intrinsics::Intrinsics;
+use vo_metrics::traj::inverse_rigid;
+use vo_metrics::{resize_bilinear, write_kitti};
+use vo_train::inference::{check_input_size, predict_depth_files, predict_sequence_poses};
+
+use super::eval_model::{self, ModelSource};
 
 /// Arguments of `vo infer`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Folder of consecutive frames (PNG), taken in file-name order.
+    #[arg(long, value_name = "DIR")]
+    pub images: PathBuf,
+    /// Camera intrinsics at the images' size, in pixels [default: a KITTI-like field of view,
+    /// fx = fy = 0.58·width, principal point at the centre].
+    #[arg(long, value_name = "fx,fy,cx,cy", conflicts_with = "calib")]
+    pub intrinsics: Option<String>,
+    /// Calibration file: a KITTI odometry calib.txt (P2) or a raw calib_cam_to_cam.txt (P_rect_02).
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long, value_name = "DIR", default_value = "infer_out")]
+    pub out: PathBuf,
+    /// The model.
+    #[command(flatten)]
+    pub model: ModelSource,
+    /// Network input height [default: the training height].
+    #[arg(long, value_name = "H")]
+    pub height: Option<usize>,
+    /// Network input width [default: the training width].
+    #[arg(long, value_name = "W")]
+    pub width: Option<usize>,
+}
+
+/// `infer.json`: what was run on what.
+#[derive(Debug, Serialize)]
+struct InferSummary {
+    images: Vec<String>,
+    image_size: [usize; 2],
+    intrinsics: [f64; 4],
+    intrinsics_source: String,
+    network_input: [usize; 2],
+    checkpoint: String,
+    steps: Option<usize>,
+    depth_dir: String,
+    disparity_dir: String,
+    relative_poses: Option<String>,
+    trajectory: Option<String>,
+}
+
+/// Parses `fx,fy,cx,cy` (four finite numbers, positive focal lengths).
+pub fn parse_intrinsics(text: &str) -> Result<Intrinsics> {
+    let bad = |why: String| {
+        anyhow::anyhow!("--intrinsics '{text}': {why} (expected fx,fy,cx,cy in pixels, e.g. 718.9,718.9,607.2,185.2)")
+    };
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    if parts.len() != 4 {
+        return Err(bad(format!("{} value(s), need 4", parts.len())));
+    }
+    let mut v = [0.0; 4];
+    for (i, p) in parts.iter().enumerate() {
+        v[i] = p
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| bad(format!("value {} ('{p}') is not a finite number", i + 1)))?;
+    }
+    if v[0] <= 0.0 || v[1] <= 0.0 {
+        return Err(bad("focal lengths must be positive".into()));
+    }
+    Ok(Intrinsics::new(v[0], v[1], v[2], v[3]))
+}
+
+/// Intrinsics of the colour camera from a calibration file of either KITTI kind.
+fn calib_intrinsics(path: &Path) -> Result<Intrinsics> {
+    match OdometryCalib::read(path) {
+        Ok(c) => Ok(Intrinsics::from_projection(&c.p2)),
+        Err(odo) => match CamToCam::read(path) {
+            Ok(c) => Ok(Intrinsics::from_projection(&c.cams[2].p_rect)),
+            Err(raw) => bail!(
+                "--calib {}: neither an odometry calib.txt ({odo}) nor a raw calib_cam_to_cam.txt ({raw})",
+                path.display()
+            ),
+        },
+    }
+}
+
+/// The PNG frames of `dir`, sorted by name.
+fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
+    let rd = std::fs::read_dir(dir)
+        .with_context(|| format!("--images {}: cannot read the folder", dir.display()))?;
+    let mut pngs = Vec::new();
+    let mut others = 0usize;
+    for e in rd.flatten() {
+        let p = e.path();
+        if !p.is_file() {
+            continue;
+        }
+        match p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref() {
+            Some("png") => pngs.push(p),
+            Some("jpg") | Some("jpeg") | Some("bmp") | Some("tif") | Some("tiff") => others += 1,
+            _ => {}
+        }
+    }
+    pngs.sort();
+    if pngs.is_empty() {
+        if others > 0 {
+            bail!(
+                "--images {}: {others} non-PNG image(s) but no PNG; vo reads PNG frames only \
+                 (convert them, e.g. `mogrify -format png *.jpg`)",
+                dir.display()
+            );
+        }
+        bail!("--images {}: no .png frames found", dir.display());
+    }
+    Ok(pngs)
+}
+
+fn lerp(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+}
+
+/// A magma-like colour for `t` in [0, 1] (dark = far, bright = near).
+fn colormap(t: f32) -> [f32; 3] {
+    const STOPS: [[f32; 3]; 5] = [
+        [0.001, 0.000, 0.014],
+        [0.316, 0.071, 0.485],
+        [0.716, 0.215, 0.475],
+        [0.987, 0.536, 0.382],
+        [0.987, 0.991, 0.750],
+    ];
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 } * 4.0;
+    let i = (t.floor() as usize).min(3);
+    lerp(STOPS[i], STOPS[i + 1], t - i as f32)
+}
+
+/// Disparity (1/depth) normalised by its 95th percentile and colour-mapped.
+fn disparity_image(depth: &DepthMap) -> RgbImage {
+    let disp: Vec<f32> = depth
+        .data
+        .iter()
+        .map(|&d| if d > 0.0 && d.is_finite() { 1.0 / d } else { 0.0 })
+        .collect();
+    let mut sorted = disp.clone();
+    sorted.sort_by(f32::total_cmp);
+    let p95 = sorted[((sorted.len() - 1) as f64 * 0.95) as usize].max(1e-12);
+    let n = depth.width * depth.height;
+    let mut data = vec![0.0f32; 3 * n];
+    for (i, d) in disp.iter().enumerate() {
+        let c = colormap(d / p95);
+        for ch in 0..3 {
+            data[ch * n + i] = c[ch];
+        }
+    }
+    RgbImage {
+        width: depth.width,
+        height: depth.height,
+        data,
+    }
+}
+
+fn mkdir(p: &Path) -> Result<()> {
+    std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
+}
 
 /// Runs `vo infer`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("infer is being built")
+pub fn run(args: Args) -> Result<()> {
+    let frames = list_frames(&args.images)?;
+    let (iw, ih) = image_size(&frames[0])?;
+    let (k_full, k_source) = match (&args.intrinsics, &args.calib) {
+        (Some(s), _) => (parse_intrinsics(s)?, "--intrinsics".to_string()),
+        (None, Some(c)) => (calib_intrinsics(c)?, c.display().to_string()),
+        (None, None) => {
+            let f = 0.58 * iw as f64;
+            eprintln!(
+                "note: no --intrinsics or --calib; assuming a KITTI-like field of view \
+                 (fx = fy = {f:.1}, principal point at the centre): poses are only as good as this guess"
+            );
+            (
+                Intrinsics::new(f, f, (iw as f64 - 1.0) / 2.0, (ih as f64 - 1.0) / 2.0),
+                "default (KITTI-like field of view)".to_string(),
+            )
+        }
+    };
+    let mut model = eval_model::load(&args.model)?;
+    let opts = eval_model::run_options(&args.model, &model)?;
+    let (h, w) = (
+        args.height.unwrap_or(model.config.loader.height),
+        args.width.unwrap_or(model.config.loader.width),
+    );
+    check_input_size(h, w).context("choose another --height/--width")?;
+    if (h, w) != model.input_size() {
+        eprintln!(
+            "note: running at {h}×{w}; the model was trained at {}×{}",
+            model.input_size().0,
+            model.input_size().1
+        );
+    }
+    model.config.loader.height = h;
+    model.config.loader.width = w;
+    let (ar_img, ar_net) = (iw as f64 / ih as f64, w as f64 / h as f64);
+    if (ar_img / ar_net - 1.0).abs() > 0.25 {
+        eprintln!(
+            "note: frames are {iw}×{ih} (aspect {ar_img:.2}) but the network takes {w}×{h} \
+             (aspect {ar_net:.2}): they are stretched, with the intrinsics scaled to match"
+        );
+    }
+    eprintln!("{} frames of {iw}×{ih} from {}", frames.len(), args.images.display());
+
+    let depth_dir = args.out.join("depth");
+    let disp_dir = args.out.join("disp");
+    mkdir(&depth_dir)?;
+    mkdir(&disp_dir)?;
+    for p in &frames[1..] {
+        let s = image_size(p)?;
+        if s != (iw, ih) {
+            bail!(
+                "{}: {}×{} but the first frame is {iw}×{ih}; every frame must have one size",
+                p.display(),
+                s.0,
+                s.1
+            );
+        }
+    }
+    let depths = predict_depth_files(&model, &frames, &opts)?;
+    let mut names = Vec::with_capacity(frames.len());
+    for (p, d) in frames.iter().zip(&depths) {
+        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let full = DepthMap {
+            width: iw,
+            height: ih,
+            data: resize_bilinear(&d.data, d.height, d.width, ih, iw)?,
+        };
+        write_depth_png(&depth_dir.join(format!("{stem}.png")), &full)?;
+        save_rgb(&disp_dir.join(format!("{stem}.png")), &disparity_image(&full))?;
+        names.push(p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+    }
+    println!(
+        "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",
+        depths.len(),
+        depth_dir.display(),
+        disp_dir.display()
+    );
+
+    let n_model = model.num_frames();
+    let (mut rel_path, mut traj_path) = (None, None);
+    if frames.len() < n_model {
+        eprintln!(
+            "note: {} frame(s), fewer than the {n_model} a pose snippet needs: no poses written",
+            frames.len()
+        );
+    } else {
+        let poses = predict_sequence_poses(&model, &frames, &k_full, &opts)?;
+        let rel = poses.relative_t_k_to_next(poses.steps)?;
+        // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
+        let motion: Vec<_> = rel.iter().map(inverse_rigid).collect();
+        let traj = poses.trajectory(poses.steps)?;
+        let rp = args.out.join("relative_poses.txt");
+        let tp = args.out.join("trajectory.txt");
+        write_kitti(&rp, &motion)?;
+        write_kitti(&tp, &traj)?;
+        println!(
+            "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
+            rp.display(),
+            tp.display(),
+            poses.steps
+        );
+        rel_path = Some(rp.display().to_string());
+        traj_path = Some(tp.display().to_string());
+    }
+    let summary = InferSummary {
+        images: names,
+        image_size: [iw, ih],
+        intrinsics: [k_full.fx, k_full.fy, k_full.cx, k_full.cy],
+        intrinsics_source: k_source,
+        network_input: [w, h],
+        checkpoint: model.weights.display().to_string(),
+        steps: traj_path.as_ref().map(|_| opts.steps),
+        depth_dir: depth_dir.display().to_string(),
+        disparity_dir: disp_dir.display().to_string(),
+        relative_poses: rel_path,
+        trajectory: traj_path,
+    };
+    let sp = args.out.join("infer.json");
+    std::fs::write(&sp, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", sp.display()))?;
+    println!("wrote {}", sp.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intrinsics_parse_and_explain_errors() {
+        let k = parse_intrinsics("100, 101.5,50,25").unwrap();
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (100.0, 101.5, 50.0, 25.0));
+        for (bad, why) in [
+            ("1,2,3", "3 value(s), need 4"),
+            ("1,2,x,4", "value 3 ('x') is not a finite number"),
+            ("1,2,3,inf", "value 4"),
+            ("0,2,3,4", "focal lengths must be positive"),
+        ] {
+            let e = parse_intrinsics(bad).unwrap_err().to_string();
+            assert!(e.contains(why) && e.contains("fx,fy,cx,cy"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn colormap_spans_dark_to_bright() {
+        let lo = colormap(0.0);
+        let hi = colormap(1.0);
+        assert!(lo.iter().sum::<f32>() < 0.1 && hi.iter().sum::<f32>() > 2.5);
+        assert_eq!(colormap(f32::NAN), lo);
+        let d = DepthMap {
+            width: 2,
+            height: 1,
+            data: vec![1.0, 10.0],
+        };
+        let img = disparity_image(&d);
+        // Near (depth 1) is brighter than far (depth 10).
+        assert!(img.get(0, 0, 0) + img.get(1, 0, 0) > img.get(0, 0, 1) + img.get(1, 0, 1));
+    }
 }

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod eval_depth;
+pub mod eval_model;
 pub mod eval_pose;
 pub mod export_trajectory;
 pub mod infer;

@@ -138,8 +138,7 @@ struct Token<'a> {
 fn tokens(line: &str) -> Vec<Token<'_>> {
     let mut out = Vec::new();
     let mut start: Option<(usize, usize)> = None;
-    let mut n_chars = 0;
-    for (byte, ch) in line.char_indices() {
+    for (n_chars, (byte, ch)) in line.char_indices().enumerate() {
         if ch.is_whitespace() {
             if let Some((b, c)) = start.take() {
                 out.push(Token {
@@ -150,7 +149,6 @@ fn tokens(line: &str) -> Vec<Token<'_>> {
         } else if start.is_none() {
             start = Some((byte, n_chars + 1));
         }
-        n_chars += 1;
     }
     if let Some((b, c)) = start {
         out.push(Token {

@@ -5,7 +5,7 @@
 //! All ops take and return `[B, C, H, W]` tensors and report bad input as a candle error that
 //! names the op.
 
-use candle_core::{bail, Result, Tensor};
+use candle_core::{bail, DType, Result, Tensor};
 
 fn dims4(op: &str, x: &Tensor) -> Result<(usize, usize, usize, usize)> {
     match x.dims() {
@@ -52,6 +52,19 @@ pub fn conv2d(
     }
     if h + 2 * padding < kh || w + 2 * padding < kw {
         bail!("{OP}: kernel {kh}x{kw} does not fit the input {h}x{w} padded by {padding}");
+    }
+    // im2col + gemm kernels (CPU, f32/f64): the stock CPU conv backward is 4–7× its forward.
+    let fits = |t: &Tensor| {
+        t.device().is_cpu()
+            && t.dtype() == x.dtype()
+            && matches!(t.dtype(), DType::F32 | DType::F64)
+    };
+    if fits(x) && fits(weight) && bias.map_or(true, fits) {
+        let c = weight.dim(0)?;
+        if let Some(b) = bias.filter(|b| b.dims() != [c]) {
+            bail!("{OP}: bias must have shape [{c}], got {:?}", b.dims());
+        }
+        return crate::fastconv::conv2d(x, weight, bias, stride, padding);
     }
     let y = if stride == 1 {
         x.conv2d(weight, padding, 1, 1, 1)?
@@ -114,6 +127,19 @@ pub fn conv_transpose2d(
         || (w - 1) * stride + kw + output_padding <= 2 * padding
     {
         bail!("{OP}: padding {padding} leaves no output for input {h}x{w}");
+    }
+    // im2col + gemm kernels (CPU, f32/f64): the stock CPU conv backward is 4–7× its forward.
+    let fits = |t: &Tensor| {
+        t.device().is_cpu()
+            && t.dtype() == x.dtype()
+            && matches!(t.dtype(), DType::F32 | DType::F64)
+    };
+    if fits(x) && fits(weight) && bias.map_or(true, fits) {
+        let c = weight.dim(1)?;
+        if let Some(b) = bias.filter(|b| b.dims() != [c]) {
+            bail!("{OP}: bias must have shape [{c}], got {:?}", b.dims());
+        }
+        return crate::fastconv::conv_transpose2d(x, weight, bias, stride, padding, output_padding);
     }
     let y = x.conv_transpose2d(weight, padding, output_padding, stride, 1)?;
     add_bias(OP, y, bias)

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use nalgebra::{Matrix4, Vector3};
+use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde::Serialize;
 use vo_data::image_io::{image_size, load_rgb};

@@ -6,8 +6,9 @@
 //! and verges, building facades (bricks, plaster or panels, with windows) and walls at varying
 //! set-backs, parked cars (boxes) and poles or posts (cylinders), and a sky at infinity. Every
 //! pixel is a ray cast to the nearest surface; textures are functions of world coordinates
-//! (multi-octave value noise, markings, windows, bricks), box-filtered by the pixel footprint
-//! (analytic anti-aliasing), Lambert-shaded by a fixed sun. A car-like camera drives the lane at
+//! (multi-octave value noise, markings, windows, bricks), box-filtered over 1.5 pixel footprints
+//! (analytic anti-aliasing; pixels on object edges also average 4 rays), Lambert-shaded by a
+//! fixed sun. A car-like camera drives the lane at
 //! 0–1.5 m per frame (with full stops), through turns of both signs, with small pitch, roll and
 //! height changes, 1.65 m above the road, at 10 Hz.
 //!
@@ -478,12 +479,12 @@ fn cam_to_cam_calib(config: &SynthConfig) -> String {
     let eye = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     let k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
     let mut s = String::from("calib_time: 01-Jan-2000 12:00:00\ncorner_dist: 9.950000e-02\n");
-    for cam in 0..4 {
+    for (cam, &baseline) in BASELINES.iter().enumerate() {
         let _ = writeln!(s, "S_0{cam}: {}", sci_line(&size, 6));
         let _ = writeln!(s, "K_0{cam}: {}", sci_line(&k, 6));
         let _ = writeln!(s, "D_0{cam}: {}", sci_line(&[0.0; 5], 6));
         let _ = writeln!(s, "R_0{cam}: {}", sci_line(&eye, 6));
-        let _ = writeln!(s, "T_0{cam}: {}", sci_line(&[BASELINES[cam], 0.0, 0.0], 6));
+        let _ = writeln!(s, "T_0{cam}: {}", sci_line(&[baseline, 0.0, 0.0], 6));
         let _ = writeln!(s, "S_rect_0{cam}: {}", sci_line(&size, 6));
         let _ = writeln!(s, "R_rect_0{cam}: {}", sci_line(&eye, 6));
         let _ = writeln!(
@@ -558,7 +559,17 @@ fn cam0_poses(scene: &Scene) -> Vec<Matrix4<f64>> {
         .map(|t| t * c2c0)
         .collect();
     let inv0 = g[0].try_inverse().unwrap_or_else(Matrix4::identity);
-    g.iter().map(|gi| inv0 * gi).collect()
+    // Frame 0 is exactly the identity rather than inv(G0)·G0 with rounding residue.
+    g.iter()
+        .enumerate()
+        .map(|(i, gi)| {
+            if i == 0 {
+                Matrix4::identity()
+            } else {
+                inv0 * gi
+            }
+        })
+        .collect()
 }
 
 /// Frames that moved less than [`STATIC_THRESHOLD_M`] since the previous frame (frame 0: until

@@ -121,8 +121,8 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
             let out = vo_geometry::warp::inverse_warp(&src_t, &depth_t, &pose_t, &k_t).unwrap();
             let warped: Vec<f32> = out.warped.flatten_all().unwrap().to_vec1().unwrap();
             let valid: Vec<f32> = out.valid.flatten_all().unwrap().to_vec1().unwrap();
-            for i in 0..h * w {
-                if valid[i] < 0.5 || depth.data[i] <= 0.0 {
+            for (i, (&ok, &d)) in valid.iter().zip(&depth.data).enumerate() {
+                if ok < 0.5 || d <= 0.0 {
                     continue;
                 }
                 for c in 0..3 {
@@ -389,13 +389,4 @@ fn calibration_text_has_every_kitti_field() {
         t.fixed_view::<1, 4>(2, 0).into_owned(),
         nalgebra::RowVector4::new(1.0, 0.0, 0.0, 0.0)
     );
-}
-
-#[test]
-fn zz_demo_timing() {
-    if let Ok(p) = std::env::var("SYNTH_DEMO_OUT") {
-        let t = std::time::Instant::now();
-        let s = generate(Path::new(&p), &Preset::Demo.config(0), false).unwrap();
-        eprintln!("DEMO {} frames in {:.1} s", s.total_frames, t.elapsed().as_secs_f64());
-    }
 }

@@ -1,0 +1,202 @@
+//! The model mode of `vo eval-pose` (`--seq`), and how every model command finds its weights,
+//! its data and its sequence: the defaults make each command work with no flags after
+//! `vo train` on the built-in world (latest run under `runs/`, the model's training data).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use nalgebra::Matrix4;
+use vo_data::odometry::OdometrySequence;
+use vo_metrics::EvalOptions;
+use vo_train::inference::{
+    evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, RunOptions,
+    SequencePoses,
+};
+
+/// Where `vo train` puts its runs.
+pub const RUNS_DIR: &str = "runs";
+/// The built-in synthetic world `vo train` uses without `--data`.
+pub const BUILTIN_WORLD: &str = "data/synth/demo";
+
+/// Which trained model to run, and how.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelSource {
+    /// Run directory, checkpoint folder or model .safetensors file [default: the latest run
+    /// under runs/].
+    #[arg(long, value_name = "RUN_DIR|FILE")]
+    pub checkpoint: Option<PathBuf>,
+    /// Re-estimation steps r [default: the number the model was trained with].
+    #[arg(long, value_name = "R")]
+    pub steps: Option<usize>,
+    /// Snippets (or images) per forward pass.
+    #[arg(long, value_name = "B", default_value_t = 8)]
+    pub batch_size: usize,
+}
+
+/// The model-mode flags of `vo eval-pose` (flattened into its `Args`).
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Evaluate a trained model on this odometry sequence (e.g. 09) [default: 09 when no
+    /// --gt/--pred is given].
+    #[arg(long, value_name = "XX")]
+    pub seq: Option<String>,
+    /// KITTI odometry root or synthetic world [default: the model's training data, else
+    /// data/synth/demo].
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+    /// The model.
+    #[command(flatten)]
+    pub model: ModelSource,
+}
+
+/// The device the networks run on.
+pub fn device() -> Device {
+    Device::Cpu
+}
+
+/// Loads the model named by `--checkpoint`, or the latest run under `runs/`.
+pub fn load(src: &ModelSource) -> Result<LoadedModel> {
+    let path = match &src.checkpoint {
+        Some(p) => p.clone(),
+        None => latest_run(Path::new(RUNS_DIR))?,
+    };
+    let model = load_model(&path, &device()).context("cannot load the model")?;
+    let step = model
+        .step
+        .map(|s| format!(", training step {s}"))
+        .unwrap_or_default();
+    eprintln!(
+        "model: {} ({}-frame pose network, {}×{} input, trained with r = {}{step})",
+        model.weights.display(),
+        model.num_frames(),
+        model.input_size().0,
+        model.input_size().1,
+        model.trained_steps()
+    );
+    Ok(model)
+}
+
+/// The run options for `src` on `model` (steps default to the training value).
+pub fn run_options(src: &ModelSource, model: &LoadedModel) -> Result<RunOptions> {
+    let steps = src.steps.unwrap_or(model.trained_steps());
+    if steps == 0 {
+        bail!("--steps must be at least 1 (the number of re-estimation steps r)");
+    }
+    if src.batch_size == 0 {
+        bail!("--batch-size must be at least 1");
+    }
+    Ok(RunOptions {
+        steps,
+        batch_size: src.batch_size,
+        progress: true,
+    })
+}
+
+/// The odometry root: `--data` (a KITTI root or a synthetic world), else the model's training
+/// data, else the built-in world.
+pub fn odometry_root(data: Option<&Path>, model: &LoadedModel) -> Result<PathBuf> {
+    let dir = match data {
+        Some(d) => d.to_path_buf(),
+        None => match &model.config.data_root {
+            Some(r) if r.is_dir() => r.clone(),
+            _ => PathBuf::from(BUILTIN_WORLD),
+        },
+    };
+    if !dir.exists() {
+        bail!(
+            "data folder {} does not exist (pass --data with a KITTI odometry root or a world \
+             from `vo synth`)",
+            dir.display()
+        );
+    }
+    vo_train::resolve_data_root(&dir).map_err(anyhow::Error::msg)
+}
+
+/// Opens `root/sequences/<seq>`, listing the available sequences when it is not there.
+pub fn open_sequence(root: &Path, seq: &str) -> Result<OdometrySequence> {
+    let seq_dir = root.join("sequences").join(seq);
+    if !seq_dir.is_dir() {
+        let mut names: Vec<String> = std::fs::read_dir(root.join("sequences"))
+            .map(|rd| {
+                rd.flatten()
+                    .filter(|e| e.path().is_dir())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        names.sort();
+        bail!(
+            "unknown sequence '{seq}': {} does not exist (available: {})",
+            seq_dir.display(),
+            if names.is_empty() { "none".to_string() } else { names.join(", ") }
+        );
+    }
+    OdometrySequence::open(root, seq).with_context(|| format!("cannot open sequence {seq}"))
+}
+
+/// The colour images of a sequence, in frame order.
+pub fn frame_paths(seq: &OdometrySequence) -> Vec<PathBuf> {
+    (0..seq.len()).map(|i| seq.image_path(i)).collect()
+}
+
+/// A 3×4 row-major pose as a 4×4 matrix.
+pub fn mat4(row: &[f64; 12]) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    for r in 0..3 {
+        for c in 0..4 {
+            m[(r, c)] = row[4 * r + c];
+        }
+    }
+    m
+}
+
+/// GT `t_world_cam` of a sequence, if it has a poses file.
+pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Matrix4<f64>>> {
+    seq.gt_poses().map(|p| p.iter().map(mat4).collect())
+}
+
+/// Runs the model over every snippet of `seq`.
+pub fn predict(model: &LoadedModel, seq: &OdometrySequence, opts: &RunOptions) -> Result<SequencePoses> {
+    eprintln!(
+        "sequence {}: {} frames, r = {} re-estimation steps",
+        seq.name(),
+        seq.len(),
+        opts.steps
+    );
+    predict_sequence_poses(model, &frame_paths(seq), &seq.intrinsics(), opts)
+        .with_context(|| format!("running the model on sequence {}", seq.name()))
+}
+
+/// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline.
+pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
+    let model = load(&args.model)?;
+    let run_opts = run_options(&args.model, &model)?;
+    let root = odometry_root(args.data.as_deref(), &model)?;
+    let seq_name = args.seq.as_deref().unwrap_or("09");
+    let seq = open_sequence(&root, seq_name)?;
+    let gt = gt_poses(&seq).with_context(|| {
+        format!(
+            "sequence {seq_name} has no ground-truth poses ({} is missing): use \
+             `vo export-trajectory --seq {seq_name}` to write its trajectory",
+            seq.poses_path().display()
+        )
+    })?;
+    let poses = predict(&model, &seq, &run_opts)?;
+    let report = evaluate_model_poses(
+        &poses,
+        &gt,
+        opts,
+        seq_name,
+        &model.weights.display().to_string(),
+    )
+    .context("scoring the model's poses")?;
+    print!("{}", report.table());
+    if let Some(path) = json {
+        report
+            .write_json(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
