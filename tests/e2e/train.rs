@@ -14,7 +14,14 @@ fn stdout(o: &std::process::Output) -> String {
 
 fn tiny_world(dir: &Path) -> String {
     let world = dir.join("world");
-    let o = run_vo(&["synth", "--preset", "tiny", "--out", world.to_str().unwrap(), "--quiet"]);
+    let o = run_vo(&[
+        "synth",
+        "--preset",
+        "tiny",
+        "--out",
+        world.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert!(o.status.success(), "vo synth failed: {}", stderr(&o));
     world.to_str().unwrap().to_string()
 }
@@ -26,13 +33,33 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
     let run = tmp.path().join("run");
     let run_s = run.to_str().unwrap();
     let o = run_vo(&[
-        "train", "--data", &world, "--preset", "tiny", "--steps", "3", "--out", run_s,
-        "--validate-every", "3", "--validation-windows", "3", "--quiet",
+        "train",
+        "--data",
+        &world,
+        "--preset",
+        "tiny",
+        "--steps",
+        "3",
+        "--out",
+        run_s,
+        "--validate-every",
+        "3",
+        "--validation-windows",
+        "3",
+        "--quiet",
     ]);
-    assert!(o.status.success(), "vo train failed: {}\n{}", stderr(&o), stdout(&o));
+    assert!(
+        o.status.success(),
+        "vo train failed: {}\n{}",
+        stderr(&o),
+        stdout(&o)
+    );
     let out = stdout(&o);
     assert!(out.contains("final loss: total"), "{out}");
-    assert!(out.contains("checkpoint: ") && out.contains("validation snippet ATE"), "{out}");
+    assert!(
+        out.contains("checkpoint: ") && out.contains("validation snippet ATE"),
+        "{out}"
+    );
 
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
@@ -57,7 +84,13 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
         assert!((total - parts).abs() < 1e-5 * total, "{l}");
     }
     let val = std::fs::read_to_string(run.join("validation.csv")).unwrap();
-    assert!(val.lines().nth(1).unwrap().starts_with("3,09,3,5,chained-3frame,"), "{val}");
+    assert!(
+        val.lines()
+            .nth(1)
+            .unwrap()
+            .starts_with("3,09,3,5,chained-3frame,"),
+        "{val}"
+    );
 
     let ck = run.join("checkpoint");
     for f in ["model.safetensors", "optimizer.safetensors", "state.json"] {
@@ -84,24 +117,50 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
 fn bad_config_file_and_flags_are_clear_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("bad.json");
-    std::fs::write(&cfg, "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}\n",
+    )
+    .unwrap();
     let run = tmp.path().join("run");
     let o = run_vo(&[
-        "train", "--config", cfg.to_str().unwrap(), "--data", tmp.path().to_str().unwrap(),
-        "--out", run.to_str().unwrap(),
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--data",
+        tmp.path().to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
     ]);
     assert!(!o.status.success());
     let e = stderr(&o);
-    assert!(e.starts_with("error: ") && e.contains("bad.json") && e.contains("line 3"), "{e}");
+    assert!(
+        e.starts_with("error: ") && e.contains("bad.json") && e.contains("line 3"),
+        "{e}"
+    );
 
     std::fs::write(&cfg, r#"{"optimiser": {"lr": 1e-3}}"#).unwrap();
-    let o = run_vo(&["train", "--config", cfg.to_str().unwrap(), "--out", run.to_str().unwrap()]);
+    let o = run_vo(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("unknown field `optimiser`"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown field `optimiser`"),
+        "{}",
+        stderr(&o)
+    );
 
     let o = run_vo(&["train", "--preset", "huge", "--out", run.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("unknown preset 'huge'"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown preset 'huge'"),
+        "{}",
+        stderr(&o)
+    );
 
     let o = run_vo(&["train", "--data", tmp.path().join("nope").to_str().unwrap()]);
     assert!(!o.status.success());
@@ -109,6 +168,13 @@ fn bad_config_file_and_flags_are_clear_errors() {
 
     let o = run_vo(&["train", "--resume", tmp.path().to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("no usable checkpoint"), "{}", stderr(&o));
-    assert!(!run.exists(), "a failed start must not leave a run directory");
+    assert!(
+        stderr(&o).contains("no usable checkpoint"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        !run.exists(),
+        "a failed start must not leave a run directory"
+    );
 }

@@ -297,8 +297,9 @@ fn data_root(arg: Option<&Path>, quiet: bool) -> anyhow::Result<PathBuf> {
                     "no --data given: rendering the synthetic 'demo' world into {} (once)",
                     d.display()
                 );
-                generate(&d, &Preset::Demo.config(0), !quiet)
-                    .with_context(|| format!("rendering the synthetic world into {}", d.display()))?;
+                generate(&d, &Preset::Demo.config(0), !quiet).with_context(|| {
+                    format!("rendering the synthetic world into {}", d.display())
+                })?;
             }
             d
         }
@@ -328,7 +329,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             let mut config = match &args.config {
                 Some(f) => {
-                    let mut c = TrainConfig::from_file(f, default_preset)?;
+                    let c = TrainConfig::from_file(f, default_preset)?;
                     if let Some(p) = &args.preset {
                         if &c.preset != p {
                             bail!(
@@ -347,13 +348,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 config.data_root = Some(data_root(args.data.as_deref(), args.quiet)?);
             }
             config.validate()?;
-            let dir = args.out.clone().unwrap_or_else(|| default_run_dir(&config.preset));
+            let dir = args
+                .out
+                .clone()
+                .unwrap_or_else(|| default_run_dir(&config.preset));
             (dir, RunStart::New(Box::new(config)))
         }
     };
     println!(
         "{} run {}",
-        if args.resume.is_some() { "resuming" } else { "training" },
+        if args.resume.is_some() {
+            "resuming"
+        } else {
+            "training"
+        },
         run_dir.display()
     );
     let summary = train_run(RunOptions {

@@ -152,11 +152,13 @@ impl AmsGrad {
             .first()
             .map(|s| s.var.device().clone())
             .unwrap_or(Device::Cpu);
-        let tensors = candle_core::safetensors::load(path, &dev).map_err(|source| AmsGradError::Io {
-            path: p.clone(),
-            source,
-        })?;
-        self.load_tensors(&tensors).map_err(|msg| AmsGradError::Mismatch { path: p, msg })
+        let tensors =
+            candle_core::safetensors::load(path, &dev).map_err(|source| AmsGradError::Io {
+                path: p.clone(),
+                source,
+            })?;
+        self.load_tensors(&tensors)
+            .map_err(|msg| AmsGradError::Mismatch { path: p, msg })
     }
 
     fn load_tensors(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), String> {
@@ -182,7 +184,9 @@ impl AmsGrad {
         for s in &self.slots {
             let get = |prefix: &str| -> Result<Tensor, String> {
                 let key = format!("{prefix}.{}", s.name);
-                let t = tensors.get(&key).ok_or_else(|| format!("missing `{key}`"))?;
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| format!("missing `{key}`"))?;
                 if t.dims() != s.var.dims() {
                     return Err(format!(
                         "`{key}` has shape {:?}, the variable has {:?}",
@@ -271,7 +275,10 @@ mod tests {
 
     /// Loss Σ c_i·p_i² so the gradient 2·c_i·p_i is known in closed form.
     fn quad_loss(p: &Var, c: &Tensor) -> Tensor {
-        (p.as_tensor().sqr().unwrap() * c).unwrap().sum_all().unwrap()
+        (p.as_tensor().sqr().unwrap() * c)
+            .unwrap()
+            .sum_all()
+            .unwrap()
     }
 
     #[test]
@@ -300,7 +307,10 @@ mod tests {
             }
             let got: Vec<f64> = p.to_vec1().unwrap();
             for i in 0..2 {
-                assert!((got[i] - want[i]).abs() < 1e-12, "step {t}: {got:?} vs {want:?}");
+                assert!(
+                    (got[i] - want[i]).abs() < 1e-12,
+                    "step {t}: {got:?} vs {want:?}"
+                );
             }
         }
         assert_eq!(opt.step_count(), 2);
@@ -312,14 +322,19 @@ mod tests {
         let dev = Device::Cpu;
         let p = Var::new(&[1.0f64], &dev).unwrap();
         let mut opt = AmsGrad::new(vec![p.clone()], cfg()).unwrap();
-        opt.backward_step(&(p.as_tensor() * 100.0).unwrap().sum_all().unwrap()).unwrap();
+        opt.backward_step(&(p.as_tensor() * 100.0).unwrap().sum_all().unwrap())
+            .unwrap();
         let after_big = opt.slots[0].v_max.to_vec1::<f64>().unwrap()[0];
         for _ in 0..5 {
-            opt.backward_step(&(p.as_tensor() * 0.01).unwrap().sum_all().unwrap()).unwrap();
+            opt.backward_step(&(p.as_tensor() * 0.01).unwrap().sum_all().unwrap())
+                .unwrap();
         }
         let v = opt.slots[0].v.to_vec1::<f64>().unwrap()[0];
         let vmax = opt.slots[0].v_max.to_vec1::<f64>().unwrap()[0];
-        assert!(v < after_big && (vmax - after_big).abs() < 1e-12, "v {v}, vmax {vmax}");
+        assert!(
+            v < after_big && (vmax - after_big).abs() < 1e-12,
+            "v {v}, vmax {vmax}"
+        );
     }
 
     #[test]
@@ -353,11 +368,17 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("opt.safetensors");
         let a = Var::new(&[1.0f64, 2.0], &dev).unwrap();
-        AmsGrad::new_named(vec![("w".into(), a)], cfg()).unwrap().save(&path).unwrap();
+        AmsGrad::new_named(vec![("w".into(), a)], cfg())
+            .unwrap()
+            .save(&path)
+            .unwrap();
         let b = Var::new(&[1.0f64, 2.0, 3.0], &dev).unwrap();
         let mut opt = AmsGrad::new_named(vec![("w".into(), b)], cfg()).unwrap();
         let err = opt.load(&path).unwrap_err().to_string();
-        assert!(err.contains("opt.safetensors") && err.contains("shape [2]"), "{err}");
+        assert!(
+            err.contains("opt.safetensors") && err.contains("shape [2]"),
+            "{err}"
+        );
         let c = Var::new(&[1.0f64, 2.0], &dev).unwrap();
         let mut opt = AmsGrad::new_named(vec![("other".into(), c)], cfg()).unwrap();
         let err = opt.load(&path).unwrap_err().to_string();

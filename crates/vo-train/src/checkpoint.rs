@@ -314,7 +314,10 @@ mod tests {
         save(dir.path(), 6);
         let ck: LoadedCheckpoint<St> = load_checkpoint(dir.path()).unwrap();
         assert_eq!(ck.state, St { step: 6 });
-        assert_eq!(fs::read_to_string(ck.model_path()).unwrap(), "model at step 6");
+        assert_eq!(
+            fs::read_to_string(ck.model_path()).unwrap(),
+            "model at step 6"
+        );
         assert_eq!(
             fs::read_to_string(ck.optimizer_path()).unwrap(),
             "optimizer at step 6"

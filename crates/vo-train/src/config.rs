@@ -224,7 +224,8 @@ impl TrainConfig {
             path: PathBuf::from("<json>"),
             msg,
         };
-        let patch: serde_json::Value = serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
+        let patch: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
         let obj = patch
             .as_object()
             .ok_or_else(|| parse("expected a JSON object at the top level".into()))?;
@@ -270,7 +271,10 @@ impl TrainConfig {
             return bad("loader.batch_size must be ≥ 1".into());
         }
         if !(self.optimizer.lr > 0.0 && self.optimizer.lr.is_finite()) {
-            return bad(format!("optimizer.lr must be > 0, got {}", self.optimizer.lr));
+            return bad(format!(
+                "optimizer.lr must be > 0, got {}",
+                self.optimizer.lr
+            ));
         }
         let w = self.loss;
         if [w.photometric, w.ssim, w.smoothness, w.mask]
@@ -353,18 +357,28 @@ mod tests {
             assert_eq!(back, c);
         }
         let p = TrainConfig::preset("paper").unwrap();
-        assert_eq!((p.loader.height, p.loader.width, p.loader.batch_size), (128, 416, 4));
+        assert_eq!(
+            (p.loader.height, p.loader.width, p.loader.batch_size),
+            (128, 416, 4)
+        );
         assert_eq!((p.loader.num_frames, p.model.steps), (3, 2));
         assert_eq!(p.optimizer.lr, 2e-4);
         assert_eq!(p.loss.ssim, 0.85);
         assert_eq!(
-            TrainConfig::preset("paper-resnet").unwrap().model.depth.arch,
+            TrainConfig::preset("paper-resnet")
+                .unwrap()
+                .model
+                .depth
+                .arch,
             DepthArch::ResNet50
         );
         let five = TrainConfig::preset("paper-5frame").unwrap();
         assert_eq!((five.loader.num_frames, five.model.pose.num_frames), (5, 5));
         let err = TrainConfig::preset("huge").unwrap_err().to_string();
-        assert!(err.contains("unknown preset 'huge'") && err.contains("paper-resnet"), "{err}");
+        assert!(
+            err.contains("unknown preset 'huge'") && err.contains("paper-resnet"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -384,7 +398,11 @@ mod tests {
     fn bad_files_are_clear_errors() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bad.json");
-        std::fs::write(&p, "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}").unwrap();
+        std::fs::write(
+            &p,
+            "{\n  \"steps\": 3,\n  \"loader\": {\"batch_size\": }\n}",
+        )
+        .unwrap();
         let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
         assert!(err.contains("bad.json") && err.contains("line 3"), "{err}");
         std::fs::write(&p, r#"{"loader": {"batchsize": 2}}"#).unwrap();
@@ -392,7 +410,10 @@ mod tests {
         assert!(err.contains("unknown field `loader.batchsize`"), "{err}");
         std::fs::write(&p, r#"{"steps": "many"}"#).unwrap();
         let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
-        assert!(err.contains("bad.json") && err.contains("invalid type"), "{err}");
+        assert!(
+            err.contains("bad.json") && err.contains("invalid type"),
+            "{err}"
+        );
         std::fs::write(&p, r#"{"loader": {"num_frames": 5}}"#).unwrap();
         let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
         assert!(err.contains("loader.num_frames = 5"), "{err}");
@@ -402,6 +423,9 @@ mod tests {
         let err = TrainConfig::from_file(&dir.path().join("none.json"), "tiny")
             .unwrap_err()
             .to_string();
-        assert!(err.contains("cannot read config file") && err.contains("none.json"), "{err}");
+        assert!(
+            err.contains("cannot read config file") && err.contains("none.json"),
+            "{err}"
+        );
     }
 }

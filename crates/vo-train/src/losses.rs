@@ -160,7 +160,8 @@ pub fn ssim_map(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     let sigma_y = (mean3x3(&y.sqr()?)? - &mu_y2)?;
     let sigma_xy = (mean3x3(&(x * y)?)? - &mu_xy)?;
     let num = (mu_xy.affine(2.0, SSIM_C1)? * sigma_xy.affine(2.0, SSIM_C2)?)?;
-    let den = ((mu_x2 + mu_y2)?.affine(1.0, SSIM_C1)? * (sigma_x + sigma_y)?.affine(1.0, SSIM_C2)?)?;
+    let den =
+        ((mu_x2 + mu_y2)?.affine(1.0, SSIM_C1)? * (sigma_x + sigma_y)?.affine(1.0, SSIM_C2)?)?;
     Ok((num / den)?)
 }
 
@@ -371,9 +372,12 @@ pub fn intrinsics_at_scale(intrinsics: &Tensor, scale: usize) -> Result<Tensor> 
         return Ok(intrinsics.clone());
     }
     let f = 0.5f64.powi(scale as i32);
-    let m = Tensor::new(&[[f, f, f], [f, f, f], [1.0, 1.0, 1.0]], intrinsics.device())?
-        .to_dtype(intrinsics.dtype())?
-        .unsqueeze(0)?;
+    let m = Tensor::new(
+        &[[f, f, f], [f, f, f], [1.0, 1.0, 1.0]],
+        intrinsics.device(),
+    )?
+    .to_dtype(intrinsics.dtype())?
+    .unsqueeze(0)?;
     Ok(intrinsics.broadcast_mul(&m)?)
 }
 
@@ -439,7 +443,11 @@ pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Resu
                         inp.sources.len()
                     )));
                 }
-                Some((0..n).map(|k| ms.narrow(1, k, 1)).collect::<candle_core::Result<Vec<_>>>()?)
+                Some(
+                    (0..n)
+                        .map(|k| ms.narrow(1, k, 1))
+                        .collect::<candle_core::Result<Vec<_>>>()?,
+                )
             }
             None => None,
         };
@@ -499,7 +507,12 @@ mod tests {
         // 1×1×2×3 image [[1,2,3],[4,5,6]]: corner (0,0) averages {1,2,4,5} = 3,
         // centre-top (0,1) averages all six = 3.5.
         let x = Tensor::new(&[[[[1f64, 2., 3.], [4., 5., 6.]]]], &Device::Cpu).unwrap();
-        let m: Vec<f64> = mean3x3(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let m: Vec<f64> = mean3x3(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let want = [3.0, 3.5, 4.0, 3.0, 3.5, 4.0];
         for (a, b) in m.iter().zip(want) {
             assert!((a - b).abs() < 1e-12, "{m:?}");
@@ -513,9 +526,22 @@ mod tests {
         let x = Tensor::full(a, (1, 1, 3, 4), &Device::Cpu).unwrap();
         let y = Tensor::full(b, (1, 1, 3, 4), &Device::Cpu).unwrap();
         let want = (2.0 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1);
-        let v: Vec<f64> = ssim_map(&x, &y).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        assert!(v.iter().all(|s| (s - want).abs() < 1e-12), "{v:?} vs {want}");
-        let d: Vec<f64> = dssim_map(&x, &y).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let v: Vec<f64> = ssim_map(&x, &y)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            v.iter().all(|s| (s - want).abs() < 1e-12),
+            "{v:?} vs {want}"
+        );
+        let d: Vec<f64> = dssim_map(&x, &y)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let dwant = ((1.0 - want) / 2.0).clamp(0.0, 1.0);
         assert!(d.iter().all(|s| (s - dwant).abs() < 1e-12));
     }
@@ -539,7 +565,10 @@ mod tests {
         let d = Tensor::zeros((1, 1, 4, 5), DType::F64, &Device::Cpu).unwrap();
         let img = Tensor::zeros((1, 3, 4, 6), DType::F64, &Device::Cpu).unwrap();
         let err = edge_aware_smoothness(&d, &img).unwrap_err().to_string();
-        assert!(err.contains("disparity is 4×5 but its image is 4×6"), "{err}");
+        assert!(
+            err.contains("disparity is 4×5 but its image is 4×6"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -555,12 +584,25 @@ mod tests {
     fn area_resize_averages_blocks_and_handles_odd_ratios() {
         let x: Vec<f64> = (0..16).map(|i| i as f64).collect();
         let x = Tensor::from_vec(x, (1, 1, 4, 4), &Device::Cpu).unwrap();
-        let y: Vec<f64> = area_resize(&x, 2, 2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f64> = area_resize(&x, 2, 2)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(y, vec![2.5, 4.5, 10.5, 12.5]);
         // 3 → 2 samples: [a, b, c] → [(a + b/2)/1.5, (b/2 + c)/1.5].
         let r = Tensor::new(&[[[[3f64, 6., 9.]]]], &Device::Cpu).unwrap();
-        let y: Vec<f64> = area_resize(&r, 1, 2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        assert!((y[0] - 4.0).abs() < 1e-12 && (y[1] - 8.0).abs() < 1e-12, "{y:?}");
+        let y: Vec<f64> = area_resize(&r, 1, 2)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            (y[0] - 4.0).abs() < 1e-12 && (y[1] - 8.0).abs() < 1e-12,
+            "{y:?}"
+        );
         let err = area_resize(&r, 0, 2).unwrap_err().to_string();
         assert!(err.contains("to an empty 0×2"), "{err}");
     }
@@ -584,7 +626,10 @@ mod tests {
             })
             .unwrap_err()
             .to_string();
-        assert!(err.contains("2 warped sources but 1 validity masks"), "{err}");
+        assert!(
+            err.contains("2 warped sources but 1 validity masks"),
+            "{err}"
+        );
     }
 
     /// Total loss over two scales as a function of (warped, disp, mask) leaves.
@@ -622,7 +667,11 @@ mod tests {
         use candle_core::Var;
         let mut rng = Pcg32::new(3, 0);
         let target = rand_t(&mut rng, &[1, 3, 6, 8], -1.0, 1.0);
-        let valid = rand_t(&mut rng, &[1, 1, 6, 8], 0.0, 1.0).ge(0.2).unwrap().to_dtype(DType::F64).unwrap();
+        let valid = rand_t(&mut rng, &[1, 1, 6, 8], 0.0, 1.0)
+            .ge(0.2)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
         let warped = Var::from_tensor(&rand_t(&mut rng, &[1, 3, 6, 8], -1.0, 1.0)).unwrap();
         let disp = Var::from_tensor(&rand_t(&mut rng, &[1, 1, 6, 8], 0.1, 2.0)).unwrap();
         let mask = Var::from_tensor(&rand_t(&mut rng, &[1, 1, 6, 8], 0.2, 0.9)).unwrap();
@@ -630,7 +679,13 @@ mod tests {
         let grads = loss.backward().unwrap();
         let h = 1e-6;
         for var in [&warped, &disp, &mask] {
-            let g: Vec<f64> = grads.get(var).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let g: Vec<f64> = grads
+                .get(var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
             let base: Vec<f64> = var.flatten_all().unwrap().to_vec1().unwrap();
             let shape = var.shape().clone();
             // A spread of elements keeps the test fast while touching borders and the interior.
@@ -659,11 +714,20 @@ mod tests {
     }
 
     fn eye4(b: usize) -> Tensor {
-        Tensor::eye(4, DType::F64, &Device::Cpu).unwrap().unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap()
+        Tensor::eye(4, DType::F64, &Device::Cpu)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap()
+            .repeat((b, 1, 1))
+            .unwrap()
     }
 
     fn kmat(b: usize, w: f64, h: f64) -> Tensor {
-        let k = Tensor::new(&[[w, 0.0, w / 2.0], [0.0, w, h / 2.0], [0.0, 0.0, 1.0]], &Device::Cpu).unwrap();
+        let k = Tensor::new(
+            &[[w, 0.0, w / 2.0], [0.0, w, h / 2.0], [0.0, 0.0, 1.0]],
+            &Device::Cpu,
+        )
+        .unwrap();
         k.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap()
     }
 
@@ -671,7 +735,14 @@ mod tests {
     fn intrinsics_scale_by_powers_of_two() {
         let k = kmat(1, 8.0, 6.0);
         let k2: Vec<Vec<Vec<f64>>> = intrinsics_at_scale(&k, 2).unwrap().to_vec3().unwrap();
-        assert_eq!(k2[0], vec![vec![2.0, 0.0, 1.0], vec![0.0, 2.0, 0.75], vec![0.0, 0.0, 1.0]]);
+        assert_eq!(
+            k2[0],
+            vec![
+                vec![2.0, 0.0, 1.0],
+                vec![0.0, 2.0, 0.75],
+                vec![0.0, 0.0, 1.0]
+            ]
+        );
     }
 
     #[test]
@@ -780,7 +851,11 @@ mod tests {
                 - loss_at(&tvec(b)).to_scalar::<f64>().unwrap())
                 / (2.0 * h);
             assert!(g[i].abs() > 1e-6, "no gradient on t[{i}]");
-            assert!((fd - g[i]).abs() < 1e-5 * (1.0 + fd.abs()), "t[{i}]: {} vs {fd}", g[i]);
+            assert!(
+                (fd - g[i]).abs() < 1e-5 * (1.0 + fd.abs()),
+                "t[{i}]: {} vs {fd}",
+                g[i]
+            );
         }
     }
 }

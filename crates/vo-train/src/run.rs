@@ -73,10 +73,9 @@ fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
-    let style = ProgressStyle::with_template(
-        "{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
-    )
-    .unwrap_or_else(|_| ProgressStyle::default_bar());
+    let style =
+        ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
     pb.set_style(style);
     pb.set_position(start);
     pb.reset_eta();
@@ -265,7 +264,8 @@ pub(crate) mod tests {
     pub(crate) fn tiny_world() -> &'static Path {
         static WORLD: OnceLock<PathBuf> = OnceLock::new();
         WORLD.get_or_init(|| {
-            let dir = std::env::temp_dir().join(format!("vo-train-tiny-world-{}", std::process::id()));
+            let dir =
+                std::env::temp_dir().join(format!("vo-train-tiny-world-{}", std::process::id()));
             generate(&dir, &Preset::Tiny.config(0), false).expect("render the tiny world");
             dir.join("odometry")
         })
@@ -313,22 +313,30 @@ pub(crate) mod tests {
         let d = run(&split, RunStart::Resume { steps: None }).unwrap();
         assert_eq!((d.start_step, d.end_step), (6, 6));
         assert!(d.checkpoint.ends_with("checkpoint"));
-        let err = run(&split, RunStart::Resume { steps: Some(2) }).unwrap_err().to_string();
+        let err = run(&split, RunStart::Resume { steps: Some(2) })
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("below the checkpoint's step 6"), "{err}");
     }
 
     #[test]
     fn resume_without_checkpoint_and_reused_out_are_errors() {
         let tmp = tempfile::tempdir().unwrap();
-        let err = run(tmp.path(), RunStart::Resume { steps: None }).unwrap_err().to_string();
+        let err = run(tmp.path(), RunStart::Resume { steps: None })
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("no usable checkpoint"), "{err}");
         let dir = tmp.path().join("r");
         run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap();
-        let err = run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap_err().to_string();
+        let err = run(&dir, RunStart::New(Box::new(tiny_config(1))))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("already holds a run"), "{err}");
         let mut bad = tiny_config(1);
         bad.data_root = Some(tmp.path().join("nowhere"));
-        let err = run(&tmp.path().join("x"), RunStart::New(Box::new(bad))).unwrap_err().to_string();
+        let err = run(&tmp.path().join("x"), RunStart::New(Box::new(bad)))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nowhere"), "{err}");
     }
 

@@ -323,11 +323,16 @@ mod tests {
         let p = dir.path().join(METRICS_FILE);
         fs::write(&p, format!("{METRICS_HEADER}\n1,2,3\n")).unwrap();
         let err = read_metrics(&p).unwrap_err().to_string();
-        assert!(err.contains("metrics.csv, line 2: expected 10 fields"), "{err}");
+        assert!(
+            err.contains("metrics.csv, line 2: expected 10 fields"),
+            "{err}"
+        );
         fs::write(&p, "step,loss\n").unwrap();
         let err = read_metrics(&p).unwrap_err().to_string();
         assert!(err.contains("line 1: header"), "{err}");
-        let err = read_metrics(&dir.path().join("nope.csv")).unwrap_err().to_string();
+        let err = read_metrics(&dir.path().join("nope.csv"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nope.csv"), "{err}");
     }
 }

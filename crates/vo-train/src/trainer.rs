@@ -125,7 +125,11 @@ impl std::fmt::Debug for Trainer {
 
 /// True when every element of `t` is finite (NaN or ±Inf make the sum non-finite).
 fn all_finite(t: &Tensor) -> Result<bool> {
-    let s = t.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    let s = t
+        .sqr()?
+        .sum_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?;
     Ok(s.is_finite())
 }
 
@@ -164,9 +168,13 @@ impl Trainer {
             path: path.to_path_buf(),
             msg,
         };
-        let tensors = candle_core::safetensors::load(path, &self.device)
-            .map_err(|e| err(e.to_string()))?;
-        let data = self.varmap.data().lock().map_err(|_| err("variable store poisoned".into()))?;
+        let tensors =
+            candle_core::safetensors::load(path, &self.device).map_err(|e| err(e.to_string()))?;
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| err("variable store poisoned".into()))?;
         for (name, var) in data.iter() {
             let t = tensors
                 .get(name)
@@ -178,7 +186,8 @@ impl Trainer {
                     var.dims()
                 )));
             }
-            var.set(&t.to_dtype(var.dtype())?).map_err(|e| err(e.to_string()))?;
+            var.set(&t.to_dtype(var.dtype())?)
+                .map_err(|e| err(e.to_string()))?;
         }
         Ok(())
     }
@@ -261,7 +270,8 @@ impl Trainer {
         }
         self.step += 1;
         if finite {
-            self.optimizer.step(grads.as_ref().expect("finite loss has gradients"))?;
+            self.optimizer
+                .step(grads.as_ref().expect("finite loss has gradients"))?;
             self.nan_streak = 0;
         } else {
             self.nan_streak += 1;
@@ -331,7 +341,11 @@ mod tests {
         let w0 = weights(&t);
         let o = t.train_step(&bad).unwrap();
         assert!(o.skipped && !o.loss.is_finite());
-        assert_eq!(weights(&t), w0, "a skipped step must not change the parameters");
+        assert_eq!(
+            weights(&t),
+            w0,
+            "a skipped step must not change the parameters"
+        );
         assert_eq!((t.step(), t.nan_streak()), (1, 1));
         // A finite step resets the streak and updates.
         let o = t.train_step(&good).unwrap();
@@ -341,7 +355,10 @@ mod tests {
         t.train_step(&bad).unwrap();
         t.train_step(&bad).unwrap();
         let err = t.train_step(&bad).unwrap_err().to_string();
-        assert!(err.contains("3 consecutive steps") && err.contains("step 5"), "{err}");
+        assert!(
+            err.contains("3 consecutive steps") && err.contains("step 5"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -357,7 +374,10 @@ mod tests {
         assert!(la.total > 0.0 && la.photometric > 0.0 && la.ssim > 0.0 && la.mask > 0.0);
         let mut other = cfg;
         other.seed = 1;
-        assert_ne!(weights(&Trainer::new(other, Device::Cpu).unwrap()), weights(&a));
+        assert_ne!(
+            weights(&Trainer::new(other, Device::Cpu).unwrap()),
+            weights(&a)
+        );
     }
 
     #[test]
@@ -367,8 +387,12 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let p = tmp.path().join("w.safetensors");
         let one = Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap();
-        candle_core::safetensors::save(&[("x".to_string(), one)].into_iter().collect(), &p).unwrap();
+        candle_core::safetensors::save(&[("x".to_string(), one)].into_iter().collect(), &p)
+            .unwrap();
         let err = t.load_weights(&p).unwrap_err().to_string();
-        assert!(err.contains("w.safetensors") && err.contains("missing variable"), "{err}");
+        assert!(
+            err.contains("w.safetensors") && err.contains("missing variable"),
+            "{err}"
+        );
     }
 }

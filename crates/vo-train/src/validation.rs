@@ -10,7 +10,9 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use nalgebra::{Matrix4, Vector3};
 use vo_data::odometry::OdometrySequence;
-use vo_metrics::{snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte};
+use vo_metrics::{
+    snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte,
+};
 
 use crate::trainer::{Result, TrainError, Trainer};
 
@@ -289,7 +291,10 @@ mod world_tests {
         cfg.validation.window = 3;
         let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
         let err = validate(&t, tiny_world()).unwrap_err().to_string();
-        assert!(err.contains("5-frame model cannot give 3-frame windows"), "{err}");
+        assert!(
+            err.contains("5-frame model cannot give 3-frame windows"),
+            "{err}"
+        );
         cfg.validation.sequence = "77".into();
         let t = Trainer::new(cfg, Device::Cpu).unwrap();
         let err = validate(&t, tiny_world()).unwrap_err().to_string();
