@@ -32,6 +32,8 @@ enum Command {
     Infer(cmd::infer::Args),
     /// Time a training step, inference and the loader; report peak memory.
     Bench(cmd::bench::Args),
+    /// Print one results table from eval-pose / eval-depth JSON and run directories.
+    Report(cmd::report::Args),
 }
 
 fn main() {
@@ -44,6 +46,7 @@ fn main() {
         Command::ExportTrajectory(args) => cmd::export_trajectory::run(args),
         Command::Infer(args) => cmd::infer::run(args),
         Command::Bench(args) => cmd::bench::run(args),
+        Command::Report(args) => cmd::report::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err}");

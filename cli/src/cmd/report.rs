@@ -1,0 +1,845 @@
+//! `vo report`: one results table from the JSON that `vo eval-pose --json` and
+//! `vo eval-depth --json` write and from training run directories (used by `make demo` and
+//! `make ablation`, so the scripts need neither jq nor python). One label prints a detailed
+//! table with the learning targets of the demo; several labels print one row per label.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use serde_json::Value;
+
+/// The demo's pose target: the model's snippet ATE at most this fraction of the baseline's.
+pub const TARGET_SNIPPET_RATIO: f64 = 0.5;
+/// The demo's depth target: median-scaled abs_rel at most this.
+pub const TARGET_ABS_REL: f64 = 0.20;
+
+/// Arguments of `vo report`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "\
+Each input is PATH or LABEL=PATH, where PATH is a pose report (`vo eval-pose --json`), a depth \
+report (`vo eval-depth --json`) or a training run directory (config.json, metrics.csv). Inputs \
+with the same label form one run.
+
+Examples:
+  vo report runs/demo/train runs/demo/pose_09.json runs/demo/pose_10.json runs/demo/depth.json
+  vo report r1=abl/r1/pose_09.json r2=abl/r2/pose_09.json")]
+pub struct Args {
+    /// Reports and run directories to summarise: PATH or LABEL=PATH.
+    #[arg(required = true, value_name = "[LABEL=]PATH")]
+    pub inputs: Vec<String>,
+    /// Heading printed above the table.
+    #[arg(long)]
+    pub title: Option<String>,
+    /// Also write the summary as JSON to this file.
+    #[arg(long, value_name = "OUT")]
+    pub json: Option<PathBuf>,
+}
+
+/// One training run directory, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainSummary {
+    /// The run directory.
+    pub dir: String,
+    /// Preset the configuration started from.
+    pub preset: String,
+    /// Steps in metrics.csv (the last row's step).
+    pub steps_done: u64,
+    /// Compositional re-estimation steps r.
+    pub reest_steps: u64,
+    /// Frames per snippet.
+    pub frames: u64,
+    /// Input height × width.
+    pub size: [u64; 2],
+    /// Snippets per batch.
+    pub batch_size: u64,
+    /// Learning rate.
+    pub lr: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Mean seconds per training step over metrics.csv.
+    pub mean_step_s: f64,
+    /// Sum of the step times (s).
+    pub train_time_s: f64,
+    /// Mean total loss of the first min(10, n) steps.
+    pub first_loss: f64,
+    /// Mean total loss of the last min(10, n) steps.
+    pub final_loss: f64,
+}
+
+/// One `vo eval-pose` report, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseSummary {
+    /// The JSON file.
+    pub file: String,
+    /// Sequence (model mode) or the GT source (file mode).
+    pub sequence: String,
+    /// Snippet window length (frames).
+    pub snippet_len: u64,
+    /// How the snippet windows were formed (native 5-frame model, chained 3-frame poses…).
+    pub snippet_source: String,
+    /// Number of snippet windows.
+    pub windows: u64,
+    /// Snippet ATE mean.
+    pub snippet_mean: Option<f64>,
+    /// Snippet ATE population std.
+    pub snippet_std: Option<f64>,
+    /// Snippet ATE mean after each re-estimation step 1..=r (empty in file mode).
+    pub per_step_mean: Vec<Option<f64>>,
+    /// Alignment of the full ATE.
+    pub ate_align: String,
+    /// Full-trajectory ATE RMSE (m).
+    pub ate_rmse: f64,
+    /// KITTI drift pre-alignment.
+    pub kitti_align: String,
+    /// KITTI translation drift (%).
+    pub t_err_pct: Option<f64>,
+    /// KITTI rotation drift (deg/100 m).
+    pub r_err_deg_per_100m: Option<f64>,
+    /// Constant-velocity baseline snippet ATE mean (model mode only).
+    pub baseline_snippet_mean: Option<f64>,
+    /// Constant-velocity baseline snippet ATE std.
+    pub baseline_snippet_std: Option<f64>,
+    /// Constant-velocity baseline full ATE RMSE (m).
+    pub baseline_ate_rmse: Option<f64>,
+    /// Model snippet ATE / baseline snippet ATE.
+    pub ratio_to_baseline: Option<f64>,
+}
+
+/// One `vo eval-depth` report, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DepthSummary {
+    /// The JSON file.
+    pub file: String,
+    /// Split name.
+    pub split: String,
+    /// Images scored.
+    pub count: u64,
+    /// Whether the prediction was median-scaled.
+    pub median_scaling: bool,
+    /// Mean absolute relative error.
+    pub abs_rel: f64,
+    /// Mean squared relative error.
+    pub sq_rel: f64,
+    /// RMSE (m).
+    pub rmse: f64,
+    /// RMSE of log depth.
+    pub rmse_log: f64,
+    /// Fraction with ratio < 1.25.
+    pub a1: f64,
+    /// Fraction with ratio < 1.25².
+    pub a2: f64,
+    /// Fraction with ratio < 1.25³.
+    pub a3: f64,
+}
+
+/// Whether one target was met.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TargetCheck {
+    /// What is checked.
+    pub what: String,
+    /// The measured value.
+    pub value: f64,
+    /// The bound it must not exceed.
+    pub bound: f64,
+    /// `value <= bound`.
+    pub met: bool,
+}
+
+/// Everything reported under one label.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunReport {
+    /// The label.
+    pub label: String,
+    /// Training run, if given.
+    pub train: Option<TrainSummary>,
+    /// Pose reports in the order given.
+    pub poses: Vec<PoseSummary>,
+    /// Depth report, if given.
+    pub depth: Option<DepthSummary>,
+    /// The demo's learning targets (issue 7) that these reports allow to check.
+    pub targets: Vec<TargetCheck>,
+}
+
+/// Splits `LABEL=PATH`; a bare path (or one whose `=` belongs to an existing path) gets `run`.
+fn split_input(s: &str) -> (String, PathBuf) {
+    if !Path::new(s).exists() {
+        if let Some((label, path)) = s.split_once('=') {
+            if !label.is_empty() && !label.contains('/') {
+                return (label.to_string(), PathBuf::from(path));
+            }
+        }
+    }
+    ("run".to_string(), PathBuf::from(s))
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read report {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))
+}
+
+/// The value at a `/`-separated key path.
+fn at<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
+    key.split('/').try_fold(v, |v, k| v.get(k))
+}
+
+/// A required number (null reads as `None` where the reports use null for "no value").
+fn num_opt(v: &Value, key: &str, file: &Path) -> Result<Option<f64>> {
+    match at(v, key) {
+        Some(Value::Null) => Ok(None),
+        Some(x) => x
+            .as_f64()
+            .map(Some)
+            .with_context(|| format!("{}: `{key}` is not a number: {x}", file.display())),
+        None => bail!("{}: missing key `{key}`", file.display()),
+    }
+}
+
+fn num(v: &Value, key: &str, file: &Path) -> Result<f64> {
+    num_opt(v, key, file)?.with_context(|| format!("{}: `{key}` is null", file.display()))
+}
+
+fn uint(v: &Value, key: &str, file: &Path) -> Result<u64> {
+    let x = num(v, key, file)?;
+    if x < 0.0 || x.fract() != 0.0 {
+        bail!("{}: `{key}` must be a non-negative integer, got {x}", file.display());
+    }
+    Ok(x as u64)
+}
+
+fn text(v: &Value, key: &str) -> String {
+    match at(v, key) {
+        Some(Value::String(s)) => s.clone(),
+        Some(Value::Null) | None => String::new(),
+        Some(other) => other.to_string(),
+    }
+}
+
+/// Summarises a `vo eval-pose --json` report.
+pub fn pose_summary(v: &Value, file: &Path) -> Result<PoseSummary> {
+    let snippet_mean = num_opt(v, "snippet_ate/mean", file)?;
+    let per_step_mean = match v.get("per_step") {
+        None | Some(Value::Null) => Vec::new(),
+        Some(Value::Array(a)) => a
+            .iter()
+            .map(|s| num_opt(s, "snippet_ate_mean", file))
+            .collect::<Result<_>>()?,
+        Some(other) => bail!("{}: `per_step` is not a list: {other}", file.display()),
+    };
+    let has_baseline = v.get("baseline").is_some_and(|b| !b.is_null());
+    let (b_mean, b_std, b_rmse) = if has_baseline {
+        (
+            num_opt(v, "baseline/snippet_ate/mean", file)?,
+            num_opt(v, "baseline/snippet_ate/std", file)?,
+            Some(num(v, "baseline/ate/rmse", file)?),
+        )
+    } else {
+        (None, None, None)
+    };
+    let ratio = match (snippet_mean, b_mean) {
+        (Some(m), Some(b)) if b > 0.0 => Some(m / b),
+        _ => None,
+    };
+    let sequence = match v.get("sequence") {
+        Some(Value::String(s)) => s.clone(),
+        _ => text(v, "gt"),
+    };
+    Ok(PoseSummary {
+        file: file.display().to_string(),
+        sequence,
+        snippet_len: uint(v, "snippet_ate/len", file)?,
+        snippet_source: text(v, "snippet_ate/source"),
+        windows: uint(v, "snippet_ate/count", file)?,
+        snippet_mean,
+        snippet_std: num_opt(v, "snippet_ate/std", file)?,
+        per_step_mean,
+        ate_align: text(v, "ate/align"),
+        ate_rmse: num(v, "ate/rmse", file)?,
+        kitti_align: text(v, "kitti/align"),
+        t_err_pct: num_opt(v, "kitti/t_err_pct", file)?,
+        r_err_deg_per_100m: num_opt(v, "kitti/r_err_deg_per_100m", file)?,
+        baseline_snippet_mean: b_mean,
+        baseline_snippet_std: b_std,
+        baseline_ate_rmse: b_rmse,
+        ratio_to_baseline: ratio,
+    })
+}
+
+/// Summarises a `vo eval-depth --json` report.
+pub fn depth_summary(v: &Value, file: &Path) -> Result<DepthSummary> {
+    Ok(DepthSummary {
+        file: file.display().to_string(),
+        split: text(v, "split"),
+        count: uint(v, "count", file)?,
+        median_scaling: v
+            .get("median_scaling")
+            .and_then(Value::as_bool)
+            .unwrap_or(true),
+        abs_rel: num(v, "abs_rel", file)?,
+        sq_rel: num(v, "sq_rel", file)?,
+        rmse: num(v, "rmse", file)?,
+        rmse_log: num(v, "rmse_log", file)?,
+        a1: num(v, "a1", file)?,
+        a2: num(v, "a2", file)?,
+        a3: num(v, "a3", file)?,
+    })
+}
+
+/// Summarises a training run directory from its `config.json` and `metrics.csv`.
+pub fn train_summary(dir: &Path) -> Result<TrainSummary> {
+    let cfg_path = dir.join("config.json");
+    let cfg = read_json(&cfg_path)?;
+    let metrics_path = dir.join("metrics.csv");
+    let metrics = std::fs::read_to_string(&metrics_path)
+        .with_context(|| format!("cannot read {}", metrics_path.display()))?;
+    let mut lines = metrics.lines().enumerate();
+    let header: Vec<&str> = lines
+        .next()
+        .map(|(_, h)| h.split(',').collect())
+        .with_context(|| format!("{}: empty file", metrics_path.display()))?;
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| h.trim() == name)
+            .with_context(|| format!("{}: no `{name}` column", metrics_path.display()))
+    };
+    let (c_step, c_total, c_time) = (col("step")?, col("total")?, col("step_time_s")?);
+    let mut rows: Vec<(u64, f64, f64)> = Vec::new();
+    for (i, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        let field = |c: usize| -> Result<f64> {
+            let s = f.get(c).with_context(|| {
+                format!("{} line {}: too few columns", metrics_path.display(), i + 1)
+            })?;
+            s.trim().parse::<f64>().with_context(|| {
+                format!(
+                    "{} line {}, column {}: not a number: {s:?}",
+                    metrics_path.display(),
+                    i + 1,
+                    c + 1
+                )
+            })
+        };
+        rows.push((field(c_step)? as u64, field(c_total)?, field(c_time)?));
+    }
+    if rows.is_empty() {
+        bail!("{}: no training steps recorded", metrics_path.display());
+    }
+    let mean_finite = |it: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = it.filter(|x| x.is_finite()).take(10).collect();
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let train_time_s: f64 = rows.iter().map(|r| r.2).sum();
+    Ok(TrainSummary {
+        dir: dir.display().to_string(),
+        preset: text(&cfg, "preset"),
+        steps_done: rows.last().map(|r| r.0).unwrap_or(0),
+        reest_steps: uint(&cfg, "model/steps", &cfg_path)?,
+        frames: uint(&cfg, "loader/num_frames", &cfg_path)?,
+        size: [
+            uint(&cfg, "loader/height", &cfg_path)?,
+            uint(&cfg, "loader/width", &cfg_path)?,
+        ],
+        batch_size: uint(&cfg, "loader/batch_size", &cfg_path)?,
+        lr: num(&cfg, "optimizer/lr", &cfg_path)?,
+        seed: uint(&cfg, "seed", &cfg_path)?,
+        mean_step_s: train_time_s / rows.len() as f64,
+        train_time_s,
+        first_loss: mean_finite(&mut rows.iter().map(|r| r.1)),
+        final_loss: mean_finite(&mut rows.iter().rev().map(|r| r.1)),
+    })
+}
+
+/// Reads every input and groups the summaries by label (in first-appearance order).
+pub fn collect(inputs: &[String]) -> Result<Vec<RunReport>> {
+    let mut order: Vec<String> = Vec::new();
+    let mut runs: BTreeMap<String, RunReport> = BTreeMap::new();
+    for input in inputs {
+        let (label, path) = split_input(input);
+        if !runs.contains_key(&label) {
+            order.push(label.clone());
+            runs.insert(
+                label.clone(),
+                RunReport {
+                    label: label.clone(),
+                    train: None,
+                    poses: Vec::new(),
+                    depth: None,
+                    targets: Vec::new(),
+                },
+            );
+        }
+        let run = runs.get_mut(&label).expect("inserted above");
+        if path.is_dir() {
+            if run.train.is_some() {
+                bail!("label '{label}' has two training run directories ({})", path.display());
+            }
+            run.train = Some(train_summary(&path)?);
+            continue;
+        }
+        if !path.exists() {
+            bail!("{}: no such file or run directory", path.display());
+        }
+        let v = read_json(&path)?;
+        if v.get("snippet_ate").is_some() {
+            run.poses.push(pose_summary(&v, &path)?);
+        } else if v.get("abs_rel").is_some() {
+            if run.depth.is_some() {
+                bail!("label '{label}' has two depth reports ({})", path.display());
+            }
+            run.depth = Some(depth_summary(&v, &path)?);
+        } else {
+            bail!(
+                "{}: neither a pose report (no `snippet_ate`) nor a depth report (no `abs_rel`)",
+                path.display()
+            );
+        }
+    }
+    let mut out: Vec<RunReport> = order
+        .iter()
+        .map(|l| runs.remove(l).expect("every label was inserted"))
+        .collect();
+    for run in &mut out {
+        run.targets = targets(run);
+    }
+    Ok(out)
+}
+
+/// The learning targets of issue 7 that the run's reports allow to check.
+fn targets(run: &RunReport) -> Vec<TargetCheck> {
+    let mut out = Vec::new();
+    for p in &run.poses {
+        if let Some(r) = p.ratio_to_baseline {
+            out.push(TargetCheck {
+                what: format!("seq {}: snippet ATE / constant-velocity baseline", p.sequence),
+                value: r,
+                bound: TARGET_SNIPPET_RATIO,
+                met: r <= TARGET_SNIPPET_RATIO,
+            });
+        }
+    }
+    if let Some(d) = &run.depth {
+        if d.median_scaling {
+            out.push(TargetCheck {
+                what: format!("depth ({} split): median-scaled abs_rel", d.split),
+                value: d.abs_rel,
+                bound: TARGET_ABS_REL,
+                met: d.abs_rel <= TARGET_ABS_REL,
+            });
+        }
+    }
+    out
+}
+
+fn f(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "n/a".into(),
+    }
+}
+
+fn pm(m: Option<f64>, s: Option<f64>) -> String {
+    format!("{} ± {}", f(m, 4), f(s, 4))
+}
+
+/// The detailed table of one run: training, one column per sequence, depth, targets.
+pub fn detailed_table(run: &RunReport) -> String {
+    let mut out = String::new();
+    if let Some(t) = &run.train {
+        let _ = writeln!(
+            out,
+            "training: {} (preset {}, {} steps, {}x{}, batch {}, {} frames, r = {}, lr {}, seed {})",
+            t.dir,
+            t.preset,
+            t.steps_done,
+            t.size[0],
+            t.size[1],
+            t.batch_size,
+            t.frames,
+            t.reest_steps,
+            t.lr,
+            t.seed
+        );
+        let _ = writeln!(
+            out,
+            "  {:.3} s/step, {:.1} min of steps; loss {:.4} (first 10 steps) → {:.4} (last 10)",
+            t.mean_step_s,
+            t.train_time_s / 60.0,
+            t.first_loss,
+            t.final_loss
+        );
+    }
+    if !run.poses.is_empty() {
+        let w = 22;
+        let row = |out: &mut String, name: &str, cells: Vec<String>| {
+            let _ = write!(out, "  {name:<36}");
+            for c in cells {
+                let _ = write!(out, "{c:<w$}");
+            }
+            out.push('\n');
+        };
+        let _ = writeln!(out, "\nposes");
+        row(
+            &mut out,
+            "",
+            run.poses.iter().map(|p| format!("seq {}", p.sequence)).collect(),
+        );
+        let len = run.poses[0].snippet_len;
+        row(
+            &mut out,
+            &format!("snippet ATE ({len} frames) mean ± std"),
+            run.poses.iter().map(|p| pm(p.snippet_mean, p.snippet_std)).collect(),
+        );
+        let steps = run.poses.iter().map(|p| p.per_step_mean.len()).max().unwrap_or(0);
+        if steps > 1 {
+            for k in 0..steps {
+                row(
+                    &mut out,
+                    &format!("  after re-estimation step {}", k + 1),
+                    run.poses
+                        .iter()
+                        .map(|p| f(p.per_step_mean.get(k).copied().flatten(), 4))
+                        .collect(),
+                );
+            }
+        }
+        row(
+            &mut out,
+            "constant-velocity baseline",
+            run.poses
+                .iter()
+                .map(|p| pm(p.baseline_snippet_mean, p.baseline_snippet_std))
+                .collect(),
+        );
+        row(
+            &mut out,
+            "  model / baseline",
+            run.poses.iter().map(|p| f(p.ratio_to_baseline, 3)).collect(),
+        );
+        row(
+            &mut out,
+            &format!("full ATE rmse, {} (m)", run.poses[0].ate_align),
+            run.poses.iter().map(|p| f(Some(p.ate_rmse), 4)).collect(),
+        );
+        row(
+            &mut out,
+            "  constant-velocity baseline",
+            run.poses.iter().map(|p| f(p.baseline_ate_rmse, 4)).collect(),
+        );
+        row(
+            &mut out,
+            &format!("KITTI drift t_err % ({})", run.poses[0].kitti_align),
+            run.poses.iter().map(|p| f(p.t_err_pct, 2)).collect(),
+        );
+        row(
+            &mut out,
+            "KITTI drift r_err deg/100 m",
+            run.poses.iter().map(|p| f(p.r_err_deg_per_100m, 2)).collect(),
+        );
+        let _ = writeln!(out, "  (snippet windows: {})", run.poses[0].snippet_source);
+    }
+    if let Some(d) = &run.depth {
+        let _ = writeln!(
+            out,
+            "\ndepth ({} split, {} images, {})",
+            d.split,
+            d.count,
+            if d.median_scaling {
+                "median-scaled"
+            } else {
+                "no median scaling"
+            }
+        );
+        let _ = writeln!(
+            out,
+            "  abs_rel  sq_rel   rmse     rmse_log  a1      a2      a3"
+        );
+        let _ = writeln!(
+            out,
+            "  {:<7.4}  {:<7.4}  {:<7.4}  {:<8.4}  {:<6.4}  {:<6.4}  {:.4}",
+            d.abs_rel, d.sq_rel, d.rmse, d.rmse_log, d.a1, d.a2, d.a3
+        );
+    }
+    if !run.targets.is_empty() {
+        let _ = writeln!(out, "\ntargets (issue 7)");
+        for t in &run.targets {
+            let _ = writeln!(
+                out,
+                "  {:<52} {:.3} ≤ {:.2}: {}",
+                t.what,
+                t.value,
+                t.bound,
+                if t.met { "met" } else { "MISSED" }
+            );
+        }
+    }
+    out
+}
+
+/// One row per run: the ablation's comparison.
+pub fn comparison_table(runs: &[RunReport]) -> String {
+    let mut seqs: Vec<String> = Vec::new();
+    for r in runs {
+        for p in &r.poses {
+            if !seqs.contains(&p.sequence) {
+                seqs.push(p.sequence.clone());
+            }
+        }
+    }
+    let mut out = String::new();
+    let _ = write!(out, "  {:<10}{:>7}{:>9}", "run", "steps", "s/step");
+    for s in &seqs {
+        let _ = write!(out, "  {:>22}{:>10}{:>9}", format!("snippet ATE {s}"), "ATE rmse", "t_err%");
+    }
+    let _ = writeln!(out, "  {:>8}{:>7}", "abs_rel", "a1");
+    for r in runs {
+        let (steps, sps) = match &r.train {
+            Some(t) => (t.steps_done.to_string(), format!("{:.3}", t.mean_step_s)),
+            None => ("n/a".into(), "n/a".into()),
+        };
+        let _ = write!(out, "  {:<10}{steps:>7}{sps:>9}", r.label);
+        for s in &seqs {
+            match r.poses.iter().find(|p| &p.sequence == s) {
+                Some(p) => {
+                    let _ = write!(
+                        out,
+                        "  {:>22}{:>10}{:>9}",
+                        pm(p.snippet_mean, p.snippet_std),
+                        f(Some(p.ate_rmse), 4),
+                        f(p.t_err_pct, 2)
+                    );
+                }
+                None => {
+                    let _ = write!(out, "  {:>22}{:>10}{:>9}", "n/a", "n/a", "n/a");
+                }
+            }
+        }
+        match &r.depth {
+            Some(d) => {
+                let _ = writeln!(out, "  {:>8.4}{:>7.3}", d.abs_rel, d.a1);
+            }
+            None => {
+                let _ = writeln!(out, "  {:>8}{:>7}", "n/a", "n/a");
+            }
+        }
+    }
+    // The baseline does not depend on the run: one row from the first run that has it.
+    if let Some(r) = runs.iter().find(|r| r.poses.iter().any(|p| p.baseline_snippet_mean.is_some())) {
+        let _ = write!(out, "  {:<10}{:>7}{:>9}", "const-vel", "", "");
+        for s in &seqs {
+            let p = r.poses.iter().find(|p| &p.sequence == s);
+            let _ = write!(
+                out,
+                "  {:>22}{:>10}{:>9}",
+                pm(
+                    p.and_then(|p| p.baseline_snippet_mean),
+                    p.and_then(|p| p.baseline_snippet_std)
+                ),
+                f(p.and_then(|p| p.baseline_ate_rmse), 4),
+                ""
+            );
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// Runs `vo report`.
+pub fn run(args: Args) -> Result<()> {
+    let runs = collect(&args.inputs)?;
+    if let Some(t) = &args.title {
+        println!("{t}");
+        println!("{}", "=".repeat(t.chars().count()));
+    }
+    if runs.len() == 1 {
+        print!("{}", detailed_table(&runs[0]));
+    } else {
+        print!("{}", comparison_table(&runs));
+        for r in &runs {
+            for t in &r.targets {
+                println!(
+                    "  {}: {} {:.3} ≤ {:.2}: {}",
+                    r.label,
+                    t.what,
+                    t.value,
+                    t.bound,
+                    if t.met { "met" } else { "MISSED" }
+                );
+            }
+        }
+    }
+    if let Some(out) = &args.json {
+        let text = serde_json::to_string_pretty(&runs)?;
+        std::fs::write(out, text + "\n")
+            .with_context(|| format!("cannot write {}", out.display()))?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn pose_json(seq: &str, mean: f64, base: f64) -> Value {
+        json!({
+            "gt": "sequence ground truth", "pred": "model", "pairs": 20,
+            "snippet_ate": {"len": 5, "count": 16, "mean": mean, "std": mean / 2.0,
+                            "source": "chained 3-frame"},
+            "ate": {"align": "sim3", "rmse": 1.5, "mean": 1.0, "median": 1.0, "std": 0.5,
+                    "min": 0.0, "max": 2.0, "scale": 1.0, "count": 20},
+            "kitti": {"align": "sim3", "t_err_pct": 12.5, "r_err_deg_per_100m": null,
+                      "segments": 3, "per_length": []},
+            "rpe": {},
+            "sequence": seq, "checkpoint": "ck", "model_frames": 3, "steps": 2,
+            "per_step": [{"step": 1, "snippet_ate_mean": mean * 1.5, "snippet_ate_std": 0.1,
+                          "count": 16},
+                         {"step": 2, "snippet_ate_mean": mean, "snippet_ate_std": 0.1,
+                          "count": 16}],
+            "baseline": {"method": "cv", "forward_step_m": 1.0,
+                         "snippet_ate": {"len": 5, "count": 16, "mean": base, "std": 0.01,
+                                         "source": "x"},
+                         "ate": {"rmse": 3.0}}
+        })
+    }
+
+    fn depth_json(abs_rel: f64) -> Value {
+        json!({"split": "eigen", "split_file": "s", "prediction": "p", "count": 7, "skipped": 0,
+               "abs_rel": abs_rel, "sq_rel": 0.5, "rmse": 2.0, "rmse_log": 0.2, "a1": 0.8,
+               "a2": 0.9, "a3": 0.95, "median_scaling": true, "mean_scale": 3.0,
+               "pixels": 100})
+    }
+
+    fn write(dir: &Path, name: &str, v: &Value) -> String {
+        let p = dir.join(name);
+        std::fs::write(&p, v.to_string()).unwrap();
+        p.to_str().unwrap().to_string()
+    }
+
+    fn run_dir(dir: &Path, rows: &[(u64, f64, f64)]) -> String {
+        let d = dir.join("train");
+        std::fs::create_dir_all(&d).unwrap();
+        let cfg = json!({"preset": "tiny", "seed": 4,
+                         "model": {"steps": 2},
+                         "loader": {"num_frames": 3, "height": 32, "width": 104, "batch_size": 4},
+                         "optimizer": {"lr": 2e-4}});
+        std::fs::write(d.join("config.json"), cfg.to_string()).unwrap();
+        let mut m = String::from("step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped\n");
+        for (s, total, t) in rows {
+            m.push_str(&format!("{s},{total},0,0,0,0,0.0002,{t},0,0\n"));
+        }
+        std::fs::write(d.join("metrics.csv"), m).unwrap();
+        d.to_str().unwrap().to_string()
+    }
+
+    #[test]
+    fn one_run_groups_reports_and_checks_targets() {
+        let tmp = tempfile::tempdir().unwrap();
+        let rows: Vec<(u64, f64, f64)> =
+            (1..=12).map(|s| (s, 2.0 - s as f64 * 0.1, 0.5)).collect();
+        let inputs = vec![
+            run_dir(tmp.path(), &rows),
+            write(tmp.path(), "p09.json", &pose_json("09", 0.01, 0.04)),
+            write(tmp.path(), "p10.json", &pose_json("10", 0.03, 0.04)),
+            write(tmp.path(), "d.json", &depth_json(0.15)),
+        ];
+        let runs = collect(&inputs).unwrap();
+        assert_eq!(runs.len(), 1);
+        let r = &runs[0];
+        let t = r.train.as_ref().unwrap();
+        assert_eq!((t.steps_done, t.reest_steps, t.size), (12, 2, [32, 104]));
+        let first: f64 = rows[..10].iter().map(|r| r.1).sum::<f64>() / 10.0;
+        let last: f64 = rows[2..].iter().map(|r| r.1).sum::<f64>() / 10.0;
+        assert!((t.first_loss - first).abs() < 1e-12 && (t.final_loss - last).abs() < 1e-12);
+        assert!((t.train_time_s - 6.0).abs() < 1e-12);
+        assert_eq!(r.poses.len(), 2);
+        assert_eq!(r.poses[0].per_step_mean, vec![Some(0.01 * 1.5), Some(0.01)]);
+        assert!((r.poses[0].ratio_to_baseline.unwrap() - 0.25).abs() < 1e-12);
+        assert_eq!(r.poses[0].r_err_deg_per_100m, None);
+        let met: Vec<bool> = r.targets.iter().map(|t| t.met).collect();
+        assert_eq!(met, vec![true, false, true]);
+        let table = detailed_table(r);
+        assert!(table.contains("seq 09") && table.contains("seq 10"), "{table}");
+        assert!(table.contains("0.0100 ± 0.0050") && table.contains("MISSED"), "{table}");
+        assert!(table.contains("after re-estimation step 2"), "{table}");
+        assert!(table.contains("0.1500") && table.contains("12.50"), "{table}");
+    }
+
+    #[test]
+    fn several_labels_print_one_row_each() {
+        let tmp = tempfile::tempdir().unwrap();
+        let a = write(tmp.path(), "a.json", &pose_json("09", 0.02, 0.04));
+        let b = write(tmp.path(), "b.json", &pose_json("09", 0.01, 0.04));
+        let d = write(tmp.path(), "d.json", &depth_json(0.3));
+        let inputs = vec![format!("r1={a}"), format!("r2={b}"), format!("r2={d}")];
+        let runs = collect(&inputs).unwrap();
+        let labels: Vec<&str> = runs.iter().map(|r| r.label.as_str()).collect();
+        assert_eq!(labels, vec!["r1", "r2"]);
+        assert!(runs[0].depth.is_none() && runs[1].depth.is_some());
+        let table = comparison_table(&runs);
+        let lines: Vec<&str> = table.lines().collect();
+        assert_eq!(lines.len(), 4, "{table}");
+        assert!(lines[1].trim_start().starts_with("r1") && lines[1].contains("0.0200 ± 0.0100"));
+        assert!(lines[2].contains("0.3000") && lines[1].contains("n/a"), "{table}");
+        assert!(lines[3].trim_start().starts_with("const-vel") && lines[3].contains("0.0400"));
+    }
+
+    #[test]
+    fn bad_inputs_are_clear_errors() {
+        let tmp = tempfile::tempdir().unwrap();
+        let missing = tmp.path().join("nope.json");
+        let err = collect(&[missing.to_str().unwrap().into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("nope.json: no such file"), "{err:#}");
+
+        let bad = tmp.path().join("bad.json");
+        std::fs::write(&bad, "{\n \"abs_rel\": ,\n}").unwrap();
+        let err = format!("{:#}", collect(&[bad.to_str().unwrap().into()]).unwrap_err());
+        assert!(err.contains("bad.json: not valid JSON") && err.contains("line 2"), "{err}");
+
+        let other = write(tmp.path(), "other.json", &json!({"x": 1}));
+        let err = format!("{:#}", collect(&[other]).unwrap_err());
+        assert!(err.contains("other.json: neither a pose report"), "{err}");
+
+        let mut p = pose_json("09", 0.01, 0.02);
+        p["ate"].as_object_mut().unwrap().remove("rmse");
+        let p = write(tmp.path(), "p.json", &p);
+        let err = format!("{:#}", collect(&[p]).unwrap_err());
+        assert!(err.contains("p.json: missing key `ate/rmse`"), "{err}");
+
+        let mut d = depth_json(0.1);
+        d["a1"] = json!("high");
+        let d = write(tmp.path(), "d.json", &d);
+        let err = format!("{:#}", collect(&[d]).unwrap_err());
+        assert!(err.contains("`a1` is not a number"), "{err}");
+
+        let dir = run_dir(tmp.path(), &[(1, 1.0, 0.1)]);
+        std::fs::write(
+            Path::new(&dir).join("metrics.csv"),
+            "step,total,step_time_s\n1,abc,0.1\n",
+        )
+        .unwrap();
+        let err = format!("{:#}", collect(&[dir.clone()]).unwrap_err());
+        assert!(err.contains("metrics.csv line 2, column 2: not a number"), "{err}");
+        std::fs::write(Path::new(&dir).join("metrics.csv"), "step,total\n").unwrap();
+        let err = format!("{:#}", collect(&[dir]).unwrap_err());
+        assert!(err.contains("no `step_time_s` column"), "{err}");
+    }
+
+    #[test]
+    fn labels_split_only_on_a_plain_prefix() {
+        assert_eq!(split_input("r=1=a/b.json"), ("r".into(), PathBuf::from("1=a/b.json")));
+        assert_eq!(split_input("a/b=c.json"), ("run".into(), PathBuf::from("a/b=c.json")));
+        assert_eq!(split_input("x.json"), ("run".into(), PathBuf::from("x.json")));
+    }
+}
