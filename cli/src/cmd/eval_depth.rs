@@ -100,7 +100,9 @@ fn split_file(args: &Args, raw: &Path) -> Result<PathBuf> {
         return Ok(f.clone());
     }
     let base = raw.parent().unwrap_or(Path::new("."));
-    let f = base.join("splits").join(format!("test_files_{}.txt", args.split));
+    let f = base
+        .join("splits")
+        .join(format!("test_files_{}.txt", args.split));
     if !f.is_file() {
         bail!(
             "no split file for --split {} at {} (pass --split-file FILE, or fetch the splits with \
@@ -155,12 +157,17 @@ pub fn run(args: Args) -> Result<()> {
         .context("computing GT depth from the velodyne scans")?;
     eprintln!(
         "GT depth {} {}",
-        if gt.from_cache { "read from" } else { "cached in" },
+        if gt.from_cache {
+            "read from"
+        } else {
+            "cached in"
+        },
         gt.cache_file.display()
     );
 
     // Predictions as (h, w, row-major depths), one per test image.
-    let (preds, source): (Vec<(usize, usize, Vec<f32>)>, String) = match (&args.pred_depth, &model) {
+    let (preds, source): (Vec<(usize, usize, Vec<f32>)>, String) = match (&args.pred_depth, &model)
+    {
         (Some(npy), _) => {
             let arr = read_npy(npy)?;
             if arr.shape.len() != 3 || arr.shape[0] != frames.len() {
@@ -176,9 +183,17 @@ pub fn run(args: Args) -> Result<()> {
             }
             let (h, w) = (arr.shape[1], arr.shape[2]);
             if h == 0 || w == 0 {
-                bail!("{}: shape {:?} has an empty depth map", npy.display(), arr.shape);
+                bail!(
+                    "{}: shape {:?} has an empty depth map",
+                    npy.display(),
+                    arr.shape
+                );
             }
-            let maps = arr.data.chunks_exact(h * w).map(|c| (h, w, c.to_vec())).collect();
+            let maps = arr
+                .data
+                .chunks_exact(h * w)
+                .map(|c| (h, w, c.to_vec()))
+                .collect();
             (maps, npy.display().to_string())
         }
         (None, Some(m)) => {
@@ -245,11 +260,18 @@ pub fn run(args: Args) -> Result<()> {
     let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
     println!(
         "{}",
-        names.iter().map(|n| format!("{n:>9}")).collect::<Vec<_>>().join(" |")
+        names
+            .iter()
+            .map(|n| format!("{n:>9}"))
+            .collect::<Vec<_>>()
+            .join(" |")
     );
     println!(
         "{}",
-        vals.iter().map(|v| format!("{v:>9.4}")).collect::<Vec<_>>().join(" |")
+        vals.iter()
+            .map(|v| format!("{v:>9.4}"))
+            .collect::<Vec<_>>()
+            .join(" |")
     );
     if let Some(out) = &args.json {
         let report = DepthReport {

@@ -129,7 +129,11 @@ pub fn open_sequence(root: &Path, seq: &str) -> Result<OdometrySequence> {
         bail!(
             "unknown sequence '{seq}': {} does not exist (available: {})",
             seq_dir.display(),
-            if names.is_empty() { "none".to_string() } else { names.join(", ") }
+            if names.is_empty() {
+                "none".to_string()
+            } else {
+                names.join(", ")
+            }
         );
     }
     OdometrySequence::open(root, seq).with_context(|| format!("cannot open sequence {seq}"))
@@ -157,7 +161,11 @@ pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Matrix4<f64>>> {
 }
 
 /// Runs the model over every snippet of `seq`.
-pub fn predict(model: &LoadedModel, seq: &OdometrySequence, opts: &RunOptions) -> Result<SequencePoses> {
+pub fn predict(
+    model: &LoadedModel,
+    seq: &OdometrySequence,
+    opts: &RunOptions,
+) -> Result<SequencePoses> {
     eprintln!(
         "sequence {}: {} frames, r = {} re-estimation steps",
         seq.name(),

@@ -1,6 +1,7 @@
 //! `vo eval-pose`: evaluates a trajectory against ground truth with every pose protocol of
 //! PROTOCOLS.md §7 (snippet ATE, full ATE, KITTI drift, RPE). File mode compares two trajectory
 //! files (KITTI 12/13 columns or TUM); the report itself lives in `vo_metrics::report`.
+//! Model mode (no --gt/--pred; `--seq`, default 09) runs a trained model: see `eval_model`.
 
 use std::path::{Path, PathBuf};
 
@@ -93,12 +94,24 @@ pub struct Args {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Model mode (used when neither --gt nor --pred is given).
+    #[command(flatten)]
+    pub model: super::eval_model::Args,
 }
 
-/// Runs `vo eval-pose`.
+/// Runs `vo eval-pose`: file mode with --gt/--pred, else model mode (--seq, default 09).
 pub fn run(args: Args) -> Result<()> {
     match (&args.gt, &args.pred) {
         (Some(gt), Some(pred)) => run_files(gt, pred, &args),
+        (None, None) => {
+            let opts = EvalOptions {
+                alignment: args.align.into(),
+                snippet_len: args.snippet_len,
+                rpe_delta: args.rpe_delta,
+                rpe_unit: args.rpe_unit.into(),
+            };
+            super::eval_model::run(args.model, &opts, args.json.as_deref())
+        }
         _ => bail!("give --gt and --pred (the ground-truth and estimated trajectory files)"),
     }
 }

@@ -47,7 +47,10 @@ pub struct Args {
 /// Runs `vo export-trajectory`.
 pub fn run(args: Args) -> Result<()> {
     if let Some(p) = &args.plot {
-        let ext = p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
+        let ext = p
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase());
         if !matches!(ext.as_deref(), Some("png") | Some("svg")) {
             anyhow::bail!("{}: --plot file must end in .png or .svg", p.display());
         }

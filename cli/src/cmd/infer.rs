@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
-use vo_data::image_io::{image_size, write_depth_png, save_rgb};
+use vo_data::image_io::{image_size, save_rgb, write_depth_png};
 use vo_data::{DepthMap, RgbImage};
 use vo_geometry::intrinsics::Intrinsics;
 use vo_metrics::traj::inverse_rigid;
@@ -107,7 +107,12 @@ fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
         if !p.is_file() {
             continue;
         }
-        match p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase()).as_deref() {
+        match p
+            .extension()
+            .and_then(|x| x.to_str())
+            .map(|x| x.to_ascii_lowercase())
+            .as_deref()
+        {
             Some("png") => pngs.push(p),
             Some("jpg") | Some("jpeg") | Some("bmp") | Some("tif") | Some("tiff") => others += 1,
             _ => {}
@@ -128,7 +133,11 @@ fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn lerp(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 
 /// A magma-like colour for `t` in [0, 1] (dark = far, bright = near).
@@ -140,7 +149,11 @@ fn colormap(t: f32) -> [f32; 3] {
         [0.987, 0.536, 0.382],
         [0.987, 0.991, 0.750],
     ];
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 } * 4.0;
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    } * 4.0;
     let i = (t.floor() as usize).min(3);
     lerp(STOPS[i], STOPS[i + 1], t - i as f32)
 }
@@ -150,7 +163,13 @@ fn disparity_image(depth: &DepthMap) -> RgbImage {
     let disp: Vec<f32> = depth
         .data
         .iter()
-        .map(|&d| if d > 0.0 && d.is_finite() { 1.0 / d } else { 0.0 })
+        .map(|&d| {
+            if d > 0.0 && d.is_finite() {
+                1.0 / d
+            } else {
+                0.0
+            }
+        })
         .collect();
     let mut sorted = disp.clone();
     sorted.sort_by(f32::total_cmp);
@@ -216,7 +235,11 @@ pub fn run(args: Args) -> Result<()> {
              (aspect {ar_net:.2}): they are stretched, with the intrinsics scaled to match"
         );
     }
-    eprintln!("{} frames of {iw}×{ih} from {}", frames.len(), args.images.display());
+    eprintln!(
+        "{} frames of {iw}×{ih} from {}",
+        frames.len(),
+        args.images.display()
+    );
 
     let depth_dir = args.out.join("depth");
     let disp_dir = args.out.join("disp");
@@ -236,15 +259,25 @@ pub fn run(args: Args) -> Result<()> {
     let depths = predict_depth_files(&model, &frames, &opts)?;
     let mut names = Vec::with_capacity(frames.len());
     for (p, d) in frames.iter().zip(&depths) {
-        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let full = DepthMap {
             width: iw,
             height: ih,
             data: resize_bilinear(&d.data, d.height, d.width, ih, iw)?,
         };
         write_depth_png(&depth_dir.join(format!("{stem}.png")), &full)?;
-        save_rgb(&disp_dir.join(format!("{stem}.png")), &disparity_image(&full))?;
-        names.push(p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+        save_rgb(
+            &disp_dir.join(format!("{stem}.png")),
+            &disparity_image(&full),
+        )?;
+        names.push(
+            p.file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        );
     }
     println!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",

@@ -251,7 +251,7 @@ impl TrainConfig {
                 self.model.pose.num_frames, self.loader.num_frames
             ));
         }
-        if self.loader.num_frames < 3 || self.loader.num_frames % 2 == 0 {
+        if self.loader.num_frames < 3 || self.loader.num_frames & 1 == 0 {
             return bad(format!(
                 "loader.num_frames must be odd and ≥ 3, got {}",
                 self.loader.num_frames

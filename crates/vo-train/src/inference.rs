@@ -132,7 +132,8 @@ pub fn latest_run(runs_root: &Path) -> Result<PathBuf> {
 
 /// The `state` object of a checkpoint's `state.json` (without verifying the digests).
 fn state_of(state_json: &Path) -> Result<TrainState> {
-    let text = std::fs::read_to_string(state_json).map_err(|e| ck_err(state_json, e.to_string()))?;
+    let text =
+        std::fs::read_to_string(state_json).map_err(|e| ck_err(state_json, e.to_string()))?;
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| ck_err(state_json, format!("malformed: {e}")))?;
     let state = value
@@ -160,7 +161,8 @@ fn locate(path: &Path) -> Result<(PathBuf, TrainConfig, Option<u64>)> {
     }
     if path.is_dir() {
         if has_checkpoint(path) {
-            let ck = load_checkpoint::<TrainState>(path).map_err(|e| ck_err(path, e.to_string()))?;
+            let ck =
+                load_checkpoint::<TrainState>(path).map_err(|e| ck_err(path, e.to_string()))?;
             return Ok((ck.model_path(), ck.state.config, Some(ck.state.step)));
         }
         let state = path.join(STATE_FILE);
@@ -240,12 +242,19 @@ fn progress_bar(show: bool, len: usize, what: &str) -> ProgressBar {
     }
     let pb = ProgressBar::with_draw_target(Some(len as u64), ProgressDrawTarget::stderr());
     let template = format!("{{bar:30}} {{pos}}/{{len}} {what}  {{per_sec}}  eta {{eta}}");
-    pb.set_style(ProgressStyle::with_template(&template).unwrap_or_else(|_| ProgressStyle::default_bar()));
+    pb.set_style(
+        ProgressStyle::with_template(&template).unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     pb
 }
 
 /// An image as the networks take it: resized to `height`×`width`, values in [−1, 1], `[1,3,H,W]`.
-pub fn image_tensor(img: &RgbImage, height: usize, width: usize, device: &Device) -> Result<Tensor> {
+pub fn image_tensor(
+    img: &RgbImage,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Result<Tensor> {
     let r = img.resized(height, width);
     let data: Vec<f32> = r.data.iter().map(|v| 2.0 * v - 1.0).collect();
     Ok(Tensor::from_vec(data, (1, 3, height, width), device)?)
@@ -384,11 +393,15 @@ impl SequencePoses {
                 .iter()
                 .map(|s| {
                     let g = window_positions(&gt[s.target - half..=s.target + half]);
-                    let p = window_positions_from_pose_tgt_to_src(&self.window_t_tgt_to_src(s, step));
+                    let p =
+                        window_positions_from_pose_tgt_to_src(&self.window_t_tgt_to_src(s, step));
                     snippet_ate_window(&g, &p)
                 })
                 .collect::<vo_metrics::Result<Vec<f64>>>()?;
-            return Ok((SnippetAte::from_window_errors(len, errors), SnippetMethod::Native));
+            return Ok((
+                SnippetAte::from_window_errors(len, errors),
+                SnippetMethod::Native,
+            ));
         }
         let assoc = Associated::from_poses(gt.to_vec(), self.trajectory(step)?)?;
         Ok((snippet_ate(&assoc, len)?, SnippetMethod::Chained))
@@ -400,7 +413,7 @@ impl SequencePoses {
             format!("native {len}-frame snippets of a {len}-frame pose model")
         } else {
             format!(
-                "chained pairwise poses of a {}-frame pose model ({len}-frame windows)",
+                "chained pairwise poses of a {}-frame pose model",
                 self.snippet_len
             )
         }
@@ -464,18 +477,31 @@ pub fn predict_sequence_poses(
             cache.insert(i, image_tensor(img, h, w, dev)?);
         }
         let b = chunk.len();
-        let target = Tensor::cat(&chunk.iter().map(|c| cache[c].clone()).collect::<Vec<_>>(), 0)?;
+        let target = Tensor::cat(
+            &chunk.iter().map(|c| cache[c].clone()).collect::<Vec<_>>(),
+            0,
+        )?;
         let mut sources = Vec::with_capacity(n_model - 1);
         for off in 0..n_model {
             if off == half {
                 continue;
             }
-            let frames: Vec<Tensor> = chunk.iter().map(|c| cache[&(c - half + off)].clone()).collect();
+            let frames: Vec<Tensor> = chunk
+                .iter()
+                .map(|c| cache[&(c - half + off)].clone())
+                .collect();
             sources.push(Tensor::cat(&frames, 0)?);
         }
         let depth = model.model.depth.forward(&target, false)?.depth(0)?;
         let k_b = k_t.repeat((b, 1, 1))?;
-        let out = compositional_reestimation(&model.model.pose, &target, &sources, &depth, &k_b, opts.steps)?;
+        let out = compositional_reestimation(
+            &model.model.pose,
+            &target,
+            &sources,
+            &depth,
+            &k_b,
+            opts.steps,
+        )?;
         // [step][source] → per batch item 4×4 matrices.
         let mats: Vec<Vec<Vec<Vec<Vec<f64>>>>> = out
             .t_tgt_to_src
@@ -526,7 +552,10 @@ pub fn predict_depth(model: &LoadedModel, images: &[RgbImage]) -> Result<Vec<Dep
         .collect::<Result<Vec<_>>>()?;
     let x = Tensor::cat(&batch, 0)?;
     let depth = model.model.depth.forward(&x, false)?.depth(0)?;
-    let flat = depth.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let flat = depth
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     Ok(flat
         .chunks_exact(h * w)
         .map(|d| DepthMap {
@@ -544,7 +573,9 @@ pub fn predict_depth_files(
     opts: &RunOptions,
 ) -> Result<Vec<DepthMap>> {
     if opts.batch_size == 0 {
-        return Err(InferenceError::Input("batch size must be at least 1".into()));
+        return Err(InferenceError::Input(
+            "batch size must be at least 1".into(),
+        ));
     }
     let pb = progress_bar(opts.progress, paths.len(), "images");
     let mut out = Vec::with_capacity(paths.len());
@@ -691,7 +722,7 @@ pub fn evaluate_model_poses(
         steps: poses.steps,
         per_step,
         baseline: BaselineReport {
-            method: "constant velocity (every frame repeats the median forward step)".into(),
+            method: "constant velocity: every frame repeats the median GT forward step".into(),
             forward_step_m: cv.forward_step_m,
             snippet_ate: b.snippet_ate,
             ate: b.ate,
@@ -700,7 +731,8 @@ pub fn evaluate_model_poses(
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
-    v.map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "n/a".into())
+    v.map(|x| format!("{x:.digits$}"))
+        .unwrap_or_else(|| "n/a".into())
 }
 
 impl ModelPoseReport {
@@ -741,14 +773,26 @@ impl ModelPoseReport {
         }
         let b = &self.baseline;
         let a = &self.report.ate;
-        let _ = writeln!(out, "\nmodel vs baseline ({}, {:.4} m per frame):", b.method, b.forward_step_m);
-        let _ = writeln!(out, "  {:<34}  {:<20}  {}", "", "model", "constant velocity");
+        let _ = writeln!(
+            out,
+            "\nmodel vs baseline ({}, {:.4} m per frame):",
+            b.method, b.forward_step_m
+        );
+        let _ = writeln!(
+            out,
+            "  {:<34}  {:<20}  {}",
+            "", "model", "constant velocity"
+        );
         let _ = writeln!(
             out,
             "  {:<34}  {:<20}  {}",
             format!("snippet ATE mean ± std ({} fr)", s.len),
             format!("{} ± {}", opt(s.mean, 4), opt(s.std, 4)),
-            format!("{} ± {}", opt(b.snippet_ate.mean, 4), opt(b.snippet_ate.std, 4)),
+            format!(
+                "{} ± {}",
+                opt(b.snippet_ate.mean, 4),
+                opt(b.snippet_ate.std, 4)
+            ),
         );
         let _ = writeln!(
             out,
@@ -803,7 +847,10 @@ mod tests {
                             .collect()
                     })
                     .collect();
-                SnippetPoses { target: t, t_tgt_to_src }
+                SnippetPoses {
+                    target: t,
+                    t_tgt_to_src,
+                }
             })
             .collect();
         SequencePoses {
@@ -815,7 +862,10 @@ mod tests {
     }
 
     fn max_pose_diff(a: &[Matrix4<f64>], b: &[Matrix4<f64>]) -> f64 {
-        a.iter().zip(b).map(|(x, y)| (x - y).abs().max()).fold(0.0, f64::max)
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs().max())
+            .fold(0.0, f64::max)
     }
 
     #[test]
@@ -836,8 +886,16 @@ mod tests {
             for len in [3, 5] {
                 let (s, method) = poses.snippet_ate(2, &gt, len).unwrap();
                 assert_eq!(s.count(), 12 - len + 1);
-                assert!(s.mean.unwrap() < 1e-9, "n {n_model} len {len}: {:?}", s.mean);
-                let want = if len == n_model { SnippetMethod::Native } else { SnippetMethod::Chained };
+                assert!(
+                    s.mean.unwrap() < 1e-9,
+                    "n {n_model} len {len}: {:?}",
+                    s.mean
+                );
+                let want = if len == n_model {
+                    SnippetMethod::Native
+                } else {
+                    SnippetMethod::Chained
+                };
                 assert_eq!(method, want);
             }
         }
@@ -874,7 +932,11 @@ mod tests {
             let opts = EvalOptions::default();
             let r = evaluate_model_poses(&poses, &gt, &opts, "09", "run/x").unwrap();
             assert_eq!(r.per_step.len(), 3);
-            let m: Vec<f64> = r.per_step.iter().map(|p| p.snippet_ate_mean.unwrap()).collect();
+            let m: Vec<f64> = r
+                .per_step
+                .iter()
+                .map(|p| p.snippet_ate_mean.unwrap())
+                .collect();
             assert!(m[0] > 1e-3 && m[1] > 1e-3 && m[2] < 1e-9, "{m:?}");
             assert_eq!(r.report.snippet_ate.mean, r.per_step[2].snippet_ate_mean);
             assert_eq!(r.report.snippet_ate.count, 10);
@@ -891,9 +953,15 @@ mod tests {
             assert!(json["baseline"]["snippet_ate"]["mean"].is_number());
             assert!(json["baseline"]["ate"]["rmse"].is_number());
             let src = json["snippet_ate"]["source"].as_str().unwrap();
-            assert!(src.contains(if n_model == 3 { "chained" } else { "native" }), "{src}");
+            assert!(
+                src.contains(if n_model == 3 { "chained" } else { "native" }),
+                "{src}"
+            );
             let table = r.table();
-            assert!(table.contains("after each re-estimation step") && table.contains("constant velocity"));
+            assert!(
+                table.contains("after each re-estimation step")
+                    && table.contains("constant velocity")
+            );
         }
     }
 
@@ -921,7 +989,9 @@ mod tests {
         assert!((cv.forward_step_m - 1.0).abs() < 1e-12);
         assert_eq!(cv.t_world_cam.len(), 6);
         assert!((cv.t_world_cam[5][(2, 3)] - 5.0).abs() < 1e-12);
-        let e = constant_velocity_baseline(&gt[..1]).unwrap_err().to_string();
+        let e = constant_velocity_baseline(&gt[..1])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("at least 2 poses"), "{e}");
     }
 
@@ -939,13 +1009,24 @@ mod tests {
                 for c in 0..3 {
                     for y in 0..h {
                         for x in 0..w {
-                            let v = 0.5 + 0.4 * ((0.3 * (x + 2 * i) as f32 + c as f32).sin() * (0.2 * y as f32).cos());
+                            let v = 0.5
+                                + 0.4
+                                    * ((0.3 * (x + 2 * i) as f32 + c as f32).sin()
+                                        * (0.2 * y as f32).cos());
                             data.push(v);
                         }
                     }
                 }
                 let p = dir.join(format!("{i:06}.png"));
-                vo_data::image_io::save_rgb(&p, &RgbImage { width: w, height: h, data }).unwrap();
+                vo_data::image_io::save_rgb(
+                    &p,
+                    &RgbImage {
+                        width: w,
+                        height: h,
+                        data,
+                    },
+                )
+                .unwrap();
                 p
             })
             .collect()
@@ -970,7 +1051,11 @@ mod tests {
         let frames = write_frames(dir.path(), 6, 40, 20);
         let k = Intrinsics::new(24.0, 24.0, 19.5, 9.5);
         let run_with = |batch| {
-            let o = RunOptions { steps: 2, batch_size: batch, progress: false };
+            let o = RunOptions {
+                steps: 2,
+                batch_size: batch,
+                progress: false,
+            };
             predict_sequence_poses(&from_run, &frames, &k, &o).unwrap()
         };
         let a = run_with(1);
@@ -989,7 +1074,11 @@ mod tests {
             &from_file,
             &frames,
             &k,
-            &RunOptions { steps: 1, batch_size: 2, progress: false },
+            &RunOptions {
+                steps: 1,
+                batch_size: 2,
+                progress: false,
+            },
         )
         .unwrap();
         for (x, y) in a.snippets.iter().zip(&one.snippets) {
@@ -1011,9 +1100,22 @@ mod tests {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        let diff = want.iter().zip(&d[1].data).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        let diff = want
+            .iter()
+            .zip(&d[1].data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
         assert!(diff < 1e-4, "loaded weights differ: {diff}");
-        let files = predict_depth_files(&from_run, &frames[..3], &RunOptions { steps: 1, batch_size: 2, progress: false }).unwrap();
+        let files = predict_depth_files(
+            &from_run,
+            &frames[..3],
+            &RunOptions {
+                steps: 1,
+                batch_size: 2,
+                progress: false,
+            },
+        )
+        .unwrap();
         assert_eq!(files.len(), 3);
         assert_eq!(files[1].data, d[1].data);
     }
@@ -1022,8 +1124,13 @@ mod tests {
     fn bad_checkpoints_and_inputs_are_clear_errors() {
         let dir = tempfile::tempdir().unwrap();
         let dev = Device::Cpu;
-        let e = load_model(&dir.path().join("nope"), &dev).unwrap_err().to_string();
-        assert!(e.contains("nope") && e.contains("no such checkpoint"), "{e}");
+        let e = load_model(&dir.path().join("nope"), &dev)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("nope") && e.contains("no such checkpoint"),
+            "{e}"
+        );
         let e = load_model(dir.path(), &dev).unwrap_err().to_string();
         assert!(e.contains("holds no checkpoint"), "{e}");
         let e = latest_run(dir.path()).unwrap_err().to_string();
@@ -1044,23 +1151,45 @@ mod tests {
         let mut cfg = trainer.config().clone();
         cfg.model.depth.width_mult = 0.25;
         std::fs::write(dir.path().join(CONFIG_FILE), cfg.to_json()).unwrap();
-        std::fs::copy(run.join(CHECKPOINT_DIR).join(MODEL_FILE), dir.path().join("m.safetensors")).unwrap();
-        let e = load_model(&dir.path().join("m.safetensors"), &dev).unwrap_err().to_string();
+        std::fs::copy(
+            run.join(CHECKPOINT_DIR).join(MODEL_FILE),
+            dir.path().join("m.safetensors"),
+        )
+        .unwrap();
+        let e = load_model(&dir.path().join("m.safetensors"), &dev)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("do not fit the configured model"), "{e}");
 
         let model = load_model(&run, &dev).unwrap();
         let frames = write_frames(dir.path(), 3, 40, 20);
-        let odd = write_frames(&{
-            let d = dir.path().join("odd");
-            std::fs::create_dir_all(&d).unwrap();
-            d
-        }, 1, 30, 20);
+        let odd = write_frames(
+            &{
+                let d = dir.path().join("odd");
+                std::fs::create_dir_all(&d).unwrap();
+                d
+            },
+            1,
+            30,
+            20,
+        );
         let k = Intrinsics::new(24.0, 24.0, 19.5, 9.5);
-        let o = RunOptions { steps: 1, batch_size: 4, progress: false };
+        let o = RunOptions {
+            steps: 1,
+            batch_size: 4,
+            progress: false,
+        };
         let mixed = vec![frames[0].clone(), frames[1].clone(), odd[0].clone()];
-        let e = predict_sequence_poses(&model, &mixed, &k, &o).unwrap_err().to_string();
-        assert!(e.contains("odd") && e.contains("30×20 but the first frame is 40×20"), "{e}");
-        let e = predict_sequence_poses(&model, &frames[..2], &k, &o).unwrap_err().to_string();
+        let e = predict_sequence_poses(&model, &mixed, &k, &o)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("odd") && e.contains("30×20 but the first frame is 40×20"),
+            "{e}"
+        );
+        let e = predict_sequence_poses(&model, &frames[..2], &k, &o)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("needs at least 3"), "{e}");
         let e = check_input_size(8, 64).unwrap_err().to_string();
         assert!(e.contains("8×64") && e.contains("at least 16"), "{e}");

@@ -283,7 +283,7 @@ mod tests {
 
     #[test]
     fn rows_round_trip_exactly() {
-        let r = row(7, 0.123456789012345678);
+        let r = row(7, 0.123_456_789_012_345_68);
         let back = MetricsRow::from_csv(&r.to_csv()).unwrap();
         assert_eq!(back.loss, r.loss);
         assert_eq!(back.step, 7);

@@ -27,7 +27,7 @@
 //! DIR/raw/DATE/calib_velo_to_cam.txt            calib_time, R (9), T (3): velodyne → cam0
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/image_02/data/NNNNNNNNNN.png         = image_2 frames
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/image_02/timestamps.txt
-//! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/data/NNNNNNNNNN.bin  float32 N×4
+//! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/data/NNNNNNNNNN.bin  float32 N×4 (test-split frames only)
 //!                                               (x forward, y left, z up, reflectance), 64 beams
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/timestamps.txt
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/proj_depth/groundtruth/image_02/NNNNNNNNNN.png  = depth_2
@@ -612,6 +612,13 @@ fn encode_png(
     Ok(out)
 }
 
+/// Whether frame `k` of sequence `id` is in the Eigen-style test split: every `test_stride`-th
+/// frame of a held-out drive, away from both ends so that every test frame has neighbours.
+fn is_test_frame(config: &SynthConfig, id: u32, k: usize, frames: usize) -> bool {
+    let start = (config.test_stride / 2).max(1);
+    HELD_OUT.contains(&id) && k >= start && k + 1 < frames && (k - start) % config.test_stride == 0
+}
+
 /// Renders and writes one frame in both layouts.
 fn write_frame(
     out: &Path,
@@ -668,6 +675,11 @@ fn write_frame(
         &dpng,
     )?;
 
+    // Scans are only read by depth evaluation; writing one for every frame would make the demo
+    // world ~2 GB, so only the test-split frames get one.
+    if !is_test_frame(config, id, k, scene.spec.frames) {
+        return Ok(());
+    }
     let t_cam2_velo = rigid(&r_cam_velo(), VELO_IN_CAM2);
     let points = scanner.scan(&scene.world, &(t_world_cam * t_cam2_velo));
     let bin: Vec<u8> = points.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -811,8 +823,9 @@ pub fn generate(
         }
         if HELD_OUT.contains(&id) {
             let _ = writeln!(scene_lines, "{}", raw_drive(id).trim_end_matches("_sync"));
-            let mut k = (config.test_stride / 2).max(1);
-            while k + 1 < scene.spec.frames {
+            for k in
+                (0..scene.spec.frames).filter(|&k| is_test_frame(config, id, k, scene.spec.frames))
+            {
                 let _ = writeln!(
                     test_lines,
                     "{}/{}/image_02/data/{:010}.png",
@@ -821,7 +834,6 @@ pub fn generate(
                     k
                 );
                 test_frames += 1;
-                k += config.test_stride;
             }
         }
         summaries.push(summary);

@@ -56,7 +56,12 @@ fn tiny_layout_is_read_by_the_odometry_and_raw_readers() {
             (img.width, img.height),
             (summary.image_width, summary.image_height)
         );
-        assert!(!raw.load_velodyne(0).unwrap().is_empty());
+        // Only test-split frames of held-out drives carry a velodyne scan.
+        let start = (Preset::Tiny.config(0).test_stride / 2).max(1);
+        assert_eq!(raw.velodyne_path(start).is_file(), s.split == "test");
+        if s.split == "test" {
+            assert!(!raw.load_velodyne(start).unwrap().is_empty());
+        }
         // Raw and odometry frames are the same bytes.
         let a = std::fs::read(seq.image_path(1)).unwrap();
         assert_eq!(a, std::fs::read(raw.image_path(1)).unwrap());
