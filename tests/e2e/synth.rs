@@ -37,9 +37,15 @@ fn synth_tiny_writes_both_layouts() {
         assert!(drive
             .join(format!("image_02/data/{:010}.png", frames - 1))
             .is_file());
-        assert!(drive
-            .join(format!("velodyne_points/data/{:010}.bin", frames - 1))
-            .is_file());
+        // Velodyne scans exist exactly for the test-split frames of held-out drives.
+        let scans = std::fs::read_dir(drive.join("velodyne_points/data"))
+            .map(|d| d.count())
+            .unwrap_or(0);
+        if s["split"].as_str() == Some("test") {
+            assert!(scans > 0, "{id}: no velodyne scans");
+        } else {
+            assert_eq!(scans, 0, "{id}: training drives carry no scans");
+        }
         assert!(drive
             .join(format!(
                 "proj_depth/groundtruth/image_02/{:010}.png",
@@ -59,6 +65,13 @@ fn synth_tiny_writes_both_layouts() {
     let split = std::fs::read_to_string(out.join("splits/test_files_eigen.txt")).unwrap();
     assert!(split.lines().count() > 0);
     assert!(split.lines().all(|l| out.join("raw").join(l).is_file()));
+    assert!(split.lines().all(|l| out
+        .join("raw")
+        .join(
+            l.replace("image_02/data", "velodyne_points/data")
+                .replace(".png", ".bin")
+        )
+        .is_file()));
 }
 
 #[test]

@@ -778,29 +778,30 @@ impl ModelPoseReport {
             "\nmodel vs baseline ({}, {:.4} m per frame):",
             b.method, b.forward_step_m
         );
-        let _ = writeln!(
-            out,
-            "  {:<34}  {:<20}  {}",
-            "", "model", "constant velocity"
-        );
-        let _ = writeln!(
-            out,
-            "  {:<34}  {:<20}  {}",
-            format!("snippet ATE mean ± std ({} fr)", s.len),
-            format!("{} ± {}", opt(s.mean, 4), opt(s.std, 4)),
-            format!(
-                "{} ± {}",
-                opt(b.snippet_ate.mean, 4),
-                opt(b.snippet_ate.std, 4)
-            ),
-        );
-        let _ = writeln!(
-            out,
-            "  {:<34}  {:<20}  {:.6}",
-            format!("ATE rmse, {} (m)", a.align),
-            format!("{:.6}", a.rmse),
-            b.ate.rmse
-        );
+        let rows = [
+            [
+                "".to_string(),
+                "model".to_string(),
+                "constant velocity".to_string(),
+            ],
+            [
+                format!("snippet ATE mean ± std ({} fr)", s.len),
+                format!("{} ± {}", opt(s.mean, 4), opt(s.std, 4)),
+                format!(
+                    "{} ± {}",
+                    opt(b.snippet_ate.mean, 4),
+                    opt(b.snippet_ate.std, 4)
+                ),
+            ],
+            [
+                format!("ATE rmse, {} (m)", a.align),
+                format!("{:.6}", a.rmse),
+                format!("{:.6}", b.ate.rmse),
+            ],
+        ];
+        for [name, model, baseline] in &rows {
+            let _ = writeln!(out, "  {name:<34}  {model:<20}  {baseline}");
+        }
         out
     }
 }
