@@ -62,6 +62,17 @@ fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// CPU seconds (user + system, all threads) this process has used, from /proc/self/stat.
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    // USER_HZ is 100 on every Linux ABI candle supports.
+    Some(ticks / 100.0)
+}
+
 /// Resets VmHWM to the current RSS so the next phase's peak can be read on its own.
 fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
@@ -73,21 +84,35 @@ fn load_average() -> Option<f64> {
     s.split_whitespace().next()?.parse().ok()
 }
 
-/// Times `f` `warmup + iters` times and returns the timed durations in seconds.
+/// Wall-clock and CPU seconds of the timed iterations.
+struct Timings {
+    wall: Vec<f64>,
+    cpu: Vec<f64>,
+}
+
+/// Runs `f` `warmup + iters` times and times the last `iters` runs (wall clock and process CPU
+/// time: on a shared machine the CPU time is the steadier of the two).
 fn time_iters(
     warmup: usize,
     iters: usize,
     mut f: impl FnMut() -> anyhow::Result<()>,
-) -> anyhow::Result<Vec<f64>> {
-    let mut times = Vec::with_capacity(iters);
+) -> anyhow::Result<Timings> {
+    let mut t = Timings {
+        wall: Vec::with_capacity(iters),
+        cpu: Vec::with_capacity(iters),
+    };
     for i in 0..warmup + iters {
+        let c0 = process_cpu_s();
         let t0 = Instant::now();
         f()?;
         if i >= warmup {
-            times.push(t0.elapsed().as_secs_f64());
+            t.wall.push(t0.elapsed().as_secs_f64());
+            if let (Some(a), Some(b)) = (c0, process_cpu_s()) {
+                t.cpu.push(b - a);
+            }
         }
     }
-    Ok(times)
+    Ok(t)
 }
 
 fn min_of(v: &[f64]) -> f64 {
@@ -261,11 +286,12 @@ fn measure(
     })?;
     let train_peak = peak_rss_mb();
     peak = peak.max(train_peak.unwrap_or(0.0));
-    let train_step_s = median(&train);
+    let train_step_s = median(&train.wall);
     eprintln!(
-        "train step: median {:.4} s, min {:.4} s (loss {last_loss:.5})",
+        "train step: median {:.4} s, min {:.4} s, CPU {:.2} s (loss {last_loss:.5})",
         train_step_s,
-        min_of(&train)
+        min_of(&train.wall),
+        median(&train.cpu)
     );
 
     let profile = if args.profile {
@@ -312,11 +338,12 @@ fn measure(
         Ok(())
     })?;
     peak = peak.max(peak_rss_mb().unwrap_or(0.0));
-    let infer_snippet_s = median(&infer);
+    let infer_snippet_s = median(&infer.wall);
     eprintln!(
-        "inference: median {:.4} s per snippet, min {:.4} s",
+        "inference: median {:.4} s per snippet, min {:.4} s, CPU {:.3} s",
         infer_snippet_s,
-        min_of(&infer)
+        min_of(&infer.wall),
+        median(&infer.cpu)
     );
     drop(trainer);
 
@@ -347,10 +374,12 @@ fn measure(
         "loader_snippets_per_s": loader_rate,
         "peak_rss_mb": peak,
         "train_peak_rss_mb": train_peak,
-        "train_step_min_s": min_of(&train),
-        "train_step_times_s": train,
-        "infer_snippet_min_s": min_of(&infer),
-        "infer_snippet_times_s": infer,
+        "train_step_min_s": min_of(&train.wall),
+        "train_step_times_s": train.wall,
+        "train_step_cpu_s": median(&train.cpu),
+        "infer_snippet_min_s": min_of(&infer.wall),
+        "infer_snippet_times_s": infer.wall,
+        "infer_snippet_cpu_s": median(&infer.cpu),
         "loss": last_loss,
         "profile": profile,
         "iters": args.iters,
