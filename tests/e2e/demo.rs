@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn script(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../scripts").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../scripts")
+        .join(name)
 }
 
 /// Runs a script with the miniature knobs: the tiny world in `tmp/world`, two steps.
@@ -43,7 +45,9 @@ fn json(path: &Path) -> serde_json::Value {
 }
 
 fn finite(v: &serde_json::Value, what: &str) -> f64 {
-    let x = v.as_f64().unwrap_or_else(|| panic!("{what} is not a number: {v}"));
+    let x = v
+        .as_f64()
+        .unwrap_or_else(|| panic!("{what} is not a number: {v}"));
     assert!(x.is_finite(), "{what} = {x}");
     x
 }
@@ -59,7 +63,11 @@ fn frames_of(world: &Path, seq: &str) -> usize {
 fn miniature_demo_writes_every_artefact() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
-    let o = run_script("demo.sh", tmp.path(), &[("DEMO_OUT", out.to_str().unwrap())]);
+    let o = run_script(
+        "demo.sh",
+        tmp.path(),
+        &[("DEMO_OUT", out.to_str().unwrap())],
+    );
     assert!(o.status.success(), "demo.sh failed\n{}", text(&o));
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(stdout.contains("demo finished in"), "{stdout}");
@@ -70,7 +78,10 @@ fn miniature_demo_writes_every_artefact() {
         let p = json(&out.join(format!("pose_{seq}.json")));
         assert_eq!(p["sequence"], seq);
         finite(&p["snippet_ate"]["mean"], "snippet ATE mean");
-        finite(&p["baseline"]["snippet_ate"]["mean"], "baseline snippet ATE");
+        finite(
+            &p["baseline"]["snippet_ate"]["mean"],
+            "baseline snippet ATE",
+        );
         finite(&p["ate"]["rmse"], "ATE rmse");
         assert_eq!(p["per_step"].as_array().unwrap().len(), 2, "r = 2 steps");
     }
@@ -98,19 +109,40 @@ fn miniature_demo_writes_every_artefact() {
     assert_eq!(runs[0]["poses"].as_array().unwrap().len(), 2);
     assert_eq!(runs[0]["targets"].as_array().unwrap().len(), 3);
     let table = std::fs::read_to_string(out.join("results.txt")).unwrap();
-    for needle in ["snippet ATE (5 frames)", "constant-velocity baseline", "KITTI drift", "abs_rel"]
-    {
+    for needle in [
+        "snippet ATE (5 frames)",
+        "constant-velocity baseline",
+        "KITTI drift",
+        "abs_rel",
+    ] {
         assert!(table.contains(needle), "{needle} missing from\n{table}");
     }
     assert!(stdout.contains(&table), "the table is printed");
-    for log in ["train", "eval_pose_09", "eval_pose_10", "eval_depth", "export_09"] {
-        assert!(out.join(format!("logs/{log}.log")).is_file(), "missing log {log}");
+    for log in [
+        "train",
+        "eval_pose_09",
+        "eval_pose_10",
+        "eval_depth",
+        "export_09",
+    ] {
+        assert!(
+            out.join(format!("logs/{log}.log")).is_file(),
+            "missing log {log}"
+        );
     }
 
     // A second run into the same folder is refused before anything is overwritten.
-    let o = run_script("demo.sh", tmp.path(), &[("DEMO_OUT", out.to_str().unwrap())]);
+    let o = run_script(
+        "demo.sh",
+        tmp.path(),
+        &[("DEMO_OUT", out.to_str().unwrap())],
+    );
     assert!(!o.status.success());
-    assert!(text(&o).contains("already holds a demo run"), "{}", text(&o));
+    assert!(
+        text(&o).contains("already holds a demo run"),
+        "{}",
+        text(&o)
+    );
 }
 
 #[test]
@@ -130,15 +162,30 @@ fn miniature_ablation_prints_one_row_per_arm() {
     for (r, steps) in runs.iter().zip([1u64, 2]) {
         assert_eq!(r["train"]["reest_steps"], steps);
         assert_eq!(r["train"]["seed"], 1);
-        assert_eq!(r["poses"][0]["per_step_mean"].as_array().unwrap().len() as u64, steps);
+        assert_eq!(
+            r["poses"][0]["per_step_mean"].as_array().unwrap().len() as u64,
+            steps
+        );
         assert!(r["depth"]["abs_rel"].as_f64().unwrap().is_finite());
     }
     let table = std::fs::read_to_string(out.join("ablation.txt")).unwrap();
-    let rows: Vec<&str> = table.lines().filter(|l| l.trim_start().starts_with('r')).collect();
-    assert!(rows.iter().any(|l| l.trim_start().starts_with("r1 ")), "{table}");
-    assert!(rows.iter().any(|l| l.trim_start().starts_with("r2 ")), "{table}");
+    let rows: Vec<&str> = table
+        .lines()
+        .filter(|l| l.trim_start().starts_with('r'))
+        .collect();
+    assert!(
+        rows.iter().any(|l| l.trim_start().starts_with("r1 ")),
+        "{table}"
+    );
+    assert!(
+        rows.iter().any(|l| l.trim_start().starts_with("r2 ")),
+        "{table}"
+    );
     assert!(table.contains("const-vel"), "{table}");
-    assert!(!out.join("r1/traj_09.txt").exists(), "the ablation skips the plot");
+    assert!(
+        !out.join("r1/traj_09.txt").exists(),
+        "the ablation skips the plot"
+    );
 }
 
 #[test]
@@ -148,8 +195,15 @@ fn demo_without_a_binary_is_a_clear_error() {
     let o = run_script(
         "demo.sh",
         tmp.path(),
-        &[("VO", missing.to_str().unwrap()), ("DEMO_OUT", tmp.path().join("o").to_str().unwrap())],
+        &[
+            ("VO", missing.to_str().unwrap()),
+            ("DEMO_OUT", tmp.path().join("o").to_str().unwrap()),
+        ],
     );
     assert!(!o.status.success());
-    assert!(text(&o).contains("not found: build it first"), "{}", text(&o));
+    assert!(
+        text(&o).contains("not found: build it first"),
+        "{}",
+        text(&o)
+    );
 }

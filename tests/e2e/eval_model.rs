@@ -342,6 +342,47 @@ fn all_four_commands_run_on_a_trained_tiny_model_with_defaults() {
     );
     assert!(e.contains("8×104") && e.contains("at least 16"), "{e}");
 
+    // A 5-frame model is scored on native 5-frame snippets.
+    ok(
+        cwd,
+        &[
+            "train",
+            "--preset",
+            "tiny",
+            "--frames",
+            "5",
+            "--steps",
+            "1",
+            "--validate-every",
+            "0",
+            "--out",
+            "run5",
+            "--quiet",
+        ],
+    );
+    ok(
+        cwd,
+        &[
+            "eval-pose",
+            "--checkpoint",
+            "run5",
+            "--steps",
+            "1",
+            "--json",
+            "p5.json",
+        ],
+    );
+    let j = json(&cwd.join("p5.json"));
+    assert!(
+        j["snippet_ate"]["source"]
+            .as_str()
+            .unwrap()
+            .contains("native 5-frame"),
+        "{j}"
+    );
+    assert_eq!(j["snippet_ate"]["count"], n09 - 4);
+    assert_eq!(j["model_frames"], 5);
+
     // Bad input: unknown sequence, bad --intrinsics.
     let e = fails(cwd, &["eval-pose", "--seq", "42"]);
     assert!(

@@ -358,12 +358,19 @@ mod tests {
         assert!(lo.iter().sum::<f32>() < 0.1 && hi.iter().sum::<f32>() > 2.5);
         assert_eq!(colormap(f32::NAN), lo);
         let d = DepthMap {
-            width: 2,
+            width: 20,
             height: 1,
-            data: vec![1.0, 10.0],
+            data: (1..=20).map(|v| v as f32).collect(),
         };
         let img = disparity_image(&d);
-        // Near (depth 1) is brighter than far (depth 10).
-        assert!(img.get(0, 0, 0) + img.get(1, 0, 0) > img.get(0, 0, 1) + img.get(1, 0, 1));
+        let bright = |x: usize| (0..3).map(|c| img.get(c, 0, x)).sum::<f32>();
+        // Near (depth 1) is brighter than far (depth 20), and brightness falls with depth.
+        assert!(
+            bright(0) > 2.5 && bright(19) < 0.5,
+            "{} {}",
+            bright(0),
+            bright(19)
+        );
+        assert!((1..20).all(|x| bright(x) <= bright(x - 1) + 1e-6));
     }
 }

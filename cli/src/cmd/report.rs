@@ -205,7 +205,10 @@ fn num(v: &Value, key: &str, file: &Path) -> Result<f64> {
 fn uint(v: &Value, key: &str, file: &Path) -> Result<u64> {
     let x = num(v, key, file)?;
     if x < 0.0 || x.fract() != 0.0 {
-        bail!("{}: `{key}` must be a non-negative integer, got {x}", file.display());
+        bail!(
+            "{}: `{key}` must be a non-negative integer, got {x}",
+            file.display()
+        );
     }
     Ok(x as u64)
 }
@@ -382,7 +385,10 @@ pub fn collect(inputs: &[String]) -> Result<Vec<RunReport>> {
         let run = runs.get_mut(&label).expect("inserted above");
         if path.is_dir() {
             if run.train.is_some() {
-                bail!("label '{label}' has two training run directories ({})", path.display());
+                bail!(
+                    "label '{label}' has two training run directories ({})",
+                    path.display()
+                );
             }
             run.train = Some(train_summary(&path)?);
             continue;
@@ -421,7 +427,10 @@ fn targets(run: &RunReport) -> Vec<TargetCheck> {
     for p in &run.poses {
         if let Some(r) = p.ratio_to_baseline {
             out.push(TargetCheck {
-                what: format!("seq {}: snippet ATE / constant-velocity baseline", p.sequence),
+                what: format!(
+                    "seq {}: snippet ATE / constant-velocity baseline",
+                    p.sequence
+                ),
                 value: r,
                 bound: TARGET_SNIPPET_RATIO,
                 met: r <= TARGET_SNIPPET_RATIO,
@@ -492,15 +501,26 @@ pub fn detailed_table(run: &RunReport) -> String {
         row(
             &mut out,
             "",
-            run.poses.iter().map(|p| format!("seq {}", p.sequence)).collect(),
+            run.poses
+                .iter()
+                .map(|p| format!("seq {}", p.sequence))
+                .collect(),
         );
         let len = run.poses[0].snippet_len;
         row(
             &mut out,
             &format!("snippet ATE ({len} frames) mean ± std"),
-            run.poses.iter().map(|p| pm(p.snippet_mean, p.snippet_std)).collect(),
+            run.poses
+                .iter()
+                .map(|p| pm(p.snippet_mean, p.snippet_std))
+                .collect(),
         );
-        let steps = run.poses.iter().map(|p| p.per_step_mean.len()).max().unwrap_or(0);
+        let steps = run
+            .poses
+            .iter()
+            .map(|p| p.per_step_mean.len())
+            .max()
+            .unwrap_or(0);
         if steps > 1 {
             for k in 0..steps {
                 row(
@@ -524,7 +544,10 @@ pub fn detailed_table(run: &RunReport) -> String {
         row(
             &mut out,
             "  model / baseline",
-            run.poses.iter().map(|p| f(p.ratio_to_baseline, 3)).collect(),
+            run.poses
+                .iter()
+                .map(|p| f(p.ratio_to_baseline, 3))
+                .collect(),
         );
         row(
             &mut out,
@@ -534,7 +557,10 @@ pub fn detailed_table(run: &RunReport) -> String {
         row(
             &mut out,
             "  constant-velocity baseline",
-            run.poses.iter().map(|p| f(p.baseline_ate_rmse, 4)).collect(),
+            run.poses
+                .iter()
+                .map(|p| f(p.baseline_ate_rmse, 4))
+                .collect(),
         );
         row(
             &mut out,
@@ -544,7 +570,10 @@ pub fn detailed_table(run: &RunReport) -> String {
         row(
             &mut out,
             "KITTI drift r_err deg/100 m",
-            run.poses.iter().map(|p| f(p.r_err_deg_per_100m, 2)).collect(),
+            run.poses
+                .iter()
+                .map(|p| f(p.r_err_deg_per_100m, 2))
+                .collect(),
         );
         let _ = writeln!(out, "  (snippet windows: {})", run.poses[0].snippet_source);
     }
@@ -599,7 +628,13 @@ pub fn comparison_table(runs: &[RunReport]) -> String {
     let mut out = String::new();
     let _ = write!(out, "  {:<10}{:>7}{:>9}", "run", "steps", "s/step");
     for s in &seqs {
-        let _ = write!(out, "  {:>22}{:>10}{:>9}", format!("snippet ATE {s}"), "ATE rmse", "t_err%");
+        let _ = write!(
+            out,
+            "  {:>22}{:>10}{:>9}",
+            format!("snippet ATE {s}"),
+            "ATE rmse",
+            "t_err%"
+        );
     }
     let _ = writeln!(out, "  {:>8}{:>7}", "abs_rel", "a1");
     for r in runs {
@@ -634,7 +669,10 @@ pub fn comparison_table(runs: &[RunReport]) -> String {
         }
     }
     // The baseline does not depend on the run: one row from the first run that has it.
-    if let Some(r) = runs.iter().find(|r| r.poses.iter().any(|p| p.baseline_snippet_mean.is_some())) {
+    if let Some(r) = runs
+        .iter()
+        .find(|r| r.poses.iter().any(|p| p.baseline_snippet_mean.is_some()))
+    {
         let _ = write!(out, "  {:<10}{:>7}{:>9}", "const-vel", "", "");
         for s in &seqs {
             let p = r.poses.iter().find(|p| &p.sequence == s);
@@ -735,7 +773,9 @@ mod tests {
                          "loader": {"num_frames": 3, "height": 32, "width": 104, "batch_size": 4},
                          "optimizer": {"lr": 2e-4}});
         std::fs::write(d.join("config.json"), cfg.to_string()).unwrap();
-        let mut m = String::from("step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped\n");
+        let mut m = String::from(
+            "step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped\n",
+        );
         for (s, total, t) in rows {
             m.push_str(&format!("{s},{total},0,0,0,0,0.0002,{t},0,0\n"));
         }
@@ -746,8 +786,7 @@ mod tests {
     #[test]
     fn one_run_groups_reports_and_checks_targets() {
         let tmp = tempfile::tempdir().unwrap();
-        let rows: Vec<(u64, f64, f64)> =
-            (1..=12).map(|s| (s, 2.0 - s as f64 * 0.1, 0.5)).collect();
+        let rows: Vec<(u64, f64, f64)> = (1..=12).map(|s| (s, 2.0 - s as f64 * 0.1, 0.5)).collect();
         let inputs = vec![
             run_dir(tmp.path(), &rows),
             write(tmp.path(), "p09.json", &pose_json("09", 0.01, 0.04)),
@@ -770,10 +809,19 @@ mod tests {
         let met: Vec<bool> = r.targets.iter().map(|t| t.met).collect();
         assert_eq!(met, vec![true, false, true]);
         let table = detailed_table(r);
-        assert!(table.contains("seq 09") && table.contains("seq 10"), "{table}");
-        assert!(table.contains("0.0100 ± 0.0050") && table.contains("MISSED"), "{table}");
+        assert!(
+            table.contains("seq 09") && table.contains("seq 10"),
+            "{table}"
+        );
+        assert!(
+            table.contains("0.0100 ± 0.0050") && table.contains("MISSED"),
+            "{table}"
+        );
         assert!(table.contains("after re-estimation step 2"), "{table}");
-        assert!(table.contains("0.1500") && table.contains("12.50"), "{table}");
+        assert!(
+            table.contains("0.1500") && table.contains("12.50"),
+            "{table}"
+        );
     }
 
     #[test]
@@ -791,7 +839,10 @@ mod tests {
         let lines: Vec<&str> = table.lines().collect();
         assert_eq!(lines.len(), 4, "{table}");
         assert!(lines[1].trim_start().starts_with("r1") && lines[1].contains("0.0200 ± 0.0100"));
-        assert!(lines[2].contains("0.3000") && lines[1].contains("n/a"), "{table}");
+        assert!(
+            lines[2].contains("0.3000") && lines[1].contains("n/a"),
+            "{table}"
+        );
         assert!(lines[3].trim_start().starts_with("const-vel") && lines[3].contains("0.0400"));
     }
 
@@ -800,12 +851,21 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let missing = tmp.path().join("nope.json");
         let err = collect(&[missing.to_str().unwrap().into()]).unwrap_err();
-        assert!(format!("{err:#}").contains("nope.json: no such file"), "{err:#}");
+        assert!(
+            format!("{err:#}").contains("nope.json: no such file"),
+            "{err:#}"
+        );
 
         let bad = tmp.path().join("bad.json");
         std::fs::write(&bad, "{\n \"abs_rel\": ,\n}").unwrap();
-        let err = format!("{:#}", collect(&[bad.to_str().unwrap().into()]).unwrap_err());
-        assert!(err.contains("bad.json: not valid JSON") && err.contains("line 2"), "{err}");
+        let err = format!(
+            "{:#}",
+            collect(&[bad.to_str().unwrap().into()]).unwrap_err()
+        );
+        assert!(
+            err.contains("bad.json: not valid JSON") && err.contains("line 2"),
+            "{err}"
+        );
 
         let other = write(tmp.path(), "other.json", &json!({"x": 1}));
         let err = format!("{:#}", collect(&[other]).unwrap_err());
@@ -830,7 +890,10 @@ mod tests {
         )
         .unwrap();
         let err = format!("{:#}", collect(&[dir.clone()]).unwrap_err());
-        assert!(err.contains("metrics.csv line 2, column 2: not a number"), "{err}");
+        assert!(
+            err.contains("metrics.csv line 2, column 2: not a number"),
+            "{err}"
+        );
         std::fs::write(Path::new(&dir).join("metrics.csv"), "step,total\n").unwrap();
         let err = format!("{:#}", collect(&[dir]).unwrap_err());
         assert!(err.contains("no `step_time_s` column"), "{err}");
@@ -838,8 +901,17 @@ mod tests {
 
     #[test]
     fn labels_split_only_on_a_plain_prefix() {
-        assert_eq!(split_input("r=1=a/b.json"), ("r".into(), PathBuf::from("1=a/b.json")));
-        assert_eq!(split_input("a/b=c.json"), ("run".into(), PathBuf::from("a/b=c.json")));
-        assert_eq!(split_input("x.json"), ("run".into(), PathBuf::from("x.json")));
+        assert_eq!(
+            split_input("r=1=a/b.json"),
+            ("r".into(), PathBuf::from("1=a/b.json"))
+        );
+        assert_eq!(
+            split_input("a/b=c.json"),
+            ("run".into(), PathBuf::from("a/b=c.json"))
+        );
+        assert_eq!(
+            split_input("x.json"),
+            ("run".into(), PathBuf::from("x.json"))
+        );
     }
 }
