@@ -21,7 +21,7 @@ enum Command {
     /// Render the synthetic driving world in KITTI odometry and raw layouts.
     Synth(cmd::synth::Args),
     /// Train depth and pose networks from video (photometric view synthesis).
-    Train(cmd::train::Args),
+    Train(Box<cmd::train::Args>),
     /// Evaluate a trajectory (files) or a trained model (--seq) against ground truth.
     EvalPose(cmd::eval_pose::Args),
     /// Evaluate predicted depth on the Eigen split (or another split file).
@@ -40,7 +40,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Synth(args) => cmd::synth::run(args),
-        Command::Train(args) => cmd::train::run(args),
+        Command::Train(args) => cmd::train::run(*args),
         Command::EvalPose(args) => cmd::eval_pose::run(args),
         Command::EvalDepth(args) => cmd::eval_depth::run(args),
         Command::ExportTrajectory(args) => cmd::export_trajectory::run(args),

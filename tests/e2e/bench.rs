@@ -19,18 +19,39 @@ fn bench_tiny_writes_positive_finite_keys() {
         "--json",
         out.to_str().unwrap(),
     ]);
-    assert!(res.status.success(), "stderr: {}", String::from_utf8_lossy(&res.stderr));
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    for key in ["train_step_s", "infer_snippet_s", "loader_snippets_per_s", "peak_rss_mb"] {
-        let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {v}"));
+    assert!(
+        res.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    for key in [
+        "train_step_s",
+        "infer_snippet_s",
+        "loader_snippets_per_s",
+        "peak_rss_mb",
+    ] {
+        let x = v[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} missing in {v}"));
         assert!(x.is_finite() && x > 0.0, "{key} = {x}");
     }
     assert_eq!(v["preset"], "tiny");
     assert!(v["threads"].as_u64().unwrap() >= 1);
     assert_eq!(v["train_step_times_s"].as_array().unwrap().len(), 2);
     let p = &v["profile"];
-    for key in ["depth_forward_s", "pose_steps_s", "loss_s", "backward_s", "optimizer_s", "total_s"] {
-        let x = p[key].as_f64().unwrap_or_else(|| panic!("profile.{key} missing in {p}"));
+    for key in [
+        "depth_forward_s",
+        "pose_steps_s",
+        "loss_s",
+        "backward_s",
+        "optimizer_s",
+        "total_s",
+    ] {
+        let x = p[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("profile.{key} missing in {p}"));
         assert!(x.is_finite() && x > 0.0, "profile.{key} = {x}");
     }
     // The summary on stdout is the same JSON.
@@ -43,7 +64,10 @@ fn bench_bad_options_are_clear_errors() {
     let res = run_vo(&["bench", "--preset", "huge", "--skip-loader"]);
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
-    assert!(err.contains("unknown preset 'huge'") && err.contains("tiny"), "{err}");
+    assert!(
+        err.contains("unknown preset 'huge'") && err.contains("tiny"),
+        "{err}"
+    );
 
     let res = run_vo(&["bench", "--preset", "tiny", "--iters", "0"]);
     assert!(!res.status.success());
@@ -64,5 +88,8 @@ fn bench_bad_options_are_clear_errors() {
     ]);
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
-    assert!(err.contains("--data") && err.contains("neither a synthetic world"), "{err}");
+    assert!(
+        err.contains("--data") && err.contains("neither a synthetic world"),
+        "{err}"
+    );
 }

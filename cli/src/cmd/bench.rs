@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use candle_core::Device;
 use serde_json::json;
-use vo_data::loader::{Loader, SnippetDataset, StaticRemoval};
+use vo_data::loader::{Loader, LoaderConfig, SnippetDataset, StaticRemoval};
 use vo_data::synth::{generate, Preset, SequenceSpec};
 use vo_train::bench::{median, synthetic_batch, PhaseTimes, ProfiledStep};
 use vo_train::{resolve_data_root, TrainConfig, Trainer, PRESETS};
@@ -119,13 +119,20 @@ fn min_of(v: &[f64]) -> f64 {
     v.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
-/// Renders a small synthetic world at KITTI's frame size (so the loader decodes and resizes
-/// frames as large as real ones) under `dir`.
-fn render_world(dir: &Path, frames: usize) -> anyhow::Result<PathBuf> {
-    let mut cfg = Preset::Demo.config(0);
+/// Renders a small synthetic world under `dir`: at KITTI's frame size (so the loader decodes and
+/// resizes frames as large as real ones) for inputs above 64×208, else at the tiny world's size.
+fn render_world(dir: &Path, frames: usize, loader: &LoaderConfig) -> anyhow::Result<PathBuf> {
+    let small = loader.height <= 64 && loader.width <= 208;
+    let mut cfg = if small {
+        Preset::Tiny.config(0)
+    } else {
+        Preset::Demo.config(0)
+    };
     cfg.preset = "bench".into();
-    cfg.width = 1242;
-    cfg.height = 375;
+    if !small {
+        cfg.width = 1242;
+        cfg.height = 375;
+    }
     cfg.lidar_azimuth_steps = 64;
     cfg.sequences = (0..=10u32)
         .map(|id| SequenceSpec {
@@ -172,13 +179,9 @@ fn loader_throughput(
     batches: usize,
 ) -> anyhow::Result<(f64, usize)> {
     let seqs = sequences_in(root, config)?;
-    let ds = SnippetDataset::from_odometry(
-        root,
-        &seqs,
-        config.loader.num_frames,
-        &StaticRemoval::None,
-    )
-    .with_context(|| format!("cannot read the sequences under {}", root.display()))?;
+    let ds =
+        SnippetDataset::from_odometry(root, &seqs, config.loader.num_frames, &StaticRemoval::None)
+            .with_context(|| format!("cannot read the sequences under {}", root.display()))?;
     let n_snippets = ds.len();
     let mut loader = Loader::new(
         std::sync::Arc::new(ds),
@@ -244,7 +247,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         (None, false) => {
             let frames = (config.loader.num_frames + 2).max(8);
-            Some(render_world(&world_dir, frames)?)
+            Some(render_world(&world_dir, frames, &config.loader)?)
         }
     };
     let result = measure(&args, &config, &device, threads, loader_root.as_deref());

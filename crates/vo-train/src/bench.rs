@@ -39,7 +39,17 @@ pub fn synthetic_batch(cfg: &LoaderConfig, seed: u64, device: &Device) -> Result
         })
         .collect::<candle_core::Result<Vec<_>>>()?;
     let (wf, hf) = (w as f32, h as f32);
-    let k1 = [0.58 * wf, 0.0, 0.5 * wf, 0.0, 1.92 * hf, 0.5 * hf, 0.0, 0.0, 1.0];
+    let k1 = [
+        0.58 * wf,
+        0.0,
+        0.5 * wf,
+        0.0,
+        1.92 * hf,
+        0.5 * hf,
+        0.0,
+        0.0,
+        1.0,
+    ];
     let intrinsics: Vec<f32> = (0..b).flat_map(|_| k1).collect();
     Ok(Batch {
         target: Tensor::from_vec(target, (b, 3, h, w), device)?,
@@ -207,7 +217,11 @@ mod tests {
             for row in [0, 5, 2 * 3 * h - 1] {
                 for x in 0..w {
                     let from = (x + w - (k + 1)) % w;
-                    assert_eq!(s[row * w + x], t[row * w + from], "source {k} row {row} x {x}");
+                    assert_eq!(
+                        s[row * w + x],
+                        t[row * w + from],
+                        "source {k} row {row} x {x}"
+                    );
                 }
             }
         }
@@ -257,7 +271,10 @@ mod tests {
             let want = trainer.train_step(&batch).unwrap();
             let (got, times) = prof.step(&batch).unwrap();
             assert!(!want.skipped);
-            assert_eq!(got, want.loss, "same seed, same batch, same code: same loss");
+            assert_eq!(
+                got, want.loss,
+                "same seed, same batch, same code: same loss"
+            );
             let parts = times.depth_forward_s
                 + times.pose_steps_s
                 + times.loss_s
@@ -280,7 +297,9 @@ mod tests {
     fn invalid_config_is_an_error() {
         let mut cfg = tiny();
         cfg.model.steps = 0;
-        let err = ProfiledStep::new(&cfg, &Device::Cpu).unwrap_err().to_string();
+        let err = ProfiledStep::new(&cfg, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("re-estimation steps"), "{err}");
     }
 }
