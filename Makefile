@@ -21,10 +21,10 @@ test-only:
 	$(CARGO) test --release --workspace
 
 demo: build
-	bash scripts/demo.sh
+	DEMO_WORLD=$(DEMO_DIR) bash scripts/demo.sh
 
 ablation: build
-	bash scripts/ablation.sh
+	DEMO_WORLD=$(DEMO_DIR) bash scripts/ablation.sh
 
 bench: build
 	$(VO) bench --preset tiny

@@ -10,7 +10,12 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// Unsupervised monocular visual odometry and depth (compositional re-estimation).
 #[derive(Parser)]
-#[command(name = "vo", version, about, long_about = None)]
+#[command(
+    name = "vo",
+    version,
+    about = "Unsupervised monocular visual odometry and depth with compositional re-estimation",
+    long_about = None
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -889,7 +889,7 @@ mod tests {
             "step,total,step_time_s\n1,abc,0.1\n",
         )
         .unwrap();
-        let err = format!("{:#}", collect(&[dir.clone()]).unwrap_err());
+        let err = format!("{:#}", collect(std::slice::from_ref(&dir)).unwrap_err());
         assert!(
             err.contains("metrics.csv line 2, column 2: not a number"),
             "{err}"
@@ -913,41 +913,5 @@ mod tests {
             split_input("x.json"),
             ("run".into(), PathBuf::from("x.json"))
         );
-    }
-}
-
-#[cfg(test)]
-mod zz_diag {
-    #[test]
-    fn zz_depth_gradients() {
-        use candle_core::Device;
-        let root = std::path::Path::new("/work/main/data/synth/demo/odometry");
-        let mut cfg = vo_train::TrainConfig::preset("tiny").unwrap();
-        cfg.data_root = Some(root.to_path_buf());
-        let ds = vo_data::loader::SnippetDataset::from_odometry(
-            root,
-            &cfg.train_sequences,
-            3,
-            &cfg.static_removal.to_loader(),
-        )
-        .unwrap();
-        let dev = Device::Cpu;
-        let b = vo_data::loader::batch_at(&ds, &cfg.loader, 0, 0, &dev).unwrap();
-        let t = vo_train::Trainer::new(cfg, dev).unwrap();
-        let terms = t.loss(&b).unwrap();
-        for (name, term) in [("total", &terms.total)] {
-            let g = term.backward().unwrap();
-            let data = t.varmap().data().lock().unwrap();
-            let mut names: Vec<_> = data.keys().cloned().collect();
-            names.sort();
-            for n in names {
-                let v = &data[&n];
-                let gn = g
-                    .get(v.as_tensor())
-                    .map(|x| x.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt());
-                let pn = v.as_tensor().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt();
-                eprintln!("{name} {n:40} param {pn:.4e} grad {gn:?}");
-            }
-        }
     }
 }

@@ -59,7 +59,7 @@ pub fn conv2d(
             && t.dtype() == x.dtype()
             && matches!(t.dtype(), DType::F32 | DType::F64)
     };
-    if fits(x) && fits(weight) && bias.map_or(true, fits) {
+    if fits(x) && fits(weight) && bias.into_iter().all(fits) {
         let c = weight.dim(0)?;
         if let Some(b) = bias.filter(|b| b.dims() != [c]) {
             bail!("{OP}: bias must have shape [{c}], got {:?}", b.dims());
@@ -134,7 +134,7 @@ pub fn conv_transpose2d(
             && t.dtype() == x.dtype()
             && matches!(t.dtype(), DType::F32 | DType::F64)
     };
-    if fits(x) && fits(weight) && bias.map_or(true, fits) {
+    if fits(x) && fits(weight) && bias.into_iter().all(fits) {
         let c = weight.dim(1)?;
         if let Some(b) = bias.filter(|b| b.dims() != [c]) {
             bail!("{OP}: bias must have shape [{c}], got {:?}", b.dims());

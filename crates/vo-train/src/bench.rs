@@ -23,7 +23,7 @@ use crate::trainer::Result;
 /// (`fx = 0.58·W`, `fy = 1.92·H`, principal point at the centre), as the PyTorch anchor uses.
 pub fn synthetic_batch(cfg: &LoaderConfig, seed: u64, device: &Device) -> Result<Batch> {
     let (b, h, w) = (cfg.batch_size, cfg.height, cfg.width);
-    let mut rng = Pcg32::new(seed, 0x6265_6e63_68);
+    let mut rng = Pcg32::new(seed, 0x0062_656e_6368);
     let target: Vec<f32> = (0..b * 3 * h * w)
         .map(|_| rng.range(-1.0, 1.0) as f32)
         .collect();
