@@ -42,10 +42,7 @@ fn kind_of(path: &Path) -> Result<Kind> {
     {
         Some("png") => Ok(Kind::Png),
         Some("svg") => Ok(Kind::Svg),
-        _ => bail!(
-            "{}: plot file must end in .png or .svg",
-            path.display()
-        ),
+        _ => bail!("{}: plot file must end in .png or .svg", path.display()),
     }
 }
 
@@ -112,12 +109,17 @@ where
         let color = s.color;
         chart
             .draw_series(LineSeries::new(
-                s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()),
+                s.points
+                    .iter()
+                    .copied()
+                    .filter(|p| p.0.is_finite() && p.1.is_finite()),
                 color.stroke_width(2),
             ))
             .map_err(|e| anyhow::anyhow!("{e:?}"))?
             .label(s.label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()
@@ -162,7 +164,11 @@ pub fn plot_lines(
 }
 
 /// Top-down (x–z) view of trajectories given as camera positions (x, y, z).
-pub fn plot_topdown(path: &Path, paths: &[(&str, &[[f64; 3]], RGBColor)], title: &str) -> Result<()> {
+pub fn plot_topdown(
+    path: &Path,
+    paths: &[(&str, &[[f64; 3]], RGBColor)],
+    title: &str,
+) -> Result<()> {
     let series: Vec<Series> = paths
         .iter()
         .map(|(label, pts, color)| Series {
@@ -181,7 +187,9 @@ mod tests {
     #[test]
     fn writes_png_and_svg_and_rejects_other_extensions() {
         let dir = tempfile::tempdir().unwrap();
-        let gt: Vec<[f64; 3]> = (0..50).map(|i| [i as f64 * 0.1, 0.0, (i as f64 * 0.2).sin()]).collect();
+        let gt: Vec<[f64; 3]> = (0..50)
+            .map(|i| [i as f64 * 0.1, 0.0, (i as f64 * 0.2).sin()])
+            .collect();
         let pred: Vec<[f64; 3]> = gt.iter().map(|p| [p[0] * 1.05, 0.0, p[2] + 0.1]).collect();
         for name in ["t.png", "t.svg"] {
             let p = dir.path().join(name);
@@ -189,7 +197,10 @@ mod tests {
             let bytes = std::fs::read(&p).unwrap();
             assert!(bytes.len() > 1000, "{name} too small");
         }
-        assert_eq!(&std::fs::read(dir.path().join("t.png")).unwrap()[1..4], b"PNG");
+        assert_eq!(
+            &std::fs::read(dir.path().join("t.png")).unwrap()[1..4],
+            b"PNG"
+        );
         let svg = std::fs::read_to_string(dir.path().join("t.svg")).unwrap();
         assert!(svg.contains("<svg") && svg.contains("ATE 0.1 m"));
         let err = plot_topdown(&dir.path().join("t.jpg"), &[("gt", &gt, BLACK)], "x").unwrap_err();

@@ -616,7 +616,10 @@ fn encode_png(
 /// frame of a held-out drive, away from both ends so that every test frame has neighbours.
 fn is_test_frame(config: &SynthConfig, id: u32, k: usize, frames: usize) -> bool {
     let start = (config.test_stride / 2).max(1);
-    HELD_OUT.contains(&id) && k >= start && k + 1 < frames && (k - start).is_multiple_of(config.test_stride)
+    HELD_OUT.contains(&id)
+        && k >= start
+        && k + 1 < frames
+        && (k - start).is_multiple_of(config.test_stride)
 }
 
 /// Renders and writes one frame in both layouts.
