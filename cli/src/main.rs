@@ -54,9 +54,15 @@ fn main() {
         Command::Report(args) => cmd::report::run(args),
     };
     if let Err(err) = result {
-        eprintln!("error: {err}");
+        let mut shown = err.to_string();
+        eprintln!("error: {shown}");
         for cause in err.chain().skip(1) {
-            eprintln!("  caused by: {cause}");
+            // Library errors often embed their source in their own message: say it once.
+            let text = cause.to_string();
+            if !shown.contains(&text) {
+                eprintln!("  caused by: {text}");
+            }
+            shown = text;
         }
         std::process::exit(1);
     }

@@ -163,3 +163,20 @@ fn eval_pose_without_files_says_what_to_give() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("give --gt and --pred"), "{stderr}");
 }
+
+/// Regression: an error whose message already embeds its cause printed the cause twice.
+#[test]
+fn missing_file_error_names_it_once() {
+    let out = run_vo(&[
+        "eval-pose",
+        "--gt",
+        "/nonexistent/gt.txt",
+        "--pred",
+        "/nonexistent/p.txt",
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    assert!(stderr.contains("/nonexistent/"), "{stderr}");
+    assert_eq!(stderr.matches("No such file").count(), 1, "{stderr}");
+}
