@@ -41,7 +41,19 @@ enum Command {
     Report(cmd::report::Args),
 }
 
+/// `mi_option_purge_delay` in mimalloc's `mimalloc.h` (v2 and v3).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory mapped: a training step frees and re-allocates the same large activation
+/// buffers every iteration, and returning them to the OS made every step re-fault and re-zero
+/// them (about 10 % of a `paper` step). Peak resident memory is unchanged.
+fn configure_allocator() {
+    // SAFETY: sets a plain integer option of the allocator; called before any thread starts.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 fn main() {
+    configure_allocator();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Synth(args) => cmd::synth::run(args),

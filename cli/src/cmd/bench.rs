@@ -313,6 +313,16 @@ fn measure(
              backward {:.4} s, optimiser {:.4} s, step {:.4} s",
             m.depth_forward_s, m.pose_steps_s, m.loss_s, m.backward_s, m.optimizer_s, m.total_s
         );
+        eprintln!(
+            "  inside the conv kernels: conv {:.4} s, adjoint {:.4} s, filter grads {:.4} s \
+             (of which im2col {:.4} s, col2im {:.4} s); outside them {:.4} s",
+            m.conv_kernel_s,
+            m.adjoint_kernel_s,
+            m.filter_kernel_s,
+            m.im2col_s,
+            m.col2im_s,
+            m.total_s - m.conv_kernel_s - m.adjoint_kernel_s - m.filter_kernel_s
+        );
         peak = peak.max(peak_rss_mb().unwrap_or(0.0));
         trainer = Trainer::new(config.clone(), device.clone())?;
         Some(m)

@@ -47,6 +47,11 @@ pub struct DepthNetConfig {
     pub arch: DepthArch,
     /// Multiplies every channel count (1.0 = the published network).
     pub width_mult: f64,
+    /// Initial bias of the disparity heads: 0 is the published init (PROTOCOLS.md §4); the
+    /// `tiny` preset starts lower because at 0 a small network's disparities sit near the
+    /// maximum and depth collapses onto its 0.1 floor.
+    #[serde(default)]
+    pub disp_bias_init: f64,
 }
 
 impl Default for DepthNetConfig {
@@ -54,6 +59,7 @@ impl Default for DepthNetConfig {
         DepthNetConfig {
             arch: DepthArch::DispNet,
             width_mult: 1.0,
+            disp_bias_init: 0.0,
         }
     }
 }
@@ -75,6 +81,7 @@ impl DepthNet {
                 &DispNetConfig {
                     width_mult: cfg.width_mult,
                     in_channels: 3,
+                    disp_bias_init: cfg.disp_bias_init,
                 },
                 vb,
             )?),
@@ -82,6 +89,7 @@ impl DepthNet {
                 &ResNetDepthConfig {
                     width_mult: cfg.width_mult,
                     in_channels: 3,
+                    disp_bias_init: cfg.disp_bias_init,
                 },
                 vb,
             )?),
@@ -111,7 +119,12 @@ mod tests {
             serde_json::from_str(r#"{"arch":"resnet50","width_mult":0.0625}"#).unwrap();
         assert_eq!(cfg.arch, DepthArch::ResNet50);
         let s = serde_json::to_string(&DepthNetConfig::default()).unwrap();
-        assert_eq!(s, r#"{"arch":"dispnet","width_mult":1.0}"#);
+        assert_eq!(
+            s,
+            r#"{"arch":"dispnet","width_mult":1.0,"disp_bias_init":0.0}"#
+        );
+        // Configs written before the field existed still load, with the published init.
+        assert_eq!(cfg.disp_bias_init, 0.0);
         let e = serde_json::from_str::<DepthNetConfig>(r#"{"arch":"vgg","width_mult":1}"#)
             .unwrap_err()
             .to_string();
@@ -126,6 +139,7 @@ mod tests {
                 &DepthNetConfig {
                     arch,
                     width_mult: 0.0625,
+                    disp_bias_init: 0.0,
                 },
                 vb,
             )

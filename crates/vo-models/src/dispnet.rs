@@ -32,6 +32,10 @@ pub struct DispNetConfig {
     pub width_mult: f64,
     /// Input image channels (3 for RGB).
     pub in_channels: usize,
+    /// Initial bias of the disparity heads (PROTOCOLS.md §4: 0). Negative values start the
+    /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
+    #[serde(default)]
+    pub disp_bias_init: f64,
 }
 
 impl Default for DispNetConfig {
@@ -39,6 +43,7 @@ impl Default for DispNetConfig {
         DispNetConfig {
             width_mult: 1.0,
             in_channels: 3,
+            disp_bias_init: 0.0,
         }
     }
 }
@@ -101,13 +106,13 @@ impl DispNet {
                 true,
             )?);
             if level <= 4 {
-                disp.push(Conv2d::new(
+                disp.push(Conv2d::with_bias_init(
                     vb.pp(format!("disp{level}")),
                     c,
                     1,
                     3,
                     1,
-                    true,
+                    Some(cfg.disp_bias_init),
                 )?);
             }
             c_in = c;
@@ -208,6 +213,7 @@ mod tests {
         let cfg = DispNetConfig {
             width_mult,
             in_channels: 3,
+            ..Default::default()
         };
         let net = DispNet::new(&cfg, vb).unwrap();
         let x = rand_tensor(&[1, 3, h, w], 1, &dev)
@@ -237,6 +243,36 @@ mod tests {
     }
 
     #[test]
+    fn disp_bias_init_sets_the_heads_and_starts_disparities_low() {
+        let dev = Device::Cpu;
+        let x = rand_tensor(&[1, 3, 32, 104], 4, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let mean_disp = |bias: f64| {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 0, DType::F32, &dev);
+            let cfg = DispNetConfig {
+                width_mult: 0.125,
+                disp_bias_init: bias,
+                ..Default::default()
+            };
+            let net = DispNet::new(&cfg, vb).unwrap();
+            let d = vm.data().lock().unwrap();
+            for level in 1..=4 {
+                let b = values(d[&format!("disp{level}.bias")].as_tensor());
+                assert_eq!(b, vec![bias], "disp{level}.bias");
+            }
+            assert_eq!(values(d["iconv1.bias"].as_tensor()), vec![0.0; 4]);
+            let out = net.forward(&x).unwrap();
+            values(&out.disparities[0]).iter().sum::<f64>() / (32.0 * 104.0)
+        };
+        let (zero, low) = (mean_disp(0.0), mean_disp(-4.0));
+        // sigmoid(-4)·10 + 0.01 ≈ 0.19, far below the zero-bias start (≥ 5).
+        assert!(zero > 4.0, "zero-bias start {zero}");
+        assert!(low < 0.6, "bias −4 start {low}");
+    }
+
+    #[test]
     fn gradients_reach_the_first_layer() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
@@ -244,6 +280,7 @@ mod tests {
         let cfg = DispNetConfig {
             width_mult: 0.125,
             in_channels: 3,
+            ..Default::default()
         };
         let net = DispNet::new(&cfg, vb).unwrap();
         let x = rand_tensor(&[2, 3, 20, 36], 2, &dev)
@@ -279,6 +316,7 @@ mod tests {
             &DispNetConfig {
                 width_mult: 0.0,
                 in_channels: 3,
+                ..Default::default()
             },
             vb.clone(),
         )
@@ -288,6 +326,7 @@ mod tests {
         let cfg = DispNetConfig {
             width_mult: 0.0625,
             in_channels: 3,
+            ..Default::default()
         };
         let net = DispNet::new(&cfg, vb).unwrap();
         let x = Tensor::zeros((1, 4, 8, 8), DType::F32, &dev).unwrap();

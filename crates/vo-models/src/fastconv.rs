@@ -155,6 +155,45 @@ fn cols_chunk() -> usize {
     COLS_CHUNK
 }
 
+/// Wall time spent inside the kernels since the last [`take_kernel_times`] (for `vo bench --profile`).
+static KERNEL_NS: [std::sync::atomic::AtomicU64; 5] =
+    [const { std::sync::atomic::AtomicU64::new(0) }; 5];
+
+/// Seconds spent in the convolution kernels, by product (including their im2col / col2im).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct KernelTimes {
+    /// `conv_like`: conv forward, deconv input gradient.
+    pub conv_s: f64,
+    /// `adjoint_like`: deconv forward, conv input gradient.
+    pub adjoint_s: f64,
+    /// `filter_like`: weight gradients.
+    pub filter_s: f64,
+    /// im2col inside the three (part of them).
+    pub im2col_s: f64,
+    /// col2im inside `adjoint_like` (part of it).
+    pub col2im_s: f64,
+}
+
+/// The accumulated kernel times, resetting the counters.
+pub fn take_kernel_times() -> KernelTimes {
+    let t = |i: usize| KERNEL_NS[i].swap(0, std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9;
+    KernelTimes {
+        conv_s: t(0),
+        adjoint_s: t(1),
+        filter_s: t(2),
+        im2col_s: t(3),
+        col2im_s: t(4),
+    }
+}
+
+/// Adds the time since `start` to counter `i`.
+fn count(i: usize, start: std::time::Instant) {
+    KERNEL_NS[i].fetch_add(
+        start.elapsed().as_nanos() as u64,
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
 /// A strided read-only matrix view for gemm.
 #[derive(Clone, Copy)]
 struct MatRef<'a, T> {
@@ -212,8 +251,20 @@ fn gemm_into<T: WithDType>(
     lhs: MatRef<T>,
     rhs: MatRef<T>,
 ) {
+    gemm_strided(dst, (dst_rs, 1), accumulate, lhs, rhs)
+}
+
+/// As [`gemm_into`] with any destination strides `(rs, cs)`: gemm is 2–3× faster on this
+/// project's shapes when a short dimension (few channels) is the contiguous one.
+fn gemm_strided<T: WithDType>(
+    dst: &mut [T],
+    (dst_rs, dst_cs): (usize, usize),
+    accumulate: bool,
+    lhs: MatRef<T>,
+    rhs: MatRef<T>,
+) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    let dst_fits = m == 0 || n == 0 || ((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs);
+    let dst_fits = m == 0 || n == 0 || (m - 1) * dst_rs + (n - 1) * dst_cs < dst.len();
     assert!(
         rhs.rows == k && dst_fits && lhs.fits() && rhs.fits(),
         "gemm_into shapes"
@@ -223,9 +274,11 @@ fn gemm_into<T: WithDType>(
     }
     if k == 0 {
         if !accumulate {
-            dst.chunks_mut(dst_rs)
-                .take(m)
-                .for_each(|r| r[..n].fill(T::zero()));
+            for i in 0..m {
+                for j in 0..n {
+                    dst[i * dst_rs + j * dst_cs] = T::zero();
+                }
+            }
         }
         return;
     }
@@ -243,7 +296,7 @@ fn gemm_into<T: WithDType>(
             n,
             k,
             dst.as_mut_ptr(),
-            1,
+            dst_cs as isize,
             dst_rs as isize,
             accumulate,
             lhs.data.as_ptr(),
@@ -300,20 +353,24 @@ impl Geom {
         if self.is_identity() {
             return MatRef::sub(img, self.k(), lc, self.l(), rows.start * self.wo);
         }
+        let start = std::time::Instant::now();
         let kk = self.kh * self.kw;
         let buf = &mut buf[..self.k() * lc];
         buf.par_chunks_mut((kk * lc).max(1))
             .zip(img.par_chunks(self.image_len().max(1)))
             .for_each(|(out, plane)| im2col_plane(self, plane, rows.clone(), out));
+        count(3, start);
         MatRef::row_major(buf, self.k(), lc)
     }
 
     /// Adds the `[K, rows·wo]` columns of output rows `rows` onto one image.
     fn fold<T: WithDType>(&self, cols: &[T], rows: Range<usize>, img: &mut [T]) {
+        let start = std::time::Instant::now();
         let kk_lc = self.kh * self.kw * rows.len() * self.wo;
         img.par_chunks_mut(self.image_len().max(1))
             .zip(cols.par_chunks(kk_lc.max(1)))
             .for_each(|(plane, col)| col2im_plane(self, col, rows.clone(), plane));
+        count(4, start);
     }
 
     fn cols_buffer<T: WithDType>(&self) -> Vec<T> {
@@ -333,28 +390,118 @@ fn fill_bias<T: WithDType>(dst: &mut [T], len: usize, bias: &[T]) {
     }
 }
 
+/// Output channels up to which a conv multiplies im2row columns (`[L, K]`, one patch per row)
+/// into a channels-last tile: gemm runs 1.3–3× faster that way for few output channels, and
+/// slower for many.
+const SMALL_M: usize = 64;
+
+#[cfg(test)]
+thread_local! {
+    /// Test override of [`SMALL_M`] (to run both product layouts on the same shapes).
+    static TEST_SMALL_M: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+}
+
+/// The [`SMALL_M`] in force.
+fn small_m() -> usize {
+    #[cfg(test)]
+    if let Some(v) = TEST_SMALL_M.with(|c| c.get()) {
+        return v;
+    }
+    SMALL_M
+}
+
+/// The `[rows.len()·wo, K]` im2row columns of output rows `rows` of one image `[C, H, W]`: row
+/// `p` holds pixel p's patch in the weight's `(c, i, j)` order.
+fn im2row<T: WithDType>(g: &Geom, img: &[T], rows: Range<usize>, dst: &mut [T]) {
+    let start = std::time::Instant::now();
+    let k = g.k();
+    let plane_len = g.image_len();
+    dst[..rows.len() * g.wo * k]
+        .par_chunks_mut(k.max(1))
+        .with_min_len(16)
+        .enumerate()
+        .for_each(|(p, d)| {
+            let (oh, ow) = (rows.start + p / g.wo, p % g.wo);
+            let x0 = (ow * g.stride) as isize - g.padding as isize;
+            let interior = x0 >= 0 && x0 as usize + g.kw <= g.w;
+            for c in 0..g.c {
+                let plane = &img[c * plane_len..(c + 1) * plane_len];
+                for i in 0..g.kh {
+                    let seg = &mut d[(c * g.kh + i) * g.kw..(c * g.kh + i + 1) * g.kw];
+                    let Some(ih) = g.input_row(oh, i) else {
+                        seg.fill(T::zero());
+                        continue;
+                    };
+                    let r = &plane[ih * g.w..(ih + 1) * g.w];
+                    if interior {
+                        seg.copy_from_slice(&r[x0 as usize..x0 as usize + g.kw]);
+                    } else {
+                        for (j, v) in seg.iter_mut().enumerate() {
+                            let x = x0 + j as isize;
+                            *v = if x >= 0 && (x as usize) < g.w {
+                                r[x as usize]
+                            } else {
+                                T::zero()
+                            };
+                        }
+                    }
+                }
+            }
+        });
+    count(3, start);
+}
+
 /// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
+    let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let mut out = vec![T::zero(); g.batch * m * l];
     fill_bias(&mut out, l, bias);
-    let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
+    let small = m <= small_m() && !g.is_identity();
+    let mut buf = g.cols_buffer::<T>();
+    let mut tile = if small {
+        vec![T::zero(); m * buf.len() / k.max(1)]
+    } else {
+        Vec::new()
+    };
     for (out_b, img_b) in out
         .chunks_mut((m * l).max(1))
         .zip(img.chunks(img_len.max(1)))
     {
         for rows in g.row_chunks() {
             let off = rows.start * g.wo;
-            let cols = g.columns(img_b, rows, &mut buf);
-            gemm_into(&mut out_b[off..], l, true, MatRef::row_major(w, m, k), cols);
+            if small {
+                let lc = rows.len() * g.wo;
+                im2row(g, img_b, rows, &mut buf);
+                let cols = MatRef {
+                    data: &buf[..lc * k],
+                    rows: k,
+                    cols: lc,
+                    rs: 1,
+                    cs: k,
+                };
+                let tile = &mut tile[..lc * m];
+                gemm_strided(tile, (1, m), false, MatRef::row_major(w, m, k), cols);
+                let tile = &*tile;
+                out_b.par_chunks_mut(l).enumerate().for_each(|(co, row)| {
+                    for (p, o) in row[off..off + lc].iter_mut().enumerate() {
+                        *o += tile[p * m + co];
+                    }
+                });
+            } else {
+                let cols = g.columns(img_b, rows, &mut buf);
+                gemm_into(&mut out_b[off..], l, true, MatRef::row_major(w, m, k), cols);
+            }
         }
     }
+    count(0, start);
     out
 }
 
 /// Per image: `img_b = col2im(wᵀ [K, m] · src_b [m, L]) + bias` (a deconv; a conv's input grad).
 fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]) -> Vec<T> {
+    let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
     let mut out = vec![T::zero(); g.batch * img_len];
@@ -376,28 +523,40 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
             g.fold(&buf[..k * lc], rows, img_b);
         }
     }
+    count(1, start);
     out
 }
 
 /// `Σ_b src_b [m, L] · im2col(img_b)ᵀ [L, K]`: the weight gradient of both conv kinds.
 fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
+    let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
-    let mut out = vec![T::zero(); m * k];
+    // Accumulated transposed ([K, m], channels contiguous): 1.1–4× faster than [m, K] here.
+    let mut out_t = vec![T::zero(); m * k];
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
     for (src_b, img_b) in src.chunks((m * l).max(1)).zip(img.chunks(img_len.max(1))) {
         for rows in g.row_chunks() {
             let (lc, off) = (rows.len() * g.wo, rows.start * g.wo);
             let cols = g.columns(img_b, rows, &mut buf);
-            gemm_into(
-                &mut out,
-                k,
+            gemm_strided(
+                &mut out_t,
+                (1, m),
                 true,
                 MatRef::sub(src_b, m, lc, l, off),
                 cols.t(),
             );
         }
     }
+    let mut out = vec![T::zero(); m * k];
+    out.par_chunks_mut(k.max(1))
+        .enumerate()
+        .for_each(|(co, row)| {
+            for (kk, v) in row.iter_mut().enumerate() {
+                *v = out_t[kk * m + co];
+            }
+        });
+    count(2, start);
     out
 }
 
@@ -1118,8 +1277,43 @@ mod tests {
     #[test]
     fn one_row_column_chunks_match_stock() {
         // Production chunks only split large layers; one output row per chunk here runs the
-        // chunked im2col / col2im / gemm offsets on small tensors.
+        // chunked im2col / col2im / gemm offsets on small tensors, with both conv product
+        // layouts (im2row into a channels-last tile, and im2col into the output).
         TEST_CHUNK.with(|c| c.set(Some(1)));
+        for small in [usize::MAX, 0] {
+            TEST_SMALL_M.with(|c| c.set(Some(small)));
+            chunked_convs_match_stock();
+        }
+        TEST_SMALL_M.with(|c| c.set(None));
+        TEST_CHUNK.with(|c| c.set(None));
+    }
+
+    #[test]
+    fn both_conv_product_layouts_agree_on_a_wide_layer() {
+        // 80 output channels take the im2col path by default; force the im2row path too.
+        let mut rng = Pcg32::new(5, 2);
+        let x = rand_tensor(&mut rng, &[2, 8, 20, 30], DType::F32);
+        let wt = rand_tensor(&mut rng, &[80, 8, 3, 3], DType::F32);
+        let b = rand_tensor(&mut rng, &[80], DType::F32);
+        let r = rand_tensor(&mut rng, &[2, 80, 10, 15], DType::F32);
+        let f = |x: &Tensor, w: &Tensor, b: &Tensor| conv2d(x, w, Some(b), 2, 1).unwrap();
+        let wide = grads_of(f, &x, &wt, &b, &r);
+        let out_wide = f(&x, &wt, &b);
+        TEST_SMALL_M.with(|c| c.set(Some(usize::MAX)));
+        let narrow = grads_of(f, &x, &wt, &b, &r);
+        let out_narrow = f(&x, &wt, &b);
+        TEST_SMALL_M.with(|c| c.set(None));
+        assert!(rel_err(&out_wide, &out_narrow) < 1e-5);
+        assert_grads_close(&wide, &narrow, 1e-5, "80-channel conv");
+        let stock = x
+            .conv2d(&wt, 1, 2, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, 80, 1, 1)).unwrap())
+            .unwrap();
+        assert!(rel_err(&out_wide, &stock) < 1e-5);
+    }
+
+    fn chunked_convs_match_stock() {
         let mut rng = Pcg32::new(12, 1);
         for &(h, w, k, stride, padding) in &[(9, 13, 3, 1, 1), (8, 10, 5, 2, 2), (7, 9, 1, 2, 0)] {
             let x = rand_tensor(&mut rng, &[2, 3, h, w], DType::F64);
@@ -1171,7 +1365,6 @@ mod tests {
             );
             assert_grads_close(&gf, &gs, 1e-10, &what);
         }
-        TEST_CHUNK.with(|c| c.set(None));
     }
 
     fn err_of(r: Result<Tensor>) -> String {

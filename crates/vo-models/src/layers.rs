@@ -43,15 +43,26 @@ impl Conv2d {
         stride: usize,
         bias: bool,
     ) -> Result<Self> {
+        Self::with_bias_init(vb, c_in, c_out, kernel, stride, bias.then_some(0.0))
+    }
+
+    /// As [`Conv2d::new`], with the bias (when `Some`) initialised to the given constant.
+    pub fn with_bias_init(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        bias_init: Option<f64>,
+    ) -> Result<Self> {
         let weight = vb.get_with_hints(
             (c_out, c_in, kernel, kernel),
             "weight",
             xavier_uniform(c_in, c_out, kernel, kernel),
         )?;
-        let bias = if bias {
-            Some(vb.get_with_hints(c_out, "bias", Init::Const(0.0))?)
-        } else {
-            None
+        let bias = match bias_init {
+            Some(b) => Some(vb.get_with_hints(c_out, "bias", Init::Const(b))?),
+            None => None,
         };
         Ok(Conv2d {
             weight,

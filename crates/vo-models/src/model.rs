@@ -119,6 +119,7 @@ mod tests {
             depth: DepthNetConfig {
                 arch: DepthArch::DispNet,
                 width_mult: 0.0625,
+                disp_bias_init: 0.0,
             },
             pose: PoseNetConfig {
                 num_frames: 3,

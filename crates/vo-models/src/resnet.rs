@@ -27,6 +27,10 @@ pub struct ResNetDepthConfig {
     pub width_mult: f64,
     /// Input image channels (3 for RGB).
     pub in_channels: usize,
+    /// Initial bias of the disparity heads (PROTOCOLS.md §4: 0). Negative values start the
+    /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
+    #[serde(default)]
+    pub disp_bias_init: f64,
 }
 
 impl Default for ResNetDepthConfig {
@@ -34,6 +38,7 @@ impl Default for ResNetDepthConfig {
         ResNetDepthConfig {
             width_mult: 1.0,
             in_channels: 3,
+            disp_bias_init: 0.0,
         }
     }
 }
@@ -133,13 +138,13 @@ impl ResNet50Depth {
                 true,
             )?);
             if level <= 4 {
-                disp.push(Conv2d::new(
+                disp.push(Conv2d::with_bias_init(
                     vb.pp(format!("disp{level}")),
                     c,
                     1,
                     3,
                     1,
-                    true,
+                    Some(cfg.disp_bias_init),
                 )?);
             }
             c_in = c;
@@ -262,6 +267,7 @@ mod tests {
         let cfg = ResNetDepthConfig {
             width_mult: 0.0625,
             in_channels: 3,
+            ..Default::default()
         };
         ResNet50Depth::new(&cfg, vb).unwrap()
     }

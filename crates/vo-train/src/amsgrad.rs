@@ -11,6 +11,7 @@ use std::path::Path;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, VarMap};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters of AMSGrad.
@@ -59,14 +60,26 @@ pub enum AmsGradError {
     },
 }
 
-/// One optimised variable and its moments.
+/// One optimised variable and its moments, packed as `state = [m | v | v̂_max]` (3·n elements)
+/// so that one in-place pass updates all three.
 #[derive(Debug)]
 struct Slot {
     name: String,
     var: Var,
-    m: Tensor,
-    v: Tensor,
-    v_max: Tensor,
+    state: Tensor,
+}
+
+impl Slot {
+    fn len(&self) -> usize {
+        self.var.elem_count()
+    }
+
+    /// Moment `k` (0 = m, 1 = v, 2 = v̂_max) in the variable's shape.
+    fn moment(&self, k: usize) -> candle_core::Result<Tensor> {
+        self.state
+            .narrow(0, k * self.len(), self.len())?
+            .reshape(self.var.shape())
+    }
 }
 
 /// The AMSGrad optimiser.
@@ -88,14 +101,8 @@ impl AmsGrad {
             if !var.dtype().is_float() {
                 continue;
             }
-            let zeros = var.zeros_like()?;
-            slots.push(Slot {
-                name,
-                var,
-                m: zeros.clone(),
-                v: zeros.clone(),
-                v_max: zeros,
-            });
+            let state = Tensor::zeros(3 * var.elem_count(), var.dtype(), var.device())?;
+            slots.push(Slot { name, var, state });
         }
         Ok(AmsGrad {
             slots,
@@ -123,9 +130,11 @@ impl AmsGrad {
     pub fn state_tensors(&self) -> candle_core::Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for s in &self.slots {
-            out.insert(format!("m.{}", s.name), s.m.clone());
-            out.insert(format!("v.{}", s.name), s.v.clone());
-            out.insert(format!("vmax.{}", s.name), s.v_max.clone());
+            // Copies: the file holds each moment on its own, and later steps update `state`
+            // in place.
+            out.insert(format!("m.{}", s.name), s.moment(0)?.copy()?);
+            out.insert(format!("v.{}", s.name), s.moment(1)?.copy()?);
+            out.insert(format!("vmax.{}", s.name), s.moment(2)?.copy()?);
         }
         // f64 holds every step count a run can reach exactly (< 2^53).
         let step = Tensor::new(&[self.step as f64], &Device::Cpu)?;
@@ -159,6 +168,35 @@ impl AmsGrad {
             })?;
         self.load_tensors(&tensors)
             .map_err(|msg| AmsGradError::Mismatch { path: p, msg })
+    }
+
+    /// One update; `fused` = false forces the tensor-op form (the in-place kernels' oracle).
+    fn update(&mut self, grads: &GradStore, fused: bool) -> candle_core::Result<()> {
+        self.step += 1;
+        let c = self.config;
+        let t = self.step as i32;
+        let coeffs = Coeffs {
+            beta1: c.beta1,
+            beta2: c.beta2,
+            step_size: c.lr / (1.0 - c.beta1.powi(t)),
+            inv_sqrt_bias2: 1.0 / (1.0 - c.beta2.powi(t)).sqrt(),
+            eps: c.eps,
+        };
+        for s in self.slots.iter_mut() {
+            let Some(g) = grads.get(&s.var) else { continue };
+            let g = g.detach();
+            if fused && s.var.device().is_cpu() && g.dims() == s.var.dims() {
+                // One pass updates m, v, v̂_max; a second applies them to the variable. Both run
+                // in place, in parallel, without temporaries (12 allocating tensor ops before).
+                s.state.inplace_op2(&g, &MomentsUpdate(coeffs))?;
+                s.var
+                    .as_tensor()
+                    .inplace_op2(&s.state, &ParamUpdate(coeffs))?;
+            } else {
+                s.state = coeffs.step_with_tensor_ops(s, &g)?;
+            }
+        }
+        Ok(())
     }
 
     fn load_tensors(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), String> {
@@ -196,14 +234,14 @@ impl AmsGrad {
                 }
                 t.to_dtype(s.var.dtype())
                     .and_then(|t| t.to_device(s.var.device()))
+                    .and_then(|t| t.flatten_all())
                     .map_err(|e| e.to_string())
             };
-            new_state.push((get("m")?, get("v")?, get("vmax")?));
+            let parts = [get("m")?, get("v")?, get("vmax")?];
+            new_state.push(Tensor::cat(&parts, 0).map_err(|e| e.to_string())?);
         }
-        for (s, (m, v, v_max)) in self.slots.iter_mut().zip(new_state) {
-            s.m = m;
-            s.v = v;
-            s.v_max = v_max;
+        for (s, state) in self.slots.iter_mut().zip(new_state) {
+            s.state = state;
         }
         self.step = step;
         Ok(())
@@ -216,6 +254,177 @@ pub fn sorted_vars(varmap: &VarMap) -> Vec<(String, Var)> {
     let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     vars
+}
+
+/// The scalars of one AMSGrad update (bias corrections folded in).
+#[derive(Debug, Clone, Copy)]
+struct Coeffs {
+    beta1: f64,
+    beta2: f64,
+    step_size: f64,
+    inv_sqrt_bias2: f64,
+    eps: f64,
+}
+
+impl Coeffs {
+    /// The update as tensor ops (devices without the in-place kernels); returns the new state.
+    fn step_with_tensor_ops(&self, s: &Slot, g: &Tensor) -> candle_core::Result<Tensor> {
+        let g = g.reshape(s.var.shape())?;
+        let m = (s.moment(0)?.affine(self.beta1, 0.0)? + g.affine(1.0 - self.beta1, 0.0)?)?;
+        let v =
+            (s.moment(1)?.affine(self.beta2, 0.0)? + g.sqr()?.affine(1.0 - self.beta2, 0.0)?)?;
+        let v_max = s.moment(2)?.maximum(&v)?;
+        let denom = v_max.sqrt()?.affine(self.inv_sqrt_bias2, self.eps)?;
+        let update = (&m / denom)?.affine(self.step_size, 0.0)?;
+        s.var.set(&(s.var.as_tensor().detach() - update)?)?;
+        Tensor::cat(
+            &[m.flatten_all()?, v.flatten_all()?, v_max.flatten_all()?],
+            0,
+        )
+    }
+}
+
+/// The element types of the in-place kernels.
+trait Real: candle_core::WithDType {
+    fn sqrt(self) -> Self;
+}
+
+impl Real for f32 {
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+}
+
+impl Real for f64 {
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+}
+
+/// Elements per parallel task of the in-place kernels.
+const CHUNK: usize = 1 << 15;
+
+/// Contiguous element slice of a CPU storage of type `T`.
+fn host_slice<'a, T: candle_core::WithDType>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+    what: &str,
+) -> candle_core::Result<&'a [T]> {
+    let data = storage.as_slice::<T>()?;
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("amsgrad: {what} is not contiguous"),
+    }
+}
+
+/// In place on `state = [m | v | v̂_max]`, with the gradient as the argument.
+struct MomentsUpdate(Coeffs);
+
+impl MomentsUpdate {
+    fn run<T: Real>(&self, state: &mut [T], g: &[T]) -> candle_core::Result<()> {
+        let n = g.len();
+        if state.len() != 3 * n {
+            candle_core::bail!("amsgrad: state of {} for a gradient of {n}", state.len());
+        }
+        let (b1, b2) = (T::from_f64(self.0.beta1), T::from_f64(self.0.beta2));
+        let (c1, c2) = (T::one() - b1, T::one() - b2);
+        let (m, rest) = state.split_at_mut(n);
+        let (v, v_max) = rest.split_at_mut(n);
+        m.par_chunks_mut(CHUNK)
+            .zip(v.par_chunks_mut(CHUNK))
+            .zip(v_max.par_chunks_mut(CHUNK))
+            .zip(g.par_chunks(CHUNK))
+            .for_each(|(((m, v), v_max), g)| {
+                for i in 0..g.len() {
+                    let gi = g[i];
+                    m[i] = b1 * m[i] + c1 * gi;
+                    let vi = b2 * v[i] + c2 * gi * gi;
+                    v[i] = vi;
+                    if vi > v_max[i] {
+                        v_max[i] = vi;
+                    }
+                }
+            });
+        Ok(())
+    }
+}
+
+impl candle_core::InplaceOp2 for MomentsUpdate {
+    fn name(&self) -> &'static str {
+        "amsgrad-moments"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        if l1.contiguous_offsets() != Some((0, l1.shape().elem_count())) {
+            candle_core::bail!("amsgrad: the state must be contiguous from offset 0");
+        }
+        match (s1, s2) {
+            (candle_core::CpuStorage::F32(st), g) => {
+                self.run(st, host_slice::<f32>(g, l2, "grad")?)
+            }
+            (candle_core::CpuStorage::F64(st), g) => {
+                self.run(st, host_slice::<f64>(g, l2, "grad")?)
+            }
+            _ => candle_core::bail!("amsgrad: state must be f32 or f64"),
+        }
+    }
+}
+
+/// In place on the variable: `p -= step_size · m / (sqrt(v̂_max)/sqrt(1−β2^t) + eps)`.
+struct ParamUpdate(Coeffs);
+
+impl ParamUpdate {
+    fn run<T: Real>(&self, p: &mut [T], state: &[T]) -> candle_core::Result<()> {
+        let n = p.len();
+        if state.len() != 3 * n {
+            candle_core::bail!("amsgrad: state of {} for a variable of {n}", state.len());
+        }
+        let step = T::from_f64(self.0.step_size);
+        let (ib2, eps) = (T::from_f64(self.0.inv_sqrt_bias2), T::from_f64(self.0.eps));
+        let (m, v_max) = (&state[..n], &state[2 * n..]);
+        p.par_chunks_mut(CHUNK)
+            .zip(m.par_chunks(CHUNK))
+            .zip(v_max.par_chunks(CHUNK))
+            .for_each(|((p, m), v_max)| {
+                for i in 0..p.len() {
+                    p[i] -= step * m[i] / (v_max[i].sqrt() * ib2 + eps);
+                }
+            });
+        Ok(())
+    }
+}
+
+impl candle_core::InplaceOp2 for ParamUpdate {
+    fn name(&self) -> &'static str {
+        "amsgrad-param"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        let Some((a, b)) = l1.contiguous_offsets() else {
+            candle_core::bail!("amsgrad: the variable is not contiguous");
+        };
+        match (s1, s2) {
+            (candle_core::CpuStorage::F32(p), st) => {
+                self.run(&mut p[a..b], host_slice::<f32>(st, l2, "state")?)
+            }
+            (candle_core::CpuStorage::F64(p), st) => {
+                self.run(&mut p[a..b], host_slice::<f64>(st, l2, "state")?)
+            }
+            _ => candle_core::bail!("amsgrad: variables must be f32 or f64"),
+        }
+    }
 }
 
 impl Optimizer for AmsGrad {
@@ -231,24 +440,7 @@ impl Optimizer for AmsGrad {
     }
 
     fn step(&mut self, grads: &GradStore) -> candle_core::Result<()> {
-        self.step += 1;
-        let c = self.config;
-        let t = self.step as i32;
-        let bias1 = 1.0 - c.beta1.powi(t);
-        let bias2 = 1.0 - c.beta2.powi(t);
-        let step_size = c.lr / bias1;
-        let inv_sqrt_bias2 = 1.0 / bias2.sqrt();
-        for s in self.slots.iter_mut() {
-            let Some(g) = grads.get(&s.var) else { continue };
-            let g = g.detach();
-            s.m = ((s.m.affine(c.beta1, 0.0)? + g.affine(1.0 - c.beta1, 0.0)?)?).detach();
-            s.v = ((s.v.affine(c.beta2, 0.0)? + g.sqr()?.affine(1.0 - c.beta2, 0.0)?)?).detach();
-            s.v_max = s.v_max.maximum(&s.v)?.detach();
-            let denom = s.v_max.sqrt()?.affine(inv_sqrt_bias2, c.eps)?;
-            let update = (&s.m / denom)?.affine(step_size, 0.0)?;
-            s.var.set(&(s.var.as_tensor().detach() - update)?)?;
-        }
-        Ok(())
+        self.update(grads, true)
     }
 
     fn learning_rate(&self) -> f64 {
@@ -317,6 +509,70 @@ mod tests {
     }
 
     #[test]
+    fn in_place_kernels_match_the_tensor_op_form() {
+        for dtype in [DType::F32, DType::F64] {
+            let dev = Device::Cpu;
+            let n = 3 * CHUNK + 17;
+            let init: Vec<f64> = (0..n)
+                .map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0)
+                .collect();
+            let make = || {
+                Var::from_tensor(
+                    &Tensor::new(init.as_slice(), &dev)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap(),
+                )
+                .unwrap()
+            };
+            let (a, b) = (make(), make());
+            let c: Vec<f64> = (0..n)
+                .map(|i| ((i * 104729) % 97) as f64 / 30.0 - 1.0)
+                .collect();
+            let ct = Tensor::new(c.as_slice(), &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap();
+            let mut fused = AmsGrad::new_named(vec![("w".into(), a.clone())], cfg()).unwrap();
+            let mut plain = AmsGrad::new_named(vec![("w".into(), b.clone())], cfg()).unwrap();
+            for _ in 0..4 {
+                let ga = quad_loss(&a, &ct).backward().unwrap();
+                fused.update(&ga, true).unwrap();
+                let gb = quad_loss(&b, &ct).backward().unwrap();
+                plain.update(&gb, false).unwrap();
+            }
+            let tol = if dtype == DType::F32 { 1e-5 } else { 1e-12 };
+            let diff = |x: &Tensor, y: &Tensor| {
+                (x - y)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_dtype(DType::F64)
+                    .unwrap()
+                    .to_scalar::<f64>()
+                    .unwrap()
+            };
+            assert!(diff(a.as_tensor(), b.as_tensor()) < tol, "{dtype:?} params");
+            assert!(
+                diff(&fused.slots[0].state, &plain.slots[0].state) < tol,
+                "{dtype:?} moments"
+            );
+            // The variables actually moved.
+            assert!(
+                diff(
+                    a.as_tensor(),
+                    &Tensor::new(init.as_slice(), &dev)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap()
+                ) > 1e-3
+            );
+        }
+    }
+
+    #[test]
     fn v_max_never_decreases() {
         // A large gradient then a small one: plain Adam's v shrinks, AMSGrad keeps v̂ at its max.
         let dev = Device::Cpu;
@@ -324,13 +580,13 @@ mod tests {
         let mut opt = AmsGrad::new(vec![p.clone()], cfg()).unwrap();
         opt.backward_step(&(p.as_tensor() * 100.0).unwrap().sum_all().unwrap())
             .unwrap();
-        let after_big = opt.slots[0].v_max.to_vec1::<f64>().unwrap()[0];
+        let after_big = opt.slots[0].moment(2).unwrap().to_vec1::<f64>().unwrap()[0];
         for _ in 0..5 {
             opt.backward_step(&(p.as_tensor() * 0.01).unwrap().sum_all().unwrap())
                 .unwrap();
         }
-        let v = opt.slots[0].v.to_vec1::<f64>().unwrap()[0];
-        let vmax = opt.slots[0].v_max.to_vec1::<f64>().unwrap()[0];
+        let v = opt.slots[0].moment(1).unwrap().to_vec1::<f64>().unwrap()[0];
+        let vmax = opt.slots[0].moment(2).unwrap().to_vec1::<f64>().unwrap()[0];
         assert!(
             v < after_big && (vmax - after_big).abs() < 1e-12,
             "v {v}, vmax {vmax}"

@@ -74,6 +74,21 @@ pub struct PhaseTimes {
     pub optimizer_s: f64,
     /// The whole step.
     pub total_s: f64,
+    /// Of the step, inside the convolution kernels: conv forward and deconv input gradient.
+    #[serde(default)]
+    pub conv_kernel_s: f64,
+    /// Inside the kernels: deconv forward and conv input gradient.
+    #[serde(default)]
+    pub adjoint_kernel_s: f64,
+    /// Inside the kernels: weight gradients.
+    #[serde(default)]
+    pub filter_kernel_s: f64,
+    /// Of the three, im2col.
+    #[serde(default)]
+    pub im2col_s: f64,
+    /// Of the adjoint kernel, col2im.
+    #[serde(default)]
+    pub col2im_s: f64,
 }
 
 impl PhaseTimes {
@@ -87,6 +102,11 @@ impl PhaseTimes {
             backward_s: med(|p| p.backward_s),
             optimizer_s: med(|p| p.optimizer_s),
             total_s: med(|p| p.total_s),
+            conv_kernel_s: med(|p| p.conv_kernel_s),
+            adjoint_kernel_s: med(|p| p.adjoint_kernel_s),
+            filter_kernel_s: med(|p| p.filter_kernel_s),
+            im2col_s: med(|p| p.im2col_s),
+            col2im_s: med(|p| p.col2im_s),
         }
     }
 }
@@ -144,6 +164,7 @@ impl ProfiledStep {
 
     /// One training step on `batch`, timed phase by phase; returns the loss before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<(LossValues, PhaseTimes)> {
+        vo_models::fastconv::take_kernel_times();
         let t0 = Instant::now();
         let depth = self.model.depth.forward(&batch.target, true)?;
         let target_depth = depth.depth(0)?;
@@ -175,6 +196,7 @@ impl ProfiledStep {
         self.optimizer.step(&grads)?;
         let t5 = Instant::now();
         let s = |a: Instant, b: Instant| (b - a).as_secs_f64();
+        let k = vo_models::fastconv::take_kernel_times();
         Ok((
             values,
             PhaseTimes {
@@ -184,6 +206,11 @@ impl ProfiledStep {
                 backward_s: s(t3, t4),
                 optimizer_s: s(t4, t5),
                 total_s: s(t0, t5),
+                conv_kernel_s: k.conv_s,
+                adjoint_kernel_s: k.adjoint_s,
+                filter_kernel_s: k.filter_s,
+                im2col_s: k.im2col_s,
+                col2im_s: k.col2im_s,
             },
         ))
     }
@@ -282,6 +309,9 @@ mod tests {
                 + times.optimizer_s;
             assert!(times.total_s > 0.0 && parts <= times.total_s * (1.0 + 1e-9));
             assert!(times.backward_s > 0.0 && times.depth_forward_s > 0.0);
+            // Every kind of conv kernel ran (other tests' convs may add to these global counters).
+            assert!(times.conv_kernel_s > 0.0 && times.adjoint_kernel_s > 0.0);
+            assert!(times.filter_kernel_s > 0.0 && times.im2col_s > 0.0);
         }
         // Both took the same two updates: the parameters agree.
         let flat = |vm: &VarMap| -> Vec<f32> {

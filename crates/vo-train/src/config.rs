@@ -122,6 +122,10 @@ pub struct TrainConfig {
     pub train_sequences: Vec<String>,
 }
 
+/// The tiny preset's disparity-head bias: `10·sigmoid(−4) + 0.01 ≈ 0.19`, i.e. depths near 5
+/// at the start instead of the 0.1–0.2 that a zero bias gives a 1/8-width DispNet.
+pub const TINY_DISP_BIAS_INIT: f64 = -4.0;
+
 fn kitti_train_sequences() -> Vec<String> {
     (0..=8).map(|i| format!("{i:02}")).collect()
 }
@@ -135,6 +139,7 @@ impl TrainConfig {
                 depth: DepthNetConfig {
                     arch: DepthArch::DispNet,
                     width_mult: 1.0,
+                    disp_bias_init: 0.0,
                 },
                 pose: PoseNetConfig {
                     num_frames: 3,
@@ -186,6 +191,7 @@ impl TrainConfig {
                 let mut c = paper;
                 c.model.depth.width_mult = 0.125;
                 c.model.pose.width_mult = 0.25;
+                c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
                 c.loader.height = 32;
                 c.loader.width = 104;
                 c.loader.prefetch = 2;
@@ -364,6 +370,14 @@ mod tests {
         assert_eq!((p.loader.num_frames, p.model.steps), (3, 2));
         assert_eq!(p.optimizer.lr, 2e-4);
         assert_eq!(p.loss.ssim, 0.85);
+        assert_eq!(p.model.depth.disp_bias_init, 0.0);
+        let tiny = TrainConfig::preset("tiny").unwrap();
+        assert_eq!(tiny.model.depth.disp_bias_init, TINY_DISP_BIAS_INIT);
+        assert!(tiny.to_json().contains("\"disp_bias_init\": -4.0"));
+        let c =
+            TrainConfig::from_json_str(r#"{"model": {"depth": {"disp_bias_init": -2}}}"#, "tiny")
+                .unwrap();
+        assert_eq!(c.model.depth.disp_bias_init, -2.0);
         assert_eq!(
             TrainConfig::preset("paper-resnet")
                 .unwrap()

@@ -12,6 +12,7 @@ pub mod amsgrad;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod fused_loss;
 pub mod inference;
 pub mod losses;
 pub mod run;

@@ -338,10 +338,11 @@ impl LossAccumulator {
         let lw = self.weights;
         for (k, (warped, valid)) in inp.warped.iter().zip(inp.valid).enumerate() {
             let e = inp.masks.map(|m| &m[k]);
-            let ph = photometric_l1(inp.target, warped, valid, e)?;
-            self.photometric = (&self.photometric + ph.affine(lw.photometric, 0.0)?)?;
-            let ds = masked_dssim(inp.target, warped, valid, e)?;
-            self.ssim = (&self.ssim + ds.affine(lw.ssim, 0.0)?)?;
+            // One fused kernel for both terms; `photometric_l1` / `masked_dssim` are its oracle.
+            let terms =
+                crate::fused_loss::photometric_terms(inp.target, warped, &weight_map(e, valid)?)?;
+            self.photometric = (&self.photometric + terms.l1.affine(lw.photometric, 0.0)?)?;
+            self.ssim = (&self.ssim + terms.dssim.affine(lw.ssim, 0.0)?)?;
             if let Some(e) = e {
                 let bce = mask_bce_ones(e)?;
                 self.mask = (&self.mask + bce.affine(lw.mask, 0.0)?)?;
@@ -856,6 +857,52 @@ mod tests {
                 "t[{i}]: {} vs {fd}",
                 g[i]
             );
+        }
+    }
+
+    #[test]
+    fn add_scale_photometric_terms_equal_the_reference_functions() {
+        let dev = Device::Cpu;
+        let mut rng = Pcg32::new(6, 0);
+        let t = rand_t(&mut rng, &[2, 3, 5, 7], -1.0, 1.0);
+        let d = rand_t(&mut rng, &[2, 1, 5, 7], 0.1, 1.0);
+        let warped = [
+            rand_t(&mut rng, &[2, 3, 5, 7], -1.0, 1.0),
+            rand_t(&mut rng, &[2, 3, 5, 7], -1.0, 1.0),
+        ];
+        let valid = [
+            rand_t(&mut rng, &[2, 1, 5, 7], 0.0, 1.0),
+            rand_t(&mut rng, &[2, 1, 5, 7], 0.0, 1.0),
+        ];
+        let masks = [
+            rand_t(&mut rng, &[2, 1, 5, 7], 0.1, 0.9),
+            rand_t(&mut rng, &[2, 1, 5, 7], 0.1, 0.9),
+        ];
+        for m in [None, Some(&masks[..])] {
+            let lw = LossWeights::default();
+            let mut acc = LossAccumulator::new(lw, DType::F64, &dev).unwrap();
+            acc.add_scale(&ScaleInputs {
+                scale: 0,
+                target: &t,
+                disp: &d,
+                warped: &warped,
+                valid: &valid,
+                masks: m,
+            })
+            .unwrap();
+            let v = acc.finish().unwrap().values().unwrap();
+            let (mut ph, mut ds) = (0.0, 0.0);
+            for k in 0..2 {
+                let e = m.map(|m| &m[k]);
+                ph += lw.photometric * val(&photometric_l1(&t, &warped[k], &valid[k], e).unwrap());
+                ds += lw.ssim * val(&masked_dssim(&t, &warped[k], &valid[k], e).unwrap());
+            }
+            assert!(
+                (v.photometric - ph).abs() < 1e-14,
+                "{} vs {ph}",
+                v.photometric
+            );
+            assert!((v.ssim - ds).abs() < 1e-14, "{} vs {ds}", v.ssim);
         }
     }
 }
