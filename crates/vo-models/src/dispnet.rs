@@ -148,8 +148,8 @@ impl DispNet {
         let mut skips = Vec::with_capacity(7);
         let mut feat = x.clone();
         for (a, b) in &self.encoder {
-            feat = a.forward(&feat)?.relu()?;
-            feat = b.forward(&feat)?.relu()?;
+            feat = a.forward_relu(&feat)?;
+            feat = b.forward_relu(&feat)?;
             skips.push(feat.clone());
         }
         let mut disparities = Vec::with_capacity(4);
@@ -162,7 +162,7 @@ impl DispNet {
                 Some(s) => (s.dim(2)?, s.dim(3)?),
                 None => (h, w),
             };
-            let u = ops::crop_to(&up.forward(&feat)?.relu()?, th, tw)?;
+            let u = ops::crop_to(&up.forward_relu(&feat)?, th, tw)?;
             let mut parts = vec![u];
             if let Some(s) = skip {
                 parts.push(s.clone());
@@ -170,7 +170,7 @@ impl DispNet {
             if let Some(d) = &coarser {
                 parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
             }
-            feat = icv.forward(&Tensor::cat(&parts, 1)?)?.relu()?;
+            feat = icv.forward_relu(&Tensor::cat(&parts, 1)?)?;
             if level <= 4 {
                 let head = heads
                     .next()

@@ -414,7 +414,26 @@ fn small_m() -> usize {
 /// `p` holds pixel p's patch in the weight's `(c, i, j)` order.
 fn im2row<T: WithDType>(g: &Geom, img: &[T], rows: Range<usize>, dst: &mut [T]) {
     let start = std::time::Instant::now();
+    // A fixed kernel width turns each patch row into a few register moves instead of a memcpy
+    // call per 3–7 elements (which cost more than the copy).
+    match g.kw {
+        3 => im2row_kw::<T, 3>(g, img, rows, dst),
+        5 => im2row_kw::<T, 5>(g, img, rows, dst),
+        7 => im2row_kw::<T, 7>(g, img, rows, dst),
+        _ => im2row_kw::<T, 0>(g, img, rows, dst),
+    }
+    count(3, start);
+}
+
+/// [`im2row`] for kernel width `KW` (0 = any width, read from `g`).
+fn im2row_kw<T: WithDType, const KW: usize>(
+    g: &Geom,
+    img: &[T],
+    rows: Range<usize>,
+    dst: &mut [T],
+) {
     let k = g.k();
+    let kw = if KW == 0 { g.kw } else { KW };
     let plane_len = g.image_len();
     dst[..rows.len() * g.wo * k]
         .par_chunks_mut(k.max(1))
@@ -423,18 +442,25 @@ fn im2row<T: WithDType>(g: &Geom, img: &[T], rows: Range<usize>, dst: &mut [T]) 
         .for_each(|(p, d)| {
             let (oh, ow) = (rows.start + p / g.wo, p % g.wo);
             let x0 = (ow * g.stride) as isize - g.padding as isize;
-            let interior = x0 >= 0 && x0 as usize + g.kw <= g.w;
+            let interior = x0 >= 0 && x0 as usize + kw <= g.w;
             for c in 0..g.c {
                 let plane = &img[c * plane_len..(c + 1) * plane_len];
                 for i in 0..g.kh {
-                    let seg = &mut d[(c * g.kh + i) * g.kw..(c * g.kh + i + 1) * g.kw];
+                    let seg = &mut d[(c * g.kh + i) * kw..(c * g.kh + i + 1) * kw];
                     let Some(ih) = g.input_row(oh, i) else {
                         seg.fill(T::zero());
                         continue;
                     };
                     let r = &plane[ih * g.w..(ih + 1) * g.w];
                     if interior {
-                        seg.copy_from_slice(&r[x0 as usize..x0 as usize + g.kw]);
+                        let x0 = x0 as usize;
+                        if KW > 0 {
+                            let src: &[T; KW] = r[x0..x0 + KW].try_into().expect("KW elements");
+                            let out: &mut [T; KW] = seg.try_into().expect("KW elements");
+                            *out = *src;
+                        } else {
+                            seg.copy_from_slice(&r[x0..x0 + kw]);
+                        }
                     } else {
                         for (j, v) in seg.iter_mut().enumerate() {
                             let x = x0 + j as isize;
@@ -448,7 +474,6 @@ fn im2row<T: WithDType>(g: &Geom, img: &[T], rows: Range<usize>, dst: &mut [T]) 
                 }
             }
         });
-    count(3, start);
 }
 
 /// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
@@ -586,22 +611,6 @@ enum Kind {
     Adjoint,
 }
 
-/// `(input, weight [m, K], bias)` -> output of `kind`, differentiable in all three.
-struct FusedConv {
-    g: Geom,
-    m: usize,
-    kind: Kind,
-}
-
-/// The weight gradient `(src [B, m, L], img [B, c, H, W])` -> `[m, K]` (not differentiable).
-struct FilterGrad {
-    g: Geom,
-    m: usize,
-}
-
-/// The bias gradient `[B, C, …]` -> `[C]` (not differentiable).
-struct ChannelSum;
-
 macro_rules! dispatch {
     ($op:expr, $storage:expr, |$t:ident| $body:expr) => {
         match $storage {
@@ -617,6 +626,84 @@ macro_rules! dispatch {
         }
     };
 }
+
+/// `(input, weight [m, K], bias)` -> output of `kind`, differentiable in all three.
+struct FusedConv {
+    g: Geom,
+    m: usize,
+    kind: Kind,
+    /// Applies ReLU to the output (and masks the incoming gradient by `output > 0`), which
+    /// saves the activation's own pass, its three-op autograd and a gradient buffer.
+    relu: bool,
+}
+
+/// `grad ⊙ (res > 0)`: the gradient through a fused ReLU (not differentiable).
+struct ReluMask;
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "fastconv-relu-mask"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let out = dispatch!(self.name(), s1, |T| {
+            let g = contiguous_slice::<T>(s1, l1, self.name())?;
+            let r = contiguous_slice::<T>(s2, l2, self.name())?;
+            let out = relu_mask(g, r);
+            T::to_cpu_storage_owned(out)
+        });
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// `g` where `r > 0`, else 0.
+fn relu_mask<T: WithDType>(g: &[T], r: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); g.len()];
+    out.par_chunks_mut(1 << 14)
+        .zip(g.par_chunks(1 << 14).zip(r.par_chunks(1 << 14)))
+        .for_each(|(o, (g, r))| {
+            for ((o, &g), &r) in o.iter_mut().zip(g).zip(r) {
+                if r > T::zero() {
+                    *o = g;
+                }
+            }
+        });
+    out
+}
+
+/// ReLU in place.
+fn relu_in_place<T: WithDType>(v: &mut [T]) {
+    v.par_chunks_mut(1 << 14).for_each(|c| {
+        for x in c {
+            if !(*x > T::zero()) {
+                *x = T::zero();
+            }
+        }
+    });
+}
+
+/// The weight gradient `(src [B, m, L], img [B, c, H, W])` -> `[m, K]` (not differentiable).
+struct FilterGrad {
+    g: Geom,
+    m: usize,
+}
+
+/// The bias gradient `[B, C, …]` -> `[C]` (not differentiable).
+struct ChannelSum;
 
 impl FusedConv {
     fn in_shape(&self) -> Shape {
@@ -672,10 +759,14 @@ impl CustomOp3 for FusedConv {
             let x = contiguous_slice::<T>(s1, l1, self.name())?;
             let w = contiguous_slice::<T>(s2, l2, self.name())?;
             let b = contiguous_slice::<T>(s3, l3, self.name())?;
-            T::to_cpu_storage_owned(match self.kind {
+            let mut out = match self.kind {
                 Kind::Conv => conv_like(g, m, x, w, b),
                 Kind::Adjoint => adjoint_like(g, m, x, w, b),
-            })
+            };
+            if self.relu {
+                relu_in_place(&mut out);
+            }
+            T::to_cpu_storage_owned(out)
         });
         Ok((out, self.out_shape()))
     }
@@ -685,10 +776,15 @@ impl CustomOp3 for FusedConv {
         x: &Tensor,
         w: &Tensor,
         bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
+        let grad = if self.relu {
+            grad.contiguous()?
+                .apply_op2_no_bwd(&res.contiguous()?, &ReluMask)?
+        } else {
+            grad.contiguous()?
+        };
         let other = match self.kind {
             Kind::Conv => Kind::Adjoint,
             Kind::Adjoint => Kind::Conv,
@@ -700,6 +796,7 @@ impl CustomOp3 for FusedConv {
                 g: self.g,
                 m: self.m,
                 kind: other,
+                relu: false,
             };
             Some(grad.apply_op3_no_bwd(w, &zeros, &op)?)
         } else {
@@ -728,7 +825,11 @@ impl CustomOp3 for FusedConv {
 
 impl std::fmt::Debug for FusedConv {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{:?} m={} {:?}", self.kind, self.m, self.g)
+        write!(
+            f,
+            "{:?} m={} relu={} {:?}",
+            self.kind, self.m, self.relu, self.g
+        )
     }
 }
 
@@ -835,6 +936,28 @@ pub fn conv2d(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
+    conv2d_act(x, weight, bias, stride, padding, false)
+}
+
+/// `relu(conv2d(…))` as one op (the ReLU and its gradient fused into the kernel).
+pub fn conv2d_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    conv2d_act(x, weight, bias, stride, padding, true)
+}
+
+fn conv2d_act(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
     const OP: &str = "fastconv conv2d";
     check_device_dtype(OP, x, weight, bias)?;
     let (batch, cin, h, w) = dims4(OP, "input", x)?;
@@ -866,6 +989,7 @@ pub fn conv2d(
         g,
         m: cout,
         kind: Kind::Conv,
+        relu,
     };
     x.contiguous()?
         .apply_op3(&weight.reshape((cout, g.k()))?, &bias, op)
@@ -880,6 +1004,30 @@ pub fn conv_transpose2d(
     stride: usize,
     padding: usize,
     output_padding: usize,
+) -> Result<Tensor> {
+    conv_transpose2d_act(x, weight, bias, stride, padding, output_padding, false)
+}
+
+/// `relu(conv_transpose2d(…))` as one op.
+pub fn conv_transpose2d_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+) -> Result<Tensor> {
+    conv_transpose2d_act(x, weight, bias, stride, padding, output_padding, true)
+}
+
+fn conv_transpose2d_act(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+    relu: bool,
 ) -> Result<Tensor> {
     const OP: &str = "fastconv conv_transpose2d";
     check_device_dtype(OP, x, weight, bias)?;
@@ -922,6 +1070,7 @@ pub fn conv_transpose2d(
         g,
         m: cin,
         kind: Kind::Adjoint,
+        relu,
     };
     x.contiguous()?
         .apply_op3(&weight.reshape((cin, g.k()))?, &bias, op)
@@ -1286,6 +1435,51 @@ mod tests {
         }
         TEST_SMALL_M.with(|c| c.set(None));
         TEST_CHUNK.with(|c| c.set(None));
+    }
+
+    #[test]
+    fn fused_relu_matches_conv_then_relu_with_gradients() {
+        let mut rng = Pcg32::new(21, 3);
+        let x = rand_tensor(&mut rng, &[2, 3, 7, 9], DType::F64);
+        let r = rand_tensor(&mut rng, &[2, 4, 4, 5], DType::F64);
+        let wt = rand_tensor(&mut rng, &[4, 3, 3, 3], DType::F64);
+        let b = rand_tensor(&mut rng, &[4], DType::F64);
+        let fused = |x: &Tensor, w: &Tensor, b: &Tensor| conv2d_relu(x, w, Some(b), 2, 1).unwrap();
+        let plain = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            conv2d(x, w, Some(b), 2, 1).unwrap().relu().unwrap()
+        };
+        let out = fused(&x, &wt, &b);
+        assert!(rel_err(&out, &plain(&x, &wt, &b)) < 1e-14);
+        // Both signs occur, so the mask matters.
+        let v: Vec<f64> = out.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(v.iter().any(|&e| e == 0.0) && v.iter().any(|&e| e > 0.0));
+        assert_grads_close(
+            &grads_of(fused, &x, &wt, &b, &r),
+            &grads_of(plain, &x, &wt, &b, &r),
+            1e-12,
+            "conv2d_relu",
+        );
+        check_finite_diff(&fused, &x, &wt, &b, "conv2d_relu");
+        let xd = rand_tensor(&mut rng, &[2, 3, 4, 5], DType::F64);
+        let wd = rand_tensor(&mut rng, &[3, 2, 3, 3], DType::F64);
+        let bd = rand_tensor(&mut rng, &[2], DType::F64);
+        let rd = rand_tensor(&mut rng, &[2, 2, 8, 10], DType::F64);
+        let fused = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            conv_transpose2d_relu(x, w, Some(b), 2, 1, 1).unwrap()
+        };
+        let plain = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            conv_transpose2d(x, w, Some(b), 2, 1, 1)
+                .unwrap()
+                .relu()
+                .unwrap()
+        };
+        assert!(rel_err(&fused(&xd, &wd, &bd), &plain(&xd, &wd, &bd)) < 1e-14);
+        assert_grads_close(
+            &grads_of(fused, &xd, &wd, &bd, &rd),
+            &grads_of(plain, &xd, &wd, &bd, &rd),
+            1e-12,
+            "conv_transpose2d_relu",
+        );
     }
 
     #[test]

@@ -83,6 +83,17 @@ impl Conv2d {
         )?)
     }
 
+    /// Applies the convolution then ReLU, fused.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(ops::conv2d_relu(
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            self.stride,
+            self.padding,
+        )?)
+    }
+
     /// The weight tensor `[Cout, Cin, k, k]`.
     pub fn weight(&self) -> &Tensor {
         &self.weight
@@ -123,6 +134,18 @@ impl ConvTranspose2d {
             padding,
             output_padding,
         })
+    }
+
+    /// Applies the transposed convolution then ReLU, fused.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(ops::conv_transpose2d_relu(
+            x,
+            &self.weight,
+            Some(&self.bias),
+            self.stride,
+            self.padding,
+            self.output_padding,
+        )?)
     }
 
     /// Applies the transposed convolution (no activation).

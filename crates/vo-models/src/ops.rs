@@ -95,6 +95,53 @@ pub fn conv2d(
     add_bias(OP, y, bias)
 }
 
+/// `relu(conv2d(…))`: one fused op on the CPU kernels, the composite elsewhere.
+pub fn conv2d_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    if fast_path(x, weight, bias) {
+        // Shapes are checked by the kernel with the same messages as `conv2d`.
+        return crate::fastconv::conv2d_relu(x, weight, bias, stride, padding);
+    }
+    conv2d(x, weight, bias, stride, padding)?.relu()
+}
+
+/// `relu(conv_transpose2d(…))`: one fused op on the CPU kernels, the composite elsewhere.
+pub fn conv_transpose2d_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+) -> Result<Tensor> {
+    if fast_path(x, weight, bias) {
+        return crate::fastconv::conv_transpose2d_relu(
+            x,
+            weight,
+            bias,
+            stride,
+            padding,
+            output_padding,
+        );
+    }
+    conv_transpose2d(x, weight, bias, stride, padding, output_padding)?.relu()
+}
+
+/// Whether the CPU f32/f64 kernels take these tensors.
+fn fast_path(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> bool {
+    let fits = |t: &Tensor| {
+        t.device().is_cpu()
+            && t.dtype() == x.dtype()
+            && matches!(t.dtype(), DType::F32 | DType::F64)
+    };
+    fits(x) && fits(weight) && bias.into_iter().all(fits)
+}
+
 /// Transposed 2-D convolution (dilation 1): `x [B,Cin,H,W]`, `weight [Cin,Cout,kh,kw]`, optional
 /// `bias [Cout]`; output `(H−1)·s − 2p + kh + output_padding` rows.
 pub fn conv_transpose2d(

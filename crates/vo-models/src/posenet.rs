@@ -199,7 +199,7 @@ impl PoseNet {
         let mut feat = Tensor::cat(&frames, 1)?;
         let mut enc = Vec::with_capacity(7);
         for conv in &self.convs {
-            feat = conv.forward(&feat)?.relu()?;
+            feat = conv.forward_relu(&feat)?;
             enc.push(feat.clone());
         }
         let pose_tgt_to_src = self
@@ -221,7 +221,7 @@ impl PoseNet {
                     } else {
                         (h, w)
                     };
-                    x = ops::crop_to(&deconv.forward(&x)?.relu()?, th, tw)?;
+                    x = ops::crop_to(&deconv.forward_relu(&x)?, th, tw)?;
                     if level <= 4 {
                         let head = heads
                             .next()
