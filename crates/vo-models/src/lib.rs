@@ -23,5 +23,8 @@ pub use error::{ModelError, Result};
 pub use init::{seeded_var_builder, trainable_param_count, trainable_vars};
 pub use model::{VoForward, VoModel, VoModelConfig};
 pub use posenet::{PoseNet, PoseNetConfig, PoseOutput};
-pub use reestimation::{compositional_reestimation, ReestimationOutput};
+pub use reestimation::{
+    compositional_reestimation, compositional_reestimation_with, ReestimationOptions,
+    ReestimationOutput,
+};
 pub use resnet::{ResNet50Depth, ResNetDepthConfig};

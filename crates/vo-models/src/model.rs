@@ -9,7 +9,9 @@ use crate::depth::{DepthNet, DepthNetConfig, DepthOutput};
 use crate::error::{ModelError, Result};
 use crate::init::seeded_var_builder;
 use crate::posenet::{PoseNet, PoseNetConfig};
-use crate::reestimation::{compositional_reestimation, ReestimationOutput};
+use crate::reestimation::{
+    compositional_reestimation_with, ReestimationOptions, ReestimationOutput,
+};
 
 /// Configuration of the full model (serialised into checkpoints and run configs).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -92,13 +94,21 @@ impl VoModel {
     ) -> Result<VoForward> {
         let depth = self.depth.forward(target, train)?;
         let target_depth = depth.depth(0)?;
-        let reestimation = compositional_reestimation(
+        // Training needs the masks for the loss; neither needs the final full-resolution warp
+        // (the loss warps every scale itself).
+        let opts = if train {
+            ReestimationOptions::TRAINING
+        } else {
+            ReestimationOptions::POSES_ONLY
+        };
+        let reestimation = compositional_reestimation_with(
             &self.pose,
             target,
             sources,
             &target_depth,
             intrinsics,
             self.config.steps,
+            opts,
         )?;
         Ok(VoForward {
             depth,
@@ -180,9 +190,19 @@ mod tests {
         let out = model.forward(&img(1), &[img(2), img(3)], &k, true).unwrap();
         assert_eq!(out.depth.disparities.len(), 4);
         assert_eq!(out.reestimation.t_tgt_to_src.len(), 2);
-        assert_eq!(out.reestimation.warped[1].dims(), &[1, 3, 16, 32]);
+        // Training: masks for the loss, no final warp (the loss warps each scale itself).
+        assert!(out.reestimation.warped.is_empty());
         assert_eq!(out.reestimation.masks.as_ref().unwrap().len(), 4);
         assert_eq!(out.reestimation.final_t_tgt_to_src().len(), 2);
+        // Inference: the same poses without the mask decoder.
+        let eval = model
+            .forward(&img(1), &[img(2), img(3)], &k, false)
+            .unwrap();
+        assert!(eval.reestimation.masks.is_none());
+        assert_eq!(
+            values(&eval.reestimation.final_t_tgt_to_src()[1]),
+            values(&out.reestimation.final_t_tgt_to_src()[1])
+        );
     }
 
     #[test]

@@ -20,7 +20,8 @@ pub struct ReestimationOutput {
     /// Explainability masks of the last step (finest first, `[B, N−1, h_s, w_s]`), if the pose
     /// network has the decoder.
     pub masks: Option<Vec<Tensor>>,
-    /// Sources warped into the target view with the final `Tʳ`, per source: `[B, C, H, W]`.
+    /// Sources warped into the target view with the final `Tʳ`, per source: `[B, C, H, W]`
+    /// (empty unless [`ReestimationOptions::final_warp`]).
     pub warped: Vec<Tensor>,
     /// Validity of each final warp (1 where the target pixel projects inside the source).
     pub valid: Vec<Tensor>,
@@ -43,7 +44,8 @@ fn geometry(what: &str, e: candle_core::Error) -> ModelError {
 /// Runs `steps` re-estimation steps of `pose_net` on one snippet.
 ///
 /// `target [B,3,H,W]`, `sources` N−1 frames like it (temporal order), `target_depth [B,1,H,W]`
-/// (depth, not disparity), `intrinsics [B,3,3]` at the images' resolution.
+/// (depth, not disparity), `intrinsics [B,3,3]` at the images' resolution. Produces everything:
+/// the masks (if the network has the decoder) and the final warps.
 pub fn compositional_reestimation(
     pose_net: &PoseNet,
     target: &Tensor,
@@ -52,7 +54,61 @@ pub fn compositional_reestimation(
     intrinsics: &Tensor,
     steps: usize,
 ) -> Result<ReestimationOutput> {
-    let with_mask = pose_net.has_mask();
+    compositional_reestimation_with(
+        pose_net,
+        target,
+        sources,
+        target_depth,
+        intrinsics,
+        steps,
+        ReestimationOptions::default(),
+    )
+}
+
+/// What a re-estimation run computes beyond the poses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReestimationOptions {
+    /// Run the mask decoder at the last step (when the network has one).
+    pub masks: bool,
+    /// Warp the sources with the final `Tʳ` (`warped`, `valid`); the loss re-warps at every
+    /// scale itself, and pose inference needs no warp after the last step.
+    pub final_warp: bool,
+}
+
+impl Default for ReestimationOptions {
+    fn default() -> Self {
+        ReestimationOptions {
+            masks: true,
+            final_warp: true,
+        }
+    }
+}
+
+impl ReestimationOptions {
+    /// Training: the masks (for the loss), no final warp.
+    pub const TRAINING: ReestimationOptions = ReestimationOptions {
+        masks: true,
+        final_warp: false,
+    };
+    /// Pose inference: poses only (no mask decoder, no final warp).
+    pub const POSES_ONLY: ReestimationOptions = ReestimationOptions {
+        masks: false,
+        final_warp: false,
+    };
+}
+
+/// As [`compositional_reestimation`], computing only what `opts` asks for beyond the poses
+/// (`masks` is `None` and `warped` / `valid` are empty when not asked for).
+pub fn compositional_reestimation_with(
+    pose_net: &PoseNet,
+    target: &Tensor,
+    sources: &[Tensor],
+    target_depth: &Tensor,
+    intrinsics: &Tensor,
+    steps: usize,
+    opts: ReestimationOptions,
+) -> Result<ReestimationOutput> {
+    let with_mask = pose_net.has_mask() && opts.masks;
     reestimate_with(
         |current, last| pose_net.forward(target, current, last && with_mask),
         target,
@@ -60,6 +116,7 @@ pub fn compositional_reestimation(
         target_depth,
         intrinsics,
         steps,
+        opts.final_warp,
     )
 }
 
@@ -71,6 +128,7 @@ pub(crate) fn reestimate_with<F>(
     target_depth: &Tensor,
     intrinsics: &Tensor,
     steps: usize,
+    final_warp: bool,
 ) -> Result<ReestimationOutput>
 where
     F: FnMut(&[Tensor], bool) -> Result<PoseOutput>,
@@ -124,10 +182,12 @@ where
             let dv = out.pose_tgt_to_src.narrow(1, s, 1)?.squeeze(1)?;
             let delta = pose_vec_to_mat(&dv).map_err(|e| geometry("pose_vec_to_mat", e))?;
             let t = compose_mats(&delta, &t_prev[s]).map_err(|e| geometry("compose_mats", e))?;
-            let wo = inverse_warp(src, target_depth, &t, intrinsics)
-                .map_err(|e| geometry("inverse_warp", e))?;
-            warped.push(wo.warped);
-            valid.push(wo.valid);
+            if !last || final_warp {
+                let wo = inverse_warp(src, target_depth, &t, intrinsics)
+                    .map_err(|e| geometry("inverse_warp", e))?;
+                warped.push(wo.warped);
+                valid.push(wo.valid);
+            }
             t_step.push(t);
         }
         if last {
@@ -254,6 +314,7 @@ mod tests {
             &s.depth,
             &s.k,
             1,
+            true,
         )
         .unwrap();
         let two = reestimate_with(
@@ -263,6 +324,7 @@ mod tests {
             &s.depth,
             &s.k,
             2,
+            true,
         )
         .unwrap();
         for src in 0..2 {
@@ -274,6 +336,52 @@ mod tests {
             // The motion is real: the warp differs from the source itself.
             assert!(max_abs_diff(&one.warped[src], &s.sources[src]) > 1e-2);
         }
+    }
+
+    #[test]
+    fn options_skip_the_mask_decoder_and_the_final_warp_but_not_the_poses() {
+        let s = snippet(DType::F32);
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 7, DType::F32, &Device::Cpu);
+        let cfg = PoseNetConfig {
+            num_frames: 3,
+            width_mult: 0.0625,
+            mask: true,
+        };
+        let net = PoseNet::new(&cfg, vb).unwrap();
+        let (t, src, d, k) = (
+            &s.target.to_dtype(DType::F32).unwrap(),
+            &s.sources
+                .iter()
+                .map(|x| x.to_dtype(DType::F32).unwrap())
+                .collect::<Vec<_>>(),
+            &s.depth.to_dtype(DType::F32).unwrap(),
+            &s.k.to_dtype(DType::F32).unwrap(),
+        );
+        let full = compositional_reestimation(&net, t, src, d, k, 2).unwrap();
+        let train =
+            compositional_reestimation_with(&net, t, src, d, k, 2, ReestimationOptions::TRAINING)
+                .unwrap();
+        let poses =
+            compositional_reestimation_with(&net, t, src, d, k, 2, ReestimationOptions::POSES_ONLY)
+                .unwrap();
+        assert_eq!(full.warped.len(), 2);
+        assert!(train.warped.is_empty() && poses.warped.is_empty() && poses.valid.is_empty());
+        assert!(full.masks.is_some() && train.masks.is_some() && poses.masks.is_none());
+        for step in 0..2 {
+            for k in 0..2 {
+                assert_eq!(
+                    values(&full.t_tgt_to_src[step][k]),
+                    values(&train.t_tgt_to_src[step][k])
+                );
+                assert_eq!(
+                    values(&full.t_tgt_to_src[step][k]),
+                    values(&poses.t_tgt_to_src[step][k])
+                );
+            }
+        }
+        let (fm, tm) = (full.masks.unwrap(), train.masks.unwrap());
+        assert_eq!(values(&fm[0]), values(&tm[0]));
     }
 
     #[test]
@@ -292,6 +400,7 @@ mod tests {
             &s.depth,
             &s.k,
             2,
+            true,
         )
         .unwrap();
         for src in 0..2 {

@@ -11,7 +11,10 @@ use candle_nn::{Optimizer, VarMap};
 use serde::{Deserialize, Serialize};
 use vo_data::loader::{Batch, LoaderConfig};
 use vo_geometry::rng::Pcg32;
-use vo_models::{compositional_reestimation, seeded_var_builder, trainable_vars, VoModel};
+use vo_models::{
+    compositional_reestimation_with, seeded_var_builder, trainable_vars, ReestimationOptions,
+    VoModel,
+};
 
 use crate::amsgrad::AmsGrad;
 use crate::config::TrainConfig;
@@ -169,13 +172,14 @@ impl ProfiledStep {
         let depth = self.model.depth.forward(&batch.target, true)?;
         let target_depth = depth.depth(0)?;
         let t1 = Instant::now();
-        let reest = compositional_reestimation(
+        let reest = compositional_reestimation_with(
             &self.model.pose,
             &batch.target,
             &batch.sources,
             &target_depth,
             &batch.intrinsics,
             self.model.config.steps,
+            ReestimationOptions::TRAINING,
         )?;
         let t2 = Instant::now();
         let terms = multiscale_loss(

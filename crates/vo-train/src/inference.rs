@@ -24,7 +24,7 @@ use vo_metrics::{
     evaluate, median, snippet_ate, snippet_ate_window, window_positions,
     window_positions_from_pose_tgt_to_src, Associated, EvalOptions, PoseReport, SnippetAte,
 };
-use vo_models::{compositional_reestimation, VoModel};
+use vo_models::{compositional_reestimation_with, ReestimationOptions, VoModel};
 
 use crate::checkpoint::{has_checkpoint, load_checkpoint, CHECKPOINT_DIR, MODEL_FILE, STATE_FILE};
 use crate::config::TrainConfig;
@@ -494,13 +494,14 @@ pub fn predict_sequence_poses(
         }
         let depth = model.model.depth.forward(&target, false)?.depth(0)?;
         let k_b = k_t.repeat((b, 1, 1))?;
-        let out = compositional_reestimation(
+        let out = compositional_reestimation_with(
             &model.model.pose,
             &target,
             &sources,
             &depth,
             &k_b,
             opts.steps,
+            ReestimationOptions::POSES_ONLY,
         )?;
         // [step][source] → per batch item 4×4 matrices.
         let mats: Vec<Vec<Vec<Vec<Vec<f64>>>>> = out
