@@ -689,7 +689,7 @@ fn relu_mask<T: WithDType>(g: &[T], r: &[T]) -> Vec<T> {
 fn relu_in_place<T: WithDType>(v: &mut [T]) {
     v.par_chunks_mut(1 << 14).for_each(|c| {
         for x in c {
-            if !(*x > T::zero()) {
+            if *x <= T::zero() {
                 *x = T::zero();
             }
         }
@@ -1452,7 +1452,7 @@ mod tests {
         assert!(rel_err(&out, &plain(&x, &wt, &b)) < 1e-14);
         // Both signs occur, so the mask matters.
         let v: Vec<f64> = out.flatten_all().unwrap().to_vec1().unwrap();
-        assert!(v.iter().any(|&e| e == 0.0) && v.iter().any(|&e| e > 0.0));
+        assert!(v.contains(&0.0) && v.iter().any(|&e| e > 0.0));
         assert_grads_close(
             &grads_of(fused, &x, &wt, &b, &r),
             &grads_of(plain, &x, &wt, &b, &r),

@@ -122,6 +122,9 @@ pub struct TrainConfig {
     pub train_sequences: Vec<String>,
 }
 
+/// The tiny preset's training budget.
+pub const TINY_STEPS: u64 = 6000;
+
 /// The tiny preset's disparity-head bias: `10·sigmoid(−4) + 0.01 ≈ 0.19`, i.e. depths near 5
 /// at the start instead of the 0.1–0.2 that a zero bias gives a 1/8-width DispNet.
 pub const TINY_DISP_BIAS_INIT: f64 = -4.0;
@@ -197,9 +200,11 @@ impl TrainConfig {
                 c.loader.prefetch = 2;
                 c.loader.workers = 1;
                 c.static_removal = StaticRemovalConfig::Motion { min_m: 0.1 };
-                c.steps = 200;
-                c.checkpoint_every = 50;
-                c.validate_every = 100;
+                // `make demo`'s budget: ~7 min of steps on an idle 2-core machine (0.07 s each);
+                // 200 steps (the earlier budget) learn nothing useful (README, results).
+                c.steps = TINY_STEPS;
+                c.checkpoint_every = 1000;
+                c.validate_every = 500;
                 c.validation.max_windows = 32;
                 c.nan_patience = 5;
                 c
