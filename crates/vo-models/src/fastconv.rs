@@ -476,12 +476,156 @@ fn im2row_kw<T: WithDType, const KW: usize>(
         });
 }
 
+/// Output channels up to which a stride-1 product runs as direct shifted multiply-adds instead
+/// of gemm: the 1- and 2-channel disparity and mask heads ran at 2–4 GFLOP/s through gemm (a
+/// matrix–vector product in disguise) and cost more than the 512-channel layers.
+const TINY_M: usize = 4;
+
+/// Whether the direct kernels take this product.
+fn tiny(g: &Geom, m: usize) -> bool {
+    m <= tiny_m() && g.stride == 1 && !g.is_identity()
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Test override of [`TINY_M`].
+    static TEST_TINY_M: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+}
+
+/// The [`TINY_M`] in force.
+fn tiny_m() -> usize {
+    #[cfg(test)]
+    if let Some(v) = TEST_TINY_M.with(|c| c.get()) {
+        return v;
+    }
+    TINY_M
+}
+
+/// `dst[lo..hi] += a · src[lo + off..hi + off]` for the columns a kernel tap reaches.
+#[inline]
+fn axpy<T: WithDType>(dst: &mut [T], src: &[T], a: T) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d += a * v;
+    }
+}
+
+/// `Σ a_i · b_i` over `a`'s length, in 8 independent partial sums (so it vectorises).
+#[inline]
+fn dot<T: WithDType>(a: &[T], b: &[T]) -> T {
+    let b = &b[..a.len()];
+    let mut acc = [T::zero(); 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut tail = T::zero();
+    for (&x, &y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    acc.iter().fold(tail, |s, &v| s + v)
+}
+
+/// Direct stride-1 conv of all images: `out [B, m, ho, wo] += w ⋆ img` (out holds the bias).
+fn conv_direct<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], out: &mut [T]) {
+    let (kk, hw) = (g.kh * g.kw, g.image_len());
+    out.par_chunks_mut(g.wo.max(1))
+        .enumerate()
+        .for_each(|(row, o)| {
+            let (b, co, oh) = (row / (m * g.ho), row / g.ho % m, row % g.ho);
+            for c in 0..g.c {
+                let plane = &img[(b * g.c + c) * hw..(b * g.c + c + 1) * hw];
+                for i in 0..g.kh {
+                    let Some(ih) = g.input_row(oh, i) else {
+                        continue;
+                    };
+                    let src = &plane[ih * g.w..(ih + 1) * g.w];
+                    for j in 0..g.kw {
+                        let (lo, hi) = g.valid_cols(j);
+                        if lo < hi {
+                            let first = lo + j - g.padding;
+                            let a = w[co * g.c * kk + c * kk + i * g.kw + j];
+                            axpy(&mut o[lo..hi], &src[first..first + hi - lo], a);
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Direct stride-1 adjoint: `img [B, c, H, W] += wᵀ ⋆ src` (img holds the bias).
+fn adjoint_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], img: &mut [T]) {
+    let (kk, l) = (g.kh * g.kw, g.l());
+    img.par_chunks_mut(g.w.max(1))
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (b, c, ih) = (row / (g.c * g.h), row / g.h % g.c, row % g.h);
+            for co in 0..m {
+                let plane = &src[(b * m + co) * l..(b * m + co + 1) * l];
+                for i in 0..g.kh {
+                    // Output row oh reads input row ih at kernel row i when oh + i − p = ih.
+                    let Some(oh) = (ih + g.padding).checked_sub(i).filter(|&oh| oh < g.ho) else {
+                        continue;
+                    };
+                    let s_row = &plane[oh * g.wo..(oh + 1) * g.wo];
+                    for j in 0..g.kw {
+                        let (lo, hi) = g.valid_cols(j);
+                        if lo < hi {
+                            let first = lo + j - g.padding;
+                            let a = w[co * g.c * kk + c * kk + i * g.kw + j];
+                            axpy(&mut dst[first..first + hi - lo], &s_row[lo..hi], a);
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Direct stride-1 weight gradient `[m, K]`: `Σ_b Σ_p src[b, co, p] · img[b, c, p + tap]`.
+fn filter_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
+    let (kk, hw, l) = (g.kh * g.kw, g.image_len(), g.l());
+    let mut out = vec![T::zero(); m * g.k()];
+    out.par_chunks_mut(kk.max(1))
+        .enumerate()
+        .for_each(|(pair, taps)| {
+            let (co, c) = (pair / g.c, pair % g.c);
+            for b in 0..g.batch {
+                let plane = &img[(b * g.c + c) * hw..(b * g.c + c + 1) * hw];
+                let s_plane = &src[(b * m + co) * l..(b * m + co + 1) * l];
+                for oh in 0..g.ho {
+                    let s_row = &s_plane[oh * g.wo..(oh + 1) * g.wo];
+                    for i in 0..g.kh {
+                        let Some(ih) = g.input_row(oh, i) else {
+                            continue;
+                        };
+                        let x_row = &plane[ih * g.w..(ih + 1) * g.w];
+                        for j in 0..g.kw {
+                            let (lo, hi) = g.valid_cols(j);
+                            if lo < hi {
+                                let first = lo + j - g.padding;
+                                taps[i * g.kw + j] += dot(&s_row[lo..hi], &x_row[first..]);
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    out
+}
+
 /// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let mut out = vec![T::zero(); g.batch * m * l];
     fill_bias(&mut out, l, bias);
+    if tiny(g, m) {
+        conv_direct(g, m, img, w, &mut out);
+        count(0, start);
+        return out;
+    }
     let img_len = g.c * g.image_len();
     let small = m <= small_m() && !g.is_identity();
     let mut buf = g.cols_buffer::<T>();
@@ -531,6 +675,11 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let img_len = g.c * g.image_len();
     let mut out = vec![T::zero(); g.batch * img_len];
     fill_bias(&mut out, g.image_len(), bias);
+    if tiny(g, m) {
+        adjoint_direct(g, m, src, w, &mut out);
+        count(1, start);
+        return out;
+    }
     let mut buf = g.cols_buffer::<T>();
     let wt = MatRef::row_major(w, m, k).t();
     for (img_b, src_b) in out
@@ -555,23 +704,42 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
 /// `Σ_b src_b [m, L] · im2col(img_b)ᵀ [L, K]`: the weight gradient of both conv kinds.
 fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
+    if tiny(g, m) {
+        let out = filter_direct(g, m, src, img);
+        count(2, start);
+        return out;
+    }
     let (k, l) = (g.k(), g.l());
     // Accumulated transposed ([K, m], channels contiguous): 1.1–4× faster than [m, K] here.
     let mut out_t = vec![T::zero(); m * k];
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
-    for (src_b, img_b) in src.chunks((m * l).max(1)).zip(img.chunks(img_len.max(1))) {
-        for rows in g.row_chunks() {
-            let (lc, off) = (rows.len() * g.wo, rows.start * g.wo);
-            let cols = g.columns(img_b, rows, &mut buf);
-            gemm_strided(
-                &mut out_t,
-                (1, m),
-                true,
-                MatRef::sub(src_b, m, lc, l, off),
-                cols.t(),
-            );
+    if g.batch > 1 && l < BATCHED_L && !g.is_identity() && g.row_chunks().len() == 1 {
+        // The deepest layers have 4–52 output pixels per image: one product over the whole
+        // batch (inner dimension B·L) instead of B products with an inner dimension of L.
+        let bl = g.batch * l;
+        let mut cols_all = vec![T::zero(); k * bl];
+        let mut src_all = vec![T::zero(); m * bl];
+        for (b, (src_b, img_b)) in src.chunks(m * l).zip(img.chunks(img_len)).enumerate() {
+            let cols = g.columns(img_b, 0..g.ho, &mut buf);
+            for kk in 0..k {
+                cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]
+                    .copy_from_slice(&cols.data[kk * l..(kk + 1) * l]);
+            }
+            for co in 0..m {
+                src_all[co * bl + b * l..co * bl + (b + 1) * l]
+                    .copy_from_slice(&src_b[co * l..(co + 1) * l]);
+            }
         }
+        gemm_strided(
+            &mut out_t,
+            (1, m),
+            false,
+            MatRef::row_major(&src_all, m, bl),
+            MatRef::row_major(&cols_all, k, bl).t(),
+        );
+    } else {
+        filter_per_image(g, m, src, img, &mut out_t, &mut buf);
     }
     let mut out = vec![T::zero(); m * k];
     out.par_chunks_mut(k.max(1))
@@ -583,6 +751,35 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         });
     count(2, start);
     out
+}
+
+/// Output pixels per image below which [`filter_like`] multiplies the whole batch at once.
+const BATCHED_L: usize = 256;
+
+/// `out_t [K, m] += Σ_b (src_b · im2col(img_b)ᵀ)ᵀ`, one image and row chunk at a time.
+fn filter_per_image<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    src: &[T],
+    img: &[T],
+    out_t: &mut [T],
+    buf: &mut [T],
+) {
+    let l = g.l();
+    let img_len = g.c * g.image_len();
+    for (src_b, img_b) in src.chunks((m * l).max(1)).zip(img.chunks(img_len.max(1))) {
+        for rows in g.row_chunks() {
+            let (lc, off) = (rows.len() * g.wo, rows.start * g.wo);
+            let cols = g.columns(img_b, rows, buf);
+            gemm_strided(
+                out_t,
+                (1, m),
+                true,
+                MatRef::sub(src_b, m, lc, l, off),
+                cols.t(),
+            );
+        }
+    }
 }
 
 /// Sum of `[B, C, N]` over B and N: the bias gradient.
@@ -1434,6 +1631,10 @@ mod tests {
             chunked_convs_match_stock();
         }
         TEST_SMALL_M.with(|c| c.set(None));
+        // And the direct shifted multiply-add kernels for every stride-1 product.
+        TEST_TINY_M.with(|c| c.set(Some(usize::MAX)));
+        chunked_convs_match_stock();
+        TEST_TINY_M.with(|c| c.set(None));
         TEST_CHUNK.with(|c| c.set(None));
     }
 
@@ -1480,6 +1681,27 @@ mod tests {
             1e-12,
             "conv_transpose2d_relu",
         );
+    }
+
+    #[test]
+    fn direct_kernels_match_gemm_on_head_shapes() {
+        // A 1-channel disparity head and a 2-channel mask head (3x3, stride 1, padding 1), and
+        // a 5x5 padding-2 case, through the direct kernels versus the gemm path.
+        let mut rng = Pcg32::new(8, 4);
+        for &(cin, cout, k, pad) in &[(16, 1, 3, 1), (16, 2, 3, 1), (3, 2, 5, 2), (2, 3, 3, 0)] {
+            let x = rand_tensor(&mut rng, &[2, cin, 9, 14], DType::F64);
+            let wt = rand_tensor(&mut rng, &[cout, cin, k, k], DType::F64);
+            let b = rand_tensor(&mut rng, &[cout], DType::F64);
+            let f = |x: &Tensor, w: &Tensor, b: &Tensor| conv2d(x, w, Some(b), 1, pad).unwrap();
+            let r = rand_tensor(&mut rng, f(&x, &wt, &b).dims(), DType::F64);
+            let direct = (f(&x, &wt, &b), grads_of(f, &x, &wt, &b, &r));
+            TEST_TINY_M.with(|c| c.set(Some(0)));
+            let via_gemm = (f(&x, &wt, &b), grads_of(f, &x, &wt, &b, &r));
+            TEST_TINY_M.with(|c| c.set(None));
+            let what = format!("cin {cin} cout {cout} k {k} pad {pad}");
+            assert!(rel_err(&direct.0, &via_gemm.0) < 1e-12, "{what}");
+            assert_grads_close(&direct.1, &via_gemm.1, 1e-12, &what);
+        }
     }
 
     #[test]
