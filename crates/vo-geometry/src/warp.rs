@@ -173,6 +173,216 @@ pub fn cam_to_pixel(points: &Tensor, proj: &Tensor, height: usize, width: usize)
         .reshape((b, height, width, 2))
 }
 
+/// `cam_to_pixel(pixel_to_cam(depth, k_inv), proj)` as one op (CPU, f32/f64): the per-pixel
+/// back-projection, transform, division and clamp of §3 in one pass, and one pass back to the
+/// depth and `proj` (`k_inv` is a constant, as in [`pixel_to_cam`]'s callers). The composite
+/// was a dozen full-size tensor ops (and their gradients) per warp, 12 warps per training step.
+pub fn project_pixels(depth: &Tensor, k_inv: &Tensor, proj: &Tensor) -> Result<Tensor> {
+    check_float("depth", depth)?;
+    check_same_dtype("depth", depth, "proj", proj)?;
+    let [b, one, h, w] = dims_n::<4>("depth", depth, "[B, 1, H, W]")?;
+    if one != 1 {
+        bail!("depth: expected shape [B, 1, H, W], got {:?}", depth.dims());
+    }
+    let [bk, r, c] = dims_n::<3>("k_inv", k_inv, "[B, 3, 3]")?;
+    if (bk, r, c) != (b, 3, 3) {
+        bail!("k_inv: expected shape [{b}, 3, 3], got {:?}", k_inv.dims());
+    }
+    let [bp, r, c] = dims_n::<3>("proj", proj, "[B, 3, 4]")?;
+    if (bp, r, c) != (b, 3, 4) {
+        bail!("proj: expected shape [{b}, 3, 4], got {:?}", proj.dims());
+    }
+    if !matches!(depth.dtype(), DType::F32 | DType::F64) {
+        bail!(
+            "project_pixels: depth must be f32 or f64, got {:?}",
+            depth.dtype()
+        );
+    }
+    let k_inv: Vec<f64> = k_inv
+        .detach()
+        .to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1()?;
+    let op = Project { k_inv, h, w };
+    depth.contiguous()?.apply_op2(&proj.contiguous()?, op)
+}
+
+/// The fused projection: `(depth [B,1,H,W], proj [B,3,4])` → coords `[B,H,W,2]`.
+struct Project {
+    /// `K_tgt⁻¹` per batch item, row-major (a constant).
+    k_inv: Vec<f64>,
+    h: usize,
+    w: usize,
+}
+
+impl Project {
+    /// Camera ray `K⁻¹ (u, v, 1)` of pixel `(u, v)` in batch item `b`.
+    #[inline]
+    fn ray(&self, b: usize, u: usize, v: usize) -> [f64; 3] {
+        let k = &self.k_inv[9 * b..9 * b + 9];
+        let (u, v) = (u as f64, v as f64);
+        [
+            k[0] * u + k[1] * v + k[2],
+            k[3] * u + k[4] * v + k[5],
+            k[6] * u + k[7] * v + k[8],
+        ]
+    }
+
+    fn forward<T: Real>(&self, depth: &[T], proj: &[T]) -> Vec<T> {
+        let (h, w) = (self.h, self.w);
+        let mut out = vec![T::from_f64(0.0); depth.len() * 2];
+        out.par_chunks_mut(2 * w).enumerate().for_each(|(row, o)| {
+            let (b, v) = (row / h, row % h);
+            let p: Vec<f64> = proj[12 * b..12 * b + 12]
+                .iter()
+                .map(|x| x.to_f64())
+                .collect();
+            for u in 0..w {
+                let d = depth[row * w + u].to_f64();
+                let r = self.ray(b, u, v);
+                let x = [d * r[0], d * r[1], d * r[2]];
+                let cam = |i: usize| {
+                    p[4 * i] * x[0] + p[4 * i + 1] * x[1] + p[4 * i + 2] * x[2] + p[4 * i + 3]
+                };
+                let z = cam(2).max(MIN_PROJECTED_DEPTH);
+                o[2 * u] = T::from_f64(cam(0) / z);
+                o[2 * u + 1] = T::from_f64(cam(1) / z);
+            }
+        });
+        out
+    }
+
+    /// Gradients to the depth `[B,1,H,W]` and to `proj` `[B,3,4]` from the coords' gradient.
+    fn backward<T: Real>(&self, depth: &[T], proj: &[T], grad: &[T]) -> (Vec<T>, Vec<T>) {
+        let (h, w) = (self.h, self.w);
+        let mut g_depth = vec![T::from_f64(0.0); depth.len()];
+        // Per image row: its contribution to that image's proj gradient (summed in order).
+        let rows: Vec<[f64; 12]> = g_depth
+            .par_chunks_mut(w)
+            .enumerate()
+            .map(|(row, gd)| {
+                let (b, v) = (row / h, row % h);
+                let p: Vec<f64> = proj[12 * b..12 * b + 12]
+                    .iter()
+                    .map(|x| x.to_f64())
+                    .collect();
+                let mut gp = [0.0f64; 12];
+                for u in 0..w {
+                    let d = depth[row * w + u].to_f64();
+                    let r = self.ray(b, u, v);
+                    let x = [d * r[0], d * r[1], d * r[2]];
+                    let cam = |i: usize| {
+                        p[4 * i] * x[0] + p[4 * i + 1] * x[1] + p[4 * i + 2] * x[2] + p[4 * i + 3]
+                    };
+                    let (cx, cy, cz) = (cam(0), cam(1), cam(2));
+                    let clamped = cz < MIN_PROJECTED_DEPTH;
+                    let z = if clamped { MIN_PROJECTED_DEPTH } else { cz };
+                    let (gx, gy) = (
+                        grad[2 * (row * w + u)].to_f64(),
+                        grad[2 * (row * w + u) + 1].to_f64(),
+                    );
+                    let gc = [
+                        gx / z,
+                        gy / z,
+                        if clamped {
+                            0.0
+                        } else {
+                            -(gx * cx + gy * cy) / (z * z)
+                        },
+                    ];
+                    // cam = P[:, :3] X + P[:, 3]; X = d · ray.
+                    let mut gxv = [0.0f64; 3];
+                    for i in 0..3 {
+                        for j in 0..3 {
+                            gp[4 * i + j] += gc[i] * x[j];
+                            gxv[j] += p[4 * i + j] * gc[i];
+                        }
+                        gp[4 * i + 3] += gc[i];
+                    }
+                    gd[u] = T::from_f64(gxv[0] * r[0] + gxv[1] * r[1] + gxv[2] * r[2]);
+                }
+                gp
+            })
+            .collect();
+        let batch = depth.len() / (h * w).max(1);
+        let mut g_proj = vec![0.0f64; 12 * batch];
+        for (row, gp) in rows.iter().enumerate() {
+            let b = row / h;
+            for k in 0..12 {
+                g_proj[12 * b + k] += gp[k];
+            }
+        }
+        (g_depth, g_proj.into_iter().map(T::from_f64).collect())
+    }
+}
+
+impl CustomOp2 for Project {
+    fn name(&self) -> &'static str {
+        "project-pixels"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = dims4(l1, "depth")?;
+        let shape = Shape::from((d[0], self.h, self.w, 2));
+        let out = match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(p)) => f32::into_storage(self.forward(
+                contiguous_slice(a, l1, "depth")?,
+                contiguous_slice(p, l2, "proj")?,
+            )),
+            (CpuStorage::F64(a), CpuStorage::F64(p)) => f64::into_storage(self.forward(
+                contiguous_slice(a, l1, "depth")?,
+                contiguous_slice(p, l2, "proj")?,
+            )),
+            _ => bail!("project_pixels: depth and proj must both be f32 or both f64"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        depth: &Tensor,
+        proj: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (gd, gp) = match (depth.dtype(), proj.dtype()) {
+            (DType::F32, DType::F32) => {
+                let (d, p, g) = (
+                    depth.flatten_all()?.to_vec1::<f32>()?,
+                    proj.flatten_all()?.to_vec1::<f32>()?,
+                    grad.flatten_all()?.to_vec1::<f32>()?,
+                );
+                let (a, b) = self.backward(&d, &p, &g);
+                (
+                    Tensor::from_vec(a, depth.shape(), depth.device())?,
+                    Tensor::from_vec(b, proj.shape(), proj.device())?,
+                )
+            }
+            (DType::F64, DType::F64) => {
+                let (d, p, g) = (
+                    depth.flatten_all()?.to_vec1::<f64>()?,
+                    proj.flatten_all()?.to_vec1::<f64>()?,
+                    grad.flatten_all()?.to_vec1::<f64>()?,
+                );
+                let (a, b) = self.backward(&d, &p, &g);
+                (
+                    Tensor::from_vec(a, depth.shape(), depth.device())?,
+                    Tensor::from_vec(b, proj.shape(), proj.device())?,
+                )
+            }
+            _ => bail!("project_pixels: depth and proj must both be f32 or both f64"),
+        };
+        Ok((Some(gd), Some(gp)))
+    }
+}
+
 /// 1.0 where the sample point is inside `[0, W−1] × [0, H−1]`, as `[B, 1, Ho, Wo]` (constant).
 fn validity_mask(coords: &Tensor, height: usize, width: usize) -> Result<Tensor> {
     let c = coords.detach();
@@ -324,10 +534,13 @@ pub fn inverse_warp_with_source_k(
     check_same_dtype("source", source, "k_tgt", k_tgt)?;
     check_same_dtype("source", source, "k_src", k_src)?;
     let k_inv = batched_inverse_3x3(k_tgt)?;
-    let points = pixel_to_cam(target_depth, &k_inv)?;
     let rt = t_tgt_to_src.narrow(1, 0, 3)?.contiguous()?;
     let proj = k_src.contiguous()?.matmul(&rt)?;
-    let coords = cam_to_pixel(&points, &proj, h, w)?;
+    let coords = if target_depth.device().is_cpu() {
+        project_pixels(target_depth, &k_inv, &proj)?
+    } else {
+        cam_to_pixel(&pixel_to_cam(target_depth, &k_inv)?, &proj, h, w)?
+    };
     let s = bilinear_sample(source, &coords)?;
     Ok(WarpOutput {
         warped: s.sampled,

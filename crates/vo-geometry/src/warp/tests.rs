@@ -574,3 +574,86 @@ fn timing_forward_backward_kitti_size() {
         );
     }
 }
+
+#[test]
+fn fused_projection_matches_the_composite_and_its_gradients() {
+    let mut rng = Pcg32::new(31, 7);
+    let (b, h, w) = (2, 5, 7);
+    let depth = random_tensor(&mut rng, &[b, 1, h, w], 0.5, 20.0, DType::F64);
+    let k = intrinsics_batch(b, 6.0, 5.0, 3.2, 2.1, DType::F64);
+    let k_inv = batched_inverse_3x3(&k).unwrap();
+    let mut proj_vals = flat_f64(&random_tensor(&mut rng, &[b, 3, 4], -0.3, 0.3, DType::F64));
+    // Near-identity rotations, the K of a camera, and one batch item pushed so that some
+    // points land behind the clamp (z < 1e-3).
+    for bi in 0..b {
+        for i in 0..3 {
+            proj_vals[12 * bi + 4 * i + i] += [6.0, 5.0, 1.0][i];
+            proj_vals[12 * bi + 4 * i + 2] += [3.2, 2.1, 0.0][i];
+        }
+    }
+    proj_vals[12 + 11] = -6.0;
+    let proj = Tensor::from_vec(proj_vals, (b, 3, 4), &cpu()).unwrap();
+    let fused = project_pixels(&depth, &k_inv, &proj).unwrap();
+    let composite = cam_to_pixel(&pixel_to_cam(&depth, &k_inv).unwrap(), &proj, h, w).unwrap();
+    assert_eq!(fused.dims(), &[b, h, w, 2]);
+    assert!(max_abs_diff(&fused, &composite) < 1e-9);
+    // Some points are clamped, so both branches of the gradient run.
+    let cam = proj
+        .narrow(2, 0, 3)
+        .unwrap()
+        .matmul(&pixel_to_cam(&depth, &k_inv).unwrap())
+        .unwrap()
+        .broadcast_add(&proj.narrow(2, 3, 1).unwrap())
+        .unwrap();
+    let z = flat_f64(&cam.narrow(1, 2, 1).unwrap());
+    assert!(z.iter().any(|&v| v < 1e-3) && z.iter().any(|&v| v > 1e-3));
+    let r = random_tensor(&mut rng, &[b, h, w, 2], -1.0, 1.0, DType::F64);
+    let grads = |f: &dyn Fn(&Tensor, &Tensor) -> Tensor| {
+        let (dv, pv) = (
+            candle_core::Var::from_tensor(&depth).unwrap(),
+            candle_core::Var::from_tensor(&proj).unwrap(),
+        );
+        let loss = (f(dv.as_tensor(), pv.as_tensor()) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g = loss.backward().unwrap();
+        (
+            g.get(dv.as_tensor()).unwrap().clone(),
+            g.get(pv.as_tensor()).unwrap().clone(),
+        )
+    };
+    let (gd_f, gp_f) = grads(&|d, p| project_pixels(d, &k_inv, p).unwrap());
+    let (gd_c, gp_c) =
+        grads(&|d, p| cam_to_pixel(&pixel_to_cam(d, &k_inv).unwrap(), p, h, w).unwrap());
+    assert!(max_abs_diff(&gd_f, &gd_c) < 1e-8, "depth gradient");
+    assert!(max_abs_diff(&gp_f, &gp_c) < 1e-8, "proj gradient");
+    // And against finite differences (depth), away from the clamp's kink.
+    let loss_of = |d: &Tensor| {
+        scalar(
+            &(project_pixels(d, &k_inv, &proj).unwrap() * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap(),
+        )
+    };
+    check_fd("fused projection depth", &depth, &gd_f, loss_of);
+    // f32 agrees with f64.
+    let f32_out = project_pixels(
+        &depth.to_dtype(DType::F32).unwrap(),
+        &k_inv.to_dtype(DType::F32).unwrap(),
+        &proj.to_dtype(DType::F32).unwrap(),
+    )
+    .unwrap();
+    let mask: Vec<bool> = z.iter().flat_map(|&v| [v > 1e-3, v > 1e-3]).collect();
+    let (a, c) = (flat_f64(&f32_out), flat_f64(&fused));
+    for ((x, y), keep) in a.iter().zip(&c).zip(&mask) {
+        if *keep {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{x} vs {y}");
+        }
+    }
+    let e = project_pixels(&depth, &k_inv, &proj.narrow(2, 0, 3).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("proj: expected shape [2, 3, 4]"), "{e}");
+}
