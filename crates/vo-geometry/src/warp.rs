@@ -427,8 +427,58 @@ pub fn bilinear_sample(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> 
     let image = image.contiguous()?;
     let coords = coords.contiguous()?;
     let sampled = image.apply_op2(&coords, BilinearSample)?;
-    let valid = validity_mask(&coords, di[2], di[3])?;
+    let valid = coords.apply_op1_no_bwd(&Validity {
+        height: di[2],
+        width: di[3],
+    })?;
     Ok(SampleOutput { sampled, valid })
+}
+
+/// [`validity_mask`] in one pass over the coords (CPU): `[B,Ho,Wo,2]` → `[B,1,Ho,Wo]`.
+struct Validity {
+    height: usize,
+    width: usize,
+}
+
+impl Validity {
+    fn run<T: Real>(&self, coords: &[T]) -> Vec<T> {
+        let tol = VALID_TOLERANCE_PX;
+        let (xmax, ymax) = (
+            self.width as f64 - 1.0 + tol,
+            self.height as f64 - 1.0 + tol,
+        );
+        coords
+            .par_chunks(2 * 4096)
+            .flat_map_iter(|c| {
+                c.chunks_exact(2).map(move |p| {
+                    let (x, y) = (p[0].to_f64(), p[1].to_f64());
+                    let inside = x >= -tol && x <= xmax && y >= -tol && y <= ymax;
+                    T::from_f64(if inside { 1.0 } else { 0.0 })
+                })
+            })
+            .collect()
+    }
+}
+
+impl candle_core::CustomOp1 for Validity {
+    fn name(&self) -> &'static str {
+        "sample-validity"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = dims4(layout, "coords")?;
+        let shape = Shape::from((d[0], 1, d[1], d[2]));
+        let out = match storage {
+            CpuStorage::F32(c) => {
+                f32::into_storage(self.run(contiguous_slice(c, layout, "coords")?))
+            }
+            CpuStorage::F64(c) => {
+                f64::into_storage(self.run(contiguous_slice(c, layout, "coords")?))
+            }
+            _ => bail!("sample validity: coords must be f32 or f64"),
+        };
+        Ok((out, shape))
+    }
 }
 
 /// Stock-op bilinear sampler (floor as a constant, weights from the fractional parts, gather of

@@ -657,3 +657,34 @@ fn fused_projection_matches_the_composite_and_its_gradients() {
         .to_string();
     assert!(e.contains("proj: expected shape [2, 3, 4]"), "{e}");
 }
+
+#[test]
+fn fused_validity_matches_the_composite_mask() {
+    let mut rng = Pcg32::new(41, 2);
+    for dtype in [DType::F32, DType::F64] {
+        let mut coords = flat_f64(&random_coords(&mut rng, 2, 6, 9, 5, 8));
+        // Points exactly on and just beyond the borders (within and outside the tolerance).
+        coords[0] = 0.0;
+        coords[1] = -VALID_TOLERANCE_PX * 0.5;
+        coords[2] = 7.0 + VALID_TOLERANCE_PX * 0.5;
+        coords[3] = 4.0;
+        coords[4] = -0.01;
+        coords[5] = 2.0;
+        coords[6] = f64::NAN;
+        let c = Tensor::from_vec(coords, (2, 6, 9, 2), &cpu())
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap();
+        let fused = c
+            .apply_op1_no_bwd(&Validity {
+                height: 5,
+                width: 8,
+            })
+            .unwrap();
+        let composite = validity_mask(&c, 5, 8).unwrap();
+        assert_eq!(fused.dims(), &[2, 1, 6, 9]);
+        assert_eq!(flat_f64(&fused), flat_f64(&composite), "{dtype:?}");
+        let v = flat_f64(&fused);
+        assert_eq!(&v[..4], &[1.0, 1.0, 0.0, 0.0]);
+    }
+}
