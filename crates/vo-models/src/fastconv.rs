@@ -80,6 +80,17 @@ fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut
                     let first = lo * g.stride + j - g.padding;
                     if g.stride == 1 {
                         out[lo..hi].copy_from_slice(&src_row[first..first + hi - lo]);
+                    } else if g.stride == 2 {
+                        // Fixed-stride pairs vectorise (a shuffle); `step_by` did not.
+                        let n = hi - lo;
+                        let src = &src_row[first..];
+                        let (pairs, last) = (src.len().min(2 * n) / 2, 2 * n > src.len());
+                        for (o, p) in out[lo..lo + pairs].iter_mut().zip(src.chunks_exact(2)) {
+                            *o = p[0];
+                        }
+                        if last {
+                            out[lo + pairs] = src[2 * pairs];
+                        }
                     } else {
                         for (o, v) in out[lo..hi]
                             .iter_mut()
@@ -710,7 +721,11 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         return out;
     }
     let (k, l) = (g.k(), g.l());
-    // Accumulated transposed ([K, m], channels contiguous): 1.1–4× faster than [m, K] here.
+    // Few channels: accumulated transposed ([K, m], channels contiguous), 1.1–4× faster in
+    // gemm; many: straight into [m, K], where gemm gains little and the transpose would cost
+    // a pass over millions of weights.
+    let transposed = m <= small_m();
+    let strides = if transposed { (1, m) } else { (k, 1) };
     let mut out_t = vec![T::zero(); m * k];
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
@@ -733,13 +748,17 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         }
         gemm_strided(
             &mut out_t,
-            (1, m),
+            strides,
             false,
             MatRef::row_major(&src_all, m, bl),
             MatRef::row_major(&cols_all, k, bl).t(),
         );
     } else {
-        filter_per_image(g, m, src, img, &mut out_t, &mut buf);
+        filter_per_image(g, m, src, img, (&mut out_t, strides), &mut buf);
+    }
+    if !transposed {
+        count(2, start);
+        return out_t;
     }
     let mut out = vec![T::zero(); m * k];
     out.par_chunks_mut(k.max(1))
@@ -756,13 +775,13 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
 /// Output pixels per image below which [`filter_like`] multiplies the whole batch at once.
 const BATCHED_L: usize = 256;
 
-/// `out_t [K, m] += Σ_b (src_b · im2col(img_b)ᵀ)ᵀ`, one image and row chunk at a time.
+/// `out [m, K] (with strides) += Σ_b src_b · im2col(img_b)ᵀ`, one image and row chunk at a time.
 fn filter_per_image<T: WithDType>(
     g: &Geom,
     m: usize,
     src: &[T],
     img: &[T],
-    out_t: &mut [T],
+    (out_t, strides): (&mut [T], (usize, usize)),
     buf: &mut [T],
 ) {
     let l = g.l();
@@ -773,7 +792,7 @@ fn filter_per_image<T: WithDType>(
             let cols = g.columns(img_b, rows, buf);
             gemm_strided(
                 out_t,
-                (1, m),
+                strides,
                 true,
                 MatRef::sub(src_b, m, lc, l, off),
                 cols.t(),
