@@ -394,11 +394,18 @@ impl Geom {
     }
 }
 
-/// Fills each `len`-long run of `dst` (one per channel, repeating over the batch) with its bias.
-fn fill_bias<T: WithDType>(dst: &mut [T], len: usize, bias: &[T]) {
-    for (run, &v) in dst.chunks_mut(len.max(1)).zip(bias.iter().cycle()) {
-        run.fill(v);
+/// `runs` runs of `len` elements, run r holding `bias[r % bias.len()]`, written once (a zeroed
+/// allocation then a fill wrote every output twice).
+fn bias_filled<T: WithDType>(runs: usize, len: usize, bias: &[T]) -> Vec<T> {
+    let mut out = Vec::with_capacity(runs * len);
+    for r in 0..runs {
+        let v = bias
+            .get(r % bias.len().max(1))
+            .copied()
+            .unwrap_or(T::zero());
+        out.extend(std::iter::repeat_n(v, len));
     }
+    out
 }
 
 /// Output channels up to which a conv multiplies im2row columns (`[L, K]`, one patch per row)
@@ -630,8 +637,7 @@ fn filter_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
-    let mut out = vec![T::zero(); g.batch * m * l];
-    fill_bias(&mut out, l, bias);
+    let mut out = bias_filled(g.batch * m, l, bias);
     if tiny(g, m) {
         conv_direct(g, m, img, w, &mut out);
         count(0, start);
@@ -684,8 +690,7 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
-    let mut out = vec![T::zero(); g.batch * img_len];
-    fill_bias(&mut out, g.image_len(), bias);
+    let mut out = bias_filled(g.batch * g.c, g.image_len(), bias);
     if tiny(g, m) {
         adjoint_direct(g, m, src, w, &mut out);
         count(1, start);
@@ -888,17 +893,11 @@ impl CustomOp2 for ReluMask {
 
 /// `g` where `r > 0`, else 0.
 fn relu_mask<T: WithDType>(g: &[T], r: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); g.len()];
-    out.par_chunks_mut(1 << 14)
-        .zip(g.par_chunks(1 << 14).zip(r.par_chunks(1 << 14)))
-        .for_each(|(o, (g, r))| {
-            for ((o, &g), &r) in o.iter_mut().zip(g).zip(r) {
-                if r > T::zero() {
-                    *o = g;
-                }
-            }
-        });
-    out
+    g.par_iter()
+        .zip(r.par_iter())
+        .with_min_len(1 << 14)
+        .map(|(&g, &r)| if r > T::zero() { g } else { T::zero() })
+        .collect()
 }
 
 /// ReLU in place.
