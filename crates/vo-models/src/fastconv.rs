@@ -7,6 +7,13 @@
 //! chunks of output rows, and the products go straight to candle's gemm (no copies, no
 //! full-batch column tensor, no autograd temporaries). Every H/W parity works at every stride,
 //! unlike the stock stride-2 backward. f32 and f64 on CPU; other devices/dtypes are errors.
+//!
+//! Which layout each product uses was measured with gemm on this project's shapes: few output
+//! channels multiply im2row columns into a channels-last tile, many multiply im2col columns
+//! straight into the output; narrow weight gradients accumulate transposed; the deepest layers'
+//! weight gradients run batch-wide; 1–4 channel stride-1 products (the disparity and mask heads)
+//! skip gemm for direct shifted multiply-adds. ReLU can be fused into any of them
+//! ([`conv2d_relu`], [`conv_transpose2d_relu`]).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{

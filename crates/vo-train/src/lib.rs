@@ -2,6 +2,9 @@
 //! resume and run directories, and periodic snippet-ATE validation (§7).
 //!
 //! - `losses`: masked photometric L1, DSSIM, edge-aware smoothness, mask BCE, multi-scale — §5.
+//! - `fused_loss`: the L1 + DSSIM terms as one CPU kernel with its own backward (`losses` keeps
+//!   the composite as the oracle) — §5.
+//! - `bench`: what `vo bench` times, phase by phase (issue 8).
 //! - `amsgrad`: AMSGrad as a `candle_nn::Optimizer` with savable state — §5.
 //! - `config`: `TrainConfig` and its presets (`paper`, `paper-resnet`, `paper-5frame`, `tiny`).
 //! - `checkpoint`, `rundir`: atomic checkpoints, `config.json`, `metrics.csv`, `validation.csv`.
