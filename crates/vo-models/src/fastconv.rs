@@ -133,6 +133,16 @@ fn col2im_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut
                     for (d, v) in dst_row[first..first + hi - lo].iter_mut().zip(col) {
                         *d += *v;
                     }
+                } else if g.stride == 2 {
+                    // Fixed-stride pairs vectorise; `step_by` did not.
+                    let dst = &mut dst_row[first..];
+                    let pairs = (dst.len() / 2).min(col.len());
+                    for (p, v) in dst.chunks_exact_mut(2).zip(&col[..pairs]) {
+                        p[0] += *v;
+                    }
+                    if pairs < col.len() {
+                        dst[2 * pairs] += col[pairs];
+                    }
                 } else {
                     for (d, v) in dst_row[first..].iter_mut().step_by(g.stride).zip(col) {
                         *d += *v;
