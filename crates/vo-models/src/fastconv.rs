@@ -663,6 +663,35 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     let img_len = g.c * g.image_len();
     let small = m <= small_m() && !g.is_identity();
     let mut buf = g.cols_buffer::<T>();
+    if !small && batch_wide(g) {
+        // One product over the whole batch (B·L columns) instead of B thin ones.
+        let bl = g.batch * l;
+        let mut cols_all = vec![T::zero(); k * bl];
+        for (b, img_b) in img.chunks(img_len).enumerate() {
+            let cols = g.columns(img_b, 0..g.ho, &mut buf);
+            for kk in 0..k {
+                cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]
+                    .copy_from_slice(&cols.data[kk * l..(kk + 1) * l]);
+            }
+        }
+        let mut out_all = vec![T::zero(); m * bl];
+        gemm_into(
+            &mut out_all,
+            bl,
+            false,
+            MatRef::row_major(w, m, k),
+            MatRef::row_major(&cols_all, k, bl),
+        );
+        for (b, out_b) in out.chunks_mut(m * l).enumerate() {
+            for (co, row) in out_b.chunks_mut(l).enumerate() {
+                for (o, v) in row.iter_mut().zip(&out_all[co * bl + b * l..]) {
+                    *o += *v;
+                }
+            }
+        }
+        count(0, start);
+        return out;
+    }
     let mut tile = if small {
         vec![T::zero(); m * buf.len() / k.max(1)]
     } else {
@@ -715,6 +744,33 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     }
     let mut buf = g.cols_buffer::<T>();
     let wt = MatRef::row_major(w, m, k).t();
+    if batch_wide(g) {
+        let bl = g.batch * l;
+        let mut src_all = vec![T::zero(); m * bl];
+        for (b, src_b) in src.chunks(m * l).enumerate() {
+            for co in 0..m {
+                src_all[co * bl + b * l..co * bl + (b + 1) * l]
+                    .copy_from_slice(&src_b[co * l..(co + 1) * l]);
+            }
+        }
+        let mut cols_all = vec![T::zero(); k * bl];
+        gemm_into(
+            &mut cols_all,
+            bl,
+            false,
+            wt,
+            MatRef::row_major(&src_all, m, bl),
+        );
+        for (b, img_b) in out.chunks_mut(img_len).enumerate() {
+            for kk in 0..k {
+                buf[kk * l..(kk + 1) * l]
+                    .copy_from_slice(&cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]);
+            }
+            g.fold(&buf[..k * l], 0..g.ho, img_b);
+        }
+        count(1, start);
+        return out;
+    }
     for (img_b, src_b) in out
         .chunks_mut(img_len.max(1))
         .zip(src.chunks((m * l).max(1)))
@@ -751,7 +807,7 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
     let mut out_t = vec![T::zero(); m * k];
     let mut buf = g.cols_buffer::<T>();
     let img_len = g.c * g.image_len();
-    if g.batch > 1 && l < BATCHED_L && !g.is_identity() && g.row_chunks().len() == 1 {
+    if batch_wide(g) {
         // The deepest layers have 4–52 output pixels per image: one product over the whole
         // batch (inner dimension B·L) instead of B products with an inner dimension of L.
         let bl = g.batch * l;
@@ -794,8 +850,15 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
     out
 }
 
-/// Output pixels per image below which [`filter_like`] multiplies the whole batch at once.
+/// Output pixels per image below which a product runs over the whole batch at once.
 const BATCHED_L: usize = 256;
+
+/// Whether a product runs batch-wide: several images, each with few output pixels (the deepest
+/// layers have 4–52) whose columns fit one chunk. B thin products with an inner or outer
+/// dimension of L ran at 3–20 GFLOP/s there.
+fn batch_wide(g: &Geom) -> bool {
+    g.batch > 1 && g.l() < BATCHED_L && !g.is_identity() && g.row_chunks().len() == 1
+}
 
 /// `out [m, K] (with strides) += Σ_b src_b · im2col(img_b)ᵀ`, one image and row chunk at a time.
 fn filter_per_image<T: WithDType>(
@@ -1762,6 +1825,26 @@ mod tests {
             .broadcast_add(&b.reshape((1, 80, 1, 1)).unwrap())
             .unwrap();
         assert!(rel_err(&out_wide, &stock) < 1e-5);
+        // Stride 1 (whose stock backward is right): the batch-wide products against stock
+        // autograd, in f64.
+        let x = rand_tensor(&mut rng, &[3, 8, 6, 7], DType::F64);
+        let wt = rand_tensor(&mut rng, &[80, 8, 3, 3], DType::F64);
+        let b = rand_tensor(&mut rng, &[80], DType::F64);
+        let r = rand_tensor(&mut rng, &[3, 80, 6, 7], DType::F64);
+        let f = |x: &Tensor, w: &Tensor, b: &Tensor| conv2d(x, w, Some(b), 1, 1).unwrap();
+        let stock = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            x.conv2d(w, 1, 1, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, 80, 1, 1)).unwrap())
+                .unwrap()
+        };
+        assert!(rel_err(&f(&x, &wt, &b), &stock(&x, &wt, &b)) < 1e-12);
+        assert_grads_close(
+            &grads_of(f, &x, &wt, &b, &r),
+            &grads_of(stock, &x, &wt, &b, &r),
+            1e-10,
+            "80-channel stride-1 conv, batch-wide",
+        );
     }
 
     fn chunked_convs_match_stock() {
