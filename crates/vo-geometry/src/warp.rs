@@ -228,25 +228,41 @@ impl Project {
         ]
     }
 
+    /// `proj` of batch item `b` in f64.
+    fn proj_of<T: Real>(proj: &[T], b: usize) -> [f64; 12] {
+        std::array::from_fn(|k| proj[12 * b + k].to_f64())
+    }
+
+    /// Pixel `(u, v)` of batch item `b` at depth `d`: its ray, its point `X = d·ray` and
+    /// `cam = P[:, :3] X + P[:, 3]` (before the depth clamp).
+    #[inline]
+    fn point(
+        &self,
+        p: &[f64; 12],
+        b: usize,
+        u: usize,
+        v: usize,
+        d: f64,
+    ) -> ([f64; 3], [f64; 3], [f64; 3]) {
+        let r = self.ray(b, u, v);
+        let x = [d * r[0], d * r[1], d * r[2]];
+        let cam = std::array::from_fn(|i| {
+            p[4 * i] * x[0] + p[4 * i + 1] * x[1] + p[4 * i + 2] * x[2] + p[4 * i + 3]
+        });
+        (r, x, cam)
+    }
+
     fn forward<T: Real>(&self, depth: &[T], proj: &[T]) -> Vec<T> {
         let (h, w) = (self.h, self.w);
         let mut out = vec![T::from_f64(0.0); depth.len() * 2];
         out.par_chunks_mut(2 * w).enumerate().for_each(|(row, o)| {
             let (b, v) = (row / h, row % h);
-            let p: Vec<f64> = proj[12 * b..12 * b + 12]
-                .iter()
-                .map(|x| x.to_f64())
-                .collect();
+            let p = Self::proj_of(proj, b);
             for u in 0..w {
-                let d = depth[row * w + u].to_f64();
-                let r = self.ray(b, u, v);
-                let x = [d * r[0], d * r[1], d * r[2]];
-                let cam = |i: usize| {
-                    p[4 * i] * x[0] + p[4 * i + 1] * x[1] + p[4 * i + 2] * x[2] + p[4 * i + 3]
-                };
-                let z = cam(2).max(MIN_PROJECTED_DEPTH);
-                o[2 * u] = T::from_f64(cam(0) / z);
-                o[2 * u + 1] = T::from_f64(cam(1) / z);
+                let (_, _, cam) = self.point(&p, b, u, v, depth[row * w + u].to_f64());
+                let z = cam[2].max(MIN_PROJECTED_DEPTH);
+                o[2 * u] = T::from_f64(cam[0] / z);
+                o[2 * u + 1] = T::from_f64(cam[1] / z);
             }
         });
         out
@@ -262,19 +278,10 @@ impl Project {
             .enumerate()
             .map(|(row, gd)| {
                 let (b, v) = (row / h, row % h);
-                let p: Vec<f64> = proj[12 * b..12 * b + 12]
-                    .iter()
-                    .map(|x| x.to_f64())
-                    .collect();
+                let p = Self::proj_of(proj, b);
                 let mut gp = [0.0f64; 12];
                 for u in 0..w {
-                    let d = depth[row * w + u].to_f64();
-                    let r = self.ray(b, u, v);
-                    let x = [d * r[0], d * r[1], d * r[2]];
-                    let cam = |i: usize| {
-                        p[4 * i] * x[0] + p[4 * i + 1] * x[1] + p[4 * i + 2] * x[2] + p[4 * i + 3]
-                    };
-                    let (cx, cy, cz) = (cam(0), cam(1), cam(2));
+                    let (r, x, [cx, cy, cz]) = self.point(&p, b, u, v, depth[row * w + u].to_f64());
                     let clamped = cz < MIN_PROJECTED_DEPTH;
                     let z = if clamped { MIN_PROJECTED_DEPTH } else { cz };
                     let (gx, gy) = (
