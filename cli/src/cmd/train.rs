@@ -83,6 +83,9 @@ pub struct Args {
     /// Train without the explainability-mask decoder (E = 1, no mask loss).
     #[arg(long)]
     pub no_mask: bool,
+    /// Loss scales, finest first (1-4; the spec uses all 4, fewer drops the coarsest).
+    #[arg(long, value_name = "N")]
+    pub loss_scales: Option<usize>,
     /// Write a checkpoint every N steps (0 = only at the end).
     #[arg(long, value_name = "N")]
     pub checkpoint_every: Option<u64>,
@@ -142,6 +145,7 @@ impl Args {
             || self.pose_width_mult.is_some()
             || self.depth_arch.is_some()
             || self.no_mask
+            || self.loss_scales.is_some()
             || self.checkpoint_every.is_some()
             || self.validate_every.is_some()
             || self.validation_seq.is_some()
@@ -202,6 +206,9 @@ impl Args {
         }
         if self.no_mask {
             c.model.pose.mask = false;
+        }
+        if let Some(v) = self.loss_scales {
+            c.loss.scales = v;
         }
         if let Some(v) = self.checkpoint_every {
             c.checkpoint_every = v;

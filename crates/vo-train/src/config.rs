@@ -294,6 +294,13 @@ impl TrainConfig {
         {
             return bad(format!("loss weights must be finite and ≥ 0, got {w:?}"));
         }
+        if !(1..=crate::losses::DEFAULT_LOSS_SCALES).contains(&w.scales) {
+            return bad(format!(
+                "loss.scales must be 1 to {}, got {}",
+                crate::losses::DEFAULT_LOSS_SCALES,
+                w.scales
+            ));
+        }
         if self.model.depth.width_mult <= 0.0 || self.model.pose.width_mult <= 0.0 {
             return bad("width multipliers must be > 0".into());
         }
@@ -398,6 +405,28 @@ mod tests {
             err.contains("unknown preset 'huge'") && err.contains("paper-resnet"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn loss_scales_default_to_four_and_are_checked() {
+        let paper = TrainConfig::preset("paper").unwrap();
+        assert_eq!(paper.loss.scales, 4);
+        // A config.json written before the field existed still loads, with the spec's 4 scales.
+        let mut v: serde_json::Value = serde_json::from_str(&paper.to_json()).unwrap();
+        v["loss"].as_object_mut().unwrap().remove("scales");
+        let old: TrainConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(old, paper);
+        for bad in [0, 5] {
+            let err =
+                TrainConfig::from_json_str(&format!(r#"{{"loss": {{"scales": {bad}}}}}"#), "paper")
+                    .and_then(|c| c.validate().map(|_| c))
+                    .unwrap_err()
+                    .to_string();
+            assert!(
+                err.contains(&format!("loss.scales must be 1 to 4, got {bad}")),
+                "{err}"
+            );
+        }
     }
 
     #[test]

@@ -43,6 +43,17 @@ pub struct LossWeights {
     pub smoothness: f64,
     /// λ_e: mask regularisation BCE(E, 1).
     pub mask: f64,
+    /// At most this many loss scales, finest first (PROTOCOLS.md §5: all 4; fewer drops the
+    /// coarsest, whose 1/8-size images are a few pixels tall at small input sizes).
+    #[serde(default = "default_scales")]
+    pub scales: usize,
+}
+
+/// The spec's four loss scales (1, 1/2, 1/4, 1/8); configs written before the field load as this.
+pub const DEFAULT_LOSS_SCALES: usize = 4;
+
+fn default_scales() -> usize {
+    DEFAULT_LOSS_SCALES
 }
 
 impl Default for LossWeights {
@@ -52,6 +63,7 @@ impl Default for LossWeights {
             ssim: 0.85,
             smoothness: 0.1,
             mask: 0.1,
+            scales: DEFAULT_LOSS_SCALES,
         }
     }
 }
@@ -418,8 +430,13 @@ pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Resu
             )));
         }
     }
+    if weights.scales == 0 {
+        return Err(LossError::Shape(
+            "loss.scales is 0: at least one scale is needed".into(),
+        ));
+    }
     let mut acc = LossAccumulator::new(weights, inp.target.dtype(), inp.target.device())?;
-    for (s, disp) in inp.disparities.iter().enumerate() {
+    for (s, disp) in inp.disparities.iter().take(weights.scales).enumerate() {
         let (_, _, h, w) = disp.dims4()?;
         let target = area_resize(inp.target, h, w)?;
         let k = intrinsics_at_scale(inp.intrinsics, s)?;
@@ -796,6 +813,46 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("2 sources but 1 poses"), "{err}");
+    }
+
+    #[test]
+    fn loss_scales_drop_the_coarsest_scales() {
+        let mut rng = Pcg32::new(8, 0);
+        let target = rand_t(&mut rng, &[1, 3, 8, 12], -1.0, 1.0);
+        let sources = vec![rand_t(&mut rng, &[1, 3, 8, 12], -1.0, 1.0)];
+        let disps = vec![
+            rand_t(&mut rng, &[1, 1, 8, 12], 0.3, 0.6),
+            rand_t(&mut rng, &[1, 1, 4, 6], 0.3, 0.6),
+        ];
+        let poses = vec![eye4(1)];
+        let k = kmat(1, 12.0, 8.0);
+        let run = |scales: usize, disparities: &[Tensor]| {
+            multiscale_loss(
+                LossWeights {
+                    scales,
+                    ..LossWeights::default()
+                },
+                &MultiScaleInputs {
+                    target: &target,
+                    sources: &sources,
+                    intrinsics: &k,
+                    disparities,
+                    t_tgt_to_src: &poses,
+                    masks: None,
+                },
+            )
+        };
+        let one = run(1, &disps).unwrap().values().unwrap();
+        let finest_only = run(4, &disps[..1]).unwrap().values().unwrap();
+        let both = run(2, &disps).unwrap().values().unwrap();
+        assert_eq!(one, finest_only);
+        assert!(both.total > one.total + 1e-6, "{both:?} vs {one:?}");
+        // More scales than the network gives: all of them.
+        assert_eq!(run(4, &disps).unwrap().values().unwrap(), both);
+        let err = run(0, &disps)
+            .expect_err("0 scales is an error")
+            .to_string();
+        assert!(err.contains("loss.scales is 0"), "{err}");
     }
 
     #[test]

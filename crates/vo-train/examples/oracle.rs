@@ -1,0 +1,300 @@
+//! Diagnostic: is the photometric objective lowest at the ground truth on a synthetic world?
+//!
+//! For targets of one sequence it warps the neighbours with (a) the GT depth and GT motion,
+//! (b) perturbations of them, and (c) a trained model's depth and motion, and prints the mean
+//! full-resolution photometric loss (λ_ph·L1 + λ_d·DSSIM, no mask) of each. If a trained model
+//! scores below the ground truth the objective, not the optimiser, limits what it can learn.
+//!
+//! `cargo run --release -p vo-train --example oracle -- SYNTH_DIR SEQ HEIGHT WIDTH [RUN_DIR]`
+//!
+//! Every 7th target is used (`ORACLE_STRIDE=N` to change); `ORACLE_VERBOSE=1` prints each
+//! target's GT and predicted motion (the model's translation divided by its fitted scale).
+
+use candle_core::{DType, Device, Tensor};
+use nalgebra::{Matrix4, Vector3};
+use std::path::{Path, PathBuf};
+use vo_data::image_io::read_depth_png;
+use vo_data::odometry::OdometrySequence;
+use vo_models::reestimation::{compositional_reestimation_with, ReestimationOptions};
+use vo_train::inference::{image_tensor, load_model, LoadedModel};
+use vo_train::losses::{masked_dssim, photometric_l1};
+
+type Res<T> = Result<T, Box<dyn std::error::Error>>;
+
+fn mat_tensor(m: &Matrix4<f64>, dev: &Device) -> Res<Tensor> {
+    let v: Vec<f32> = (0..16).map(|i| m[(i / 4, i % 4)] as f32).collect();
+    Ok(Tensor::from_vec(v, (1, 4, 4), dev)?)
+}
+
+fn pose_of(p: &[f64; 12]) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    for r in 0..3 {
+        for c in 0..4 {
+            m[(r, c)] = p[r * 4 + c];
+        }
+    }
+    m
+}
+
+fn rot(axis: Vector3<f64>, deg: f64) -> Matrix4<f64> {
+    let r = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(axis),
+        deg.to_radians(),
+    );
+    r.to_homogeneous()
+}
+
+/// Loss of warping `sources` into `target` with depth `depth` [1,1,h,w] and `t_tgt_to_src`.
+fn loss(
+    target: &Tensor,
+    sources: &[Tensor],
+    depth: &Tensor,
+    t: &[Matrix4<f64>],
+    k: &Tensor,
+) -> Res<f64> {
+    let mut total = 0.0;
+    for (src, m) in sources.iter().zip(t) {
+        let out = vo_geometry::warp::inverse_warp(src, depth, &mat_tensor(m, src.device())?, k)?;
+        let l1 = photometric_l1(target, &out.warped, &out.valid, None)?.to_scalar::<f32>()? as f64;
+        let ds = masked_dssim(target, &out.warped, &out.valid, None)?.to_scalar::<f32>()? as f64;
+        total += 0.15 * l1 + 0.85 * ds;
+    }
+    Ok(total)
+}
+
+fn main() -> Res<()> {
+    let args: Vec<String> = std::env::args().collect();
+    if args.len() < 5 {
+        return Err("usage: oracle SYNTH_DIR SEQ HEIGHT WIDTH [RUN_DIR]".into());
+    }
+    let root = PathBuf::from(&args[1]).join("odometry");
+    let seq = OdometrySequence::open(&root, &args[2])?;
+    let (h, w): (usize, usize) = (args[3].parse()?, args[4].parse()?);
+    let dev = Device::Cpu;
+    let model: Option<LoadedModel> = match args.get(5) {
+        Some(p) => Some(load_model(Path::new(p), &dev)?),
+        None => None,
+    };
+    let gt: Vec<Matrix4<f64>> = seq
+        .gt_poses()
+        .ok_or("no GT poses")?
+        .iter()
+        .map(pose_of)
+        .collect();
+    let p2 = seq.calib().projection(2).ok_or("no P2")?;
+    // cam0 → cam2: x_cam2 = x_cam0 + P2[3]/fx.
+    let mut c02 = Matrix4::identity();
+    c02[(0, 3)] = p2[3] / p2[0];
+    let img0 = seq.load_image(0)?;
+    let k_full = seq.intrinsics();
+    let kk = k_full.scaled(w as f64 / img0.width as f64, h as f64 / img0.height as f64);
+    let k = kk.to_tensor(&dev)?.unsqueeze(0)?.to_dtype(DType::F32)?;
+    let depth_dir = root.join("sequences").join(&args[2]).join("depth_2");
+
+    let variants = [
+        "GT depth, GT motion",
+        "GT depth, identity motion",
+        "GT depth, translation x0.8",
+        "GT depth, translation x1.2",
+        "GT depth, yaw +0.2 deg",
+        "GT depth, pitch +0.2 deg",
+        "GT motion, depth x0.8",
+        "GT motion, constant depth 15 m",
+        "model depth, model motion (final step)",
+        "model depth, model motion (step 1)",
+        "model depth, GT motion at model scale",
+        "GT depth, model motion at GT scale",
+    ];
+    let mut sums = vec![0.0f64; variants.len()];
+    let mut counts = vec![0usize; variants.len()];
+    let mut depth_err = (0.0f64, 0usize);
+    let n = seq.len();
+    if n < 3 || gt.len() != n {
+        return Err(format!("sequence {} needs ≥ 3 frames with GT poses", args[2]).into());
+    }
+    for t in (1..n - 1).step_by(
+        std::env::var("ORACLE_STRIDE")
+            .ok()
+            .and_then(|s| s.parse::<usize>().ok().filter(|&k| k > 0))
+            .unwrap_or(7),
+    ) {
+        let tgt = image_tensor(&seq.load_image(t)?, h, w, &dev)?;
+        let srcs = [
+            image_tensor(&seq.load_image(t - 1)?, h, w, &dev)?,
+            image_tensor(&seq.load_image(t + 1)?, h, w, &dev)?,
+        ];
+        let d = read_depth_png(&depth_dir.join(format!("{t:06}.png")))?;
+        // Nearest sample at each output pixel's centre; sky (0) is far away.
+        let mut dv = vec![0f32; h * w];
+        for y in 0..h {
+            for x in 0..w {
+                let sy =
+                    (((y as f64 + 0.5) * d.height as f64 / h as f64) as usize).min(d.height - 1);
+                let sx = (((x as f64 + 0.5) * d.width as f64 / w as f64) as usize).min(d.width - 1);
+                let v = d.get(sy, sx);
+                dv[y * w + x] = if v > 0.0 { v } else { 1.0e4 };
+            }
+        }
+        let gt_depth = Tensor::from_vec(dv.clone(), (1, 1, h, w), &dev)?;
+        let c20 = c02.try_inverse().ok_or("singular cam0 → cam2 transform")?;
+        let mut t_gt: Vec<Matrix4<f64>> = Vec::with_capacity(2);
+        for s in [t - 1, t + 1] {
+            let g_s_inv = gt[s]
+                .try_inverse()
+                .ok_or_else(|| format!("GT pose {s} is singular"))?;
+            t_gt.push(c02 * g_s_inv * gt[t] * c20);
+        }
+        let scale_t = |f: f64| -> Vec<Matrix4<f64>> {
+            t_gt.iter()
+                .map(|m| {
+                    let mut m = *m;
+                    for r in 0..3 {
+                        m[(r, 3)] *= f;
+                    }
+                    m
+                })
+                .collect()
+        };
+        let pre = |r: Matrix4<f64>| -> Vec<Matrix4<f64>> { t_gt.iter().map(|m| r * m).collect() };
+        let ident = vec![Matrix4::identity(); 2];
+        let mut vals: Vec<Option<f64>> = vec![
+            Some(loss(&tgt, &srcs, &gt_depth, &t_gt, &k)?),
+            Some(loss(&tgt, &srcs, &gt_depth, &ident, &k)?),
+            Some(loss(&tgt, &srcs, &gt_depth, &scale_t(0.8), &k)?),
+            Some(loss(&tgt, &srcs, &gt_depth, &scale_t(1.2), &k)?),
+            Some(loss(
+                &tgt,
+                &srcs,
+                &gt_depth,
+                &pre(rot(Vector3::y(), 0.2)),
+                &k,
+            )?),
+            Some(loss(
+                &tgt,
+                &srcs,
+                &gt_depth,
+                &pre(rot(Vector3::x(), 0.2)),
+                &k,
+            )?),
+            Some(loss(&tgt, &srcs, &gt_depth.affine(0.8, 0.0)?, &t_gt, &k)?),
+            Some(loss(
+                &tgt,
+                &srcs,
+                &gt_depth.ones_like()?.affine(15.0, 0.0)?,
+                &t_gt,
+                &k,
+            )?),
+            None,
+            None,
+            None,
+            None,
+        ];
+        if let Some(m) = &model {
+            let depth = m.model.depth.forward(&tgt, false)?.depth(0)?;
+            let out = compositional_reestimation_with(
+                &m.model.pose,
+                &tgt,
+                &srcs,
+                &depth,
+                &k,
+                2,
+                ReestimationOptions::POSES_ONLY,
+            )?;
+            let mats = |step: usize| -> Res<Vec<Matrix4<f64>>> {
+                out.t_tgt_to_src[step]
+                    .iter()
+                    .map(|x| {
+                        let v = x.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+                        Ok(Matrix4::from_fn(|r, c| v[0][r][c]))
+                    })
+                    .collect()
+            };
+            let last = mats(out.t_tgt_to_src.len() - 1)?;
+            let first = mats(0)?;
+            // Model depth scale relative to GT (median ratio over non-sky pixels).
+            let md: Vec<f32> = depth.flatten_all()?.to_vec1()?;
+            let mut ratios: Vec<f64> = md
+                .iter()
+                .zip(&dv)
+                .filter(|(_, g)| **g < 1.0e3)
+                .map(|(m, g)| *g as f64 / *m as f64)
+                .collect();
+            ratios.sort_by(|a, b| a.total_cmp(b));
+            let s_d = *ratios
+                .get(ratios.len() / 2)
+                .ok_or("target has no GT depth")?;
+            let mut abs_rel = 0.0;
+            let mut cnt = 0;
+            for (m, g) in md.iter().zip(&dv) {
+                if *g < 80.0 && *g > 1e-3 {
+                    abs_rel += ((*m as f64 * s_d) - *g as f64).abs() / *g as f64;
+                    cnt += 1;
+                }
+            }
+            if cnt > 0 {
+                depth_err.0 += abs_rel / cnt as f64;
+                depth_err.1 += 1;
+            }
+            let gt_norm: f64 = t_gt.iter().map(|m| m.fixed_view::<3, 1>(0, 3).norm()).sum();
+            let md_norm: f64 = last.iter().map(|m| m.fixed_view::<3, 1>(0, 3).norm()).sum();
+            let s_t = if gt_norm > 1e-6 {
+                md_norm / gt_norm
+            } else {
+                1.0
+            };
+            if std::env::var("ORACLE_VERBOSE").is_ok() {
+                for (g, m) in t_gt.iter().zip(&last) {
+                    let ga =
+                        nalgebra::Rotation3::from_matrix(&g.fixed_view::<3, 3>(0, 0).into_owned())
+                            .scaled_axis();
+                    let ma =
+                        nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned())
+                            .scaled_axis();
+                    println!(
+                        "t={t} gt t=({:+.3},{:+.3},{:+.3}) r=({:+.4},{:+.4},{:+.4})  model t=({:+.3},{:+.3},{:+.3})x{:.2} r=({:+.4},{:+.4},{:+.4})",
+                        g[(0, 3)], g[(1, 3)], g[(2, 3)], ga[0], ga[1], ga[2],
+                        m[(0, 3)] / s_t, m[(1, 3)] / s_t, m[(2, 3)] / s_t, s_t, ma[0], ma[1], ma[2]
+                    );
+                }
+            }
+            vals[8] = Some(loss(&tgt, &srcs, &depth, &last, &k)?);
+            vals[9] = Some(loss(&tgt, &srcs, &depth, &first, &k)?);
+            vals[10] = Some(loss(&tgt, &srcs, &depth, &scale_t(s_t), &k)?);
+            let inv = if md_norm > 1e-9 {
+                gt_norm / md_norm
+            } else {
+                1.0
+            };
+            let scaled: Vec<Matrix4<f64>> = last
+                .iter()
+                .map(|m| {
+                    let mut m = *m;
+                    for r in 0..3 {
+                        m[(r, 3)] *= inv;
+                    }
+                    m
+                })
+                .collect();
+            vals[11] = Some(loss(&tgt, &srcs, &gt_depth, &scaled, &k)?);
+        }
+        for (i, v) in vals.iter().enumerate() {
+            if let Some(v) = v {
+                sums[i] += v;
+                counts[i] += 1;
+            }
+        }
+    }
+    println!("sequence {} at {h}x{w}, {} targets", args[2], counts[0]);
+    for (i, name) in variants.iter().enumerate() {
+        if counts[i] > 0 {
+            println!("  {:<42} {:.5}", name, sums[i] / counts[i] as f64);
+        }
+    }
+    if depth_err.1 > 0 {
+        println!(
+            "  model depth abs_rel vs dense GT (median-scaled, <80 m): {:.4}",
+            depth_err.0 / depth_err.1 as f64
+        );
+    }
+    Ok(())
+}
