@@ -11,7 +11,7 @@ use vo_data::loader::{LoaderConfig, StaticRemoval};
 use vo_models::{DepthArch, DepthNetConfig, PoseNetConfig, VoModelConfig};
 
 use crate::amsgrad::AmsGradConfig;
-use crate::losses::LossWeights;
+use crate::losses::{LossWeights, DEFAULT_LOSS_SCALES};
 
 /// Errors of configuration files and presets.
 #[derive(Debug, thiserror::Error)]
@@ -129,6 +129,15 @@ pub const TINY_STEPS: u64 = 6000;
 /// at the start instead of the 0.1–0.2 that a zero bias gives a 1/8-width DispNet.
 pub const TINY_DISP_BIAS_INIT: f64 = -4.0;
 
+/// The tiny preset's loss scales: 32×104 and 16×52. The paper's coarsest loss image is 16×52
+/// (1/8 of 128×416); at 32×104 the spec's 1/4 and 1/8 scales are 8×26 and 4×13 images whose
+/// terms are mostly border, and with them the disparity often collapses to a constant.
+pub const TINY_LOSS_SCALES: usize = 2;
+
+/// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
+/// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
+pub const TINY_LR: f64 = 5e-4;
+
 fn kitti_train_sequences() -> Vec<String> {
     (0..=8).map(|i| format!("{i:02}")).collect()
 }
@@ -195,6 +204,8 @@ impl TrainConfig {
                 c.model.depth.width_mult = 0.125;
                 c.model.pose.width_mult = 0.25;
                 c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
+                c.loss.scales = TINY_LOSS_SCALES;
+                c.optimizer.lr = TINY_LR;
                 c.loader.height = 32;
                 c.loader.width = 104;
                 c.loader.prefetch = 2;
@@ -294,11 +305,10 @@ impl TrainConfig {
         {
             return bad(format!("loss weights must be finite and ≥ 0, got {w:?}"));
         }
-        if !(1..=crate::losses::DEFAULT_LOSS_SCALES).contains(&w.scales) {
+        if !(1..=DEFAULT_LOSS_SCALES).contains(&w.scales) {
             return bad(format!(
                 "loss.scales must be 1 to {}, got {}",
-                crate::losses::DEFAULT_LOSS_SCALES,
-                w.scales
+                DEFAULT_LOSS_SCALES, w.scales
             ));
         }
         if self.model.depth.width_mult <= 0.0 || self.model.pose.width_mult <= 0.0 {
@@ -386,6 +396,8 @@ mod tests {
         let tiny = TrainConfig::preset("tiny").unwrap();
         assert_eq!(tiny.model.depth.disp_bias_init, TINY_DISP_BIAS_INIT);
         assert!(tiny.to_json().contains("\"disp_bias_init\": -4.0"));
+        assert_eq!((tiny.loss.scales, tiny.optimizer.lr), (2, 5e-4));
+        assert!(tiny.to_json().contains("\"scales\": 2"));
         let c =
             TrainConfig::from_json_str(r#"{"model": {"depth": {"disp_bias_init": -2}}}"#, "tiny")
                 .unwrap();
@@ -410,7 +422,7 @@ mod tests {
     #[test]
     fn loss_scales_default_to_four_and_are_checked() {
         let paper = TrainConfig::preset("paper").unwrap();
-        assert_eq!(paper.loss.scales, 4);
+        assert_eq!(paper.loss.scales, DEFAULT_LOSS_SCALES);
         // A config.json written before the field existed still loads, with the spec's 4 scales.
         let mut v: serde_json::Value = serde_json::from_str(&paper.to_json()).unwrap();
         v["loss"].as_object_mut().unwrap().remove("scales");
