@@ -52,6 +52,9 @@ pub struct DepthNetConfig {
     /// maximum and depth collapses onto its 0.1 floor.
     #[serde(default)]
     pub disp_bias_init: f64,
+    /// No layer gets fewer channels than this (default 4, the built-in floor).
+    #[serde(default = "crate::layers::default_min_channels")]
+    pub min_channels: usize,
 }
 
 impl Default for DepthNetConfig {
@@ -60,6 +63,7 @@ impl Default for DepthNetConfig {
             arch: DepthArch::DispNet,
             width_mult: 1.0,
             disp_bias_init: 0.0,
+            min_channels: crate::layers::MIN_CHANNELS,
         }
     }
 }
@@ -82,6 +86,7 @@ impl DepthNet {
                     width_mult: cfg.width_mult,
                     in_channels: 3,
                     disp_bias_init: cfg.disp_bias_init,
+                    min_channels: cfg.min_channels,
                 },
                 vb,
             )?),
@@ -90,6 +95,7 @@ impl DepthNet {
                     width_mult: cfg.width_mult,
                     in_channels: 3,
                     disp_bias_init: cfg.disp_bias_init,
+                    min_channels: cfg.min_channels,
                 },
                 vb,
             )?),
@@ -140,6 +146,7 @@ mod tests {
                     arch,
                     width_mult: 0.0625,
                     disp_bias_init: 0.0,
+                    min_channels: 4,
                 },
                 vb,
             )

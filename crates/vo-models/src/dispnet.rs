@@ -36,6 +36,10 @@ pub struct DispNetConfig {
     /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
     #[serde(default)]
     pub disp_bias_init: f64,
+    /// No layer gets fewer channels than this (the built-in floor is 4): at small width
+    /// multipliers 4-channel decoder layers can all die (ReLU), leaving a constant disparity.
+    #[serde(default = "crate::layers::default_min_channels")]
+    pub min_channels: usize,
 }
 
 impl Default for DispNetConfig {
@@ -44,6 +48,7 @@ impl Default for DispNetConfig {
             width_mult: 1.0,
             in_channels: 3,
             disp_bias_init: 0.0,
+            min_channels: crate::layers::MIN_CHANNELS,
         }
     }
 }
@@ -67,7 +72,7 @@ impl DispNet {
                 "DispNet in_channels must be at least 1".into(),
             ));
         }
-        let ch = |c| scaled_channels(c, cfg.width_mult);
+        let ch = |c| scaled_channels(c, cfg.width_mult).max(cfg.min_channels);
         let mut encoder = Vec::with_capacity(7);
         let mut c_in = cfg.in_channels;
         let mut enc_ch = Vec::with_capacity(7);
@@ -270,6 +275,56 @@ mod tests {
         // sigmoid(-4)·10 + 0.01 ≈ 0.19, far below the zero-bias start (≥ 5).
         assert!(zero > 4.0, "zero-bias start {zero}");
         assert!(low < 0.6, "bias −4 start {low}");
+    }
+
+    #[test]
+    fn min_channels_widens_only_the_thin_layers() {
+        let dev = Device::Cpu;
+        let shapes = |min_channels: usize| {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 0, DType::F32, &dev);
+            let cfg = DispNetConfig {
+                width_mult: 0.125,
+                min_channels,
+                ..Default::default()
+            };
+            let net = DispNet::new(&cfg, vb).unwrap();
+            let x = rand_tensor(&[1, 3, 32, 64], 1, &dev)
+                .to_dtype(DType::F32)
+                .unwrap();
+            assert_eq!(net.forward(&x).unwrap().disparities.len(), 4);
+            let d = vm.data().lock().unwrap();
+            [
+                "enc1a.weight",
+                "iconv1.weight",
+                "iconv2.weight",
+                "enc7b.weight",
+            ]
+            .map(|n| d[n].as_tensor().dims().to_vec())
+        };
+        // 1/8 of 32 and 16 channels is 4 and 2, floored at 4; enc7b's 64 is untouched.
+        assert_eq!(
+            shapes(4),
+            [
+                vec![4, 3, 7, 7],
+                vec![4, 5, 3, 3],
+                vec![4, 9, 3, 3],
+                vec![64, 64, 3, 3]
+            ]
+        );
+        // iconv1 takes its deconv (8) and the upsampled disparity (1); iconv2 also enc1 (8).
+        assert_eq!(
+            shapes(8),
+            [
+                vec![8, 3, 7, 7],
+                vec![8, 9, 3, 3],
+                vec![8, 17, 3, 3],
+                vec![64, 64, 3, 3]
+            ]
+        );
+        let old: DispNetConfig =
+            serde_json::from_str(r#"{"width_mult": 0.125, "in_channels": 3}"#).unwrap();
+        assert_eq!(old.min_channels, 4);
     }
 
     #[test]

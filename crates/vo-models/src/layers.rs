@@ -10,7 +10,15 @@ use crate::ops;
 
 /// Channel count scaled by `width_mult`: `max(4, round(c · m))` (exact at m = 1).
 pub fn scaled_channels(c: usize, width_mult: f64) -> usize {
-    ((c as f64 * width_mult).round() as usize).max(4)
+    ((c as f64 * width_mult).round() as usize).max(MIN_CHANNELS)
+}
+
+/// The fewest channels `scaled_channels` gives a layer.
+pub const MIN_CHANNELS: usize = 4;
+
+/// `min_channels` of a depth config written before the field existed: the built-in floor.
+pub fn default_min_channels() -> usize {
+    MIN_CHANNELS
 }
 
 /// Checks a width multiplier (finite and positive).

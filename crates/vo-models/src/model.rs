@@ -130,6 +130,7 @@ mod tests {
                 arch: DepthArch::DispNet,
                 width_mult: 0.0625,
                 disp_bias_init: 0.0,
+                min_channels: 4,
             },
             pose: PoseNetConfig {
                 num_frames: 3,

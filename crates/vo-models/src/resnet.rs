@@ -31,6 +31,10 @@ pub struct ResNetDepthConfig {
     /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
     #[serde(default)]
     pub disp_bias_init: f64,
+    /// No layer gets fewer channels than this (the built-in floor is 4): at small width
+    /// multipliers 4-channel decoder layers can all die (ReLU), leaving a constant disparity.
+    #[serde(default = "crate::layers::default_min_channels")]
+    pub min_channels: usize,
 }
 
 impl Default for ResNetDepthConfig {
@@ -39,6 +43,7 @@ impl Default for ResNetDepthConfig {
             width_mult: 1.0,
             in_channels: 3,
             disp_bias_init: 0.0,
+            min_channels: crate::layers::MIN_CHANNELS,
         }
     }
 }
@@ -91,7 +96,7 @@ impl ResNet50Depth {
                 "ResNet50 in_channels must be at least 1".into(),
             ));
         }
-        let ch = |c| scaled_channels(c, cfg.width_mult);
+        let ch = |c| scaled_channels(c, cfg.width_mult).max(cfg.min_channels);
         let c1 = ch(64);
         let conv1 = ConvBn::new(vb.pp("conv1"), cfg.in_channels, c1, 7, 2, true)?;
         // Skip channels: conv1, pool1, then each block's output.

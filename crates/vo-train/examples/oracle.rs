@@ -213,6 +213,18 @@ fn main() -> Res<()> {
             let first = mats(0)?;
             // Model depth scale relative to GT (median ratio over non-sky pixels).
             let md: Vec<f32> = depth.flatten_all()?.to_vec1()?;
+            if std::env::var("ORACLE_VERBOSE").is_ok() {
+                let disp: Vec<f64> = md.iter().map(|d| 1.0 / *d as f64).collect();
+                let mean = disp.iter().sum::<f64>() / disp.len() as f64;
+                let var = disp.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / disp.len() as f64;
+                let (lo, hi) = disp
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |a, &x| (a.0.min(x), a.1.max(x)));
+                println!(
+                    "t={t} disparity mean {mean:.4} cv {:.4} min {lo:.4} max {hi:.4}",
+                    var.sqrt() / mean
+                );
+            }
             let mut ratios: Vec<f64> = md
                 .iter()
                 .zip(&dv)

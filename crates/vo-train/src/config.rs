@@ -152,6 +152,7 @@ impl TrainConfig {
                     arch: DepthArch::DispNet,
                     width_mult: 1.0,
                     disp_bias_init: 0.0,
+                    min_channels: vo_models::layers::MIN_CHANNELS,
                 },
                 pose: PoseNetConfig {
                     num_frames: 3,
