@@ -14,7 +14,9 @@ use crate::config::TrainConfig;
 use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
 use crate::trainer::{Result, TrainError, TrainState, Trainer};
-use crate::validation::{check_validation_data, validate, ValidationResult};
+use crate::validation::{
+    check_validation_data, disparity_collapse_warning, validate, ValidationResult,
+};
 
 /// Where a run starts from.
 #[derive(Debug, Clone)]
@@ -206,6 +208,10 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
                 v.ate.std.unwrap_or(f64::NAN)
             ));
             validation = Some(v);
+            if let Some(w) = disparity_collapse_warning(&trainer, &batch.target)? {
+                // On stderr even with --quiet: this is a failure of the run, not progress.
+                pb.suspend(|| eprintln!("step {step}: {w}"));
+            }
         }
     }
     pb.finish_and_clear();

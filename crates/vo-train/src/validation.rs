@@ -253,9 +253,55 @@ fn seq_height(seq: &OdometrySequence) -> Result<usize> {
     Ok(vo_data::image_io::image_size(&seq.image_path(0))?.1)
 }
 
+/// Below this coefficient of variation a disparity map counts as collapsed to a constant: the
+/// collapsed tiny runs measured ≤ 0.001, healthy ones 0.36–0.85 after 2000 steps, and a fresh
+/// tiny network starts near 0.017.
+pub const COLLAPSED_DISPARITY_CV: f64 = 0.003;
+
+/// Mean over the batch of each `[B, 1, H, W]` disparity map's std / mean (its relative spread).
+pub fn disparity_spread(disp: &Tensor) -> Result<f64> {
+    let (b, _, _, _) = disp.dims4()?;
+    let flat = disp.to_dtype(DType::F64)?.flatten_from(1)?;
+    let mean = flat.mean_keepdim(1)?;
+    let std = flat.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?.sqrt()?;
+    let cv: Vec<f64> = (std / mean)?.flatten_all()?.to_vec1()?;
+    Ok(cv.iter().sum::<f64>() / b.max(1) as f64)
+}
+
+/// The warning to print when the depth network's finest disparity on `target` (`[B, 3, H, W]`)
+/// has collapsed to a constant map, or `None` while it still varies.
+pub fn disparity_collapse_warning(trainer: &Trainer, target: &Tensor) -> Result<Option<String>> {
+    let disp = trainer.model().depth.forward(target, false)?;
+    let cv = disparity_spread(&disp.disparities[0])?;
+    Ok((cv < COLLAPSED_DISPARITY_CV).then(|| {
+        format!(
+            "warning: the disparity has collapsed to a constant map (relative spread {cv:.4} < \
+             {COLLAPSED_DISPARITY_CV}); depth and poses will not improve. Thin networks do this \
+             when every channel of a decoder layer dies: raise model.depth.min_channels, lower \
+             --lr, or use fewer --loss-scales at small sizes (README, results)"
+        )
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn disparity_spread_is_zero_only_for_constant_maps() {
+        let dev = candle_core::Device::Cpu;
+        let flat = Tensor::full(0.22f32, (2, 1, 4, 6), &dev).unwrap();
+        assert!(disparity_spread(&flat).unwrap().abs() < 1e-9);
+        // Half the pixels at 0.1, half at 0.3: std 0.1 over mean 0.2.
+        let v: Vec<f32> = (0..24)
+            .map(|i| if i % 2 == 0 { 0.1 } else { 0.3 })
+            .collect();
+        let two = Tensor::from_vec(v, (1, 1, 4, 6), &dev).unwrap();
+        assert!((disparity_spread(&two).unwrap() - 0.5).abs() < 1e-6);
+        let both = Tensor::cat(&[flat.narrow(0, 0, 1).unwrap(), two], 0).unwrap();
+        assert!((disparity_spread(&both).unwrap() - 0.25).abs() < 1e-6);
+        assert!(disparity_spread(&Tensor::zeros((3, 4), DType::F32, &dev).unwrap()).is_err());
+    }
 
     #[test]
     fn window_starts_cover_or_subsample() {
