@@ -271,8 +271,12 @@ pub fn disparity_spread(disp: &Tensor) -> Result<f64> {
 /// The warning to print when the depth network's finest disparity on `target` (`[B, 3, H, W]`)
 /// has collapsed to a constant map, or `None` while it still varies.
 pub fn disparity_collapse_warning(trainer: &Trainer, target: &Tensor) -> Result<Option<String>> {
-    let disp = trainer.model().depth.forward(target, false)?;
-    let cv = disparity_spread(&disp.disparities[0])?;
+    let out = trainer.model().depth.forward(target, false)?;
+    let finest = out
+        .disparities
+        .first()
+        .ok_or_else(|| vinvalid("the depth network returned no disparity".into()))?;
+    let cv = disparity_spread(finest)?;
     Ok((cv < COLLAPSED_DISPARITY_CV).then(|| {
         format!(
             "warning: the disparity has collapsed to a constant map (relative spread {cv:.4} < \
@@ -317,6 +321,33 @@ mod world_tests {
     use super::*;
     use crate::run::tests::{tiny_config, tiny_world};
     use candle_core::Device;
+
+    #[test]
+    fn collapse_warning_fires_only_on_a_constant_disparity() {
+        let t = Trainer::new(tiny_config(1), Device::Cpu).unwrap();
+        let seq = OdometrySequence::open(tiny_world(), "00").unwrap();
+        let img =
+            crate::inference::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu)
+                .unwrap();
+        assert_eq!(disparity_collapse_warning(&t, &img).unwrap(), None);
+        // Dead last decoder layer: the finest head sees only zeros and outputs its bias everywhere.
+        {
+            let vars = t.varmap().data().lock().unwrap();
+            for name in ["depth.iconv1.weight", "depth.iconv1.bias"] {
+                let v = vars
+                    .get(name)
+                    .unwrap_or_else(|| panic!("no variable {name}"));
+                v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+            }
+        }
+        let w = disparity_collapse_warning(&t, &img)
+            .unwrap()
+            .expect("a warning");
+        assert!(
+            w.contains("collapsed to a constant map") && w.contains("min_channels"),
+            "{w}"
+        );
+    }
 
     #[test]
     fn chained_and_native_validation_on_the_tiny_world() {
