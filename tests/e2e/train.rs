@@ -46,6 +46,8 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
         "3",
         "--validation-windows",
         "3",
+        "--loss-scales",
+        "3",
         "--quiet",
     ]);
     assert!(
@@ -54,6 +56,8 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
         stderr(&o),
         stdout(&o)
     );
+    // A fresh network's disparity varies: no collapse warning at the validation.
+    assert!(!stderr(&o).contains("collapsed"), "{}", stderr(&o));
     let out = stdout(&o);
     assert!(out.contains("final loss: total"), "{out}");
     assert!(
@@ -66,6 +70,7 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
     assert_eq!(config["preset"], "tiny");
     assert_eq!(config["steps"], 3);
     assert_eq!(config["loader"]["height"], 32);
+    assert_eq!(config["loss"]["scales"], 3);
 
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let lines: Vec<&str> = metrics.lines().collect();

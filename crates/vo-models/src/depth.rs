@@ -127,10 +127,11 @@ mod tests {
         let s = serde_json::to_string(&DepthNetConfig::default()).unwrap();
         assert_eq!(
             s,
-            r#"{"arch":"dispnet","width_mult":1.0,"disp_bias_init":0.0}"#
+            r#"{"arch":"dispnet","width_mult":1.0,"disp_bias_init":0.0,"min_channels":4}"#
         );
-        // Configs written before the field existed still load, with the published init.
-        assert_eq!(cfg.disp_bias_init, 0.0);
+        // Configs written before the fields existed still load, with the published init and
+        // the built-in channel floor.
+        assert_eq!((cfg.disp_bias_init, cfg.min_channels), (0.0, 4));
         let e = serde_json::from_str::<DepthNetConfig>(r#"{"arch":"vgg","width_mult":1}"#)
             .unwrap_err()
             .to_string();
