@@ -183,3 +183,65 @@ fn bad_config_file_and_flags_are_clear_errors() {
         "a failed start must not leave a run directory"
     );
 }
+
+#[test]
+fn lr_schedule_moves_the_logged_rate_and_bad_schedules_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tiny_world(tmp.path());
+    let run = tmp.path().join("run");
+    let o = run_vo(&[
+        "train",
+        "--data",
+        &world,
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--lr",
+        "1e-3",
+        "--lr-schedule",
+        "cosine:0:0.1",
+        "--out",
+        run.to_str().unwrap(),
+        "--validate-every",
+        "0",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "vo train failed: {}", stderr(&o));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["lr_schedule"]["kind"], "cosine");
+    assert_eq!(config["lr_schedule"]["final_factor"], 0.1);
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let lr: Vec<f64> = metrics
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(6).unwrap().parse().unwrap())
+        .collect();
+    // A half cosine from the base rate at the first step to 0.1× at the last.
+    let want = [1e-3, 7.75e-4, 3.25e-4, 1e-4];
+    assert_eq!(lr.len(), 4, "{metrics}");
+    for (got, want) in lr.iter().zip(want) {
+        assert!(
+            (got - want).abs() < 2e-6,
+            "lr {got}, want {want}: {metrics}"
+        );
+    }
+
+    for (bad, msg) in [
+        ("cosine:2:0.1", "0 ≤ start < 1"),
+        ("warmup", "expected constant, cosine:START:FINAL_FACTOR"),
+    ] {
+        let o = run_vo(&[
+            "train",
+            "--data",
+            &world,
+            "--lr-schedule",
+            bad,
+            "--out",
+            tmp.path().join("bad").to_str().unwrap(),
+        ]);
+        assert!(!o.status.success(), "{bad} was accepted");
+        assert!(stderr(&o).contains(msg), "{bad}: {}", stderr(&o));
+    }
+}

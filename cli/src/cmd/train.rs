@@ -8,7 +8,9 @@ use candle_core::Device;
 use vo_data::synth::{generate, Preset};
 use vo_models::DepthArch;
 use vo_train::config::StaticRemovalConfig;
-use vo_train::{resolve_data_root, train_run, RunOptions, RunStart, TrainConfig, PRESETS};
+use vo_train::{
+    resolve_data_root, train_run, LrSchedule, RunOptions, RunStart, TrainConfig, PRESETS,
+};
 
 /// Where `vo train` without `--data` finds (or renders) the synthetic world.
 const DEFAULT_SYNTH_DIR: &str = "data/synth/demo";
@@ -63,6 +65,10 @@ pub struct Args {
     /// AMSGrad learning rate.
     #[arg(long, value_name = "LR")]
     pub lr: Option<f64>,
+    /// Learning-rate schedule over the run: constant, cosine:START:FINAL (the base rate until
+    /// the fraction START of the run, then a half cosine to FINAL × the base rate) or step:AT:F.
+    #[arg(long, value_name = "SCHED", value_parser = parse_lr_schedule)]
+    pub lr_schedule: Option<LrSchedule>,
     /// Compositional re-estimation steps r.
     #[arg(long = "reest-steps", visible_alias = "steps-reest", value_name = "R")]
     pub reest_steps: Option<usize>,
@@ -139,6 +145,7 @@ impl Args {
             || self.height.is_some()
             || self.width.is_some()
             || self.lr.is_some()
+            || self.lr_schedule.is_some()
             || self.reest_steps.is_some()
             || self.frames.is_some()
             || self.width_mult.is_some()
@@ -180,6 +187,9 @@ impl Args {
         }
         if let Some(v) = self.lr {
             c.optimizer.lr = v;
+        }
+        if let Some(v) = self.lr_schedule {
+            c.lr_schedule = v;
         }
         if let Some(v) = self.reest_steps {
             c.model.steps = v;
@@ -416,6 +426,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("checkpoint: {}", summary.checkpoint.display());
     println!("run directory: {}", summary.run_dir.display());
     Ok(())
+}
+
+/// `--lr-schedule`'s parser (clap shows its message on a bad value).
+fn parse_lr_schedule(text: &str) -> Result<LrSchedule, String> {
+    LrSchedule::parse(text)
 }
 
 #[cfg(test)]

@@ -102,8 +102,11 @@ pub struct TrainConfig {
     pub static_removal: StaticRemovalConfig,
     /// Loss weights.
     pub loss: LossWeights,
-    /// AMSGrad hyper-parameters.
+    /// AMSGrad hyper-parameters (`optimizer.lr` is the schedule's base rate).
     pub optimizer: AmsGradConfig,
+    /// How the learning rate moves over the run (the paper: constant).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
     /// Total optimiser steps of the run.
     pub steps: u64,
     /// Seed of the weight init and of the loader (batch k is a function of seed and k).
@@ -120,6 +123,133 @@ pub struct TrainConfig {
     pub data_root: Option<PathBuf>,
     /// Training sequences.
     pub train_sequences: Vec<String>,
+}
+
+/// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
+/// `optimizer.lr`. The paper trains at a constant rate; short runs at a high rate end while the
+/// weights still hop around the optimum, and a final decay lets them settle (README, results).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum LrSchedule {
+    /// The base rate throughout.
+    #[default]
+    Constant,
+    /// The base rate until the fraction `start` of the run, then a half cosine down to
+    /// `final_factor` × the base rate at the last step.
+    Cosine {
+        /// Fraction of the run (0 ≤ start < 1) at which the decay begins.
+        start: f64,
+        /// Rate at the last step as a fraction of the base rate (0 ≤ final_factor ≤ 1).
+        final_factor: f64,
+    },
+    /// The base rate until the fraction `at` of the run, then `factor` × the base rate.
+    Step {
+        /// Fraction of the run (0 ≤ at < 1) at which the rate drops.
+        at: f64,
+        /// Rate after the drop as a fraction of the base rate (0 < factor ≤ 1).
+        factor: f64,
+    },
+}
+
+impl LrSchedule {
+    /// The multiplier of the base rate for the update that `step` (0-based) of a `total`-step run
+    /// makes.
+    pub fn factor(&self, step: u64, total: u64) -> f64 {
+        let frac = if total <= 1 {
+            1.0
+        } else {
+            (step as f64 / (total - 1) as f64).clamp(0.0, 1.0)
+        };
+        match *self {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine {
+                start,
+                final_factor,
+            } => {
+                if frac <= start {
+                    1.0
+                } else {
+                    let u = (frac - start) / (1.0 - start);
+                    final_factor
+                        + (1.0 - final_factor) * 0.5 * (1.0 + (std::f64::consts::PI * u).cos())
+                }
+            }
+            LrSchedule::Step { at, factor } => {
+                if frac < at {
+                    1.0
+                } else {
+                    factor
+                }
+            }
+        }
+    }
+
+    /// Why the schedule is unusable, if it is.
+    fn check(&self) -> std::result::Result<(), String> {
+        match *self {
+            LrSchedule::Constant => Ok(()),
+            LrSchedule::Cosine {
+                start,
+                final_factor,
+            } => {
+                if !(0.0..1.0).contains(&start) || !(0.0..=1.0).contains(&final_factor) {
+                    return Err(format!(
+                        "lr_schedule cosine needs 0 ≤ start < 1 and 0 ≤ final_factor ≤ 1, got start {start}, final_factor {final_factor}"
+                    ));
+                }
+                Ok(())
+            }
+            LrSchedule::Step { at, factor } => {
+                if !((0.0..1.0).contains(&at) && factor > 0.0 && factor <= 1.0) {
+                    return Err(format!(
+                        "lr_schedule step needs 0 ≤ at < 1 and 0 < factor ≤ 1, got at {at}, factor {factor}"
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Parses `constant`, `cosine:START:FINAL_FACTOR` or `step:AT:FACTOR` (the `--lr-schedule`
+    /// syntax), checking the ranges.
+    pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        let parts: Vec<&str> = text.trim().split(':').collect();
+        let num = |s: &str, what: &str| {
+            s.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("lr schedule '{text}': {what} '{s}' is not a number"))
+        };
+        let sched = match parts.as_slice() {
+            ["constant"] => LrSchedule::Constant,
+            ["cosine", a, b] => LrSchedule::Cosine {
+                start: num(a, "start")?,
+                final_factor: num(b, "final factor")?,
+            },
+            ["step", a, b] => LrSchedule::Step {
+                at: num(a, "at")?,
+                factor: num(b, "factor")?,
+            },
+            _ => {
+                return Err(format!(
+                    "lr schedule '{text}': expected constant, cosine:START:FINAL_FACTOR or step:AT:FACTOR"
+                ))
+            }
+        };
+        sched.check()?;
+        Ok(sched)
+    }
+
+    /// A short name for tables: `constant`, `cosine(0.5→0.05)`, `step(0.8×0.1)`.
+    pub fn label(&self) -> String {
+        match *self {
+            LrSchedule::Constant => "constant".into(),
+            LrSchedule::Cosine {
+                start,
+                final_factor,
+            } => format!("cosine({start}→{final_factor})"),
+            LrSchedule::Step { at, factor } => format!("step({at}×{factor})"),
+        }
+    }
 }
 
 /// The tiny preset's training budget.
@@ -174,6 +304,7 @@ impl TrainConfig {
             static_removal: StaticRemovalConfig::None,
             loss: LossWeights::default(),
             optimizer: AmsGradConfig::default(),
+            lr_schedule: LrSchedule::Constant,
             steps: 200_000,
             seed: 0,
             checkpoint_every: 5_000,
@@ -299,6 +430,9 @@ impl TrainConfig {
                 self.optimizer.lr
             ));
         }
+        if let Err(msg) = self.lr_schedule.check() {
+            return bad(msg);
+        }
         let w = self.loss;
         if [w.photometric, w.ssim, w.smoothness, w.mask]
             .iter()
@@ -352,6 +486,15 @@ fn merge_json(
                     format!("{path}.{k}")
                 };
                 match b.get_mut(k) {
+                    // A tagged enum (`kind`) whose kind changes takes the patch whole: the old
+                    // variant's fields mean nothing to the new one.
+                    Some(slot)
+                        if slot.is_object()
+                            && v.is_object()
+                            && v.get("kind").is_some_and(|k| Some(k) != slot.get("kind")) =>
+                    {
+                        *slot = v.clone()
+                    }
                     Some(slot) if slot.is_object() && v.is_object() => merge_json(slot, v, &sub)?,
                     Some(slot) => *slot = v.clone(),
                     None => {
@@ -417,6 +560,110 @@ mod tests {
         assert!(
             err.contains("unknown preset 'huge'") && err.contains("paper-resnet"),
             "{err}"
+        );
+    }
+
+    #[test]
+    fn lr_schedules_move_the_rate_as_documented() {
+        assert_eq!(LrSchedule::Constant.factor(999, 1000), 1.0);
+        let cos = LrSchedule::Cosine {
+            start: 0.5,
+            final_factor: 0.1,
+        };
+        // Flat to the start, half-way down at 3/4 of the run, the final factor at the last step.
+        assert_eq!(cos.factor(0, 101), 1.0);
+        assert_eq!(cos.factor(50, 101), 1.0);
+        assert!((cos.factor(75, 101) - 0.55).abs() < 1e-12);
+        assert!((cos.factor(100, 101) - 0.1).abs() < 1e-12);
+        let mut prev = 1.0;
+        for k in 0..101 {
+            let f = cos.factor(k, 101);
+            assert!(f <= prev + 1e-15 && f >= 0.1 - 1e-12, "step {k}: {f}");
+            prev = f;
+        }
+        let step = LrSchedule::Step {
+            at: 0.8,
+            factor: 0.1,
+        };
+        assert_eq!(step.factor(79, 100), 1.0);
+        assert_eq!(step.factor(80, 100), 0.1);
+        // A one-step run takes the schedule's final rate; steps past the end stay there.
+        assert!((cos.factor(0, 1) - 0.1).abs() < 1e-12);
+        assert!((cos.factor(500, 101) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn lr_schedules_parse_check_and_default_to_constant() {
+        assert_eq!(LrSchedule::parse("constant"), Ok(LrSchedule::Constant));
+        assert_eq!(
+            LrSchedule::parse("cosine:0.5:0.05"),
+            Ok(LrSchedule::Cosine {
+                start: 0.5,
+                final_factor: 0.05
+            })
+        );
+        assert_eq!(
+            LrSchedule::parse("step:0.8:0.1"),
+            Ok(LrSchedule::Step {
+                at: 0.8,
+                factor: 0.1
+            })
+        );
+        for (bad, want) in [
+            ("linear", "expected constant"),
+            ("cosine:0.5", "expected constant"),
+            ("cosine:x:0.1", "start 'x' is not a number"),
+            ("cosine:1.0:0.1", "0 ≤ start < 1"),
+            ("step:0.5:0", "0 < factor ≤ 1"),
+            ("step:0.5:NaN", "0 < factor ≤ 1"),
+        ] {
+            let err = LrSchedule::parse(bad).unwrap_err();
+            assert!(err.contains(want), "{bad}: {err}");
+        }
+        let paper = TrainConfig::preset("paper").unwrap();
+        assert_eq!(paper.lr_schedule, LrSchedule::Constant);
+        assert!(paper.to_json().contains("\"kind\": \"constant\""));
+        // A config.json written before the field existed still loads, at a constant rate.
+        let mut v: serde_json::Value = serde_json::from_str(&paper.to_json()).unwrap();
+        v.as_object_mut().unwrap().remove("lr_schedule");
+        let old: TrainConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(old, paper);
+        // A patch names the kind and its fields; a bad range is a validation error.
+        let c = TrainConfig::from_json_str(
+            r#"{"lr_schedule": {"kind": "cosine", "start": 0.25, "final_factor": 0.0}}"#,
+            "tiny",
+        )
+        .unwrap();
+        assert_eq!(c.lr_schedule.label(), "cosine(0.25→0)");
+        c.validate().unwrap();
+        let err = TrainConfig::from_json_str(
+            r#"{"lr_schedule": {"kind": "step", "at": 2.0, "factor": 0.5}}"#,
+            "tiny",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("0 ≤ at < 1"), "{err}");
+        // Back from a cosine to a constant rate: the cosine's fields do not linger.
+        let mut base = serde_json::json!({"lr_schedule": {"kind": "cosine", "start": 0.5, "final_factor": 0.1}});
+        merge_json(
+            &mut base,
+            &serde_json::json!({"lr_schedule": {"kind": "constant"}}),
+            "",
+        )
+        .unwrap();
+        assert_eq!(
+            base,
+            serde_json::json!({"lr_schedule": {"kind": "constant"}})
+        );
+        merge_json(
+            &mut base,
+            &serde_json::json!({"lr_schedule": {"kind": "constant"}}),
+            "",
+        )
+        .unwrap();
+        assert_eq!(
+            base,
+            serde_json::json!({"lr_schedule": {"kind": "constant"}})
         );
     }
 

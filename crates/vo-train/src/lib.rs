@@ -24,7 +24,7 @@ pub mod trainer;
 pub mod validation;
 
 pub use amsgrad::{AmsGrad, AmsGradConfig};
-pub use config::{TrainConfig, PRESETS};
+pub use config::{LrSchedule, TrainConfig, PRESETS};
 pub use losses::{LossTerms, LossValues, LossWeights};
 pub use run::{resolve_data_root, train_run, RunOptions, RunStart, RunSummary};
 pub use trainer::{TrainError, TrainState, Trainer};

@@ -310,6 +310,9 @@ impl Trainer {
                 }
             }
         }
+        let lr =
+            self.config.optimizer.lr * self.config.lr_schedule.factor(self.step, self.config.steps);
+        self.optimizer.set_learning_rate(lr);
         self.step += 1;
         if finite {
             self.optimizer

@@ -255,8 +255,9 @@ fn seq_height(seq: &OdometrySequence) -> Result<usize> {
 
 /// Below this coefficient of variation a disparity map counts as collapsed to a constant: the
 /// collapsed tiny runs measured ≤ 0.001, healthy ones 0.36–0.85 after 2000 steps, and a fresh
-/// tiny network starts near 0.017.
-pub const COLLAPSED_DISPARITY_CV: f64 = 0.003;
+/// tiny network starts near 0.017. A healthy run dipped to 0.0030 at step 500 and recovered, so
+/// the line sits below that (0.003 before, a false alarm).
+pub const COLLAPSED_DISPARITY_CV: f64 = 0.0015;
 
 /// Mean over the batch of each `[B, 1, H, W]` disparity map's std / mean (its relative spread).
 pub fn disparity_spread(disp: &Tensor) -> Result<f64> {
@@ -276,15 +277,19 @@ pub fn disparity_collapse_warning(trainer: &Trainer, target: &Tensor) -> Result<
         .disparities
         .first()
         .ok_or_else(|| vinvalid("the depth network returned no disparity".into()))?;
-    let cv = disparity_spread(finest)?;
-    Ok((cv < COLLAPSED_DISPARITY_CV).then(|| {
+    Ok(collapse_message(disparity_spread(finest)?))
+}
+
+/// The collapse warning for a disparity spread `cv`, or `None` above [`COLLAPSED_DISPARITY_CV`].
+fn collapse_message(cv: f64) -> Option<String> {
+    (cv < COLLAPSED_DISPARITY_CV).then(|| {
         format!(
             "warning: the disparity has collapsed to a constant map (relative spread {cv:.4} < \
              {COLLAPSED_DISPARITY_CV}); depth and poses will not improve. Thin networks do this \
              when every channel of a decoder layer dies: raise model.depth.min_channels, lower \
              --lr, or use fewer --loss-scales at small sizes (README, results)"
         )
-    }))
+    })
 }
 
 #[cfg(test)]
@@ -321,6 +326,16 @@ mod world_tests {
     use super::*;
     use crate::run::tests::{tiny_config, tiny_world};
     use candle_core::Device;
+
+    #[test]
+    fn collapse_threshold_spares_a_healthy_early_dip() {
+        // Regression: a healthy run (pose width 0.5) measured 0.0030 at step 500 and recovered;
+        // the collapsed runs measured ≤ 0.001.
+        assert_eq!(collapse_message(0.0030), None);
+        assert_eq!(collapse_message(0.017), None);
+        let w = collapse_message(0.001).expect("a collapsed spread warns");
+        assert!(w.contains("relative spread 0.0010 < 0.0015"), "{w}");
+    }
 
     #[test]
     fn collapse_warning_fires_only_on_a_constant_disparity() {
