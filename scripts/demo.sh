@@ -9,6 +9,7 @@
 #   DEMO_WORLD         synthetic world folder   [data/synth/demo]; rendered only if absent
 #   DEMO_SYNTH_PRESET  vo synth --preset        [demo]
 #   DEMO_SEED          seed of the world and of training [0]
+#   DEMO_TRAIN_SEED    seed of training only (repeats on one world) [DEMO_SEED]
 #   DEMO_OUT           output folder            [runs/demo_YYYY-MM-DD_HHMMSS]; must not hold a run
 #   DEMO_PRESET        vo train --preset        [tiny]
 #   DEMO_STEPS         training steps           [the preset's budget]
@@ -23,6 +24,7 @@ VO=${VO:-${CARGO_TARGET_DIR:-target}/release/vo}
 WORLD=${DEMO_WORLD:-data/synth/demo}
 SYNTH_PRESET=${DEMO_SYNTH_PRESET:-demo}
 SEED=${DEMO_SEED:-0}
+TRAIN_SEED=${DEMO_TRAIN_SEED:-$SEED}
 OUT=${DEMO_OUT:-runs/demo_$(date -u +%Y-%m-%d_%H%M%S)}
 PRESET=${DEMO_PRESET:-tiny}
 STEPS=${DEMO_STEPS:-}
@@ -62,8 +64,8 @@ else
     "$VO" synth --preset "$SYNTH_PRESET" --seed "$SEED" --out "$WORLD" "${QUIET[@]}"
 fi
 
-stage "training (preset $PRESET${STEPS:+, $STEPS steps}) into $OUT/train"
-TRAIN_ARGS=(train --data "$WORLD" --preset "$PRESET" --seed "$SEED" --out "$OUT/train")
+stage "training (preset $PRESET${STEPS:+, $STEPS steps}, seed $TRAIN_SEED) into $OUT/train"
+TRAIN_ARGS=(train --data "$WORLD" --preset "$PRESET" --seed "$TRAIN_SEED" --out "$OUT/train")
 if [[ -n "$STEPS" ]]; then TRAIN_ARGS+=(--steps "$STEPS"); fi
 "$VO" "${TRAIN_ARGS[@]}" "${TRAIN_EXTRA[@]}" "${QUIET[@]}" | tee "$OUT/logs/train.log"
 
@@ -87,7 +89,7 @@ if [[ "${DEMO_PLOT:-1}" != 0 ]]; then
 fi
 
 stage "results"
-"$VO" report --title "vo demo: preset $PRESET on the '$SYNTH_PRESET' world, seed $SEED" \
+"$VO" report --title "vo demo: preset $PRESET on the '$SYNTH_PRESET' world, world seed $SEED, training seed $TRAIN_SEED" \
     --json "$OUT/results.json" \
     "$OUT/train" "$OUT/pose_09.json" "$OUT/pose_10.json" "$OUT/depth_eigen.json" \
     | tee "$OUT/results.txt"

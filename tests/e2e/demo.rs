@@ -66,7 +66,10 @@ fn miniature_demo_writes_every_artefact() {
     let o = run_script(
         "demo.sh",
         tmp.path(),
-        &[("DEMO_OUT", out.to_str().unwrap())],
+        &[
+            ("DEMO_OUT", out.to_str().unwrap()),
+            ("DEMO_TRAIN_SEED", "4"),
+        ],
     );
     assert!(o.status.success(), "demo.sh failed\n{}", text(&o));
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -106,6 +109,9 @@ fn miniature_demo_writes_every_artefact() {
     let runs = r.as_array().unwrap();
     assert_eq!(runs.len(), 1);
     assert_eq!(runs[0]["train"]["steps_done"], 2);
+    // DEMO_TRAIN_SEED seeds the training alone; the world keeps DEMO_SEED.
+    assert_eq!(runs[0]["train"]["seed"], 4);
+    assert_eq!(json(&world.join("synth.json"))["seed"], 1);
     assert_eq!(runs[0]["poses"].as_array().unwrap().len(), 2);
     assert_eq!(runs[0]["targets"].as_array().unwrap().len(), 3);
     let table = std::fs::read_to_string(out.join("results.txt")).unwrap();
