@@ -247,27 +247,10 @@ pub fn mask_bce_ones(mask: &Tensor) -> Result<Tensor> {
     Ok(mask.clamp(MASK_EPS, 1.0)?.log()?.mean_all()?.neg()?)
 }
 
-/// Weights of the area resize from `n_in` to `n_out` samples: row i averages the input interval
-/// [i·n_in/n_out, (i+1)·n_in/n_out), partial pixels weighted by their overlap (OpenCV INTER_AREA).
-fn area_matrix(n_out: usize, n_in: usize) -> Vec<f64> {
-    let scale = n_in as f64 / n_out as f64;
-    let mut m = vec![0.0; n_out * n_in];
-    for i in 0..n_out {
-        let (lo, hi) = (i as f64 * scale, (i + 1) as f64 * scale);
-        let mut j = lo.floor() as usize;
-        while j < n_in && (j as f64) < hi {
-            let overlap = (hi.min(j as f64 + 1.0) - lo.max(j as f64)).max(0.0);
-            m[i * n_in + j] = overlap / scale;
-            j += 1;
-        }
-    }
-    m
-}
-
-/// Area-resizes a [B, C, H, W] tensor to `out_h × out_w` (any ratio ≤ 1 or ≥ 1) as two matmuls,
-/// which keeps it differentiable with verified ops.
+/// Area-resizes a [B, C, H, W] tensor to `out_h × out_w` (any ratio), as the loss pyramid needs:
+/// [`vo_models::ops::resize_area`] with the loss's shape errors.
 pub fn area_resize(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
+    let (_, _, h, w) = x.dims4()?;
     if (h, w) == (out_h, out_w) {
         return Ok(x.clone());
     }
@@ -276,15 +259,8 @@ pub fn area_resize(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
             "area resize of {h}×{w} to an empty {out_h}×{out_w}"
         )));
     }
-    let dev = x.device();
-    let ah = Tensor::from_vec(area_matrix(out_h, h), (out_h, h), dev)?.to_dtype(x.dtype())?;
-    let awt = Tensor::from_vec(area_matrix(out_w, w), (out_w, w), dev)?
-        .to_dtype(x.dtype())?
-        .t()?;
-    let flat = x.reshape((b * c, h, w))?;
-    let rows = ah.unsqueeze(0)?.broadcast_matmul(&flat)?; // [BC, out_h, w]
-    let out = rows.broadcast_matmul(&awt.unsqueeze(0)?)?; // [BC, out_h, out_w]
-    Ok(out.reshape((b, c, out_h, out_w))?)
+    // The depth network's resampler (exact overlaps, differentiable with verified ops).
+    Ok(vo_models::ops::resize_area(x, out_h, out_w)?)
 }
 
 /// The inputs of one scale, already warped with the final pose: one entry per source.
