@@ -340,7 +340,9 @@ fn measure(
         .map(one)
         .collect::<candle_core::Result<Vec<_>>>()?;
     let k = one(&batch.intrinsics)?;
-    let model = trainer.model();
+    // As `vo infer` and the evaluations run it: weights loaded as plain tensors, so no op
+    // records a backward graph (the trainer's variables would).
+    let model = &trainer.inference_model()?;
     let infer = time_iters(args.warmup, args.iters, || {
         let out = model.forward(&target, &sources, &k, false)?;
         // Read the final pose back, as a caller would: the work is done when it is on the host.

@@ -249,6 +249,21 @@ impl Trainer {
         &self.model
     }
 
+    /// The networks over detached copies of the current weights, as `vo infer` and the
+    /// evaluations load a checkpoint: no op records a backward graph.
+    pub fn inference_model(&self) -> Result<VoModel> {
+        let tensors: std::collections::HashMap<String, Tensor> = {
+            let data = self.varmap.data().lock().map_err(|_| {
+                candle_core::Error::Msg("the variable map's lock is poisoned".into())
+            })?;
+            data.iter()
+                .map(|(name, var)| Ok((name.clone(), var.as_tensor().detach().copy()?)))
+                .collect::<Result<_>>()?
+        };
+        let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &self.device);
+        Ok(VoModel::new(&self.config.model, vb)?)
+    }
+
     /// Every variable (weights and BatchNorm statistics).
     pub fn varmap(&self) -> &VarMap {
         &self.varmap
@@ -462,6 +477,35 @@ mod tests {
             weights(&Trainer::new(other, Device::Cpu).unwrap()),
             weights(&a)
         );
+    }
+
+    #[test]
+    fn inference_model_matches_the_trained_networks_on_detached_weights() {
+        let cfg = tiny_config(2);
+        let mut t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let batch = first_batch(&cfg);
+        t.train_step(&batch).unwrap();
+        let inf = t.inference_model().unwrap();
+        let a = t
+            .model()
+            .forward(&batch.target, &batch.sources, &batch.intrinsics, false)
+            .unwrap();
+        let b = inf
+            .forward(&batch.target, &batch.sources, &batch.intrinsics, false)
+            .unwrap();
+        let flat = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(flat(&a.depth.disparities[0]), flat(&b.depth.disparities[0]));
+        let (pa, pb) = (
+            a.reestimation.final_t_tgt_to_src(),
+            b.reestimation.final_t_tgt_to_src(),
+        );
+        assert_eq!(flat(&pa[0]), flat(&pb[0]));
+        // Detached copies: a later step does not move the inference model's weights.
+        t.train_step(&batch).unwrap();
+        let c = inf
+            .forward(&batch.target, &batch.sources, &batch.intrinsics, false)
+            .unwrap();
+        assert_eq!(flat(&c.depth.disparities[0]), flat(&b.depth.disparities[0]));
     }
 
     #[test]
