@@ -264,6 +264,11 @@ pub const TINY_DISP_BIAS_INIT: f64 = -4.0;
 /// terms are mostly border, and with them the disparity often collapses to a constant.
 pub const TINY_LOSS_SCALES: usize = 2;
 
+/// The tiny preset's pose-network width: 1/2 of the paper's channels (8 in the first layer
+/// instead of 4 at 1/4). Over 6000 steps it took the snippet-ATE ratios from 0.90 / 0.84 to
+/// 0.78 / 0.64; full width (1.0) was slower and no better (README, results).
+pub const TINY_POSE_WIDTH: f64 = 0.5;
+
 /// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
 /// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
 pub const TINY_LR: f64 = 5e-4;
@@ -334,7 +339,7 @@ impl TrainConfig {
             "tiny" => {
                 let mut c = paper;
                 c.model.depth.width_mult = 0.125;
-                c.model.pose.width_mult = 0.25;
+                c.model.pose.width_mult = TINY_POSE_WIDTH;
                 c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
                 c.loss.scales = TINY_LOSS_SCALES;
                 c.optimizer.lr = TINY_LR;
@@ -343,7 +348,7 @@ impl TrainConfig {
                 c.loader.prefetch = 2;
                 c.loader.workers = 1;
                 c.static_removal = StaticRemovalConfig::Motion { min_m: 0.1 };
-                // `make demo`'s budget: ~7 min of steps on an idle 2-core machine (0.07 s each);
+                // `make demo`'s budget: ~11 min of steps on an idle 2-core machine (0.11 s each);
                 // 200 steps (the earlier budget) learn nothing useful (README, results).
                 c.steps = TINY_STEPS;
                 c.checkpoint_every = 1000;
@@ -541,6 +546,7 @@ mod tests {
         assert_eq!(tiny.model.depth.disp_bias_init, TINY_DISP_BIAS_INIT);
         assert!(tiny.to_json().contains("\"disp_bias_init\": -4.0"));
         assert_eq!((tiny.loss.scales, tiny.optimizer.lr), (2, 5e-4));
+        assert_eq!(tiny.model.pose.width_mult, TINY_POSE_WIDTH);
         assert!(tiny.to_json().contains("\"scales\": 2"));
         let c =
             TrainConfig::from_json_str(r#"{"model": {"depth": {"disp_bias_init": -2}}}"#, "tiny")
