@@ -185,7 +185,7 @@ fn bad_config_file_and_flags_are_clear_errors() {
 }
 
 #[test]
-fn lr_schedule_moves_the_logged_rate_and_bad_schedules_are_refused() {
+fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let world = tiny_world(tmp.path());
     let run = tmp.path().join("run");
@@ -201,6 +201,8 @@ fn lr_schedule_moves_the_logged_rate_and_bad_schedules_are_refused() {
         "1e-3",
         "--lr-schedule",
         "cosine:0:0.1",
+        "--warp-padding",
+        "border",
         "--out",
         run.to_str().unwrap(),
         "--validate-every",
@@ -212,6 +214,17 @@ fn lr_schedule_moves_the_logged_rate_and_bad_schedules_are_refused() {
         serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["lr_schedule"]["kind"], "cosine");
     assert_eq!(config["lr_schedule"]["final_factor"], 0.1);
+    assert_eq!(config["model"]["warp_padding"], "border");
+    // `vo report` names both variants against the paper's setup.
+    let o = run_vo(&["report", run.to_str().unwrap()]);
+    assert!(o.status.success(), "vo report failed: {}", stderr(&o));
+    let table = stdout(&o);
+    assert!(
+        table.contains("differs from the paper's setup:")
+            && table.contains("model.warp_padding=\"border\"")
+            && table.contains("lr_schedule.kind=\"cosine\""),
+        "{table}"
+    );
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let lr: Vec<f64> = metrics
         .lines()
@@ -244,4 +257,11 @@ fn lr_schedule_moves_the_logged_rate_and_bad_schedules_are_refused() {
         assert!(!o.status.success(), "{bad} was accepted");
         assert!(stderr(&o).contains(msg), "{bad}: {}", stderr(&o));
     }
+    let o = run_vo(&["train", "--data", &world, "--warp-padding", "reflect"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("'reflect': expected zeros or border"),
+        "{}",
+        stderr(&o)
+    );
 }

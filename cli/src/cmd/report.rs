@@ -67,6 +67,9 @@ pub struct TrainSummary {
     pub first_loss: f64,
     /// Mean total loss of the last min(10, n) steps.
     pub final_loss: f64,
+    /// Settings that differ from the paper's (`--preset paper`), as `path=value`: the variant
+    /// this run is (bookkeeping such as steps, seed or validation left out).
+    pub differs_from_paper: Vec<String>,
 }
 
 /// One `vo eval-pose` report, summarised.
@@ -360,7 +363,64 @@ pub fn train_summary(dir: &Path) -> Result<TrainSummary> {
         train_time_s,
         first_loss: mean_finite(&mut rows.iter().map(|r| r.1)),
         final_loss: mean_finite(&mut rows.iter().rev().map(|r| r.1)),
+        differs_from_paper: differs_from_paper(&cfg)?,
     })
+}
+
+/// Keys of a run's config.json that say how it is run, not what is trained.
+const BOOKKEEPING: [&str; 11] = [
+    "preset",
+    "steps",
+    "seed",
+    "checkpoint_every",
+    "validate_every",
+    "validation",
+    "nan_patience",
+    "data_root",
+    "train_sequences",
+    "loader.prefetch",
+    "loader.workers",
+];
+
+/// `path=value` for every leaf of `cfg` that differs from the `paper` preset's configuration
+/// (fields missing from an older config.json take the paper's value).
+fn differs_from_paper(cfg: &Value) -> Result<Vec<String>> {
+    let paper = serde_json::to_value(vo_train::TrainConfig::preset("paper")?)?;
+    let mut want = BTreeMap::new();
+    flatten("", &paper, &mut want);
+    let mut got = BTreeMap::new();
+    flatten("", cfg, &mut got);
+    let skip = |k: &str| {
+        BOOKKEEPING
+            .iter()
+            .any(|b| k == *b || k.starts_with(&format!("{b}.")))
+    };
+    let mut out = Vec::new();
+    for (k, v) in &got {
+        if !skip(k) && want.get(k) != Some(v) {
+            out.push(format!("{k}={v}"));
+        }
+    }
+    Ok(out)
+}
+
+/// Leaves of a JSON tree as `a.b.c` → compact JSON text.
+fn flatten(prefix: &str, v: &Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        Value::Object(m) if !m.is_empty() => {
+            for (k, x) in m {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&key, x, out);
+            }
+        }
+        _ => {
+            out.insert(prefix.to_string(), v.to_string());
+        }
+    }
 }
 
 /// Reads every input and groups the summaries by label (in first-appearance order).
@@ -487,6 +547,13 @@ pub fn detailed_table(run: &RunReport) -> String {
             t.first_loss,
             t.final_loss
         );
+        if !t.differs_from_paper.is_empty() {
+            let _ = writeln!(
+                out,
+                "  differs from the paper's setup: {}",
+                t.differs_from_paper.join(", ")
+            );
+        }
     }
     if !run.poses.is_empty() {
         let w = 22;
@@ -728,6 +795,38 @@ pub fn run(args: Args) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn variants_are_named_against_the_paper_setup() {
+        let cfg = |name: &str| {
+            serde_json::to_value(vo_train::TrainConfig::preset(name).unwrap()).unwrap()
+        };
+        assert!(differs_from_paper(&cfg("paper")).unwrap().is_empty());
+        let mut tiny = cfg("tiny");
+        tiny["seed"] = 7.into();
+        tiny["model"]["warp_padding"] = "border".into();
+        let d = differs_from_paper(&tiny).unwrap();
+        for want in [
+            "loss.scales=2",
+            "model.pose.width_mult=0.5",
+            "loader.height=32",
+            "model.warp_padding=\"border\"",
+        ] {
+            assert!(d.iter().any(|x| x == want), "{want} missing from {d:?}");
+        }
+        // Bookkeeping is not a variant.
+        assert!(
+            !d.iter().any(|x| x.starts_with("seed")
+                || x.starts_with("steps")
+                || x.starts_with("validation")),
+            "{d:?}"
+        );
+        // A config.json from before a field existed takes the paper's value for it.
+        let mut old = cfg("paper");
+        old["model"].as_object_mut().unwrap().remove("warp_padding");
+        old.as_object_mut().unwrap().remove("lr_schedule");
+        assert!(differs_from_paper(&old).unwrap().is_empty());
+    }
     use serde_json::json;
 
     fn pose_json(seq: &str, mean: f64, base: f64) -> Value {

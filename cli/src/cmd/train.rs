@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use candle_core::Device;
 use vo_data::synth::{generate, Preset};
+use vo_geometry::warp::Padding;
 use vo_models::DepthArch;
 use vo_train::config::StaticRemovalConfig;
 use vo_train::{
@@ -90,6 +91,10 @@ pub struct Args {
     /// Train without the explainability-mask decoder (E = 1, no mask loss).
     #[arg(long)]
     pub no_mask: bool,
+    /// What the warps' bilinear sampler reads outside the source image: zeros (the spec) or
+    /// border (repeat the edge pixel; no dark fringe at the image border).
+    #[arg(long, value_name = "MODE", value_parser = parse_padding)]
+    pub warp_padding: Option<Padding>,
     /// Loss scales, finest first (1-4; the spec uses all 4, fewer drops the coarsest).
     #[arg(long, value_name = "N")]
     pub loss_scales: Option<usize>,
@@ -154,6 +159,7 @@ impl Args {
             || self.depth_arch.is_some()
             || self.no_mask
             || self.loss_scales.is_some()
+            || self.warp_padding.is_some()
             || self.checkpoint_every.is_some()
             || self.validate_every.is_some()
             || self.validation_seq.is_some()
@@ -217,6 +223,9 @@ impl Args {
         }
         if self.no_mask {
             c.model.pose.mask = false;
+        }
+        if let Some(v) = self.warp_padding {
+            c.model.warp_padding = v;
         }
         if let Some(v) = self.loss_scales {
             c.loss.scales = v;
@@ -426,6 +435,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("checkpoint: {}", summary.checkpoint.display());
     println!("run directory: {}", summary.run_dir.display());
     Ok(())
+}
+
+/// `--warp-padding`'s parser.
+fn parse_padding(text: &str) -> Result<Padding, String> {
+    match text {
+        "zeros" => Ok(Padding::Zeros),
+        "border" => Ok(Padding::Border),
+        other => Err(format!("'{other}': expected zeros or border")),
+    }
 }
 
 /// `--lr-schedule`'s parser (clap shows its message on a bad value).

@@ -29,6 +29,30 @@ pub struct SampleOutput {
     pub valid: Tensor,
 }
 
+/// What the bilinear sampler reads outside the image. The validity mask is the same for both:
+/// 1 only where the sample point lies inside the image.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Padding {
+    /// Out-of-image neighbours are 0 (PROTOCOLS §3, SfMLearner). A sample within a pixel of the
+    /// border blends toward black.
+    #[default]
+    Zeros,
+    /// Out-of-image neighbours repeat the nearest edge pixel (monodepth2's `border` mode): no
+    /// dark fringe whose gradient pushes peripheral depths away so that samples stay inside.
+    Border,
+}
+
+impl Padding {
+    /// The name used in configs and reports.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Padding::Zeros => "zeros",
+            Padding::Border => "border",
+        }
+    }
+}
+
 /// Output of `inverse_warp`.
 #[derive(Clone, Debug)]
 pub struct WarpOutput {
@@ -427,13 +451,22 @@ fn check_sample_inputs(image: &Tensor, coords: &Tensor) -> Result<([usize; 4], [
 /// out-of-image neighbours contribute 0. Gradients reach the image and the coordinates.
 /// Fused CPU kernel; other devices fall back to `bilinear_sample_reference`.
 pub fn bilinear_sample(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
+    bilinear_sample_padded(image, coords, Padding::Zeros)
+}
+
+/// [`bilinear_sample`] with the out-of-image rule `padding`.
+pub fn bilinear_sample_padded(
+    image: &Tensor,
+    coords: &Tensor,
+    padding: Padding,
+) -> Result<SampleOutput> {
     let (di, _) = check_sample_inputs(image, coords)?;
     if !image.device().is_cpu() {
-        return bilinear_sample_reference(image, coords);
+        return bilinear_sample_reference_padded(image, coords, padding);
     }
     let image = image.contiguous()?;
     let coords = coords.contiguous()?;
-    let sampled = image.apply_op2(&coords, BilinearSample)?;
+    let sampled = image.apply_op2(&coords, BilinearSample { padding })?;
     let valid = coords.apply_op1_no_bwd(&Validity {
         height: di[2],
         width: di[3],
@@ -491,6 +524,16 @@ impl candle_core::CustomOp1 for Validity {
 /// Stock-op bilinear sampler (floor as a constant, weights from the fractional parts, gather of
 /// the four neighbours, `where_cond` for out-of-image ones): the oracle for the fused kernel.
 pub fn bilinear_sample_reference(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
+    bilinear_sample_reference_padded(image, coords, Padding::Zeros)
+}
+
+/// [`bilinear_sample_reference`] with the out-of-image rule `padding` (border: the neighbour
+/// indices are clamped to the image).
+pub fn bilinear_sample_reference_padded(
+    image: &Tensor,
+    coords: &Tensor,
+    padding: Padding,
+) -> Result<SampleOutput> {
     let ([b, c, hi, wi], [_, ho, wo, _]) = check_sample_inputs(image, coords)?;
     let n = ho * wo;
     let x = coords.narrow(3, 0, 1)?.reshape((b, 1, n))?;
@@ -505,8 +548,12 @@ pub fn bilinear_sample_reference(image: &Tensor, coords: &Tensor) -> Result<Samp
     let zeros = a.zeros_like()?;
     let mut acc: Option<Tensor> = None;
     for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
-        let xi = (&x0 + dx)?;
-        let yi = (&y0 + dy)?;
+        let mut xi = (&x0 + dx)?;
+        let mut yi = (&y0 + dy)?;
+        if padding == Padding::Border {
+            xi = xi.clamp(0.0, (wi as f64) - 1.0)?;
+            yi = yi.clamp(0.0, (hi as f64) - 1.0)?;
+        }
         let inside = (xi.ge(0.0)? * xi.le((wi as f64) - 1.0)?)?;
         let inside = (inside * yi.ge(0.0)?)?;
         let inside = (inside * yi.le((hi as f64) - 1.0)?)?;
@@ -551,7 +598,31 @@ pub fn inverse_warp(
     t_tgt_to_src: &Tensor,
     intrinsics: &Tensor,
 ) -> Result<WarpOutput> {
-    inverse_warp_with_source_k(source, target_depth, t_tgt_to_src, intrinsics, intrinsics)
+    inverse_warp_padded(
+        source,
+        target_depth,
+        t_tgt_to_src,
+        intrinsics,
+        Padding::Zeros,
+    )
+}
+
+/// [`inverse_warp`] with the sampler's out-of-image rule `padding`.
+pub fn inverse_warp_padded(
+    source: &Tensor,
+    target_depth: &Tensor,
+    t_tgt_to_src: &Tensor,
+    intrinsics: &Tensor,
+    padding: Padding,
+) -> Result<WarpOutput> {
+    warp_impl(
+        source,
+        target_depth,
+        t_tgt_to_src,
+        intrinsics,
+        intrinsics,
+        padding,
+    )
 }
 
 /// As `inverse_warp`, with separate target and source intrinsics (e.g. a stereo pair whose
@@ -563,6 +634,24 @@ pub fn inverse_warp_with_source_k(
     t_tgt_to_src: &Tensor,
     k_tgt: &Tensor,
     k_src: &Tensor,
+) -> Result<WarpOutput> {
+    warp_impl(
+        source,
+        target_depth,
+        t_tgt_to_src,
+        k_tgt,
+        k_src,
+        Padding::Zeros,
+    )
+}
+
+fn warp_impl(
+    source: &Tensor,
+    target_depth: &Tensor,
+    t_tgt_to_src: &Tensor,
+    k_tgt: &Tensor,
+    k_src: &Tensor,
+    padding: Padding,
 ) -> Result<WarpOutput> {
     check_float("source", source)?;
     let [b, _, _, _] = dims_n::<4>("source", source, "[B, C, H, W]")?;
@@ -598,7 +687,7 @@ pub fn inverse_warp_with_source_k(
     } else {
         cam_to_pixel(&pixel_to_cam(target_depth, &k_inv)?, &proj, h, w)?
     };
-    let s = bilinear_sample(source, &coords)?;
+    let s = bilinear_sample_padded(source, &coords, padding)?;
     Ok(WarpOutput {
         warped: s.sampled,
         valid: s.valid,
@@ -649,7 +738,7 @@ struct Taps {
 }
 
 #[inline]
-fn taps(x: f64, y: f64, height: usize, width: usize) -> Option<Taps> {
+fn taps(x: f64, y: f64, height: usize, width: usize, padding: Padding) -> Option<Taps> {
     if !x.is_finite() || !y.is_finite() {
         return None;
     }
@@ -658,8 +747,13 @@ fn taps(x: f64, y: f64, height: usize, width: usize) -> Option<Taps> {
     let a = x - x0;
     let b = y - y0;
     let (xi, yi) = (x0 as i64, y0 as i64);
+    let border = padding == Padding::Border && height > 0 && width > 0;
     let at = |dx: i64, dy: i64| {
-        let (u, v) = (xi.saturating_add(dx), yi.saturating_add(dy));
+        let (mut u, mut v) = (xi.saturating_add(dx), yi.saturating_add(dy));
+        if border {
+            u = u.clamp(0, width as i64 - 1);
+            v = v.clamp(0, height as i64 - 1);
+        }
         (u >= 0 && v >= 0 && (u as u64) < width as u64 && (v as u64) < height as u64)
             .then(|| v as usize * width + u as usize)
     };
@@ -689,9 +783,17 @@ fn dims4(layout: &Layout, what: &str) -> Result<[usize; 4]> {
 }
 
 /// Forward: `image [B,C,Hi,Wi]`, `coords [B,Ho,Wo,2]` → `[B,C,Ho,Wo]`.
-struct BilinearSample;
+struct BilinearSample {
+    padding: Padding,
+}
 
-fn sample_fwd<T: Real>(img: &[T], coords: &[T], di: [usize; 4], dc: [usize; 4]) -> Vec<T> {
+fn sample_fwd<T: Real>(
+    img: &[T],
+    coords: &[T],
+    di: [usize; 4],
+    dc: [usize; 4],
+    padding: Padding,
+) -> Vec<T> {
     let [b, c, hi, wi] = di;
     let [_, ho, wo, _] = dc;
     // One task per (batch, output row): the taps are computed once and reused for every channel;
@@ -704,8 +806,13 @@ fn sample_fwd<T: Real>(img: &[T], coords: &[T], di: [usize; 4], dc: [usize; 4]) 
             let planes = &img[bi * c * hi * wi..(bi + 1) * c * hi * wi];
             let mut block = vec![T::from_f64(0.0); c * wo];
             for col in 0..wo {
-                let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi)
-                else {
+                let Some(t) = taps(
+                    crow[2 * col].to_f64(),
+                    crow[2 * col + 1].to_f64(),
+                    hi,
+                    wi,
+                    padding,
+                ) else {
                     continue;
                 };
                 for ci in 0..c {
@@ -754,12 +861,14 @@ impl CustomOp2 for BilinearSample {
                 contiguous_slice(b, l2, "coords")?,
                 di,
                 dc,
+                self.padding,
             )),
             (CpuStorage::F64(a), CpuStorage::F64(b)) => f64::into_storage(sample_fwd(
                 contiguous_slice(a, l1, "image")?,
                 contiguous_slice(b, l2, "coords")?,
                 di,
                 dc,
+                self.padding,
             )),
             _ => bail!("bilinear sampler: image and coords must both be f32 or both f64"),
         };
@@ -780,9 +889,16 @@ impl CustomOp2 for BilinearSample {
             &BilinearGradImage {
                 height: hi,
                 width: wi,
+                padding: self.padding,
             },
         )?;
-        let grad_coords = image.apply_op3_no_bwd(coords, &grad_res, &BilinearGradCoords)?;
+        let grad_coords = image.apply_op3_no_bwd(
+            coords,
+            &grad_res,
+            &BilinearGradCoords {
+                padding: self.padding,
+            },
+        )?;
         Ok((Some(grad_image), Some(grad_coords)))
     }
 }
@@ -792,9 +908,16 @@ impl CustomOp2 for BilinearSample {
 struct BilinearGradImage {
     height: usize,
     width: usize,
+    padding: Padding,
 }
 
-fn grad_image<T: Real>(grad: &[T], coords: &[T], dg: [usize; 4], hi: usize, wi: usize) -> Vec<T> {
+fn grad_image<T: Real>(
+    grad: &[T],
+    coords: &[T],
+    dg: [usize; 4],
+    (hi, wi): (usize, usize),
+    padding: Padding,
+) -> Vec<T> {
     let [b, c, ho, wo] = dg;
     let mut out = vec![T::from_f64(0.0); b * c * hi * wi];
     // One task per batch item: each owns its C output planes, so the scatter needs no locks,
@@ -806,7 +929,8 @@ fn grad_image<T: Real>(grad: &[T], coords: &[T], dg: [usize; 4], hi: usize, wi: 
             let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
             let mut acc = vec![0.0f64; c * hi * wi];
             for p in 0..ho * wo {
-                let Some(t) = taps(cb[2 * p].to_f64(), cb[2 * p + 1].to_f64(), hi, wi) else {
+                let Some(t) = taps(cb[2 * p].to_f64(), cb[2 * p + 1].to_f64(), hi, wi, padding)
+                else {
                     continue;
                 };
                 for ci in 0..c {
@@ -845,15 +969,15 @@ impl CustomOp2 for BilinearGradImage {
                 contiguous_slice(g, l1, "output gradient")?,
                 contiguous_slice(c, l2, "coords")?,
                 dg,
-                self.height,
-                self.width,
+                (self.height, self.width),
+                self.padding,
             )),
             (CpuStorage::F64(g), CpuStorage::F64(c)) => f64::into_storage(grad_image(
                 contiguous_slice(g, l1, "output gradient")?,
                 contiguous_slice(c, l2, "coords")?,
                 dg,
-                self.height,
-                self.width,
+                (self.height, self.width),
+                self.padding,
             )),
             _ => bail!("bilinear sampler backward: mixed dtypes"),
         };
@@ -862,14 +986,16 @@ impl CustomOp2 for BilinearGradImage {
 }
 
 /// Backward to the coordinates: `(image, coords, grad_out)` → `[B,Ho,Wo,2]`.
-struct BilinearGradCoords;
+struct BilinearGradCoords {
+    padding: Padding,
+}
 
 fn grad_coords<T: Real>(
     img: &[T],
     coords: &[T],
     grad: &[T],
-    di: [usize; 4],
-    dc: [usize; 4],
+    (di, dc): ([usize; 4], [usize; 4]),
+    padding: Padding,
 ) -> Vec<T> {
     let [_, c, hi, wi] = di;
     let [b, ho, wo, _] = dc;
@@ -881,8 +1007,13 @@ fn grad_coords<T: Real>(
             let row = k % ho;
             let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
             for col in 0..wo {
-                let Some(t) = taps(crow[2 * col].to_f64(), crow[2 * col + 1].to_f64(), hi, wi)
-                else {
+                let Some(t) = taps(
+                    crow[2 * col].to_f64(),
+                    crow[2 * col + 1].to_f64(),
+                    hi,
+                    wi,
+                    padding,
+                ) else {
                     continue;
                 };
                 let (mut gx, mut gy) = (0.0, 0.0);
@@ -924,8 +1055,8 @@ impl CustomOp3 for BilinearGradCoords {
                     contiguous_slice(i, l1, "image")?,
                     contiguous_slice(c, l2, "coords")?,
                     contiguous_slice(g, l3, "output gradient")?,
-                    di,
-                    dc,
+                    (di, dc),
+                    self.padding,
                 ))
             }
             (CpuStorage::F64(i), CpuStorage::F64(c), CpuStorage::F64(g)) => {
@@ -933,8 +1064,8 @@ impl CustomOp3 for BilinearGradCoords {
                     contiguous_slice(i, l1, "image")?,
                     contiguous_slice(c, l2, "coords")?,
                     contiguous_slice(g, l3, "output gradient")?,
-                    di,
-                    dc,
+                    (di, dc),
+                    self.padding,
                 ))
             }
             _ => bail!("bilinear sampler backward: mixed dtypes"),

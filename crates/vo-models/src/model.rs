@@ -9,6 +9,8 @@ use crate::depth::{DepthNet, DepthNetConfig, DepthOutput};
 use crate::error::{ModelError, Result};
 use crate::init::seeded_var_builder;
 use crate::posenet::{PoseNet, PoseNetConfig};
+use vo_geometry::warp::Padding;
+
 use crate::reestimation::{
     compositional_reestimation_with, ReestimationOptions, ReestimationOutput,
 };
@@ -23,6 +25,10 @@ pub struct VoModelConfig {
     pub pose: PoseNetConfig,
     /// Re-estimation steps r (the paper trains with 2).
     pub steps: usize,
+    /// What the re-estimation's and the loss's bilinear sampler reads outside the source image
+    /// (the spec: zeros).
+    #[serde(default)]
+    pub warp_padding: Padding,
 }
 
 impl Default for VoModelConfig {
@@ -31,6 +37,7 @@ impl Default for VoModelConfig {
             depth: DepthNetConfig::default(),
             pose: PoseNetConfig::default(),
             steps: 2,
+            warp_padding: Padding::Zeros,
         }
     }
 }
@@ -96,10 +103,13 @@ impl VoModel {
         let target_depth = depth.depth(0)?;
         // Training needs the masks for the loss; neither needs the final full-resolution warp
         // (the loss warps every scale itself).
-        let opts = if train {
-            ReestimationOptions::TRAINING
-        } else {
-            ReestimationOptions::POSES_ONLY
+        let opts = ReestimationOptions {
+            padding: self.config.warp_padding,
+            ..if train {
+                ReestimationOptions::TRAINING
+            } else {
+                ReestimationOptions::POSES_ONLY
+            }
         };
         let reestimation = compositional_reestimation_with(
             &self.pose,
@@ -138,6 +148,7 @@ mod tests {
                 mask: true,
             },
             steps: 2,
+            warp_padding: Padding::Zeros,
         }
     }
 
@@ -153,6 +164,47 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("missing field"), "{e}");
+        // A config written before `warp_padding` existed loads with the spec's zeros.
+        let mut v: serde_json::Value = serde_json::from_str(&s).unwrap();
+        assert_eq!(v["warp_padding"], "zeros");
+        v.as_object_mut().unwrap().remove("warp_padding");
+        assert_eq!(serde_json::from_value::<VoModelConfig>(v).unwrap(), cfg);
+    }
+
+    #[test]
+    fn border_padding_changes_only_the_warps() {
+        let dev = Device::Cpu;
+        let zeros = small_cfg();
+        let border = VoModelConfig {
+            warp_padding: Padding::Border,
+            ..zeros
+        };
+        let (_, mz) = VoModel::new_seeded(&zeros, 7, DType::F32, &dev).unwrap();
+        let (_, mb) = VoModel::new_seeded(&border, 7, DType::F32, &dev).unwrap();
+        let img = |seed: f64| {
+            let v: Vec<f32> = (0..3 * 32 * 64)
+                .map(|i| ((i as f64 * 0.37 + seed).sin() * 0.8) as f32)
+                .collect();
+            Tensor::from_vec(v, (1, 3, 32, 64), &dev).unwrap()
+        };
+        let k = Tensor::new(&[[[40f32, 0., 32.], [0., 40., 16.], [0., 0., 1.]]], &dev).unwrap();
+        let (t, s) = (img(0.0), [img(1.0), img(2.0)]);
+        let (a, b) = (
+            mz.forward(&t, &s, &k, false).unwrap(),
+            mb.forward(&t, &s, &k, false).unwrap(),
+        );
+        let flat = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // Same weights, same depth; the first pose step sees unwarped sources either way.
+        assert_eq!(flat(&a.depth.disparities[0]), flat(&b.depth.disparities[0]));
+        assert_eq!(
+            flat(&a.reestimation.t_tgt_to_src[0][0]),
+            flat(&b.reestimation.t_tgt_to_src[0][0])
+        );
+        // The second step sees sources re-warped with different out-of-image reads.
+        assert_ne!(
+            flat(&a.reestimation.t_tgt_to_src[1][0]),
+            flat(&b.reestimation.t_tgt_to_src[1][0])
+        );
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! detached, so the loss on the final warp trains every step; the mask comes from the last step.
 
 use candle_core::Tensor;
-use vo_geometry::warp::{compose_mats, inverse_warp, pose_vec_to_mat};
+use vo_geometry::warp::{compose_mats, inverse_warp_padded, pose_vec_to_mat, Padding};
 
 use crate::error::{ModelError, Result};
 use crate::posenet::{PoseNet, PoseOutput};
@@ -73,6 +73,8 @@ pub struct ReestimationOptions {
     /// Warp the sources with the final `Tʳ` (`warped`, `valid`); the loss re-warps at every
     /// scale itself, and pose inference needs no warp after the last step.
     pub final_warp: bool,
+    /// The sampler's out-of-image rule for the warps between steps.
+    pub padding: Padding,
 }
 
 impl Default for ReestimationOptions {
@@ -80,6 +82,7 @@ impl Default for ReestimationOptions {
         ReestimationOptions {
             masks: true,
             final_warp: true,
+            padding: Padding::Zeros,
         }
     }
 }
@@ -89,11 +92,13 @@ impl ReestimationOptions {
     pub const TRAINING: ReestimationOptions = ReestimationOptions {
         masks: true,
         final_warp: false,
+        padding: Padding::Zeros,
     };
     /// Pose inference: poses only (no mask decoder, no final warp).
     pub const POSES_ONLY: ReestimationOptions = ReestimationOptions {
         masks: false,
         final_warp: false,
+        padding: Padding::Zeros,
     };
 }
 
@@ -116,7 +121,7 @@ pub fn compositional_reestimation_with(
         target_depth,
         intrinsics,
         steps,
-        opts.final_warp,
+        opts,
     )
 }
 
@@ -128,7 +133,7 @@ pub(crate) fn reestimate_with<F>(
     target_depth: &Tensor,
     intrinsics: &Tensor,
     steps: usize,
-    final_warp: bool,
+    opts: ReestimationOptions,
 ) -> Result<ReestimationOutput>
 where
     F: FnMut(&[Tensor], bool) -> Result<PoseOutput>,
@@ -182,8 +187,8 @@ where
             let dv = out.pose_tgt_to_src.narrow(1, s, 1)?.squeeze(1)?;
             let delta = pose_vec_to_mat(&dv).map_err(|e| geometry("pose_vec_to_mat", e))?;
             let t = compose_mats(&delta, &t_prev[s]).map_err(|e| geometry("compose_mats", e))?;
-            if !last || final_warp {
-                let wo = inverse_warp(src, target_depth, &t, intrinsics)
+            if !last || opts.final_warp {
+                let wo = inverse_warp_padded(src, target_depth, &t, intrinsics, opts.padding)
                     .map_err(|e| geometry("inverse_warp", e))?;
                 warped.push(wo.warped);
                 valid.push(wo.valid);
@@ -215,6 +220,7 @@ mod tests {
     use crate::testutil::{max_abs_diff, rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_geometry::warp::inverse_warp;
 
     const H: usize = 24;
     const W: usize = 40;
@@ -314,7 +320,7 @@ mod tests {
             &s.depth,
             &s.k,
             1,
-            true,
+            ReestimationOptions::default(),
         )
         .unwrap();
         let two = reestimate_with(
@@ -324,7 +330,7 @@ mod tests {
             &s.depth,
             &s.k,
             2,
-            true,
+            ReestimationOptions::default(),
         )
         .unwrap();
         for src in 0..2 {
@@ -400,7 +406,7 @@ mod tests {
             &s.depth,
             &s.k,
             2,
-            true,
+            ReestimationOptions::default(),
         )
         .unwrap();
         for src in 0..2 {

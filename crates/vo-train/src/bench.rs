@@ -179,7 +179,10 @@ impl ProfiledStep {
             &target_depth,
             &batch.intrinsics,
             self.model.config.steps,
-            ReestimationOptions::TRAINING,
+            ReestimationOptions {
+                padding: self.model.config.warp_padding,
+                ..ReestimationOptions::TRAINING
+            },
         )?;
         let t2 = Instant::now();
         let terms = multiscale_loss(
@@ -191,6 +194,7 @@ impl ProfiledStep {
                 disparities: &depth.disparities,
                 t_tgt_to_src: reest.final_t_tgt_to_src(),
                 masks: reest.masks.as_deref(),
+                padding: self.model.config.warp_padding,
             },
         )?;
         let values = terms.values()?;

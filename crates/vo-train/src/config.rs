@@ -295,6 +295,7 @@ impl TrainConfig {
                     mask: true,
                 },
                 steps: 2,
+                warp_padding: vo_geometry::warp::Padding::Zeros,
             },
             loader: LoaderConfig {
                 height: 128,

@@ -385,6 +385,8 @@ pub struct MultiScaleInputs<'a> {
     pub t_tgt_to_src: &'a [Tensor],
     /// Explainability masks, finest first, each [B, N−1, h_s, w_s] (channel k = source k).
     pub masks: Option<&'a [Tensor]>,
+    /// What the sampler reads outside the source images (`model.warp_padding`).
+    pub padding: vo_geometry::warp::Padding,
 }
 
 /// The loss of PROTOCOLS.md §5: at every disparity scale, the frames are area-downsampled to the
@@ -421,7 +423,7 @@ pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Resu
         let mut valid = Vec::with_capacity(inp.sources.len());
         for (src, t) in inp.sources.iter().zip(inp.t_tgt_to_src) {
             let src_s = area_resize(src, h, w)?;
-            let out = vo_geometry::warp::inverse_warp(&src_s, &depth, t, &k)
+            let out = vo_geometry::warp::inverse_warp_padded(&src_s, &depth, t, &k, inp.padding)
                 .map_err(|e| LossError::Warp(format!("scale {s}: {e}")))?;
             warped.push(out.warped);
             valid.push(out.valid);
@@ -764,6 +766,7 @@ mod tests {
                 disparities: &disps,
                 t_tgt_to_src: &poses,
                 masks: Some(&masks),
+                padding: vo_geometry::warp::Padding::Zeros,
             },
         )
         .unwrap();
@@ -784,6 +787,7 @@ mod tests {
                 disparities: &disps,
                 t_tgt_to_src: &poses[..1],
                 masks: None,
+                padding: vo_geometry::warp::Padding::Zeros,
             },
         )
         .unwrap_err()
@@ -815,6 +819,7 @@ mod tests {
                     disparities,
                     t_tgt_to_src: &poses,
                     masks: None,
+                    padding: vo_geometry::warp::Padding::Zeros,
                 },
             )
         };
@@ -867,6 +872,7 @@ mod tests {
                     disparities: &disps,
                     t_tgt_to_src: &poses,
                     masks: None,
+                    padding: vo_geometry::warp::Padding::Zeros,
                 },
             )
             .unwrap()

@@ -300,6 +300,7 @@ impl Trainer {
                 disparities: &out.depth.disparities,
                 t_tgt_to_src: last,
                 masks,
+                padding: self.config.model.warp_padding,
             },
         )?)
     }

@@ -554,7 +554,12 @@ fn timing_forward_backward_kitti_size() {
             let t = std::time::Instant::now();
             let _ = image
                 .as_tensor()
-                .apply_op2_no_bwd(&coords, &BilinearSample)
+                .apply_op2_no_bwd(
+                    &coords,
+                    &BilinearSample {
+                        padding: Padding::Zeros,
+                    },
+                )
                 .unwrap();
             f3 = f3.min(t.elapsed());
         }
@@ -687,4 +692,110 @@ fn fused_validity_matches_the_composite_mask() {
         let v = flat_f64(&fused);
         assert_eq!(&v[..4], &[1.0, 1.0, 0.0, 0.0]);
     }
+}
+
+fn border_fused(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
+    bilinear_sample_padded(image, coords, Padding::Border)
+}
+
+fn border_reference(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
+    bilinear_sample_reference_padded(image, coords, Padding::Border)
+}
+
+#[test]
+fn border_padding_fused_matches_reference_and_finite_differences() {
+    let mut rng = Pcg32::new(9, 3);
+    let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
+    for dtype in [DType::F64, DType::F32] {
+        let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, dtype);
+        let coords = random_coords(&mut rng, b, ho, wo, hi, wi)
+            .to_dtype(dtype)
+            .unwrap();
+        let upstream = random_tensor(&mut rng, &[b, c, ho, wo], -1.0, 1.0, dtype);
+        let (s1, gi1, gc1) = sampler_grads(border_fused, &image, &coords, &upstream);
+        let (s2, gi2, gc2) = sampler_grads(border_reference, &image, &coords, &upstream);
+        let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
+        assert!(max_abs_diff(&s1, &s2) <= tol, "forward {dtype:?}");
+        assert!(max_abs_diff(&gi1, &gi2) <= tol, "image grad {dtype:?}");
+        assert!(max_abs_diff(&gc1, &gc2) <= tol, "coords grad {dtype:?}");
+        // The validity mask does not depend on the padding.
+        let zeros = bilinear_sample(&image, &coords).unwrap();
+        let border = border_fused(&image, &coords).unwrap();
+        assert_eq!(flat_f64(&zeros.valid), flat_f64(&border.valid));
+        // Samples whose four neighbours are all inside read the same either way.
+        let cs = flat_f64(&coords);
+        let (sz, sb) = (flat_f64(&zeros.sampled), flat_f64(&border.sampled));
+        let mut interior = 0;
+        for bi in 0..b {
+            for p in 0..ho * wo {
+                let (x, y) = (cs[(bi * ho * wo + p) * 2], cs[(bi * ho * wo + p) * 2 + 1]);
+                if x >= 0.0 && y >= 0.0 && x < (wi - 1) as f64 && y < (hi - 1) as f64 {
+                    interior += 1;
+                    for ci in 0..c {
+                        let i = (bi * c + ci) * ho * wo + p;
+                        assert!((sz[i] - sb[i]).abs() <= tol, "interior sample {i}");
+                    }
+                }
+            }
+        }
+        assert!(interior > 5, "only {interior} interior samples");
+    }
+    // Central differences of the fused kernel (f64), away from the kinks at integer coordinates.
+    let image = random_tensor(&mut rng, &[1, 2, 4, 5], -1.0, 1.0, DType::F64);
+    let pts = [
+        (-0.6, 1.3),
+        (4.4, 2.7),
+        (1.7, -0.8),
+        (3.2, 3.6),
+        (2.3, 1.4),
+        (-1.5, 4.5),
+    ];
+    let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
+    let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
+    let upstream = random_tensor(&mut rng, &[1, 2, 1, pts.len()], -1.0, 1.0, DType::F64);
+    let (_, gi, gc) = sampler_grads(border_fused, &image, &coords, &upstream);
+    let loss_of = |img: &Tensor, crd: &Tensor| {
+        scalar(
+            &(border_fused(img, crd).unwrap().sampled * &upstream)
+                .unwrap()
+                .sum_all()
+                .unwrap(),
+        )
+    };
+    check_fd("border image grad", &image, &gi, |x| loss_of(x, &coords));
+    check_fd("border coords grad", &coords, &gc, |x| loss_of(&image, x));
+}
+
+#[test]
+fn border_padding_hand_computed_values() {
+    // 1×1×2×3 image [[0, 1, 2], [10, 11, 12]]; outside reads repeat the nearest edge pixel.
+    let image = Tensor::from_vec(
+        vec![0.0f64, 1.0, 2.0, 10.0, 11.0, 12.0],
+        (1, 1, 2, 3),
+        &cpu(),
+    )
+    .unwrap();
+    let pts = [
+        (2.5, 0.0),
+        (-0.5, 0.0),
+        (-3.0, 5.0),
+        (0.5, -0.5),
+        (0.5, 0.5),
+    ];
+    let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
+    let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
+    let out = bilinear_sample_padded(&image, &coords, Padding::Border).unwrap();
+    // (2.5, 0): 2 and its copy = 2 (zeros padding gives 1). (−0.5, 0): 0. (−3, 5): the corner 10.
+    // (0.5, −0.5): half-way along the top row = 0.5. (0.5, 0.5): 5.5 as with zeros.
+    let expected = [2.0, 0.0, 10.0, 0.5, 5.5];
+    let s = flat_f64(&out.sampled);
+    for (a, e) in s.iter().zip(expected) {
+        assert!((a - e).abs() < 1e-12, "{s:?}");
+    }
+    assert_eq!(flat_f64(&out.valid), vec![0.0, 0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(Padding::default(), Padding::Zeros);
+    assert_eq!(
+        serde_json::to_string(&Padding::Border).unwrap(),
+        "\"border\""
+    );
 }
