@@ -269,6 +269,12 @@ pub const TINY_LOSS_SCALES: usize = 2;
 /// 0.78 / 0.64; full width (1.0) was slower and no better (README, results).
 pub const TINY_POSE_WIDTH: f64 = 0.5;
 
+/// The tiny preset's warp padding: border instead of the spec's zeros. With zeros, a sample
+/// within a pixel of the source border blends toward black, and the gradient of that fringe
+/// pushes peripheral depths away until their samples stay inside: the bottom corners (near road
+/// and kerb) came out far, with abs_rel 0.84 there against 0.20 elsewhere (README, results).
+pub const TINY_WARP_PADDING: vo_geometry::warp::Padding = vo_geometry::warp::Padding::Border;
+
 /// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
 /// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
 pub const TINY_LR: f64 = 5e-4;
@@ -341,6 +347,7 @@ impl TrainConfig {
                 let mut c = paper;
                 c.model.depth.width_mult = 0.125;
                 c.model.pose.width_mult = TINY_POSE_WIDTH;
+                c.model.warp_padding = TINY_WARP_PADDING;
                 c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
                 c.loss.scales = TINY_LOSS_SCALES;
                 c.optimizer.lr = TINY_LR;
@@ -548,6 +555,9 @@ mod tests {
         assert!(tiny.to_json().contains("\"disp_bias_init\": -4.0"));
         assert_eq!((tiny.loss.scales, tiny.optimizer.lr), (2, 5e-4));
         assert_eq!(tiny.model.pose.width_mult, TINY_POSE_WIDTH);
+        assert_eq!(tiny.model.warp_padding, TINY_WARP_PADDING);
+        assert!(tiny.to_json().contains("\"warp_padding\": \"border\""));
+        assert!(p.to_json().contains("\"warp_padding\": \"zeros\""));
         assert!(tiny.to_json().contains("\"scales\": 2"));
         let c =
             TrainConfig::from_json_str(r#"{"model": {"depth": {"disp_bias_init": -2}}}"#, "tiny")
