@@ -43,16 +43,6 @@ pub enum Padding {
     Border,
 }
 
-impl Padding {
-    /// The name used in configs and reports.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Padding::Zeros => "zeros",
-            Padding::Border => "border",
-        }
-    }
-}
-
 /// Output of `inverse_warp`.
 #[derive(Clone, Debug)]
 pub struct WarpOutput {
