@@ -203,6 +203,8 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
         "cosine:0:0.1",
         "--warp-padding",
         "border",
+        "--depth-activation",
+        "relu",
         "--out",
         run.to_str().unwrap(),
         "--validate-every",
@@ -215,6 +217,7 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert_eq!(config["lr_schedule"]["kind"], "cosine");
     assert_eq!(config["lr_schedule"]["final_factor"], 0.1);
     assert_eq!(config["model"]["warp_padding"], "border");
+    assert_eq!(config["model"]["depth"]["activation"], "relu");
     // `vo report` names both variants against the paper's setup.
     let o = run_vo(&["report", run.to_str().unwrap()]);
     assert!(o.status.success(), "vo report failed: {}", stderr(&o));
@@ -222,7 +225,9 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert!(
         table.contains("differs from the paper's setup:")
             && table.contains("model.warp_padding=\"border\"")
-            && table.contains("lr_schedule.kind=\"cosine\""),
+            && table.contains("lr_schedule.kind=\"cosine\"")
+            // ReLU is the paper's: not a variant.
+            && !table.contains("model.depth.activation"),
         "{table}"
     );
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
@@ -261,6 +266,31 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("'reflect': expected zeros or border"),
+        "{}",
+        stderr(&o)
+    );
+    let o = run_vo(&["train", "--data", &world, "--depth-activation", "tanh"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("activation 'tanh': expected relu or elu"),
+        "{}",
+        stderr(&o)
+    );
+    // ResNet50 has no ELU variant: refused before any training.
+    let o = run_vo(&[
+        "train",
+        "--data",
+        &world,
+        "--depth-arch",
+        "resnet50",
+        "--depth-activation",
+        "elu",
+        "--out",
+        tmp.path().join("resnet_elu").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("has only the ReLU activation"),
         "{}",
         stderr(&o)
     );

@@ -811,6 +811,7 @@ mod tests {
             "model.pose.width_mult=0.5",
             "loader.height=32",
             "model.warp_padding=\"border\"",
+            "model.depth.activation=\"elu\"",
         ] {
             assert!(d.iter().any(|x| x == want), "{want} missing from {d:?}");
         }
@@ -824,6 +825,10 @@ mod tests {
         // A config.json from before a field existed takes the paper's value for it.
         let mut old = cfg("paper");
         old["model"].as_object_mut().unwrap().remove("warp_padding");
+        old["model"]["depth"]
+            .as_object_mut()
+            .unwrap()
+            .remove("activation");
         old.as_object_mut().unwrap().remove("lr_schedule");
         assert!(differs_from_paper(&old).unwrap().is_empty());
     }

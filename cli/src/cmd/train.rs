@@ -21,8 +21,8 @@ const DEFAULT_SYNTH_DIR: &str = "data/synth/demo";
 #[command(after_help = "\
 Presets: paper (128x416, batch 4, 3 frames, r = 2, DispNet-VGG, the paper's loss weights),
 paper-resnet (ResNet50 depth), paper-5frame (5-frame snippets), tiny (32x104, thin networks, \
-6000 steps, disparity heads starting at bias -4, loss at 2 scales (32x104, 16x52), lr 5e-4; for \
-`make demo`, and tests with --steps).
+ELU depth network, border-padded warps, 6000 steps, disparity heads starting at bias -4, loss at \
+2 scales (32x104, 16x52), lr 5e-4; for `make demo`, and tests with --steps).
 A config file (JSON) may hold any subset of the fields of a run's config.json; they are merged over
 the preset, and the flags below override both.
 
@@ -88,6 +88,9 @@ pub struct Args {
     /// Depth architecture: dispnet or resnet50.
     #[arg(long, value_name = "ARCH")]
     pub depth_arch: Option<String>,
+    /// DispNet hidden nonlinearity: relu (the spec) or elu (never zero-gradient, so narrow layers cannot die)
+    #[arg(long, value_name = "ACT", value_parser = vo_models::layers::Activation::parse)]
+    pub depth_activation: Option<vo_models::layers::Activation>,
     /// Train without the explainability-mask decoder (E = 1, no mask loss).
     #[arg(long)]
     pub no_mask: bool,
@@ -158,6 +161,7 @@ impl Args {
             || self.pose_width_mult.is_some()
             || self.depth_arch.is_some()
             || self.no_mask
+            || self.depth_activation.is_some()
             || self.loss_scales.is_some()
             || self.warp_padding.is_some()
             || self.checkpoint_every.is_some()
@@ -220,9 +224,16 @@ impl Args {
                 "resnet50" => DepthArch::ResNet50,
                 other => bail!("unknown --depth-arch '{other}' (expected dispnet or resnet50)"),
             };
+            // The tiny preset's ELU is a DispNet option; ResNet50 keeps its ReLU unless asked.
+            if c.model.depth.arch == DepthArch::ResNet50 && self.depth_activation.is_none() {
+                c.model.depth.activation = vo_models::layers::Activation::Relu;
+            }
         }
         if self.no_mask {
             c.model.pose.mask = false;
+        }
+        if let Some(v) = self.depth_activation {
+            c.model.depth.activation = v;
         }
         if let Some(v) = self.warp_padding {
             c.model.warp_padding = v;

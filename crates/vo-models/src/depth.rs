@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::dispnet::{DispNet, DispNetConfig};
-use crate::error::Result;
+use crate::error::{ModelError, Result};
 use crate::resnet::{ResNet50Depth, ResNetDepthConfig};
 
 /// Multi-scale disparity prediction of a depth network.
@@ -55,6 +55,10 @@ pub struct DepthNetConfig {
     /// No layer gets fewer channels than this (default 4, the built-in floor).
     #[serde(default = "crate::layers::default_min_channels")]
     pub min_channels: usize,
+    /// DispNet's hidden nonlinearity (PROTOCOLS.md §4: ReLU); the `tiny` preset uses ELU
+    /// because its 4–16-channel decoder layers die under ReLU and the depth goes flat.
+    #[serde(default)]
+    pub activation: crate::layers::Activation,
 }
 
 impl Default for DepthNetConfig {
@@ -64,6 +68,7 @@ impl Default for DepthNetConfig {
             width_mult: 1.0,
             disp_bias_init: 0.0,
             min_channels: crate::layers::MIN_CHANNELS,
+            activation: crate::layers::Activation::Relu,
         }
     }
 }
@@ -80,6 +85,11 @@ pub enum DepthNet {
 impl DepthNet {
     /// Builds the configured network under `vb`.
     pub fn new(cfg: &DepthNetConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.arch == DepthArch::ResNet50 && cfg.activation != crate::layers::Activation::Relu {
+            return Err(ModelError::Config(
+                "the ResNet50 depth network has only the ReLU activation (activation: relu)".into(),
+            ));
+        }
         Ok(match cfg.arch {
             DepthArch::DispNet => DepthNet::DispNet(DispNet::new(
                 &DispNetConfig {
@@ -87,6 +97,7 @@ impl DepthNet {
                     in_channels: 3,
                     disp_bias_init: cfg.disp_bias_init,
                     min_channels: cfg.min_channels,
+                    activation: cfg.activation,
                 },
                 vb,
             )?),
@@ -127,11 +138,24 @@ mod tests {
         let s = serde_json::to_string(&DepthNetConfig::default()).unwrap();
         assert_eq!(
             s,
-            r#"{"arch":"dispnet","width_mult":1.0,"disp_bias_init":0.0,"min_channels":4}"#
+            r#"{"arch":"dispnet","width_mult":1.0,"disp_bias_init":0.0,"min_channels":4,"activation":"relu"}"#
         );
-        // Configs written before the fields existed still load, with the published init and
-        // the built-in channel floor.
+        // Configs written before the fields existed still load, with the published init, the
+        // built-in channel floor and ReLU (what those runs were trained with).
         assert_eq!((cfg.disp_bias_init, cfg.min_channels), (0.0, 4));
+        assert_eq!(cfg.activation, crate::layers::Activation::Relu);
+        let elu: DepthNetConfig =
+            serde_json::from_str(r#"{"arch":"dispnet","width_mult":1,"activation":"elu"}"#)
+                .unwrap();
+        assert_eq!(elu.activation, crate::layers::Activation::Elu);
+        assert!(DepthNet::new(
+            &DepthNetConfig {
+                arch: DepthArch::ResNet50,
+                ..elu
+            },
+            VarBuilder::zeros(candle_core::DType::F32, &Device::Cpu)
+        )
+        .is_err());
         let e = serde_json::from_str::<DepthNetConfig>(r#"{"arch":"vgg","width_mult":1}"#)
             .unwrap_err()
             .to_string();
@@ -148,6 +172,7 @@ mod tests {
                     width_mult: 0.0625,
                     disp_bias_init: 0.0,
                     min_channels: 4,
+                    activation: crate::layers::Activation::Relu,
                 },
                 vb,
             )

@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthOutput;
 use crate::error::{ModelError, Result};
-use crate::layers::{check_width_mult, disp_activation, scaled_channels, Conv2d, ConvTranspose2d};
+use crate::layers::{
+    check_width_mult, disp_activation, scaled_channels, Activation, Conv2d, ConvTranspose2d,
+};
 use crate::ops;
 
 /// Encoder stages: (kernel, channels); each stage is a stride-2 conv then a stride-1 conv.
@@ -40,6 +42,9 @@ pub struct DispNetConfig {
     /// multipliers 4-channel decoder layers can all die (ReLU), leaving a constant disparity.
     #[serde(default = "crate::layers::default_min_channels")]
     pub min_channels: usize,
+    /// Nonlinearity after every hidden conv and deconv (PROTOCOLS.md §4: ReLU).
+    #[serde(default)]
+    pub activation: Activation,
 }
 
 impl Default for DispNetConfig {
@@ -49,6 +54,7 @@ impl Default for DispNetConfig {
             in_channels: 3,
             disp_bias_init: 0.0,
             min_channels: crate::layers::MIN_CHANNELS,
+            activation: Activation::Relu,
         }
     }
 }
@@ -61,6 +67,7 @@ pub struct DispNet {
     iconv: Vec<Conv2d>,
     disp: Vec<Conv2d>,
     in_channels: usize,
+    activation: Activation,
 }
 
 impl DispNet {
@@ -128,6 +135,7 @@ impl DispNet {
             iconv,
             disp,
             in_channels: cfg.in_channels,
+            activation: cfg.activation,
         })
     }
 
@@ -153,8 +161,8 @@ impl DispNet {
         let mut skips = Vec::with_capacity(7);
         let mut feat = x.clone();
         for (a, b) in &self.encoder {
-            feat = a.forward_relu(&feat)?;
-            feat = b.forward_relu(&feat)?;
+            feat = a.forward_act(&feat, self.activation)?;
+            feat = b.forward_act(&feat, self.activation)?;
             skips.push(feat.clone());
         }
         let mut disparities = Vec::with_capacity(4);
@@ -167,7 +175,7 @@ impl DispNet {
                 Some(s) => (s.dim(2)?, s.dim(3)?),
                 None => (h, w),
             };
-            let u = ops::crop_to(&up.forward_relu(&feat)?, th, tw)?;
+            let u = ops::crop_to(&up.forward_act(&feat, self.activation)?, th, tw)?;
             let mut parts = vec![u];
             if let Some(s) = skip {
                 parts.push(s.clone());
@@ -175,7 +183,7 @@ impl DispNet {
             if let Some(d) = &coarser {
                 parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
             }
-            feat = icv.forward_relu(&Tensor::cat(&parts, 1)?)?;
+            feat = icv.forward_act(&Tensor::cat(&parts, 1)?, self.activation)?;
             if level <= 4 {
                 let head = heads
                     .next()
@@ -187,6 +195,81 @@ impl DispNet {
         }
         disparities.reverse();
         Ok(DepthOutput { disparities })
+    }
+}
+
+/// How many output channels of one ReLU layer were zero everywhere on a batch.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LayerActivity {
+    /// Weight name of the layer (`enc1a`, `upconv3`, …).
+    pub layer: String,
+    /// Output channels of the layer.
+    pub channels: usize,
+    /// Channels that were never positive at any pixel of any image (under ReLU: dead).
+    pub dead: usize,
+}
+
+impl DispNet {
+    /// The hidden nonlinearity.
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    /// Runs the network on `x` and counts, per hidden layer, the channels that never fire.
+    ///
+    /// Under ReLU a layer whose channels are all dead passes nothing on and gets no gradient
+    /// back: what it fed (a disparity head, the next level) stays as it is for the rest of
+    /// the run.
+    pub fn relu_activity(&self, x: &Tensor) -> Result<Vec<LayerActivity>> {
+        fn count(name: String, t: &Tensor) -> Result<LayerActivity> {
+            // max over batch, height and width: a channel is dead when even its maximum is 0.
+            let per_channel = t.transpose(0, 1)?.flatten_from(1)?.max(1)?;
+            let v: Vec<f32> = per_channel.to_vec1()?;
+            Ok(LayerActivity {
+                layer: name,
+                channels: v.len(),
+                dead: v.iter().filter(|&&m| m <= 0.0).count(),
+            })
+        }
+        let (_, _, h, w) = x.dims4()?;
+        let mut out = Vec::new();
+        let mut skips = Vec::with_capacity(7);
+        let mut feat = x.clone();
+        for (i, (a, b)) in self.encoder.iter().enumerate() {
+            feat = a.forward_act(&feat, self.activation)?;
+            out.push(count(format!("enc{}a", i + 1), &feat)?);
+            feat = b.forward_act(&feat, self.activation)?;
+            out.push(count(format!("enc{}b", i + 1), &feat)?);
+            skips.push(feat.clone());
+        }
+        let mut coarser: Option<Tensor> = None;
+        let mut heads = self.disp.iter();
+        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
+            let level = 7 - i;
+            let skip = (level > 1).then(|| &skips[level - 2]);
+            let (th, tw) = match skip {
+                Some(s) => (s.dim(2)?, s.dim(3)?),
+                None => (h, w),
+            };
+            let u = ops::crop_to(&up.forward_act(&feat, self.activation)?, th, tw)?;
+            out.push(count(format!("upconv{level}"), &u)?);
+            let mut parts = vec![u];
+            if let Some(s) = skip {
+                parts.push(s.clone());
+            }
+            if let Some(d) = &coarser {
+                parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
+            }
+            feat = icv.forward_act(&Tensor::cat(&parts, 1)?, self.activation)?;
+            out.push(count(format!("iconv{level}"), &feat)?);
+            if level <= 4 {
+                let head = heads
+                    .next()
+                    .ok_or_else(|| ModelError::Config("DispNet lost a disparity head".into()))?;
+                coarser = Some(disp_activation(&head.forward(&feat)?, DISP_SCALE)?);
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -234,6 +317,86 @@ mod tests {
             eh = eh.div_ceil(2);
             ew = ew.div_ceil(2);
         }
+    }
+
+    /// A DispNet whose `iconv2` is pushed far negative (bias −5 on every channel), the dead
+    /// state the failing tiny runs reached: the gradient reaching its weights and the count of
+    /// its never-positive channels.
+    fn pushed_negative_iconv2(activation: Activation) -> (f32, LayerActivity) {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 5, DType::F32, &dev);
+        let cfg = DispNetConfig {
+            width_mult: 0.125,
+            activation,
+            ..Default::default()
+        };
+        let net = DispNet::new(&cfg, vb).unwrap();
+        let (weight, bias) = {
+            let d = vm.data().lock().unwrap();
+            (d["iconv2.weight"].clone(), d["iconv2.bias"].clone())
+        };
+        bias.set(&(bias.as_tensor().ones_like().unwrap() * -5.0).unwrap())
+            .unwrap();
+        let x = rand_tensor(&[2, 3, 32, 64], 2, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        // The scale-1/2 head reads iconv2 directly.
+        let loss = net.forward(&x).unwrap().disparities[1].sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let g = grads
+            .get(weight.as_tensor())
+            .map(|g| {
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0);
+        let activity = net.relu_activity(&x).unwrap();
+        let iconv2 = activity.into_iter().find(|l| l.layer == "iconv2").unwrap();
+        (g, iconv2)
+    }
+
+    #[test]
+    fn a_dead_relu_layer_gets_no_gradient_but_an_elu_one_does() {
+        let (g_relu, a_relu) = pushed_negative_iconv2(Activation::Relu);
+        assert_eq!(g_relu, 0.0, "a dead ReLU layer passes no gradient");
+        assert_eq!((a_relu.dead, a_relu.channels), (4, 4));
+        let (g_elu, a_elu) = pushed_negative_iconv2(Activation::Elu);
+        assert!(g_elu > 1e-6, "ELU keeps a gradient: {g_elu}");
+        assert_eq!(a_elu.channels, 4);
+    }
+
+    #[test]
+    fn relu_and_elu_networks_have_the_same_weight_names() {
+        // Same weight names either way (checkpoints stay compatible); different outputs.
+        let dev = Device::Cpu;
+        let build = |activation| {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 9, DType::F32, &dev);
+            let cfg = DispNetConfig {
+                width_mult: 0.125,
+                activation,
+                ..Default::default()
+            };
+            let net = DispNet::new(&cfg, vb).unwrap();
+            let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+            names.sort();
+            (net, names)
+        };
+        let (relu, n_relu) = build(Activation::Relu);
+        let (elu, n_elu) = build(Activation::Elu);
+        assert_eq!(n_relu, n_elu);
+        let x = rand_tensor(&[1, 3, 32, 64], 3, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let a = values(&relu.forward(&x).unwrap().disparities[0]);
+        let b = values(&elu.forward(&x).unwrap().disparities[0]);
+        assert!(a.iter().zip(&b).any(|(p, q)| (p - q).abs() > 1e-6));
+        assert_eq!(elu.activation(), Activation::Elu);
     }
 
     #[test]

@@ -31,6 +31,28 @@ pub fn check_width_mult(width_mult: f64) -> Result<()> {
     Ok(())
 }
 
+/// The nonlinearity after a network's hidden convolutions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// `max(0, x)`: PROTOCOLS.md §4 (fused into the CPU convolution kernels).
+    #[default]
+    Relu,
+    /// `x` for x > 0, `exp(x) − 1` otherwise: never zero-gradient, so a narrow layer cannot die.
+    Elu,
+}
+
+impl Activation {
+    /// Parses `relu` or `elu` (the CLI's spelling).
+    pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        match text {
+            "relu" => Ok(Activation::Relu),
+            "elu" => Ok(Activation::Elu),
+            other => Err(format!("activation '{other}': expected relu or elu")),
+        }
+    }
+}
+
 /// A square 2-D convolution with "same"-style padding `(k − 1)/2`, Xavier-uniform weights
 /// (`weight [Cout,Cin,k,k]`) and an optional zero-initialised bias (`bias [Cout]`).
 #[derive(Debug, Clone)]
@@ -102,6 +124,14 @@ impl Conv2d {
         )?)
     }
 
+    /// Applies the convolution then `act` (ReLU fused, ELU as a separate op).
+    pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        match act {
+            Activation::Relu => self.forward_relu(x),
+            Activation::Elu => Ok(self.forward(x)?.elu(1.0)?),
+        }
+    }
+
     /// The weight tensor `[Cout, Cin, k, k]`.
     pub fn weight(&self) -> &Tensor {
         &self.weight
@@ -154,6 +184,14 @@ impl ConvTranspose2d {
             self.padding,
             self.output_padding,
         )?)
+    }
+
+    /// Applies the transposed convolution then `act` (ReLU fused, ELU as a separate op).
+    pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        match act {
+            Activation::Relu => self.forward_relu(x),
+            Activation::Elu => Ok(self.forward(x)?.elu(1.0)?),
+        }
     }
 
     /// Applies the transposed convolution (no activation).

@@ -141,6 +141,7 @@ mod tests {
                 width_mult: 0.0625,
                 disp_bias_init: 0.0,
                 min_channels: 4,
+                activation: crate::layers::Activation::Relu,
             },
             pose: PoseNetConfig {
                 num_frames: 3,

@@ -275,6 +275,12 @@ pub const TINY_POSE_WIDTH: f64 = 0.5;
 /// and kerb) came out far, with abs_rel 0.84 there against 0.20 elsewhere (README, results).
 pub const TINY_WARP_PADDING: vo_geometry::warp::Padding = vo_geometry::warp::Padding::Border;
 
+/// The tiny preset's depth activation: ELU instead of the spec's ReLU. Under ReLU its 4–16
+/// channel decoder layers died early in 5 of 6 training seeds (whole layers such as iconv2 4/4
+/// never firing again), leaving a flat disparity and a pose that drifted (snippet-ATE ratio
+/// 10.3 on 09 for seed 1); with ELU all six seeds trained (README, results).
+pub const TINY_DEPTH_ACTIVATION: vo_models::layers::Activation = vo_models::layers::Activation::Elu;
+
 /// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
 /// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
 pub const TINY_LR: f64 = 5e-4;
@@ -294,6 +300,7 @@ impl TrainConfig {
                     width_mult: 1.0,
                     disp_bias_init: 0.0,
                     min_channels: vo_models::layers::MIN_CHANNELS,
+                    activation: vo_models::layers::Activation::Relu,
                 },
                 pose: PoseNetConfig {
                     num_frames: 3,
@@ -348,6 +355,7 @@ impl TrainConfig {
                 c.model.depth.width_mult = 0.125;
                 c.model.pose.width_mult = TINY_POSE_WIDTH;
                 c.model.warp_padding = TINY_WARP_PADDING;
+                c.model.depth.activation = TINY_DEPTH_ACTIVATION;
                 c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
                 c.loss.scales = TINY_LOSS_SCALES;
                 c.optimizer.lr = TINY_LR;
@@ -436,6 +444,15 @@ impl TrainConfig {
         }
         if self.loader.batch_size == 0 {
             return bad("loader.batch_size must be ≥ 1".into());
+        }
+        if self.model.depth.arch == DepthArch::ResNet50
+            && self.model.depth.activation != vo_models::layers::Activation::Relu
+        {
+            return bad(
+                "model.depth.activation elu is a DispNet option; the ResNet50 depth network \
+                 has only the ReLU activation (set model.depth.activation to relu)"
+                    .into(),
+            );
         }
         if !(self.optimizer.lr > 0.0 && self.optimizer.lr.is_finite()) {
             return bad(format!(
@@ -556,6 +573,11 @@ mod tests {
         assert_eq!((tiny.loss.scales, tiny.optimizer.lr), (2, 5e-4));
         assert_eq!(tiny.model.pose.width_mult, TINY_POSE_WIDTH);
         assert_eq!(tiny.model.warp_padding, TINY_WARP_PADDING);
+        assert_eq!(tiny.model.depth.activation, TINY_DEPTH_ACTIVATION);
+        assert_eq!(
+            p.model.depth.activation,
+            vo_models::layers::Activation::Relu
+        );
         assert!(tiny.to_json().contains("\"warp_padding\": \"border\""));
         assert!(p.to_json().contains("\"warp_padding\": \"zeros\""));
         assert!(tiny.to_json().contains("\"scales\": 2"));
@@ -742,6 +764,12 @@ mod tests {
         std::fs::write(&p, r#"{"loader": {"num_frames": 5}}"#).unwrap();
         let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
         assert!(err.contains("loader.num_frames = 5"), "{err}");
+        std::fs::write(&p, r#"{"model": {"depth": {"arch": "resnet50"}}}"#).unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("only the ReLU activation"), "{err}");
+        std::fs::write(&p, r#"{"model": {"depth": {"activation": "gelu"}}}"#).unwrap();
+        let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
+        assert!(err.contains("bad.json") && err.contains("gelu"), "{err}");
         std::fs::write(&p, "[1]").unwrap();
         let err = TrainConfig::from_file(&p, "tiny").unwrap_err().to_string();
         assert!(err.contains("JSON object"), "{err}");

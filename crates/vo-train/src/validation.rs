@@ -280,14 +280,54 @@ pub fn disparity_collapse_warning(trainer: &Trainer, target: &Tensor) -> Result<
     Ok(collapse_message(disparity_spread(finest)?))
 }
 
+/// The warning to print when a ReLU DispNet's decoder (levels 4..1, the ones that feed the
+/// disparity heads) has a layer with every channel dead on `target`, or `None`.
+///
+/// The failing tiny runs had such layers by step 1000 (iconv2 4/4, upconv1 4/4) while their
+/// disparity spread (0.004–0.015) stayed above [`COLLAPSED_DISPARITY_CV`]; healthy runs had none.
+pub fn dead_decoder_warning(trainer: &Trainer, target: &Tensor) -> Result<Option<String>> {
+    let vo_models::DepthNet::DispNet(net) = &trainer.model().depth else {
+        return Ok(None);
+    };
+    if net.activation() != vo_models::layers::Activation::Relu {
+        return Ok(None);
+    }
+    let layers = net.relu_activity(target)?;
+    Ok(dead_decoder_message(&layers))
+}
+
+/// The dead-decoder warning for per-layer activity, or `None` when no decoder layer of levels
+/// 4..1 is entirely dead.
+fn dead_decoder_message(layers: &[vo_models::dispnet::LayerActivity]) -> Option<String> {
+    let dead: Vec<String> = layers
+        .iter()
+        .filter(|l| {
+            let level = l
+                .layer
+                .trim_start_matches(|c: char| c.is_ascii_alphabetic());
+            (l.layer.starts_with("upconv") || l.layer.starts_with("iconv"))
+                && matches!(level, "1" | "2" | "3" | "4")
+                && l.channels > 0
+                && l.dead == l.channels
+        })
+        .map(|l| format!("{} ({}/{})", l.layer, l.dead, l.channels))
+        .collect();
+    (!dead.is_empty()).then(|| {
+        format!(
+            "warning: depth decoder layers with every ReLU channel dead: {}. Nothing passes them              and no gradient reaches them again, so the disparities after them stay flat.              Restart with --depth-activation elu (the tiny preset's) or a wider depth network",
+            dead.join(", ")
+        )
+    })
+}
+
 /// The collapse warning for a disparity spread `cv`, or `None` above [`COLLAPSED_DISPARITY_CV`].
 fn collapse_message(cv: f64) -> Option<String> {
     (cv < COLLAPSED_DISPARITY_CV).then(|| {
         format!(
             "warning: the disparity has collapsed to a constant map (relative spread {cv:.4} < \
              {COLLAPSED_DISPARITY_CV}); depth and poses will not improve. Thin networks do this \
-             when every channel of a decoder layer dies: raise model.depth.min_channels, lower \
-             --lr, or use fewer --loss-scales at small sizes (README, results)"
+             when every ReLU channel of a decoder layer dies: use --depth-activation elu, raise \
+             model.depth.min_channels, or lower --lr (README, results)"
         )
     })
 }
@@ -327,6 +367,11 @@ mod world_tests {
     use crate::run::tests::{tiny_config, tiny_world};
     use candle_core::Device;
 
+    fn img_of_tiny_world() -> Tensor {
+        let seq = OdometrySequence::open(tiny_world(), "00").unwrap();
+        crate::inference::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn collapse_threshold_spares_a_healthy_early_dip() {
         // Regression: a healthy run (pose width 0.5) measured 0.0030 at step 500 and recovered;
@@ -338,8 +383,46 @@ mod world_tests {
     }
 
     #[test]
+    fn dead_decoder_message_names_only_fully_dead_head_levels() {
+        use vo_models::dispnet::LayerActivity;
+        let l = |layer: &str, channels, dead| LayerActivity {
+            layer: layer.into(),
+            channels,
+            dead,
+        };
+        // The healthy seed at step 1000: deep layers mostly dead, no head level fully dead.
+        let healthy = [
+            l("enc7b", 64, 58),
+            l("iconv5", 32, 32),
+            l("iconv3", 8, 4),
+            l("iconv1", 4, 1),
+        ];
+        assert_eq!(dead_decoder_message(&healthy), None);
+        // The failed seed 1 at step 1000.
+        let failed = [
+            l("enc7b", 64, 38),
+            l("iconv2", 4, 4),
+            l("upconv1", 4, 4),
+            l("iconv1", 4, 1),
+        ];
+        let w = dead_decoder_message(&failed).expect("a warning");
+        assert!(
+            w.contains("iconv2 (4/4), upconv1 (4/4)") && w.contains("--depth-activation elu"),
+            "{w}"
+        );
+        assert!(!w.contains("enc7b"), "{w}");
+    }
+
+    #[test]
     fn collapse_warning_fires_only_on_a_constant_disparity() {
-        let t = Trainer::new(tiny_config(1), Device::Cpu).unwrap();
+        let mut cfg = tiny_config(1);
+        // The dead-layer check applies to ReLU networks only (the tiny preset's ELU cannot die).
+        cfg.model.depth.activation = vo_models::layers::Activation::Relu;
+        let t = Trainer::new(cfg, Device::Cpu).unwrap();
+        assert_eq!(
+            dead_decoder_warning(&t, &img_of_tiny_world()).unwrap(),
+            None
+        );
         let seq = OdometrySequence::open(tiny_world(), "00").unwrap();
         let img =
             crate::inference::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu)
@@ -362,6 +445,11 @@ mod world_tests {
             w.contains("collapsed to a constant map") && w.contains("min_channels"),
             "{w}"
         );
+        // The zeroed layer is also reported as dead, by name.
+        let w = dead_decoder_warning(&t, &img)
+            .unwrap()
+            .expect("a dead-layer warning");
+        assert!(w.contains("iconv1 (4/4)"), "{w}");
     }
 
     #[test]
