@@ -205,6 +205,8 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
         "border",
         "--depth-activation",
         "relu",
+        "--pose-activation",
+        "elu",
         "--out",
         run.to_str().unwrap(),
         "--validate-every",
@@ -218,6 +220,7 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert_eq!(config["lr_schedule"]["final_factor"], 0.1);
     assert_eq!(config["model"]["warp_padding"], "border");
     assert_eq!(config["model"]["depth"]["activation"], "relu");
+    assert_eq!(config["model"]["pose"]["activation"], "elu");
     // `vo report` names both variants against the paper's setup.
     let o = run_vo(&["report", run.to_str().unwrap()]);
     assert!(o.status.success(), "vo report failed: {}", stderr(&o));
@@ -227,7 +230,8 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
             && table.contains("model.warp_padding=\"border\"")
             && table.contains("lr_schedule.kind=\"cosine\"")
             // ReLU is the paper's: not a variant.
-            && !table.contains("model.depth.activation"),
+            && !table.contains("model.depth.activation")
+            && table.contains("model.pose.activation=\"elu\""),
         "{table}"
     );
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();

@@ -91,6 +91,9 @@ pub struct Args {
     /// DispNet hidden nonlinearity: relu (the spec) or elu (never zero-gradient, so narrow layers cannot die)
     #[arg(long, value_name = "ACT", value_parser = vo_models::layers::Activation::parse)]
     pub depth_activation: Option<vo_models::layers::Activation>,
+    /// Pose network hidden nonlinearity: relu (the spec) or elu
+    #[arg(long, value_name = "ACT", value_parser = vo_models::layers::Activation::parse)]
+    pub pose_activation: Option<vo_models::layers::Activation>,
     /// Train without the explainability-mask decoder (E = 1, no mask loss).
     #[arg(long)]
     pub no_mask: bool,
@@ -162,6 +165,7 @@ impl Args {
             || self.depth_arch.is_some()
             || self.no_mask
             || self.depth_activation.is_some()
+            || self.pose_activation.is_some()
             || self.loss_scales.is_some()
             || self.warp_padding.is_some()
             || self.checkpoint_every.is_some()
@@ -234,6 +238,9 @@ impl Args {
         }
         if let Some(v) = self.depth_activation {
             c.model.depth.activation = v;
+        }
+        if let Some(v) = self.pose_activation {
+            c.model.pose.activation = v;
         }
         if let Some(v) = self.warp_padding {
             c.model.warp_padding = v;

@@ -209,6 +209,20 @@ pub struct LayerActivity {
     pub dead: usize,
 }
 
+impl LayerActivity {
+    /// Counts the channels of `t [B, C, H, W]` that are ≤ 0 at every pixel of every image.
+    pub fn of(layer: String, t: &Tensor) -> Result<Self> {
+        // max over batch, height and width: a channel is dead when even its maximum is 0.
+        let per_channel = t.transpose(0, 1)?.flatten_from(1)?.max(1)?;
+        let v: Vec<f32> = per_channel.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        Ok(LayerActivity {
+            layer,
+            channels: v.len(),
+            dead: v.iter().filter(|&&m| m <= 0.0).count(),
+        })
+    }
+}
+
 impl DispNet {
     /// The hidden nonlinearity.
     pub fn activation(&self) -> Activation {
@@ -221,16 +235,7 @@ impl DispNet {
     /// back: what it fed (a disparity head, the next level) stays as it is for the rest of
     /// the run.
     pub fn relu_activity(&self, x: &Tensor) -> Result<Vec<LayerActivity>> {
-        fn count(name: String, t: &Tensor) -> Result<LayerActivity> {
-            // max over batch, height and width: a channel is dead when even its maximum is 0.
-            let per_channel = t.transpose(0, 1)?.flatten_from(1)?.max(1)?;
-            let v: Vec<f32> = per_channel.to_vec1()?;
-            Ok(LayerActivity {
-                layer: name,
-                channels: v.len(),
-                dead: v.iter().filter(|&&m| m <= 0.0).count(),
-            })
-        }
+        let count = LayerActivity::of;
         let (_, _, h, w) = x.dims4()?;
         let mut out = Vec::new();
         let mut skips = Vec::with_capacity(7);

@@ -147,6 +147,7 @@ mod tests {
                 num_frames: 3,
                 width_mult: 0.0625,
                 mask: true,
+                activation: crate::layers::Activation::Relu,
             },
             steps: 2,
             warp_padding: Padding::Zeros,

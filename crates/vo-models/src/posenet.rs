@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::layers::{check_width_mult, scaled_channels, Conv2d, ConvTranspose2d};
+use crate::layers::{check_width_mult, scaled_channels, Activation, Conv2d, ConvTranspose2d};
 use crate::ops;
 
 /// Encoder convs: (kernel, channels), all stride 2.
@@ -33,6 +33,9 @@ pub struct PoseNetConfig {
     pub width_mult: f64,
     /// Whether the explainability-mask decoder exists.
     pub mask: bool,
+    /// Nonlinearity after every hidden conv and deconv (PROTOCOLS.md §4: ReLU).
+    #[serde(default)]
+    pub activation: Activation,
 }
 
 impl Default for PoseNetConfig {
@@ -41,6 +44,7 @@ impl Default for PoseNetConfig {
             num_frames: 3,
             width_mult: 1.0,
             mask: true,
+            activation: Activation::Relu,
         }
     }
 }
@@ -69,6 +73,7 @@ pub struct PoseNet {
     pred: Conv2d,
     mask: Option<MaskDecoder>,
     num_frames: usize,
+    activation: Activation,
 }
 
 impl PoseNet {
@@ -138,6 +143,7 @@ impl PoseNet {
             pred,
             mask,
             num_frames: cfg.num_frames,
+            activation: cfg.activation,
         })
     }
 
@@ -199,7 +205,7 @@ impl PoseNet {
         let mut feat = Tensor::cat(&frames, 1)?;
         let mut enc = Vec::with_capacity(7);
         for conv in &self.convs {
-            feat = conv.forward_relu(&feat)?;
+            feat = conv.forward_act(&feat, self.activation)?;
             enc.push(feat.clone());
         }
         let pose_tgt_to_src = self
@@ -221,7 +227,7 @@ impl PoseNet {
                     } else {
                         (h, w)
                     };
-                    x = ops::crop_to(&deconv.forward_relu(&x)?, th, tw)?;
+                    x = ops::crop_to(&deconv.forward_act(&x, self.activation)?, th, tw)?;
                     if level <= 4 {
                         let head = heads
                             .next()
@@ -241,6 +247,30 @@ impl PoseNet {
     }
 }
 
+impl PoseNet {
+    /// Runs the encoder on `target` and `sources` and counts, per conv, the channels that were
+    /// never positive (dead under ReLU), as [`crate::dispnet::DispNet::relu_activity`] does.
+    pub fn relu_activity(
+        &self,
+        target: &Tensor,
+        sources: &[Tensor],
+    ) -> Result<Vec<crate::dispnet::LayerActivity>> {
+        let mut frames = Vec::with_capacity(sources.len() + 1);
+        frames.push(target.clone());
+        frames.extend(sources.iter().cloned());
+        let mut feat = Tensor::cat(&frames, 1)?;
+        let mut out = Vec::with_capacity(self.convs.len());
+        for (i, conv) in self.convs.iter().enumerate() {
+            feat = conv.forward_act(&feat, self.activation)?;
+            out.push(crate::dispnet::LayerActivity::of(
+                format!("conv{}", i + 1),
+                &feat,
+            )?);
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -256,6 +286,7 @@ mod tests {
             num_frames: 3,
             width_mult: 1.0,
             mask,
+            ..Default::default()
         };
         PoseNet::new(&cfg, vb.pp("pose")).unwrap();
         let n = trainable_param_count(&vm);
@@ -280,6 +311,7 @@ mod tests {
             num_frames,
             width_mult: 0.125,
             mask,
+            ..Default::default()
         };
         let net = PoseNet::new(&cfg, vb).unwrap();
         (vm, net)
@@ -351,8 +383,42 @@ mod tests {
             num_frames: 1,
             width_mult: 1.0,
             mask: false,
+            activation: Activation::Relu,
         };
         let e = PoseNet::new(&cfg, vb).unwrap_err().to_string();
         assert!(e.contains("num_frames must be at least 2"), "{e}");
+    }
+
+    #[test]
+    fn elu_keeps_the_weight_names_and_old_configs_load_as_relu() {
+        let build = |activation| {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu);
+            let cfg = PoseNetConfig {
+                width_mult: 0.125,
+                activation,
+                ..Default::default()
+            };
+            let net = PoseNet::new(&cfg, vb).unwrap();
+            let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+            names.sort();
+            (net, names)
+        };
+        let ((relu, a), (elu, b)) = (build(Activation::Relu), build(Activation::Elu));
+        assert_eq!(a, b);
+        let x = |s| {
+            rand_tensor(&[1, 3, 32, 64], s, &Device::Cpu)
+                .to_dtype(DType::F32)
+                .unwrap()
+        };
+        let (t, s) = (x(1), [x(2), x(3)]);
+        let p = values(&relu.forward(&t, &s, true).unwrap().pose_tgt_to_src);
+        let q = values(&elu.forward(&t, &s, true).unwrap().pose_tgt_to_src);
+        assert!(p.iter().zip(&q).any(|(u, v)| (u - v).abs() > 1e-9), "{p:?}");
+        let old: PoseNetConfig =
+            serde_json::from_str(r#"{"num_frames":3,"width_mult":0.5,"mask":true}"#).unwrap();
+        assert_eq!(old.activation, Activation::Relu);
+        // Under ELU no channel is exactly dead; activity still reports every conv.
+        assert_eq!(elu.relu_activity(&t, &s).unwrap().len(), 7);
     }
 }

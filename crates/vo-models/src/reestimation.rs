@@ -288,6 +288,7 @@ mod tests {
             num_frames: 3,
             width_mult: 0.125,
             mask,
+            ..Default::default()
         };
         (vm.clone(), PoseNet::new(&cfg, vb).unwrap())
     }
@@ -353,6 +354,7 @@ mod tests {
             num_frames: 3,
             width_mult: 0.0625,
             mask: true,
+            activation: crate::layers::Activation::Relu,
         };
         let net = PoseNet::new(&cfg, vb).unwrap();
         let (t, src, d, k) = (

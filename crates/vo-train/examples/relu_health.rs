@@ -2,7 +2,7 @@
 //!
 //! Runs the run's depth network on every 20th frame of one sequence and prints, per layer,
 //! the output channels that were zero on every pixel of every frame, and the disparity's
-//! coefficient of variation (a flat map has CV near 0).
+//! coefficient of variation (a flat map has CV near 0), then the same for the pose encoder.
 //!
 //! `cargo run --release -p vo-train --example relu_health -- SYNTH_DIR SEQ RUN_DIR`
 
@@ -43,5 +43,19 @@ fn main() -> Res<()> {
         var.sqrt() / mean,
         frames.len()
     );
+    // The pose encoder on 3-frame snippets centred on the same frames.
+    let load = |i: usize| image_tensor(&seq.load_image(i)?, h, w, &dev);
+    let centres: Vec<usize> = (1..seq.len() - 1).step_by(20).collect();
+    let mut snip = [Vec::new(), Vec::new(), Vec::new()];
+    for &c in &centres {
+        for (k, part) in snip.iter_mut().enumerate() {
+            part.push(load(c + k - 1)?);
+        }
+    }
+    let [prev, tgt, next] = snip.map(|p| Tensor::cat(&p, 0));
+    println!("pose network ({} 3-frame snippets):", centres.len());
+    for l in loaded.model.pose.relu_activity(&tgt?, &[prev?, next?])? {
+        println!("{:>8} {:>3}/{:<3} dead", l.layer, l.dead, l.channels);
+    }
     Ok(())
 }

@@ -306,6 +306,7 @@ impl TrainConfig {
                     num_frames: 3,
                     width_mult: 1.0,
                     mask: true,
+                    activation: vo_models::layers::Activation::Relu,
                 },
                 steps: 2,
                 warp_padding: vo_geometry::warp::Padding::Zeros,
