@@ -314,7 +314,9 @@ fn dead_decoder_message(layers: &[vo_models::dispnet::LayerActivity]) -> Option<
         .collect();
     (!dead.is_empty()).then(|| {
         format!(
-            "warning: depth decoder layers with every ReLU channel dead: {}. Nothing passes them              and no gradient reaches them again, so the disparities after them stay flat.              Restart with --depth-activation elu (the tiny preset's) or a wider depth network",
+            "warning: depth decoder layers with every ReLU channel dead: {}. Nothing passes them \
+             and no gradient reaches them again, so the disparities after them stay flat. \
+             Restart with --depth-activation elu (the tiny preset's) or a wider depth network",
             dead.join(", ")
         )
     })
@@ -410,7 +412,7 @@ mod world_tests {
             w.contains("iconv2 (4/4), upconv1 (4/4)") && w.contains("--depth-activation elu"),
             "{w}"
         );
-        assert!(!w.contains("enc7b"), "{w}");
+        assert!(!w.contains("enc7b") && !w.contains("  "), "{w}");
     }
 
     #[test]
