@@ -207,6 +207,8 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
         "relu",
         "--pose-activation",
         "elu",
+        "--principal-point",
+        "pixel_centres",
         "--out",
         run.to_str().unwrap(),
         "--validate-every",
@@ -221,6 +223,7 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert_eq!(config["model"]["warp_padding"], "border");
     assert_eq!(config["model"]["depth"]["activation"], "relu");
     assert_eq!(config["model"]["pose"]["activation"], "elu");
+    assert_eq!(config["loader"]["principal_point"], "pixel_centres");
     // `vo report` names both variants against the paper's setup.
     let o = run_vo(&["report", run.to_str().unwrap()]);
     assert!(o.status.success(), "vo report failed: {}", stderr(&o));
@@ -231,7 +234,8 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
             && table.contains("lr_schedule.kind=\"cosine\"")
             // ReLU is the paper's: not a variant.
             && !table.contains("model.depth.activation")
-            && table.contains("model.pose.activation=\"elu\""),
+            && table.contains("model.pose.activation=\"elu\"")
+            && table.contains("loader.principal_point=\"pixel_centres\""),
         "{table}"
     );
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
@@ -270,6 +274,13 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("'reflect': expected zeros or border"),
+        "{}",
+        stderr(&o)
+    );
+    let o = run_vo(&["train", "--data", &world, "--principal-point", "middle"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("principal point 'middle': expected scaled or pixel_centres"),
         "{}",
         stderr(&o)
     );

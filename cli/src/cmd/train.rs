@@ -101,6 +101,10 @@ pub struct Args {
     /// border (repeat the edge pixel; no dark fringe at the image border).
     #[arg(long, value_name = "MODE", value_parser = parse_padding)]
     pub warp_padding: Option<Padding>,
+    /// How K's principal point follows the resize, flip and loss pyramid: scaled (cx·s, the spec)
+    /// or pixel_centres ((cx + 0.5)·s − 0.5, where the resize really moves the optical axis)
+    #[arg(long, value_name = "RULE", value_parser = vo_geometry::PrincipalPoint::parse)]
+    pub principal_point: Option<vo_geometry::PrincipalPoint>,
     /// Loss scales, finest first (1-4; the spec uses all 4, fewer drops the coarsest).
     #[arg(long, value_name = "N")]
     pub loss_scales: Option<usize>,
@@ -168,6 +172,7 @@ impl Args {
             || self.pose_activation.is_some()
             || self.loss_scales.is_some()
             || self.warp_padding.is_some()
+            || self.principal_point.is_some()
             || self.checkpoint_every.is_some()
             || self.validate_every.is_some()
             || self.validation_seq.is_some()
@@ -244,6 +249,9 @@ impl Args {
         }
         if let Some(v) = self.warp_padding {
             c.model.warp_padding = v;
+        }
+        if let Some(v) = self.principal_point {
+            c.loader.principal_point = v;
         }
         if let Some(v) = self.loss_scales {
             c.loss.scales = v;

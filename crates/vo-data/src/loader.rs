@@ -19,6 +19,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use vo_geometry::rng::Pcg32;
 use vo_geometry::Intrinsics;
+use vo_geometry::PrincipalPoint;
 
 use crate::error::{DataError, Result};
 use crate::image_io::load_rgb;
@@ -45,6 +46,9 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Background decoding threads (0 = decode in `next_batch`, no threads).
     pub workers: usize,
+    /// How `K`'s principal point follows the resize and the flip (PROTOCOLS.md §6: `scaled`).
+    #[serde(default)]
+    pub principal_point: PrincipalPoint,
 }
 
 impl Default for LoaderConfig {
@@ -59,6 +63,7 @@ impl Default for LoaderConfig {
             flip: true,
             prefetch: 4,
             workers: 2,
+            principal_point: PrincipalPoint::Scaled,
         }
     }
 }
@@ -303,9 +308,10 @@ impl SnippetDataset {
             if slot == frames.len() / 2 {
                 k = Some(
                     seq.intrinsics
-                        .scaled(
+                        .resized(
                             out_w as f64 / img.width as f64,
                             out_h as f64 / img.height as f64,
+                            cfg.principal_point,
                         )
                         .cropped(aug.offset_x as f64, aug.offset_y as f64),
                 );
@@ -325,7 +331,7 @@ impl SnippetDataset {
         }
         let mut k = k.expect("snippets have a middle frame");
         if aug.flip {
-            k = k.flipped(w as f64);
+            k = k.flipped_with(w as f64, cfg.principal_point);
         }
         Ok((out, k))
     }
@@ -658,6 +664,7 @@ mod tests {
             flip,
             prefetch: 2 * workers,
             workers,
+            principal_point: PrincipalPoint::Scaled,
         }
     }
 
@@ -793,6 +800,50 @@ mod tests {
                 assert!((g - (2.0 * e - 1.0)).abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn pixel_centre_intrinsics_by_hand() {
+        let (_dir, ds) = odometry_fixture(4);
+        let mut c = cfg(2, true, true, 0);
+        c.principal_point = PrincipalPoint::PixelCentres;
+        let (seed, k) = (5, 3);
+        let b = batch_at(&ds, &c, seed, k, &Device::Cpu).unwrap();
+        let kv = values(&b.intrinsics);
+        let naive = values(
+            &batch_at(&ds, &cfg(2, true, true, 0), seed, k, &Device::Cpu)
+                .unwrap()
+                .intrinsics,
+        );
+        for slot in 0..2 {
+            let mut rng = Pcg32::new(
+                splitmix(seed ^ splitmix(k ^ splitmix(slot as u64))),
+                STREAM_AUG,
+            );
+            let a = Augmentation::sample(&c, &mut rng);
+            let (sx, sy) = (a.scaled_w as f64 / 36.0, a.scaled_h as f64 / 12.0);
+            let mut cx = (607.1928 + 0.5) * sx - 0.5 - a.offset_x as f64;
+            let cy = (185.2157 + 0.5) * sy - 0.5 - a.offset_y as f64;
+            if a.flip {
+                cx = 17.0 - cx;
+            }
+            let e = [718.856 * sx, 0.0, cx, 0.0, 718.856 * sy, cy, 0.0, 0.0, 1.0];
+            for (g, e) in kv[9 * slot..9 * slot + 9].iter().zip(e) {
+                assert!((*g as f64 - e).abs() < 1e-4, "slot {slot}: {kv:?} vs {e}");
+            }
+            // Same focal lengths as the spec's rule; only the principal point moves.
+            assert_eq!(kv[9 * slot], naive[9 * slot]);
+            assert!((kv[9 * slot + 5] - naive[9 * slot + 5]).abs() > 0.1);
+        }
+        // The same pixels either way.
+        assert_eq!(
+            values(&b.target),
+            values(
+                &batch_at(&ds, &cfg(2, true, true, 0), seed, k, &Device::Cpu)
+                    .unwrap()
+                    .target
+            )
+        );
     }
 
     #[test]

@@ -6,6 +6,44 @@ use candle_core::{Device, Tensor};
 use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
+/// Where the principal point goes when an image is resized, flipped or downsampled.
+///
+/// Pixel centres are integers (PROTOCOLS.md §3). A resize by `s` that keeps the image's edges
+/// (area or half-pixel bilinear, as every resize here does) maps a centre `u` to `(u + ½)·s − ½`,
+/// so `cx·s` (the spec's and SfMLearner's rule) puts the principal point `(1 − s)/2` pixels off:
+/// 0.375 px at 416 → 104, 0.33 px at 1242 → 416. The photometric loss then prefers a translation
+/// tilted by that offset over the focal length (about 0.006 rad at 32×104).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrincipalPoint {
+    /// `cx·s`, `cx → W − cx` on a flip, `cx / 2^s` in the pyramid (PROTOCOLS.md §5, §6).
+    #[default]
+    Scaled,
+    /// `(cx + ½)·s − ½`, `cx → W − 1 − cx`: exactly where the resize moves the optical axis.
+    PixelCentres,
+}
+
+impl PrincipalPoint {
+    /// Parses `scaled` or `pixel_centres` (the CLI's spelling).
+    pub fn parse(text: &str) -> Result<Self, String> {
+        match text {
+            "scaled" => Ok(PrincipalPoint::Scaled),
+            "pixel_centres" | "pixel-centres" => Ok(PrincipalPoint::PixelCentres),
+            other => Err(format!(
+                "principal point '{other}': expected scaled or pixel_centres"
+            )),
+        }
+    }
+
+    /// The principal-point coordinate `c` after a resize by `s` along its axis.
+    pub fn resize(self, c: f64, s: f64) -> f64 {
+        match self {
+            PrincipalPoint::Scaled => c * s,
+            PrincipalPoint::PixelCentres => (c + 0.5) * s - 0.5,
+        }
+    }
+}
+
 /// Pinhole camera intrinsics in pixels, zero skew: `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
@@ -43,6 +81,34 @@ impl Intrinsics {
             cx: self.cx * sx,
             cy: self.cy * sy,
         }
+    }
+
+    /// After resizing the image by `sx` along x and `sy` along y, the principal point moved
+    /// by `pp` (`PrincipalPoint::Scaled` is [`Intrinsics::scaled`]).
+    pub fn resized(&self, sx: f64, sy: f64, pp: PrincipalPoint) -> Self {
+        Self {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: pp.resize(self.cx, sx),
+            cy: pp.resize(self.cy, sy),
+        }
+    }
+
+    /// After a horizontal flip of an image `width` pixels wide, under `pp`.
+    pub fn flipped_with(&self, width: f64, pp: PrincipalPoint) -> Self {
+        match pp {
+            PrincipalPoint::Scaled => self.flipped(width),
+            PrincipalPoint::PixelCentres => Self {
+                cx: width - 1.0 - self.cx,
+                ..*self
+            },
+        }
+    }
+
+    /// At pyramid scale `s` (image area-downsampled by 2^s), under `pp`.
+    pub fn at_scale_with(&self, s: u32, pp: PrincipalPoint) -> Self {
+        let f = 0.5f64.powi(s as i32);
+        self.resized(f, f, pp)
     }
 
     /// After cropping `off_x` columns from the left and `off_y` rows from the top.
@@ -154,6 +220,70 @@ mod tests {
         assert_eq!(f, Intrinsics::new(700.0, 710.0, 641.0, 180.0));
         assert_eq!(k.at_scale(0), k);
         assert_eq!(k.at_scale(3), Intrinsics::new(87.5, 88.75, 75.0, 22.5));
+    }
+
+    #[test]
+    fn pixel_centre_principal_point_follows_the_resize() {
+        let pp = PrincipalPoint::PixelCentres;
+        // The synthetic world: 416×128 with the axis at the image centre (207.5, 63.5).
+        let k = Intrinsics::new(243.568, 243.568, 207.5, 63.5);
+        let r = k.resized(0.25, 0.25, pp);
+        // The centre of a 104×32 image is (51.5, 15.5); `scaled` puts it at (51.875, 15.875).
+        assert_eq!((r.cx, r.cy), (51.5, 15.5));
+        let naive = k.resized(0.25, 0.25, PrincipalPoint::Scaled);
+        assert_eq!(naive, k.scaled(0.25, 0.25));
+        assert_eq!((naive.cx, naive.cy), (51.875, 15.875));
+        assert_eq!(r.fx, naive.fx);
+        // Pyramid: 104×32 → 52×16 keeps the axis at the centre (25.5, 7.5).
+        let p = r.at_scale_with(1, pp);
+        assert_eq!((p.cx, p.cy), (25.5, 7.5));
+        assert_eq!(r.at_scale_with(2, PrincipalPoint::Scaled), r.at_scale(2));
+        // A flip mirrors about the centre: the centre stays put, 10 → W − 1 − 10.
+        assert_eq!(r.flipped_with(104.0, pp).cx, 51.5);
+        assert_eq!(
+            Intrinsics::new(1.0, 1.0, 10.0, 5.0)
+                .flipped_with(104.0, pp)
+                .cx,
+            93.0
+        );
+        assert_eq!(
+            r.flipped_with(104.0, PrincipalPoint::Scaled),
+            r.flipped(104.0)
+        );
+        // Round trip: enlarging back restores the original.
+        let back = r.resized(4.0, 4.0, pp);
+        assert!((back.cx - 207.5).abs() < 1e-12 && (back.cy - 63.5).abs() < 1e-12);
+        assert_eq!(PrincipalPoint::parse("pixel_centres"), Ok(pp));
+        assert_eq!(PrincipalPoint::parse("scaled"), Ok(PrincipalPoint::Scaled));
+        assert!(PrincipalPoint::parse("centre")
+            .unwrap_err()
+            .contains("expected scaled"));
+        assert_eq!(serde_json::to_string(&pp).unwrap(), "\"pixel_centres\"");
+    }
+
+    /// Where a 1-D area resize moves a pixel-centre coordinate, measured on the resampled
+    /// image itself: the centroid of a single bright source pixel.
+    #[test]
+    fn pixel_centre_rule_matches_a_box_filter_centroid() {
+        let (n_in, n_out) = (16usize, 4usize);
+        let s = n_out as f64 / n_in as f64;
+        for src in 0..n_in {
+            // Box filter: output o averages inputs [o/s, (o+1)/s).
+            let w: Vec<f64> = (0..n_out)
+                .map(|o| {
+                    if (src as f64 * s).floor() as usize == o {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let centroid: f64 = w.iter().enumerate().map(|(o, v)| o as f64 * v).sum::<f64>();
+            // The pixel's own centre lands within the output pixel whose centre the rule gives
+            // for the middle of its 4-pixel block.
+            let block_mid = (src / 4) as f64 * 4.0 + 1.5;
+            assert_eq!(PrincipalPoint::PixelCentres.resize(block_mid, s), centroid);
+        }
     }
 
     #[test]

@@ -19,5 +19,5 @@ pub mod se3;
 pub mod warp;
 
 pub use error::GeometryError;
-pub use intrinsics::Intrinsics;
+pub use intrinsics::{Intrinsics, PrincipalPoint};
 pub use se3::Se3;

@@ -87,7 +87,17 @@ fn main() -> Res<()> {
     c02[(0, 3)] = p2[3] / p2[0];
     let img0 = seq.load_image(0)?;
     let k_full = seq.intrinsics();
-    let kk = k_full.scaled(w as f64 / img0.width as f64, h as f64 / img0.height as f64);
+    let (sx, sy) = (w as f64 / img0.width as f64, h as f64 / img0.height as f64);
+    let mut kk = k_full.scaled(sx, sy);
+    // ORACLE_HALF_PIXEL=1: the principal point as the area resize moves pixel centres.
+    if std::env::var("ORACLE_HALF_PIXEL").is_ok_and(|v| v == "1") {
+        kk.cx = (k_full.cx + 0.5) * sx - 0.5;
+        kk.cy = (k_full.cy + 0.5) * sy - 0.5;
+    }
+    eprintln!(
+        "K at {w}x{h}: fx {:.3} fy {:.3} cx {:.3} cy {:.3}",
+        kk.fx, kk.fy, kk.cx, kk.cy
+    );
     let k = kk.to_tensor(&dev)?.unsqueeze(0)?.to_dtype(DType::F32)?;
     let depth_dir = root.join("sequences").join(&args[2]).join("depth_2");
 
@@ -143,6 +153,18 @@ fn main() -> Res<()> {
                 .try_inverse()
                 .ok_or_else(|| format!("GT pose {s} is singular"))?;
             t_gt.push(c02 * g_s_inv * gt[t] * c20);
+        }
+        // ORACLE_TILT=θ: tilt the GT translations by θ rad in x and y (t += −θ·tz·(1, 1, 0)),
+        // the direction bias a principal-point offset of θ·fx pixels would teach a network.
+        if let Some(theta) = std::env::var("ORACLE_TILT")
+            .ok()
+            .and_then(|v| v.parse::<f64>().ok())
+        {
+            for m in t_gt.iter_mut() {
+                let tz = m[(2, 3)];
+                m[(0, 3)] -= theta * tz;
+                m[(1, 3)] -= theta * tz;
+            }
         }
         let scale_t = |f: f64| -> Vec<Matrix4<f64>> {
             t_gt.iter()

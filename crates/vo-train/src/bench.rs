@@ -133,6 +133,7 @@ pub struct ProfiledStep {
     model: VoModel,
     optimizer: AmsGrad,
     loss: LossWeights,
+    principal_point: vo_geometry::PrincipalPoint,
 }
 
 impl std::fmt::Debug for ProfiledStep {
@@ -157,6 +158,7 @@ impl ProfiledStep {
             model,
             optimizer,
             loss: config.loss,
+            principal_point: config.loader.principal_point,
         })
     }
 
@@ -195,6 +197,7 @@ impl ProfiledStep {
                 t_tgt_to_src: reest.final_t_tgt_to_src(),
                 masks: reest.masks.as_deref(),
                 padding: self.model.config.warp_padding,
+                principal_point: self.principal_point,
             },
         )?;
         let values = terms.values()?;

@@ -320,6 +320,7 @@ impl TrainConfig {
                 flip: false,
                 prefetch: 4,
                 workers: 2,
+                principal_point: vo_geometry::PrincipalPoint::Scaled,
             },
             static_removal: StaticRemovalConfig::None,
             loss: LossWeights::default(),

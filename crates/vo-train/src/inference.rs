@@ -457,7 +457,11 @@ pub fn predict_sequence_poses(
     let (h, w) = model.input_size();
     check_input_size(h, w)?;
     let size = image_size(&paths[0])?;
-    let k = k_full.scaled(w as f64 / size.0 as f64, h as f64 / size.1 as f64);
+    let k = k_full.resized(
+        w as f64 / size.0 as f64,
+        h as f64 / size.1 as f64,
+        model.config.loader.principal_point,
+    );
     let dev = &model.device;
     let k_t = k.to_tensor(dev)?.unsqueeze(0)?;
     let targets: Vec<usize> = (half..n - half).collect();

@@ -6,6 +6,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
+use vo_geometry::PrincipalPoint;
 
 /// SSIM stabilisers (images in [−1, 1], following the SfMLearner line).
 const SSIM_C1: f64 = 0.01 * 0.01;
@@ -357,6 +358,16 @@ impl LossAccumulator {
 
 /// `K` at pyramid scale s: fx, fy, cx, cy divided by 2^s (`intrinsics` is [B, 3, 3]).
 pub fn intrinsics_at_scale(intrinsics: &Tensor, scale: usize) -> Result<Tensor> {
+    intrinsics_at_scale_with(intrinsics, scale, PrincipalPoint::Scaled)
+}
+
+/// `K` at pyramid scale s with the principal point moved by `pp`: under `PixelCentres`,
+/// `c → (c + ½)/2^s − ½` (the area downsample's own map of pixel centres).
+pub fn intrinsics_at_scale_with(
+    intrinsics: &Tensor,
+    scale: usize,
+    pp: PrincipalPoint,
+) -> Result<Tensor> {
     if scale == 0 {
         return Ok(intrinsics.clone());
     }
@@ -367,7 +378,20 @@ pub fn intrinsics_at_scale(intrinsics: &Tensor, scale: usize) -> Result<Tensor> 
     )?
     .to_dtype(intrinsics.dtype())?
     .unsqueeze(0)?;
-    Ok(intrinsics.broadcast_mul(&m)?)
+    let k = intrinsics.broadcast_mul(&m)?;
+    Ok(match pp {
+        PrincipalPoint::Scaled => k,
+        PrincipalPoint::PixelCentres => {
+            let shift = 0.5 * f - 0.5;
+            let a = Tensor::new(
+                &[[0.0, 0.0, shift], [0.0, 0.0, shift], [0.0, 0.0, 0.0]],
+                intrinsics.device(),
+            )?
+            .to_dtype(intrinsics.dtype())?
+            .unsqueeze(0)?;
+            k.broadcast_add(&a)?
+        }
+    })
 }
 
 /// Everything the multi-scale loss needs from one forward pass.
@@ -387,6 +411,8 @@ pub struct MultiScaleInputs<'a> {
     pub masks: Option<&'a [Tensor]>,
     /// What the sampler reads outside the source images (`model.warp_padding`).
     pub padding: vo_geometry::warp::Padding,
+    /// How the principal point follows the pyramid (`loader.principal_point`).
+    pub principal_point: PrincipalPoint,
 }
 
 /// The loss of PROTOCOLS.md §5: at every disparity scale, the frames are area-downsampled to the
@@ -417,7 +443,7 @@ pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Resu
     for (s, disp) in inp.disparities.iter().take(weights.scales).enumerate() {
         let (_, _, h, w) = disp.dims4()?;
         let target = area_resize(inp.target, h, w)?;
-        let k = intrinsics_at_scale(inp.intrinsics, s)?;
+        let k = intrinsics_at_scale_with(inp.intrinsics, s, inp.principal_point)?;
         let depth = disp.recip()?;
         let mut warped = Vec::with_capacity(inp.sources.len());
         let mut valid = Vec::with_capacity(inp.sources.len());
@@ -739,6 +765,27 @@ mod tests {
                 vec![0.0, 0.0, 1.0]
             ]
         );
+        // Pixel centres: c → (c + ½)/4 − ½, the same as vo_geometry's rule; scale 0 is K itself.
+        let pp = PrincipalPoint::PixelCentres;
+        let k2: Vec<Vec<Vec<f64>>> = intrinsics_at_scale_with(&k, 2, pp)
+            .unwrap()
+            .to_vec3()
+            .unwrap();
+        assert_eq!(
+            k2[0],
+            vec![
+                vec![2.0, 0.0, 0.625],
+                vec![0.0, 2.0, 0.375],
+                vec![0.0, 0.0, 1.0]
+            ]
+        );
+        let g = vo_geometry::Intrinsics::new(8.0, 8.0, 4.0, 3.0).at_scale_with(2, pp);
+        assert_eq!((g.cx, g.cy), (k2[0][0][2], k2[0][1][2]));
+        let k0: Vec<Vec<Vec<f64>>> = intrinsics_at_scale_with(&k, 0, pp)
+            .unwrap()
+            .to_vec3()
+            .unwrap();
+        assert_eq!(k0, k.to_vec3::<f64>().unwrap());
     }
 
     #[test]
@@ -767,6 +814,7 @@ mod tests {
                 t_tgt_to_src: &poses,
                 masks: Some(&masks),
                 padding: vo_geometry::warp::Padding::Zeros,
+                principal_point: PrincipalPoint::Scaled,
             },
         )
         .unwrap();
@@ -788,6 +836,7 @@ mod tests {
                 t_tgt_to_src: &poses[..1],
                 masks: None,
                 padding: vo_geometry::warp::Padding::Zeros,
+                principal_point: PrincipalPoint::Scaled,
             },
         )
         .unwrap_err()
@@ -820,6 +869,7 @@ mod tests {
                     t_tgt_to_src: &poses,
                     masks: None,
                     padding: vo_geometry::warp::Padding::Zeros,
+                    principal_point: PrincipalPoint::Scaled,
                 },
             )
         };
@@ -873,6 +923,7 @@ mod tests {
                     t_tgt_to_src: &poses,
                     masks: None,
                     padding: vo_geometry::warp::Padding::Zeros,
+                    principal_point: PrincipalPoint::Scaled,
                 },
             )
             .unwrap()

@@ -301,6 +301,7 @@ impl Trainer {
                 t_tgt_to_src: last,
                 masks,
                 padding: self.config.model.warp_padding,
+                principal_point: self.config.loader.principal_point,
             },
         )?)
     }

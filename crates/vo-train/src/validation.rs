@@ -183,7 +183,9 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             .collect::<candle_core::Result<_>>()?;
         let sx = w as f64 / seq_width(&seq)? as f64;
         let sy = h as f64 / seq_height(&seq)? as f64;
-        let k = k_full.scaled(sx, sy).to_tensor(device)?;
+        let k = k_full
+            .resized(sx, sy, trainer.config().loader.principal_point)
+            .to_tensor(device)?;
         let k = k.unsqueeze(0)?.repeat((chunk.len(), 1, 1))?;
         let out = trainer.model().forward(&target, &sources, &k, false)?;
         let last = out.reestimation.final_t_tgt_to_src();
