@@ -812,6 +812,7 @@ mod tests {
             "loader.height=32",
             "model.warp_padding=\"border\"",
             "model.depth.activation=\"elu\"",
+            "loader.principal_point=\"pixel_centres\"",
         ] {
             assert!(d.iter().any(|x| x == want), "{want} missing from {d:?}");
         }

@@ -281,6 +281,13 @@ pub const TINY_WARP_PADDING: vo_geometry::warp::Padding = vo_geometry::warp::Pad
 /// 10.3 on 09 for seed 1); with ELU all six seeds trained (README, results).
 pub const TINY_DEPTH_ACTIVATION: vo_models::layers::Activation = vo_models::layers::Activation::Elu;
 
+/// The tiny preset's principal-point rule: pixel centres instead of the spec's `cx·s`. At
+/// 416 → 104 the spec's rule puts the principal point 0.375 px off, and the network learned
+/// translations tilted by about 0.006 rad to match; the correct rule took the seed-0 snippet-ATE
+/// ratios from 0.885 / 0.754 to 0.651 / 0.578 (README, results).
+pub const TINY_PRINCIPAL_POINT: vo_geometry::PrincipalPoint =
+    vo_geometry::PrincipalPoint::PixelCentres;
+
 /// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
 /// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
 pub const TINY_LR: f64 = 5e-4;
@@ -358,6 +365,7 @@ impl TrainConfig {
                 c.model.pose.width_mult = TINY_POSE_WIDTH;
                 c.model.warp_padding = TINY_WARP_PADDING;
                 c.model.depth.activation = TINY_DEPTH_ACTIVATION;
+                c.loader.principal_point = TINY_PRINCIPAL_POINT;
                 c.model.depth.disp_bias_init = TINY_DISP_BIAS_INIT;
                 c.loss.scales = TINY_LOSS_SCALES;
                 c.optimizer.lr = TINY_LR;
