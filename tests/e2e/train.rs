@@ -56,8 +56,13 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
         stderr(&o),
         stdout(&o)
     );
-    // A fresh network's disparity varies: no collapse warning at the validation.
-    assert!(!stderr(&o).contains("collapsed"), "{}", stderr(&o));
+    // No false alarm on a fresh network. (The spread check itself starts at step 500 and is
+    // tested in vo-train; this run's ELU depth network is outside the dead-layer check.)
+    assert!(
+        !stderr(&o).contains("collapsed") && !stderr(&o).contains("dead"),
+        "{}",
+        stderr(&o)
+    );
     let out = stdout(&o);
     assert!(out.contains("final loss: total"), "{out}");
     assert!(

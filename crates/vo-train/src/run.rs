@@ -15,8 +15,8 @@ use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
 use crate::trainer::{Result, TrainError, TrainState, Trainer};
 use crate::validation::{
-    check_validation_data, dead_decoder_warning, disparity_collapse_warning, validate,
-    ValidationResult,
+    check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
+    validate, ValidationResult,
 };
 
 /// Where a run starts from.
@@ -210,8 +210,10 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
             ));
             validation = Some(v);
             // On stderr even with --quiet: these are failures of the run, not progress.
-            if let Some(w) = disparity_collapse_warning(&trainer, &batch.target)? {
-                pb.suspend(|| eprintln!("step {step}: {w}"));
+            if collapse_check_due(step) {
+                if let Some(w) = disparity_collapse_warning(&trainer, &batch.target)? {
+                    pb.suspend(|| eprintln!("step {step}: {w}"));
+                }
             }
             if let Some(w) = dead_decoder_warning(&trainer, &batch.target)? {
                 pb.suspend(|| eprintln!("step {step}: {w}"));

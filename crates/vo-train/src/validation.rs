@@ -261,6 +261,15 @@ fn seq_height(seq: &OdometrySequence) -> Result<usize> {
 /// the line sits below that (0.003 before, a false alarm).
 pub const COLLAPSED_DISPARITY_CV: f64 = 0.0015;
 
+/// The spread check starts at this step: the healthy ReLU seed 0 of the previous tiny preset
+/// measured a spread of 0.0003 at step 250 (and 0.0030 at 500) before its depth took shape.
+pub const COLLAPSE_CHECK_FROM_STEP: u64 = 500;
+
+/// Whether the constant-map check runs at `step` (see [`COLLAPSE_CHECK_FROM_STEP`]).
+pub fn collapse_check_due(step: u64) -> bool {
+    step >= COLLAPSE_CHECK_FROM_STEP
+}
+
 /// Mean over the batch of each `[B, 1, H, W]` disparity map's std / mean (its relative spread).
 pub fn disparity_spread(disp: &Tensor) -> Result<f64> {
     let (b, _, _, _) = disp.dims4()?;
@@ -381,6 +390,8 @@ mod world_tests {
         // Regression: a healthy run (pose width 0.5) measured 0.0030 at step 500 and recovered;
         // the collapsed runs measured ≤ 0.001.
         assert_eq!(collapse_message(0.0030), None);
+        // Regression: a healthy run validated every 250 steps warned at step 250 (spread 0.0003).
+        assert!(!collapse_check_due(250) && collapse_check_due(500) && collapse_check_due(6000));
         assert_eq!(collapse_message(0.017), None);
         let w = collapse_message(0.001).expect("a collapsed spread warns");
         assert!(w.contains("relative spread 0.0010 < 0.0015"), "{w}");
