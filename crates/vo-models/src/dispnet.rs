@@ -158,11 +158,32 @@ impl DispNet {
                 "DispNet input {h}x{w} is too small (at least 2x2)"
             )));
         }
+        self.run(x, h, w, None)
+    }
+
+    /// The forward pass; with `activity`, each hidden layer's never-positive channels are
+    /// counted into it on the way.
+    fn run(
+        &self,
+        x: &Tensor,
+        h: usize,
+        w: usize,
+        mut activity: Option<&mut Vec<LayerActivity>>,
+    ) -> Result<DepthOutput> {
+        // The name is built only when counting: `forward` pays nothing for it.
+        let mut record = |name: &dyn Fn() -> String, t: &Tensor| -> Result<()> {
+            if let Some(v) = activity.as_deref_mut() {
+                v.push(LayerActivity::of(name(), t)?);
+            }
+            Ok(())
+        };
         let mut skips = Vec::with_capacity(7);
         let mut feat = x.clone();
-        for (a, b) in &self.encoder {
+        for (i, (a, b)) in self.encoder.iter().enumerate() {
             feat = a.forward_act(&feat, self.activation)?;
+            record(&|| format!("enc{}a", i + 1), &feat)?;
             feat = b.forward_act(&feat, self.activation)?;
+            record(&|| format!("enc{}b", i + 1), &feat)?;
             skips.push(feat.clone());
         }
         let mut disparities = Vec::with_capacity(4);
@@ -176,6 +197,7 @@ impl DispNet {
                 None => (h, w),
             };
             let u = ops::crop_to(&up.forward_act(&feat, self.activation)?, th, tw)?;
+            record(&|| format!("upconv{level}"), &u)?;
             let mut parts = vec![u];
             if let Some(s) = skip {
                 parts.push(s.clone());
@@ -184,6 +206,7 @@ impl DispNet {
                 parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
             }
             feat = icv.forward_act(&Tensor::cat(&parts, 1)?, self.activation)?;
+            record(&|| format!("iconv{level}"), &feat)?;
             if level <= 4 {
                 let head = heads
                     .next()
@@ -235,45 +258,9 @@ impl DispNet {
     /// back: what it fed (a disparity head, the next level) stays as it is for the rest of
     /// the run.
     pub fn relu_activity(&self, x: &Tensor) -> Result<Vec<LayerActivity>> {
-        let count = LayerActivity::of;
         let (_, _, h, w) = x.dims4()?;
         let mut out = Vec::new();
-        let mut skips = Vec::with_capacity(7);
-        let mut feat = x.clone();
-        for (i, (a, b)) in self.encoder.iter().enumerate() {
-            feat = a.forward_act(&feat, self.activation)?;
-            out.push(count(format!("enc{}a", i + 1), &feat)?);
-            feat = b.forward_act(&feat, self.activation)?;
-            out.push(count(format!("enc{}b", i + 1), &feat)?);
-            skips.push(feat.clone());
-        }
-        let mut coarser: Option<Tensor> = None;
-        let mut heads = self.disp.iter();
-        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
-            let level = 7 - i;
-            let skip = (level > 1).then(|| &skips[level - 2]);
-            let (th, tw) = match skip {
-                Some(s) => (s.dim(2)?, s.dim(3)?),
-                None => (h, w),
-            };
-            let u = ops::crop_to(&up.forward_act(&feat, self.activation)?, th, tw)?;
-            out.push(count(format!("upconv{level}"), &u)?);
-            let mut parts = vec![u];
-            if let Some(s) = skip {
-                parts.push(s.clone());
-            }
-            if let Some(d) = &coarser {
-                parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
-            }
-            feat = icv.forward_act(&Tensor::cat(&parts, 1)?, self.activation)?;
-            out.push(count(format!("iconv{level}"), &feat)?);
-            if level <= 4 {
-                let head = heads
-                    .next()
-                    .ok_or_else(|| ModelError::Config("DispNet lost a disparity head".into()))?;
-                coarser = Some(disp_activation(&head.forward(&feat)?, DISP_SCALE)?);
-            }
-        }
+        self.run(x, h, w, Some(&mut out))?;
         Ok(out)
     }
 }
