@@ -147,6 +147,28 @@ fn all_four_commands_run_on_a_trained_tiny_model_with_defaults() {
     assert_eq!(j["per_step"].as_array().unwrap().len(), 3);
     assert_eq!(j["ate"]["align"], "se3");
 
+    // The default chains each pair as the mean of its two snippets; --pairs nearest takes one,
+    // and both name their choice.
+    ok(
+        cwd,
+        &["eval-pose", "--pairs", "nearest", "--json", "near.json"],
+    );
+    let near = json(&cwd.join("near.json"));
+    let mean = json(&cwd.join("pose.json"));
+    let source = |j: &serde_json::Value| j["snippet_ate"]["source"].as_str().unwrap().to_string();
+    assert!(
+        source(&mean).contains("mean of every snippet holding it"),
+        "{mean}"
+    );
+    assert!(
+        source(&near).contains("centred on its first frame"),
+        "{near}"
+    );
+    assert_ne!(near["snippet_ate"]["mean"], mean["snippet_ate"]["mean"]);
+    assert_eq!(near["snippet_ate"]["count"], mean["snippet_ate"]["count"]);
+    let e = fails(cwd, &["eval-pose", "--pairs", "both"]);
+    assert!(e.contains("expected nearest or mean"), "{e}");
+
     // export-trajectory: KITTI and TUM, re-read by the metrics reader; a plot.
     ok(
         cwd,

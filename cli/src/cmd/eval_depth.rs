@@ -10,7 +10,7 @@ use vo_data::splits::read_test_files;
 use vo_data::velodyne::gt_depths;
 use vo_geometry::npy::read_npy;
 use vo_metrics::{depth_errors, resize_bilinear, DepthAccumulator, DepthEvalOptions};
-use vo_train::inference::{predict_depth_files, RunOptions};
+use vo_train::inference::{predict_depth_files, PairSource, RunOptions};
 
 use super::eval_model::{self, BUILTIN_WORLD};
 
@@ -125,6 +125,7 @@ pub fn run(args: Args) -> Result<()> {
             checkpoint: args.checkpoint.clone(),
             steps: None,
             batch_size: args.batch_size,
+            pairs: PairSource::default(),
         })?),
     };
     let raw = match &args.data {
@@ -202,6 +203,7 @@ pub fn run(args: Args) -> Result<()> {
                 steps: 1,
                 batch_size: args.batch_size,
                 progress: true,
+                pairs: PairSource::default(),
             };
             let maps = predict_depth_files(m, &paths, &opts)?
                 .into_iter()

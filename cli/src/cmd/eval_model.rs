@@ -10,8 +10,8 @@ use nalgebra::Matrix4;
 use vo_data::odometry::OdometrySequence;
 use vo_metrics::EvalOptions;
 use vo_train::inference::{
-    evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, RunOptions,
-    SequencePoses,
+    evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
+    RunOptions, SequencePoses,
 };
 
 /// Where `vo train` puts its runs.
@@ -32,6 +32,10 @@ pub struct ModelSource {
     /// Snippets (or images) per forward pass.
     #[arg(long, value_name = "B", default_value_t = 8)]
     pub batch_size: usize,
+    /// How a 3-frame model's consecutive pairs are chained: mean (every snippet holding the
+    /// pair, averaged) or nearest (the snippet centred on the pair's first frame).
+    #[arg(long, value_name = "SOURCE", default_value = "mean", value_parser = PairSource::parse)]
+    pub pairs: PairSource,
 }
 
 /// The model-mode flags of `vo eval-pose` (flattened into its `Args`).
@@ -90,6 +94,7 @@ pub fn run_options(src: &ModelSource, model: &LoadedModel) -> Result<RunOptions>
         steps,
         batch_size: src.batch_size,
         progress: true,
+        pairs: src.pairs,
     })
 }
 

@@ -277,6 +277,11 @@ fn main() -> Res<()> {
                 1.0
             };
             if std::env::var("ORACLE_VERBOSE").is_ok() {
+                // s_d·s_t is 1 when the motion's scale matches the target depth's own scale.
+                println!(
+                    "t={t} scales depth {s_d:.4} motion {s_t:.4} product {:.4}",
+                    s_d * s_t
+                );
                 for (g, m) in t_gt.iter().zip(&last) {
                     let ga =
                         nalgebra::Rotation3::from_matrix(&g.fixed_view::<3, 3>(0, 0).into_owned())

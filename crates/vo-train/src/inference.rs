@@ -234,6 +234,8 @@ pub struct RunOptions {
     pub batch_size: usize,
     /// Draw a progress bar on stderr.
     pub progress: bool,
+    /// Which snippets make a chained pair's relative pose.
+    pub pairs: PairSource,
 }
 
 fn progress_bar(show: bool, len: usize, what: &str) -> ProgressBar {
@@ -306,8 +308,72 @@ pub struct SequencePoses {
     pub snippet_len: usize,
     /// Re-estimation steps that were run.
     pub steps: usize,
+    /// Which snippets' estimates make each consecutive pair's relative pose.
+    pub pairs: PairSource,
     /// One entry per target frame, in order.
     pub snippets: Vec<SnippetPoses>,
+}
+
+/// Which network snippets give the relative pose of two consecutive frames when a 3-frame
+/// model's poses are chained (PROTOCOLS.md §7 leaves the choice open and asks that it be named).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PairSource {
+    /// The snippet centred on the pair's first frame (the last snippet at the end).
+    Nearest,
+    /// The mean over every snippet that holds both frames (two for a 3-frame model):
+    /// translations averaged, rotations by their chordal mean. Each pair is seen from two
+    /// targets whose depth maps differ, so independent errors partly cancel.
+    #[default]
+    Mean,
+}
+
+impl PairSource {
+    /// Parses `nearest` or `mean` (the `--pairs` flag).
+    pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        match text {
+            "nearest" => Ok(PairSource::Nearest),
+            "mean" => Ok(PairSource::Mean),
+            other => Err(format!("pair source '{other}': expected nearest or mean")),
+        }
+    }
+
+    /// How reports name it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            PairSource::Nearest => "each pair from the snippet centred on its first frame",
+            PairSource::Mean => "each pair the mean of every snippet holding it",
+        }
+    }
+}
+
+/// The mean of rigid transforms: translations averaged, the rotation the SO(3) projection of the
+/// mean rotation matrix (chordal L2 mean).
+pub fn mean_rigid(all: &[Matrix4<f64>]) -> Matrix4<f64> {
+    if all.len() == 1 {
+        return all[0];
+    }
+    let n = all.len() as f64;
+    let mut t = nalgebra::Vector3::zeros();
+    let mut r = nalgebra::Matrix3::zeros();
+    for m in all {
+        t += m.fixed_view::<3, 1>(0, 3);
+        r += m.fixed_view::<3, 3>(0, 0);
+    }
+    let svd = (r / n).svd(true, true);
+    let mut out = Matrix4::identity();
+    if let (Some(u), Some(v_t)) = (svd.u, svd.v_t) {
+        let mut d = nalgebra::Matrix3::identity();
+        if (u * v_t).determinant() < 0.0 {
+            d[(2, 2)] = -1.0;
+        }
+        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&(u * d * v_t));
+    } else {
+        out.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&all[0].fixed_view::<3, 3>(0, 0));
+    }
+    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&(t / n));
+    out
 }
 
 /// How the snippet-ATE windows were obtained.
@@ -349,18 +415,29 @@ impl SequencePoses {
         all
     }
 
-    /// `T_{k→k+1}` for k = 0..frames−2 after `step`, from the snippet centred nearest k that
-    /// holds both frames: `T_{k→k+1} = T_{c→k+1}·inv(T_{c→k})`.
+    /// `T_{k→k+1}` for k = 0..frames−2 after `step`, from the snippets `self.pairs` names:
+    /// the one centred nearest k (`T_{k→k+1} = T_{c→k+1}·inv(T_{c→k})`), or the mean over every
+    /// snippet that holds both frames.
     pub fn relative_t_k_to_next(&self, step: usize) -> Result<Vec<Matrix4<f64>>> {
         self.check_step(step)?;
         let half = self.snippet_len / 2;
+        let estimate = |c: usize, k: usize| {
+            let w = self.window_t_tgt_to_src(&self.snippets[c - half], step);
+            let first = c - half;
+            w[k + 1 - first] * inverse_rigid(&w[k - first])
+        };
         let mut out = Vec::with_capacity(self.frames - 1);
         for k in 0..self.frames - 1 {
-            let c = k.clamp(half, self.frames - 1 - half);
-            let s = &self.snippets[c - half];
-            let w = self.window_t_tgt_to_src(s, step);
-            let first = c - half;
-            out.push(w[k + 1 - first] * inverse_rigid(&w[k - first]));
+            match self.pairs {
+                PairSource::Nearest => out.push(estimate(k.clamp(half, self.frames - 1 - half), k)),
+                PairSource::Mean => {
+                    // Centres c with c − half ≤ k and k + 1 ≤ c + half, among the full snippets.
+                    let lo = (k + 1).saturating_sub(half).max(half);
+                    let hi = (k + half).min(self.frames - 1 - half);
+                    let all: Vec<Matrix4<f64>> = (lo..=hi).map(|c| estimate(c, k)).collect();
+                    out.push(mean_rigid(&all));
+                }
+            }
         }
         Ok(out)
     }
@@ -413,8 +490,9 @@ impl SequencePoses {
             format!("native {len}-frame snippets of a {len}-frame pose model")
         } else {
             format!(
-                "chained pairwise poses of a {}-frame pose model",
-                self.snippet_len
+                "chained pairwise poses of a {}-frame pose model, {}",
+                self.snippet_len,
+                self.pairs.describe()
             )
         }
     }
@@ -540,6 +618,7 @@ pub fn predict_sequence_poses(
         frames: n,
         snippet_len: n_model,
         steps: opts.steps,
+        pairs: opts.pairs,
         snippets,
     })
 }
@@ -713,8 +792,9 @@ pub fn evaluate_model_poses(
     report.snippet_ate = SnippetAteReport::new(&last, poses.snippet_source(opts.snippet_len));
     report.gt = Some(format!("sequence {sequence} ground-truth poses"));
     report.pred = Some(format!(
-        "{checkpoint}, r = {} steps, trajectory chained from pairwise poses",
-        poses.steps
+        "{checkpoint}, r = {} steps, trajectory chained from pairwise poses ({})",
+        poses.steps,
+        poses.pairs.describe()
     ));
     let cv = constant_velocity_baseline(gt)?;
     let b_assoc = Associated::from_poses(gt.to_vec(), cv.t_world_cam)?;
@@ -863,6 +943,7 @@ mod tests {
             frames: gt.len(),
             snippet_len: n_model,
             steps,
+            pairs: PairSource::Nearest,
             snippets,
         }
     }
@@ -879,8 +960,12 @@ mod tests {
         let gt = gt_path(12);
         let inv0 = inverse_rigid(&gt[0]);
         let rebased: Vec<_> = gt.iter().map(|g| inv0 * g).collect();
-        for n_model in [3, 5] {
-            let poses = exact_poses(&gt, n_model, 2, 0.0);
+        for (n_model, pairs) in [3, 5]
+            .into_iter()
+            .flat_map(|n| [(n, PairSource::Nearest), (n, PairSource::Mean)])
+        {
+            let mut poses = exact_poses(&gt, n_model, 2, 0.0);
+            poses.pairs = pairs;
             let rel = poses.relative_t_k_to_next(2).unwrap();
             assert_eq!(rel.len(), 11);
             for (k, t) in rel.iter().enumerate() {
@@ -914,6 +999,56 @@ mod tests {
         let traj = chain_trajectory(&[t, t]);
         assert_eq!(traj.len(), 3);
         assert!((traj[2][(2, 3)] - 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mean_pairs_average_the_two_snippets_that_hold_a_pair() {
+        // Snippet c's estimate of each of its pairs is off by +e (even c) or −e (odd c) along
+        // x: the mean of the two snippets holding a pair cancels it, the nearest keeps it.
+        let gt = gt_path(10);
+        let e = 0.05;
+        let mut poses = exact_poses(&gt, 3, 1, 0.0);
+        for s in &mut poses.snippets {
+            let sign = if s.target % 2 == 0 { 1.0 } else { -1.0 };
+            // T_{c→c+1} picks up sign·e; T_{c→c−1} is set so that T_{c−1→c} does too.
+            let [prev, next] = [0, 1].map(|i| s.t_tgt_to_src[0][i]);
+            let mut shift = Matrix4::identity();
+            shift[(0, 3)] = sign * e;
+            s.t_tgt_to_src[0][1] = shift * next;
+            s.t_tgt_to_src[0][0] = prev * inverse_rigid(&shift);
+        }
+        let want: Vec<Matrix4<f64>> = (0..9).map(|k| inverse_rigid(&gt[k + 1]) * gt[k]).collect();
+        poses.pairs = PairSource::Nearest;
+        let nearest = poses.relative_t_k_to_next(1).unwrap();
+        assert!((max_pose_diff(&nearest, &want) - e).abs() < 1e-9);
+        poses.pairs = PairSource::Mean;
+        let mean = poses.relative_t_k_to_next(1).unwrap();
+        // The first and last pairs are held by one snippet only.
+        assert!(max_pose_diff(&mean[1..8], &want[1..8]) < 1e-9);
+        assert!((max_pose_diff(&mean[..1], &want[..1]) - e).abs() < 1e-9);
+        assert!(poses.snippet_source(5).contains("mean of every snippet"));
+    }
+
+    #[test]
+    fn mean_rigid_is_a_rotation_between_its_inputs() {
+        let mk = |yaw: f64, tx: f64| {
+            let mut m = Matrix4::identity();
+            m.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&euler_to_rotation(0.0, yaw, 0.0));
+            m[(0, 3)] = tx;
+            m
+        };
+        let m = mean_rigid(&[mk(0.1, 1.0), mk(0.3, 3.0)]);
+        assert!((m - mk(0.2, 2.0)).abs().max() < 1e-12);
+        let id = mean_rigid(&[mk(0.2, -1.0), mk(-0.2, 1.0)]);
+        assert!((id - Matrix4::identity()).abs().max() < 1e-12);
+        assert_eq!(mean_rigid(&[mk(0.4, 5.0)]), mk(0.4, 5.0));
+        assert_eq!(PairSource::parse("mean"), Ok(PairSource::Mean));
+        assert_eq!(PairSource::parse("nearest"), Ok(PairSource::Nearest));
+        assert!(PairSource::parse("both")
+            .unwrap_err()
+            .contains("expected nearest or mean"));
+        assert_eq!(PairSource::default(), PairSource::Mean);
     }
 
     #[test]
@@ -1061,6 +1196,7 @@ mod tests {
                 steps: 2,
                 batch_size: batch,
                 progress: false,
+                pairs: PairSource::Nearest,
             };
             predict_sequence_poses(&from_run, &frames, &k, &o).unwrap()
         };
@@ -1084,6 +1220,7 @@ mod tests {
                 steps: 1,
                 batch_size: 2,
                 progress: false,
+                pairs: PairSource::Nearest,
             },
         )
         .unwrap();
@@ -1119,6 +1256,7 @@ mod tests {
                 steps: 1,
                 batch_size: 2,
                 progress: false,
+                pairs: PairSource::Nearest,
             },
         )
         .unwrap();
@@ -1184,6 +1322,7 @@ mod tests {
             steps: 1,
             batch_size: 4,
             progress: false,
+            pairs: PairSource::Nearest,
         };
         let mixed = vec![frames[0].clone(), frames[1].clone(), odd[0].clone()];
         let e = predict_sequence_poses(&model, &mixed, &k, &o)
