@@ -53,6 +53,8 @@ struct InferSummary {
     network_input: [usize; 2],
     checkpoint: String,
     steps: Option<usize>,
+    /// How consecutive pairs were chained (absent when no poses were written).
+    pairs: Option<String>,
     depth_dir: String,
     disparity_dir: String,
     relative_poses: Option<String>,
@@ -320,6 +322,9 @@ pub fn run(args: Args) -> Result<()> {
         network_input: [w, h],
         checkpoint: model.weights.display().to_string(),
         steps: traj_path.as_ref().map(|_| opts.steps),
+        pairs: traj_path
+            .as_ref()
+            .map(|_| opts.pairs.describe().to_string()),
         depth_dir: depth_dir.display().to_string(),
         disparity_dir: disp_dir.display().to_string(),
         relative_poses: rel_path,

@@ -22,7 +22,7 @@ const DEFAULT_SYNTH_DIR: &str = "data/synth/demo";
 Presets: paper (128x416, batch 4, 3 frames, r = 2, DispNet-VGG, the paper's loss weights),
 paper-resnet (ResNet50 depth), paper-5frame (5-frame snippets), tiny (32x104, thin networks, \
 ELU depth network, border-padded warps, pixel-centre principal point, disparity heads starting \
-at bias -4, loss at 2 scales (32x104, 16x52), lr 5e-4, 6000 steps; for `make demo`, and tests \
+at bias -4, loss at 2 scales (32x104, 16x52), lr 5e-4, 12000 steps; for `make demo`, and tests \
 with --steps).
 A config file (JSON) may hold any subset of the fields of a run's config.json; they are merged over
 the preset, and the flags below override both.

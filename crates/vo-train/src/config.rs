@@ -252,8 +252,10 @@ impl LrSchedule {
     }
 }
 
-/// The tiny preset's training budget.
-pub const TINY_STEPS: u64 = 6000;
+/// The tiny preset's training budget. At 6000 steps the demo's snippet-ATE ratios were 0.57 / 0.51
+/// (pairs chained as means); 12000 steps reached 0.46 / 0.44, under the 0.5 target on both
+/// held-out sequences (README, *Results*).
+pub const TINY_STEPS: u64 = 12000;
 
 /// The tiny preset's disparity-head bias: `10·sigmoid(−4) + 0.01 ≈ 0.19`, i.e. depths near 5
 /// at the start instead of the 0.1–0.2 that a zero bias gives a 1/8-width DispNet.
