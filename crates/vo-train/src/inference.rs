@@ -347,8 +347,8 @@ impl PairSource {
     }
 }
 
-/// The mean of rigid transforms: translations averaged, the rotation the SO(3) projection of the
-/// mean rotation matrix (chordal L2 mean).
+/// The mean of rigid transforms: translations averaged, the rotation the one nearest the mean
+/// rotation matrix (chordal L2 mean).
 pub fn mean_rigid(all: &[Matrix4<f64>]) -> Matrix4<f64> {
     if all.len() == 1 {
         return all[0];
@@ -360,18 +360,9 @@ pub fn mean_rigid(all: &[Matrix4<f64>]) -> Matrix4<f64> {
         t += m.fixed_view::<3, 1>(0, 3);
         r += m.fixed_view::<3, 3>(0, 0);
     }
-    let svd = (r / n).svd(true, true);
+    let rot = nalgebra::Rotation3::from_matrix(&(r / n));
     let mut out = Matrix4::identity();
-    if let (Some(u), Some(v_t)) = (svd.u, svd.v_t) {
-        let mut d = nalgebra::Matrix3::identity();
-        if (u * v_t).determinant() < 0.0 {
-            d[(2, 2)] = -1.0;
-        }
-        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&(u * d * v_t));
-    } else {
-        out.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&all[0].fixed_view::<3, 3>(0, 0));
-    }
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
     out.fixed_view_mut::<3, 1>(0, 3).copy_from(&(t / n));
     out
 }
@@ -421,9 +412,14 @@ impl SequencePoses {
     pub fn relative_t_k_to_next(&self, step: usize) -> Result<Vec<Matrix4<f64>>> {
         self.check_step(step)?;
         let half = self.snippet_len / 2;
+        // One window per snippet, built once: each is read by up to snippet_len − 1 pairs.
+        let windows: Vec<Vec<Matrix4<f64>>> = self
+            .snippets
+            .iter()
+            .map(|s| self.window_t_tgt_to_src(s, step))
+            .collect();
         let estimate = |c: usize, k: usize| {
-            let w = self.window_t_tgt_to_src(&self.snippets[c - half], step);
-            let first = c - half;
+            let (w, first) = (&windows[c - half], c - half);
             w[k + 1 - first] * inverse_rigid(&w[k - first])
         };
         let mut out = Vec::with_capacity(self.frames - 1);
