@@ -15,6 +15,7 @@
 //! skip gemm for direct shifted multiply-adds. ReLU can be fused into any of them
 //! ([`conv2d_relu`], [`conv_transpose2d_relu`]).
 
+use crate::directconv;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
@@ -220,6 +221,31 @@ fn count(i: usize, start: std::time::Instant) {
         start.elapsed().as_nanos() as u64,
         std::sync::atomic::Ordering::Relaxed,
     );
+}
+
+/// Adds the time since `start` to product counter `i` and, when `VO_CONV_TRACE` is set, prints
+/// the call's shape and time to stderr (for per-layer profiles of a whole training step).
+fn done(i: usize, g: &Geom, m: usize, start: std::time::Instant) {
+    count(i, start);
+    static TRACE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if *TRACE.get_or_init(|| std::env::var_os("VO_CONV_TRACE").is_some()) {
+        let kind = ["conv", "adjoint", "filter"][i];
+        eprintln!(
+            "conv-trace {kind} b={} c={} h={} w={} k={}x{} s={} p={} m={} ho={} wo={} ms={:.3}",
+            g.batch,
+            g.c,
+            g.h,
+            g.w,
+            g.kh,
+            g.kw,
+            g.stride,
+            g.padding,
+            m,
+            g.ho,
+            g.wo,
+            start.elapsed().as_secs_f64() * 1e3
+        );
+    }
 }
 
 /// A strided read-only matrix view for gemm.
@@ -650,14 +676,97 @@ fn filter_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<
     out
 }
 
+/// Output channels from which a conv (or a stride-1 conv's input gradient) runs in
+/// [`directconv`] rather than im2col + gemm: its 6-channel tiles waste most of their work on
+/// the 1–2 channel heads.
+const DIRECT_MIN_C: usize = 4;
+
+/// Output width from which the direct kernels are used: measured 1.5–3× faster than
+/// im2col + gemm from 52 pixels up (the few-channel, high-resolution layers, where gemm's
+/// columns are 9–49× the image), and up to 3× slower at 7–26 pixels, where 16-pixel tiles
+/// are mostly padding and gemm's deep products run well.
+const DIRECT_MIN_WO: usize = 48;
+
+#[cfg(test)]
+thread_local! {
+    /// Test override of the direct-kernel policy: `Some(true)` takes every eligible product.
+    static TEST_DIRECT: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Whether a product with `m` output channels over `g` (as a conv) runs in [`directconv`].
+fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
+    // Strided adjoints (s² phase plans with 1–4 taps, scattered stores) measured 0.5–1× the
+    // gemm path on the decoder's shapes: they stay there.
+    let eligible = directconv::available() && (g.stride == 1 || (!adjoint && g.stride == 2));
+    #[cfg(test)]
+    if let Some(v) = TEST_DIRECT.with(|c| c.get()) {
+        return eligible && v;
+    }
+    let (out_c, out_w) = if adjoint { (g.c, g.w) } else { (m, g.wo) };
+    eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
+}
+
+/// Whether the weight gradient of conv `g` with `m` output channels runs in [`directconv`].
+fn direct_filter(g: &Geom, m: usize) -> bool {
+    let eligible = directconv::available() && g.stride <= 2;
+    #[cfg(test)]
+    if let Some(v) = TEST_DIRECT.with(|c| c.get()) {
+        return eligible && v;
+    }
+    eligible && m >= DIRECT_MIN_C && g.wo >= DIRECT_FILTER_MIN_WO && !g.is_identity()
+}
+
+/// Output width from which weight gradients run in [`directconv`]: 1.2–1.8× gemm at 208–416
+/// pixels, even to 0.5× below (where gemm's inner dimension is long and the direct tiles'
+/// per-tap reductions are short).
+const DIRECT_FILTER_MIN_WO: usize = 200;
+
+/// The [`directconv`] shape of conv `g` with `m` output channels.
+fn direct_shape(g: &Geom, m: usize) -> directconv::Shape {
+    directconv::Shape {
+        batch: g.batch,
+        c: g.c,
+        h: g.h,
+        w: g.w,
+        kh: g.kh,
+        kw: g.kw,
+        stride: g.stride,
+        padding: g.padding,
+        m,
+        ho: g.ho,
+        wo: g.wo,
+    }
+}
+
+/// `v` as f32, if `T` is f32.
+fn as_f32<T: WithDType>(v: &[T]) -> Option<&[f32]> {
+    // SAFETY: T is f32 when its dtype is F32, so the cast is the identity.
+    (T::DTYPE == DType::F32)
+        .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr().cast(), v.len()) })
+}
+
+/// `v` as mutable f32, if `T` is f32.
+fn as_f32_mut<T: WithDType>(v: &mut [T]) -> Option<&mut [f32]> {
+    // SAFETY: as in `as_f32`.
+    (T::DTYPE == DType::F32)
+        .then(|| unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len()) })
+}
+
 /// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let mut out = bias_filled(g.batch * m, l, bias);
+    if direct_conv(g, m, false) {
+        if let (Some(img), Some(w), Some(o)) = (as_f32(img), as_f32(w), as_f32_mut(&mut out)) {
+            directconv::conv(&direct_shape(g, m), img, w, o);
+            done(0, g, m, start);
+            return out;
+        }
+    }
     if tiny(g, m) {
         conv_direct(g, m, img, w, &mut out);
-        count(0, start);
+        done(0, g, m, start);
         return out;
     }
     let img_len = g.c * g.image_len();
@@ -689,7 +798,7 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
                 }
             }
         }
-        count(0, start);
+        done(0, g, m, start);
         return out;
     }
     let mut tile = if small {
@@ -727,7 +836,7 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
             }
         }
     }
-    count(0, start);
+    done(0, g, m, start);
     out
 }
 
@@ -737,9 +846,16 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
     let mut out = bias_filled(g.batch * g.c, g.image_len(), bias);
+    if direct_conv(g, m, true) {
+        if let (Some(src), Some(w), Some(o)) = (as_f32(src), as_f32(w), as_f32_mut(&mut out)) {
+            directconv::adjoint(&direct_shape(g, m), src, w, o);
+            done(1, g, m, start);
+            return out;
+        }
+    }
     if tiny(g, m) {
         adjoint_direct(g, m, src, w, &mut out);
-        count(1, start);
+        done(1, g, m, start);
         return out;
     }
     let mut buf = g.cols_buffer::<T>();
@@ -768,7 +884,7 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
             }
             g.fold(&buf[..k * l], 0..g.ho, img_b);
         }
-        count(1, start);
+        done(1, g, m, start);
         return out;
     }
     for (img_b, src_b) in out
@@ -786,16 +902,27 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
             g.fold(&buf[..k * lc], rows, img_b);
         }
     }
-    count(1, start);
+    done(1, g, m, start);
     out
 }
 
 /// `Σ_b src_b [m, L] · im2col(img_b)ᵀ [L, K]`: the weight gradient of both conv kinds.
 fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
+    if direct_filter(g, m) {
+        if let (Some(src), Some(img)) = (as_f32(src), as_f32(img)) {
+            let out = directconv::filter(&direct_shape(g, m), src, img);
+            done(2, g, m, start);
+            // SAFETY: T is f32 here (as_f32 succeeded), so the Vec's layout is unchanged.
+            let mut out = std::mem::ManuallyDrop::new(out);
+            return unsafe {
+                Vec::from_raw_parts(out.as_mut_ptr().cast(), out.len(), out.capacity())
+            };
+        }
+    }
     if tiny(g, m) {
         let out = filter_direct(g, m, src, img);
-        count(2, start);
+        done(2, g, m, start);
         return out;
     }
     let (k, l) = (g.k(), g.l());
@@ -835,7 +962,7 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         filter_per_image(g, m, src, img, (&mut out_t, strides), &mut buf);
     }
     if !transposed {
-        count(2, start);
+        done(2, g, m, start);
         return out_t;
     }
     let mut out = vec![T::zero(); m * k];
@@ -846,7 +973,7 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
                 *v = out_t[kk * m + co];
             }
         });
-    count(2, start);
+    done(2, g, m, start);
     out
 }
 
@@ -1803,6 +1930,79 @@ mod tests {
     }
 
     #[test]
+    fn register_blocked_kernels_match_the_gemm_path() {
+        if !directconv::available() {
+            eprintln!("no AVX2/FMA: the direct kernels are not exercised");
+            return;
+        }
+        // f32 forward and all three gradients of conv2d and conv_transpose2d, with every
+        // eligible product forced through directconv, against im2col + gemm (itself checked
+        // against stock above). Widths straddle the 8- and 16-pixel tiles; 7 and 13 output
+        // channels leave partial 6-channel blocks.
+        let mut rng = Pcg32::new(31, 7);
+        let mut cases = 0;
+        let run = |direct: bool,
+                   f: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+                   x: &Tensor,
+                   w: &Tensor,
+                   b: &Tensor,
+                   r: &Tensor| {
+            TEST_DIRECT.with(|d| d.set(Some(direct)));
+            let out = (f(x, w, b), grads_of(f, x, w, b, r));
+            TEST_DIRECT.with(|d| d.set(None));
+            out
+        };
+        for &(h, w) in &[(6, 21), (9, 40), (5, 8)] {
+            for k in [1, 3, 4, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in [0, 1, 3] {
+                        if h + 2 * padding < k || w + 2 * padding < k {
+                            continue;
+                        }
+                        let cout = if k % 2 == 0 { 13 } else { 7 };
+                        let x = rand_tensor(&mut rng, &[2, 5, h, w], DType::F32);
+                        let wt = rand_tensor(&mut rng, &[cout, 5, k, k], DType::F32);
+                        let b = rand_tensor(&mut rng, &[cout], DType::F32);
+                        let f = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                            conv2d(x, w, Some(b), stride, padding).unwrap()
+                        };
+                        let r = rand_tensor(&mut rng, f(&x, &wt, &b).dims(), DType::F32);
+                        let what = format!("conv h{h} w{w} k{k} s{stride} p{padding}");
+                        let (d, g) = (
+                            run(true, &f, &x, &wt, &b, &r),
+                            run(false, &f, &x, &wt, &b, &r),
+                        );
+                        assert!(rel_err(&d.0, &g.0) < 1e-5, "{what}");
+                        assert_grads_close(&d.1, &g.1, 1e-5, &what);
+                        cases += 1;
+                        if padding >= k || stride > k {
+                            continue;
+                        }
+                        // The transposed conv with the same geometry (output padding s − 1).
+                        let op = stride - 1;
+                        let xt = rand_tensor(&mut rng, &[2, cout, h, w], DType::F32);
+                        let wtt = rand_tensor(&mut rng, &[cout, 5, k, k], DType::F32);
+                        let bt = rand_tensor(&mut rng, &[5], DType::F32);
+                        let ft = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                            conv_transpose2d(x, w, Some(b), stride, padding, op).unwrap()
+                        };
+                        let rt = rand_tensor(&mut rng, ft(&xt, &wtt, &bt).dims(), DType::F32);
+                        let what = format!("deconv h{h} w{w} k{k} s{stride} p{padding} op{op}");
+                        let (d, g) = (
+                            run(true, &ft, &xt, &wtt, &bt, &rt),
+                            run(false, &ft, &xt, &wtt, &bt, &rt),
+                        );
+                        assert!(rel_err(&d.0, &g.0) < 1e-5, "{what}");
+                        assert_grads_close(&d.1, &g.1, 1e-5, &what);
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        assert!(cases > 100, "only {cases} cases ran");
+    }
+
+    #[test]
     fn both_conv_product_layouts_agree_on_a_wide_layer() {
         // 80 output channels take the im2col path by default; force the im2row path too.
         let mut rng = Pcg32::new(5, 2);
@@ -1975,6 +2175,115 @@ mod tests {
                 msg.contains(want),
                 "error {msg:?} does not mention {want:?}"
             );
+        }
+    }
+
+    /// Times the direct kernels against im2col + gemm on the paper preset's shapes (run with
+    /// `cargo test --release -p vo-models direct_vs_gemm -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn direct_vs_gemm_timing() {
+        let mut rng = Pcg32::new(5, 5);
+        // (b, c, h, w, k, stride, padding, m)
+        let shapes = [
+            (4, 32, 64, 208, 7, 1, 3, 32),
+            (4, 65, 64, 208, 3, 1, 1, 32),
+            (4, 17, 128, 416, 3, 1, 1, 16),
+            (4, 16, 128, 416, 3, 1, 1, 2),
+            (4, 9, 128, 416, 7, 2, 3, 16),
+            (4, 3, 128, 416, 7, 2, 3, 32),
+            (4, 64, 32, 104, 5, 1, 2, 64),
+            (4, 129, 32, 104, 3, 1, 1, 64),
+            (4, 16, 128, 416, 3, 2, 1, 32),
+            (1, 32, 64, 208, 7, 1, 3, 32),
+        ];
+        // VO_SHAPES="b,c,h,w,k,s,p,m;…" replaces the list.
+        type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
+        let custom: Vec<Case> = std::env::var("VO_SHAPES")
+            .map(|v| {
+                v.split(';')
+                    .map(|t| {
+                        let n: Vec<usize> = t.split(',').map(|x| x.parse().unwrap()).collect();
+                        (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let shapes = if custom.is_empty() {
+            shapes.to_vec()
+        } else {
+            custom
+        };
+        for (b, c, h, w, k, stride, padding, m) in shapes {
+            let g = Geom {
+                batch: b,
+                c,
+                h,
+                w,
+                kh: k,
+                kw: k,
+                stride,
+                padding,
+                ho: (h + 2 * padding - k) / stride + 1,
+                wo: (w + 2 * padding - k) / stride + 1,
+                chunk: COLS_CHUNK,
+            };
+            let img: Vec<f32> = (0..b * c * h * w)
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let wt: Vec<f32> = (0..m * g.k())
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let src: Vec<f32> = (0..b * m * g.l())
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let bias = vec![0.0f32; m.max(c)];
+            let flop = 2.0 * (b * c * k * k * m * g.l()) as f64;
+            let mut line = format!("{b} {c}x{h}x{w} k{k} s{stride} -> {m}:");
+            for adjoint in [false, true] {
+                for direct in [false, true] {
+                    TEST_DIRECT.with(|d| d.set(Some(direct)));
+                    let mut times = vec![];
+                    for _ in 0..7 {
+                        let t = std::time::Instant::now();
+                        let out = if adjoint {
+                            adjoint_like(&g, m, &src, &wt, &bias[..c])
+                        } else {
+                            conv_like(&g, m, &img, &wt, &bias[..m])
+                        };
+                        std::hint::black_box(out);
+                        times.push(t.elapsed().as_secs_f64());
+                    }
+                    times.sort_by(f64::total_cmp);
+                    // The minimum: this machine's steal time makes medians wander 2×.
+                    let t = times[0];
+                    line += &format!(
+                        " {}{} {:.1} ms {:.0} GF/s",
+                        if adjoint { "adj" } else { "fwd" },
+                        if direct { "-direct" } else { "-gemm" },
+                        t * 1e3,
+                        flop / t * 1e-9
+                    );
+                }
+            }
+            for direct in [false, true] {
+                TEST_DIRECT.with(|d| d.set(Some(direct)));
+                let mut times = vec![];
+                for _ in 0..7 {
+                    let t = std::time::Instant::now();
+                    std::hint::black_box(filter_like(&g, m, &src, &img));
+                    times.push(t.elapsed().as_secs_f64());
+                }
+                times.sort_by(f64::total_cmp);
+                line += &format!(
+                    " filt{} {:.1} ms {:.0} GF/s",
+                    if direct { "-direct" } else { "-gemm" },
+                    times[0] * 1e3,
+                    flop / times[0] * 1e-9
+                );
+            }
+            TEST_DIRECT.with(|d| d.set(None));
+            println!("{line}");
         }
     }
 }

@@ -4,6 +4,8 @@
 //! seedable variable store for deterministic initialisation.
 pub mod fastconv;
 
+mod directconv;
+
 pub mod depth;
 pub mod dispnet;
 pub mod error;

@@ -1,0 +1,884 @@
+//! Register-blocked direct convolution for f32 on x86-64 with AVX2 + FMA (issue 8).
+//!
+//! im2col + gemm spends most of its time on the high-resolution, few-channel layers (the first
+//! and last DispNet blocks, the pose net's first conv) building columns 9–49× the image and
+//! multiplying them at 17–35 GFLOP/s. Here the reduction over `(c, ky, kx)` runs in registers
+//! instead: a tile of 6 output channels × 16 pixels is 12 AVX accumulators, and each tap costs
+//! 2 unaligned loads, 6 broadcasts and 12 FMAs. The input is copied once into zero-padded rows
+//! split by column phase (`x mod stride`), so stride 2 reads contiguous vectors too and no tap
+//! needs a bounds check.
+//!
+//! A conv's input gradient (and a transposed conv's forward) is, for each output phase
+//! `(y mod s, x mod s)`, a stride-1 conv of the gradient with the flipped, transposed taps of
+//! that phase ([`adjoint`]): `s²` calls of the same kernel writing interleaved pixels.
+//!
+//! Callers go through [`available`] and fall back to im2col + gemm where it is false.
+
+use rayon::prelude::*;
+
+/// A conv `out [B, m, ho, wo] += w [m, c, kh, kw] ⋆ img [B, c, h, w]` with stride and padding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Shape {
+    pub batch: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub padding: usize,
+    pub m: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+/// Whether this CPU runs the direct kernels (AVX2 and FMA, detected once).
+pub(crate) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *OK.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Output channels per register tile.
+const CO: usize = 6;
+/// Pixels per AVX register.
+const LANES: usize = 8;
+/// Registers of pixels per full tile: 6 × 2 accumulators, 2 inputs and a broadcast fill 15 of
+/// the 16 AVX registers (4 × 3 needed all 16, and LLVM spilled inside the loop).
+const V: usize = 2;
+
+/// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps on a
+/// `ho × wo` grid, grid point `(y, x)` reading padded input `(s·y + ky, s·x + kx)` (padded
+/// row `r` is input row `r − pad_top`, likewise columns) and adding onto pixel
+/// `(oy0 + step·y, ox0 + step·x)` of the `[B, m, oh, ow]` output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Plan {
+    batch: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    pad_top: isize,
+    pad_left: isize,
+    m: usize,
+    ho: usize,
+    wo: usize,
+    oh: usize,
+    ow: usize,
+    step: usize,
+    oy0: usize,
+    ox0: usize,
+}
+
+/// The padded, phase-split input of one plan: `[B, c, hp, stride, ws]`.
+struct Padded {
+    data: Vec<f32>,
+    /// Elements per channel plane (`hp · stride · ws`).
+    plane: usize,
+    /// Elements per padded row, all phases (`stride · ws`).
+    row_step: usize,
+    /// Offset of tap `(ci, ky, kx)` from its tile's first pixel in channel 0, padded row `s·y`.
+    offs: Vec<usize>,
+}
+
+impl Shape {
+    /// The plan of this conv: symmetric padding, output written in place.
+    fn plan(&self) -> Plan {
+        Plan {
+            batch: self.batch,
+            c: self.c,
+            h: self.h,
+            w: self.w,
+            kh: self.kh,
+            kw: self.kw,
+            stride: self.stride,
+            pad_top: self.padding as isize,
+            pad_left: self.padding as isize,
+            m: self.m,
+            ho: self.ho,
+            wo: self.wo,
+            oh: self.ho,
+            ow: self.wo,
+            step: 1,
+            oy0: 0,
+            ox0: 0,
+        }
+    }
+}
+
+impl Plan {
+    /// Grid width rounded up to whole registers.
+    fn wo_round(&self) -> usize {
+        self.wo.div_ceil(LANES) * LANES
+    }
+
+    /// Copies `img` into zero-padded rows, each split into `stride` column phases.
+    fn pad(&self, img: &[f32]) -> Padded {
+        let s = self.stride;
+        let hp = (self.ho - 1) * s + self.kh;
+        // Tap kx of grid column x reads phase kx % s at column x + kx / s.
+        let ws = self.wo_round() + (self.kw - 1) / s + 1;
+        let plane = hp * s * ws;
+        let mut data = take_buffer(self.batch * self.c * plane);
+        let (pt, pl, w) = (self.pad_top, self.pad_left, self.w as isize);
+        data.par_chunks_mut(plane.max(1))
+            .zip(img.par_chunks((self.h * self.w).max(1)))
+            .for_each(|(dst, src)| {
+                // The buffer is recycled: every element is written, zeros included.
+                for (r, row) in dst.chunks_exact_mut(s * ws).enumerate() {
+                    let ir = r as isize - pt;
+                    if ir < 0 || ir >= self.h as isize {
+                        row.fill(0.0);
+                        continue;
+                    }
+                    let src_row = &src[ir as usize * self.w..(ir as usize + 1) * self.w];
+                    // Phase f, column u holds input column s·u + f − pad_left.
+                    for (f, phase) in row.chunks_exact_mut(ws).enumerate() {
+                        let f = f as isize;
+                        // Columns u in [lo, hi) read inside the input row.
+                        let up = |v: isize| (v.max(0) as usize).div_ceil(s);
+                        let lo = up(pl - f).min(ws);
+                        let hi = up(w + pl - f).clamp(lo, ws);
+                        phase[..lo].fill(0.0);
+                        phase[hi..].fill(0.0);
+                        let first = ((s * lo) as isize + f - pl) as usize;
+                        if s == 1 {
+                            phase[lo..hi].copy_from_slice(&src_row[first..first + hi - lo]);
+                        } else {
+                            let cols = src_row[first..].iter().step_by(s);
+                            for (d, &v) in phase[lo..hi].iter_mut().zip(cols) {
+                                *d = v;
+                            }
+                        }
+                    }
+                }
+            });
+        let offs = (0..self.c)
+            .flat_map(|ci| {
+                (0..self.kh).flat_map(move |ky| {
+                    (0..self.kw).map(move |kx| ci * plane + ky * s * ws + (kx % s) * ws + kx / s)
+                })
+            })
+            .collect();
+        Padded {
+            data,
+            plane,
+            row_step: s * ws,
+            offs,
+        }
+    }
+
+    /// `w [m, c, kh, kw]` as `[m/CO blocks, c, kh, kw, CO]` (zero channels past m).
+    fn pack(&self, w: &[f32]) -> Vec<f32> {
+        let taps = self.c * self.kh * self.kw;
+        let blocks = self.m.div_ceil(CO);
+        let mut out = vec![0.0f32; blocks * taps * CO];
+        for co in 0..self.m {
+            let (blk, lane) = (co / CO, co % CO);
+            for t in 0..taps {
+                out[(blk * taps + t) * CO + lane] = w[co * taps + t];
+            }
+        }
+        out
+    }
+}
+
+/// Padded-input buffers kept between calls: a fresh multi-megabyte allocation costs a page
+/// fault per 4 KiB on first touch (15–20 ms for the full-resolution layers, as much as the
+/// convolution itself).
+static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+
+/// A buffer of `len` elements (contents unspecified) from [`POOL`], or a new one.
+fn take_buffer(len: usize) -> Vec<f32> {
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    let best = (0..pool.len())
+        .filter(|&i| pool[i].capacity() >= len)
+        .min_by_key(|&i| pool[i].capacity());
+    let mut v = match best {
+        Some(i) => pool.swap_remove(i),
+        None => pool.pop().unwrap_or_default(),
+    };
+    drop(pool);
+    v.resize(len, 0.0);
+    v.truncate(len);
+    v
+}
+
+/// Returns a buffer to [`POOL`] (at most four are kept).
+fn give_buffer(v: Vec<f32>) {
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    if pool.len() < 4 {
+        pool.push(v);
+    }
+}
+
+/// A raw output pointer shared by tasks that write disjoint rows.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+
+impl OutPtr {
+    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+// SAFETY: every task writes a distinct set of output rows (see `conv`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// `out [B, m, ho, wo] += w ⋆ img` (out already holds the bias). Panics if [`available`] is
+/// false or the slices do not match `g`.
+pub(crate) fn conv(g: &Shape, img: &[f32], w: &[f32], out: &mut [f32]) {
+    assert!(available(), "directconv::conv without AVX2/FMA");
+    assert_eq!(out.len(), g.batch * g.m * g.ho * g.wo, "directconv output");
+    assert!(
+        g.ho == 0
+            || g.wo == 0
+            || ((g.ho - 1) * g.stride + g.kh <= g.h + 2 * g.padding
+                && (g.wo - 1) * g.stride + g.kw <= g.w + 2 * g.padding),
+        "directconv geometry {g:?}"
+    );
+    run(&g.plan(), img, w, out);
+}
+
+/// The adjoint of conv `g` (its input gradient; a transposed conv's forward):
+/// `img [B, c, h, w] += wᵀ ⋆ src [B, m, ho, wo]` (img already holds the bias).
+pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
+    assert!(available(), "directconv::adjoint without AVX2/FMA");
+    assert_eq!(
+        img.len(),
+        g.batch * g.c * g.h * g.w,
+        "directconv adjoint output"
+    );
+    let (s, p, kk) = (g.stride, g.padding, g.kh * g.kw);
+    // Image row iy = s·u + a reads kernel rows ky ≡ a + p (mod s): ky = s·t + r, from
+    // gradient row u + d − t. Reversing t makes it a correlation with top padding T − 1 − d.
+    let phase = |a: usize, k: usize, n: usize| -> Option<(usize, usize, usize, isize)> {
+        let r = (a + p) % s;
+        let taps = k.saturating_sub(r).div_ceil(s);
+        let count = n.saturating_sub(a).div_ceil(s);
+        let d = ((a + p - r) / s) as isize;
+        (taps > 0 && count > 0).then_some((r, taps, count, taps as isize - 1 - d))
+    };
+    for a in 0..s {
+        let Some((ry, ty, hy, pad_top)) = phase(a, g.kh, g.h) else {
+            continue;
+        };
+        for b in 0..s {
+            let Some((rx, tx, wx, pad_left)) = phase(b, g.kw, g.w) else {
+                continue;
+            };
+            // Taps [c, m, ty, tx]: tap (t'y, t'x) is kernel (s·(ty−1−t'y) + ry, s·(tx−1−t'x) + rx).
+            let mut taps = vec![0.0f32; g.c * g.m * ty * tx];
+            for co in 0..g.m {
+                for ci in 0..g.c {
+                    for i in 0..ty {
+                        for j in 0..tx {
+                            let (ky, kx) = (s * (ty - 1 - i) + ry, s * (tx - 1 - j) + rx);
+                            taps[((ci * g.m + co) * ty + i) * tx + j] =
+                                w[(co * g.c + ci) * kk + ky * g.kw + kx];
+                        }
+                    }
+                }
+            }
+            let plan = Plan {
+                batch: g.batch,
+                c: g.m,
+                h: g.ho,
+                w: g.wo,
+                kh: ty,
+                kw: tx,
+                stride: 1,
+                pad_top,
+                pad_left,
+                m: g.c,
+                ho: hy,
+                wo: wx,
+                oh: g.h,
+                ow: g.w,
+                step: s,
+                oy0: a,
+                ox0: b,
+            };
+            run(&plan, src, &taps, img);
+        }
+    }
+}
+
+/// Runs one plan: `out += taps ⋆ img` on its grid.
+fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
+    assert_eq!(img.len(), g.batch * g.c * g.h * g.w, "directconv input");
+    assert_eq!(w.len(), g.m * g.c * g.kh * g.kw, "directconv weight");
+    assert_eq!(out.len(), g.batch * g.m * g.oh * g.ow, "directconv output");
+    if g.ho == 0 || g.wo == 0 || g.m == 0 || g.batch == 0 {
+        return;
+    }
+    assert!(
+        g.kh >= 1
+            && g.kw >= 1
+            && g.stride >= 1
+            && g.oy0 + g.step * (g.ho - 1) < g.oh
+            && g.ox0 + g.step * (g.wo - 1) < g.ow
+            && (g.stride == 1 || (g.pad_top >= 0 && g.pad_left >= 0)),
+        "directconv plan {g:?}"
+    );
+    let padded = g.pad(img);
+    let packed = g.pack(w);
+    let ptr = OutPtr(out.as_mut_ptr());
+    (0..g.batch * g.ho).into_par_iter().for_each(|task| {
+        let (b, y) = (task / g.ho, task % g.ho);
+        // SAFETY: AVX2 and FMA were checked by `available`; task (b, y) writes only grid row y
+        // of image b (distinct output pixels), and the asserts above bound every index.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            avx::row(g, &padded, &packed, b, y, ptr.get())
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (b, y, ptr.get(), &padded, &packed);
+    });
+    give_buffer(padded.data);
+}
+
+/// The weight gradient of conv `g`: `dw [m, c, kh, kw] = Σ_b Σ_p src[b, :, p] · img[b, :, p + tap]`
+/// (`src` is the gradient of the conv's output). Tiles of 6 output channels × 2 taps keep 12
+/// vector accumulators over a block of output rows, then fold them into a per-thread sum.
+pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
+    assert!(available(), "directconv::filter without AVX2/FMA");
+    assert_eq!(
+        src.len(),
+        g.batch * g.m * g.ho * g.wo,
+        "directconv filter gradient"
+    );
+    assert_eq!(
+        img.len(),
+        g.batch * g.c * g.h * g.w,
+        "directconv filter input"
+    );
+    let taps = g.c * g.kh * g.kw;
+    if g.ho == 0 || g.wo == 0 || g.batch == 0 || g.m == 0 || taps == 0 {
+        return vec![0.0; g.m * taps];
+    }
+    let plan = g.plan();
+    let padded = plan.pad(img);
+    // The gradient with rows padded to whole registers (zeros past wo add nothing).
+    let wr = plan.wo_round();
+    let blocks = g.m.div_ceil(CO);
+    let mut grad = take_buffer(g.batch * blocks * CO * g.ho * wr);
+    grad.par_chunks_mut(wr).enumerate().for_each(|(row, dst)| {
+        let (plane, y) = (row / g.ho, row % g.ho);
+        let (b, co) = (plane / (blocks * CO), plane % (blocks * CO));
+        if co < g.m {
+            let at = ((b * g.m + co) * g.ho + y) * g.wo;
+            dst[..g.wo].copy_from_slice(&src[at..at + g.wo]);
+            dst[g.wo..].fill(0.0);
+        } else {
+            dst.fill(0.0);
+        }
+    });
+    // Output rows per block: about 512 pixels, so the 6 gradient rows of a tile stay in L1.
+    let rows = (512 / wr).clamp(1, g.ho);
+    let per_image = g.ho.div_ceil(rows);
+    let mut sum = (0..g.batch * per_image)
+        .into_par_iter()
+        .with_min_len(4)
+        .fold(
+            || vec![0.0f32; blocks * CO * taps],
+            |mut acc, blk| {
+                let (b, y0) = (blk / per_image, blk % per_image * rows);
+                let ys = y0..(y0 + rows).min(g.ho);
+                // SAFETY: AVX2/FMA checked above; every load stays inside the padded input
+                // and gradient rows (see `Plan::pad` and the row padding above).
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    avx::filter_block(&plan, &padded, &grad, b, ys, &mut acc)
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                let _ = (b, ys, &padded, &grad);
+                acc
+            },
+        )
+        .reduce(
+            || vec![0.0f32; blocks * CO * taps],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    give_buffer(grad);
+    give_buffer(padded.data);
+    sum.truncate(g.m * taps);
+    sum
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use super::{Padded, Plan, CO, LANES, V};
+    use std::arch::x86_64::*;
+    use std::ops::Range;
+
+    /// One output row `y` of image `b`, every channel block and pixel tile.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn row(
+        g: &Plan,
+        p: &Padded,
+        packed: &[f32],
+        b: usize,
+        y: usize,
+        out: *mut f32,
+    ) {
+        let (kk, n_taps) = (g.kh * g.kw, g.c * g.kh * g.kw);
+        let full = g.wo / (V * LANES);
+        let singles = (g.wo - full * V * LANES).div_ceil(LANES);
+        let base = p
+            .data
+            .as_ptr()
+            .add(b * g.c * p.plane + y * g.stride * p.row_step);
+        // Input channels per pass: one tile's input (about 8 KiB) stays in L1 while every
+        // channel block reuses it; only the weights stream from L2, in order.
+        let chunk = (8192 / (4 * g.kh * (V * LANES + g.kw))).clamp(1, g.c);
+        for c0 in (0..g.c).step_by(chunk) {
+            let offs = &p.offs[c0 * kk..(c0 + chunk).min(g.c) * kk];
+            let x0s = (0..full)
+                .map(|t| (t * V * LANES, V))
+                .chain((0..singles).map(|t| (full * V * LANES + t * LANES, 1)));
+            for (x0, nv) in x0s {
+                for blk in 0..g.m.div_ceil(CO) {
+                    let at = Tile {
+                        b,
+                        y,
+                        x0,
+                        co0: blk * CO,
+                        chans: (g.m - blk * CO).min(CO),
+                        src: base.add(x0),
+                        w: packed.as_ptr().add((blk * n_taps + c0 * kk) * CO),
+                    };
+                    if nv == V {
+                        tile::<V>(g, &at, offs, out);
+                    } else {
+                        tile::<1>(g, &at, offs, out);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Where a tile sits: image `b`, grid row `y`, columns from `x0`, channels
+    /// `co0..co0 + chans`; tap `i` of its pass reads `src + offs[i]` with weights `w + CO·i`.
+    struct Tile {
+        b: usize,
+        y: usize,
+        x0: usize,
+        co0: usize,
+        chans: usize,
+        src: *const f32,
+        w: *const f32,
+    }
+
+    /// `NV` registers of pixels of tile `at`, added onto `out`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const NV: usize>(g: &Plan, at: &Tile, offs: &[usize], out: *mut f32) {
+        let Tile {
+            b,
+            y,
+            x0,
+            co0,
+            chans,
+            ..
+        } = *at;
+        // Named accumulators, not an array: LLVM kept an accumulator array in registers but
+        // also stored all of them to the stack after every FMA (twice the time of the FMAs).
+        let acc: [[__m256; NV]; CO] = if NV == V {
+            let a = sum2(at, offs);
+            let mut acc = [[_mm256_setzero_ps(); NV]; CO];
+            for c in 0..CO {
+                for v in 0..NV {
+                    acc[c][v] = a[c * V + v];
+                }
+            }
+            acc
+        } else {
+            let a = sum1(at, offs);
+            let mut acc = [[_mm256_setzero_ps(); NV]; CO];
+            for c in 0..CO {
+                acc[c][0] = a[c];
+            }
+            acc
+        };
+        let plane_out = g.oh * g.ow;
+        let o_row = (g.oy0 + g.step * y) * g.ow + g.ox0;
+        // Constant indices only (`c < chans` is tested, not iterated): a runtime-length walk
+        // over `acc` made LLVM mirror all 12 accumulators to the stack after every FMA.
+        #[allow(clippy::needless_range_loop)]
+        for c in 0..CO {
+            if c >= chans {
+                continue;
+            }
+            let o = out.add((b * g.m + co0 + c) * plane_out + o_row);
+            for v in 0..NV {
+                let r = acc[c][v];
+                let x = x0 + v * LANES;
+                if g.step == 1 && x + LANES <= g.wo {
+                    let d = o.add(x);
+                    _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), r));
+                } else if x < g.wo {
+                    let mut tmp = [0.0f32; LANES];
+                    _mm256_storeu_ps(tmp.as_mut_ptr(), r);
+                    for (i, t) in tmp.iter().enumerate().take(g.wo - x) {
+                        *o.add(g.step * (x + i)) += t;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds one block's share of the weight gradient onto `acc [blocks·CO, c·kh·kw]`: image `b`,
+    /// grid rows `ys`, every channel block and tap pair.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn filter_block(
+        g: &Plan,
+        p: &Padded,
+        grad: &[f32],
+        b: usize,
+        ys: Range<usize>,
+        acc: &mut [f32],
+    ) {
+        let taps = p.offs.len();
+        let wr = g.wo_round();
+        let blocks = g.m.div_ceil(CO);
+        let steps = wr / LANES;
+        let img = p.data.as_ptr().add(b * g.c * p.plane);
+        for blk in 0..blocks {
+            let g0 = grad.as_ptr().add((b * blocks + blk) * CO * g.ho * wr);
+            for t in (0..taps).step_by(2) {
+                // An odd tap count pairs the last tap with itself; its copy is dropped.
+                let (o0, o1) = (p.offs[t], p.offs[(t + 1).min(taps - 1)]);
+                let z = _mm256_setzero_ps();
+                let (mut a00, mut a01, mut a10, mut a11, mut a20, mut a21) = (z, z, z, z, z, z);
+                let (mut a30, mut a31, mut a40, mut a41, mut a50, mut a51) = (z, z, z, z, z, z);
+                for y in ys.clone() {
+                    let row = img.add(y * g.stride * p.row_step);
+                    let gr = g0.add(y * wr);
+                    for xv in 0..steps {
+                        let x = xv * LANES;
+                        let x0 = _mm256_loadu_ps(row.add(o0 + x));
+                        let x1 = _mm256_loadu_ps(row.add(o1 + x));
+                        let plane = g.ho * wr;
+                        let gv = _mm256_loadu_ps(gr.add(x));
+                        a00 = _mm256_fmadd_ps(gv, x0, a00);
+                        a01 = _mm256_fmadd_ps(gv, x1, a01);
+                        let gv = _mm256_loadu_ps(gr.add(plane + x));
+                        a10 = _mm256_fmadd_ps(gv, x0, a10);
+                        a11 = _mm256_fmadd_ps(gv, x1, a11);
+                        let gv = _mm256_loadu_ps(gr.add(2 * plane + x));
+                        a20 = _mm256_fmadd_ps(gv, x0, a20);
+                        a21 = _mm256_fmadd_ps(gv, x1, a21);
+                        let gv = _mm256_loadu_ps(gr.add(3 * plane + x));
+                        a30 = _mm256_fmadd_ps(gv, x0, a30);
+                        a31 = _mm256_fmadd_ps(gv, x1, a31);
+                        let gv = _mm256_loadu_ps(gr.add(4 * plane + x));
+                        a40 = _mm256_fmadd_ps(gv, x0, a40);
+                        a41 = _mm256_fmadd_ps(gv, x1, a41);
+                        let gv = _mm256_loadu_ps(gr.add(5 * plane + x));
+                        a50 = _mm256_fmadd_ps(gv, x0, a50);
+                        a51 = _mm256_fmadd_ps(gv, x1, a51);
+                    }
+                }
+                let sums = [
+                    [a00, a01],
+                    [a10, a11],
+                    [a20, a21],
+                    [a30, a31],
+                    [a40, a41],
+                    [a50, a51],
+                ];
+                for (c, pair) in sums.iter().enumerate() {
+                    let dst = &mut acc[(blk * CO + c) * taps..(blk * CO + c + 1) * taps];
+                    dst[t] += hsum(pair[0]);
+                    if t + 1 < taps {
+                        dst[t + 1] += hsum(pair[1]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The sum of a register's 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    /// One channel of a tap: a broadcast and `NV` FMAs.
+    macro_rules! fma_chan {
+        ($wp:expr, $c:expr, [$($x:ident),+], [$($a:ident),+]) => {
+            let wv = _mm256_broadcast_ss(&*$wp.add($c));
+            $($a = _mm256_fmadd_ps(wv, $x, $a);)+
+        };
+    }
+
+    /// The 6 channels × 16 pixels of a full tile, summed over the taps of its pass.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn sum2(at: &Tile, offs: &[usize]) -> [__m256; 12] {
+        let z = _mm256_setzero_ps();
+        let (mut a00, mut a01, mut a10, mut a11, mut a20, mut a21) = (z, z, z, z, z, z);
+        let (mut a30, mut a31, mut a40, mut a41, mut a50, mut a51) = (z, z, z, z, z, z);
+        let mut wp = at.w;
+        // One flat loop over (channel, ky, kx): the 1–4 tap sub-kernels of a strided
+        // adjoint spent more on nested loop overhead than on FMAs.
+        for &off in offs {
+            let src = at.src.add(off);
+            let x0 = _mm256_loadu_ps(src);
+            let x1 = _mm256_loadu_ps(src.add(LANES));
+            fma_chan!(wp, 0, [x0, x1], [a00, a01]);
+            fma_chan!(wp, 1, [x0, x1], [a10, a11]);
+            fma_chan!(wp, 2, [x0, x1], [a20, a21]);
+            fma_chan!(wp, 3, [x0, x1], [a30, a31]);
+            fma_chan!(wp, 4, [x0, x1], [a40, a41]);
+            fma_chan!(wp, 5, [x0, x1], [a50, a51]);
+            wp = wp.add(CO);
+        }
+        [a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51]
+    }
+
+    /// The 6 channels × 8 pixels of a tail tile.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn sum1(at: &Tile, offs: &[usize]) -> [__m256; 6] {
+        let z = _mm256_setzero_ps();
+        let (mut a0, mut a1, mut a2, mut a3, mut a4, mut a5) = (z, z, z, z, z, z);
+        let mut wp = at.w;
+        for &off in offs {
+            let x = _mm256_loadu_ps(at.src.add(off));
+            fma_chan!(wp, 0, [x], [a0]);
+            fma_chan!(wp, 1, [x], [a1]);
+            fma_chan!(wp, 2, [x], [a2]);
+            fma_chan!(wp, 3, [x], [a3]);
+            fma_chan!(wp, 4, [x], [a4]);
+            fma_chan!(wp, 5, [x], [a5]);
+            wp = wp.add(CO);
+        }
+        [a0, a1, a2, a3, a4, a5]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vo_geometry::rng::Pcg32;
+
+    fn rand(rng: &mut Pcg32, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
+    }
+
+    /// The definition, in f64.
+    fn reference(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Vec<f64> {
+        let mut out = vec![0.0f64; g.batch * g.m * g.ho * g.wo];
+        for b in 0..g.batch {
+            for co in 0..g.m {
+                for y in 0..g.ho {
+                    for x in 0..g.wo {
+                        let mut acc = bias[co] as f64;
+                        for ci in 0..g.c {
+                            for i in 0..g.kh {
+                                for j in 0..g.kw {
+                                    let iy = (y * g.stride + i) as isize - g.padding as isize;
+                                    let ix = (x * g.stride + j) as isize - g.padding as isize;
+                                    if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let v = img
+                                        [((b * g.c + ci) * g.h + iy as usize) * g.w + ix as usize];
+                                    let k = w[((co * g.c + ci) * g.kh + i) * g.kw + j];
+                                    acc += v as f64 * k as f64;
+                                }
+                            }
+                        }
+                        out[((b * g.m + co) * g.ho + y) * g.wo + x] = acc;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn shape(
+        batch: usize,
+        c: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        m: usize,
+    ) -> Shape {
+        Shape {
+            batch,
+            c,
+            h,
+            w,
+            kh: k,
+            kw: k,
+            stride,
+            padding,
+            m,
+            ho: (h + 2 * padding - k) / stride + 1,
+            wo: (w + 2 * padding - k) / stride + 1,
+        }
+    }
+
+    #[test]
+    fn conv_matches_the_definition() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        let mut rng = Pcg32::new(21, 3);
+        let mut cases = 0;
+        // Widths around the 8- and 24-pixel tiles, odd heights, every channel remainder.
+        for &(h, w) in &[(5, 7), (6, 24), (7, 33), (4, 50), (9, 17)] {
+            for k in [1, 3, 4, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in [0, 1, 3] {
+                        for m in [1, 2, 3, 4, 5, 9] {
+                            if h + 2 * padding < k || w + 2 * padding < k || padding >= k.max(2) {
+                                continue;
+                            }
+                            let g = shape(2, 3, h, w, k, stride, padding, m);
+                            let img = rand(&mut rng, g.batch * g.c * h * w);
+                            let wt = rand(&mut rng, m * g.c * k * k);
+                            let bias = rand(&mut rng, m);
+                            let mut out: Vec<f32> = (0..g.batch * m * g.ho * g.wo)
+                                .map(|i| bias[(i / (g.ho * g.wo)) % m])
+                                .collect();
+                            conv(&g, &img, &wt, &mut out);
+                            let want = reference(&g, &img, &wt, &bias);
+                            for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                                assert!(
+                                    (*a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                                    "{g:?} at {i}: {a} vs {b}"
+                                );
+                            }
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(cases > 500, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn adjoint_is_the_transpose_of_conv() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        // <conv(x), y> = <x, adjoint(y)> for every geometry, strided ones included (the
+        // transposed conv's forward runs as one stride-1 plan per output phase).
+        let mut rng = Pcg32::new(22, 3);
+        let mut cases = 0;
+        for &(h, w) in &[(5, 7), (8, 30), (3, 26), (9, 17)] {
+            for k in [1, 2, 3, 4, 5, 7] {
+                for stride in [1, 2, 3] {
+                    for padding in 0..4 {
+                        if h + 2 * padding < k || w + 2 * padding < k {
+                            continue;
+                        }
+                        let g = shape(2, 5, h, w, k, stride, padding, 7);
+                        let x = rand(&mut rng, g.batch * g.c * h * w);
+                        let wt = rand(&mut rng, g.m * g.c * k * k);
+                        let y = rand(&mut rng, g.batch * g.m * g.ho * g.wo);
+                        let mut cx = vec![0.0f32; y.len()];
+                        conv(&g, &x, &wt, &mut cx);
+                        let bias = rand(&mut rng, 1)[0];
+                        let mut ay = vec![bias; x.len()];
+                        adjoint(&g, &y, &wt, &mut ay);
+                        let lhs: f64 = cx.iter().zip(&y).map(|(a, b)| *a as f64 * *b as f64).sum();
+                        let rhs: f64 = x
+                            .iter()
+                            .zip(&ay)
+                            .map(|(a, b)| *a as f64 * (*b - bias) as f64)
+                            .sum();
+                        assert!(
+                            (lhs - rhs).abs() <= 1e-4 * (1.0 + lhs.abs()),
+                            "{g:?}: {lhs} vs {rhs}"
+                        );
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        assert!(cases > 200, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn filter_matches_the_definition() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        let mut rng = Pcg32::new(23, 3);
+        let mut cases = 0;
+        for &(h, w) in &[(5, 7), (6, 24), (9, 33), (20, 9)] {
+            for k in [1, 2, 3, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in [0, 1, 3] {
+                        for m in [1, 6, 7] {
+                            if h + 2 * padding < k || w + 2 * padding < k {
+                                continue;
+                            }
+                            let g = shape(2, 3, h, w, k, stride, padding, m);
+                            let img = rand(&mut rng, g.batch * g.c * h * w);
+                            let src = rand(&mut rng, g.batch * m * g.ho * g.wo);
+                            let got = filter(&g, &src, &img);
+                            // dw[co, tap] = <src[:, co], conv_tap(img)>: the reference conv with
+                            // a one-hot weight per (ci, ky, kx).
+                            let taps = g.c * k * k;
+                            for t in 0..taps {
+                                let mut onehot = vec![0.0f32; taps];
+                                onehot[t] = 1.0;
+                                let g1 = Shape { m: 1, ..g };
+                                let col = reference(&g1, &img, &onehot, &[0.0]);
+                                for co in 0..m {
+                                    let mut want = 0.0f64;
+                                    for b in 0..g.batch {
+                                        let l = g.ho * g.wo;
+                                        for q in 0..l {
+                                            want +=
+                                                src[(b * m + co) * l + q] as f64 * col[b * l + q];
+                                        }
+                                    }
+                                    let v = got[co * taps + t] as f64;
+                                    assert!(
+                                        (v - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                                        "{g:?} co {co} tap {t}: {v} vs {want}"
+                                    );
+                                }
+                            }
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(cases > 200, "only {cases} cases ran");
+    }
+}
