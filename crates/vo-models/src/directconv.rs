@@ -56,7 +56,7 @@ const V: usize = 2;
 /// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps on a
 /// `ho × wo` grid, grid point `(y, x)` reading padded input `(s·y + ky, s·x + kx)` (padded
 /// row `r` is input row `r − pad_top`, likewise columns) and adding onto pixel
-/// `(oy0 + step·y, ox0 + step·x)` of the `[B, m, oh, ow]` output.
+/// `(oy0 + ystep·y, ox0 + xstep·x)` of the `[B, m, oh, ow]` output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Plan {
     batch: usize,
@@ -73,7 +73,8 @@ struct Plan {
     wo: usize,
     oh: usize,
     ow: usize,
-    step: usize,
+    ystep: usize,
+    xstep: usize,
     oy0: usize,
     ox0: usize,
 }
@@ -107,7 +108,8 @@ impl Shape {
             wo: self.wo,
             oh: self.ho,
             ow: self.wo,
-            step: 1,
+            ystep: 1,
+            xstep: 1,
             oy0: 0,
             ox0: 0,
         }
@@ -268,6 +270,20 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         let d = ((a + p - r) / s) as isize;
         (taps > 0 && count > 0).then_some((r, taps, count, taps as isize - 1 - d))
     };
+    // Strided: each column phase is computed into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer
+    // (contiguous vector stores), then interleaved into the image in one pass.
+    let wx_max = g.w.div_ceil(s);
+    let mut cols: Vec<Vec<f32>> = if s > 1 {
+        (0..s)
+            .map(|_| {
+                let mut t = take_buffer(g.batch * g.c * g.h * wx_max);
+                t.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
+                t
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     for a in 0..s {
         let Some((ry, ty, hy, pad_top)) = phase(a, g.kh, g.h) else {
             continue;
@@ -303,13 +319,30 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
                 ho: hy,
                 wo: wx,
                 oh: g.h,
-                ow: g.w,
-                step: s,
+                ow: if s > 1 { wx_max } else { g.w },
+                ystep: s,
+                xstep: 1,
                 oy0: a,
-                ox0: b,
+                ox0: if s > 1 { 0 } else { b },
             };
-            run(&plan, src, &taps, img);
+            match cols.get_mut(b) {
+                Some(dst) => run(&plan, src, &taps, dst),
+                None => run(&plan, src, &taps, img),
+            }
         }
+    }
+    if s > 1 {
+        img.par_chunks_mut(g.w.max(1))
+            .enumerate()
+            .for_each(|(row, dst)| {
+                for (b, col) in cols.iter().enumerate() {
+                    let part = &col[row * wx_max..(row + 1) * wx_max];
+                    for (d, v) in dst[b..].iter_mut().step_by(s).zip(part) {
+                        *d += v;
+                    }
+                }
+            });
+        cols.into_iter().for_each(give_buffer);
     }
 }
 
@@ -325,8 +358,8 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         g.kh >= 1
             && g.kw >= 1
             && g.stride >= 1
-            && g.oy0 + g.step * (g.ho - 1) < g.oh
-            && g.ox0 + g.step * (g.wo - 1) < g.ow
+            && g.oy0 + g.ystep * (g.ho - 1) < g.oh
+            && g.ox0 + g.xstep * (g.wo - 1) < g.ow
             && (g.stride == 1 || (g.pad_top >= 0 && g.pad_left >= 0)),
         "directconv plan {g:?}"
     );
@@ -516,7 +549,7 @@ mod avx {
             acc
         };
         let plane_out = g.oh * g.ow;
-        let o_row = (g.oy0 + g.step * y) * g.ow + g.ox0;
+        let o_row = (g.oy0 + g.ystep * y) * g.ow + g.ox0;
         // Constant indices only (`c < chans` is tested, not iterated): a runtime-length walk
         // over `acc` made LLVM mirror all 12 accumulators to the stack after every FMA.
         #[allow(clippy::needless_range_loop)]
@@ -528,14 +561,14 @@ mod avx {
             for v in 0..NV {
                 let r = acc[c][v];
                 let x = x0 + v * LANES;
-                if g.step == 1 && x + LANES <= g.wo {
+                if g.xstep == 1 && x + LANES <= g.wo {
                     let d = o.add(x);
                     _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), r));
                 } else if x < g.wo {
                     let mut tmp = [0.0f32; LANES];
                     _mm256_storeu_ps(tmp.as_mut_ptr(), r);
                     for (i, t) in tmp.iter().enumerate().take(g.wo - x) {
-                        *o.add(g.step * (x + i)) += t;
+                        *o.add(g.xstep * (x + i)) += t;
                     }
                 }
             }

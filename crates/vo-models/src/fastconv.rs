@@ -695,13 +695,15 @@ thread_local! {
 
 /// Whether a product with `m` output channels over `g` (as a conv) runs in [`directconv`].
 fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
-    // Strided adjoints (s² phase plans with 1–4 taps, scattered stores) measured 0.5–1× the
-    // gemm path on the decoder's shapes: they stay there.
-    let eligible = directconv::available() && (g.stride == 1 || (!adjoint && g.stride == 2));
+    // Strided adjoints (s² phase plans of 1–4 taps, each re-padding the gradient, then an
+    // interleaving pass) measured 0.5–0.9× the gemm path on the decoder's shapes: they run
+    // there by default, and through directconv only in the tests.
+    let eligible = directconv::available() && g.stride <= 2;
     #[cfg(test)]
     if let Some(v) = TEST_DIRECT.with(|c| c.get()) {
         return eligible && v;
     }
+    let eligible = eligible && (g.stride == 1 || !adjoint);
     let (out_c, out_w) = if adjoint { (g.c, g.w) } else { (m, g.wo) };
     eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
 }
