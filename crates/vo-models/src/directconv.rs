@@ -154,6 +154,18 @@ impl Plan {
                         let first = ((s * lo) as isize + f - pl) as usize;
                         if s == 1 {
                             phase[lo..hi].copy_from_slice(&src_row[first..first + hi - lo]);
+                        } else if s == 2 {
+                            // Fixed-stride pairs vectorise (a shuffle); `step_by` did not.
+                            let src = &src_row[first..];
+                            let n = hi - lo;
+                            let pairs = (src.len() / 2).min(n);
+                            for (d, p) in phase[lo..lo + pairs].iter_mut().zip(src.chunks_exact(2))
+                            {
+                                *d = p[0];
+                            }
+                            if pairs < n {
+                                phase[lo + pairs] = src[2 * pairs];
+                            }
                         } else {
                             let cols = src_row[first..].iter().step_by(s);
                             for (d, &v) in phase[lo..hi].iter_mut().zip(cols) {
