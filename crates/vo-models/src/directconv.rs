@@ -10,7 +10,9 @@
 //!
 //! A conv's input gradient (and a transposed conv's forward) is, for each output phase
 //! `(y mod s, x mod s)`, a stride-1 conv of the gradient with the flipped, transposed taps of
-//! that phase ([`adjoint`]): `s²` calls of the same kernel writing interleaved pixels.
+//! that phase ([`adjoint`]). Stride 2 runs all four phases in one pass over one padded copy,
+//! summing a tile's even- and odd-column phases in turn and storing them interleaved; the
+//! weight gradient ([`filter`]) keeps 6 channels × 2 taps of vector sums over rows of pixels.
 //!
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false.
 
@@ -272,16 +274,11 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         g.batch * g.c * g.h * g.w,
         "directconv adjoint output"
     );
-    let (s, p, kk) = (g.stride, g.padding, g.kh * g.kw);
-    // Image row iy = s·u + a reads kernel rows ky ≡ a + p (mod s): ky = s·t + r, from
-    // gradient row u + d − t. Reversing t makes it a correlation with top padding T − 1 − d.
-    let phase = |a: usize, k: usize, n: usize| -> Option<(usize, usize, usize, isize)> {
-        let r = (a + p) % s;
-        let taps = k.saturating_sub(r).div_ceil(s);
-        let count = n.saturating_sub(a).div_ceil(s);
-        let d = ((a + p - r) / s) as isize;
-        (taps > 0 && count > 0).then_some((r, taps, count, taps as isize - 1 - d))
-    };
+    if g.stride == 2 {
+        return adjoint2(g, src, w, img);
+    }
+    let (s, kk) = (g.stride, g.kh * g.kw);
+    let phase = |a: usize, k: usize, n: usize| phase_of(s, g.padding, a, k, n);
     // Strided: each column phase is computed into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer
     // (contiguous vector stores), then interleaved into the image in one pass.
     let wx_max = g.w.div_ceil(s);
@@ -356,6 +353,147 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
             });
         cols.into_iter().for_each(give_buffer);
     }
+}
+
+/// Output phase `a` (of `s`) along an axis with `k` taps, padding `p` and `n` output pixels:
+/// `(r, T, count, pad)`. Output pixel `s·u + a` reads kernel taps `s·t + r` (`t < T`) from
+/// gradient pixel `u + d − t`; reversing `t` makes it a correlation with padding `T − 1 − d`.
+/// `None` when the phase has no taps or no pixels.
+fn phase_of(
+    s: usize,
+    p: usize,
+    a: usize,
+    k: usize,
+    n: usize,
+) -> Option<(usize, usize, usize, isize)> {
+    let r = (a + p) % s;
+    let taps = k.saturating_sub(r).div_ceil(s);
+    let count = n.saturating_sub(a).div_ceil(s);
+    let d = ((a + p - r) / s) as isize;
+    (taps > 0 && count > 0).then_some((r, taps, count, taps as isize - 1 - d))
+}
+
+/// `w [m, taps]` as `[m/CO blocks, taps, CO]` (zero channels past m).
+fn pack_blocks(w: &[f32], m: usize, taps: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; m.div_ceil(CO) * taps * CO];
+    for co in 0..m {
+        let (blk, lane) = (co / CO, co % CO);
+        for t in 0..taps {
+            out[(blk * taps + t) * CO + lane] = w[co * taps + t];
+        }
+    }
+    out
+}
+
+/// One output phase `(a, b)` of a stride-2 adjoint: its packed taps and their offsets in the
+/// shared padded gradient.
+struct Phase2 {
+    /// `[c/CO blocks, m, ty, tx, CO]`.
+    packed: Vec<f32>,
+    /// Offset of tap `(co, t'y, t'x)` from a tile's first grid pixel.
+    offs: Vec<usize>,
+    /// Taps per gradient channel (`ty · tx`).
+    per: usize,
+}
+
+/// The stride-2 adjoint in one pass: the gradient is padded once, and for each image row the
+/// even- and odd-column phases of a tile are summed in turn and stored interleaved (no
+/// per-phase copies, no interleaving pass; 2–3× the four-plan form).
+fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
+    let kk = g.kh * g.kw;
+    let rows: Vec<_> = (0..2)
+        .map(|a| phase_of(2, g.padding, a, g.kh, g.h))
+        .collect();
+    let cols: Vec<_> = (0..2)
+        .map(|b| phase_of(2, g.padding, b, g.kw, g.w))
+        .collect();
+    if g.batch == 0
+        || g.c == 0
+        || rows.iter().all(Option::is_none)
+        || cols.iter().all(Option::is_none)
+    {
+        return;
+    }
+    let top = rows.iter().flatten().map(|x| x.3).max().unwrap_or(0).max(0);
+    let left = cols.iter().flatten().map(|x| x.3).max().unwrap_or(0).max(0);
+    let ext = |v: &[Option<(usize, usize, usize, isize)>], pad: isize| {
+        v.iter()
+            .flatten()
+            .map(|x| (pad - x.3) as usize + x.1)
+            .max()
+            .unwrap_or(1)
+    };
+    let plan = Plan {
+        batch: g.batch,
+        c: g.m,
+        h: g.ho,
+        w: g.wo,
+        kh: ext(&rows, top),
+        kw: ext(&cols, left),
+        stride: 1,
+        pad_top: top,
+        pad_left: left,
+        m: g.c,
+        ho: g.h.div_ceil(2),
+        wo: g.w.div_ceil(2),
+        oh: g.h,
+        ow: g.w,
+        ystep: 2,
+        xstep: 2,
+        oy0: 0,
+        ox0: 0,
+    };
+    let padded = plan.pad(src);
+    let phases: Vec<Option<Phase2>> = (0..4)
+        .map(|ab| {
+            let (ry, ty, _, py) = rows[ab / 2]?;
+            let (rx, tx, _, px) = cols[ab % 2]?;
+            let mut taps = vec![0.0f32; g.c * g.m * ty * tx];
+            for co in 0..g.m {
+                for ci in 0..g.c {
+                    for i in 0..ty {
+                        for j in 0..tx {
+                            let (ky, kx) = (2 * (ty - 1 - i) + ry, 2 * (tx - 1 - j) + rx);
+                            taps[((ci * g.m + co) * ty + i) * tx + j] =
+                                w[(co * g.c + ci) * kk + ky * g.kw + kx];
+                        }
+                    }
+                }
+            }
+            let (dy, dx) = ((top - py) as usize, (left - px) as usize);
+            let offs = (0..g.m)
+                .flat_map(|co| {
+                    let base = co * padded.plane;
+                    (0..ty).flat_map(move |i| (0..tx).map(move |j| (i, j, base)))
+                })
+                .map(|(i, j, base)| base + (dy + i) * padded.row_step + dx + j)
+                .collect();
+            Some(Phase2 {
+                packed: pack_blocks(&taps, g.c, g.m * ty * tx),
+                offs,
+                per: ty * tx,
+            })
+        })
+        .collect();
+    let ptr = OutPtr(img.as_mut_ptr());
+    (0..g.batch * plan.ho).into_par_iter().for_each(|task| {
+        let (b, u) = (task / plan.ho, task % plan.ho);
+        for a in 0..2 {
+            if 2 * u + a >= g.h {
+                continue;
+            }
+            let pair = [phases[2 * a].as_ref(), phases[2 * a + 1].as_ref()];
+            // SAFETY: AVX2/FMA checked by the caller's `available`; task (b, u) writes only
+            // image rows 2u and 2u + 1 of image b, and every load stays in the padded rows.
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                avx::adjoint2_row(&plan, &padded, pair, b, u, 2 * u + a, ptr.get())
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (b, ptr.get(), &pair);
+        }
+    });
+    give_buffer(padded.data);
 }
 
 /// Runs one plan: `out += taps ⋆ img` on its grid.
@@ -666,6 +804,96 @@ mod avx {
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
         _mm_cvtss_f32(s)
+    }
+
+    /// Image row `iy` of image `b` of a stride-2 adjoint from grid row `u`: for every channel
+    /// block and tile, the even-column phase then the odd one, stored interleaved.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn adjoint2_row(
+        g: &Plan,
+        p: &Padded,
+        pair: [Option<&super::Phase2>; 2],
+        b: usize,
+        u: usize,
+        iy: usize,
+        out: *mut f32,
+    ) {
+        let base = p.data.as_ptr().add(b * g.c * p.plane + u * p.row_step);
+        let full = g.wo / (V * LANES);
+        let singles = (g.wo - full * V * LANES).div_ceil(LANES);
+        let chunk = (8192 / (4 * g.kh * (V * LANES + g.kw))).clamp(1, g.c);
+        let blocks = g.m.div_ceil(CO);
+        for c0 in (0..g.c).step_by(chunk) {
+            let c1 = (c0 + chunk).min(g.c);
+            let x0s = (0..full)
+                .map(|t| (t * V * LANES, V))
+                .chain((0..singles).map(|t| (full * V * LANES + t * LANES, 1)));
+            for (x0, nv) in x0s {
+                for blk in 0..blocks {
+                    let chans = (g.m - blk * CO).min(CO);
+                    // Phase sums, [phase][channel][pixel].
+                    let mut sums = [[[0.0f32; V * LANES]; CO]; 2];
+                    for (ph, sum) in pair.iter().zip(sums.iter_mut()) {
+                        let Some(ph) = ph else { continue };
+                        let at = Tile {
+                            b,
+                            y: u,
+                            x0,
+                            co0: blk * CO,
+                            chans,
+                            src: base.add(x0),
+                            w: ph
+                                .packed
+                                .as_ptr()
+                                .add((blk * g.c * ph.per + c0 * ph.per) * CO),
+                        };
+                        let offs = &ph.offs[c0 * ph.per..c1 * ph.per];
+                        if nv == V {
+                            let a = sum2(&at, offs);
+                            for (c, row) in sum.iter_mut().enumerate() {
+                                _mm256_storeu_ps(row.as_mut_ptr(), a[c * V]);
+                                _mm256_storeu_ps(row.as_mut_ptr().add(LANES), a[c * V + 1]);
+                            }
+                        } else {
+                            let a = sum1(&at, offs);
+                            for (c, row) in sum.iter_mut().enumerate() {
+                                _mm256_storeu_ps(row.as_mut_ptr(), a[c]);
+                            }
+                        }
+                    }
+                    let [even, odd] = &sums;
+                    for (c, (e, d)) in even.iter().zip(odd).enumerate().take(chans) {
+                        let o = out.add(((b * g.m + blk * CO + c) * g.oh + iy) * g.ow);
+                        let mut j = 0;
+                        // Whole registers: interleave 8 even and 8 odd pixels into 16.
+                        while j + LANES <= nv * LANES && 2 * (x0 + j + LANES) <= g.ow {
+                            let (ev, od) = (
+                                _mm256_loadu_ps(e.as_ptr().add(j)),
+                                _mm256_loadu_ps(d.as_ptr().add(j)),
+                            );
+                            let (lo, hi) = (_mm256_unpacklo_ps(ev, od), _mm256_unpackhi_ps(ev, od));
+                            let dst = o.add(2 * (x0 + j));
+                            let first = _mm256_permute2f128_ps(lo, hi, 0x20);
+                            let second = _mm256_permute2f128_ps(lo, hi, 0x31);
+                            _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), first));
+                            let dst = dst.add(LANES);
+                            _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), second));
+                            j += LANES;
+                        }
+                        while j < nv * LANES {
+                            let x = 2 * (x0 + j);
+                            if x < g.ow {
+                                *o.add(x) += e[j];
+                            }
+                            if x + 1 < g.ow {
+                                *o.add(x + 1) += d[j];
+                            }
+                            j += 1;
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// One channel of a tap: a broadcast and `NV` FMAs.

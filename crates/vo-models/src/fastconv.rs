@@ -695,18 +695,22 @@ thread_local! {
 
 /// Whether a product with `m` output channels over `g` (as a conv) runs in [`directconv`].
 fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
-    // Strided adjoints (s² phase plans of 1–4 taps, each re-padding the gradient, then an
-    // interleaving pass) measured 0.5–0.9× the gemm path on the decoder's shapes: they run
-    // there by default, and through directconv only in the tests.
     let eligible = directconv::available() && g.stride <= 2;
     #[cfg(test)]
     if let Some(v) = TEST_DIRECT.with(|c| c.get()) {
         return eligible && v;
     }
-    let eligible = eligible && (g.stride == 1 || !adjoint);
+    // Stride-2 adjoints (a transposed conv's forward, a strided conv's input gradient) win
+    // 1.3–2.2× at 416-pixel rows and are even to 0.5× below, where gemm's deep products run well.
+    if adjoint && g.stride == 2 && g.w < DIRECT_S2_ADJOINT_MIN_W {
+        return false;
+    }
     let (out_c, out_w) = if adjoint { (g.c, g.w) } else { (m, g.wo) };
     eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
 }
+
+/// Image width from which a stride-2 adjoint runs in [`directconv`].
+const DIRECT_S2_ADJOINT_MIN_W: usize = 400;
 
 /// Whether the weight gradient of conv `g` with `m` output channels runs in [`directconv`].
 fn direct_filter(g: &Geom, m: usize) -> bool {
