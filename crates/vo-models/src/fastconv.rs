@@ -438,16 +438,27 @@ impl Geom {
 }
 
 /// `runs` runs of `len` elements, run r holding `bias[r % bias.len()]`, written once (a zeroed
-/// allocation then a fill wrote every output twice).
+/// allocation then a fill wrote every output twice) and in parallel (a serial fill of the
+/// full-resolution outputs left the second core idle for 1–2 ms a layer).
 fn bias_filled<T: WithDType>(runs: usize, len: usize, bias: &[T]) -> Vec<T> {
-    let mut out = Vec::with_capacity(runs * len);
-    for r in 0..runs {
-        let v = bias
-            .get(r % bias.len().max(1))
+    let n = runs * len;
+    let mut out: Vec<T> = Vec::with_capacity(n);
+    let value = |r: usize| {
+        bias.get(r % bias.len().max(1))
             .copied()
-            .unwrap_or(T::zero());
-        out.extend(std::iter::repeat_n(v, len));
-    }
+            .unwrap_or(T::zero())
+    };
+    out.spare_capacity_mut()[..n]
+        .par_chunks_mut(len.max(1))
+        .enumerate()
+        .for_each(|(r, run)| {
+            let v = value(r);
+            for x in run {
+                x.write(v);
+            }
+        });
+    // SAFETY: every one of the n elements was initialised just above (runs·len of them).
+    unsafe { out.set_len(n) };
     out
 }
 
