@@ -22,6 +22,7 @@ re-estimation steps, the loss over 4 scales, backward, AMSGrad) on a synthetic b
 preset's size; inference on one snippet (depth + r pose steps, batch 1); the loader (decoded, \
 resized, augmented snippets per second, from PNG files). peak_rss_mb is the process's VmHWM.
 Threads: RAYON_NUM_THREADS (or --threads) sets the thread count of every kernel.
+Per layer: VO_CONV_TRACE=1 prints every convolution kernel call (product, shape, milliseconds) to stderr.
 
 Examples:
   vo bench --preset tiny --iters 2 --json bench.json

@@ -194,16 +194,7 @@ impl Plan {
 
     /// `w [m, c, kh, kw]` as `[m/CO blocks, c, kh, kw, CO]` (zero channels past m).
     fn pack(&self, w: &[f32]) -> Vec<f32> {
-        let taps = self.c * self.kh * self.kw;
-        let blocks = self.m.div_ceil(CO);
-        let mut out = vec![0.0f32; blocks * taps * CO];
-        for co in 0..self.m {
-            let (blk, lane) = (co / CO, co % CO);
-            for t in 0..taps {
-                out[(blk * taps + t) * CO + lane] = w[co * taps + t];
-            }
-        }
-        out
+        pack_blocks(w, self.m, self.c * self.kh * self.kw)
     }
 }
 
@@ -277,7 +268,7 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
     if g.stride == 2 {
         return adjoint2(g, src, w, img);
     }
-    let (s, kk) = (g.stride, g.kh * g.kw);
+    let s = g.stride;
     let phase = |a: usize, k: usize, n: usize| phase_of(s, g.padding, a, k, n);
     // Strided: each column phase is computed into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer
     // (contiguous vector stores), then interleaved into the image in one pass.
@@ -301,19 +292,7 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
             let Some((rx, tx, wx, pad_left)) = phase(b, g.kw, g.w) else {
                 continue;
             };
-            // Taps [c, m, ty, tx]: tap (t'y, t'x) is kernel (s·(ty−1−t'y) + ry, s·(tx−1−t'x) + rx).
-            let mut taps = vec![0.0f32; g.c * g.m * ty * tx];
-            for co in 0..g.m {
-                for ci in 0..g.c {
-                    for i in 0..ty {
-                        for j in 0..tx {
-                            let (ky, kx) = (s * (ty - 1 - i) + ry, s * (tx - 1 - j) + rx);
-                            taps[((ci * g.m + co) * ty + i) * tx + j] =
-                                w[(co * g.c + ci) * kk + ky * g.kw + kx];
-                        }
-                    }
-                }
-            }
+            let taps = phase_taps(g, w, (ry, ty), (rx, tx));
             let plan = Plan {
                 batch: g.batch,
                 c: g.m,
@@ -373,6 +352,30 @@ fn phase_of(
     (taps > 0 && count > 0).then_some((r, taps, count, taps as isize - 1 - d))
 }
 
+/// The taps of output phase `(ry, ty) × (rx, tx)` of conv `g`'s adjoint, as `[c, m, ty, tx]`:
+/// tap `(i, j)` is kernel tap `(s·(ty−1−i) + ry, s·(tx−1−j) + rx)` with the channels swapped.
+fn phase_taps(
+    g: &Shape,
+    w: &[f32],
+    (ry, ty): (usize, usize),
+    (rx, tx): (usize, usize),
+) -> Vec<f32> {
+    let (s, kk) = (g.stride, g.kh * g.kw);
+    let mut taps = vec![0.0f32; g.c * g.m * ty * tx];
+    for co in 0..g.m {
+        for ci in 0..g.c {
+            for i in 0..ty {
+                for j in 0..tx {
+                    let (ky, kx) = (s * (ty - 1 - i) + ry, s * (tx - 1 - j) + rx);
+                    taps[((ci * g.m + co) * ty + i) * tx + j] =
+                        w[(co * g.c + ci) * kk + ky * g.kw + kx];
+                }
+            }
+        }
+    }
+    taps
+}
+
 /// `w [m, taps]` as `[m/CO blocks, taps, CO]` (zero channels past m).
 fn pack_blocks(w: &[f32], m: usize, taps: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; m.div_ceil(CO) * taps * CO];
@@ -400,7 +403,6 @@ struct Phase2 {
 /// even- and odd-column phases of a tile are summed in turn and stored interleaved (no
 /// per-phase copies, no interleaving pass; 2–3× the four-plan form).
 fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
-    let kk = g.kh * g.kw;
     let rows: Vec<_> = (0..2)
         .map(|a| phase_of(2, g.padding, a, g.kh, g.h))
         .collect();
@@ -448,18 +450,7 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         .map(|ab| {
             let (ry, ty, _, py) = rows[ab / 2]?;
             let (rx, tx, _, px) = cols[ab % 2]?;
-            let mut taps = vec![0.0f32; g.c * g.m * ty * tx];
-            for co in 0..g.m {
-                for ci in 0..g.c {
-                    for i in 0..ty {
-                        for j in 0..tx {
-                            let (ky, kx) = (2 * (ty - 1 - i) + ry, 2 * (tx - 1 - j) + rx);
-                            taps[((ci * g.m + co) * ty + i) * tx + j] =
-                                w[(co * g.c + ci) * kk + ky * g.kw + kx];
-                        }
-                    }
-                }
-            }
+            let taps = phase_taps(g, w, (ry, ty), (rx, tx));
             let (dy, dx) = ((top - py) as usize, (left - px) as usize);
             let offs = (0..g.m)
                 .flat_map(|co| {

@@ -14,6 +14,10 @@
 //! weight gradients run batch-wide; 1–4 channel stride-1 products (the disparity and mask heads)
 //! skip gemm for direct shifted multiply-adds. ReLU can be fused into any of them
 //! ([`conv2d_relu`], [`conv_transpose2d_relu`]).
+//!
+//! On x86-64 with AVX2 + FMA, f32 products of the high-resolution layers (at least 4 output
+//! channels and 48-pixel rows; `direct_conv` and `direct_filter` hold the measured
+//! thresholds) run in `directconv`'s register-blocked kernels instead of im2col + gemm.
 
 use crate::directconv;
 use candle_core::backend::BackendStorage;

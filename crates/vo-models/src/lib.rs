@@ -1,6 +1,7 @@
 //! vo-models: the networks of PROTOCOLS.md §4 (DispNet-VGG, ResNet50 depth, the pose network
 //! with its mask decoder) and the compositional re-estimation of §2, plus the candle workaround
-//! ops (CANDLE_NOTES.md) that every network uses for convolution, pooling and upsampling, and a
+//! ops (CANDLE_NOTES.md) that every network uses for convolution, pooling and upsampling (with
+//! register-blocked AVX2 convolution kernels for the high-resolution layers, issue 8), and a
 //! seedable variable store for deterministic initialisation.
 pub mod fastconv;
 
