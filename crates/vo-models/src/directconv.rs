@@ -237,7 +237,7 @@ impl OutPtr {
         self.0
     }
 }
-// SAFETY: every task writes a distinct set of output rows (see `conv`).
+// SAFETY: every task writes a distinct set of output rows (see `run` and `adjoint2`).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
@@ -270,8 +270,9 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
     }
     let s = g.stride;
     let phase = |a: usize, k: usize, n: usize| phase_of(s, g.padding, a, k, n);
-    // Strided: each column phase is computed into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer
-    // (contiguous vector stores), then interleaved into the image in one pass.
+    // Stride 3 and more (stride 2 has its own one-pass kernel): each column phase is computed
+    // into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer (contiguous vector stores), then
+    // interleaved into the image in one pass.
     let wx_max = g.w.div_ceil(s);
     let mut cols: Vec<Vec<f32>> = if s > 1 {
         (0..s)
