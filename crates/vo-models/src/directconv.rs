@@ -55,10 +55,9 @@ const LANES: usize = 8;
 /// the 16 AVX registers (4 × 3 needed all 16, and LLVM spilled inside the loop).
 const V: usize = 2;
 
-/// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps on a
-/// `ho × wo` grid, grid point `(y, x)` reading padded input `(s·y + ky, s·x + kx)` (padded
-/// row `r` is input row `r − pad_top`, likewise columns) and adding onto pixel
-/// `(oy0 + ystep·y, ox0 + xstep·x)` of the `[B, m, oh, ow]` output.
+/// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps, adding
+/// onto `out [B, m, ho, wo]`; output `(y, x)` reads padded input `(s·y + ky, s·x + kx)`, padded
+/// row `r` being input row `r − pad_top` (likewise columns).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Plan {
     batch: usize,
@@ -73,12 +72,6 @@ struct Plan {
     m: usize,
     ho: usize,
     wo: usize,
-    oh: usize,
-    ow: usize,
-    ystep: usize,
-    xstep: usize,
-    oy0: usize,
-    ox0: usize,
 }
 
 /// The padded, phase-split input of one plan: `[B, c, hp, stride, ws]`.
@@ -93,7 +86,7 @@ struct Padded {
 }
 
 impl Shape {
-    /// The plan of this conv: symmetric padding, output written in place.
+    /// The plan of this conv: symmetric padding.
     fn plan(&self) -> Plan {
         Plan {
             batch: self.batch,
@@ -108,12 +101,6 @@ impl Shape {
             m: self.m,
             ho: self.ho,
             wo: self.wo,
-            oh: self.ho,
-            ow: self.wo,
-            ystep: 1,
-            xstep: 1,
-            oy0: 0,
-            ox0: 0,
         }
     }
 }
@@ -215,7 +202,6 @@ fn take_buffer(len: usize) -> Vec<f32> {
     };
     drop(pool);
     v.resize(len, 0.0);
-    v.truncate(len);
     v
 }
 
@@ -265,73 +251,28 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         g.batch * g.c * g.h * g.w,
         "directconv adjoint output"
     );
-    if g.stride == 2 {
-        return adjoint2(g, src, w, img);
-    }
-    let s = g.stride;
-    let phase = |a: usize, k: usize, n: usize| phase_of(s, g.padding, a, k, n);
-    // Stride 3 and more (stride 2 has its own one-pass kernel): each column phase is computed
-    // into its own zeroed `[B, c, h, ⌈w/s⌉]` buffer (contiguous vector stores), then
-    // interleaved into the image in one pass.
-    let wx_max = g.w.div_ceil(s);
-    let mut cols: Vec<Vec<f32>> = if s > 1 {
-        (0..s)
-            .map(|_| {
-                let mut t = take_buffer(g.batch * g.c * g.h * wx_max);
-                t.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
-                t
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
-    for a in 0..s {
-        let Some((ry, ty, hy, pad_top)) = phase(a, g.kh, g.h) else {
-            continue;
-        };
-        for b in 0..s {
-            let Some((rx, tx, wx, pad_left)) = phase(b, g.kw, g.w) else {
-                continue;
-            };
-            let taps = phase_taps(g, w, (ry, ty), (rx, tx));
+    match g.stride {
+        1 => {
+            // Output pixel y reads taps ky from gradient row y + p − ky: a correlation with the
+            // flipped taps and padding k − 1 − p (negative when p ≥ k, which the plan allows).
             let plan = Plan {
                 batch: g.batch,
                 c: g.m,
                 h: g.ho,
                 w: g.wo,
-                kh: ty,
-                kw: tx,
+                kh: g.kh,
+                kw: g.kw,
                 stride: 1,
-                pad_top,
-                pad_left,
+                pad_top: g.kh as isize - 1 - g.padding as isize,
+                pad_left: g.kw as isize - 1 - g.padding as isize,
                 m: g.c,
-                ho: hy,
-                wo: wx,
-                oh: g.h,
-                ow: if s > 1 { wx_max } else { g.w },
-                ystep: s,
-                xstep: 1,
-                oy0: a,
-                ox0: if s > 1 { 0 } else { b },
+                ho: g.h,
+                wo: g.w,
             };
-            match cols.get_mut(b) {
-                Some(dst) => run(&plan, src, &taps, dst),
-                None => run(&plan, src, &taps, img),
-            }
+            run(&plan, src, &phase_taps(g, w, (0, g.kh), (0, g.kw)), img);
         }
-    }
-    if s > 1 {
-        img.par_chunks_mut(g.w.max(1))
-            .enumerate()
-            .for_each(|(row, dst)| {
-                for (b, col) in cols.iter().enumerate() {
-                    let part = &col[row * wx_max..(row + 1) * wx_max];
-                    for (d, v) in dst[b..].iter_mut().step_by(s).zip(part) {
-                        *d += v;
-                    }
-                }
-            });
-        cols.into_iter().for_each(give_buffer);
+        2 => adjoint2(g, src, w, img),
+        s => panic!("directconv::adjoint at stride {s} (only 1 and 2 are implemented)"),
     }
 }
 
@@ -402,7 +343,7 @@ struct Phase2 {
 
 /// The stride-2 adjoint in one pass: the gradient is padded once, and for each image row the
 /// even- and odd-column phases of a tile are summed in turn and stored interleaved (no
-/// per-phase copies, no interleaving pass; 2–3× the four-plan form).
+/// per-phase copies, no interleaving pass; 2–3× four separate phase convolutions).
 fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
     let rows: Vec<_> = (0..2)
         .map(|a| phase_of(2, g.padding, a, g.kh, g.h))
@@ -439,12 +380,6 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         m: g.c,
         ho: g.h.div_ceil(2),
         wo: g.w.div_ceil(2),
-        oh: g.h,
-        ow: g.w,
-        ystep: 2,
-        xstep: 2,
-        oy0: 0,
-        ox0: 0,
     };
     let padded = plan.pad(src);
     let phases: Vec<Option<Phase2>> = (0..4)
@@ -479,7 +414,15 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
             // image rows 2u and 2u + 1 of image b, and every load stays in the padded rows.
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                avx::adjoint2_row(&plan, &padded, pair, b, u, 2 * u + a, ptr.get())
+                avx::adjoint2_row(
+                    &plan,
+                    &padded,
+                    pair,
+                    b,
+                    (u, 2 * u + a),
+                    (g.h, g.w),
+                    ptr.get(),
+                )
             }
             #[cfg(not(target_arch = "x86_64"))]
             let _ = (b, ptr.get(), &pair);
@@ -492,7 +435,7 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
 fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
     assert_eq!(img.len(), g.batch * g.c * g.h * g.w, "directconv input");
     assert_eq!(w.len(), g.m * g.c * g.kh * g.kw, "directconv weight");
-    assert_eq!(out.len(), g.batch * g.m * g.oh * g.ow, "directconv output");
+    assert_eq!(out.len(), g.batch * g.m * g.ho * g.wo, "directconv output");
     if g.ho == 0 || g.wo == 0 || g.m == 0 || g.batch == 0 {
         return;
     }
@@ -500,8 +443,6 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         g.kh >= 1
             && g.kw >= 1
             && g.stride >= 1
-            && g.oy0 + g.ystep * (g.ho - 1) < g.oh
-            && g.ox0 + g.xstep * (g.wo - 1) < g.ow
             && (g.stride == 1 || (g.pad_top >= 0 && g.pad_left >= 0)),
         "directconv plan {g:?}"
     );
@@ -690,8 +631,8 @@ mod avx {
             }
             acc
         };
-        let plane_out = g.oh * g.ow;
-        let o_row = (g.oy0 + g.ystep * y) * g.ow + g.ox0;
+        let plane_out = g.ho * g.wo;
+        let o_row = y * g.wo;
         // Constant indices only (`c < chans` is tested, not iterated): a runtime-length walk
         // over `acc` made LLVM mirror all 12 accumulators to the stack after every FMA.
         #[allow(clippy::needless_range_loop)]
@@ -703,14 +644,14 @@ mod avx {
             for v in 0..NV {
                 let r = acc[c][v];
                 let x = x0 + v * LANES;
-                if g.xstep == 1 && x + LANES <= g.wo {
+                if x + LANES <= g.wo {
                     let d = o.add(x);
                     _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), r));
                 } else if x < g.wo {
                     let mut tmp = [0.0f32; LANES];
                     _mm256_storeu_ps(tmp.as_mut_ptr(), r);
                     for (i, t) in tmp.iter().enumerate().take(g.wo - x) {
-                        *o.add(g.xstep * (x + i)) += t;
+                        *o.add(x + i) += t;
                     }
                 }
             }
@@ -798,16 +739,17 @@ mod avx {
         _mm_cvtss_f32(s)
     }
 
-    /// Image row `iy` of image `b` of a stride-2 adjoint from grid row `u`: for every channel
-    /// block and tile, the even-column phase then the odd one, stored interleaved.
+    /// Image row `iy` of image `b` (of an `ih × iw` image) of a stride-2 adjoint from grid row
+    /// `u`: for every channel block and tile, the even-column phase then the odd one, stored
+    /// interleaved.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn adjoint2_row(
         g: &Plan,
         p: &Padded,
         pair: [Option<&super::Phase2>; 2],
         b: usize,
-        u: usize,
-        iy: usize,
+        (u, iy): (usize, usize),
+        (ih, iw): (usize, usize),
         out: *mut f32,
     ) {
         let base = p.data.as_ptr().add(b * g.c * p.plane + u * p.row_step);
@@ -855,10 +797,10 @@ mod avx {
                     }
                     let [even, odd] = &sums;
                     for (c, (e, d)) in even.iter().zip(odd).enumerate().take(chans) {
-                        let o = out.add(((b * g.m + blk * CO + c) * g.oh + iy) * g.ow);
+                        let o = out.add(((b * g.m + blk * CO + c) * ih + iy) * iw);
                         let mut j = 0;
                         // Whole registers: interleave 8 even and 8 odd pixels into 16.
-                        while j + LANES <= nv * LANES && 2 * (x0 + j + LANES) <= g.ow {
+                        while j + LANES <= nv * LANES && 2 * (x0 + j + LANES) <= iw {
                             let (ev, od) = (
                                 _mm256_loadu_ps(e.as_ptr().add(j)),
                                 _mm256_loadu_ps(d.as_ptr().add(j)),
@@ -874,10 +816,10 @@ mod avx {
                         }
                         while j < nv * LANES {
                             let x = 2 * (x0 + j);
-                            if x < g.ow {
+                            if x < iw {
                                 *o.add(x) += e[j];
                             }
-                            if x + 1 < g.ow {
+                            if x + 1 < iw {
                                 *o.add(x + 1) += d[j];
                             }
                             j += 1;
@@ -1056,13 +998,13 @@ mod tests {
             eprintln!("no AVX2/FMA: directconv not exercised");
             return;
         }
-        // <conv(x), y> = <x, adjoint(y)> for every geometry, strided ones included (the
-        // transposed conv's forward runs as one stride-1 plan per output phase).
+        // <conv(x), y> = <x, adjoint(y)> for every geometry at strides 1 and 2 (the stride-2
+        // adjoint sums its four output phases in one pass).
         let mut rng = Pcg32::new(22, 3);
         let mut cases = 0;
-        for &(h, w) in &[(5, 7), (8, 30), (3, 26), (9, 17)] {
+        for &(h, w) in &[(5, 7), (8, 30), (3, 26), (9, 17), (6, 41)] {
             for k in [1, 2, 3, 4, 5, 7] {
-                for stride in [1, 2, 3] {
+                for stride in [1, 2] {
                     for padding in 0..4 {
                         if h + 2 * padding < k || w + 2 * padding < k {
                             continue;

@@ -932,13 +932,13 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
     let start = std::time::Instant::now();
     if direct_filter(g, m) {
         if let (Some(src), Some(img)) = (as_f32(src), as_f32(img)) {
-            let out = directconv::filter(&direct_shape(g, m), src, img);
+            let dw = directconv::filter(&direct_shape(g, m), src, img);
+            let mut out = vec![T::zero(); dw.len()];
+            if let Some(o) = as_f32_mut(&mut out) {
+                o.copy_from_slice(&dw);
+            }
             done(2, g, m, start);
-            // SAFETY: T is f32 here (as_f32 succeeded), so the Vec's layout is unchanged.
-            let mut out = std::mem::ManuallyDrop::new(out);
-            return unsafe {
-                Vec::from_raw_parts(out.as_mut_ptr().cast(), out.len(), out.capacity())
-            };
+            return out;
         }
     }
     if tiny(g, m) {
