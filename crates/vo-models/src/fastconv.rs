@@ -73,12 +73,20 @@ impl Geom {
     }
 }
 
-/// Unfolds output rows `rows` of one `[H, W]` plane into `kh·kw` rows of `rows.len()·wo` columns.
-fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut [T]) {
+/// Unfolds output rows `rows` of one `[H, W]` plane into `kh·kw` rows of `rows.len()·wo`
+/// columns, row r at `dst[r·stride + off..]` (`stride` ≥ the row length).
+fn im2col_plane<T: WithDType>(
+    g: &Geom,
+    src: &[T],
+    rows: Range<usize>,
+    dst: &mut [T],
+    (stride, off): (usize, usize),
+) {
     let lc = rows.len() * g.wo;
     for i in 0..g.kh {
         for j in 0..g.kw {
-            let row = &mut dst[(i * g.kw + j) * lc..(i * g.kw + j + 1) * lc];
+            let at = (i * g.kw + j) * stride + off;
+            let row = &mut dst[at..at + lc];
             let (lo, hi) = g.valid_cols(j);
             for (out, oh) in row.chunks_mut(g.wo).zip(rows.clone()) {
                 let Some(ih) = g.input_row(oh, i) else {
@@ -117,12 +125,20 @@ fn im2col_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut
     }
 }
 
-/// Adds `kh·kw` rows of `rows.len()·wo` columns (output rows `rows`) onto one `[H, W]` plane.
-fn col2im_plane<T: WithDType>(g: &Geom, src: &[T], rows: Range<usize>, dst: &mut [T]) {
+/// Adds `kh·kw` rows of `rows.len()·wo` columns (output rows `rows`; row r at
+/// `src[r·stride + off..]`) onto one `[H, W]` plane.
+fn col2im_plane<T: WithDType>(
+    g: &Geom,
+    src: &[T],
+    rows: Range<usize>,
+    dst: &mut [T],
+    (stride, off): (usize, usize),
+) {
     let lc = rows.len() * g.wo;
     for i in 0..g.kh {
         for j in 0..g.kw {
-            let row = &src[(i * g.kw + j) * lc..(i * g.kw + j + 1) * lc];
+            let at = (i * g.kw + j) * stride + off;
+            let row = &src[at..at + lc];
             let (lo, hi) = g.valid_cols(j);
             if lo >= hi {
                 continue;
@@ -416,27 +432,118 @@ impl Geom {
         let buf = &mut buf[..self.k() * lc];
         buf.par_chunks_mut((kk * lc).max(1))
             .zip(img.par_chunks(self.image_len().max(1)))
-            .for_each(|(out, plane)| im2col_plane(self, plane, rows.clone(), out));
+            .for_each(|(out, plane)| im2col_plane(self, plane, rows.clone(), out, (lc, 0)));
         count(3, start);
         MatRef::row_major(buf, self.k(), lc)
+    }
+
+    /// Writes image `b`'s `[K, L]` columns into columns `b·L..(b+1)·L` of the batch's
+    /// `[K, B·L]` columns (no per-image buffer and copy).
+    fn columns_into<T: WithDType>(&self, img_b: &[T], b: usize, all: &mut [T]) {
+        let start = std::time::Instant::now();
+        let (kk, l) = (self.kh * self.kw, self.l());
+        let bl = self.batch * l;
+        all[..self.k() * bl]
+            .par_chunks_mut((kk * bl).max(1))
+            .zip(img_b.par_chunks(self.image_len().max(1)))
+            .for_each(|(out, plane)| im2col_plane(self, plane, 0..self.ho, out, (bl, b * l)));
+        count(3, start);
+    }
+
+    /// Adds columns `b·L..(b+1)·L` of the batch's `[K, B·L]` columns onto image `b`.
+    fn fold_from<T: WithDType>(&self, all: &[T], b: usize, img_b: &mut [T]) {
+        let start = std::time::Instant::now();
+        let (kk, l) = (self.kh * self.kw, self.l());
+        let bl = self.batch * l;
+        img_b
+            .par_chunks_mut(self.image_len().max(1))
+            .zip(all[..self.k() * bl].par_chunks((kk * bl).max(1)))
+            .for_each(|(plane, col)| col2im_plane(self, col, 0..self.ho, plane, (bl, b * l)));
+        count(4, start);
     }
 
     /// Adds the `[K, rows·wo]` columns of output rows `rows` onto one image.
     fn fold<T: WithDType>(&self, cols: &[T], rows: Range<usize>, img: &mut [T]) {
         let start = std::time::Instant::now();
-        let kk_lc = self.kh * self.kw * rows.len() * self.wo;
+        let lc = rows.len() * self.wo;
         img.par_chunks_mut(self.image_len().max(1))
-            .zip(cols.par_chunks(kk_lc.max(1)))
-            .for_each(|(plane, col)| col2im_plane(self, col, rows.clone(), plane));
+            .zip(cols.par_chunks((self.kh * self.kw * lc).max(1)))
+            .for_each(|(plane, col)| col2im_plane(self, col, rows.clone(), plane, (lc, 0)));
         count(4, start);
     }
 
-    fn cols_buffer<T: WithDType>(&self) -> Vec<T> {
+    fn cols_buffer<T: WithDType>(&self) -> Scratch<T> {
         if self.is_identity() {
-            Vec::new()
+            Scratch(Vec::new())
         } else {
             let rows = self.row_chunks().first().map_or(0, |r| r.len());
-            vec![T::zero(); self.k() * rows * self.wo]
+            Scratch::new(self.k() * rows * self.wo)
+        }
+    }
+}
+
+/// Recycled work buffers (columns, product outputs) that every use overwrites in full: a fresh
+/// zeroed allocation per layer wrote each 4–15 MiB column buffer twice.
+static SCRATCH: std::sync::Mutex<Vec<Box<dyn std::any::Any + Send>>> =
+    std::sync::Mutex::new(Vec::new());
+
+/// Buffers kept for reuse at most.
+const SCRATCH_KEEP: usize = 8;
+
+/// A work buffer of `n` elements with unspecified (stale) contents; back to the pool on drop.
+struct Scratch<T: WithDType>(Vec<T>);
+
+impl<T: WithDType> Scratch<T> {
+    fn new(n: usize) -> Self {
+        let reused = {
+            let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+            let best = (0..pool.len())
+                .filter_map(|i| pool[i].downcast_ref::<Vec<T>>().map(|v| (i, v.capacity())))
+                .filter(|&(_, cap)| cap >= n)
+                .min_by_key(|&(_, cap)| cap)
+                .map(|(i, _)| i);
+            best.and_then(|i| pool.swap_remove(i).downcast::<Vec<T>>().ok())
+        };
+        let mut v = reused.map_or_else(|| Vec::with_capacity(n), |b| *b);
+        // Shrinking writes nothing; only elements past the old length are initialised.
+        if v.len() >= n {
+            v.truncate(n);
+        } else {
+            v.resize(n, T::zero());
+        }
+        Scratch(v)
+    }
+}
+
+impl<T: WithDType> std::ops::Deref for Scratch<T> {
+    type Target = Vec<T>;
+    fn deref(&self) -> &Vec<T> {
+        &self.0
+    }
+}
+
+impl<T: WithDType> std::ops::DerefMut for Scratch<T> {
+    fn deref_mut(&mut self) -> &mut Vec<T> {
+        &mut self.0
+    }
+}
+
+impl<T: WithDType> Drop for Scratch<T> {
+    fn drop(&mut self) {
+        let v = std::mem::take(&mut self.0);
+        if v.capacity() == 0 {
+            return;
+        }
+        let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+        pool.push(Box::new(v));
+        if pool.len() > SCRATCH_KEEP {
+            // Drop the smallest: the large column buffers are the ones worth keeping.
+            let cap = |b: &Box<dyn std::any::Any + Send>| {
+                b.downcast_ref::<Vec<T>>().map_or(0, |v| v.capacity())
+            };
+            if let Some(i) = (0..pool.len()).min_by_key(|&i| cap(&pool[i])) {
+                pool.swap_remove(i);
+            }
         }
     }
 }
@@ -716,7 +823,8 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
         return eligible && v;
     }
     // Stride-2 adjoints (a transposed conv's forward, a strided conv's input gradient) win
-    // 1.3–2.2× at 416-pixel rows and are even to 0.5× below, where gemm's deep products run well.
+    // 1.3–2.2× at 416-pixel rows and 1.0–2× at 208, and are even to 0.7× at 104 and below,
+    // where gemm's deep products run well.
     if adjoint && g.stride == 2 && g.w < DIRECT_S2_ADJOINT_MIN_W {
         return false;
     }
@@ -725,7 +833,7 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
 }
 
 /// Image width from which a stride-2 adjoint runs in [`directconv`].
-const DIRECT_S2_ADJOINT_MIN_W: usize = 400;
+const DIRECT_S2_ADJOINT_MIN_W: usize = 200;
 
 /// Whether the weight gradient of conv `g` with `m` output channels runs in [`directconv`].
 fn direct_filter(g: &Geom, m: usize) -> bool {
@@ -738,9 +846,9 @@ fn direct_filter(g: &Geom, m: usize) -> bool {
 }
 
 /// Output width from which weight gradients run in [`directconv`]: 1.2–1.8× gemm at 208–416
-/// pixels, even to 0.5× below (where gemm's inner dimension is long and the direct tiles'
-/// per-tap reductions are short).
-const DIRECT_FILTER_MIN_WO: usize = 200;
+/// pixels, 1.0–1.6× at 104, even to 0.5× below (where gemm's inner dimension is long and the
+/// direct tiles' per-tap reductions are short).
+const DIRECT_FILTER_MIN_WO: usize = 100;
 
 /// The [`directconv`] shape of conv `g` with `m` output channels.
 fn direct_shape(g: &Geom, m: usize) -> directconv::Shape {
@@ -796,15 +904,11 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     if !small && batch_wide(g) {
         // One product over the whole batch (B·L columns) instead of B thin ones.
         let bl = g.batch * l;
-        let mut cols_all = vec![T::zero(); k * bl];
+        let mut cols_all = Scratch::<T>::new(k * bl);
         for (b, img_b) in img.chunks(img_len).enumerate() {
-            let cols = g.columns(img_b, 0..g.ho, &mut buf);
-            for kk in 0..k {
-                cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]
-                    .copy_from_slice(&cols.data[kk * l..(kk + 1) * l]);
-            }
+            g.columns_into(img_b, b, &mut cols_all);
         }
-        let mut out_all = vec![T::zero(); m * bl];
+        let mut out_all = Scratch::<T>::new(m * bl);
         gemm_into(
             &mut out_all,
             bl,
@@ -812,20 +916,21 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
             MatRef::row_major(w, m, k),
             MatRef::row_major(&cols_all, k, bl),
         );
-        for (b, out_b) in out.chunks_mut(m * l).enumerate() {
-            for (co, row) in out_b.chunks_mut(l).enumerate() {
+        out.par_chunks_mut(l.max(1))
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (b, co) = (r / m, r % m);
                 for (o, v) in row.iter_mut().zip(&out_all[co * bl + b * l..]) {
                     *o += *v;
                 }
-            }
-        }
+            });
         done(0, g, m, start);
         return out;
     }
     let mut tile = if small {
-        vec![T::zero(); m * buf.len() / k.max(1)]
+        Scratch::new(m * buf.len() / k.max(1))
     } else {
-        Vec::new()
+        Scratch(Vec::new())
     };
     for (out_b, img_b) in out
         .chunks_mut((m * l).max(1))
@@ -883,14 +988,8 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let wt = MatRef::row_major(w, m, k).t();
     if batch_wide(g) {
         let bl = g.batch * l;
-        let mut src_all = vec![T::zero(); m * bl];
-        for (b, src_b) in src.chunks(m * l).enumerate() {
-            for co in 0..m {
-                src_all[co * bl + b * l..co * bl + (b + 1) * l]
-                    .copy_from_slice(&src_b[co * l..(co + 1) * l]);
-            }
-        }
-        let mut cols_all = vec![T::zero(); k * bl];
+        let src_all = batch_major(src, g.batch, m, l);
+        let mut cols_all = Scratch::<T>::new(k * bl);
         gemm_into(
             &mut cols_all,
             bl,
@@ -899,11 +998,7 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
             MatRef::row_major(&src_all, m, bl),
         );
         for (b, img_b) in out.chunks_mut(img_len).enumerate() {
-            for kk in 0..k {
-                buf[kk * l..(kk + 1) * l]
-                    .copy_from_slice(&cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]);
-            }
-            g.fold(&buf[..k * l], 0..g.ho, img_b);
+            g.fold_from(&cols_all, b, img_b);
         }
         done(1, g, m, start);
         return out;
@@ -959,19 +1054,11 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         // The deepest layers have 4–52 output pixels per image: one product over the whole
         // batch (inner dimension B·L) instead of B products with an inner dimension of L.
         let bl = g.batch * l;
-        let mut cols_all = vec![T::zero(); k * bl];
-        let mut src_all = vec![T::zero(); m * bl];
-        for (b, (src_b, img_b)) in src.chunks(m * l).zip(img.chunks(img_len)).enumerate() {
-            let cols = g.columns(img_b, 0..g.ho, &mut buf);
-            for kk in 0..k {
-                cols_all[kk * bl + b * l..kk * bl + (b + 1) * l]
-                    .copy_from_slice(&cols.data[kk * l..(kk + 1) * l]);
-            }
-            for co in 0..m {
-                src_all[co * bl + b * l..co * bl + (b + 1) * l]
-                    .copy_from_slice(&src_b[co * l..(co + 1) * l]);
-            }
+        let mut cols_all = Scratch::<T>::new(k * bl);
+        for (b, img_b) in img.chunks(img_len).enumerate() {
+            g.columns_into(img_b, b, &mut cols_all);
         }
+        let src_all = batch_major(src, g.batch, m, l);
         gemm_strided(
             &mut out_t,
             strides,
@@ -996,6 +1083,19 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
         });
     done(2, g, m, start);
     out
+}
+
+/// `[B, m, L]` -> `[m, B·L]` (each channel's pixels of all images side by side), in parallel.
+fn batch_major<T: WithDType>(src: &[T], batch: usize, m: usize, l: usize) -> Scratch<T> {
+    let mut all = Scratch::<T>::new(m * batch * l);
+    all.par_chunks_mut((batch * l).max(1))
+        .enumerate()
+        .for_each(|(co, row)| {
+            for (b, seg) in row.chunks_mut(l.max(1)).enumerate() {
+                seg.copy_from_slice(&src[(b * m + co) * l..(b * m + co + 1) * l]);
+            }
+        });
+    all
 }
 
 /// Output pixels per image below which a product runs over the whole batch at once.
@@ -1927,6 +2027,65 @@ mod tests {
             1e-12,
             "conv_transpose2d_relu",
         );
+    }
+
+    /// Regression for the recycled work buffers: stale contents (here NaN) of a reused column
+    /// or product buffer must never reach a result, on the batch-wide and per-image paths.
+    #[test]
+    fn recycled_work_buffers_do_not_leak_stale_values() {
+        let mut rng = Pcg32::new(21, 4);
+        // (batch, c, h, w, m): 4×13 images run batch-wide, 24×40 per image.
+        for (batch, c, h, w, m) in [(3, 5, 4, 13, 7), (2, 3, 24, 40, 70), (2, 3, 24, 40, 5)] {
+            let g = Geom {
+                batch,
+                c,
+                h,
+                w,
+                kh: 3,
+                kw: 3,
+                stride: 1,
+                padding: 1,
+                ho: h,
+                wo: w,
+                chunk: COLS_CHUNK,
+            };
+            let img: Vec<f32> = (0..batch * c * h * w)
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let wt: Vec<f32> = (0..m * g.k())
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let src: Vec<f32> = (0..batch * m * h * w)
+                .map(|_| rng.range(-1.0, 1.0) as f32)
+                .collect();
+            let run = || {
+                TEST_DIRECT.with(|d| d.set(Some(false)));
+                let r = (
+                    conv_like(&g, m, &img, &wt, &vec![0.5; m]),
+                    adjoint_like(&g, m, &src, &wt, &vec![0.5; c]),
+                    filter_like(&g, m, &src, &img),
+                );
+                TEST_DIRECT.with(|d| d.set(None));
+                r
+            };
+            let clean = run();
+            for n in [1usize << 10, 1 << 14, 1 << 18, 1 << 20] {
+                let mut poison = Scratch::<f32>::new(n);
+                poison.fill(f32::NAN);
+            }
+            let again = run();
+            for (a, b) in [
+                (&clean.0, &again.0),
+                (&clean.1, &again.1),
+                (&clean.2, &again.2),
+            ] {
+                assert!(
+                    b.iter().all(|v| v.is_finite()),
+                    "stale NaN in a result ({batch},{c},{h},{w},{m})"
+                );
+                assert_eq!(a, b, "({batch},{c},{h},{w},{m})");
+            }
+        }
     }
 
     #[test]
