@@ -21,11 +21,13 @@
 
 use crate::directconv;
 use candle_core::backend::BackendStorage;
+use candle_core::TensorId;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
     WithDType,
 };
 use rayon::prelude::*;
+use std::collections::HashMap;
 use std::ops::Range;
 
 /// Geometry shared by im2col and col2im: image `[B, C, H, W]` <-> columns `[B, C·kh·kw, ho·wo]`.
@@ -1287,7 +1289,8 @@ impl CustomOp3 for FusedConv {
             Kind::Adjoint => g.c,
         };
         if l1.shape() != &self.in_shape()
-            || l2.shape().dims() != [m, g.k()]
+            || l2.shape().elem_count() != m * g.k()
+            || l2.shape().dims().first() != Some(&m)
             || l3.shape().dims() != [bias_len]
         {
             bail!(
@@ -1350,15 +1353,16 @@ impl CustomOp3 for FusedConv {
                 g: self.g,
                 m: self.m,
             };
-            Some(match self.kind {
+            let gw = match self.kind {
                 Kind::Conv => grad.apply_op2_no_bwd(x, &op)?,
                 Kind::Adjoint => x.contiguous()?.apply_op2_no_bwd(&grad, &op)?,
-            })
+            };
+            stash_param_grad(w, gw.reshape(w.shape())?)?
         } else {
             None
         };
         let gb = if bias.track_op() {
-            Some(grad.apply_op1_no_bwd(&ChannelSum)?)
+            stash_param_grad(bias, grad.apply_op1_no_bwd(&ChannelSum)?)?
         } else {
             None
         };
@@ -1423,6 +1427,76 @@ impl CustomOp1 for ChannelSum {
         });
         Ok((out, Shape::from(c)))
     }
+}
+
+thread_local! {
+    /// While [`backward_capturing`] runs: the gradients of the weights and biases (variables)
+    /// of every fused convolution, by variable, summed in place.
+    static PARAM_GRADS: std::cell::RefCell<Option<HashMap<TensorId, (Tensor, Tensor)>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Keeps `grad` for `param` in [`PARAM_GRADS`] when capturing and `param` is a variable (and
+/// returns `None`, so candle neither zero-fills nor adds a gradient for it); else `Some(grad)`.
+fn stash_param_grad(param: &Tensor, grad: Tensor) -> Result<Option<Tensor>> {
+    PARAM_GRADS.with(|cell| {
+        let mut store = cell.borrow_mut();
+        let Some(store) = store.as_mut().filter(|_| param.is_variable()) else {
+            return Ok(Some(grad));
+        };
+        match store.entry(param.id()) {
+            std::collections::hash_map::Entry::Occupied(mut e) => {
+                // A weight used more than once (the pose net runs once per re-estimation step).
+                let sum = e.get().1.add(&grad)?;
+                e.get_mut().1 = sum;
+            }
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert((param.clone(), grad));
+            }
+        }
+        Ok(None)
+    })
+}
+
+/// Ends a capture even when the backward pass fails.
+struct CaptureGuard;
+
+impl Drop for CaptureGuard {
+    fn drop(&mut self) {
+        PARAM_GRADS.with(|cell| cell.borrow_mut().take());
+    }
+}
+
+/// `loss.backward()`, with the fused convolutions' weight and bias gradients summed outside
+/// candle's gradient store and merged into it at the end.
+///
+/// candle's backward pass puts every gradient onto a freshly zeroed tensor of its variable's
+/// shape and adds (two extra passes over 35 M weights in a `paper` step); here the gradient
+/// each kernel returns is kept as it is, and only a variable used more than once is added.
+/// The result is the same store (same values) as `loss.backward()`.
+pub fn backward_capturing(loss: &Tensor) -> Result<candle_core::backprop::GradStore> {
+    PARAM_GRADS.with(|cell| {
+        if cell.borrow().is_some() {
+            bail!("fastconv::backward_capturing is already running on this thread");
+        }
+        *cell.borrow_mut() = Some(HashMap::new());
+        Ok(())
+    })?;
+    let guard = CaptureGuard;
+    let mut grads = loss.backward()?;
+    let captured = PARAM_GRADS
+        .with(|cell| cell.borrow_mut().take())
+        .unwrap_or_default();
+    drop(guard);
+    for (param, grad) in captured.into_values() {
+        // The same variable may also feed ops other than the fused convolutions.
+        let grad = match grads.get(&param) {
+            Some(other) => other.add(&grad)?,
+            None => grad,
+        };
+        grads.insert(&param, grad);
+    }
+    Ok(grads)
 }
 
 /// Checks that every tensor is a CPU f32/f64 tensor of one dtype (the stock op is the fallback).
@@ -1534,8 +1608,9 @@ fn conv2d_act(
         kind: Kind::Conv,
         relu,
     };
-    x.contiguous()?
-        .apply_op3(&weight.reshape((cout, g.k()))?, &bias, op)
+    // The weight goes in as it is (a variable stays a leaf of the graph, with no reshape node
+    // whose gradient candle would zero-fill and add); the kernels read it as `[m, K]`.
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias, op)
 }
 
 /// Transposed 2-D convolution, `x [B,Cin,H,W]`, `weight [Cin,Cout,kh,kw]` (+ `bias [Cout]`),
@@ -1615,8 +1690,7 @@ fn conv_transpose2d_act(
         kind: Kind::Adjoint,
         relu,
     };
-    x.contiguous()?
-        .apply_op3(&weight.reshape((cin, g.k()))?, &bias, op)
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias, op)
 }
 
 #[cfg(test)]
@@ -2027,6 +2101,53 @@ mod tests {
             1e-12,
             "conv_transpose2d_relu",
         );
+    }
+
+    /// The captured parameter gradients equal candle's own, for convolutions and transposed
+    /// convolutions with and without bias, a weight used twice, and a weight that also feeds
+    /// a stock op; a failed capture leaves none behind.
+    #[test]
+    fn captured_parameter_gradients_match_candle_backward() {
+        let mut rng = Pcg32::new(8, 8);
+        let x = rand_tensor(&mut rng, &[2, 3, 9, 11], DType::F64);
+        let w1 = Var::from_tensor(&rand_tensor(&mut rng, &[4, 3, 3, 3], DType::F64)).unwrap();
+        let b1 = Var::from_tensor(&rand_tensor(&mut rng, &[4], DType::F64)).unwrap();
+        let w2 = Var::from_tensor(&rand_tensor(&mut rng, &[4, 4, 3, 3], DType::F64)).unwrap();
+        let wt = Var::from_tensor(&rand_tensor(&mut rng, &[4, 2, 4, 4], DType::F64)).unwrap();
+        let bt = Var::from_tensor(&rand_tensor(&mut rng, &[2], DType::F64)).unwrap();
+        let loss = || {
+            let h = conv2d_relu(&x, w1.as_tensor(), Some(b1.as_tensor()), 1, 1).unwrap();
+            // w2 twice (as the pose net's weights in the re-estimation steps), no bias.
+            let h = conv2d(&h, w2.as_tensor(), None, 1, 1).unwrap();
+            let h = conv2d_relu(&h, w2.as_tensor(), None, 1, 1).unwrap();
+            let y =
+                conv_transpose2d_relu(&h, wt.as_tensor(), Some(bt.as_tensor()), 2, 1, 0).unwrap();
+            // w1 also feeds a stock op.
+            (y.sqr().unwrap().sum_all().unwrap() + w1.as_tensor().sum_all().unwrap()).unwrap()
+        };
+        let plain = loss().backward().unwrap();
+        let captured = backward_capturing(&loss()).unwrap();
+        for (name, v) in [
+            ("w1", &w1),
+            ("b1", &b1),
+            ("w2", &w2),
+            ("wt", &wt),
+            ("bt", &bt),
+        ] {
+            let a = plain.get(v.as_tensor()).expect("plain gradient");
+            let b = captured.get(v.as_tensor()).expect("captured gradient");
+            assert_eq!(a.dims(), b.dims(), "{name}");
+            assert!(rel_err(a, b) < 1e-12, "{name}: {}", rel_err(a, b));
+        }
+        // A second capture on the same thread works (the first one was cleaned up).
+        let again = backward_capturing(&loss()).unwrap();
+        assert!(
+            rel_err(
+                again.get(w2.as_tensor()).unwrap(),
+                plain.get(w2.as_tensor()).unwrap()
+            ) < 1e-12
+        );
+        PARAM_GRADS.with(|c| assert!(c.borrow().is_none(), "capture left open"));
     }
 
     /// Regression for the recycled work buffers: stale contents (here NaN) of a reused column

@@ -313,7 +313,8 @@ impl Trainer {
         let loss = terms.values()?;
         let mut finite = loss.is_finite();
         let grads = if finite {
-            Some(terms.total.backward()?)
+            // The fused convolutions' parameter gradients skip candle's zero-fill-and-add.
+            Some(vo_models::fastconv::backward_capturing(&terms.total)?)
         } else {
             None
         };
