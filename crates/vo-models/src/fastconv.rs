@@ -18,6 +18,10 @@
 //! On x86-64 with AVX2 + FMA, f32 products of the high-resolution layers (at least 4 output
 //! channels and 48-pixel rows; `direct_conv` and `direct_filter` hold the measured
 //! thresholds) run in `directconv`'s register-blocked kernels instead of im2col + gemm.
+//!
+//! [`backward_capturing`] is `loss.backward()` with the weight and bias gradients of these ops
+//! kept outside candle's gradient store (which zero-fills a tensor per variable and adds), and
+//! merged into it at the end; the trainer uses it.
 
 use crate::directconv;
 use candle_core::backend::BackendStorage;
