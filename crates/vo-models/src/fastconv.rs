@@ -443,17 +443,20 @@ impl Geom {
         MatRef::row_major(buf, self.k(), lc)
     }
 
-    /// Writes image `b`'s `[K, L]` columns into columns `b·L..(b+1)·L` of the batch's
-    /// `[K, B·L]` columns (no per-image buffer and copy).
-    fn columns_into<T: WithDType>(&self, img_b: &[T], b: usize, all: &mut [T]) {
+    /// The batch's `[K, B·L]` columns, image `b`'s in columns `b·L..(b+1)·L`, each image
+    /// written in place (no per-image buffer and copy).
+    fn batch_columns<T: WithDType>(&self, img: &[T]) -> Scratch<T> {
         let start = std::time::Instant::now();
         let (kk, l) = (self.kh * self.kw, self.l());
         let bl = self.batch * l;
-        all[..self.k() * bl]
-            .par_chunks_mut((kk * bl).max(1))
-            .zip(img_b.par_chunks(self.image_len().max(1)))
-            .for_each(|(out, plane)| im2col_plane(self, plane, 0..self.ho, out, (bl, b * l)));
+        let mut all = Scratch::new(self.k() * bl);
+        for (b, img_b) in img.chunks((self.c * self.image_len()).max(1)).enumerate() {
+            all.par_chunks_mut((kk * bl).max(1))
+                .zip(img_b.par_chunks(self.image_len().max(1)))
+                .for_each(|(out, plane)| im2col_plane(self, plane, 0..self.ho, out, (bl, b * l)));
+        }
         count(3, start);
+        all
     }
 
     /// Adds columns `b·L..(b+1)·L` of the batch's `[K, B·L]` columns onto image `b`.
@@ -906,14 +909,10 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     }
     let img_len = g.c * g.image_len();
     let small = m <= small_m() && !g.is_identity();
-    let mut buf = g.cols_buffer::<T>();
     if !small && batch_wide(g) {
         // One product over the whole batch (B·L columns) instead of B thin ones.
         let bl = g.batch * l;
-        let mut cols_all = Scratch::<T>::new(k * bl);
-        for (b, img_b) in img.chunks(img_len).enumerate() {
-            g.columns_into(img_b, b, &mut cols_all);
-        }
+        let cols_all = g.batch_columns(img);
         let mut out_all = Scratch::<T>::new(m * bl);
         gemm_into(
             &mut out_all,
@@ -933,6 +932,7 @@ fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
         done(0, g, m, start);
         return out;
     }
+    let mut buf = g.cols_buffer::<T>();
     let mut tile = if small {
         Scratch::new(m * buf.len() / k.max(1))
     } else {
@@ -990,7 +990,6 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
         done(1, g, m, start);
         return out;
     }
-    let mut buf = g.cols_buffer::<T>();
     let wt = MatRef::row_major(w, m, k).t();
     if batch_wide(g) {
         let bl = g.batch * l;
@@ -1009,6 +1008,7 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
         done(1, g, m, start);
         return out;
     }
+    let mut buf = g.cols_buffer::<T>();
     for (img_b, src_b) in out
         .chunks_mut(img_len.max(1))
         .zip(src.chunks((m * l).max(1)))
@@ -1054,16 +1054,11 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
     let transposed = m <= small_m();
     let strides = if transposed { (1, m) } else { (k, 1) };
     let mut out_t = vec![T::zero(); m * k];
-    let mut buf = g.cols_buffer::<T>();
-    let img_len = g.c * g.image_len();
     if batch_wide(g) {
         // The deepest layers have 4–52 output pixels per image: one product over the whole
         // batch (inner dimension B·L) instead of B products with an inner dimension of L.
         let bl = g.batch * l;
-        let mut cols_all = Scratch::<T>::new(k * bl);
-        for (b, img_b) in img.chunks(img_len).enumerate() {
-            g.columns_into(img_b, b, &mut cols_all);
-        }
+        let cols_all = g.batch_columns(img);
         let src_all = batch_major(src, g.batch, m, l);
         gemm_strided(
             &mut out_t,
@@ -1073,7 +1068,7 @@ fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T>
             MatRef::row_major(&cols_all, k, bl).t(),
         );
     } else {
-        filter_per_image(g, m, src, img, (&mut out_t, strides), &mut buf);
+        filter_per_image(g, m, src, img, (&mut out_t, strides), &mut g.cols_buffer());
     }
     if !transposed {
         done(2, g, m, start);
@@ -1475,7 +1470,7 @@ impl Drop for CaptureGuard {
 /// candle's gradient store and merged into it at the end.
 ///
 /// candle's backward pass puts every gradient onto a freshly zeroed tensor of its variable's
-/// shape and adds (two extra passes over 35 M weights in a `paper` step); here the gradient
+/// shape and adds (a memset and an add pass over 35 M weights in a `paper` step); here the gradient
 /// each kernel returns is kept as it is, and only a variable used more than once is added.
 /// The result is the same store (same values) as `loss.backward()`.
 pub fn backward_capturing(loss: &Tensor) -> Result<candle_core::backprop::GradStore> {
