@@ -52,8 +52,26 @@ fn configure_allocator() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
+/// candle's own worker pool for its elementwise binary ops: the thread count it uses, unless the
+/// user has set `CANDLE_NUM_THREADS`.
+const CANDLE_POOL_THREADS: &str = "1";
+
+/// Keeps candle's barrier pool to the calling thread. Its workers spin for 25 000 iterations
+/// after every elementwise op before parking, and on a machine with as many cores as kernel
+/// threads that spinning takes a core from the convolution kernels' rayon workers: a `paper`
+/// training step took 12 % longer with the pool than without it (four interleaved rounds,
+/// 2 cores), and the elementwise ops it parallelised are a few percent of the step. Matrix
+/// products and vo's own kernels use rayon's pool (`RAYON_NUM_THREADS`), which this leaves alone.
+fn configure_threads() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // Before any thread starts and before candle builds its pool (on its first binary op).
+        std::env::set_var("CANDLE_NUM_THREADS", CANDLE_POOL_THREADS);
+    }
+}
+
 fn main() {
     configure_allocator();
+    configure_threads();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Synth(args) => cmd::synth::run(args),

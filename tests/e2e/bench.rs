@@ -39,6 +39,9 @@ fn bench_tiny_writes_positive_finite_keys() {
     }
     assert_eq!(v["preset"], "tiny");
     assert!(v["threads"].as_u64().unwrap() >= 1);
+    // candle's spinning elementwise pool stays off unless the user asked for it.
+    let pool = std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "1".into());
+    assert_eq!(v["candle_pool_threads"], pool.as_str());
     assert_eq!(v["train_step_times_s"].as_array().unwrap().len(), 2);
     let p = &v["profile"];
     for key in [

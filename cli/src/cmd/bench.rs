@@ -21,7 +21,7 @@ Times, after warm-up, the median of K iterations of: a training step of the pres
 re-estimation steps, the loss over 4 scales, backward, AMSGrad) on a synthetic batch of the \
 preset's size; inference on one snippet (depth + r pose steps, batch 1); the loader (decoded, \
 resized, augmented snippets per second, from PNG files). peak_rss_mb is the process's VmHWM.
-Threads: RAYON_NUM_THREADS (or --threads) sets the thread count of every kernel.
+Threads: RAYON_NUM_THREADS (or --threads) sets the thread count of every kernel. candle's own pool for elementwise ops stays on the calling thread (CANDLE_NUM_THREADS=1) unless CANDLE_NUM_THREADS is set: its spinning workers slowed the step.
 Per layer: VO_CONV_TRACE=1 prints every convolution kernel call (product, shape, milliseconds) to stderr.
 
 Examples:
@@ -385,6 +385,7 @@ fn measure(
     Ok(json!({
         "preset": config.preset,
         "threads": threads,
+        "candle_pool_threads": std::env::var("CANDLE_NUM_THREADS").ok(),
         "train_step_s": train_step_s,
         "infer_snippet_s": infer_snippet_s,
         "loader_snippets_per_s": loader_rate,
