@@ -14,6 +14,12 @@
 //! summing a tile's even- and odd-column phases in turn and storing them interleaved; the
 //! weight gradient ([`filter`]) keeps 6 channels × 2 taps of vector sums over rows of pixels.
 //!
+//! Layers with whole 16-channel blocks of outputs (stride 1 or 2) take a second tile shape
+//! instead ([`run_wide`]): 16 channels × 6 pixels, two weight registers and six input broadcasts
+//! per tap. It computes no padding channels (the 6-channel tiles compute 18 for 16 and 36 for
+//! 32), its weight loads are whole cache lines where the pixel loads are split across lines
+//! nearly half the time, and it needs no phase-split copy at stride 2.
+//!
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false.
 
 use rayon::prelude::*;
@@ -54,6 +60,21 @@ const LANES: usize = 8;
 /// Registers of pixels per full tile: 6 × 2 accumulators, 2 inputs and a broadcast fill 15 of
 /// the 16 AVX registers (4 × 3 needed all 16, and LLVM spilled inside the loop).
 const V: usize = 2;
+
+/// Output channels per block of the channel-vector kernel ([`run_wide`]): two AVX registers.
+const CW: usize = 16;
+/// Pixels per tile of the channel-vector kernel: 6 × 2 accumulators, 2 weight registers and a
+/// broadcast fill 15 of the 16 AVX registers.
+const PX: usize = 6;
+/// Bytes of one pass's weights in the channel-vector kernel: they stay in L1 while the pass
+/// sweeps the row's pixel tiles.
+const WIDE_PASS_BYTES: usize = 12 * 1024;
+
+#[cfg(test)]
+thread_local! {
+    /// `Some(false)` makes tests take the pixel-vector kernel, to compare the two paths.
+    static TEST_WIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
 
 /// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps, adding
 /// onto `out [B, m, ho, wo]`; output `(y, x)` reads padded input `(s·y + ky, s·x + kx)`, padded
@@ -183,6 +204,121 @@ impl Plan {
     fn pack(&self, w: &[f32]) -> Vec<f32> {
         pack_blocks(w, self.m, self.c * self.kh * self.kw)
     }
+}
+
+impl Plan {
+    /// Whether [`run`] takes the channel-vector kernel: whole 16-channel blocks (the 6-channel
+    /// pixel-vector tiles compute 18 channels for 16 and 36 for 32) at stride 1 or 2.
+    fn wide(&self) -> bool {
+        let ok = self.m.is_multiple_of(CW) && (self.stride == 1 || self.stride == 2);
+        #[cfg(test)]
+        if TEST_WIDE.with(|t| t.get()) == Some(false) {
+            return false;
+        }
+        ok
+    }
+}
+
+/// The zero-padded input of the channel-vector kernel, `[B, c, hp, wp]` (no phase split: its
+/// input loads are scalar broadcasts, which read stride-2 columns as cheaply as contiguous
+/// ones). Row `r` is input row `r − pad_top`, column `u` input column `u − pad_left`.
+struct PlainPad {
+    data: Vec<f32>,
+    hp: usize,
+    wp: usize,
+}
+
+/// Copies `img` into [`PlainPad`] rows wide enough for `wo_pad` output columns.
+fn pad_plain(g: &Plan, img: &[f32], wo_pad: usize) -> PlainPad {
+    let s = g.stride;
+    let hp = (g.ho - 1) * s + g.kh;
+    let wp = (wo_pad - 1) * s + g.kw;
+    let mut data = take_buffer(g.batch * g.c * hp * wp);
+    let (pt, pl, w) = (g.pad_top, g.pad_left, g.w as isize);
+    // Columns u in [lo, hi) read inside an input row.
+    let lo = pl.clamp(0, wp as isize) as usize;
+    let hi = (w + pl).clamp(lo as isize, wp as isize) as usize;
+    data.par_chunks_mut((hp * wp).max(1))
+        .zip(img.par_chunks((g.h * g.w).max(1)))
+        .for_each(|(dst, src)| {
+            // The buffer is recycled: every element is written, zeros included.
+            for (r, row) in dst.chunks_exact_mut(wp).enumerate() {
+                let ir = r as isize - pt;
+                if ir < 0 || ir >= g.h as isize || lo == hi {
+                    row.fill(0.0);
+                    continue;
+                }
+                let first = ir as usize * g.w + (lo as isize - pl) as usize;
+                row[..lo].fill(0.0);
+                row[lo..hi].copy_from_slice(&src[first..first + hi - lo]);
+                row[hi..].fill(0.0);
+            }
+        });
+    PlainPad { data, hp, wp }
+}
+
+/// `run` with 16 output channels × 6 pixels per tile: each tap loads two registers of weights
+/// (whole cache lines, never split) and broadcasts six input pixels. A task is one output row;
+/// per channel block it sums into a `[pixel][16]` row buffer, pass by pass over input channels
+/// (a pass's weights stay in L1), then adds the buffer, transposed, onto `out`.
+fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
+    let wo_pad = g.wo.div_ceil(PX) * PX;
+    let padded = pad_plain(g, img, wo_pad);
+    let (hp, wp) = (padded.hp, padded.wp);
+    let kk = g.kh * g.kw;
+    let taps = g.c * kk;
+    let blocks = g.m / CW;
+    let mut packed = vec![0.0f32; g.m * taps];
+    for co in 0..g.m {
+        let (blk, lane) = (co / CW, co % CW);
+        for t in 0..taps {
+            packed[(blk * taps + t) * CW + lane] = w[co * taps + t];
+        }
+    }
+    let offs: Vec<usize> = (0..g.c)
+        .flat_map(|ci| (0..g.kh).flat_map(move |ky| (0..g.kw).map(move |kx| (ci, ky, kx))))
+        .map(|(ci, ky, kx)| (ci * hp + ky) * wp + kx)
+        .collect();
+    let chunk = (WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c);
+    let ptr = OutPtr(out.as_mut_ptr());
+    let plane_out = g.ho * g.wo;
+    (0..g.batch * g.ho).into_par_iter().for_each_init(
+        || vec![0.0f32; wo_pad * CW],
+        |acc, task| {
+            let (b, y) = (task / g.ho, task % g.ho);
+            let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
+            for blk in 0..blocks {
+                acc.fill(0.0);
+                for c0 in (0..g.c).step_by(chunk) {
+                    let (t0, t1) = (c0 * kk, (c0 + chunk).min(g.c) * kk);
+                    let wts = &packed[(blk * taps + t0) * CW..(blk * taps + t1) * CW];
+                    for x0 in (0..wo_pad).step_by(PX) {
+                        // SAFETY: AVX2/FMA checked by the caller's `available`; the tile's
+                        // loads stay inside the padded rows (wp covers wo_pad columns), and
+                        // it writes only its own PX·CW entries of this task's buffer.
+                        #[cfg(target_arch = "x86_64")]
+                        unsafe {
+                            let src = base.add(x0 * g.stride);
+                            let a = acc.as_mut_ptr().add(x0 * CW);
+                            if g.stride == 1 {
+                                avx::wide_tile::<1>(src, &offs[t0..t1], wts, a)
+                            } else {
+                                avx::wide_tile::<2>(src, &offs[t0..t1], wts, a)
+                            }
+                        }
+                    }
+                }
+                let at = (b * g.m + blk * CW) * plane_out + y * g.wo;
+                // SAFETY: AVX2 checked by the caller; task (b, y) alone writes row y of image
+                // b's planes, and the buffer holds wo_pad ≥ wo pixels.
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    avx::add_transposed(acc, g.wo, ptr.get().add(at), plane_out)
+                }
+            }
+        },
+    );
+    give_buffer(padded.data);
 }
 
 /// Padded-input buffers kept between calls: a fresh multi-megabyte allocation costs a page
@@ -446,6 +582,10 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
             && (g.stride == 1 || (g.pad_top >= 0 && g.pad_left >= 0)),
         "directconv plan {g:?}"
     );
+    if g.wide() {
+        run_wide(g, img, w, out);
+        return;
+    }
     let padded = g.pad(img);
     let packed = g.pack(w);
     let ptr = OutPtr(out.as_mut_ptr());
@@ -830,6 +970,124 @@ mod avx {
         }
     }
 
+    /// `out[c·stride + x] += acc[x·16 + c]` for 16 channels and `wo` pixels: 8 × 8 register
+    /// transposes (the scalar loop cost 15 % of a 3×3 layer with 17 input channels).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn add_transposed(acc: &[f32], wo: usize, out: *mut f32, stride: usize) {
+        assert!(acc.len() >= wo * super::CW, "channel-vector row buffer");
+        let a = acc.as_ptr();
+        let mut x0 = 0;
+        while x0 + LANES <= wo {
+            for half in 0..2 {
+                let r = |i: usize| a.add((x0 + i) * super::CW + half * LANES);
+                let (r0, r1, r2, r3) = (
+                    _mm256_loadu_ps(r(0)),
+                    _mm256_loadu_ps(r(1)),
+                    _mm256_loadu_ps(r(2)),
+                    _mm256_loadu_ps(r(3)),
+                );
+                let (r4, r5, r6, r7) = (
+                    _mm256_loadu_ps(r(4)),
+                    _mm256_loadu_ps(r(5)),
+                    _mm256_loadu_ps(r(6)),
+                    _mm256_loadu_ps(r(7)),
+                );
+                let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+                let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+                let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+                let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let cols = [
+                    _mm256_permute2f128_ps::<0x20>(u0, u4),
+                    _mm256_permute2f128_ps::<0x20>(u1, u5),
+                    _mm256_permute2f128_ps::<0x20>(u2, u6),
+                    _mm256_permute2f128_ps::<0x20>(u3, u7),
+                    _mm256_permute2f128_ps::<0x31>(u0, u4),
+                    _mm256_permute2f128_ps::<0x31>(u1, u5),
+                    _mm256_permute2f128_ps::<0x31>(u2, u6),
+                    _mm256_permute2f128_ps::<0x31>(u3, u7),
+                ];
+                for (c, v) in cols.iter().enumerate() {
+                    let d = out.add((half * LANES + c) * stride + x0);
+                    _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), *v));
+                }
+            }
+            x0 += LANES;
+        }
+        for x in x0..wo {
+            for c in 0..super::CW {
+                *out.add(c * stride + x) += acc[x * super::CW + c];
+            }
+        }
+    }
+
+    /// One pixel of a channel-vector tap: a broadcast and 2 FMAs.
+    macro_rules! fma_px {
+        ($p:expr, $j:expr, $w0:ident, $w1:ident, $a0:ident, $a1:ident) => {
+            let v = _mm256_broadcast_ss(&*$p.add($j));
+            $a0 = _mm256_fmadd_ps(v, $w0, $a0);
+            $a1 = _mm256_fmadd_ps(v, $w1, $a1);
+        };
+    }
+
+    /// 16 channels × 6 pixels at stride `S`: `acc [6][16] += Σ_taps w[tap] · src[off + S·j]`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn wide_tile<const S: usize>(
+        src: *const f32,
+        offs: &[usize],
+        w: &[f32],
+        acc: *mut f32,
+    ) {
+        debug_assert_eq!(w.len(), offs.len() * super::CW);
+        // Plain statements, not closures: a closure would not inherit this function's target
+        // features, and its intrinsics would not inline.
+        let mut a00 = _mm256_loadu_ps(acc);
+        let mut a01 = _mm256_loadu_ps(acc.add(8));
+        let mut a10 = _mm256_loadu_ps(acc.add(16));
+        let mut a11 = _mm256_loadu_ps(acc.add(24));
+        let mut a20 = _mm256_loadu_ps(acc.add(32));
+        let mut a21 = _mm256_loadu_ps(acc.add(40));
+        let mut a30 = _mm256_loadu_ps(acc.add(48));
+        let mut a31 = _mm256_loadu_ps(acc.add(56));
+        let mut a40 = _mm256_loadu_ps(acc.add(64));
+        let mut a41 = _mm256_loadu_ps(acc.add(72));
+        let mut a50 = _mm256_loadu_ps(acc.add(80));
+        let mut a51 = _mm256_loadu_ps(acc.add(88));
+        let mut wp = w.as_ptr();
+        for &off in offs {
+            let p = src.add(off);
+            let w0 = _mm256_loadu_ps(wp);
+            let w1 = _mm256_loadu_ps(wp.add(8));
+            fma_px!(p, 0, w0, w1, a00, a01);
+            fma_px!(p, S, w0, w1, a10, a11);
+            fma_px!(p, 2 * S, w0, w1, a20, a21);
+            fma_px!(p, 3 * S, w0, w1, a30, a31);
+            fma_px!(p, 4 * S, w0, w1, a40, a41);
+            fma_px!(p, 5 * S, w0, w1, a50, a51);
+            wp = wp.add(super::CW);
+        }
+        _mm256_storeu_ps(acc, a00);
+        _mm256_storeu_ps(acc.add(8), a01);
+        _mm256_storeu_ps(acc.add(16), a10);
+        _mm256_storeu_ps(acc.add(24), a11);
+        _mm256_storeu_ps(acc.add(32), a20);
+        _mm256_storeu_ps(acc.add(40), a21);
+        _mm256_storeu_ps(acc.add(48), a30);
+        _mm256_storeu_ps(acc.add(56), a31);
+        _mm256_storeu_ps(acc.add(64), a40);
+        _mm256_storeu_ps(acc.add(72), a41);
+        _mm256_storeu_ps(acc.add(80), a50);
+        _mm256_storeu_ps(acc.add(88), a51);
+    }
+
     /// One channel of a tap: a broadcast and `NV` FMAs.
     macro_rules! fma_chan {
         ($wp:expr, $c:expr, [$($x:ident),+], [$($a:ident),+]) => {
@@ -990,6 +1248,138 @@ mod tests {
             }
         }
         assert!(cases > 500, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn channel_vector_kernel_matches_the_definition() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        let mut rng = Pcg32::new(24, 3);
+        let mut cases = 0;
+        // Widths around the 6-pixel tiles; 13 input channels make 7×7 layers take 3 passes.
+        for &(h, w) in &[(5, 7), (6, 25), (9, 50), (4, 12)] {
+            for k in [1, 3, 4, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in [0, 1, 3] {
+                        for (c, m) in [(3, 16), (13, 32)] {
+                            if h + 2 * padding < k || w + 2 * padding < k || padding >= k.max(2) {
+                                continue;
+                            }
+                            let g = shape(2, c, h, w, k, stride, padding, m);
+                            assert!(g.plan().wide());
+                            let img = rand(&mut rng, g.batch * c * h * w);
+                            let wt = rand(&mut rng, m * c * k * k);
+                            let bias = rand(&mut rng, m);
+                            let mut out: Vec<f32> = (0..g.batch * m * g.ho * g.wo)
+                                .map(|i| bias[(i / (g.ho * g.wo)) % m])
+                                .collect();
+                            conv(&g, &img, &wt, &mut out);
+                            let want = reference(&g, &img, &wt, &bias);
+                            for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                                assert!(
+                                    (*a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                                    "{g:?} at {i}: {a} vs {b}"
+                                );
+                            }
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(cases > 150, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn channel_vector_adjoint_is_the_transpose_of_conv() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        // A stride-1 adjoint onto 16 channels runs the channel-vector kernel with the adjoint's
+        // padding k − 1 − p, negative when p ≥ k.
+        let mut rng = Pcg32::new(25, 3);
+        let mut cases = 0;
+        for &(h, w) in &[(5, 7), (8, 31), (6, 13)] {
+            for k in [1, 2, 3, 5, 7] {
+                for padding in 0..4 {
+                    if h + 2 * padding < k || w + 2 * padding < k {
+                        continue;
+                    }
+                    let g = shape(2, 16, h, w, k, 1, padding, 5);
+                    let x = rand(&mut rng, g.batch * g.c * h * w);
+                    let wt = rand(&mut rng, g.m * g.c * k * k);
+                    let y = rand(&mut rng, g.batch * g.m * g.ho * g.wo);
+                    let mut cx = vec![0.0f32; y.len()];
+                    conv(&g, &x, &wt, &mut cx);
+                    let mut ay = vec![0.0f32; x.len()];
+                    adjoint(&g, &y, &wt, &mut ay);
+                    let lhs: f64 = cx.iter().zip(&y).map(|(a, b)| *a as f64 * *b as f64).sum();
+                    let rhs: f64 = x.iter().zip(&ay).map(|(a, b)| *a as f64 * *b as f64).sum();
+                    assert!(
+                        (lhs - rhs).abs() <= 1e-4 * (1.0 + lhs.abs()),
+                        "{g:?}: {lhs} vs {rhs}"
+                    );
+                    cases += 1;
+                }
+            }
+        }
+        assert!(cases > 40, "only {cases} cases ran");
+    }
+
+    /// Times the channel-vector kernel against the pixel-vector one on the paper preset's
+    /// 16-channel-multiple layers (`cargo test --release -p vo-models wide_vs_narrow --
+    /// --ignored --nocapture`; `VO_SHAPES="b,c,h,w,k,s,p,m;…"` replaces the list).
+    #[test]
+    #[ignore]
+    fn wide_vs_narrow_timing() {
+        let mut rng = Pcg32::new(26, 3);
+        let mut shapes = vec![
+            (4, 32, 64, 208, 7, 1, 3, 32),
+            (4, 64, 32, 104, 5, 1, 2, 64),
+            (4, 65, 64, 208, 3, 1, 1, 32),
+            (4, 129, 32, 104, 3, 1, 1, 64),
+            (4, 9, 128, 416, 7, 2, 3, 16),
+            (4, 17, 128, 416, 3, 1, 1, 16),
+            (4, 32, 64, 208, 5, 2, 2, 64),
+            (4, 16, 128, 416, 3, 2, 1, 32),
+        ];
+        if let Ok(v) = std::env::var("VO_SHAPES") {
+            shapes = v
+                .split(';')
+                .map(|t| {
+                    let n: Vec<usize> = t.split(',').map(|x| x.parse().unwrap()).collect();
+                    (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
+                })
+                .collect();
+        }
+        for (b, c, h, w, k, s, p, m) in shapes {
+            let g = shape(b, c, h, w, k, s, p, m);
+            let img = rand(&mut rng, b * c * h * w);
+            let wt = rand(&mut rng, m * c * k * k);
+            let mut out = vec![0.0f32; b * m * g.ho * g.wo];
+            let flop = 2.0 * (b * c * k * k * m * g.ho * g.wo) as f64;
+            let mut line = format!("{b} {c}x{h}x{w} k{k} s{s} -> {m}:");
+            for round in 0..3 {
+                for wide in [false, true] {
+                    TEST_WIDE.with(|t| t.set(Some(wide)));
+                    conv(&g, &img, &wt, &mut out);
+                    let t0 = std::time::Instant::now();
+                    for _ in 0..3 {
+                        conv(&g, &img, &wt, &mut out);
+                    }
+                    let ms = t0.elapsed().as_secs_f64() * 1e3 / 3.0;
+                    if round == 2 {
+                        let name = if wide { "wide" } else { "narrow" };
+                        line += &format!(" {name} {ms:.1} ms {:.0} GF/s", flop / ms / 1e6);
+                    }
+                }
+            }
+            TEST_WIDE.with(|t| t.set(None));
+            println!("{line}");
+        }
     }
 
     #[test]
