@@ -18,7 +18,8 @@
 //! instead ([`run_wide`]): 16 channels × 6 pixels, two weight registers and six input broadcasts
 //! per tap. It computes no padding channels (the 6-channel tiles compute 18 for 16 and 36 for
 //! 32), its weight loads are whole cache lines where the pixel loads are split across lines
-//! nearly half the time, and it needs no phase-split copy at stride 2.
+//! nearly half the time, and it needs no phase-split copy at stride 2. Their weight gradients
+//! likewise keep 6 taps × 16 channels in registers over a row's pixels ([`filter_wide`]).
 //!
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false.
 
@@ -623,6 +624,9 @@ pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
         return vec![0.0; g.m * taps];
     }
     let plan = g.plan();
+    if plan.wide() {
+        return filter_wide(&plan, src, img);
+    }
     let padded = plan.pad(img);
     // The gradient with rows padded to whole registers (zeros past wo add nothing).
     let wr = plan.wo_round();
@@ -674,6 +678,98 @@ pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
     give_buffer(padded.data);
     sum.truncate(g.m * taps);
     sum
+}
+
+/// Taps per tile of the channel-vector weight gradient.
+const TAPS_W: usize = 6;
+/// Output pixels per pass of the channel-vector weight gradient: the pass's gradient
+/// (`16 × 128` floats, 8 KiB) stays in L1 while every tap group sweeps it.
+const FILTER_PASS_PX: usize = 128;
+
+/// [`filter`] with 16 output channels as the vector lanes: a tile keeps 6 taps × 16 channels
+/// in 12 registers over a row's pixels, loading two registers of gradient (from a
+/// `[pixel][16]` copy) and broadcasting six input pixels per output pixel.
+fn filter_wide(g: &Plan, src: &[f32], img: &[f32]) -> Vec<f32> {
+    let padded = pad_plain(g, img, g.wo);
+    let (hp, wp) = (padded.hp, padded.wp);
+    let kk = g.kh * g.kw;
+    let taps = g.c * kk;
+    let blocks = g.m / CW;
+    let plane = g.ho * g.wo;
+    // The gradient as [B, blocks, ho, wo, 16].
+    let mut grad = take_buffer(g.batch * g.m * plane);
+    grad.par_chunks_mut(g.wo * CW)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (bb, y) = (row / g.ho, row % g.ho);
+            let (b, blk) = (bb / blocks, bb % blocks);
+            for lane in 0..CW {
+                let at = ((b * g.m + blk * CW + lane) * g.ho + y) * g.wo;
+                for (x, v) in src[at..at + g.wo].iter().enumerate() {
+                    dst[x * CW + lane] = *v;
+                }
+            }
+        });
+    let groups = taps.div_ceil(TAPS_W);
+    // A short last group repeats its last tap; the copy's sums are dropped.
+    let offs: Vec<usize> = (0..groups * TAPS_W)
+        .map(|t| {
+            let t = t.min(taps - 1);
+            let (ci, k) = (t / kk, t % kk);
+            (ci * hp + k / g.kw) * wp + k % g.kw
+        })
+        .collect();
+    let per_block = groups * TAPS_W * CW;
+    let sum = (0..g.batch * g.ho)
+        .into_par_iter()
+        .fold(
+            || vec![0.0f32; blocks * per_block],
+            |mut acc, task| {
+                let (b, y) = (task / g.ho, task % g.ho);
+                let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
+                for x0 in (0..g.wo).step_by(FILTER_PASS_PX) {
+                    let n = FILTER_PASS_PX.min(g.wo - x0);
+                    for blk in 0..blocks {
+                        let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
+                        let gr = &grad[at..at + n * CW];
+                        for (grp, o) in offs.chunks_exact(TAPS_W).enumerate() {
+                            let a = &mut acc[blk * per_block + grp * TAPS_W * CW..][..TAPS_W * CW];
+                            // SAFETY: AVX2/FMA checked by `filter`; the tile reads n pixels
+                            // at stride s from each tap's padded row (wp covers wo columns).
+                            #[cfg(target_arch = "x86_64")]
+                            unsafe {
+                                let src = base.add(x0 * g.stride);
+                                if g.stride == 1 {
+                                    avx::filter_wide_tile::<1>(src, o, gr, a)
+                                } else {
+                                    avx::filter_wide_tile::<2>(src, o, gr, a)
+                                }
+                            }
+                        }
+                    }
+                }
+                acc
+            },
+        )
+        .reduce(
+            || vec![0.0f32; blocks * per_block],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    give_buffer(grad);
+    give_buffer(padded.data);
+    let mut dw = vec![0.0f32; g.m * taps];
+    for co in 0..g.m {
+        let (blk, lane) = (co / CW, co % CW);
+        for t in 0..taps {
+            dw[co * taps + t] = sum[blk * per_block + t * CW + lane];
+        }
+    }
+    dw
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -1037,6 +1133,57 @@ mod avx {
         };
     }
 
+    /// `acc [6 taps][16] += Σ_x src[offs[j] + S·x] · grad[x][16]` over the `grad.len() / 16`
+    /// pixels of a pass.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn filter_wide_tile<const S: usize>(
+        src: *const f32,
+        offs: &[usize],
+        grad: &[f32],
+        acc: &mut [f32],
+    ) {
+        assert!(offs.len() == 6 && acc.len() == 6 * super::CW, "filter tile");
+        let a = acc.as_mut_ptr();
+        let mut a00 = _mm256_loadu_ps(a);
+        let mut a01 = _mm256_loadu_ps(a.add(8));
+        let mut a10 = _mm256_loadu_ps(a.add(16));
+        let mut a11 = _mm256_loadu_ps(a.add(24));
+        let mut a20 = _mm256_loadu_ps(a.add(32));
+        let mut a21 = _mm256_loadu_ps(a.add(40));
+        let mut a30 = _mm256_loadu_ps(a.add(48));
+        let mut a31 = _mm256_loadu_ps(a.add(56));
+        let mut a40 = _mm256_loadu_ps(a.add(64));
+        let mut a41 = _mm256_loadu_ps(a.add(72));
+        let mut a50 = _mm256_loadu_ps(a.add(80));
+        let mut a51 = _mm256_loadu_ps(a.add(88));
+        let (p0, p1, p2) = (src.add(offs[0]), src.add(offs[1]), src.add(offs[2]));
+        let (p3, p4, p5) = (src.add(offs[3]), src.add(offs[4]), src.add(offs[5]));
+        for (x, gv) in grad.chunks_exact(super::CW).enumerate() {
+            let g0 = _mm256_loadu_ps(gv.as_ptr());
+            let g1 = _mm256_loadu_ps(gv.as_ptr().add(8));
+            let i = S * x;
+            fma_px!(p0, i, g0, g1, a00, a01);
+            fma_px!(p1, i, g0, g1, a10, a11);
+            fma_px!(p2, i, g0, g1, a20, a21);
+            fma_px!(p3, i, g0, g1, a30, a31);
+            fma_px!(p4, i, g0, g1, a40, a41);
+            fma_px!(p5, i, g0, g1, a50, a51);
+        }
+        _mm256_storeu_ps(a, a00);
+        _mm256_storeu_ps(a.add(8), a01);
+        _mm256_storeu_ps(a.add(16), a10);
+        _mm256_storeu_ps(a.add(24), a11);
+        _mm256_storeu_ps(a.add(32), a20);
+        _mm256_storeu_ps(a.add(40), a21);
+        _mm256_storeu_ps(a.add(48), a30);
+        _mm256_storeu_ps(a.add(56), a31);
+        _mm256_storeu_ps(a.add(64), a40);
+        _mm256_storeu_ps(a.add(72), a41);
+        _mm256_storeu_ps(a.add(80), a50);
+        _mm256_storeu_ps(a.add(88), a51);
+    }
+
     /// 16 channels × 6 pixels at stride `S`: `acc [6][16] += Σ_taps w[tap] · src[off + S·j]`.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
@@ -1362,6 +1509,22 @@ mod tests {
             let mut out = vec![0.0f32; b * m * g.ho * g.wo];
             let flop = 2.0 * (b * c * k * k * m * g.ho * g.wo) as f64;
             let mut line = format!("{b} {c}x{h}x{w} k{k} s{s} -> {m}:");
+            let src = rand(&mut rng, b * m * g.ho * g.wo);
+            for round in 0..3 {
+                for wide in [false, true] {
+                    TEST_WIDE.with(|t| t.set(Some(wide)));
+                    std::hint::black_box(filter(&g, &src, &img));
+                    let t0 = std::time::Instant::now();
+                    for _ in 0..3 {
+                        std::hint::black_box(filter(&g, &src, &img));
+                    }
+                    let ms = t0.elapsed().as_secs_f64() * 1e3 / 3.0;
+                    if round == 2 {
+                        let name = if wide { "filt-wide" } else { "filt-narrow" };
+                        line += &format!(" {name} {ms:.1} ms {:.0} GF/s", flop / ms / 1e6);
+                    }
+                }
+            }
             for round in 0..3 {
                 for wide in [false, true] {
                     TEST_WIDE.with(|t| t.set(Some(wide)));
@@ -1424,6 +1587,77 @@ mod tests {
             }
         }
         assert!(cases > 200, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn channel_vector_filter_matches_the_definition() {
+        if !available() {
+            eprintln!("no AVX2/FMA: directconv not exercised");
+            return;
+        }
+        let mut rng = Pcg32::new(27, 3);
+        let mut cases = 0;
+        // 13 channels × k² taps leave every remainder of the 6-tap groups; 130-pixel rows take
+        // two passes.
+        for &(h, w) in &[(5, 7), (6, 25), (4, 130)] {
+            for k in [1, 2, 3, 5, 7] {
+                for stride in [1, 2] {
+                    for padding in [0, 1, 3] {
+                        for (c, m) in [(3, 16), (13, 32)] {
+                            if h + 2 * padding < k || w + 2 * padding < k {
+                                continue;
+                            }
+                            let g = shape(2, c, h, w, k, stride, padding, m);
+                            assert!(g.plan().wide());
+                            let img = rand(&mut rng, g.batch * c * h * w);
+                            let src = rand(&mut rng, g.batch * m * g.ho * g.wo);
+                            let got = filter(&g, &src, &img);
+                            for co in 0..m {
+                                for ci in 0..c {
+                                    for ky in 0..k {
+                                        for kx in 0..k {
+                                            let mut want = 0.0f64;
+                                            for b in 0..g.batch {
+                                                for y in 0..g.ho {
+                                                    for x in 0..g.wo {
+                                                        let iy = (stride * y + ky) as isize
+                                                            - padding as isize;
+                                                        let ix = (stride * x + kx) as isize
+                                                            - padding as isize;
+                                                        if iy < 0
+                                                            || ix < 0
+                                                            || iy >= h as isize
+                                                            || ix >= w as isize
+                                                        {
+                                                            continue;
+                                                        }
+                                                        let v = img[((b * c + ci) * h
+                                                            + iy as usize)
+                                                            * w
+                                                            + ix as usize];
+                                                        let d = src
+                                                            [((b * m + co) * g.ho + y) * g.wo + x];
+                                                        want += v as f64 * d as f64;
+                                                    }
+                                                }
+                                            }
+                                            let t = (ci * k + ky) * k + kx;
+                                            let v = got[co * c * k * k + t] as f64;
+                                            assert!(
+                                                (v - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                                                "{g:?} co {co} tap {t}: {v} vs {want}"
+                                            );
+                                        }
+                                    }
+                                }
+                            }
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(cases > 100, "only {cases} cases ran");
     }
 
     #[test]
