@@ -1449,7 +1449,7 @@ mod tests {
         // padding k − 1 − p, negative when p ≥ k.
         let mut rng = Pcg32::new(25, 3);
         let mut cases = 0;
-        for &(h, w) in &[(5, 7), (8, 31), (6, 13)] {
+        for &(h, w) in &[(5, 7), (8, 31), (6, 13), (3, 60)] {
             for k in [1, 2, 3, 5, 7] {
                 for padding in 0..4 {
                     if h + 2 * padding < k || w + 2 * padding < k {
