@@ -280,7 +280,10 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         .flat_map(|ci| (0..g.kh).flat_map(move |ky| (0..g.kw).map(move |kx| (ci, ky, kx))))
         .map(|(ci, ky, kx)| (ci * hp + ky) * wp + kx)
         .collect();
-    let chunk = (WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c);
+    // Passes of equal size: 65 channels in passes of 21 left a 2-channel pass whose tiles
+    // spent more on loading and storing their accumulators than on FMAs.
+    let passes = g.c.div_ceil((WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c));
+    let chunk = g.c.div_ceil(passes);
     let ptr = OutPtr(out.as_mut_ptr());
     let plane_out = g.ho * g.wo;
     (0..g.batch * g.ho).into_par_iter().for_each_init(
