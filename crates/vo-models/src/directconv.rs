@@ -19,7 +19,9 @@
 //! per tap. It computes no padding channels (the 6-channel tiles compute 18 for 16 and 36 for
 //! 32), its weight loads are whole cache lines where the pixel loads are split across lines
 //! nearly half the time, and it needs no phase-split copy at stride 2. Their weight gradients
-//! likewise keep 6 taps × 16 channels in registers over a row's pixels ([`filter_wide`]).
+//! likewise keep 6 taps × 16 channels in registers over a row's pixels ([`filter_wide`]), and
+//! stride-2 adjoints onto 16-channel blocks run each phase as a channel-vector correlation
+//! ([`adjoint2_wide`]).
 //!
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false.
 
@@ -208,6 +210,17 @@ impl Plan {
 }
 
 impl Plan {
+    /// Whether a stride-2 adjoint of this conv (its input gradient, with `c` channels) takes
+    /// the channel-vector kernel ([`adjoint2_wide`]).
+    fn wide_adjoint2(&self) -> bool {
+        let ok = self.c.is_multiple_of(CW);
+        #[cfg(test)]
+        if TEST_WIDE.with(|t| t.get()) == Some(false) {
+            return false;
+        }
+        ok
+    }
+
     /// Whether [`run`] takes the channel-vector kernel: whole 16-channel blocks (the 6-channel
     /// pixel-vector tiles compute 18 channels for 16 and 36 for 32) at stride 1 or 2.
     fn wide(&self) -> bool {
@@ -282,7 +295,8 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         .collect();
     // Passes of equal size: 65 channels in passes of 21 left a 2-channel pass whose tiles
     // spent more on loading and storing their accumulators than on FMAs.
-    let passes = g.c.div_ceil((WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c));
+    let passes =
+        g.c.div_ceil((WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c));
     let chunk = g.c.div_ceil(passes);
     let ptr = OutPtr(out.as_mut_ptr());
     let plane_out = g.ho * g.wo;
@@ -411,6 +425,7 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
             };
             run(&plan, src, &phase_taps(g, w, (0, g.kh), (0, g.kw)), img);
         }
+        2 if g.plan().wide_adjoint2() => adjoint2_wide(g, src, w, img),
         2 => adjoint2(g, src, w, img),
         s => panic!("directconv::adjoint at stride {s} (only 1 and 2 are implemented)"),
     }
@@ -481,26 +496,25 @@ struct Phase2 {
     per: usize,
 }
 
-/// The stride-2 adjoint in one pass: the gradient is padded once, and for each image row the
-/// even- and odd-column phases of a tile are summed in turn and stored interleaved (no
-/// per-phase copies, no interleaving pass; 2–3× four separate phase convolutions).
-fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
-    let rows: Vec<_> = (0..2)
-        .map(|a| phase_of(2, g.padding, a, g.kh, g.h))
-        .collect();
-    let cols: Vec<_> = (0..2)
-        .map(|b| phase_of(2, g.padding, b, g.kw, g.w))
-        .collect();
+/// A stride-2 adjoint's output phases along rows and columns (see [`phase_of`]).
+type Phases = [Option<(usize, usize, usize, isize)>; 2];
+
+/// The shared stride-1 plan of a stride-2 adjoint's four phases over one padded copy of the
+/// gradient, its row and column phases and the copy's top and left padding; `None` when
+/// nothing is written.
+fn phase_plan(g: &Shape) -> Option<(Plan, Phases, Phases, isize, isize)> {
+    let rows = [0, 1].map(|a| phase_of(2, g.padding, a, g.kh, g.h));
+    let cols = [0, 1].map(|b| phase_of(2, g.padding, b, g.kw, g.w));
     if g.batch == 0
         || g.c == 0
         || rows.iter().all(Option::is_none)
         || cols.iter().all(Option::is_none)
     {
-        return;
+        return None;
     }
     let top = rows.iter().flatten().map(|x| x.3).max().unwrap_or(0).max(0);
     let left = cols.iter().flatten().map(|x| x.3).max().unwrap_or(0).max(0);
-    let ext = |v: &[Option<(usize, usize, usize, isize)>], pad: isize| {
+    let ext = |v: &Phases, pad: isize| {
         v.iter()
             .flatten()
             .map(|x| (pad - x.3) as usize + x.1)
@@ -520,6 +534,16 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         m: g.c,
         ho: g.h.div_ceil(2),
         wo: g.w.div_ceil(2),
+    };
+    Some((plan, rows, cols, top, left))
+}
+
+/// The stride-2 adjoint in one pass: the gradient is padded once, and for each image row the
+/// even- and odd-column phases of a tile are summed in turn and stored interleaved (no
+/// per-phase copies, no interleaving pass; 2–3× four separate phase convolutions).
+fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
+    let Some((plan, rows, cols, top, left)) = phase_plan(g) else {
+        return;
     };
     let padded = plan.pad(src);
     let phases: Vec<Option<Phase2>> = (0..4)
@@ -568,6 +592,105 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
             let _ = (b, ptr.get(), &pair);
         }
     });
+    give_buffer(padded.data);
+}
+
+/// One output phase of [`adjoint2_wide`].
+struct WidePhase {
+    /// `[c/16 blocks, m, ty, tx, 16]`.
+    packed: Vec<f32>,
+    /// Offset of tap `(ci, t'y, t'x)` from a tile's first grid pixel in the padded gradient.
+    offs: Vec<usize>,
+    /// Taps per gradient channel (`ty · tx`).
+    per: usize,
+}
+
+/// [`adjoint2`] with 16 output channels as the vector lanes: each phase is a stride-1
+/// channel-vector correlation over the half-resolution grid into a `[pixel][16]` row buffer, and
+/// a row's even- and odd-column phases are added back transposed and interleaved.
+fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
+    let Some((plan, rows, cols, top, left)) = phase_plan(g) else {
+        return;
+    };
+    let wo_pad = plan.wo.div_ceil(PX) * PX;
+    let padded = pad_plain(&plan, src, wo_pad);
+    let (hp, wp) = (padded.hp, padded.wp);
+    let blocks = g.c / CW;
+    let phases: Vec<Option<WidePhase>> = (0..4)
+        .map(|ab| {
+            let (ry, ty, _, py) = rows[ab / 2]?;
+            let (rx, tx, _, px) = cols[ab % 2]?;
+            let taps = phase_taps(g, w, (ry, ty), (rx, tx));
+            let (dy, dx) = ((top - py) as usize, (left - px) as usize);
+            let n = g.m * ty * tx;
+            let mut packed = vec![0.0f32; g.c * n];
+            for co in 0..g.c {
+                let (blk, lane) = (co / CW, co % CW);
+                for t in 0..n {
+                    packed[(blk * n + t) * CW + lane] = taps[co * n + t];
+                }
+            }
+            let offs = (0..g.m)
+                .flat_map(|ci| (0..ty).flat_map(move |i| (0..tx).map(move |j| (ci, i, j))))
+                .map(|(ci, i, j)| (ci * hp + dy + i) * wp + dx + j)
+                .collect();
+            Some(WidePhase {
+                packed,
+                offs,
+                per: ty * tx,
+            })
+        })
+        .collect();
+    let most = phases.iter().flatten().map(|p| p.per).max().unwrap_or(1);
+    let passes =
+        g.m.div_ceil((WIDE_PASS_BYTES / (most * CW * 4)).clamp(1, g.m));
+    let chunk = g.m.div_ceil(passes);
+    let ptr = OutPtr(img.as_mut_ptr());
+    let plane = g.h * g.w;
+    (0..g.batch * plan.ho).into_par_iter().for_each_init(
+        || [vec![0.0f32; wo_pad * CW], vec![0.0f32; wo_pad * CW]],
+        |acc, task| {
+            let (b, u) = (task / plan.ho, task % plan.ho);
+            let base = padded.data[(b * g.m * hp + u) * wp..].as_ptr();
+            for a in 0..2 {
+                let iy = 2 * u + a;
+                if iy >= g.h {
+                    continue;
+                }
+                for blk in 0..blocks {
+                    for (bb, sum) in acc.iter_mut().enumerate() {
+                        sum.fill(0.0);
+                        let Some(WidePhase { packed, offs, per }) = &phases[2 * a + bb] else {
+                            continue;
+                        };
+                        let n = g.m * per;
+                        for c0 in (0..g.m).step_by(chunk) {
+                            let (t0, t1) = (c0 * per, (c0 + chunk).min(g.m) * per);
+                            let wts = &packed[(blk * n + t0) * CW..(blk * n + t1) * CW];
+                            for x0 in (0..wo_pad).step_by(PX) {
+                                // SAFETY: AVX2/FMA checked by `adjoint`'s `available`; the
+                                // tile's loads stay inside the padded rows (wp covers wo_pad
+                                // columns plus the phase's taps) and it writes only its own
+                                // PX·CW entries of this task's buffer.
+                                #[cfg(target_arch = "x86_64")]
+                                unsafe {
+                                    let a = sum.as_mut_ptr().add(x0 * CW);
+                                    avx::wide_tile::<1>(base.add(x0), &offs[t0..t1], wts, a)
+                                }
+                            }
+                        }
+                    }
+                    let at = (b * g.c + blk * CW) * plane + iy * g.w;
+                    // SAFETY: AVX2 checked by `adjoint`; task (b, u) alone writes image rows
+                    // 2u and 2u + 1 of image b, and each buffer holds wo_pad ≥ ⌈w/2⌉ pixels.
+                    #[cfg(target_arch = "x86_64")]
+                    unsafe {
+                        avx::add_interleaved(&acc[0], &acc[1], g.w, ptr.get().add(at), plane)
+                    }
+                }
+            }
+        },
+    );
     give_buffer(padded.data);
 }
 
@@ -1069,53 +1192,66 @@ mod avx {
         }
     }
 
+    /// Channels `half·8 .. half·8 + 8` of pixels `x0 .. x0 + 8` of a `[pixel][16]` buffer,
+    /// as 8 registers of 8 pixels (an 8 × 8 register transpose).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn transpose8(a: *const f32, x0: usize, half: usize) -> [__m256; 8] {
+        let r = |i: usize| a.add((x0 + i) * super::CW + half * LANES);
+        let (r0, r1, r2, r3) = (
+            _mm256_loadu_ps(r(0)),
+            _mm256_loadu_ps(r(1)),
+            _mm256_loadu_ps(r(2)),
+            _mm256_loadu_ps(r(3)),
+        );
+        let (r4, r5, r6, r7) = (
+            _mm256_loadu_ps(r(4)),
+            _mm256_loadu_ps(r(5)),
+            _mm256_loadu_ps(r(6)),
+            _mm256_loadu_ps(r(7)),
+        );
+        let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+        let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+        let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+        let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ]
+    }
+
+    /// `*d += v` for one register.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn add_to(d: *mut f32, v: __m256) {
+        _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), v));
+    }
+
     /// `out[c·stride + x] += acc[x·16 + c]` for 16 channels and `wo` pixels: 8 × 8 register
     /// transposes (the scalar loop cost 15 % of a 3×3 layer with 17 input channels).
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn add_transposed(acc: &[f32], wo: usize, out: *mut f32, stride: usize) {
         assert!(acc.len() >= wo * super::CW, "channel-vector row buffer");
-        let a = acc.as_ptr();
         let mut x0 = 0;
         while x0 + LANES <= wo {
             for half in 0..2 {
-                let r = |i: usize| a.add((x0 + i) * super::CW + half * LANES);
-                let (r0, r1, r2, r3) = (
-                    _mm256_loadu_ps(r(0)),
-                    _mm256_loadu_ps(r(1)),
-                    _mm256_loadu_ps(r(2)),
-                    _mm256_loadu_ps(r(3)),
-                );
-                let (r4, r5, r6, r7) = (
-                    _mm256_loadu_ps(r(4)),
-                    _mm256_loadu_ps(r(5)),
-                    _mm256_loadu_ps(r(6)),
-                    _mm256_loadu_ps(r(7)),
-                );
-                let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
-                let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
-                let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
-                let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
-                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-                let cols = [
-                    _mm256_permute2f128_ps::<0x20>(u0, u4),
-                    _mm256_permute2f128_ps::<0x20>(u1, u5),
-                    _mm256_permute2f128_ps::<0x20>(u2, u6),
-                    _mm256_permute2f128_ps::<0x20>(u3, u7),
-                    _mm256_permute2f128_ps::<0x31>(u0, u4),
-                    _mm256_permute2f128_ps::<0x31>(u1, u5),
-                    _mm256_permute2f128_ps::<0x31>(u2, u6),
-                    _mm256_permute2f128_ps::<0x31>(u3, u7),
-                ];
+                let cols = transpose8(acc.as_ptr(), x0, half);
                 for (c, v) in cols.iter().enumerate() {
-                    let d = out.add((half * LANES + c) * stride + x0);
-                    _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), *v));
+                    add_to(out.add((half * LANES + c) * stride + x0), *v);
                 }
             }
             x0 += LANES;
@@ -1123,6 +1259,48 @@ mod avx {
         for x in x0..wo {
             for c in 0..super::CW {
                 *out.add(c * stride + x) += acc[x * super::CW + c];
+            }
+        }
+    }
+
+    /// `out[c·stride + 2v + p] += acc_p[v·16 + c]` for the even (`p = 0`) and odd column phases
+    /// of a `w`-pixel image row.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn add_interleaved(
+        even: &[f32],
+        odd: &[f32],
+        w: usize,
+        out: *mut f32,
+        stride: usize,
+    ) {
+        let half_w = w.div_ceil(2);
+        assert!(
+            even.len() >= half_w * super::CW && odd.len() >= half_w * super::CW,
+            "channel-vector phase buffers"
+        );
+        let mut v0 = 0;
+        while 2 * (v0 + LANES) <= w {
+            for half in 0..2 {
+                let e = transpose8(even.as_ptr(), v0, half);
+                let o = transpose8(odd.as_ptr(), v0, half);
+                for c in 0..LANES {
+                    let (lo, hi) = (
+                        _mm256_unpacklo_ps(e[c], o[c]),
+                        _mm256_unpackhi_ps(e[c], o[c]),
+                    );
+                    let d = out.add((half * LANES + c) * stride + 2 * v0);
+                    add_to(d, _mm256_permute2f128_ps::<0x20>(lo, hi));
+                    add_to(d.add(LANES), _mm256_permute2f128_ps::<0x31>(lo, hi));
+                }
+            }
+            v0 += LANES;
+        }
+        for v in v0..half_w {
+            for c in 0..super::CW {
+                *out.add(c * stride + 2 * v) += even[v * super::CW + c];
+                if 2 * v + 1 < w {
+                    *out.add(c * stride + 2 * v + 1) += odd[v * super::CW + c];
+                }
             }
         }
     }
@@ -1448,17 +1626,17 @@ mod tests {
             eprintln!("no AVX2/FMA: directconv not exercised");
             return;
         }
-        // A stride-1 adjoint onto 16 channels runs the channel-vector kernel with the adjoint's
-        // padding k − 1 − p, negative when p ≥ k.
+        // An adjoint onto 16 channels runs the channel-vector kernels: at stride 1 with the
+        // adjoint's padding k − 1 − p (negative when p ≥ k), at stride 2 phase by phase.
         let mut rng = Pcg32::new(25, 3);
         let mut cases = 0;
         for &(h, w) in &[(5, 7), (8, 31), (6, 13), (3, 60)] {
-            for k in [1, 2, 3, 5, 7] {
-                for padding in 0..4 {
+            for k in [1, 2, 3, 4, 5, 7] {
+                for (stride, padding) in (1..3).flat_map(|s| (0..4).map(move |p| (s, p))) {
                     if h + 2 * padding < k || w + 2 * padding < k {
                         continue;
                     }
-                    let g = shape(2, 16, h, w, k, 1, padding, 5);
+                    let g = shape(2, 16, h, w, k, stride, padding, 5);
                     let x = rand(&mut rng, g.batch * g.c * h * w);
                     let wt = rand(&mut rng, g.m * g.c * k * k);
                     let y = rand(&mut rng, g.batch * g.m * g.ho * g.wo);
@@ -1476,7 +1654,7 @@ mod tests {
                 }
             }
         }
-        assert!(cases > 40, "only {cases} cases ran");
+        assert!(cases > 100, "only {cases} cases ran");
     }
 
     /// Times the channel-vector kernel against the pixel-vector one on the paper preset's
@@ -1513,6 +1691,22 @@ mod tests {
             let flop = 2.0 * (b * c * k * k * m * g.ho * g.wo) as f64;
             let mut line = format!("{b} {c}x{h}x{w} k{k} s{s} -> {m}:");
             let src = rand(&mut rng, b * m * g.ho * g.wo);
+            let mut back = vec![0.0f32; b * c * h * w];
+            for round in 0..3 {
+                for wide in [false, true] {
+                    TEST_WIDE.with(|t| t.set(Some(wide)));
+                    adjoint(&g, &src, &wt, &mut back);
+                    let t0 = std::time::Instant::now();
+                    for _ in 0..3 {
+                        adjoint(&g, &src, &wt, &mut back);
+                    }
+                    let ms = t0.elapsed().as_secs_f64() * 1e3 / 3.0;
+                    if round == 2 {
+                        let name = if wide { "adj-wide" } else { "adj-narrow" };
+                        line += &format!(" {name} {ms:.1} ms {:.0} GF/s", flop / ms / 1e6);
+                    }
+                }
+            }
             for round in 0..3 {
                 for wide in [false, true] {
                     TEST_WIDE.with(|t| t.set(Some(wide)));

@@ -834,7 +834,14 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
     // Stride-2 adjoints (a transposed conv's forward, a strided conv's input gradient) win
     // 1.3–2.2× at 416-pixel rows and 1.0–2× at 208, and are even to 0.7× at 104 and below,
     // where gemm's deep products run well.
-    if adjoint && g.stride == 2 && g.w < DIRECT_S2_ADJOINT_MIN_W {
+    // With 16-channel blocks of outputs the channel-vector kernel is even to 1.3× gemm from
+    // 104-pixel rows (and 0.7–0.9× at 52).
+    let s2_min_w = if g.c.is_multiple_of(16) {
+        DIRECT_S2_WIDE_ADJOINT_MIN_W
+    } else {
+        DIRECT_S2_ADJOINT_MIN_W
+    };
+    if adjoint && g.stride == 2 && g.w < s2_min_w {
         return false;
     }
     let (out_c, out_w) = if adjoint { (g.c, g.w) } else { (m, g.wo) };
@@ -843,6 +850,8 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
 
 /// Image width from which a stride-2 adjoint runs in [`directconv`].
 const DIRECT_S2_ADJOINT_MIN_W: usize = 200;
+/// [`DIRECT_S2_ADJOINT_MIN_W`] for adjoints onto whole 16-channel blocks.
+const DIRECT_S2_WIDE_ADJOINT_MIN_W: usize = 100;
 
 /// Whether the weight gradient of conv `g` with `m` output channels runs in [`directconv`].
 fn direct_filter(g: &Geom, m: usize) -> bool {
