@@ -271,11 +271,96 @@ fn pad_plain(g: &Plan, img: &[f32], wo_pad: usize) -> PlainPad {
     PlainPad { data, hp, wp }
 }
 
+/// Starts a channel-vector row buffer `[pixel][16]` for block `blk`: zeros when the sums are
+/// added onto the output, the block's bias (zero past its end) when they are stored.
+fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
+    match bias {
+        None => acc.fill(0.0),
+        Some(bias) => {
+            let lanes: Vec<f32> = (0..CW)
+                .map(|l| bias.get(blk * CW + l).copied().unwrap_or(0.0))
+                .collect();
+            for px in acc.chunks_exact_mut(CW) {
+                px.copy_from_slice(&lanes);
+            }
+        }
+    }
+}
+
+/// `w ⋆ img + bias` (`bias [m]`, or empty for none) into a fresh buffer when the
+/// channel-vector kernel takes conv `g`: it then stores every output element once, with no
+/// bias pre-fill and no read-back of the output. `None` when another kernel would run.
+pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Option<Vec<f32>> {
+    let plan = g.plan();
+    if !available() || !plan.wide() || !(bias.is_empty() || bias.len() == g.m) {
+        return None;
+    }
+    assert!(
+        g.ho == 0
+            || g.wo == 0
+            || ((g.ho - 1) * g.stride + g.kh <= g.h + 2 * g.padding
+                && (g.wo - 1) * g.stride + g.kw <= g.w + 2 * g.padding),
+        "directconv geometry {g:?}"
+    );
+    assert_eq!(img.len(), g.batch * g.c * g.h * g.w, "directconv input");
+    assert_eq!(w.len(), g.m * g.c * g.kh * g.kw, "directconv weight");
+    fresh(g.batch * g.m * g.ho * g.wo, |ptr| {
+        run_wide(&plan, img, w, ptr, Some(bias))
+    })
+}
+
+/// The adjoint of conv `g` plus `bias [c]` (or empty) into a fresh buffer, as [`conv_fresh`]:
+/// `None` when the channel-vector kernels do not take it.
+pub(crate) fn adjoint_fresh(g: &Shape, src: &[f32], w: &[f32], bias: &[f32]) -> Option<Vec<f32>> {
+    if !available() || !(bias.is_empty() || bias.len() == g.c) {
+        return None;
+    }
+    assert_eq!(
+        src.len(),
+        g.batch * g.m * g.ho * g.wo,
+        "directconv adjoint input"
+    );
+    assert_eq!(
+        w.len(),
+        g.m * g.c * g.kh * g.kw,
+        "directconv adjoint weight"
+    );
+    let n = g.batch * g.c * g.h * g.w;
+    match g.stride {
+        1 => {
+            let plan = adjoint1_plan(g);
+            if !plan.wide() {
+                return None;
+            }
+            let taps = phase_taps(g, w, (0, g.kh), (0, g.kw));
+            fresh(n, |ptr| run_wide(&plan, src, &taps, ptr, Some(bias)))
+        }
+        2 if g.plan().wide_adjoint2() && phase_plan(g).is_some() => {
+            fresh(n, |ptr| adjoint2_wide(g, src, w, ptr, Some(bias)))
+        }
+        _ => None,
+    }
+}
+
+/// A buffer of `n` elements every one of which `write` stores (through the pointer) before it
+/// returns.
+fn fresh(n: usize, write: impl FnOnce(OutPtr)) -> Option<Vec<f32>> {
+    if n == 0 {
+        return Some(Vec::new());
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    write(OutPtr(out.as_mut_ptr()));
+    // SAFETY: the channel-vector kernels in store mode write every output element (all
+    // blocks of channels, every row, every pixel up to the row's width) exactly once.
+    unsafe { out.set_len(n) };
+    Some(out)
+}
+
 /// `run` with 16 output channels × 6 pixels per tile: each tap loads two registers of weights
 /// (whole cache lines, never split) and broadcasts six input pixels. A task is one output row;
 /// per channel block it sums into a `[pixel][16]` row buffer, pass by pass over input channels
 /// (a pass's weights stay in L1), then adds the buffer, transposed, onto `out`.
-fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
+fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>) {
     let wo_pad = g.wo.div_ceil(PX) * PX;
     let padded = pad_plain(g, img, wo_pad);
     let (hp, wp) = (padded.hp, padded.wp);
@@ -298,7 +383,6 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
     let passes =
         g.c.div_ceil((WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c));
     let chunk = g.c.div_ceil(passes);
-    let ptr = OutPtr(out.as_mut_ptr());
     let plane_out = g.ho * g.wo;
     (0..g.batch * g.ho).into_par_iter().for_each_init(
         || vec![0.0f32; wo_pad * CW],
@@ -306,7 +390,7 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
             let (b, y) = (task / g.ho, task % g.ho);
             let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
             for blk in 0..blocks {
-                acc.fill(0.0);
+                start_sums(acc, bias, blk);
                 for c0 in (0..g.c).step_by(chunk) {
                     let (t0, t1) = (c0 * kk, (c0 + chunk).min(g.c) * kk);
                     let wts = &packed[(blk * taps + t0) * CW..(blk * taps + t1) * CW];
@@ -331,7 +415,11 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
                 // b's planes, and the buffer holds wo_pad ≥ wo pixels.
                 #[cfg(target_arch = "x86_64")]
                 unsafe {
-                    avx::add_transposed(acc, g.wo, ptr.get().add(at), plane_out)
+                    if bias.is_some() {
+                        avx::add_transposed::<true>(acc, g.wo, ptr.get().add(at), plane_out)
+                    } else {
+                        avx::add_transposed::<false>(acc, g.wo, ptr.get().add(at), plane_out)
+                    }
                 }
             }
         },
@@ -406,28 +494,35 @@ pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
         "directconv adjoint output"
     );
     match g.stride {
-        1 => {
-            // Output pixel y reads taps ky from gradient row y + p − ky: a correlation with the
-            // flipped taps and padding k − 1 − p (negative when p ≥ k, which the plan allows).
-            let plan = Plan {
-                batch: g.batch,
-                c: g.m,
-                h: g.ho,
-                w: g.wo,
-                kh: g.kh,
-                kw: g.kw,
-                stride: 1,
-                pad_top: g.kh as isize - 1 - g.padding as isize,
-                pad_left: g.kw as isize - 1 - g.padding as isize,
-                m: g.c,
-                ho: g.h,
-                wo: g.w,
-            };
-            run(&plan, src, &phase_taps(g, w, (0, g.kh), (0, g.kw)), img);
-        }
-        2 if g.plan().wide_adjoint2() => adjoint2_wide(g, src, w, img),
+        1 => run(
+            &adjoint1_plan(g),
+            src,
+            &phase_taps(g, w, (0, g.kh), (0, g.kw)),
+            img,
+        ),
+        2 if g.plan().wide_adjoint2() => adjoint2_wide(g, src, w, OutPtr(img.as_mut_ptr()), None),
         2 => adjoint2(g, src, w, img),
         s => panic!("directconv::adjoint at stride {s} (only 1 and 2 are implemented)"),
+    }
+}
+
+/// The plan of a stride-1 conv's adjoint: output pixel y reads taps ky from gradient row
+/// y + p − ky, a correlation with the flipped taps and padding k − 1 − p (negative when p ≥ k,
+/// which the plan allows).
+fn adjoint1_plan(g: &Shape) -> Plan {
+    Plan {
+        batch: g.batch,
+        c: g.m,
+        h: g.ho,
+        w: g.wo,
+        kh: g.kh,
+        kw: g.kw,
+        stride: 1,
+        pad_top: g.kh as isize - 1 - g.padding as isize,
+        pad_left: g.kw as isize - 1 - g.padding as isize,
+        m: g.c,
+        ho: g.h,
+        wo: g.w,
     }
 }
 
@@ -608,7 +703,7 @@ struct WidePhase {
 /// [`adjoint2`] with 16 output channels as the vector lanes: each phase is a stride-1
 /// channel-vector correlation over the half-resolution grid into a `[pixel][16]` row buffer, and
 /// a row's even- and odd-column phases are added back transposed and interleaved.
-fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
+fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>) {
     let Some((plan, rows, cols, top, left)) = phase_plan(g) else {
         return;
     };
@@ -645,7 +740,6 @@ fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
     let passes =
         g.m.div_ceil((WIDE_PASS_BYTES / (most * CW * 4)).clamp(1, g.m));
     let chunk = g.m.div_ceil(passes);
-    let ptr = OutPtr(img.as_mut_ptr());
     let plane = g.h * g.w;
     (0..g.batch * plan.ho).into_par_iter().for_each_init(
         || [vec![0.0f32; wo_pad * CW], vec![0.0f32; wo_pad * CW]],
@@ -659,7 +753,7 @@ fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
                 }
                 for blk in 0..blocks {
                     for (bb, sum) in acc.iter_mut().enumerate() {
-                        sum.fill(0.0);
+                        start_sums(sum, bias, blk);
                         let Some(WidePhase { packed, offs, per }) = &phases[2 * a + bb] else {
                             continue;
                         };
@@ -685,7 +779,12 @@ fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
                     // 2u and 2u + 1 of image b, and each buffer holds wo_pad ≥ ⌈w/2⌉ pixels.
                     #[cfg(target_arch = "x86_64")]
                     unsafe {
-                        avx::add_interleaved(&acc[0], &acc[1], g.w, ptr.get().add(at), plane)
+                        let o = ptr.get().add(at);
+                        if bias.is_some() {
+                            avx::add_interleaved::<true>(&acc[0], &acc[1], g.w, o, plane)
+                        } else {
+                            avx::add_interleaved::<false>(&acc[0], &acc[1], g.w, o, plane)
+                        }
                     }
                 }
             }
@@ -710,7 +809,7 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         "directconv plan {g:?}"
     );
     if g.wide() {
-        run_wide(g, img, w, out);
+        run_wide(g, img, w, OutPtr(out.as_mut_ptr()), None);
         return;
     }
     let padded = g.pad(img);
@@ -1234,39 +1333,59 @@ mod avx {
         ]
     }
 
-    /// `*d += v` for one register.
+    /// `*d += v` for one register, or `*d = v` when storing.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn add_to(d: *mut f32, v: __m256) {
-        _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), v));
+    unsafe fn add_to<const STORE: bool>(d: *mut f32, v: __m256) {
+        if STORE {
+            _mm256_storeu_ps(d, v);
+        } else {
+            _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), v));
+        }
     }
 
-    /// `out[c·stride + x] += acc[x·16 + c]` for 16 channels and `wo` pixels: 8 × 8 register
-    /// transposes (the scalar loop cost 15 % of a 3×3 layer with 17 input channels).
+    /// `*d += v`, or `*d = v` when storing.
+    #[inline]
+    unsafe fn add_one<const STORE: bool>(d: *mut f32, v: f32) {
+        if STORE {
+            *d = v;
+        } else {
+            *d += v;
+        }
+    }
+
+    /// `out[c·stride + x] += acc[x·16 + c]` (`=` when `STORE`) for 16 channels and `wo`
+    /// pixels: 8 × 8 register transposes (the scalar loop cost 15 % of a 3×3 layer with 17
+    /// input channels).
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn add_transposed(acc: &[f32], wo: usize, out: *mut f32, stride: usize) {
+    pub(super) unsafe fn add_transposed<const STORE: bool>(
+        acc: &[f32],
+        wo: usize,
+        out: *mut f32,
+        stride: usize,
+    ) {
         assert!(acc.len() >= wo * super::CW, "channel-vector row buffer");
         let mut x0 = 0;
         while x0 + LANES <= wo {
             for half in 0..2 {
                 let cols = transpose8(acc.as_ptr(), x0, half);
                 for (c, v) in cols.iter().enumerate() {
-                    add_to(out.add((half * LANES + c) * stride + x0), *v);
+                    add_to::<STORE>(out.add((half * LANES + c) * stride + x0), *v);
                 }
             }
             x0 += LANES;
         }
         for x in x0..wo {
             for c in 0..super::CW {
-                *out.add(c * stride + x) += acc[x * super::CW + c];
+                add_one::<STORE>(out.add(c * stride + x), acc[x * super::CW + c]);
             }
         }
     }
 
-    /// `out[c·stride + 2v + p] += acc_p[v·16 + c]` for the even (`p = 0`) and odd column phases
-    /// of a `w`-pixel image row.
+    /// `out[c·stride + 2v + p] += acc_p[v·16 + c]` (`=` when `STORE`) for the even (`p = 0`)
+    /// and odd column phases of a `w`-pixel image row.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn add_interleaved(
+    pub(super) unsafe fn add_interleaved<const STORE: bool>(
         even: &[f32],
         odd: &[f32],
         w: usize,
@@ -1289,17 +1408,17 @@ mod avx {
                         _mm256_unpackhi_ps(e[c], o[c]),
                     );
                     let d = out.add((half * LANES + c) * stride + 2 * v0);
-                    add_to(d, _mm256_permute2f128_ps::<0x20>(lo, hi));
-                    add_to(d.add(LANES), _mm256_permute2f128_ps::<0x31>(lo, hi));
+                    add_to::<STORE>(d, _mm256_permute2f128_ps::<0x20>(lo, hi));
+                    add_to::<STORE>(d.add(LANES), _mm256_permute2f128_ps::<0x31>(lo, hi));
                 }
             }
             v0 += LANES;
         }
         for v in v0..half_w {
             for c in 0..super::CW {
-                *out.add(c * stride + 2 * v) += even[v * super::CW + c];
+                add_one::<STORE>(out.add(c * stride + 2 * v), even[v * super::CW + c]);
                 if 2 * v + 1 < w {
-                    *out.add(c * stride + 2 * v + 1) += odd[v * super::CW + c];
+                    add_one::<STORE>(out.add(c * stride + 2 * v + 1), odd[v * super::CW + c]);
                 }
             }
         }
@@ -1479,6 +1598,17 @@ mod tests {
         (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
     }
 
+    /// Every element within 1e-5 (relative), NaN included as a mismatch.
+    fn assert_close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: lengths");
+        for (i, (a, b)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                "{what} at {i}: {a} vs {b}"
+            );
+        }
+    }
+
     /// The definition, in f64.
     fn reference(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Vec<f64> {
         let mut out = vec![0.0f64; g.batch * g.m * g.ho * g.wo];
@@ -1611,6 +1741,17 @@ mod tests {
                                     "{g:?} at {i}: {a} vs {b}"
                                 );
                             }
+                            // The store-once path: the same sums (a freed NaN buffer of the
+                            // same size makes an element it forgot to write show).
+                            drop(std::hint::black_box(vec![f32::NAN; out.len()]));
+                            let fresh = conv_fresh(&g, &img, &wt, &bias).expect("wide conv");
+                            assert_close(&fresh, &out, &format!("{g:?}: stored sums"));
+                            let unbiased = conv_fresh(&g, &img, &wt, &[]).expect("wide conv");
+                            let plane = g.ho * g.wo;
+                            let want: Vec<f32> = (out.iter().enumerate())
+                                .map(|(i, b)| b - bias[(i / plane) % m])
+                                .collect();
+                            assert_close(&unbiased, &want, &format!("{g:?}: no bias"));
                             cases += 1;
                         }
                     }
@@ -1650,6 +1791,16 @@ mod tests {
                         (lhs - rhs).abs() <= 1e-4 * (1.0 + lhs.abs()),
                         "{g:?}: {lhs} vs {rhs}"
                     );
+                    // The store-once path with a bias equals the accumulating one on a
+                    // bias-filled output.
+                    let bias = rand(&mut rng, g.c);
+                    let plane = h * w;
+                    let mut biased: Vec<f32> =
+                        (0..x.len()).map(|i| bias[(i / plane) % g.c]).collect();
+                    adjoint(&g, &y, &wt, &mut biased);
+                    drop(std::hint::black_box(vec![f32::NAN; x.len()]));
+                    let fresh = adjoint_fresh(&g, &y, &wt, &bias).expect("wide adjoint");
+                    assert_close(&fresh, &biased, &format!("{g:?}: stored sums"));
                     cases += 1;
                 }
             }

@@ -892,6 +892,15 @@ fn as_f32<T: WithDType>(v: &[T]) -> Option<&[f32]> {
         .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr().cast(), v.len()) })
 }
 
+/// A buffer the f32 kernels filled, as `Vec<T>`; only called where `T` is f32 (the kernels'
+/// inputs came through [`as_f32`]).
+fn from_f32_vec<T: WithDType>(v: Vec<f32>) -> Vec<T> {
+    assert_eq!(T::DTYPE, DType::F32, "f32 kernel output for another dtype");
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: T is f32 (checked above), so the allocation's layout is the same.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<T>(), v.len(), v.capacity()) }
+}
+
 /// `v` as mutable f32, if `T` is f32.
 fn as_f32_mut<T: WithDType>(v: &mut [T]) -> Option<&mut [f32]> {
     // SAFETY: as in `as_f32`.
@@ -903,6 +912,15 @@ fn as_f32_mut<T: WithDType>(v: &mut [T]) -> Option<&mut [f32]> {
 fn conv_like<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Vec<T> {
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
+    if direct_conv(g, m, false) {
+        if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
+            // The channel-vector kernel stores the output once: no bias pre-fill, no read-back.
+            if let Some(out) = directconv::conv_fresh(&direct_shape(g, m), img, w, b) {
+                done(0, g, m, start);
+                return from_f32_vec(out);
+            }
+        }
+    }
     let mut out = bias_filled(g.batch * m, l, bias);
     if direct_conv(g, m, false) {
         if let (Some(img), Some(w), Some(o)) = (as_f32(img), as_f32(w), as_f32_mut(&mut out)) {
@@ -986,6 +1004,14 @@ fn adjoint_like<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], bias: &[T]
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
+    if direct_conv(g, m, true) {
+        if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
+            if let Some(out) = directconv::adjoint_fresh(&direct_shape(g, m), src, w, b) {
+                done(1, g, m, start);
+                return from_f32_vec(out);
+            }
+        }
+    }
     let mut out = bias_filled(g.batch * g.c, g.image_len(), bias);
     if direct_conv(g, m, true) {
         if let (Some(src), Some(w), Some(o)) = (as_f32(src), as_f32(w), as_f32_mut(&mut out)) {
@@ -2247,7 +2273,8 @@ mod tests {
         // f32 forward and all three gradients of conv2d and conv_transpose2d, with every
         // eligible product forced through directconv, against im2col + gemm (itself checked
         // against stock above). Widths straddle the 8- and 16-pixel tiles; 7 and 13 output
-        // channels leave partial 6-channel blocks.
+        // channels leave partial 6-channel blocks, and 16 or 32 channels on both sides take the
+        // channel-vector kernels (their store-once outputs included).
         let mut rng = Pcg32::new(31, 7);
         let mut cases = 0;
         let run = |direct: bool,
@@ -2261,16 +2288,24 @@ mod tests {
             TEST_DIRECT.with(|d| d.set(None));
             out
         };
-        for &(h, w) in &[(6, 21), (9, 40), (5, 8)] {
+        for (&(h, w), cin) in [(6, 21), (9, 40), (5, 8)]
+            .iter()
+            .flat_map(|hw| [(hw, 5), (hw, 16)])
+        {
             for k in [1, 3, 4, 5, 7] {
                 for stride in [1, 2] {
                     for padding in [0, 1, 3] {
                         if h + 2 * padding < k || w + 2 * padding < k {
                             continue;
                         }
-                        let cout = if k % 2 == 0 { 13 } else { 7 };
-                        let x = rand_tensor(&mut rng, &[2, 5, h, w], DType::F32);
-                        let wt = rand_tensor(&mut rng, &[cout, 5, k, k], DType::F32);
+                        let cout = match (cin, k % 2) {
+                            (5, 0) => 13,
+                            (5, _) => 7,
+                            (_, 0) => 32,
+                            _ => 16,
+                        };
+                        let x = rand_tensor(&mut rng, &[2, cin, h, w], DType::F32);
+                        let wt = rand_tensor(&mut rng, &[cout, cin, k, k], DType::F32);
                         let b = rand_tensor(&mut rng, &[cout], DType::F32);
                         let f = |x: &Tensor, w: &Tensor, b: &Tensor| {
                             conv2d(x, w, Some(b), stride, padding).unwrap()
@@ -2290,8 +2325,8 @@ mod tests {
                         // The transposed conv with the same geometry (output padding s − 1).
                         let op = stride - 1;
                         let xt = rand_tensor(&mut rng, &[2, cout, h, w], DType::F32);
-                        let wtt = rand_tensor(&mut rng, &[cout, 5, k, k], DType::F32);
-                        let bt = rand_tensor(&mut rng, &[5], DType::F32);
+                        let wtt = rand_tensor(&mut rng, &[cout, cin, k, k], DType::F32);
+                        let bt = rand_tensor(&mut rng, &[cin], DType::F32);
                         let ft = |x: &Tensor, w: &Tensor, b: &Tensor| {
                             conv_transpose2d(x, w, Some(b), stride, padding, op).unwrap()
                         };
@@ -2308,7 +2343,7 @@ mod tests {
                 }
             }
         }
-        assert!(cases > 100, "only {cases} cases ran");
+        assert!(cases > 200, "only {cases} cases ran");
     }
 
     #[test]
