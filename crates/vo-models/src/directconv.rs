@@ -1424,6 +1424,32 @@ mod avx {
         }
     }
 
+    /// Declares 12 accumulator registers loaded from `$p[0..96]` (named statements, not an
+    /// array or a closure: a closure would not inherit the caller's target features, and an
+    /// array made LLVM mirror the registers to the stack).
+    macro_rules! acc_load {
+        ($p:expr, $($a:ident),+) => {
+            let mut i = 0usize;
+            $(
+                let mut $a = _mm256_loadu_ps($p.add(i));
+                i += LANES;
+            )+
+            let _ = i;
+        };
+    }
+
+    /// Stores the 12 accumulator registers of [`acc_load`] back to `$p[0..96]`.
+    macro_rules! acc_store {
+        ($p:expr, $($a:ident),+) => {
+            let mut i = 0usize;
+            $(
+                _mm256_storeu_ps($p.add(i), $a);
+                i += LANES;
+            )+
+            let _ = i;
+        };
+    }
+
     /// One pixel of a channel-vector tap: a broadcast and 2 FMAs.
     macro_rules! fma_px {
         ($p:expr, $j:expr, $w0:ident, $w1:ident, $a0:ident, $a1:ident) => {
@@ -1445,18 +1471,7 @@ mod avx {
     ) {
         assert!(offs.len() == 6 && acc.len() == 6 * super::CW, "filter tile");
         let a = acc.as_mut_ptr();
-        let mut a00 = _mm256_loadu_ps(a);
-        let mut a01 = _mm256_loadu_ps(a.add(8));
-        let mut a10 = _mm256_loadu_ps(a.add(16));
-        let mut a11 = _mm256_loadu_ps(a.add(24));
-        let mut a20 = _mm256_loadu_ps(a.add(32));
-        let mut a21 = _mm256_loadu_ps(a.add(40));
-        let mut a30 = _mm256_loadu_ps(a.add(48));
-        let mut a31 = _mm256_loadu_ps(a.add(56));
-        let mut a40 = _mm256_loadu_ps(a.add(64));
-        let mut a41 = _mm256_loadu_ps(a.add(72));
-        let mut a50 = _mm256_loadu_ps(a.add(80));
-        let mut a51 = _mm256_loadu_ps(a.add(88));
+        acc_load!(a, a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51);
         let (p0, p1, p2) = (src.add(offs[0]), src.add(offs[1]), src.add(offs[2]));
         let (p3, p4, p5) = (src.add(offs[3]), src.add(offs[4]), src.add(offs[5]));
         for (x, gv) in grad.chunks_exact(super::CW).enumerate() {
@@ -1470,18 +1485,7 @@ mod avx {
             fma_px!(p4, i, g0, g1, a40, a41);
             fma_px!(p5, i, g0, g1, a50, a51);
         }
-        _mm256_storeu_ps(a, a00);
-        _mm256_storeu_ps(a.add(8), a01);
-        _mm256_storeu_ps(a.add(16), a10);
-        _mm256_storeu_ps(a.add(24), a11);
-        _mm256_storeu_ps(a.add(32), a20);
-        _mm256_storeu_ps(a.add(40), a21);
-        _mm256_storeu_ps(a.add(48), a30);
-        _mm256_storeu_ps(a.add(56), a31);
-        _mm256_storeu_ps(a.add(64), a40);
-        _mm256_storeu_ps(a.add(72), a41);
-        _mm256_storeu_ps(a.add(80), a50);
-        _mm256_storeu_ps(a.add(88), a51);
+        acc_store!(a, a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51);
     }
 
     /// 16 channels × 6 pixels at stride `S`: `acc [6][16] += Σ_taps w[tap] · src[off + S·j]`.
@@ -1494,20 +1498,7 @@ mod avx {
         acc: *mut f32,
     ) {
         debug_assert_eq!(w.len(), offs.len() * super::CW);
-        // Plain statements, not closures: a closure would not inherit this function's target
-        // features, and its intrinsics would not inline.
-        let mut a00 = _mm256_loadu_ps(acc);
-        let mut a01 = _mm256_loadu_ps(acc.add(8));
-        let mut a10 = _mm256_loadu_ps(acc.add(16));
-        let mut a11 = _mm256_loadu_ps(acc.add(24));
-        let mut a20 = _mm256_loadu_ps(acc.add(32));
-        let mut a21 = _mm256_loadu_ps(acc.add(40));
-        let mut a30 = _mm256_loadu_ps(acc.add(48));
-        let mut a31 = _mm256_loadu_ps(acc.add(56));
-        let mut a40 = _mm256_loadu_ps(acc.add(64));
-        let mut a41 = _mm256_loadu_ps(acc.add(72));
-        let mut a50 = _mm256_loadu_ps(acc.add(80));
-        let mut a51 = _mm256_loadu_ps(acc.add(88));
+        acc_load!(acc, a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51);
         let mut wp = w.as_ptr();
         for &off in offs {
             let p = src.add(off);
@@ -1521,18 +1512,7 @@ mod avx {
             fma_px!(p, 5 * S, w0, w1, a50, a51);
             wp = wp.add(super::CW);
         }
-        _mm256_storeu_ps(acc, a00);
-        _mm256_storeu_ps(acc.add(8), a01);
-        _mm256_storeu_ps(acc.add(16), a10);
-        _mm256_storeu_ps(acc.add(24), a11);
-        _mm256_storeu_ps(acc.add(32), a20);
-        _mm256_storeu_ps(acc.add(40), a21);
-        _mm256_storeu_ps(acc.add(48), a30);
-        _mm256_storeu_ps(acc.add(56), a31);
-        _mm256_storeu_ps(acc.add(64), a40);
-        _mm256_storeu_ps(acc.add(72), a41);
-        _mm256_storeu_ps(acc.add(80), a50);
-        _mm256_storeu_ps(acc.add(88), a51);
+        acc_store!(acc, a00, a01, a10, a11, a20, a21, a30, a31, a40, a41, a50, a51);
     }
 
     /// One channel of a tap: a broadcast and `NV` FMAs.
