@@ -1795,7 +1795,7 @@ mod tests {
     #[ignore]
     fn wide_vs_narrow_timing() {
         let mut rng = Pcg32::new(26, 3);
-        let mut shapes = vec![
+        let shapes = [
             (4, 32, 64, 208, 7, 1, 3, 32),
             (4, 64, 32, 104, 5, 1, 2, 64),
             (4, 65, 64, 208, 3, 1, 1, 32),
@@ -1805,15 +1805,7 @@ mod tests {
             (4, 32, 64, 208, 5, 2, 2, 64),
             (4, 16, 128, 416, 3, 2, 1, 32),
         ];
-        if let Ok(v) = std::env::var("VO_SHAPES") {
-            shapes = v
-                .split(';')
-                .map(|t| {
-                    let n: Vec<usize> = t.split(',').map(|x| x.parse().unwrap()).collect();
-                    (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
-                })
-                .collect();
-        }
+        let shapes = crate::testutil::shapes_from_env(&shapes);
         for (b, c, h, w, k, s, p, m) in shapes {
             let g = shape(b, c, h, w, k, s, p, m);
             let img = rand(&mut rng, b * c * h * w);

@@ -2542,22 +2542,7 @@ mod tests {
             (1, 32, 64, 208, 7, 1, 3, 32),
         ];
         // VO_SHAPES="b,c,h,w,k,s,p,m;…" replaces the list.
-        type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
-        let custom: Vec<Case> = std::env::var("VO_SHAPES")
-            .map(|v| {
-                v.split(';')
-                    .map(|t| {
-                        let n: Vec<usize> = t.split(',').map(|x| x.parse().unwrap()).collect();
-                        (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        let shapes = if custom.is_empty() {
-            shapes.to_vec()
-        } else {
-            custom
-        };
+        let shapes = crate::testutil::shapes_from_env(&shapes);
         for (b, c, h, w, k, stride, padding, m) in shapes {
             let g = Geom {
                 batch: b,
