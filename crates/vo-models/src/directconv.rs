@@ -110,6 +110,17 @@ struct Padded {
 }
 
 impl Shape {
+    /// Panics unless the output grid fits the padded input.
+    fn assert_geometry(&self) {
+        assert!(
+            self.ho == 0
+                || self.wo == 0
+                || ((self.ho - 1) * self.stride + self.kh <= self.h + 2 * self.padding
+                    && (self.wo - 1) * self.stride + self.kw <= self.w + 2 * self.padding),
+            "directconv geometry {self:?}"
+        );
+    }
+
     /// The plan of this conv: symmetric padding.
     fn plan(&self) -> Plan {
         Plan {
@@ -205,7 +216,7 @@ impl Plan {
 
     /// `w [m, c, kh, kw]` as `[m/CO blocks, c, kh, kw, CO]` (zero channels past m).
     fn pack(&self, w: &[f32]) -> Vec<f32> {
-        pack_blocks(w, self.m, self.c * self.kh * self.kw)
+        pack_blocks(w, self.m, self.c * self.kh * self.kw, CO)
     }
 }
 
@@ -277,9 +288,8 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
     match bias {
         None => acc.fill(0.0),
         Some(bias) => {
-            let lanes: Vec<f32> = (0..CW)
-                .map(|l| bias.get(blk * CW + l).copied().unwrap_or(0.0))
-                .collect();
+            let lanes: [f32; CW] =
+                std::array::from_fn(|l| bias.get(blk * CW + l).copied().unwrap_or(0.0));
             for px in acc.chunks_exact_mut(CW) {
                 px.copy_from_slice(&lanes);
             }
@@ -295,13 +305,7 @@ pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Opt
     if !available() || !plan.wide() || !(bias.is_empty() || bias.len() == g.m) {
         return None;
     }
-    assert!(
-        g.ho == 0
-            || g.wo == 0
-            || ((g.ho - 1) * g.stride + g.kh <= g.h + 2 * g.padding
-                && (g.wo - 1) * g.stride + g.kw <= g.w + 2 * g.padding),
-        "directconv geometry {g:?}"
-    );
+    g.assert_geometry();
     assert_eq!(img.len(), g.batch * g.c * g.h * g.w, "directconv input");
     assert_eq!(w.len(), g.m * g.c * g.kh * g.kw, "directconv weight");
     fresh(g.batch * g.m * g.ho * g.wo, |ptr| {
@@ -367,13 +371,7 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>)
     let kk = g.kh * g.kw;
     let taps = g.c * kk;
     let blocks = g.m / CW;
-    let mut packed = vec![0.0f32; g.m * taps];
-    for co in 0..g.m {
-        let (blk, lane) = (co / CW, co % CW);
-        for t in 0..taps {
-            packed[(blk * taps + t) * CW + lane] = w[co * taps + t];
-        }
-    }
+    let packed = pack_blocks(w, g.m, taps, CW);
     let offs: Vec<usize> = (0..g.c)
         .flat_map(|ci| (0..g.kh).flat_map(move |ky| (0..g.kw).map(move |kx| (ci, ky, kx))))
         .map(|(ci, ky, kx)| (ci * hp + ky) * wp + kx)
@@ -474,13 +472,7 @@ unsafe impl Sync for OutPtr {}
 pub(crate) fn conv(g: &Shape, img: &[f32], w: &[f32], out: &mut [f32]) {
     assert!(available(), "directconv::conv without AVX2/FMA");
     assert_eq!(out.len(), g.batch * g.m * g.ho * g.wo, "directconv output");
-    assert!(
-        g.ho == 0
-            || g.wo == 0
-            || ((g.ho - 1) * g.stride + g.kh <= g.h + 2 * g.padding
-                && (g.wo - 1) * g.stride + g.kw <= g.w + 2 * g.padding),
-        "directconv geometry {g:?}"
-    );
+    g.assert_geometry();
     run(&g.plan(), img, w, out);
 }
 
@@ -568,13 +560,14 @@ fn phase_taps(
     taps
 }
 
-/// `w [m, taps]` as `[m/CO blocks, taps, CO]` (zero channels past m).
-fn pack_blocks(w: &[f32], m: usize, taps: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; m.div_ceil(CO) * taps * CO];
+/// `w [m, taps]` as `[m/lanes blocks, taps, lanes]` (zero channels past m): [`CO`] for the
+/// pixel-vector tiles, [`CW`] for the channel-vector ones.
+fn pack_blocks(w: &[f32], m: usize, taps: usize, lanes: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; m.div_ceil(lanes) * taps * lanes];
     for co in 0..m {
-        let (blk, lane) = (co / CO, co % CO);
+        let (blk, lane) = (co / lanes, co % lanes);
         for t in 0..taps {
-            out[(blk * taps + t) * CO + lane] = w[co * taps + t];
+            out[(blk * taps + t) * lanes + lane] = w[co * taps + t];
         }
     }
     out
@@ -655,7 +648,7 @@ fn adjoint2(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
                 .map(|(i, j, base)| base + (dy + i) * padded.row_step + dx + j)
                 .collect();
             Some(Phase2 {
-                packed: pack_blocks(&taps, g.c, g.m * ty * tx),
+                packed: pack_blocks(&taps, g.c, g.m * ty * tx, CO),
                 offs,
                 per: ty * tx,
             })
@@ -718,13 +711,7 @@ fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[
             let taps = phase_taps(g, w, (ry, ty), (rx, tx));
             let (dy, dx) = ((top - py) as usize, (left - px) as usize);
             let n = g.m * ty * tx;
-            let mut packed = vec![0.0f32; g.c * n];
-            for co in 0..g.c {
-                let (blk, lane) = (co / CW, co % CW);
-                for t in 0..n {
-                    packed[(blk * n + t) * CW + lane] = taps[co * n + t];
-                }
-            }
+            let packed = pack_blocks(&taps, g.c, n, CW);
             let offs = (0..g.m)
                 .flat_map(|ci| (0..ty).flat_map(move |i| (0..tx).map(move |j| (ci, i, j))))
                 .map(|(ci, i, j)| (ci * hp + dy + i) * wp + dx + j)
