@@ -6,5 +6,6 @@ mod common;
 mod demo;
 mod eval_model;
 mod eval_pose_files;
+mod fixture_run;
 mod synth;
 mod train;
