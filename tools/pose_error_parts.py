@@ -9,7 +9,7 @@ same chaining. Also prints the scatter of the step lengths after the global scal
 
 Needs numpy (pip install numpy). Usage:
   vo export-trajectory --seq 09 --checkpoint RUN --out /tmp/09.txt
-  python3 scripts/pose_error_parts.py /tmp/09.txt data/synth/demo/odometry/poses/09.txt
+  python3 tools/pose_error_parts.py /tmp/09.txt data/synth/demo/odometry/poses/09.txt
 """
 import sys
 

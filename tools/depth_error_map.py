@@ -11,7 +11,7 @@ Needs numpy and pypng (pip install numpy pypng). Usage:
   mkdir -p /tmp/split && while read l; do d=$(basename $(dirname $(dirname $(dirname $l))));
     cp WORLD/raw/$l /tmp/split/${d}_$(basename $l); done < WORLD/splits/test_files_eigen.txt
   vo infer --images /tmp/split --checkpoint RUN --out /tmp/inf --calib WORLD/odometry/sequences/09/calib.txt
-  python3 scripts/depth_error_map.py WORLD /tmp/inf docs/depth_error_map.png
+  python3 tools/depth_error_map.py WORLD /tmp/inf docs/depth_error_map.png
 """
 import os
 import sys
