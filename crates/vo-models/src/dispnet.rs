@@ -1,15 +1,17 @@
-//! DispNet (VGG encoder–decoder) depth network, PROTOCOLS.md §4.
+//! DispNet (VGG encoder–decoder) depth network, PROTOCOLS.md §4: a VGG-style encoder in front
+//! of the shared [`crate::disp_decoder`] (transposed-conv upsampling).
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthOutput;
+use crate::disp_decoder::{DispDecoder, DispDecoderConfig, EncoderFeatures, Upsampling};
 use crate::error::{ModelError, Result};
+pub use crate::layers::LayerActivity;
 use crate::layers::{
-    check_width_mult, disp_activation, scaled_channels, Activation, Conv2d, ConvTranspose2d,
+    check_width_mult, scaled_channels, Activation, ActivityLog, Conv2d, Conv2dConfig,
 };
-use crate::ops;
 
 /// Encoder stages: (kernel, channels); each stage is a stride-2 conv then a stride-1 conv.
 const ENCODER: [(usize, usize); 7] = [
@@ -25,6 +27,8 @@ const ENCODER: [(usize, usize); 7] = [
 const DECODER: [usize; 7] = [512, 512, 256, 128, 64, 32, 16];
 /// `disp = DISP_SCALE · sigmoid + 0.01`.
 const DISP_SCALE: f64 = 10.0;
+/// Disparity heads on levels 4 … 1 (scales 1/8 … 1).
+const DISP_HEADS: usize = 4;
 
 /// Size of a DispNet.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -59,13 +63,18 @@ impl Default for DispNetConfig {
     }
 }
 
+/// One encoder stage: `enc{i}a` (stride 2) then `enc{i}b` (stride 1).
+#[derive(Debug, Clone)]
+struct EncoderStage {
+    a: Conv2d,
+    b: Conv2d,
+}
+
 /// DispNet-VGG: weights `enc{1..7}{a,b}`, `upconv{7..1}`, `iconv{7..1}`, `disp{4..1}`.
 #[derive(Debug, Clone)]
 pub struct DispNet {
-    encoder: Vec<(Conv2d, Conv2d)>,
-    upconv: Vec<ConvTranspose2d>,
-    iconv: Vec<Conv2d>,
-    disp: Vec<Conv2d>,
+    encoder: Vec<EncoderStage>,
+    decoder: DispDecoder,
     in_channels: usize,
     activation: Activation,
 }
@@ -80,62 +89,35 @@ impl DispNet {
             ));
         }
         let ch = |c| scaled_channels(c, cfg.width_mult).max(cfg.min_channels);
-        let mut encoder = Vec::with_capacity(7);
+        let act = cfg.activation;
+        let mut encoder = Vec::with_capacity(ENCODER.len());
+        let mut enc_ch = Vec::with_capacity(ENCODER.len());
         let mut c_in = cfg.in_channels;
-        let mut enc_ch = Vec::with_capacity(7);
         for (i, &(k, c)) in ENCODER.iter().enumerate() {
             let c = ch(c);
-            let a = Conv2d::new(vb.pp(format!("enc{}a", i + 1)), c_in, c, k, 2, true)?;
-            let b = Conv2d::new(vb.pp(format!("enc{}b", i + 1)), c, c, k, 1, true)?;
-            encoder.push((a, b));
+            let a = Conv2dConfig::new(c_in, c, k).stride(2).activation(act);
+            let b = Conv2dConfig::new(c, c, k).activation(act);
+            encoder.push(EncoderStage {
+                a: Conv2d::new(&a, vb.pp(format!("enc{}a", i + 1)))?,
+                b: Conv2d::new(&b, vb.pp(format!("enc{}b", i + 1)))?,
+            });
             enc_ch.push(c);
             c_in = c;
         }
-        let mut upconv = Vec::with_capacity(7);
-        let mut iconv = Vec::with_capacity(7);
-        let mut disp = Vec::with_capacity(4);
-        for (i, &c) in DECODER.iter().enumerate() {
-            let level = 7 - i;
-            let c = ch(c);
-            upconv.push(ConvTranspose2d::new(
-                vb.pp(format!("upconv{level}")),
-                c_in,
-                c,
-                3,
-                2,
-                1,
-                1,
-            )?);
-            // Level L's skip is encoder stage L−1; levels 3..1 also take the coarser disparity.
-            let skip = if level > 1 { enc_ch[level - 2] } else { 0 };
-            let up_disp = usize::from(level <= 3);
-            iconv.push(Conv2d::new(
-                vb.pp(format!("iconv{level}")),
-                c + skip + up_disp,
-                c,
-                3,
-                1,
-                true,
-            )?);
-            if level <= 4 {
-                disp.push(Conv2d::with_bias_init(
-                    vb.pp(format!("disp{level}")),
-                    c,
-                    1,
-                    3,
-                    1,
-                    Some(cfg.disp_bias_init),
-                )?);
-            }
-            c_in = c;
-        }
+        let decoder_cfg = DispDecoderConfig {
+            encoder_channels: enc_ch,
+            channels: DECODER.iter().map(|&c| ch(c)).collect(),
+            upsampling: Upsampling::Deconv,
+            activation: act,
+            heads: DISP_HEADS,
+            disp_scale: DISP_SCALE,
+            disp_bias_init: cfg.disp_bias_init,
+        };
         Ok(DispNet {
             encoder,
-            upconv,
-            iconv,
-            disp,
+            decoder: DispDecoder::new(&decoder_cfg, vb)?,
             in_channels: cfg.in_channels,
-            activation: cfg.activation,
+            activation: act,
         })
     }
 
@@ -158,90 +140,30 @@ impl DispNet {
                 "DispNet input {h}x{w} is too small (at least 2x2)"
             )));
         }
-        self.run(x, h, w, None)
+        self.run(x, &mut ActivityLog::off())
     }
 
-    /// The forward pass; with `activity`, each hidden layer's never-positive channels are
-    /// counted into it on the way.
-    fn run(
-        &self,
-        x: &Tensor,
-        h: usize,
-        w: usize,
-        mut activity: Option<&mut Vec<LayerActivity>>,
-    ) -> Result<DepthOutput> {
-        // The name is built only when counting: `forward` pays nothing for it.
-        let mut record = |name: &dyn Fn() -> String, t: &Tensor| -> Result<()> {
-            if let Some(v) = activity.as_deref_mut() {
-                v.push(LayerActivity::of(name(), t)?);
-            }
-            Ok(())
-        };
-        let mut skips = Vec::with_capacity(7);
+    /// The forward pass, counting each hidden layer's never-positive channels into `log`.
+    fn run(&self, x: &Tensor, log: &mut ActivityLog) -> Result<DepthOutput> {
+        let enc = self.encode(x, log)?;
+        self.decoder.forward(&enc, false, log)
+    }
+
+    /// Every encoder stage's output, finest first.
+    fn encode(&self, x: &Tensor, log: &mut ActivityLog) -> Result<EncoderFeatures> {
+        let (_, _, h, w) = x.dims4()?;
+        let mut features = Vec::with_capacity(self.encoder.len());
         let mut feat = x.clone();
-        for (i, (a, b)) in self.encoder.iter().enumerate() {
-            feat = a.forward_act(&feat, self.activation)?;
-            record(&|| format!("enc{}a", i + 1), &feat)?;
-            feat = b.forward_act(&feat, self.activation)?;
-            record(&|| format!("enc{}b", i + 1), &feat)?;
-            skips.push(feat.clone());
+        for (i, stage) in self.encoder.iter().enumerate() {
+            feat = stage.a.forward(&feat)?;
+            log.record(|| format!("enc{}a", i + 1), &feat)?;
+            feat = stage.b.forward(&feat)?;
+            log.record(|| format!("enc{}b", i + 1), &feat)?;
+            features.push(feat.clone());
         }
-        let mut disparities = Vec::with_capacity(4);
-        let mut coarser: Option<Tensor> = None;
-        let mut heads = self.disp.iter();
-        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
-            let level = 7 - i;
-            let skip = (level > 1).then(|| &skips[level - 2]);
-            let (th, tw) = match skip {
-                Some(s) => (s.dim(2)?, s.dim(3)?),
-                None => (h, w),
-            };
-            let u = ops::crop_to(&up.forward_act(&feat, self.activation)?, th, tw)?;
-            record(&|| format!("upconv{level}"), &u)?;
-            let mut parts = vec![u];
-            if let Some(s) = skip {
-                parts.push(s.clone());
-            }
-            if let Some(d) = &coarser {
-                parts.push(ops::crop_to(&ops::upsample_bilinear2x(d)?, th, tw)?);
-            }
-            feat = icv.forward_act(&Tensor::cat(&parts, 1)?, self.activation)?;
-            record(&|| format!("iconv{level}"), &feat)?;
-            if level <= 4 {
-                let head = heads
-                    .next()
-                    .ok_or_else(|| ModelError::Config("DispNet lost a disparity head".into()))?;
-                let d = disp_activation(&head.forward(&feat)?, DISP_SCALE)?;
-                disparities.push(d.clone());
-                coarser = Some(d);
-            }
-        }
-        disparities.reverse();
-        Ok(DepthOutput { disparities })
-    }
-}
-
-/// How many output channels of one ReLU layer were zero everywhere on a batch.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct LayerActivity {
-    /// Weight name of the layer (`enc1a`, `upconv3`, …).
-    pub layer: String,
-    /// Output channels of the layer.
-    pub channels: usize,
-    /// Channels that were never positive at any pixel of any image (under ReLU: dead).
-    pub dead: usize,
-}
-
-impl LayerActivity {
-    /// Counts the channels of `t [B, C, H, W]` that are ≤ 0 at every pixel of every image.
-    pub fn of(layer: String, t: &Tensor) -> Result<Self> {
-        // max over batch, height and width: a channel is dead when even its maximum is 0.
-        let per_channel = t.transpose(0, 1)?.flatten_from(1)?.max(1)?;
-        let v: Vec<f32> = per_channel.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-        Ok(LayerActivity {
-            layer,
-            channels: v.len(),
-            dead: v.iter().filter(|&&m| m <= 0.0).count(),
+        Ok(EncoderFeatures {
+            features,
+            image_hw: (h, w),
         })
     }
 }
@@ -258,9 +180,8 @@ impl DispNet {
     /// back: what it fed (a disparity head, the next level) stays as it is for the rest of
     /// the run.
     pub fn relu_activity(&self, x: &Tensor) -> Result<Vec<LayerActivity>> {
-        let (_, _, h, w) = x.dims4()?;
         let mut out = Vec::new();
-        self.run(x, h, w, Some(&mut out))?;
+        self.run(x, &mut ActivityLog::counting(&mut out))?;
         Ok(out)
     }
 }

@@ -1,8 +1,11 @@
 //! Conv building blocks over [`crate::ops`]: every convolution of every network goes through
-//! `ops::conv2d` / `ops::conv_transpose2d`.
+//! `ops::conv2d` / `ops::conv_transpose2d`. Each layer is built from a config struct
+//! (`Conv2dConfig::new(c_in, c_out, 3).stride(2)`) and owns its activation, so the networks
+//! of PROTOCOLS.md §4 read as lists of layer shapes.
 
 use candle_core::Tensor;
 use candle_nn::{BatchNorm, Init, ModuleT, VarBuilder};
+use serde::Serialize;
 
 use crate::error::{ModelError, Result};
 use crate::init::xavier_uniform;
@@ -53,88 +56,203 @@ impl Activation {
     }
 }
 
-/// A square 2-D convolution with "same"-style padding `(k − 1)/2`, Xavier-uniform weights
-/// (`weight [Cout,Cin,k,k]`) and an optional zero-initialised bias (`bias [Cout]`).
+impl Activation {
+    /// `act(x)` as a separate op (the convolutions fuse ReLU instead).
+    fn apply(self, x: Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Activation::Relu => x.relu()?,
+            Activation::Elu => x.elu(1.0)?,
+        })
+    }
+}
+
+/// Checks the kernel and stride of a layer config (both at least 1).
+fn check_kernel_stride(layer: &str, kernel: usize, stride: usize) -> Result<()> {
+    if kernel == 0 || stride == 0 {
+        return Err(ModelError::Config(format!(
+            "{layer}: kernel {kernel} and stride {stride} must both be at least 1"
+        )));
+    }
+    Ok(())
+}
+
+/// Shape and init of a [`Conv2d`]: `Conv2dConfig::new(c_in, c_out, 3).stride(2)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Conv2dConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Side of the square kernel.
+    pub kernel: usize,
+    /// Stride in both directions.
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub padding: usize,
+    /// Initial value of the bias `[Cout]`; `None`: the layer has no bias.
+    pub bias_init: Option<f64>,
+    /// Nonlinearity `forward` applies after the convolution; `None`: linear.
+    pub activation: Option<Activation>,
+}
+
+impl Conv2dConfig {
+    /// Stride 1, "same"-style padding `(k − 1)/2`, a zero-initialised bias, no activation.
+    pub fn new(c_in: usize, c_out: usize, kernel: usize) -> Self {
+        Conv2dConfig {
+            c_in,
+            c_out,
+            kernel,
+            stride: 1,
+            padding: kernel.saturating_sub(1) / 2,
+            bias_init: Some(0.0),
+            activation: None,
+        }
+    }
+
+    /// With this stride.
+    pub fn stride(self, stride: usize) -> Self {
+        Conv2dConfig { stride, ..self }
+    }
+
+    /// With this padding.
+    pub fn padding(self, padding: usize) -> Self {
+        Conv2dConfig { padding, ..self }
+    }
+
+    /// Without a bias (the conv feeds a BatchNorm).
+    pub fn no_bias(self) -> Self {
+        Conv2dConfig {
+            bias_init: None,
+            ..self
+        }
+    }
+
+    /// With the bias initialised to `bias` instead of 0.
+    pub fn bias_init(self, bias: f64) -> Self {
+        Conv2dConfig {
+            bias_init: Some(bias),
+            ..self
+        }
+    }
+
+    /// With `activation` applied by `forward`.
+    pub fn activation(self, activation: Activation) -> Self {
+        Conv2dConfig {
+            activation: Some(activation),
+            ..self
+        }
+    }
+}
+
+/// A square 2-D convolution with Xavier-uniform weights (`weight [Cout,Cin,k,k]`), an optional
+/// constant-initialised bias (`bias [Cout]`) and an optional activation.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
     weight: Tensor,
     bias: Option<Tensor>,
-    stride: usize,
-    padding: usize,
+    cfg: Conv2dConfig,
 }
 
 impl Conv2d {
-    /// Creates `vb.weight` (and `vb.bias` when `bias`).
-    pub fn new(
-        vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        bias: bool,
-    ) -> Result<Self> {
-        Self::with_bias_init(vb, c_in, c_out, kernel, stride, bias.then_some(0.0))
-    }
-
-    /// As [`Conv2d::new`], with the bias (when `Some`) initialised to the given constant.
-    pub fn with_bias_init(
-        vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        bias_init: Option<f64>,
-    ) -> Result<Self> {
+    /// Creates `vb.weight` (and `vb.bias` when the config has one).
+    pub fn new(cfg: &Conv2dConfig, vb: VarBuilder) -> Result<Self> {
+        check_kernel_stride("Conv2d", cfg.kernel, cfg.stride)?;
+        let (c_in, c_out, k) = (cfg.c_in, cfg.c_out, cfg.kernel);
         let weight = vb.get_with_hints(
-            (c_out, c_in, kernel, kernel),
+            (c_out, c_in, k, k),
             "weight",
-            xavier_uniform(c_in, c_out, kernel, kernel),
+            xavier_uniform(c_in, c_out, k, k),
         )?;
-        let bias = match bias_init {
+        let bias = match cfg.bias_init {
             Some(b) => Some(vb.get_with_hints(c_out, "bias", Init::Const(b))?),
             None => None,
         };
         Ok(Conv2d {
             weight,
             bias,
-            stride,
-            padding: (kernel - 1) / 2,
+            cfg: *cfg,
         })
     }
 
-    /// Applies the convolution (no activation).
+    /// Applies the convolution then the configured activation (ReLU fused into the kernel).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(ops::conv2d(
-            x,
-            &self.weight,
-            self.bias.as_ref(),
-            self.stride,
-            self.padding,
-        )?)
-    }
-
-    /// Applies the convolution then ReLU, fused.
-    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(ops::conv2d_relu(
-            x,
-            &self.weight,
-            self.bias.as_ref(),
-            self.stride,
-            self.padding,
-        )?)
-    }
-
-    /// Applies the convolution then `act` (ReLU fused, ELU as a separate op).
-    pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        match act {
-            Activation::Relu => self.forward_relu(x),
-            Activation::Elu => Ok(self.forward(x)?.elu(1.0)?),
+        let (bias, stride, padding) = (self.bias.as_ref(), self.cfg.stride, self.cfg.padding);
+        match self.cfg.activation {
+            None => Ok(ops::conv2d(x, &self.weight, bias, stride, padding)?),
+            Some(Activation::Relu) => Ok(ops::conv2d_relu(x, &self.weight, bias, stride, padding)?),
+            Some(act) => act.apply(ops::conv2d(x, &self.weight, bias, stride, padding)?),
         }
     }
 
     /// The weight tensor `[Cout, Cin, k, k]`.
     pub fn weight(&self) -> &Tensor {
         &self.weight
+    }
+
+    /// The configuration the layer was built from.
+    pub fn config(&self) -> &Conv2dConfig {
+        &self.cfg
+    }
+}
+
+/// Shape of a [`ConvTranspose2d`]:
+/// `ConvTranspose2dConfig::new(c_in, c_out, 3).stride(2).padding(1).output_padding(1)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConvTranspose2dConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Side of the square kernel.
+    pub kernel: usize,
+    /// Stride (the upsampling factor).
+    pub stride: usize,
+    /// Rows and columns removed from each border of the full output.
+    pub padding: usize,
+    /// Rows and columns added at the bottom and right of the output.
+    pub output_padding: usize,
+    /// Nonlinearity `forward` applies after the convolution; `None`: linear.
+    pub activation: Option<Activation>,
+}
+
+impl ConvTranspose2dConfig {
+    /// Stride 1, no padding, no output padding, no activation (the bias always exists).
+    pub fn new(c_in: usize, c_out: usize, kernel: usize) -> Self {
+        ConvTranspose2dConfig {
+            c_in,
+            c_out,
+            kernel,
+            stride: 1,
+            padding: 0,
+            output_padding: 0,
+            activation: None,
+        }
+    }
+
+    /// With this stride.
+    pub fn stride(self, stride: usize) -> Self {
+        ConvTranspose2dConfig { stride, ..self }
+    }
+
+    /// With this padding.
+    pub fn padding(self, padding: usize) -> Self {
+        ConvTranspose2dConfig { padding, ..self }
+    }
+
+    /// With this output padding.
+    pub fn output_padding(self, output_padding: usize) -> Self {
+        ConvTranspose2dConfig {
+            output_padding,
+            ..self
+        }
+    }
+
+    /// With `activation` applied by `forward`.
+    pub fn activation(self, activation: Activation) -> Self {
+        ConvTranspose2dConfig {
+            activation: Some(activation),
+            ..self
+        }
     }
 }
 
@@ -143,101 +261,166 @@ impl Conv2d {
 pub struct ConvTranspose2d {
     weight: Tensor,
     bias: Tensor,
-    stride: usize,
-    padding: usize,
-    output_padding: usize,
+    cfg: ConvTranspose2dConfig,
 }
 
 impl ConvTranspose2d {
-    /// Creates `vb.weight` and `vb.bias`.
-    pub fn new(
-        vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        padding: usize,
-        output_padding: usize,
-    ) -> Result<Self> {
+    /// Creates `vb.weight` and `vb.bias` (zero).
+    pub fn new(cfg: &ConvTranspose2dConfig, vb: VarBuilder) -> Result<Self> {
+        check_kernel_stride("ConvTranspose2d", cfg.kernel, cfg.stride)?;
+        let (c_in, c_out, k) = (cfg.c_in, cfg.c_out, cfg.kernel);
         let weight = vb.get_with_hints(
-            (c_in, c_out, kernel, kernel),
+            (c_in, c_out, k, k),
             "weight",
-            xavier_uniform(c_in, c_out, kernel, kernel),
+            xavier_uniform(c_in, c_out, k, k),
         )?;
         let bias = vb.get_with_hints(c_out, "bias", Init::Const(0.0))?;
         Ok(ConvTranspose2d {
             weight,
             bias,
-            stride,
-            padding,
-            output_padding,
+            cfg: *cfg,
         })
     }
 
-    /// Applies the transposed convolution then ReLU, fused.
-    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(ops::conv_transpose2d_relu(
-            x,
-            &self.weight,
-            Some(&self.bias),
-            self.stride,
-            self.padding,
-            self.output_padding,
-        )?)
-    }
-
-    /// Applies the transposed convolution then `act` (ReLU fused, ELU as a separate op).
-    pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        match act {
-            Activation::Relu => self.forward_relu(x),
-            Activation::Elu => Ok(self.forward(x)?.elu(1.0)?),
+    /// Applies the transposed convolution then the configured activation (ReLU fused).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let c = &self.cfg;
+        let (w, b) = (&self.weight, Some(&self.bias));
+        let (s, p, op) = (c.stride, c.padding, c.output_padding);
+        match c.activation {
+            None => Ok(ops::conv_transpose2d(x, w, b, s, p, op)?),
+            Some(Activation::Relu) => Ok(ops::conv_transpose2d_relu(x, w, b, s, p, op)?),
+            Some(act) => act.apply(ops::conv_transpose2d(x, w, b, s, p, op)?),
         }
     }
 
-    /// Applies the transposed convolution (no activation).
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(ops::conv_transpose2d(
-            x,
-            &self.weight,
-            Some(&self.bias),
-            self.stride,
-            self.padding,
-            self.output_padding,
-        )?)
+    /// The configuration the layer was built from.
+    pub fn config(&self) -> &ConvTranspose2dConfig {
+        &self.cfg
     }
 }
 
-/// Conv (no bias) + BatchNorm, optionally followed by ReLU; BN state lives under `vb.bn`.
+/// Shape of a [`ConvBn`]: `ConvBnConfig::new(c_in, c_out, 3).stride(2).activation(Relu)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConvBnConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Side of the square kernel ("same"-style padding `(k − 1)/2`).
+    pub kernel: usize,
+    /// Stride in both directions.
+    pub stride: usize,
+    /// BatchNorm's variance epsilon.
+    pub eps: f64,
+    /// Nonlinearity after the BatchNorm; `None`: linear.
+    pub activation: Option<Activation>,
+}
+
+impl ConvBnConfig {
+    /// Stride 1, eps 1e-5 (PyTorch's default), no activation.
+    pub fn new(c_in: usize, c_out: usize, kernel: usize) -> Self {
+        ConvBnConfig {
+            c_in,
+            c_out,
+            kernel,
+            stride: 1,
+            eps: 1e-5,
+            activation: None,
+        }
+    }
+
+    /// With this stride.
+    pub fn stride(self, stride: usize) -> Self {
+        ConvBnConfig { stride, ..self }
+    }
+
+    /// With `activation` after the BatchNorm.
+    pub fn activation(self, activation: Activation) -> Self {
+        ConvBnConfig {
+            activation: Some(activation),
+            ..self
+        }
+    }
+}
+
+/// Conv (no bias) + BatchNorm, optionally followed by an activation; BN state lives under `vb.bn`.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     conv: Conv2d,
     bn: BatchNorm,
-    relu: bool,
+    activation: Option<Activation>,
 }
 
 impl ConvBn {
     /// Creates `vb.conv.weight` and `vb.bn.{weight,bias,running_mean,running_var}`.
-    pub fn new(
-        vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        relu: bool,
-    ) -> Result<Self> {
-        let conv = Conv2d::new(vb.pp("conv"), c_in, c_out, kernel, stride, false)?;
-        let bn = candle_nn::batch_norm(c_out, 1e-5, vb.pp("bn"))?;
-        Ok(ConvBn { conv, bn, relu })
+    pub fn new(cfg: &ConvBnConfig, vb: VarBuilder) -> Result<Self> {
+        let conv_cfg = Conv2dConfig::new(cfg.c_in, cfg.c_out, cfg.kernel)
+            .stride(cfg.stride)
+            .no_bias();
+        let conv = Conv2d::new(&conv_cfg, vb.pp("conv"))?;
+        let bn = candle_nn::batch_norm(cfg.c_out, cfg.eps, vb.pp("bn"))?;
+        Ok(ConvBn {
+            conv,
+            bn,
+            activation: cfg.activation,
+        })
     }
 
-    /// Conv → BN (batch statistics and running-stat update when `train`) → optional ReLU.
+    /// Conv → BN (batch statistics and running-stat update when `train`) → optional activation.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.bn.forward_t(&self.conv.forward(x)?, train)?;
-        Ok(if self.relu { y.relu()? } else { y })
+        match self.activation {
+            Some(act) => act.apply(y),
+            None => Ok(y),
+        }
     }
 }
 
-/// `scale · sigmoid(x) + 0.01`: the disparity heads of DispNet (10) and ResNet50 (5).
-pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
-    Ok(candle_nn::ops::sigmoid(x)?.affine(scale, 0.01)?)
+/// How many output channels of one ReLU layer were zero everywhere on a batch.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LayerActivity {
+    /// Weight name of the layer (`enc1a`, `upconv3`, …).
+    pub layer: String,
+    /// Output channels of the layer.
+    pub channels: usize,
+    /// Channels that were never positive at any pixel of any image (under ReLU: dead).
+    pub dead: usize,
+}
+
+impl LayerActivity {
+    /// Counts the channels of `t [B, C, H, W]` that are ≤ 0 at every pixel of every image.
+    pub fn of(layer: String, t: &Tensor) -> Result<Self> {
+        // max over batch, height and width: a channel is dead when even its maximum is 0.
+        let per_channel = t.transpose(0, 1)?.flatten_from(1)?.max(1)?;
+        let v: Vec<f32> = per_channel.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        Ok(LayerActivity {
+            layer,
+            channels: v.len(),
+            dead: v.iter().filter(|&&m| m <= 0.0).count(),
+        })
+    }
+}
+
+/// Where a forward pass counts its hidden layers' dead channels: nowhere for a plain forward.
+pub(crate) struct ActivityLog<'a>(Option<&'a mut Vec<LayerActivity>>);
+
+impl<'a> ActivityLog<'a> {
+    /// A log that records nothing (and builds no layer names).
+    pub(crate) fn off() -> Self {
+        ActivityLog(None)
+    }
+
+    /// A log that appends to `out`.
+    pub(crate) fn counting(out: &'a mut Vec<LayerActivity>) -> Self {
+        ActivityLog(Some(out))
+    }
+
+    /// Counts `t`'s dead channels under the name `layer()`; the name is built only when counting.
+    pub(crate) fn record(&mut self, layer: impl FnOnce() -> String, t: &Tensor) -> Result<()> {
+        if let Some(out) = self.0.as_deref_mut() {
+            out.push(LayerActivity::of(layer(), t)?);
+        }
+        Ok(())
+    }
 }

@@ -8,6 +8,7 @@ pub mod fastconv;
 mod directconv;
 
 pub mod depth;
+pub mod disp_decoder;
 pub mod dispnet;
 pub mod error;
 pub mod init;

@@ -5,7 +5,10 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::layers::{check_width_mult, scaled_channels, Activation, Conv2d, ConvTranspose2d};
+use crate::layers::{
+    check_width_mult, scaled_channels, Activation, ActivityLog, Conv2d, Conv2dConfig,
+    ConvTranspose2d, ConvTranspose2dConfig, LayerActivity,
+};
 use crate::ops;
 
 /// Encoder convs: (kernel, channels), all stride 2.
@@ -20,6 +23,8 @@ const ENCODER: [(usize, usize); 7] = [
 ];
 /// Mask decoder deconv channels, `deconv5` (from the 5th conv) down to `deconv1`.
 const MASK_DECODER: [usize; 5] = [256, 128, 64, 32, 16];
+/// Mask heads on the decoder's levels 4 … 1 (scales 1/8 … 1).
+const MASK_HEADS: usize = 4;
 /// The pose head output is scaled by this (SfMLearner), so initial motions are small.
 const POSE_SCALE: f64 = 0.01;
 
@@ -62,8 +67,55 @@ pub struct PoseOutput {
 /// The mask decoder: deconvs `deconv{5..1}` and sigmoid heads `pred{4..1}`.
 #[derive(Debug, Clone)]
 struct MaskDecoder {
-    deconvs: Vec<ConvTranspose2d>,
-    heads: Vec<Conv2d>,
+    /// `(level, deconv, head)`, coarsest level first; heads on the finest [`MASK_HEADS`].
+    levels: Vec<(usize, ConvTranspose2d, Option<Conv2d>)>,
+}
+
+impl MaskDecoder {
+    /// Builds the decoder under `vb` (the `mask` prefix), reading encoder conv 5 (`enc_ch[4]`).
+    fn new(vb: VarBuilder, enc_ch: &[usize], n_src: usize, cfg: &PoseNetConfig) -> Result<Self> {
+        let ch = |c| scaled_channels(c, cfg.width_mult);
+        let mut levels = Vec::with_capacity(MASK_DECODER.len());
+        let mut c_in = enc_ch[MASK_DECODER.len() - 1];
+        for (i, &c) in MASK_DECODER.iter().enumerate() {
+            let level = MASK_DECODER.len() - i;
+            let c = ch(c);
+            let deconv_cfg = ConvTranspose2dConfig::new(c_in, c, 4)
+                .stride(2)
+                .padding(1)
+                .activation(cfg.activation);
+            let deconv = ConvTranspose2d::new(&deconv_cfg, vb.pp(format!("deconv{level}")))?;
+            let head = (level <= MASK_HEADS)
+                .then(|| {
+                    let head_cfg = Conv2dConfig::new(c, n_src, 3);
+                    Conv2d::new(&head_cfg, vb.pp(format!("pred{level}")))
+                })
+                .transpose()?;
+            levels.push((level, deconv, head));
+            c_in = c;
+        }
+        Ok(MaskDecoder { levels })
+    }
+
+    /// Masks in (0, 1), finest first, from the encoder outputs `enc` of a `[B,3,H,W]` snippet.
+    fn forward(&self, enc: &[Tensor], image_hw: (usize, usize)) -> Result<Vec<Tensor>> {
+        let mut masks = Vec::with_capacity(MASK_HEADS);
+        let mut x = enc[self.levels.len() - 1].clone();
+        for (level, deconv, head) in &self.levels {
+            // deconvN lands at encoder level N−1 (the input itself for N = 1).
+            let (th, tw) = if *level > 1 {
+                (enc[level - 2].dim(2)?, enc[level - 2].dim(3)?)
+            } else {
+                image_hw
+            };
+            x = ops::crop_to(&deconv.forward(&x)?, th, tw)?;
+            if let Some(head) = head {
+                masks.push(candle_nn::ops::sigmoid(&head.forward(&x)?)?);
+            }
+        }
+        masks.reverse();
+        Ok(masks)
+    }
 }
 
 /// PoseNet: weights `conv{1..7}`, `pred` (1×1 head) and `mask.deconv{5..1}`, `mask.pred{4..1}`.
@@ -73,7 +125,6 @@ pub struct PoseNet {
     pred: Conv2d,
     mask: Option<MaskDecoder>,
     num_frames: usize,
-    activation: Activation,
 }
 
 impl PoseNet {
@@ -88,62 +139,28 @@ impl PoseNet {
         }
         let n_src = cfg.num_frames - 1;
         let ch = |c| scaled_channels(c, cfg.width_mult);
-        let mut convs = Vec::with_capacity(7);
-        let mut enc_ch = Vec::with_capacity(7);
+        let mut convs = Vec::with_capacity(ENCODER.len());
+        let mut enc_ch = Vec::with_capacity(ENCODER.len());
         let mut c_in = 3 * cfg.num_frames;
         for (i, &(k, c)) in ENCODER.iter().enumerate() {
             let c = ch(c);
-            convs.push(Conv2d::new(
-                vb.pp(format!("conv{}", i + 1)),
-                c_in,
-                c,
-                k,
-                2,
-                true,
-            )?);
+            let conv_cfg = Conv2dConfig::new(c_in, c, k)
+                .stride(2)
+                .activation(cfg.activation);
+            convs.push(Conv2d::new(&conv_cfg, vb.pp(format!("conv{}", i + 1)))?);
             enc_ch.push(c);
             c_in = c;
         }
-        let pred = Conv2d::new(vb.pp("pred"), c_in, 6 * n_src, 1, 1, true)?;
-        let mask = if cfg.mask {
-            let vbm = vb.pp("mask");
-            let mut deconvs = Vec::with_capacity(5);
-            let mut heads = Vec::with_capacity(4);
-            let mut c_in = enc_ch[4];
-            for (i, &c) in MASK_DECODER.iter().enumerate() {
-                let level = 5 - i;
-                let c = ch(c);
-                deconvs.push(ConvTranspose2d::new(
-                    vbm.pp(format!("deconv{level}")),
-                    c_in,
-                    c,
-                    4,
-                    2,
-                    1,
-                    0,
-                )?);
-                if level <= 4 {
-                    heads.push(Conv2d::new(
-                        vbm.pp(format!("pred{level}")),
-                        c,
-                        n_src,
-                        3,
-                        1,
-                        true,
-                    )?);
-                }
-                c_in = c;
-            }
-            Some(MaskDecoder { deconvs, heads })
-        } else {
-            None
-        };
+        let pred = Conv2d::new(&Conv2dConfig::new(c_in, 6 * n_src, 1), vb.pp("pred"))?;
+        let mask = cfg
+            .mask
+            .then(|| MaskDecoder::new(vb.pp("mask"), &enc_ch, n_src, cfg))
+            .transpose()?;
         Ok(PoseNet {
             convs,
             pred,
             mask,
             num_frames: cfg.num_frames,
-            activation: cfg.activation,
         })
     }
 
@@ -166,6 +183,35 @@ impl PoseNet {
         sources: &[Tensor],
         with_mask: bool,
     ) -> Result<PoseOutput> {
+        let (b, h, w) = self.check_inputs(target, sources)?;
+        let mask = match (&self.mask, with_mask) {
+            (Some(dec), true) => Some(dec),
+            (None, true) => {
+                return Err(ModelError::Input(
+                    "masks requested from a PoseNet built without the mask decoder".into(),
+                ))
+            }
+            (_, false) => None,
+        };
+        let enc = self.encode(target, sources, &mut ActivityLog::off())?;
+        let deepest = enc
+            .last()
+            .ok_or_else(|| ModelError::Config("PoseNet has no encoder convs".into()))?;
+        let pose_tgt_to_src = self
+            .pred
+            .forward(deepest)?
+            .mean((2, 3))?
+            .affine(POSE_SCALE, 0.0)?
+            .reshape((b, self.num_frames - 1, 6))?;
+        let masks = mask.map(|dec| dec.forward(&enc, (h, w))).transpose()?;
+        Ok(PoseOutput {
+            pose_tgt_to_src,
+            masks,
+        })
+    }
+
+    /// Checks the snippet's frame count and shapes; returns the target's `(B, H, W)`.
+    fn check_inputs(&self, target: &Tensor, sources: &[Tensor]) -> Result<(usize, usize, usize)> {
         let n_src = self.num_frames - 1;
         if sources.len() != n_src {
             return Err(ModelError::Input(format!(
@@ -194,79 +240,36 @@ impl PoseNet {
                 )));
             }
         }
-        if with_mask && self.mask.is_none() {
-            return Err(ModelError::Input(
-                "masks requested from a PoseNet built without the mask decoder".into(),
-            ));
-        }
-        let mut frames = Vec::with_capacity(self.num_frames);
+        Ok((b, h, w))
+    }
+
+    /// Every encoder conv's output on the stacked snippet (target first), finest first.
+    fn encode(
+        &self,
+        target: &Tensor,
+        sources: &[Tensor],
+        log: &mut ActivityLog,
+    ) -> Result<Vec<Tensor>> {
+        let mut frames = Vec::with_capacity(sources.len() + 1);
         frames.push(target.clone());
         frames.extend(sources.iter().cloned());
         let mut feat = Tensor::cat(&frames, 1)?;
-        let mut enc = Vec::with_capacity(7);
-        for conv in &self.convs {
-            feat = conv.forward_act(&feat, self.activation)?;
+        let mut enc = Vec::with_capacity(self.convs.len());
+        for (i, conv) in self.convs.iter().enumerate() {
+            feat = conv.forward(&feat)?;
+            log.record(|| format!("conv{}", i + 1), &feat)?;
             enc.push(feat.clone());
         }
-        let pose_tgt_to_src = self
-            .pred
-            .forward(&feat)?
-            .mean((2, 3))?
-            .affine(POSE_SCALE, 0.0)?
-            .reshape((b, n_src, 6))?;
-        let masks = match (&self.mask, with_mask) {
-            (Some(dec), true) => {
-                let mut masks = Vec::with_capacity(4);
-                let mut x = enc[4].clone();
-                let mut heads = dec.heads.iter();
-                for (i, deconv) in dec.deconvs.iter().enumerate() {
-                    let level = 5 - i;
-                    // deconvN lands at encoder level N−1 (the input itself for N = 1).
-                    let (th, tw) = if level > 1 {
-                        (enc[level - 2].dim(2)?, enc[level - 2].dim(3)?)
-                    } else {
-                        (h, w)
-                    };
-                    x = ops::crop_to(&deconv.forward_act(&x, self.activation)?, th, tw)?;
-                    if level <= 4 {
-                        let head = heads
-                            .next()
-                            .ok_or_else(|| ModelError::Config("PoseNet lost a mask head".into()))?;
-                        masks.push(candle_nn::ops::sigmoid(&head.forward(&x)?)?);
-                    }
-                }
-                masks.reverse();
-                Some(masks)
-            }
-            _ => None,
-        };
-        Ok(PoseOutput {
-            pose_tgt_to_src,
-            masks,
-        })
+        Ok(enc)
     }
 }
 
 impl PoseNet {
     /// Runs the encoder on `target` and `sources` and counts, per conv, the channels that were
     /// never positive (dead under ReLU), as [`crate::dispnet::DispNet::relu_activity`] does.
-    pub fn relu_activity(
-        &self,
-        target: &Tensor,
-        sources: &[Tensor],
-    ) -> Result<Vec<crate::dispnet::LayerActivity>> {
-        let mut frames = Vec::with_capacity(sources.len() + 1);
-        frames.push(target.clone());
-        frames.extend(sources.iter().cloned());
-        let mut feat = Tensor::cat(&frames, 1)?;
+    pub fn relu_activity(&self, target: &Tensor, sources: &[Tensor]) -> Result<Vec<LayerActivity>> {
         let mut out = Vec::with_capacity(self.convs.len());
-        for (i, conv) in self.convs.iter().enumerate() {
-            feat = conv.forward_act(&feat, self.activation)?;
-            out.push(crate::dispnet::LayerActivity::of(
-                format!("conv{}", i + 1),
-                &feat,
-            )?);
-        }
+        self.encode(target, sources, &mut ActivityLog::counting(&mut out))?;
         Ok(out)
     }
 }

@@ -1,15 +1,19 @@
 //! ResNet50 depth network (GeoNet variant), PROTOCOLS.md §4.
 //!
 //! GeoNet's quirks are kept: the stride-2 bottleneck is the LAST unit of each block and every
-//! unit has a 1×1 projection shortcut. Convs feeding a BatchNorm have no bias.
+//! unit has a 1×1 projection shortcut. Convs feeding a BatchNorm have no bias. The decoder is
+//! the shared [`crate::disp_decoder`] (nearest upsampling, conv + BatchNorm).
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthOutput;
+use crate::disp_decoder::{DispDecoder, DispDecoderConfig, EncoderFeatures, Upsampling};
 use crate::error::{ModelError, Result};
-use crate::layers::{check_width_mult, disp_activation, scaled_channels, Conv2d, ConvBn};
+use crate::layers::{
+    check_width_mult, scaled_channels, Activation, ActivityLog, ConvBn, ConvBnConfig,
+};
 use crate::ops;
 
 /// (bottleneck width, units) of the four blocks; each unit outputs 4× its width.
@@ -18,6 +22,8 @@ const BLOCKS: [(usize, usize); 4] = [(64, 3), (128, 4), (256, 6), (512, 3)];
 const DECODER: [usize; 6] = [512, 256, 128, 64, 32, 16];
 /// `disp = DISP_SCALE · sigmoid + 0.01`.
 const DISP_SCALE: f64 = 5.0;
+/// Disparity heads on levels 4 … 1 (scales 1/8 … 1).
+const DISP_HEADS: usize = 4;
 
 /// Size of a ResNet50 depth network.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -59,11 +65,18 @@ struct Bottleneck {
 
 impl Bottleneck {
     fn new(vb: VarBuilder, c_in: usize, width: usize, stride: usize) -> Result<Self> {
+        let relu = Activation::Relu;
+        let conv1 = ConvBnConfig::new(c_in, width, 1).activation(relu);
+        let conv2 = ConvBnConfig::new(width, width, 3)
+            .stride(stride)
+            .activation(relu);
+        let conv3 = ConvBnConfig::new(width, 4 * width, 1);
+        let shortcut = ConvBnConfig::new(c_in, 4 * width, 1).stride(stride);
         Ok(Bottleneck {
-            conv1: ConvBn::new(vb.pp("conv1"), c_in, width, 1, 1, true)?,
-            conv2: ConvBn::new(vb.pp("conv2"), width, width, 3, stride, true)?,
-            conv3: ConvBn::new(vb.pp("conv3"), width, 4 * width, 1, 1, false)?,
-            shortcut: ConvBn::new(vb.pp("shortcut"), c_in, 4 * width, 1, stride, false)?,
+            conv1: ConvBn::new(&conv1, vb.pp("conv1"))?,
+            conv2: ConvBn::new(&conv2, vb.pp("conv2"))?,
+            conv3: ConvBn::new(&conv3, vb.pp("conv3"))?,
+            shortcut: ConvBn::new(&shortcut, vb.pp("shortcut"))?,
         })
     }
 
@@ -81,9 +94,7 @@ impl Bottleneck {
 pub struct ResNet50Depth {
     conv1: ConvBn,
     blocks: Vec<Vec<Bottleneck>>,
-    upconv: Vec<ConvBn>,
-    iconv: Vec<ConvBn>,
-    disp: Vec<Conv2d>,
+    decoder: DispDecoder,
     in_channels: usize,
 }
 
@@ -98,7 +109,10 @@ impl ResNet50Depth {
         }
         let ch = |c| scaled_channels(c, cfg.width_mult).max(cfg.min_channels);
         let c1 = ch(64);
-        let conv1 = ConvBn::new(vb.pp("conv1"), cfg.in_channels, c1, 7, 2, true)?;
+        let conv1_cfg = ConvBnConfig::new(cfg.in_channels, c1, 7)
+            .stride(2)
+            .activation(Activation::Relu);
+        let conv1 = ConvBn::new(&conv1_cfg, vb.pp("conv1"))?;
         // Skip channels: conv1, pool1, then each block's output.
         let mut skip_ch = vec![c1, c1];
         let mut blocks = Vec::with_capacity(4);
@@ -118,48 +132,19 @@ impl ResNet50Depth {
             skip_ch.push(c_in);
         }
         // skip_ch = [conv1, pool1, conv2, conv3, conv4, conv5]; level L's skip is skip_ch[L−2].
-        let mut upconv = Vec::with_capacity(6);
-        let mut iconv = Vec::with_capacity(6);
-        let mut disp = Vec::with_capacity(4);
-        for (i, &c) in DECODER.iter().enumerate() {
-            let level = 6 - i;
-            let c = ch(c);
-            upconv.push(ConvBn::new(
-                vb.pp(format!("upconv{level}")),
-                c_in,
-                c,
-                3,
-                1,
-                true,
-            )?);
-            let skip = if level > 1 { skip_ch[level - 2] } else { 0 };
-            let up_disp = usize::from(level <= 3);
-            iconv.push(ConvBn::new(
-                vb.pp(format!("iconv{level}")),
-                c + skip + up_disp,
-                c,
-                3,
-                1,
-                true,
-            )?);
-            if level <= 4 {
-                disp.push(Conv2d::with_bias_init(
-                    vb.pp(format!("disp{level}")),
-                    c,
-                    1,
-                    3,
-                    1,
-                    Some(cfg.disp_bias_init),
-                )?);
-            }
-            c_in = c;
-        }
+        let decoder_cfg = DispDecoderConfig {
+            encoder_channels: skip_ch,
+            channels: DECODER.iter().map(|&c| ch(c)).collect(),
+            upsampling: Upsampling::NearestConvBn,
+            activation: Activation::Relu,
+            heads: DISP_HEADS,
+            disp_scale: DISP_SCALE,
+            disp_bias_init: cfg.disp_bias_init,
+        };
         Ok(ResNet50Depth {
             conv1,
             blocks,
-            upconv,
-            iconv,
-            disp,
+            decoder: DispDecoder::new(&decoder_cfg, vb)?,
             in_channels: cfg.in_channels,
         })
     }
@@ -179,46 +164,23 @@ impl ResNet50Depth {
                 self.in_channels
             )));
         }
+        let enc = self.encode(x, (h, w), train)?;
+        self.decoder.forward(&enc, train, &mut ActivityLog::off())
+    }
+
+    /// conv1, pool1 and each block's output, finest first.
+    fn encode(&self, x: &Tensor, image_hw: (usize, usize), train: bool) -> Result<EncoderFeatures> {
         let conv1 = self.conv1.forward(x, train)?;
         let pool1 = ops::max_pool2d(&conv1, 3, 2, 1)?;
-        let mut skips = vec![conv1, pool1.clone()];
+        let mut features = vec![conv1, pool1.clone()];
         let mut feat = pool1;
         for block in &self.blocks {
             for unit in block {
                 feat = unit.forward(&feat, train)?;
             }
-            skips.push(feat.clone());
+            features.push(feat.clone());
         }
-        let mut disparities = Vec::with_capacity(4);
-        let mut coarser: Option<Tensor> = None;
-        let mut heads = self.disp.iter();
-        for (i, (up, icv)) in self.upconv.iter().zip(&self.iconv).enumerate() {
-            let level = 6 - i;
-            let skip = (level > 1).then(|| &skips[level - 2]);
-            let (th, tw) = match skip {
-                Some(s) => (s.dim(2)?, s.dim(3)?),
-                None => (h, w),
-            };
-            let u = up.forward(&ops::upsample_nearest2x(&feat)?, train)?;
-            let mut parts = vec![ops::crop_to(&u, th, tw)?];
-            if let Some(s) = skip {
-                parts.push(s.clone());
-            }
-            if let Some(d) = &coarser {
-                parts.push(ops::crop_to(&ops::upsample_nearest2x(d)?, th, tw)?);
-            }
-            feat = icv.forward(&Tensor::cat(&parts, 1)?, train)?;
-            if level <= 4 {
-                let head = heads
-                    .next()
-                    .ok_or_else(|| ModelError::Config("ResNet50 lost a disparity head".into()))?;
-                let d = disp_activation(&head.forward(&feat)?, DISP_SCALE)?;
-                disparities.push(d.clone());
-                coarser = Some(d);
-            }
-        }
-        disparities.reverse();
-        Ok(DepthOutput { disparities })
+        Ok(EncoderFeatures { features, image_hw })
     }
 }
 

@@ -1,0 +1,252 @@
+//! The multi-scale disparity decoder shared by both depth encoders (PROTOCOLS.md §4).
+//!
+//! Level `L` (n … 1, coarsest first) doubles the resolution of the coarser features, crops them
+//! to encoder feature `L − 2` (the input image for level 1), concatenates that skip and, below
+//! the coarsest head, the upsampled coarser disparity, and fuses them with a 3×3 conv; the
+//! finest `heads` levels end in a `scale · sigmoid + 0.01` disparity head. Weights are
+//! `upconv{L}`, `iconv{L}` and `disp{L}` directly under the decoder's `VarBuilder`.
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+
+use crate::depth::DepthOutput;
+use crate::error::{ModelError, Result};
+use crate::layers::{
+    Activation, ActivityLog, Conv2d, Conv2dConfig, ConvBn, ConvBnConfig, ConvTranspose2d,
+    ConvTranspose2dConfig,
+};
+use crate::ops;
+
+/// How a level doubles the resolution of its input (and of the coarser disparity).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Upsampling {
+    /// DispNet-VGG: a 3×3 stride-2 transposed conv (padding 1, output padding 1) with bias,
+    /// biased `iconv`s, and the coarser disparity upsampled bilinearly.
+    Deconv,
+    /// GeoNet's ResNet50: nearest-neighbour 2× then a 3×3 conv + BatchNorm, `iconv`s with
+    /// BatchNorm, and the coarser disparity upsampled nearest-neighbour.
+    NearestConvBn,
+}
+
+/// Shape of a [`DispDecoder`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct DispDecoderConfig {
+    /// Channels of the encoder features the decoder reads, finest first; the last one is the
+    /// decoder's input and level `L ≥ 2` takes feature `L − 2` as its skip.
+    pub encoder_channels: Vec<usize>,
+    /// Output channels of levels n … 1 (coarsest first); as many levels as encoder features.
+    pub channels: Vec<usize>,
+    /// The upsampling and normalisation of every level.
+    pub upsampling: Upsampling,
+    /// Nonlinearity after every hidden conv and deconv.
+    pub activation: Activation,
+    /// How many of the finest levels end in a disparity head (4: scales 1 … 1/8).
+    pub heads: usize,
+    /// `disp = disp_scale · sigmoid + 0.01`.
+    pub disp_scale: f64,
+    /// Initial bias of the disparity heads.
+    pub disp_bias_init: f64,
+}
+
+/// What an encoder hands the decoder.
+#[derive(Debug, Clone)]
+pub struct EncoderFeatures {
+    /// Feature maps, finest first; the last is the deepest.
+    pub features: Vec<Tensor>,
+    /// Height and width of the input image (the size of the finest level's output).
+    pub image_hw: (usize, usize),
+}
+
+/// The layer of a level that doubles the resolution.
+#[derive(Debug, Clone)]
+enum Upconv {
+    Deconv(ConvTranspose2d),
+    NearestConvBn(ConvBn),
+}
+
+/// The conv of a level that fuses the upsampled features, the skip and the disparity.
+#[derive(Debug, Clone)]
+enum Iconv {
+    Conv(Conv2d),
+    ConvBn(ConvBn),
+}
+
+/// One decoder level.
+#[derive(Debug, Clone)]
+struct Level {
+    /// The level number `L` of its weight names.
+    number: usize,
+    upconv: Upconv,
+    iconv: Iconv,
+    head: Option<Conv2d>,
+}
+
+/// The disparity decoder: levels n … 1, disparity heads on the finest `heads`.
+#[derive(Debug, Clone)]
+pub struct DispDecoder {
+    levels: Vec<Level>,
+    upsampling: Upsampling,
+    disp_scale: f64,
+}
+
+impl DispDecoder {
+    /// Builds `upconv{L}`, `iconv{L}` and `disp{L}` under `vb`.
+    pub fn new(cfg: &DispDecoderConfig, vb: VarBuilder) -> Result<Self> {
+        let n = cfg.channels.len();
+        if n == 0 || cfg.encoder_channels.len() != n || cfg.heads > n {
+            return Err(ModelError::Config(format!(
+                "disparity decoder: {n} levels, {} encoder features and {} heads do not fit \
+                 (one feature per level, at most one head per level)",
+                cfg.encoder_channels.len(),
+                cfg.heads
+            )));
+        }
+        let mut levels = Vec::with_capacity(n);
+        let mut c_in = cfg.encoder_channels[n - 1];
+        for (i, &c) in cfg.channels.iter().enumerate() {
+            let number = n - i;
+            levels.push(Level::new(cfg, number, c_in, c, &vb)?);
+            c_in = c;
+        }
+        Ok(DispDecoder {
+            levels,
+            upsampling: cfg.upsampling,
+            disp_scale: cfg.disp_scale,
+        })
+    }
+
+    /// Disparities at scales 1, 1/2, … (finest first), one per head, each
+    /// `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`; `train` matters only for BatchNorm. Hidden layer outputs are
+    /// counted into `log` on the way.
+    pub(crate) fn forward(
+        &self,
+        enc: &EncoderFeatures,
+        train: bool,
+        log: &mut ActivityLog,
+    ) -> Result<DepthOutput> {
+        let skips = &enc.features;
+        let mut feat = skips
+            .last()
+            .ok_or_else(|| ModelError::Input("disparity decoder: no encoder features".into()))?
+            .clone();
+        let mut disparities = Vec::new();
+        let mut coarser: Option<Tensor> = None;
+        for level in &self.levels {
+            let skip = (level.number > 1).then(|| &skips[level.number - 2]);
+            let (th, tw) = match skip {
+                Some(s) => (s.dim(2)?, s.dim(3)?),
+                None => enc.image_hw,
+            };
+            let up = ops::crop_to(&level.upconv.forward(&feat, train)?, th, tw)?;
+            log.record(|| format!("upconv{}", level.number), &up)?;
+            let mut parts = vec![up];
+            if let Some(s) = skip {
+                parts.push(s.clone());
+            }
+            if let Some(d) = &coarser {
+                parts.push(ops::crop_to(&self.upsample_disp(d)?, th, tw)?);
+            }
+            feat = level.iconv.forward(&Tensor::cat(&parts, 1)?, train)?;
+            log.record(|| format!("iconv{}", level.number), &feat)?;
+            if let Some(head) = &level.head {
+                let d = disp_activation(&head.forward(&feat)?, self.disp_scale)?;
+                disparities.push(d.clone());
+                coarser = Some(d);
+            }
+        }
+        disparities.reverse();
+        Ok(DepthOutput { disparities })
+    }
+
+    /// The coarser disparity at twice its resolution, upsampled as the features are.
+    fn upsample_disp(&self, d: &Tensor) -> Result<Tensor> {
+        Ok(match self.upsampling {
+            Upsampling::Deconv => ops::upsample_bilinear2x(d)?,
+            Upsampling::NearestConvBn => ops::upsample_nearest2x(d)?,
+        })
+    }
+}
+
+impl Level {
+    /// Level `number` from `c_in` to `c` channels.
+    fn new(
+        cfg: &DispDecoderConfig,
+        number: usize,
+        c_in: usize,
+        c: usize,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
+        let act = cfg.activation;
+        let skip = if number > 1 {
+            cfg.encoder_channels[number - 2]
+        } else {
+            0
+        };
+        // Every head but the coarsest passes its disparity on to the next finer level.
+        let up_disp = usize::from(number < cfg.heads);
+        let c_cat = c + skip + up_disp;
+        let (up_vb, icv_vb) = (
+            vb.pp(format!("upconv{number}")),
+            vb.pp(format!("iconv{number}")),
+        );
+        let (upconv, iconv) = match cfg.upsampling {
+            Upsampling::Deconv => {
+                let up = ConvTranspose2dConfig::new(c_in, c, 3)
+                    .stride(2)
+                    .padding(1)
+                    .output_padding(1)
+                    .activation(act);
+                let icv = Conv2dConfig::new(c_cat, c, 3).activation(act);
+                (
+                    Upconv::Deconv(ConvTranspose2d::new(&up, up_vb)?),
+                    Iconv::Conv(Conv2d::new(&icv, icv_vb)?),
+                )
+            }
+            Upsampling::NearestConvBn => {
+                let up = ConvBnConfig::new(c_in, c, 3).activation(act);
+                let icv = ConvBnConfig::new(c_cat, c, 3).activation(act);
+                (
+                    Upconv::NearestConvBn(ConvBn::new(&up, up_vb)?),
+                    Iconv::ConvBn(ConvBn::new(&icv, icv_vb)?),
+                )
+            }
+        };
+        let head = (number <= cfg.heads)
+            .then(|| {
+                let cfg_head = Conv2dConfig::new(c, 1, 3).bias_init(cfg.disp_bias_init);
+                Conv2d::new(&cfg_head, vb.pp(format!("disp{number}")))
+            })
+            .transpose()?;
+        Ok(Level {
+            number,
+            upconv,
+            iconv,
+            head,
+        })
+    }
+}
+
+impl Upconv {
+    /// The input at twice its resolution with this level's channels (before cropping).
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            Upconv::Deconv(deconv) => deconv.forward(x),
+            Upconv::NearestConvBn(conv) => conv.forward(&ops::upsample_nearest2x(x)?, train),
+        }
+    }
+}
+
+impl Iconv {
+    /// The fused features of the level.
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            Iconv::Conv(conv) => conv.forward(x),
+            Iconv::ConvBn(conv) => conv.forward(x, train),
+        }
+    }
+}
+
+/// `scale · sigmoid(x) + 0.01`: the disparity heads of DispNet (10) and ResNet50 (5).
+pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
+    Ok(candle_nn::ops::sigmoid(x)?.affine(scale, 0.01)?)
+}
