@@ -13,7 +13,7 @@ use crate::checkpoint::{load_checkpoint, write_atomic};
 use crate::config::TrainConfig;
 use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
-use crate::trainer::{Result, TrainError, TrainState, Trainer};
+use crate::trainer::{Result, StepOutcome, TrainError, TrainState, Trainer};
 use crate::validation::{
     check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
     validate, ValidationResult,
@@ -90,66 +90,18 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
     let root = &opts.run_dir;
     // Everything that can fail on user input (config, data, model) is checked before the run
     // directory is created, so a failed start leaves nothing behind.
-    let (mut trainer, next_batch, resume_step) = match &opts.start {
-        RunStart::New(config) => {
-            let config = (**config).clone();
-            config.validate()?;
-            (Trainer::new(config, opts.device.clone())?, 0, None)
-        }
-        RunStart::Resume { steps } => {
-            let mut ck = load_checkpoint::<TrainState>(root)?;
-            if let Some(s) = steps {
-                if *s < ck.state.step {
-                    return Err(TrainError::Resume {
-                        path: root.clone(),
-                        msg: format!(
-                            "--steps {s} is below the checkpoint's step {}",
-                            ck.state.step
-                        ),
-                    });
-                }
-                ck.state.config.steps = *s;
-            }
-            let trainer = Trainer::from_checkpoint(&ck, opts.device.clone())?;
-            (trainer, ck.state.next_batch, Some(ck.state.step))
-        }
-    };
-    let cfg = trainer.config().clone();
-    let data_root = cfg.data_root.clone().ok_or_else(|| TrainError::Resume {
-        path: root.clone(),
-        msg: "the configuration has no data_root".into(),
-    })?;
-    let dataset = SnippetDataset::from_odometry(
-        &data_root,
-        &cfg.train_sequences,
-        cfg.loader.num_frames,
-        &cfg.static_removal.to_loader(),
-    )?;
-    let mut loader = Loader::new(
-        Arc::new(dataset),
-        cfg.loader.clone(),
-        cfg.seed,
+    let Start {
+        mut trainer,
         next_batch,
-        opts.device.clone(),
-    )?;
-    if cfg.validate_every > 0 {
-        check_validation_data(&data_root, &cfg)?;
-    }
-    let mut run = match resume_step {
-        None => RunDir::create(root, &cfg.to_json())?,
-        Some(step) => {
-            write_atomic(&root.join(CONFIG_FILE), cfg.to_json().as_bytes())?;
-            RunDir::reopen(root, step)?
-        }
-    };
+        resume_step,
+    } = start_trainer(&opts)?;
+    let cfg = trainer.config().clone();
+    let (data_root, mut loader) = open_data(&cfg, root, next_batch, &opts.device)?;
+    let mut run = open_run_dir(root, &cfg, resume_step)?;
 
     let start_step = trainer.step();
     let pb = progress_bar(opts.progress, start_step, cfg.steps);
-    let mut first_loss = None;
-    let mut last_loss = None;
-    let mut recent: Vec<f64> = Vec::new();
-    let mut skipped = 0u64;
-    let mut step_time_total = 0.0;
+    let mut totals = LoopTotals::default();
     let mut validation = None;
     let mut checkpoint_dir = None;
     while trainer.step() < cfg.steps {
@@ -166,7 +118,6 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
                 return Err(e);
             }
         };
-        step_time_total += step_time;
         let step = trainer.step();
         run.log_metrics(&MetricsRow {
             step,
@@ -176,19 +127,12 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
             data_wait_s: data_wait,
             skipped: outcome.skipped,
         })?;
+        totals.record(&outcome, step_time);
         if outcome.skipped {
-            skipped += 1;
             pb.println(format!(
                 "step {step}: non-finite loss or gradient, update skipped ({} in a row)",
                 trainer.nan_streak()
             ));
-        } else {
-            first_loss.get_or_insert(outcome.loss);
-            last_loss = Some(outcome.loss);
-            recent.push(outcome.loss.total);
-            if recent.len() > 10 {
-                recent.remove(0);
-            }
         }
         pb.set_message(format!("loss {:.4}", outcome.loss.total));
         pb.set_position(step);
@@ -197,27 +141,13 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
             checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
         }
         if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
-            let v = validate(&trainer, &data_root)?;
-            run.log_validation(&v.csv_line(step))?;
-            pb.println(format!(
-                "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
-                v.sequence,
-                v.method.name(),
-                v.ate.count(),
-                v.ate.len,
-                v.ate.mean.unwrap_or(f64::NAN),
-                v.ate.std.unwrap_or(f64::NAN)
-            ));
-            validation = Some(v);
-            // On stderr even with --quiet: these are failures of the run, not progress.
-            if collapse_check_due(step) {
-                if let Some(w) = disparity_collapse_warning(&trainer, &batch.target)? {
-                    pb.suspend(|| eprintln!("step {step}: {w}"));
-                }
-            }
-            if let Some(w) = dead_decoder_warning(&trainer, &batch.target)? {
-                pb.suspend(|| eprintln!("step {step}: {w}"));
-            }
+            let probe = Probe {
+                trainer: &trainer,
+                data_root: &data_root,
+                pb: &pb,
+                step,
+            };
+            validation = Some(probe.validate(&mut run, &batch.target)?);
         }
     }
     pb.finish_and_clear();
@@ -226,25 +156,191 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         Some(d) => d,
         None => load_checkpoint::<TrainState>(root)?.dir,
     };
-    let ran = trainer.step() - start_step;
     Ok(RunSummary {
         run_dir: root.clone(),
         checkpoint,
         start_step,
         end_step: trainer.step(),
-        first_loss,
-        last_loss,
-        last_mean_total: (!recent.is_empty())
-            .then(|| recent.iter().sum::<f64>() / recent.len() as f64),
-        skipped,
-        mean_step_s: if ran > 0 {
-            step_time_total / ran as f64
-        } else {
-            0.0
-        },
+        first_loss: totals.first_loss,
+        last_loss: totals.last_loss,
+        last_mean_total: totals.last_mean_total(),
+        skipped: totals.skipped,
+        mean_step_s: totals.mean_step_s(),
         data_wait_s: loader.wait_seconds(),
         validation,
     })
+}
+
+/// The trainer a run starts with and where its data stream resumes.
+struct Start {
+    /// A fresh trainer, or one restored from the run's checkpoint.
+    trainer: Trainer,
+    /// Loader index of the run's next batch.
+    next_batch: u64,
+    /// The checkpoint's step when resuming.
+    resume_step: Option<u64>,
+}
+
+/// Validates a new run's config, or restores a resumed run's checkpoint (with its new step
+/// count); touches nothing on disk.
+fn start_trainer(opts: &RunOptions) -> Result<Start> {
+    let root = &opts.run_dir;
+    Ok(match &opts.start {
+        RunStart::New(config) => {
+            let config = (**config).clone();
+            config.validate()?;
+            Start {
+                trainer: Trainer::new(config, opts.device.clone())?,
+                next_batch: 0,
+                resume_step: None,
+            }
+        }
+        RunStart::Resume { steps } => {
+            let mut ck = load_checkpoint::<TrainState>(root)?;
+            if let Some(s) = steps {
+                if *s < ck.state.step {
+                    return Err(TrainError::Resume {
+                        path: root.clone(),
+                        msg: format!(
+                            "--steps {s} is below the checkpoint's step {}",
+                            ck.state.step
+                        ),
+                    });
+                }
+                ck.state.config.steps = *s;
+            }
+            Start {
+                trainer: Trainer::from_checkpoint(&ck, opts.device.clone())?,
+                next_batch: ck.state.next_batch,
+                resume_step: Some(ck.state.step),
+            }
+        }
+    })
+}
+
+/// The run's odometry root and its loader positioned at `next_batch`; checks the validation
+/// sequence up front when the run validates.
+fn open_data(
+    cfg: &TrainConfig,
+    root: &Path,
+    next_batch: u64,
+    device: &Device,
+) -> Result<(PathBuf, Loader)> {
+    let data_root = cfg.data_root.clone().ok_or_else(|| TrainError::Resume {
+        path: root.to_path_buf(),
+        msg: "the configuration has no data_root".into(),
+    })?;
+    let dataset = SnippetDataset::from_odometry(
+        &data_root,
+        &cfg.train_sequences,
+        cfg.loader.num_frames,
+        &cfg.static_removal.to_loader(),
+    )?;
+    let loader = Loader::new(
+        Arc::new(dataset),
+        cfg.loader.clone(),
+        cfg.seed,
+        next_batch,
+        device.clone(),
+    )?;
+    if cfg.validate_every > 0 {
+        check_validation_data(&data_root, cfg)?;
+    }
+    Ok((data_root, loader))
+}
+
+/// Creates the run directory of a new run, or reopens a resumed one at its checkpoint's step
+/// (rewriting `config.json`, whose step count may have changed).
+fn open_run_dir(root: &Path, cfg: &TrainConfig, resume_step: Option<u64>) -> Result<RunDir> {
+    Ok(match resume_step {
+        None => RunDir::create(root, &cfg.to_json())?,
+        Some(step) => {
+            write_atomic(&root.join(CONFIG_FILE), cfg.to_json().as_bytes())?;
+            RunDir::reopen(root, step)?
+        }
+    })
+}
+
+/// The losses and timings of the steps this invocation ran.
+#[derive(Debug, Default)]
+struct LoopTotals {
+    first_loss: Option<LossValues>,
+    last_loss: Option<LossValues>,
+    /// The last (at most 10) finite totals.
+    recent: Vec<f64>,
+    skipped: u64,
+    steps: u64,
+    step_time_total: f64,
+}
+
+impl LoopTotals {
+    /// Adds one step that took `step_time` seconds.
+    fn record(&mut self, outcome: &StepOutcome, step_time: f64) {
+        self.steps += 1;
+        self.step_time_total += step_time;
+        if outcome.skipped {
+            self.skipped += 1;
+            return;
+        }
+        self.first_loss.get_or_insert(outcome.loss);
+        self.last_loss = Some(outcome.loss);
+        self.recent.push(outcome.loss.total);
+        if self.recent.len() > 10 {
+            self.recent.remove(0);
+        }
+    }
+
+    /// Mean of the recent finite totals (a less noisy "final loss").
+    fn last_mean_total(&self) -> Option<f64> {
+        let recent = &self.recent;
+        (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64)
+    }
+
+    /// Mean seconds per step, 0 when no step ran.
+    fn mean_step_s(&self) -> f64 {
+        if self.steps > 0 {
+            self.step_time_total / self.steps as f64
+        } else {
+            0.0
+        }
+    }
+}
+
+/// A periodic validation: what it reads and where it reports.
+struct Probe<'a> {
+    trainer: &'a Trainer,
+    data_root: &'a Path,
+    pb: &'a ProgressBar,
+    step: u64,
+}
+
+impl Probe<'_> {
+    /// Validates, logs the result to `validation.csv` and the progress bar, and warns on stderr
+    /// about a collapsed disparity or a dead decoder seen on the step's `target` batch.
+    fn validate(&self, run: &mut RunDir, target: &candle_core::Tensor) -> Result<ValidationResult> {
+        let (step, pb) = (self.step, self.pb);
+        let v = validate(self.trainer, self.data_root)?;
+        run.log_validation(&v.csv_line(step))?;
+        pb.println(format!(
+            "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
+            v.sequence,
+            v.method.name(),
+            v.ate.count(),
+            v.ate.len,
+            v.ate.mean.unwrap_or(f64::NAN),
+            v.ate.std.unwrap_or(f64::NAN)
+        ));
+        // On stderr even with --quiet: these are failures of the run, not progress.
+        if collapse_check_due(step) {
+            if let Some(w) = disparity_collapse_warning(self.trainer, target)? {
+                pb.suspend(|| eprintln!("step {step}: {w}"));
+            }
+        }
+        if let Some(w) = dead_decoder_warning(self.trainer, target)? {
+            pb.suspend(|| eprintln!("step {step}: {w}"));
+        }
+        Ok(v)
+    }
 }
 
 /// Resolves a `--data` folder: a synthetic world (holding `synth.json`) trains on its

@@ -403,143 +403,20 @@ impl World {
     /// Populates the roadside of `path` between arc lengths `s_from` and `s_to`.
     pub(crate) fn generate(rng: &mut Pcg32, path: &Path, s_from: f64, s_to: f64) -> World {
         let road = RoadMap::new(path, 0.5);
-        let mut prims = Vec::new();
-        // Buildings and walls on both sides.
+        let mut scene = Roadside {
+            path,
+            road: &road,
+            prims: Vec::new(),
+        };
+        // The draw order is the world: each step consumes `rng` in a fixed sequence.
         for side in [1.0f64, -1.0] {
-            let mut s = s_from;
-            while s < s_to {
-                if rng.uniform() < 0.2 {
-                    let len = rng.range(15.0, 45.0);
-                    if rng.uniform() < 0.6 {
-                        let lat = side * rng.range(8.8, 10.0);
-                        let height = rng.range(0.8, 2.4);
-                        let wall_seed = rng.next_u32();
-                        let mut a = s;
-                        while a < s + len {
-                            let piece = (s + len - a).min(8.0);
-                            let b = place_box(
-                                path,
-                                a + 0.5 * piece,
-                                lat,
-                                0.5 * piece + 0.05,
-                                0.15,
-                                0.0,
-                                height,
-                            );
-                            if clear_of(&road, &b, CLEAR_BUILDINGS) {
-                                prims.push(Prim {
-                                    shape: Shape::Box(b),
-                                    material: Material::Wall { seed: wall_seed },
-                                });
-                            }
-                            a += piece;
-                        }
-                    }
-                    s += len;
-                    continue;
-                }
-                let len = rng.range(8.0, 28.0);
-                let depth = rng.range(8.0, 14.0);
-                let height = rng.range(5.0, 20.0);
-                let front = if side > 0.0 { 8.7 } else { 7.7 } + rng.range(0.0, 7.0);
-                let lat = side * (front + 0.5 * depth);
-                let facade = Facade {
-                    style: match rng.below(3) {
-                        0 => FacadeStyle::Brick,
-                        1 => FacadeStyle::Plaster,
-                        _ => FacadeStyle::Panels,
-                    },
-                    colour: FACADE_COLOURS[rng.below(FACADE_COLOURS.len() as u64) as usize],
-                    glass: [
-                        0.06 + 0.06 * rng.uniform() as f32,
-                        0.09,
-                        0.12 + 0.06 * rng.uniform() as f32,
-                    ],
-                    floor_height: rng.range(2.9, 3.6) as f32,
-                    window_period: rng.range(2.4, 4.0) as f32,
-                    window_width: rng.range(1.0, 1.8) as f32,
-                    height: height as f32,
-                    seed: rng.next_u32(),
-                };
-                let b = place_box(
-                    path,
-                    s + 0.5 * len,
-                    lat,
-                    0.5 * len,
-                    0.5 * depth,
-                    0.0,
-                    height,
-                );
-                if clear_of(&road, &b, CLEAR_BUILDINGS) {
-                    prims.push(Prim {
-                        shape: Shape::Box(b),
-                        material: Material::Building(facade),
-                    });
-                }
-                s += len + rng.range(0.5, 8.0);
-            }
+            scene.buildings_and_walls(rng, side, s_from, s_to);
         }
-        // Parked cars on the right shoulder, now and then one on the far side of the road.
-        let mut s = s_from + rng.range(0.0, 10.0);
-        while s < s_to {
-            let len = rng.range(3.9, 4.7);
-            let lat = if rng.uniform() < 0.12 { 3.7 } else { -3.5 };
-            let b = place_box(
-                path,
-                s + 0.5 * len,
-                lat,
-                0.5 * len,
-                rng.range(0.85, 0.95),
-                0.0,
-                rng.range(1.4, 1.6),
-            );
-            let body = CAR_COLOURS[rng.below(CAR_COLOURS.len() as u64) as usize];
-            let car_seed = rng.next_u32();
-            if clear_of(&road, &b, (-2.4, 2.6)) {
-                prims.push(Prim {
-                    shape: Shape::Box(b),
-                    material: Material::Car {
-                        body,
-                        seed: car_seed,
-                    },
-                });
-            }
-            s += len
-                + if rng.uniform() < 0.3 {
-                    rng.range(12.0, 40.0)
-                } else {
-                    rng.range(0.8, 3.0)
-                };
-        }
-        // Poles and posts on both sidewalks.
+        scene.parked_cars(rng, s_from, s_to);
         for lat in [6.1f64, -5.0] {
-            let mut s = s_from + rng.range(0.0, 10.0);
-            while s < s_to {
-                let (x, y, psi) = path.at(s);
-                let (cx, cy) = (x - lat * psi.sin(), y + lat * psi.cos());
-                let (r, h) = if rng.uniform() < 0.3 {
-                    (rng.range(0.05, 0.08), rng.range(0.8, 1.2))
-                } else {
-                    (rng.range(0.08, 0.14), rng.range(4.0, 8.0))
-                };
-                let (l, _) = road.lookup(cx, cy);
-                if (l as f64 - lat).abs() < 0.5 {
-                    prims.push(Prim {
-                        shape: Shape::Cyl(Cyl {
-                            cx,
-                            cy,
-                            r,
-                            z0: 0.0,
-                            z1: h,
-                        }),
-                        material: Material::Pole {
-                            seed: rng.next_u32(),
-                        },
-                    });
-                }
-                s += rng.range(10.0, 35.0);
-            }
+            scene.poles(rng, lat, s_from, s_to);
         }
+        let prims = scene.prims;
         let ground_seed = rng.next_u32();
         World {
             prims,
@@ -609,6 +486,174 @@ impl World {
             }
             Material::Pole { seed } => texture::pole(u, v, fp, seed),
         }
+    }
+}
+
+/// The objects placed so far along a path, and what placing one needs.
+struct Roadside<'a> {
+    path: &'a Path,
+    road: &'a RoadMap,
+    prims: Vec<Prim>,
+}
+
+impl Roadside<'_> {
+    /// Buildings, now and then a run of wall instead, on one side (`side` ±1, left positive).
+    fn buildings_and_walls(&mut self, rng: &mut Pcg32, side: f64, s_from: f64, s_to: f64) {
+        let mut s = s_from;
+        while s < s_to {
+            if rng.uniform() < 0.2 {
+                let len = rng.range(15.0, 45.0);
+                if rng.uniform() < 0.6 {
+                    self.wall(rng, side, s, len);
+                }
+                s += len;
+                continue;
+            }
+            let len = self.building(rng, side, s);
+            s += len + rng.range(0.5, 8.0);
+        }
+    }
+
+    /// A low wall from arc length `s` over `len`, in pieces of at most 8 m along the curve.
+    fn wall(&mut self, rng: &mut Pcg32, side: f64, s: f64, len: f64) {
+        let lat = side * rng.range(8.8, 10.0);
+        let height = rng.range(0.8, 2.4);
+        let wall_seed = rng.next_u32();
+        let mut a = s;
+        while a < s + len {
+            let piece = (s + len - a).min(8.0);
+            let b = place_box(
+                self.path,
+                a + 0.5 * piece,
+                lat,
+                0.5 * piece + 0.05,
+                0.15,
+                0.0,
+                height,
+            );
+            if clear_of(self.road, &b, CLEAR_BUILDINGS) {
+                self.prims.push(Prim {
+                    shape: Shape::Box(b),
+                    material: Material::Wall { seed: wall_seed },
+                });
+            }
+            a += piece;
+        }
+    }
+
+    /// A building starting at arc length `s`; returns its length along the road.
+    fn building(&mut self, rng: &mut Pcg32, side: f64, s: f64) -> f64 {
+        let len = rng.range(8.0, 28.0);
+        let depth = rng.range(8.0, 14.0);
+        let height = rng.range(5.0, 20.0);
+        let front = if side > 0.0 { 8.7 } else { 7.7 } + rng.range(0.0, 7.0);
+        let lat = side * (front + 0.5 * depth);
+        let facade = random_facade(rng, height);
+        let b = place_box(
+            self.path,
+            s + 0.5 * len,
+            lat,
+            0.5 * len,
+            0.5 * depth,
+            0.0,
+            height,
+        );
+        if clear_of(self.road, &b, CLEAR_BUILDINGS) {
+            self.prims.push(Prim {
+                shape: Shape::Box(b),
+                material: Material::Building(facade),
+            });
+        }
+        len
+    }
+
+    /// Parked cars on the right shoulder, now and then one on the far side of the road.
+    fn parked_cars(&mut self, rng: &mut Pcg32, s_from: f64, s_to: f64) {
+        let mut s = s_from + rng.range(0.0, 10.0);
+        while s < s_to {
+            let len = rng.range(3.9, 4.7);
+            let lat = if rng.uniform() < 0.12 { 3.7 } else { -3.5 };
+            let b = place_box(
+                self.path,
+                s + 0.5 * len,
+                lat,
+                0.5 * len,
+                rng.range(0.85, 0.95),
+                0.0,
+                rng.range(1.4, 1.6),
+            );
+            let body = CAR_COLOURS[rng.below(CAR_COLOURS.len() as u64) as usize];
+            let car_seed = rng.next_u32();
+            if clear_of(self.road, &b, (-2.4, 2.6)) {
+                self.prims.push(Prim {
+                    shape: Shape::Box(b),
+                    material: Material::Car {
+                        body,
+                        seed: car_seed,
+                    },
+                });
+            }
+            s += len
+                + if rng.uniform() < 0.3 {
+                    rng.range(12.0, 40.0)
+                } else {
+                    rng.range(0.8, 3.0)
+                };
+        }
+    }
+
+    /// Poles and posts along the sidewalk at lateral offset `lat`.
+    fn poles(&mut self, rng: &mut Pcg32, lat: f64, s_from: f64, s_to: f64) {
+        let mut s = s_from + rng.range(0.0, 10.0);
+        while s < s_to {
+            let (x, y, psi) = self.path.at(s);
+            let (cx, cy) = (x - lat * psi.sin(), y + lat * psi.cos());
+            let (r, h) = if rng.uniform() < 0.3 {
+                (rng.range(0.05, 0.08), rng.range(0.8, 1.2))
+            } else {
+                (rng.range(0.08, 0.14), rng.range(4.0, 8.0))
+            };
+            let (l, _) = self.road.lookup(cx, cy);
+            // Where the road map puts the spot off this sidewalk (another stretch of road is
+            // nearer) the pole is left out, and its texture seed is not drawn.
+            if (l as f64 - lat).abs() < 0.5 {
+                self.prims.push(Prim {
+                    shape: Shape::Cyl(Cyl {
+                        cx,
+                        cy,
+                        r,
+                        z0: 0.0,
+                        z1: h,
+                    }),
+                    material: Material::Pole {
+                        seed: rng.next_u32(),
+                    },
+                });
+            }
+            s += rng.range(10.0, 35.0);
+        }
+    }
+}
+
+/// A facade of random style, colour and window layout for a building `height` m tall.
+fn random_facade(rng: &mut Pcg32, height: f64) -> Facade {
+    Facade {
+        style: match rng.below(3) {
+            0 => FacadeStyle::Brick,
+            1 => FacadeStyle::Plaster,
+            _ => FacadeStyle::Panels,
+        },
+        colour: FACADE_COLOURS[rng.below(FACADE_COLOURS.len() as u64) as usize],
+        glass: [
+            0.06 + 0.06 * rng.uniform() as f32,
+            0.09,
+            0.12 + 0.06 * rng.uniform() as f32,
+        ],
+        floor_height: rng.range(2.9, 3.6) as f32,
+        window_period: rng.range(2.4, 4.0) as f32,
+        window_width: rng.range(1.0, 1.8) as f32,
+        height: height as f32,
+        seed: rng.next_u32(),
     }
 }
 
