@@ -116,15 +116,26 @@ impl DispDecoder {
     }
 
     /// Disparities at scales 1, 1/2, … (finest first), one per head, each
-    /// `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`; `train` matters only for BatchNorm. Hidden layer outputs are
-    /// counted into `log` on the way.
-    pub(crate) fn forward(
+    /// `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`; `train` matters only for BatchNorm.
+    pub fn forward(&self, enc: &EncoderFeatures, train: bool) -> Result<DepthOutput> {
+        self.forward_logged(enc, train, &mut ActivityLog::off())
+    }
+
+    /// As [`DispDecoder::forward`], counting each hidden layer's dead channels into `log`.
+    pub(crate) fn forward_logged(
         &self,
         enc: &EncoderFeatures,
         train: bool,
         log: &mut ActivityLog,
     ) -> Result<DepthOutput> {
         let skips = &enc.features;
+        if skips.len() != self.levels.len() {
+            return Err(ModelError::Input(format!(
+                "disparity decoder of {} levels got {} encoder features",
+                self.levels.len(),
+                skips.len()
+            )));
+        }
         let mut feat = skips
             .last()
             .ok_or_else(|| ModelError::Input("disparity decoder: no encoder features".into()))?
@@ -249,4 +260,77 @@ impl Iconv {
 /// `scale · sigmoid(x) + 0.01`: the disparity heads of DispNet (10) and ResNet50 (5).
 pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
     Ok(candle_nn::ops::sigmoid(x)?.affine(scale, 0.01)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::seeded_var_builder;
+    use crate::testutil::rand_tensor;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn config(upsampling: Upsampling) -> DispDecoderConfig {
+        DispDecoderConfig {
+            encoder_channels: vec![4, 6, 8],
+            channels: vec![8, 6, 4],
+            upsampling,
+            activation: Activation::Relu,
+            heads: 2,
+            disp_scale: 5.0,
+            disp_bias_init: -1.0,
+        }
+    }
+
+    /// Encoder-like features of a 13×19 image: 7×10, 4×5, 2×3.
+    fn features(dev: &Device) -> EncoderFeatures {
+        let f = |c, h, w, s| {
+            rand_tensor(&[2, c, h, w], s, dev)
+                .to_dtype(DType::F32)
+                .unwrap()
+        };
+        EncoderFeatures {
+            features: vec![f(4, 7, 10, 1), f(6, 4, 5, 2), f(8, 2, 3, 3)],
+            image_hw: (13, 19),
+        }
+    }
+
+    #[test]
+    fn both_upsamplings_give_one_disparity_per_head_at_the_skip_sizes() {
+        let dev = Device::Cpu;
+        for up in [Upsampling::Deconv, Upsampling::NearestConvBn] {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 0, DType::F32, &dev);
+            let dec = DispDecoder::new(&config(up), vb).unwrap();
+            let out = dec.forward(&features(&dev), true).unwrap();
+            let dims: Vec<_> = out.disparities.iter().map(|d| d.dims().to_vec()).collect();
+            assert_eq!(dims, [vec![2, 1, 13, 19], vec![2, 1, 7, 10]], "{up:?}");
+            let d = vm.data().lock().unwrap();
+            // Level 1: its deconv (4) and the level-2 disparity; level 2: its deconv (6) and
+            // skip 0 (4); level 3 (no head below it to feed): deconv (8) and skip 1 (6).
+            let iconv_in = |l: usize| {
+                let name = match up {
+                    Upsampling::Deconv => format!("iconv{l}.weight"),
+                    Upsampling::NearestConvBn => format!("iconv{l}.conv.weight"),
+                };
+                d[&name].as_tensor().dim(1).unwrap()
+            };
+            assert_eq!([iconv_in(1), iconv_in(2), iconv_in(3)], [5, 10, 14]);
+            assert!(d.contains_key("disp2.bias") && !d.contains_key("disp3.bias"));
+        }
+    }
+
+    #[test]
+    fn mismatched_levels_and_features_are_errors() {
+        let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+        let mut bad = config(Upsampling::Deconv);
+        bad.encoder_channels.pop();
+        let e = DispDecoder::new(&bad, vb.clone()).unwrap_err();
+        assert!(matches!(e, ModelError::Config(_)), "{e}");
+        let dec = DispDecoder::new(&config(Upsampling::Deconv), vb).unwrap();
+        let mut enc = features(&Device::Cpu);
+        enc.features.remove(0);
+        let e = dec.forward(&enc, false).unwrap_err();
+        assert!(matches!(e, ModelError::Input(_)), "{e}");
+    }
 }

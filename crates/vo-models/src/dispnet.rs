@@ -146,7 +146,7 @@ impl DispNet {
     /// The forward pass, counting each hidden layer's never-positive channels into `log`.
     fn run(&self, x: &Tensor, log: &mut ActivityLog) -> Result<DepthOutput> {
         let enc = self.encode(x, log)?;
-        self.decoder.forward(&enc, false, log)
+        self.decoder.forward_logged(&enc, false, log)
     }
 
     /// Every encoder stage's output, finest first.

@@ -424,3 +424,98 @@ impl<'a> ActivityLog<'a> {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::seeded_var_builder;
+    use crate::testutil::{assert_close, rand_tensor};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn config_constructors_read_as_the_layer() {
+        let c = Conv2dConfig::new(3, 8, 7).stride(2);
+        assert_eq!(
+            (c.stride, c.padding, c.bias_init, c.activation),
+            (2, 3, Some(0.0), None)
+        );
+        let c = Conv2dConfig::new(8, 1, 3)
+            .bias_init(-4.0)
+            .activation(Activation::Elu);
+        assert_eq!((c.padding, c.bias_init), (1, Some(-4.0)));
+        assert_eq!(c.activation, Some(Activation::Elu));
+        assert_eq!(Conv2dConfig::new(4, 4, 1).no_bias().padding(2).padding, 2);
+        let t = ConvTranspose2dConfig::new(8, 4, 3)
+            .stride(2)
+            .padding(1)
+            .output_padding(1);
+        assert_eq!((t.stride, t.padding, t.output_padding), (2, 1, 1));
+        let b = ConvBnConfig::new(4, 16, 1)
+            .stride(2)
+            .activation(Activation::Relu);
+        assert_eq!(
+            (b.stride, b.eps, b.activation),
+            (2, 1e-5, Some(Activation::Relu))
+        );
+    }
+
+    #[test]
+    fn layers_create_their_variables_and_apply_their_activation() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = seeded_var_builder(&vm, 1, DType::F32, &dev);
+        let x = rand_tensor(&[1, 4, 9, 11], 2, &dev)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let lin = Conv2dConfig::new(4, 6, 3).stride(2);
+        let a = Conv2d::new(&lin, vb.pp("a")).unwrap();
+        let relu = Conv2d::new(&lin.activation(Activation::Relu), vb.pp("a")).unwrap();
+        let elu = Conv2d::new(&lin.activation(Activation::Elu), vb.pp("a")).unwrap();
+        let y = a.forward(&x).unwrap();
+        assert_eq!(y.dims(), &[1, 6, 5, 6]);
+        assert_close(&relu.forward(&x).unwrap(), &y.relu().unwrap(), 1e-6);
+        assert_close(&elu.forward(&x).unwrap(), &y.elu(1.0).unwrap(), 1e-6);
+        let up = ConvTranspose2dConfig::new(4, 2, 4).stride(2).padding(1);
+        let up = ConvTranspose2d::new(&up, vb.pp("up")).unwrap();
+        assert_eq!(up.forward(&x).unwrap().dims(), &[1, 2, 18, 22]);
+        let bn = ConvBnConfig::new(4, 3, 3).activation(Activation::Relu);
+        let bn = ConvBn::new(&bn, vb.pp("cb")).unwrap();
+        let z = bn.forward(&x, true).unwrap();
+        assert_eq!(z.dims(), &[1, 3, 9, 11]);
+        assert!(
+            z.flatten_all()
+                .unwrap()
+                .min(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                >= 0.0
+        );
+        let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "a.bias",
+                "a.weight",
+                "cb.bn.bias",
+                "cb.bn.running_mean",
+                "cb.bn.running_var",
+                "cb.bn.weight",
+                "cb.conv.weight",
+                "up.bias",
+                "up.weight"
+            ]
+        );
+    }
+
+    #[test]
+    fn a_zero_kernel_or_stride_is_a_config_error() {
+        let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+        let e = Conv2d::new(&Conv2dConfig::new(3, 4, 0), vb.clone()).unwrap_err();
+        assert!(matches!(e, ModelError::Config(_)), "{e}");
+        let e = ConvTranspose2d::new(&ConvTranspose2dConfig::new(3, 4, 3).stride(0), vb);
+        assert!(matches!(e, Err(ModelError::Config(_))));
+    }
+}

@@ -67,8 +67,16 @@ pub struct PoseOutput {
 /// The mask decoder: deconvs `deconv{5..1}` and sigmoid heads `pred{4..1}`.
 #[derive(Debug, Clone)]
 struct MaskDecoder {
-    /// `(level, deconv, head)`, coarsest level first; heads on the finest [`MASK_HEADS`].
-    levels: Vec<(usize, ConvTranspose2d, Option<Conv2d>)>,
+    /// Coarsest level first; heads on the finest [`MASK_HEADS`].
+    levels: Vec<MaskLevel>,
+}
+
+/// One mask decoder level: `deconv{number}` and, on the finest levels, `pred{number}`.
+#[derive(Debug, Clone)]
+struct MaskLevel {
+    number: usize,
+    deconv: ConvTranspose2d,
+    head: Option<Conv2d>,
 }
 
 impl MaskDecoder {
@@ -91,7 +99,11 @@ impl MaskDecoder {
                     Conv2d::new(&head_cfg, vb.pp(format!("pred{level}")))
                 })
                 .transpose()?;
-            levels.push((level, deconv, head));
+            levels.push(MaskLevel {
+                number: level,
+                deconv,
+                head,
+            });
             c_in = c;
         }
         Ok(MaskDecoder { levels })
@@ -101,15 +113,16 @@ impl MaskDecoder {
     fn forward(&self, enc: &[Tensor], image_hw: (usize, usize)) -> Result<Vec<Tensor>> {
         let mut masks = Vec::with_capacity(MASK_HEADS);
         let mut x = enc[self.levels.len() - 1].clone();
-        for (level, deconv, head) in &self.levels {
+        for level in &self.levels {
+            let n = level.number;
             // deconvN lands at encoder level N−1 (the input itself for N = 1).
-            let (th, tw) = if *level > 1 {
-                (enc[level - 2].dim(2)?, enc[level - 2].dim(3)?)
+            let (th, tw) = if n > 1 {
+                (enc[n - 2].dim(2)?, enc[n - 2].dim(3)?)
             } else {
                 image_hw
             };
-            x = ops::crop_to(&deconv.forward(&x)?, th, tw)?;
-            if let Some(head) = head {
+            x = ops::crop_to(&level.deconv.forward(&x)?, th, tw)?;
+            if let Some(head) = &level.head {
                 masks.push(candle_nn::ops::sigmoid(&head.forward(&x)?)?);
             }
         }

@@ -11,9 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::depth::DepthOutput;
 use crate::disp_decoder::{DispDecoder, DispDecoderConfig, EncoderFeatures, Upsampling};
 use crate::error::{ModelError, Result};
-use crate::layers::{
-    check_width_mult, scaled_channels, Activation, ActivityLog, ConvBn, ConvBnConfig,
-};
+use crate::layers::{check_width_mult, scaled_channels, Activation, ConvBn, ConvBnConfig};
 use crate::ops;
 
 /// (bottleneck width, units) of the four blocks; each unit outputs 4× its width.
@@ -165,7 +163,7 @@ impl ResNet50Depth {
             )));
         }
         let enc = self.encode(x, (h, w), train)?;
-        self.decoder.forward(&enc, train, &mut ActivityLog::off())
+        self.decoder.forward(&enc, train)
     }
 
     /// conv1, pool1 and each block's output, finest first.
