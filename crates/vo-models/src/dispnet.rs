@@ -9,7 +9,7 @@ use crate::error::{ModelError, Result};
 use crate::layers::{
     check_width_mult, disp_activation, scaled_channels, Activation, Conv2d, ConvTranspose2d,
 };
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// Encoder stages: (kernel, channels); each stage is a stride-2 conv then a stride-1 conv.
 const ENCODER: [(usize, usize); 7] = [

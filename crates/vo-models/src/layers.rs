@@ -6,7 +6,7 @@ use candle_nn::{BatchNorm, Init, ModuleT, VarBuilder};
 
 use crate::error::{ModelError, Result};
 use crate::init::xavier_uniform;
-use crate::ops;
+use vo_kernels::conv as ops;
 
 /// Channel count scaled by `width_mult`: `max(4, round(c · m))` (exact at m = 1).
 pub fn scaled_channels(c: usize, width_mult: f64) -> usize {

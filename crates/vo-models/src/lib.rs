@@ -1,11 +1,8 @@
 //! vo-models: the networks of PROTOCOLS.md §4 (DispNet-VGG, ResNet50 depth, the pose network
-//! with its mask decoder) and the compositional re-estimation of §2, plus the candle workaround
-//! ops (CANDLE_NOTES.md) that every network uses for convolution, pooling and upsampling (with
-//! register-blocked AVX2 convolution kernels for the high-resolution layers, issue 8), and a
-//! seedable variable store for deterministic initialisation.
-pub mod fastconv;
-
-mod directconv;
+//! with its mask decoder) and the compositional re-estimation of §2, and a seedable variable
+//! store for deterministic initialisation. Every network convolves, pools and upsamples through
+//! vo-kernels (`vo_kernels::conv`, `vo_kernels::tensor_ops`: the candle workaround ops of
+//! CANDLE_NOTES.md and the fast convolution kernels of issue 8).
 
 pub mod depth;
 pub mod dispnet;
@@ -13,7 +10,6 @@ pub mod error;
 pub mod init;
 pub mod layers;
 pub mod model;
-pub mod ops;
 pub mod posenet;
 pub mod reestimation;
 pub mod resnet;

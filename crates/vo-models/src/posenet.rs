@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::layers::{check_width_mult, scaled_channels, Activation, Conv2d, ConvTranspose2d};
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// Encoder convs: (kernel, channels), all stride 2.
 const ENCODER: [(usize, usize); 7] = [

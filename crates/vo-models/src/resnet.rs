@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::depth::DepthOutput;
 use crate::error::{ModelError, Result};
 use crate::layers::{check_width_mult, disp_activation, scaled_channels, Conv2d, ConvBn};
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// (bottleneck width, units) of the four blocks; each unit outputs 4× its width.
 const BLOCKS: [(usize, usize); 4] = [(64, 3), (128, 4), (256, 6), (512, 3)];

@@ -169,7 +169,7 @@ impl ProfiledStep {
 
     /// One training step on `batch`, timed phase by phase; returns the loss before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<(LossValues, PhaseTimes)> {
-        vo_models::fastconv::take_kernel_times();
+        vo_kernels::profile::take_kernel_times();
         let t0 = Instant::now();
         let depth = self.model.depth.forward(&batch.target, true)?;
         let target_depth = depth.depth(0)?;
@@ -207,7 +207,7 @@ impl ProfiledStep {
         self.optimizer.step(&grads)?;
         let t5 = Instant::now();
         let s = |a: Instant, b: Instant| (b - a).as_secs_f64();
-        let k = vo_models::fastconv::take_kernel_times();
+        let k = vo_kernels::profile::take_kernel_times();
         Ok((
             values,
             PhaseTimes {

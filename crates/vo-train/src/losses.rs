@@ -249,7 +249,7 @@ pub fn mask_bce_ones(mask: &Tensor) -> Result<Tensor> {
 }
 
 /// Area-resizes a [B, C, H, W] tensor to `out_h × out_w` (any ratio), as the loss pyramid needs:
-/// [`vo_models::ops::resize_area`] with the loss's shape errors.
+/// [`vo_kernels::tensor_ops::resize_area`] with the loss's shape errors.
 pub fn area_resize(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     if (h, w) == (out_h, out_w) {
@@ -261,7 +261,7 @@ pub fn area_resize(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
         )));
     }
     // The depth network's resampler (exact overlaps, differentiable with verified ops).
-    Ok(vo_models::ops::resize_area(x, out_h, out_w)?)
+    Ok(vo_kernels::tensor_ops::resize_area(x, out_h, out_w)?)
 }
 
 /// The inputs of one scale, already warped with the final pose: one entry per source.

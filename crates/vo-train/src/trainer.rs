@@ -314,7 +314,7 @@ impl Trainer {
         let mut finite = loss.is_finite();
         let grads = if finite {
             // The fused convolutions' parameter gradients skip candle's zero-fill-and-add.
-            Some(vo_models::fastconv::backward_capturing(&terms.total)?)
+            Some(vo_kernels::capture::backward_capturing(&terms.total)?)
         } else {
             None
         };

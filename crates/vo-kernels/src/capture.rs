@@ -1,0 +1,92 @@
+//! Gradient capture for the trainer: [`backward_capturing`] is `loss.backward()` with the weight
+//! and bias gradients of the fused convolutions (`crate::conv`) kept outside candle's gradient
+//! store and merged into it at the end.
+//!
+//! candle's backward pass puts every gradient onto a freshly zeroed tensor of its variable's
+//! shape and adds; the convolutions' backward (`CustomOp3::bwd`) instead hands its parameter
+//! gradients to [`stash_param_grad`], which keeps them here while a capture runs.
+//!
+//! The stash is a thread-local, and has to be: candle calls `bwd(&self, …)` with no context
+//! argument, from inside `loss.backward()` on the calling thread, and the op structs are built
+//! at forward time, before anyone knows whether a capture will follow. A process-wide stash
+//! would mix the gradients of two backward passes running on different threads (tests, or two
+//! trainers); a thread-local scopes a capture to exactly the `backward()` call it wraps.
+
+use candle_core::{bail, Result, Tensor, TensorId};
+use std::collections::HashMap;
+
+thread_local! {
+    /// While [`backward_capturing`] runs: the gradients of the weights and biases (variables)
+    /// of every fused convolution, by variable, summed in place.
+    static PARAM_GRADS: std::cell::RefCell<Option<HashMap<TensorId, (Tensor, Tensor)>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Keeps `grad` for `param` in [`PARAM_GRADS`] when capturing and `param` is a variable (and
+/// returns `None`, so candle neither zero-fills nor adds a gradient for it); else `Some(grad)`.
+pub(crate) fn stash_param_grad(param: &Tensor, grad: Tensor) -> Result<Option<Tensor>> {
+    PARAM_GRADS.with(|cell| {
+        let mut store = cell.borrow_mut();
+        let Some(store) = store.as_mut().filter(|_| param.is_variable()) else {
+            return Ok(Some(grad));
+        };
+        match store.entry(param.id()) {
+            std::collections::hash_map::Entry::Occupied(mut e) => {
+                // A weight used more than once (the pose net runs once per re-estimation step).
+                let sum = e.get().1.add(&grad)?;
+                e.get_mut().1 = sum;
+            }
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert((param.clone(), grad));
+            }
+        }
+        Ok(None)
+    })
+}
+
+/// Ends a capture even when the backward pass fails.
+struct CaptureGuard;
+
+impl Drop for CaptureGuard {
+    fn drop(&mut self) {
+        PARAM_GRADS.with(|cell| cell.borrow_mut().take());
+    }
+}
+
+/// `loss.backward()`, with the fused convolutions' weight and bias gradients summed outside
+/// candle's gradient store and merged into it at the end.
+///
+/// candle's backward pass puts every gradient onto a freshly zeroed tensor of its variable's
+/// shape and adds (a memset and an add pass over 35 M weights in a `paper` step); here the gradient
+/// each kernel returns is kept as it is, and only a variable used more than once is added.
+/// The result is the same store (same values) as `loss.backward()`.
+pub fn backward_capturing(loss: &Tensor) -> Result<candle_core::backprop::GradStore> {
+    PARAM_GRADS.with(|cell| {
+        if cell.borrow().is_some() {
+            bail!("capture::backward_capturing is already running on this thread");
+        }
+        *cell.borrow_mut() = Some(HashMap::new());
+        Ok(())
+    })?;
+    let guard = CaptureGuard;
+    let mut grads = loss.backward()?;
+    let captured = PARAM_GRADS
+        .with(|cell| cell.borrow_mut().take())
+        .unwrap_or_default();
+    drop(guard);
+    for (param, grad) in captured.into_values() {
+        // The same variable may also feed ops other than the fused convolutions.
+        let grad = match grads.get(&param) {
+            Some(other) => other.add(&grad)?,
+            None => grad,
+        };
+        grads.insert(&param, grad);
+    }
+    Ok(grads)
+}
+
+/// Whether a capture is open on this thread (tests check that none is left behind).
+#[cfg(test)]
+pub(crate) fn is_capturing() -> bool {
+    PARAM_GRADS.with(|c| c.borrow().is_some())
+}

@@ -1,0 +1,441 @@
+//! Which path each product of a conv takes, as measured on this project's shapes: the
+//! register-blocked direct kernels, the tiny-head multiply-adds, one batch-wide gemm, or per
+//! image im2col / im2row + gemm. [`ConvPolicy`] carries the thresholds that are tunable (and
+//! that tests move to force a path); the rest are constants here.
+
+use super::direct;
+use super::gemm::{
+    batch_major, bias_filled, filter_per_image, gemm_into, gemm_strided, im2row, MatRef,
+};
+use super::scratch::Scratch;
+use super::small::{adjoint_direct, conv_direct, filter_direct};
+use super::Geom;
+use crate::profile::{self, Counter};
+use candle_core::{DType, WithDType};
+use rayon::prelude::*;
+
+/// Columns are built in chunks of about this many elements (4 MiB of f32), so that im2col's
+/// output is still in cache when gemm reads it.
+const COLS_CHUNK: usize = 1 << 20;
+
+/// Output channels up to which a conv multiplies im2row columns (`[L, K]`, one patch per row)
+/// into a channels-last tile: gemm runs 1.3–3× faster that way for few output channels, and
+/// slower for many.
+const SMALL_M: usize = 64;
+
+/// Output channels up to which a stride-1 product runs as direct shifted multiply-adds instead
+/// of gemm: the 1- and 2-channel disparity and mask heads ran at 2–4 GFLOP/s through gemm (a
+/// matrix–vector product in disguise) and cost more than the 512-channel layers.
+const TINY_M: usize = 4;
+
+/// When the register-blocked [`direct`] kernels take a product.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DirectPolicy {
+    /// Where the measured thresholds say they win (the default).
+    Measured,
+    /// Every product they can run (AVX2 + FMA, f32, stride 1 or 2).
+    Always,
+    /// Never: im2col + gemm (or the tiny-head kernels) instead.
+    Never,
+}
+
+/// The tuning of the fused convolutions: which path each product takes and how large its
+/// column chunks are. [`ConvPolicy::DEFAULT`] holds the values measured on this project's
+/// machine; tests move them to run every path on small shapes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvPolicy {
+    /// Target element count of one chunk of im2col columns (default 2²⁰, 4 MiB of f32, so
+    /// that the columns are still in cache when gemm reads them).
+    pub cols_chunk: usize,
+    /// Output channels up to which a conv multiplies im2row columns into a channels-last tile
+    /// (and a weight gradient accumulates transposed); default 64.
+    pub small_m: usize,
+    /// Output channels up to which a stride-1 product runs as direct shifted multiply-adds
+    /// (the 1–4 channel heads); default 4.
+    pub tiny_m: usize,
+    /// When the register-blocked direct kernels run.
+    pub direct: DirectPolicy,
+    /// Whether the direct kernels may use their channel-vector tiles on whole 16-channel
+    /// blocks (default `true`); `false` keeps the pixel-vector tiles.
+    pub wide: bool,
+}
+
+impl ConvPolicy {
+    /// The measured defaults.
+    pub const DEFAULT: ConvPolicy = ConvPolicy {
+        cols_chunk: COLS_CHUNK,
+        small_m: SMALL_M,
+        tiny_m: TINY_M,
+        direct: DirectPolicy::Measured,
+        wide: true,
+    };
+}
+
+impl Default for ConvPolicy {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// Whether the tiny-head kernels take this product.
+#[inline]
+fn tiny(g: &Geom, m: usize) -> bool {
+    m <= g.policy.tiny_m && g.stride == 1 && !g.is_identity()
+}
+
+/// Output channels from which a conv (or a stride-1 conv's input gradient) runs in
+/// [`direct`] rather than im2col + gemm: its 6-channel tiles waste most of their work on
+/// the 1–2 channel heads.
+const DIRECT_MIN_C: usize = 4;
+
+/// Output width from which the direct kernels are used: measured 1.5–3× faster than
+/// im2col + gemm from 52 pixels up (the few-channel, high-resolution layers, where gemm's
+/// columns are 9–49× the image), and up to 3× slower at 7–26 pixels, where 16-pixel tiles
+/// are mostly padding and gemm's deep products run well.
+const DIRECT_MIN_WO: usize = 48;
+
+/// Whether a product with `m` output channels over `g` (as a conv) runs in [`direct`].
+fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
+    let eligible = direct::available() && g.stride <= 2;
+    match g.policy.direct {
+        DirectPolicy::Always => return eligible,
+        DirectPolicy::Never => return false,
+        DirectPolicy::Measured => {}
+    }
+    // Stride-2 adjoints (a transposed conv's forward, a strided conv's input gradient) win
+    // 1.3–2.2× at 416-pixel rows and 1.0–2× at 208, and are even to 0.7× at 104 and below,
+    // where gemm's deep products run well.
+    // With 16-channel blocks of outputs the channel-vector kernel is even to 1.3× gemm from
+    // 104-pixel rows (and 0.7–0.9× at 52).
+    let s2_min_w = if g.c.is_multiple_of(16) {
+        DIRECT_S2_WIDE_ADJOINT_MIN_W
+    } else {
+        DIRECT_S2_ADJOINT_MIN_W
+    };
+    if adjoint && g.stride == 2 && g.w < s2_min_w {
+        return false;
+    }
+    let (out_c, out_w) = if adjoint { (g.c, g.w) } else { (m, g.wo) };
+    eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
+}
+
+/// Image width from which a stride-2 adjoint runs in [`direct`].
+const DIRECT_S2_ADJOINT_MIN_W: usize = 200;
+/// [`DIRECT_S2_ADJOINT_MIN_W`] for adjoints onto whole 16-channel blocks.
+const DIRECT_S2_WIDE_ADJOINT_MIN_W: usize = 100;
+
+/// Whether the weight gradient of conv `g` with `m` output channels runs in [`direct`].
+fn direct_filter(g: &Geom, m: usize) -> bool {
+    let eligible = direct::available() && g.stride <= 2;
+    match g.policy.direct {
+        DirectPolicy::Always => return eligible,
+        DirectPolicy::Never => return false,
+        DirectPolicy::Measured => {}
+    }
+    eligible && m >= DIRECT_MIN_C && g.wo >= DIRECT_FILTER_MIN_WO && !g.is_identity()
+}
+
+/// Output width from which weight gradients run in [`direct`]: 1.2–1.8× gemm at 208–416
+/// pixels, 1.0–1.6× at 104, even to 0.5× below (where gemm's inner dimension is long and the
+/// direct tiles' per-tap reductions are short).
+const DIRECT_FILTER_MIN_WO: usize = 100;
+
+/// The [`direct`] shape of conv `g` with `m` output channels.
+fn direct_shape(g: &Geom, m: usize) -> direct::Shape {
+    direct::Shape {
+        batch: g.batch,
+        c: g.c,
+        h: g.h,
+        w: g.w,
+        kh: g.kh,
+        kw: g.kw,
+        stride: g.stride,
+        padding: g.padding,
+        m,
+        ho: g.ho,
+        wo: g.wo,
+        wide: g.policy.wide,
+    }
+}
+
+/// `v` as f32, if `T` is f32.
+fn as_f32<T: WithDType>(v: &[T]) -> Option<&[f32]> {
+    // SAFETY: T is f32 when its dtype is F32, so the cast is the identity.
+    (T::DTYPE == DType::F32)
+        .then(|| unsafe { std::slice::from_raw_parts(v.as_ptr().cast(), v.len()) })
+}
+
+/// A buffer the f32 kernels filled, as `Vec<T>`; only called where `T` is f32 (the kernels'
+/// inputs came through [`as_f32`]).
+fn from_f32_vec<T: WithDType>(v: Vec<f32>) -> Vec<T> {
+    assert_eq!(T::DTYPE, DType::F32, "f32 kernel output for another dtype");
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: T is f32 (checked above), so the allocation's layout is the same.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<T>(), v.len(), v.capacity()) }
+}
+
+/// `v` as mutable f32, if `T` is f32.
+fn as_f32_mut<T: WithDType>(v: &mut [T]) -> Option<&mut [f32]> {
+    // SAFETY: as in `as_f32`.
+    (T::DTYPE == DType::F32)
+        .then(|| unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len()) })
+}
+
+/// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
+pub(super) fn conv_like<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    img: &[T],
+    w: &[T],
+    bias: &[T],
+) -> Vec<T> {
+    let start = std::time::Instant::now();
+    let (k, l) = (g.k(), g.l());
+    if direct_conv(g, m, false) {
+        if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
+            // The channel-vector kernel stores the output once: no bias pre-fill, no read-back.
+            if let Some(out) = direct::conv_fresh(&direct_shape(g, m), img, w, b) {
+                done(Counter::Conv, g, m, start);
+                return from_f32_vec(out);
+            }
+        }
+    }
+    let mut out = bias_filled(g.batch * m, l, bias);
+    if direct_conv(g, m, false) {
+        if let (Some(img), Some(w), Some(o)) = (as_f32(img), as_f32(w), as_f32_mut(&mut out)) {
+            direct::conv(&direct_shape(g, m), img, w, o);
+            done(Counter::Conv, g, m, start);
+            return out;
+        }
+    }
+    if tiny(g, m) {
+        conv_direct(g, m, img, w, &mut out);
+        done(Counter::Conv, g, m, start);
+        return out;
+    }
+    let img_len = g.c * g.image_len();
+    let small = m <= g.policy.small_m && !g.is_identity();
+    if !small && batch_wide(g) {
+        // One product over the whole batch (B·L columns) instead of B thin ones.
+        let bl = g.batch * l;
+        let cols_all = g.batch_columns(img);
+        let mut out_all = Scratch::<T>::new(m * bl);
+        gemm_into(
+            &mut out_all,
+            bl,
+            false,
+            MatRef::row_major(w, m, k),
+            MatRef::row_major(&cols_all, k, bl),
+        );
+        out.par_chunks_mut(l.max(1))
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (b, co) = (r / m, r % m);
+                for (o, v) in row.iter_mut().zip(&out_all[co * bl + b * l..]) {
+                    *o += *v;
+                }
+            });
+        done(Counter::Conv, g, m, start);
+        return out;
+    }
+    let mut buf = g.cols_buffer::<T>();
+    let mut tile = if small {
+        Scratch::new(m * buf.len() / k.max(1))
+    } else {
+        Scratch(Vec::new())
+    };
+    for (out_b, img_b) in out
+        .chunks_mut((m * l).max(1))
+        .zip(img.chunks(img_len.max(1)))
+    {
+        for rows in g.row_chunks() {
+            let off = rows.start * g.wo;
+            if small {
+                let lc = rows.len() * g.wo;
+                im2row(g, img_b, rows, &mut buf);
+                let cols = MatRef {
+                    data: &buf[..lc * k],
+                    rows: k,
+                    cols: lc,
+                    rs: 1,
+                    cs: k,
+                };
+                let tile = &mut tile[..lc * m];
+                gemm_strided(tile, (1, m), false, MatRef::row_major(w, m, k), cols);
+                let tile = &*tile;
+                out_b.par_chunks_mut(l).enumerate().for_each(|(co, row)| {
+                    for (p, o) in row[off..off + lc].iter_mut().enumerate() {
+                        *o += tile[p * m + co];
+                    }
+                });
+            } else {
+                let cols = g.columns(img_b, rows, &mut buf);
+                gemm_into(&mut out_b[off..], l, true, MatRef::row_major(w, m, k), cols);
+            }
+        }
+    }
+    done(Counter::Conv, g, m, start);
+    out
+}
+
+/// Per image: `img_b = col2im(wᵀ [K, m] · src_b [m, L]) + bias` (a deconv; a conv's input grad).
+pub(super) fn adjoint_like<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    src: &[T],
+    w: &[T],
+    bias: &[T],
+) -> Vec<T> {
+    let start = std::time::Instant::now();
+    let (k, l) = (g.k(), g.l());
+    let img_len = g.c * g.image_len();
+    if direct_conv(g, m, true) {
+        if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
+            if let Some(out) = direct::adjoint_fresh(&direct_shape(g, m), src, w, b) {
+                done(Counter::Adjoint, g, m, start);
+                return from_f32_vec(out);
+            }
+        }
+    }
+    let mut out = bias_filled(g.batch * g.c, g.image_len(), bias);
+    if direct_conv(g, m, true) {
+        if let (Some(src), Some(w), Some(o)) = (as_f32(src), as_f32(w), as_f32_mut(&mut out)) {
+            direct::adjoint(&direct_shape(g, m), src, w, o);
+            done(Counter::Adjoint, g, m, start);
+            return out;
+        }
+    }
+    if tiny(g, m) {
+        adjoint_direct(g, m, src, w, &mut out);
+        done(Counter::Adjoint, g, m, start);
+        return out;
+    }
+    let wt = MatRef::row_major(w, m, k).t();
+    if batch_wide(g) {
+        let bl = g.batch * l;
+        let src_all = batch_major(src, g.batch, m, l);
+        let mut cols_all = Scratch::<T>::new(k * bl);
+        gemm_into(
+            &mut cols_all,
+            bl,
+            false,
+            wt,
+            MatRef::row_major(&src_all, m, bl),
+        );
+        for (b, img_b) in out.chunks_mut(img_len).enumerate() {
+            g.fold_from(&cols_all, b, img_b);
+        }
+        done(Counter::Adjoint, g, m, start);
+        return out;
+    }
+    let mut buf = g.cols_buffer::<T>();
+    for (img_b, src_b) in out
+        .chunks_mut(img_len.max(1))
+        .zip(src.chunks((m * l).max(1)))
+    {
+        if g.is_identity() {
+            gemm_into(img_b, l, true, wt, MatRef::row_major(src_b, m, l));
+            continue;
+        }
+        for rows in g.row_chunks() {
+            let lc = rows.len() * g.wo;
+            let src_c = MatRef::sub(src_b, m, lc, l, rows.start * g.wo);
+            gemm_into(&mut buf[..k * lc], lc, false, wt, src_c);
+            g.fold(&buf[..k * lc], rows, img_b);
+        }
+    }
+    done(Counter::Adjoint, g, m, start);
+    out
+}
+
+/// `Σ_b src_b [m, L] · im2col(img_b)ᵀ [L, K]`: the weight gradient of both conv kinds.
+pub(super) fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
+    let start = std::time::Instant::now();
+    if direct_filter(g, m) {
+        if let (Some(src), Some(img)) = (as_f32(src), as_f32(img)) {
+            let dw = direct::filter(&direct_shape(g, m), src, img);
+            let mut out = vec![T::zero(); dw.len()];
+            if let Some(o) = as_f32_mut(&mut out) {
+                o.copy_from_slice(&dw);
+            }
+            done(Counter::Filter, g, m, start);
+            return out;
+        }
+    }
+    if tiny(g, m) {
+        let out = filter_direct(g, m, src, img);
+        done(Counter::Filter, g, m, start);
+        return out;
+    }
+    let (k, l) = (g.k(), g.l());
+    // Few channels: accumulated transposed ([K, m], channels contiguous), 1.1–4× faster in
+    // gemm; many: straight into [m, K], where gemm gains little and the transpose would cost
+    // a pass over millions of weights.
+    let transposed = m <= g.policy.small_m;
+    let strides = if transposed { (1, m) } else { (k, 1) };
+    let mut out_t = vec![T::zero(); m * k];
+    if batch_wide(g) {
+        // The deepest layers have 4–52 output pixels per image: one product over the whole
+        // batch (inner dimension B·L) instead of B products with an inner dimension of L.
+        let bl = g.batch * l;
+        let cols_all = g.batch_columns(img);
+        let src_all = batch_major(src, g.batch, m, l);
+        gemm_strided(
+            &mut out_t,
+            strides,
+            false,
+            MatRef::row_major(&src_all, m, bl),
+            MatRef::row_major(&cols_all, k, bl).t(),
+        );
+    } else {
+        filter_per_image(g, m, src, img, (&mut out_t, strides), &mut g.cols_buffer());
+    }
+    if !transposed {
+        done(Counter::Filter, g, m, start);
+        return out_t;
+    }
+    let mut out = vec![T::zero(); m * k];
+    out.par_chunks_mut(k.max(1))
+        .enumerate()
+        .for_each(|(co, row)| {
+            for (kk, v) in row.iter_mut().enumerate() {
+                *v = out_t[kk * m + co];
+            }
+        });
+    done(Counter::Filter, g, m, start);
+    out
+}
+
+/// Output pixels per image below which a product runs over the whole batch at once.
+const BATCHED_L: usize = 256;
+
+/// Whether a product runs batch-wide: several images, each with few output pixels (the deepest
+/// layers have 4–52) whose columns fit one chunk. B thin products with an inner or outer
+/// dimension of L ran at 3–20 GFLOP/s there.
+fn batch_wide(g: &Geom) -> bool {
+    g.batch > 1 && g.l() < BATCHED_L && !g.is_identity() && g.row_chunks().len() == 1
+}
+
+/// Adds the time since `start` to product counter `counter` and, when `VO_CONV_TRACE` is set,
+/// prints the call's shape and time to stderr (for per-layer profiles of a whole training step).
+fn done(counter: Counter, g: &Geom, m: usize, start: std::time::Instant) {
+    profile::count(counter, start);
+    if profile::conv_trace() {
+        eprintln!(
+            "conv-trace {} b={} c={} h={} w={} k={}x{} s={} p={} m={} ho={} wo={} ms={:.3}",
+            counter.name(),
+            g.batch,
+            g.c,
+            g.h,
+            g.w,
+            g.kh,
+            g.kw,
+            g.stride,
+            g.padding,
+            m,
+            g.ho,
+            g.wo,
+            start.elapsed().as_secs_f64() * 1e3
+        );
+    }
+}
