@@ -269,6 +269,139 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The training-step timings of [`time_train_step`].
+struct TrainTimes {
+    timings: Timings,
+    /// Peak RSS right after the timed steps.
+    peak_rss_mb: Option<f64>,
+    /// The loss of the last step.
+    last_loss: f64,
+}
+
+/// Times the training step exactly as `vo train` runs it (NaN/Inf guard included); returns the
+/// trainer for the inference timing.
+fn time_train_step(
+    args: &Args,
+    config: &TrainConfig,
+    device: &Device,
+    batch: &vo_data::loader::Batch,
+) -> anyhow::Result<(Trainer, TrainTimes)> {
+    let mut trainer = Trainer::new(config.clone(), device.clone())?;
+    let mut last_loss = f64::NAN;
+    let timings = time_iters(args.warmup, args.iters, || {
+        let out = trainer.train_step(batch)?;
+        last_loss = out.loss.total;
+        Ok(())
+    })?;
+    let peak_rss_mb = peak_rss_mb();
+    eprintln!(
+        "train step: median {:.4} s, min {:.4} s, CPU {:.2} s (loss {last_loss:.5})",
+        median(&timings.wall),
+        min_of(&timings.wall),
+        median(&timings.cpu)
+    );
+    let times = TrainTimes {
+        timings,
+        peak_rss_mb,
+        last_loss,
+    };
+    Ok((trainer, times))
+}
+
+/// The medians of a phase-by-phase profile of the training step (`--profile`), with the time
+/// inside the convolution kernels.
+fn profile_step(
+    args: &Args,
+    config: &TrainConfig,
+    device: &Device,
+    batch: &vo_data::loader::Batch,
+) -> anyhow::Result<PhaseTimes> {
+    let mut prof = ProfiledStep::new(config, device)?;
+    let mut phases = Vec::with_capacity(args.iters);
+    for i in 0..args.warmup + args.iters {
+        let (_, t) = prof.step(batch)?;
+        if i >= args.warmup {
+            phases.push(t);
+        }
+    }
+    let m = PhaseTimes::median(&phases);
+    eprintln!(
+        "profile (medians): depth forward {:.4} s, pose steps {:.4} s, loss {:.4} s, \
+         backward {:.4} s, optimiser {:.4} s, step {:.4} s",
+        m.depth_forward_s, m.pose_steps_s, m.loss_s, m.backward_s, m.optimizer_s, m.total_s
+    );
+    eprintln!(
+        "  inside the conv kernels: conv {:.4} s, adjoint {:.4} s, filter grads {:.4} s \
+         (of which im2col {:.4} s, col2im {:.4} s); outside them {:.4} s",
+        m.conv_kernel_s,
+        m.adjoint_kernel_s,
+        m.filter_kernel_s,
+        m.im2col_s,
+        m.col2im_s,
+        m.total_s - m.conv_kernel_s - m.adjoint_kernel_s - m.filter_kernel_s
+    );
+    Ok(m)
+}
+
+/// Times inference on the batch's first snippet: depth, then r pose steps with their warps, as
+/// `vo infer` and the evaluations run it.
+fn time_inference(
+    args: &Args,
+    trainer: &Trainer,
+    batch: &vo_data::loader::Batch,
+) -> anyhow::Result<Timings> {
+    let one = |t: &candle_core::Tensor| t.narrow(0, 0, 1);
+    let target = one(&batch.target)?;
+    let sources = batch
+        .sources
+        .iter()
+        .map(one)
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let k = one(&batch.intrinsics)?;
+    // Weights loaded as plain tensors, so no op records a backward graph (the trainer's
+    // variables would).
+    let model = &trainer.inference_model()?;
+    let infer = time_iters(args.warmup, args.iters, || {
+        let out = model.forward(&target, &sources, &k, false)?;
+        // Read the final pose back, as a caller would: the work is done when it is on the host.
+        let last = out.reestimation.final_t_tgt_to_src();
+        if let Some(t) = last.first() {
+            t.flatten_all()?.to_vec1::<f32>()?;
+        }
+        Ok(())
+    })?;
+    eprintln!(
+        "inference: median {:.4} s per snippet, min {:.4} s, CPU {:.3} s",
+        median(&infer.wall),
+        min_of(&infer.wall),
+        median(&infer.cpu)
+    );
+    Ok(infer)
+}
+
+/// The loader's throughput (snippets per second) and dataset size on `root`, if given.
+fn time_loader(
+    args: &Args,
+    config: &TrainConfig,
+    loader_root: Option<&Path>,
+    peak: &mut f64,
+) -> anyhow::Result<(Option<f64>, Option<usize>)> {
+    let Some(root) = loader_root else {
+        return Ok((None, None));
+    };
+    reset_peak_rss();
+    let batches = (args.iters * 4).max(8);
+    let (rate, n) = loader_throughput(root, config, batches)?;
+    *peak = peak.max(peak_rss_mb().unwrap_or(0.0));
+    eprintln!(
+        "loader: {rate:.1} snippets/s ({} workers, {} snippets in {})",
+        config.loader.workers,
+        n,
+        root.display()
+    );
+    Ok((Some(rate), Some(n)))
+}
+
 /// Every measurement, as the JSON report.
 fn measure(
     args: &Args,
@@ -280,50 +413,11 @@ fn measure(
     let batch = synthetic_batch(&config.loader, config.seed, device)?;
     let mut peak = peak_rss_mb().unwrap_or(0.0);
 
-    // Training step: exactly what `vo train` runs per step (NaN/Inf guard included).
-    let mut trainer = Trainer::new(config.clone(), device.clone())?;
-    let mut last_loss = f64::NAN;
-    let train = time_iters(args.warmup, args.iters, || {
-        let out = trainer.train_step(&batch)?;
-        last_loss = out.loss.total;
-        Ok(())
-    })?;
-    let train_peak = peak_rss_mb();
-    peak = peak.max(train_peak.unwrap_or(0.0));
-    let train_step_s = median(&train.wall);
-    eprintln!(
-        "train step: median {:.4} s, min {:.4} s, CPU {:.2} s (loss {last_loss:.5})",
-        train_step_s,
-        min_of(&train.wall),
-        median(&train.cpu)
-    );
-
+    let (mut trainer, train) = time_train_step(args, config, device, &batch)?;
+    peak = peak.max(train.peak_rss_mb.unwrap_or(0.0));
     let profile = if args.profile {
         drop(trainer);
-        let mut prof = ProfiledStep::new(config, device)?;
-        let mut phases = Vec::with_capacity(args.iters);
-        for i in 0..args.warmup + args.iters {
-            let (_, t) = prof.step(&batch)?;
-            if i >= args.warmup {
-                phases.push(t);
-            }
-        }
-        let m = PhaseTimes::median(&phases);
-        eprintln!(
-            "profile (medians): depth forward {:.4} s, pose steps {:.4} s, loss {:.4} s, \
-             backward {:.4} s, optimiser {:.4} s, step {:.4} s",
-            m.depth_forward_s, m.pose_steps_s, m.loss_s, m.backward_s, m.optimizer_s, m.total_s
-        );
-        eprintln!(
-            "  inside the conv kernels: conv {:.4} s, adjoint {:.4} s, filter grads {:.4} s \
-             (of which im2col {:.4} s, col2im {:.4} s); outside them {:.4} s",
-            m.conv_kernel_s,
-            m.adjoint_kernel_s,
-            m.filter_kernel_s,
-            m.im2col_s,
-            m.col2im_s,
-            m.total_s - m.conv_kernel_s - m.adjoint_kernel_s - m.filter_kernel_s
-        );
+        let m = profile_step(args, config, device, &batch)?;
         peak = peak.max(peak_rss_mb().unwrap_or(0.0));
         trainer = Trainer::new(config.clone(), device.clone())?;
         Some(m)
@@ -331,54 +425,12 @@ fn measure(
         None
     };
 
-    // Inference on one snippet: depth, then r pose steps with their warps.
     reset_peak_rss();
-    let one = |t: &candle_core::Tensor| t.narrow(0, 0, 1);
-    let target = one(&batch.target)?;
-    let sources = batch
-        .sources
-        .iter()
-        .map(one)
-        .collect::<candle_core::Result<Vec<_>>>()?;
-    let k = one(&batch.intrinsics)?;
-    // As `vo infer` and the evaluations run it: weights loaded as plain tensors, so no op
-    // records a backward graph (the trainer's variables would).
-    let model = &trainer.inference_model()?;
-    let infer = time_iters(args.warmup, args.iters, || {
-        let out = model.forward(&target, &sources, &k, false)?;
-        // Read the final pose back, as a caller would: the work is done when it is on the host.
-        let last = out.reestimation.final_t_tgt_to_src();
-        if let Some(t) = last.first() {
-            t.flatten_all()?.to_vec1::<f32>()?;
-        }
-        Ok(())
-    })?;
+    let infer = time_inference(args, &trainer, &batch)?;
     peak = peak.max(peak_rss_mb().unwrap_or(0.0));
-    let infer_snippet_s = median(&infer.wall);
-    eprintln!(
-        "inference: median {:.4} s per snippet, min {:.4} s, CPU {:.3} s",
-        infer_snippet_s,
-        min_of(&infer.wall),
-        median(&infer.cpu)
-    );
     drop(trainer);
 
-    let (loader_rate, loader_snippets) = match loader_root {
-        None => (None, None),
-        Some(root) => {
-            reset_peak_rss();
-            let batches = (args.iters * 4).max(8);
-            let (rate, n) = loader_throughput(root, config, batches)?;
-            peak = peak.max(peak_rss_mb().unwrap_or(0.0));
-            eprintln!(
-                "loader: {rate:.1} snippets/s ({} workers, {} snippets in {})",
-                config.loader.workers,
-                n,
-                root.display()
-            );
-            (Some(rate), Some(n))
-        }
-    };
+    let (loader_rate, loader_snippets) = time_loader(args, config, loader_root, &mut peak)?;
     eprintln!("peak RSS: {peak:.0} MiB");
 
     let lc = &config.loader;
@@ -386,18 +438,18 @@ fn measure(
         "preset": config.preset,
         "threads": threads,
         "candle_pool_threads": std::env::var("CANDLE_NUM_THREADS").ok(),
-        "train_step_s": train_step_s,
-        "infer_snippet_s": infer_snippet_s,
+        "train_step_s": median(&train.timings.wall),
+        "infer_snippet_s": median(&infer.wall),
         "loader_snippets_per_s": loader_rate,
         "peak_rss_mb": peak,
-        "train_peak_rss_mb": train_peak,
-        "train_step_min_s": min_of(&train.wall),
-        "train_step_times_s": train.wall,
-        "train_step_cpu_s": median(&train.cpu),
+        "train_peak_rss_mb": train.peak_rss_mb,
+        "train_step_min_s": min_of(&train.timings.wall),
+        "train_step_times_s": train.timings.wall,
+        "train_step_cpu_s": median(&train.timings.cpu),
         "infer_snippet_min_s": min_of(&infer.wall),
         "infer_snippet_times_s": infer.wall,
         "infer_snippet_cpu_s": median(&infer.cpu),
-        "loss": last_loss,
+        "loss": train.last_loss,
         "profile": profile,
         "iters": args.iters,
         "warmup": args.warmup,
