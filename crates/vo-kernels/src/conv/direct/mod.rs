@@ -61,6 +61,7 @@ pub(crate) struct Shape {
 }
 
 /// Whether this CPU runs the direct kernels (AVX2 and FMA, detected once).
+#[inline]
 pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
