@@ -4,7 +4,8 @@
 //! step).
 //!
 //! This is the only place in the crate that reads an environment variable: the kernels ask
-//! [`conv_trace`] and never look at the environment themselves.
+//! [`conv_trace`] and never look at the environment themselves, and the ignored timing tests
+//! take their shape list from `VO_SHAPES` through `shapes_from_env`.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -82,14 +83,38 @@ pub(crate) fn conv_trace() -> bool {
     *TRACE.get_or_init(|| std::env::var_os("VO_CONV_TRACE").is_some())
 }
 
+/// A conv shape of the timing tests: `(batch, c, h, w, k, stride, padding, m)`.
+#[cfg(test)]
+pub(crate) type ConvCase = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+/// The shapes in `VO_SHAPES="b,c,h,w,k,s,p,m;…"`, or `default` when it is unset (timing tests
+/// only: a malformed list panics).
+#[cfg(test)]
+pub(crate) fn shapes_from_env(default: &[ConvCase]) -> Vec<ConvCase> {
+    let Ok(list) = std::env::var("VO_SHAPES") else {
+        return default.to_vec();
+    };
+    list.split(';')
+        .map(|t| {
+            let n: Vec<usize> = t.split(',').map(|x| x.trim().parse().unwrap()).collect();
+            assert_eq!(
+                n.len(),
+                8,
+                "VO_SHAPES entry {t:?}: expected b,c,h,w,k,s,p,m"
+            );
+            (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn counters_accumulate_and_reset() {
-        // Other tests run kernels concurrently: only check that a counted slot is at least
-        // what was added and that taking resets to a value no larger than a fresh count.
+        // Other tests run kernels concurrently (and add to the counters): only check that the
+        // counted slot holds at least what was added.
         let start = Instant::now() - std::time::Duration::from_millis(5);
         count(Counter::Filter, start);
         assert!(take_kernel_times().filter_s >= 5e-3);

@@ -1,5 +1,5 @@
-//! Test helpers: a seeded generator, random tensors, closeness checks, finite-difference
-//! gradient checks in f64, and the shape list of the timing tests.
+//! Test helpers: a seeded generator, random tensors, closeness checks and finite-difference
+//! gradient checks in f64.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
@@ -124,26 +124,4 @@ pub fn grad_check(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Result<Tensor>, to
         }
         assert!(any_nonzero, "input {i}: all finite differences are zero");
     }
-}
-
-/// A conv shape of the timing tests: `(batch, c, h, w, k, stride, padding, m)`.
-pub type ConvCase = (usize, usize, usize, usize, usize, usize, usize, usize);
-
-/// The shapes in `VO_SHAPES="b,c,h,w,k,s,p,m;…"`, or `default` when it is unset (timing tests
-/// only: a malformed list panics).
-pub fn shapes_from_env(default: &[ConvCase]) -> Vec<ConvCase> {
-    let Ok(list) = std::env::var("VO_SHAPES") else {
-        return default.to_vec();
-    };
-    list.split(';')
-        .map(|t| {
-            let n: Vec<usize> = t.split(',').map(|x| x.trim().parse().unwrap()).collect();
-            assert_eq!(
-                n.len(),
-                8,
-                "VO_SHAPES entry {t:?}: expected b,c,h,w,k,s,p,m"
-            );
-            (n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7])
-        })
-        .collect()
 }

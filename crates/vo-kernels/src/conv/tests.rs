@@ -898,7 +898,7 @@ fn direct_vs_gemm_timing() {
         (1, 32, 64, 208, 7, 1, 3, 32),
     ];
     // VO_SHAPES="b,c,h,w,k,s,p,m;…" replaces the list.
-    let shapes = crate::testutil::shapes_from_env(&shapes);
+    let shapes = crate::profile::shapes_from_env(&shapes);
     for (b, c, h, w, k, stride, padding, m) in shapes {
         let g = Geom {
             batch: b,

@@ -231,7 +231,7 @@ fn wide_vs_narrow_timing() {
         (4, 32, 64, 208, 5, 2, 2, 64),
         (4, 16, 128, 416, 3, 2, 1, 32),
     ];
-    let shapes = crate::testutil::shapes_from_env(&shapes);
+    let shapes = crate::profile::shapes_from_env(&shapes);
     for (b, c, h, w, k, s, p, m) in shapes {
         let g = shape(b, c, h, w, k, s, p, m);
         let img = rand(&mut rng, b * c * h * w);
