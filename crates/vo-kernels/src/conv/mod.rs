@@ -63,11 +63,13 @@ struct Geom {
 }
 
 impl Geom {
+    /// Pixels per image plane (`h·w`).
     #[inline]
     fn image_len(&self) -> usize {
         self.h * self.w
     }
 
+    /// The image's `[B, c, h, w]` shape.
     #[inline]
     fn image_shape(&self) -> Shape {
         Shape::from((self.batch, self.c, self.h, self.w))
