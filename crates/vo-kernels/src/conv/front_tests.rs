@@ -107,3 +107,68 @@ fn conv_transpose2d_matches_stock_and_gradient() {
         .to_string();
     assert!(e.contains("input channels"), "{e}");
 }
+
+/// Gradients of `sum(f(x, w, b) · r)` with respect to the three inputs.
+fn grads3(
+    f: impl Fn(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
+    xs: &[Tensor; 3],
+) -> Vec<Tensor> {
+    let vars: Vec<candle_core::Var> = xs
+        .iter()
+        .map(|t| candle_core::Var::from_tensor(t).unwrap())
+        .collect();
+    let out = f(
+        vars[0].as_tensor(),
+        vars[1].as_tensor(),
+        vars[2].as_tensor(),
+    )
+    .unwrap();
+    let r = rand_tensor(out.dims(), 77, &DEV);
+    let g = (out * r).unwrap().sum_all().unwrap().backward().unwrap();
+    vars.iter()
+        .map(|v| g.get(v.as_tensor()).unwrap().clone())
+        .collect()
+}
+
+#[test]
+fn fused_path_matches_the_reference_with_gradients() {
+    // The reference is what non-CPU devices and other dtypes get: the same values and
+    // gradients as the fused op, mixed stride-2 parities included.
+    for &(h, w, k, p) in &[
+        (4usize, 13usize, 3usize, 1usize),
+        (5, 8, 5, 2),
+        (6, 6, 1, 0),
+    ] {
+        let xs = [
+            rand_tensor(&[2, 3, h, w], 31, &DEV),
+            rand_tensor(&[4, 3, k, k], 32, &DEV),
+            rand_tensor(&[4], 33, &DEV),
+        ];
+        for stride in [1, 2] {
+            let fast = |x: &Tensor, w: &Tensor, b: &Tensor| conv2d(x, w, Some(b), stride, p);
+            let plain =
+                |x: &Tensor, w: &Tensor, b: &Tensor| reference::conv2d(x, w, Some(b), stride, p);
+            let (a, b) = (fast(&xs[0], &xs[1], &xs[2]), plain(&xs[0], &xs[1], &xs[2]));
+            assert_close(&a.unwrap(), &b.unwrap(), 1e-12);
+            for (ga, gb) in grads3(fast, &xs).iter().zip(grads3(plain, &xs)) {
+                assert_close(ga, &gb, 1e-10);
+            }
+        }
+    }
+    let xs = [
+        rand_tensor(&[2, 3, 4, 13], 34, &DEV),
+        rand_tensor(&[3, 2, 3, 3], 35, &DEV),
+        rand_tensor(&[2], 36, &DEV),
+    ];
+    let fast = |x: &Tensor, w: &Tensor, b: &Tensor| conv_transpose2d(x, w, Some(b), 2, 1, 1);
+    let plain =
+        |x: &Tensor, w: &Tensor, b: &Tensor| reference::conv_transpose2d(x, w, Some(b), 2, 1, 1);
+    assert_close(
+        &fast(&xs[0], &xs[1], &xs[2]).unwrap(),
+        &plain(&xs[0], &xs[1], &xs[2]).unwrap(),
+        1e-12,
+    );
+    for (ga, gb) in grads3(fast, &xs).iter().zip(grads3(plain, &xs)) {
+        assert_close(ga, &gb, 1e-10);
+    }
+}
