@@ -15,7 +15,7 @@ use crate::layers::{
     Activation, ActivityLog, Conv2d, Conv2dConfig, ConvBn, ConvBnConfig, ConvTranspose2d,
     ConvTranspose2dConfig,
 };
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// How a level doubles the resolution of its input (and of the coarser disparity).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

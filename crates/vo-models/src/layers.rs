@@ -1,4 +1,4 @@
-//! Conv building blocks over [`crate::ops`]: every convolution of every network goes through
+//! Conv building blocks over [`vo_kernels::conv`]: every convolution of every network goes through
 //! `ops::conv2d` / `ops::conv_transpose2d`. Each layer is built from a config struct
 //! (`Conv2dConfig::new(c_in, c_out, 3).stride(2)`) and owns its activation, so the networks
 //! of PROTOCOLS.md §4 read as lists of layer shapes.
@@ -9,7 +9,7 @@ use serde::Serialize;
 
 use crate::error::{ModelError, Result};
 use crate::init::xavier_uniform;
-use crate::ops;
+use vo_kernels::conv as ops;
 
 /// Channel count scaled by `width_mult`: `max(4, round(c · m))` (exact at m = 1).
 pub fn scaled_channels(c: usize, width_mult: f64) -> usize {

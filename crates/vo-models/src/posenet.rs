@@ -9,7 +9,7 @@ use crate::layers::{
     check_width_mult, scaled_channels, Activation, ActivityLog, Conv2d, Conv2dConfig,
     ConvTranspose2d, ConvTranspose2dConfig, LayerActivity,
 };
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// Encoder convs: (kernel, channels), all stride 2.
 const ENCODER: [(usize, usize); 7] = [

@@ -12,7 +12,7 @@ use crate::depth::DepthOutput;
 use crate::disp_decoder::{DispDecoder, DispDecoderConfig, EncoderFeatures, Upsampling};
 use crate::error::{ModelError, Result};
 use crate::layers::{check_width_mult, scaled_channels, Activation, ConvBn, ConvBnConfig};
-use crate::ops;
+use vo_kernels::tensor_ops as ops;
 
 /// (bottleneck width, units) of the four blocks; each unit outputs 4× its width.
 const BLOCKS: [(usize, usize); 4] = [(64, 3), (128, 4), (256, 6), (512, 3)];
