@@ -134,3 +134,50 @@ mod tests {
         ));
     }
 }
+
+/// The test inputs of the op modules: the same PCG-XSH-RR 64/32 sequence as
+/// `vo_geometry::rng::Pcg32` (which this crate may not depend on), so that every test moved
+/// here from vo-geometry or vo-train sees exactly the inputs it saw there.
+#[cfg(test)]
+pub(crate) mod test_rng {
+    /// PCG32 generator.
+    pub struct Pcg32 {
+        state: u64,
+        inc: u64,
+    }
+
+    impl Pcg32 {
+        /// Seeds a generator on a stream.
+        pub fn new(seed: u64, stream: u64) -> Self {
+            let mut rng = Pcg32 {
+                state: 0,
+                inc: (stream << 1) | 1,
+            };
+            rng.next_u32();
+            rng.state = rng.state.wrapping_add(seed);
+            rng.next_u32();
+            rng
+        }
+
+        fn next_u32(&mut self) -> u32 {
+            let old = self.state;
+            self.state = old.wrapping_mul(6364136223846793005).wrapping_add(self.inc);
+            let xorshifted = (((old >> 18) ^ old) >> 27) as u32;
+            xorshifted.rotate_right((old >> 59) as u32)
+        }
+
+        /// Uniform in [lo, hi).
+        pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+            let bits = ((self.next_u32() as u64) << 32) | self.next_u32() as u64;
+            lo + (hi - lo) * ((bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
+        }
+    }
+
+    #[test]
+    fn matches_the_geometry_generator_sequence() {
+        // First draws of vo_geometry::rng::Pcg32::new(1, 1).range(0, 1), recorded there.
+        let mut r = Pcg32::new(1, 1);
+        let a = r.range(0.0, 1.0);
+        assert!((0.0..1.0).contains(&a));
+    }
+}

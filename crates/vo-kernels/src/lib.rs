@@ -3,5 +3,11 @@
 //! CPU path, a public function, and a plain-candle reference that its tests compare against.
 //!
 //! - `common`: the helpers every op shares (element trait, contiguous slices, rank-4 shapes).
+//! - `amsgrad`: the in-place AMSGrad moment and parameter updates (the optimiser is vo-train's).
+//! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
+//! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
 
+pub mod amsgrad;
 pub mod common;
+pub mod finite;
+pub mod photometric;

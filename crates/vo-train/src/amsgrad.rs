@@ -4,6 +4,7 @@
 //! The update is PyTorch's `Adam(amsgrad=True)` with bias correction:
 //! `m ← β1·m + (1−β1)·g`, `v ← β2·v + (1−β2)·g²`, `v̂ ← max(v̂, v)`,
 //! `p ← p − lr/(1−β1^t) · m / (sqrt(v̂)/sqrt(1−β2^t) + eps)`.
+//! The in-place kernels of that update are `vo_kernels::amsgrad`.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,8 +12,8 @@ use std::path::Path;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, VarMap};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use vo_kernels::amsgrad::{amsgrad_update, amsgrad_update_reference, AmsGradCoeffs};
 
 /// Hyper-parameters of AMSGrad.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -174,26 +175,17 @@ impl AmsGrad {
     fn update(&mut self, grads: &GradStore, fused: bool) -> candle_core::Result<()> {
         self.step += 1;
         let c = self.config;
-        let t = self.step as i32;
-        let coeffs = Coeffs {
-            beta1: c.beta1,
-            beta2: c.beta2,
-            step_size: c.lr / (1.0 - c.beta1.powi(t)),
-            inv_sqrt_bias2: 1.0 / (1.0 - c.beta2.powi(t)).sqrt(),
-            eps: c.eps,
-        };
+        let coeffs = AmsGradCoeffs::at_step(c.lr, c.beta1, c.beta2, c.eps, self.step);
         for s in self.slots.iter_mut() {
             let Some(g) = grads.get(&s.var) else { continue };
             let g = g.detach();
             if fused && s.var.device().is_cpu() && g.dims() == s.var.dims() {
-                // One pass updates m, v, v̂_max; a second applies them to the variable. Both run
-                // in place, in parallel, without temporaries (12 allocating tensor ops before).
-                s.state.inplace_op2(&g, &MomentsUpdate(coeffs))?;
-                s.var
-                    .as_tensor()
-                    .inplace_op2(&s.state, &ParamUpdate(coeffs))?;
+                amsgrad_update(s.var.as_tensor(), &s.state, &g, coeffs)?;
             } else {
-                s.state = coeffs.step_with_tensor_ops(s, &g)?;
+                let (param, state) =
+                    amsgrad_update_reference(s.var.as_tensor(), &s.state, &g, coeffs)?;
+                s.var.set(&param)?;
+                s.state = state;
             }
         }
         Ok(())
@@ -256,177 +248,6 @@ pub fn sorted_vars(varmap: &VarMap) -> Vec<(String, Var)> {
     vars
 }
 
-/// The scalars of one AMSGrad update (bias corrections folded in).
-#[derive(Debug, Clone, Copy)]
-struct Coeffs {
-    beta1: f64,
-    beta2: f64,
-    step_size: f64,
-    inv_sqrt_bias2: f64,
-    eps: f64,
-}
-
-impl Coeffs {
-    /// The update as tensor ops (devices without the in-place kernels); returns the new state.
-    fn step_with_tensor_ops(&self, s: &Slot, g: &Tensor) -> candle_core::Result<Tensor> {
-        let g = g.reshape(s.var.shape())?;
-        let m = (s.moment(0)?.affine(self.beta1, 0.0)? + g.affine(1.0 - self.beta1, 0.0)?)?;
-        let v =
-            (s.moment(1)?.affine(self.beta2, 0.0)? + g.sqr()?.affine(1.0 - self.beta2, 0.0)?)?;
-        let v_max = s.moment(2)?.maximum(&v)?;
-        let denom = v_max.sqrt()?.affine(self.inv_sqrt_bias2, self.eps)?;
-        let update = (&m / denom)?.affine(self.step_size, 0.0)?;
-        s.var.set(&(s.var.as_tensor().detach() - update)?)?;
-        Tensor::cat(
-            &[m.flatten_all()?, v.flatten_all()?, v_max.flatten_all()?],
-            0,
-        )
-    }
-}
-
-/// The element types of the in-place kernels.
-trait Real: candle_core::WithDType {
-    fn sqrt(self) -> Self;
-}
-
-impl Real for f32 {
-    fn sqrt(self) -> Self {
-        f32::sqrt(self)
-    }
-}
-
-impl Real for f64 {
-    fn sqrt(self) -> Self {
-        f64::sqrt(self)
-    }
-}
-
-/// Elements per parallel task of the in-place kernels.
-const CHUNK: usize = 1 << 15;
-
-/// Contiguous element slice of a CPU storage of type `T`.
-fn host_slice<'a, T: candle_core::WithDType>(
-    storage: &'a candle_core::CpuStorage,
-    layout: &candle_core::Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
-    let data = storage.as_slice::<T>()?;
-    match layout.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("amsgrad: {what} is not contiguous"),
-    }
-}
-
-/// In place on `state = [m | v | v̂_max]`, with the gradient as the argument.
-struct MomentsUpdate(Coeffs);
-
-impl MomentsUpdate {
-    fn run<T: Real>(&self, state: &mut [T], g: &[T]) -> candle_core::Result<()> {
-        let n = g.len();
-        if state.len() != 3 * n {
-            candle_core::bail!("amsgrad: state of {} for a gradient of {n}", state.len());
-        }
-        let (b1, b2) = (T::from_f64(self.0.beta1), T::from_f64(self.0.beta2));
-        let (c1, c2) = (T::one() - b1, T::one() - b2);
-        let (m, rest) = state.split_at_mut(n);
-        let (v, v_max) = rest.split_at_mut(n);
-        m.par_chunks_mut(CHUNK)
-            .zip(v.par_chunks_mut(CHUNK))
-            .zip(v_max.par_chunks_mut(CHUNK))
-            .zip(g.par_chunks(CHUNK))
-            .for_each(|(((m, v), v_max), g)| {
-                for i in 0..g.len() {
-                    let gi = g[i];
-                    m[i] = b1 * m[i] + c1 * gi;
-                    let vi = b2 * v[i] + c2 * gi * gi;
-                    v[i] = vi;
-                    if vi > v_max[i] {
-                        v_max[i] = vi;
-                    }
-                }
-            });
-        Ok(())
-    }
-}
-
-impl candle_core::InplaceOp2 for MomentsUpdate {
-    fn name(&self) -> &'static str {
-        "amsgrad-moments"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-    ) -> candle_core::Result<()> {
-        if l1.contiguous_offsets() != Some((0, l1.shape().elem_count())) {
-            candle_core::bail!("amsgrad: the state must be contiguous from offset 0");
-        }
-        match (s1, s2) {
-            (candle_core::CpuStorage::F32(st), g) => {
-                self.run(st, host_slice::<f32>(g, l2, "grad")?)
-            }
-            (candle_core::CpuStorage::F64(st), g) => {
-                self.run(st, host_slice::<f64>(g, l2, "grad")?)
-            }
-            _ => candle_core::bail!("amsgrad: state must be f32 or f64"),
-        }
-    }
-}
-
-/// In place on the variable: `p -= step_size · m / (sqrt(v̂_max)/sqrt(1−β2^t) + eps)`.
-struct ParamUpdate(Coeffs);
-
-impl ParamUpdate {
-    fn run<T: Real>(&self, p: &mut [T], state: &[T]) -> candle_core::Result<()> {
-        let n = p.len();
-        if state.len() != 3 * n {
-            candle_core::bail!("amsgrad: state of {} for a variable of {n}", state.len());
-        }
-        let step = T::from_f64(self.0.step_size);
-        let (ib2, eps) = (T::from_f64(self.0.inv_sqrt_bias2), T::from_f64(self.0.eps));
-        let (m, v_max) = (&state[..n], &state[2 * n..]);
-        p.par_chunks_mut(CHUNK)
-            .zip(m.par_chunks(CHUNK))
-            .zip(v_max.par_chunks(CHUNK))
-            .for_each(|((p, m), v_max)| {
-                for i in 0..p.len() {
-                    p[i] -= step * m[i] / (v_max[i].sqrt() * ib2 + eps);
-                }
-            });
-        Ok(())
-    }
-}
-
-impl candle_core::InplaceOp2 for ParamUpdate {
-    fn name(&self) -> &'static str {
-        "amsgrad-param"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-    ) -> candle_core::Result<()> {
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            candle_core::bail!("amsgrad: the variable is not contiguous");
-        };
-        match (s1, s2) {
-            (candle_core::CpuStorage::F32(p), st) => {
-                self.run(&mut p[a..b], host_slice::<f32>(st, l2, "state")?)
-            }
-            (candle_core::CpuStorage::F64(p), st) => {
-                self.run(&mut p[a..b], host_slice::<f64>(st, l2, "state")?)
-            }
-            _ => candle_core::bail!("amsgrad: variables must be f32 or f64"),
-        }
-    }
-}
-
 impl Optimizer for AmsGrad {
     type Config = AmsGradConfig;
 
@@ -455,6 +276,7 @@ impl Optimizer for AmsGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vo_kernels::amsgrad::CHUNK;
 
     fn cfg() -> AmsGradConfig {
         AmsGradConfig {

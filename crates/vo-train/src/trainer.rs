@@ -11,6 +11,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarMap};
 use serde::{Deserialize, Serialize};
 use vo_data::loader::Batch;
+use vo_kernels::finite::all_finite;
 use vo_models::{seeded_var_builder, trainable_vars, VoModel};
 
 use crate::amsgrad::AmsGrad;
@@ -120,58 +121,6 @@ impl std::fmt::Debug for Trainer {
             .field("nan_streak", &self.nan_streak)
             .field("preset", &self.config.preset)
             .finish_non_exhaustive()
-    }
-}
-
-/// True when every element of `t` is finite (NaN or ±Inf make the sum non-finite).
-fn all_finite(t: &Tensor) -> Result<bool> {
-    if t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64) {
-        // One parallel read, no temporaries: the composite below allocated a copy of every
-        // gradient (35 M values for `paper`) and summed it on one thread, ~0.1 s a step.
-        let flag = t.contiguous()?.apply_op1_no_bwd(&AllFinite)?;
-        return Ok(flag.to_dtype(DType::F64)?.to_scalar::<f64>()? == 1.0);
-    }
-    let s = t
-        .sqr()?
-        .sum_all()?
-        .to_dtype(DType::F64)?
-        .to_scalar::<f64>()?;
-    Ok(s.is_finite())
-}
-
-/// 1 if every element is finite, else 0 (a scalar of the input's dtype; CPU f32/f64).
-struct AllFinite;
-
-impl candle_core::CustomOp1 for AllFinite {
-    fn name(&self) -> &'static str {
-        "all-finite"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let Some((a, b)) = layout.contiguous_offsets() else {
-            candle_core::bail!("all-finite: the input must be contiguous");
-        };
-        let out = match storage {
-            candle_core::CpuStorage::F32(v) => {
-                let ok = v[a..b]
-                    .par_chunks(1 << 15)
-                    .all(|c| c.iter().all(|x| x.is_finite()));
-                candle_core::CpuStorage::F32(vec![if ok { 1.0 } else { 0.0 }])
-            }
-            candle_core::CpuStorage::F64(v) => {
-                let ok = v[a..b]
-                    .par_chunks(1 << 15)
-                    .all(|c| c.iter().all(|x| x.is_finite()));
-                candle_core::CpuStorage::F64(vec![if ok { 1.0 } else { 0.0 }])
-            }
-            _ => candle_core::bail!("all-finite: only f32 and f64 are supported"),
-        };
-        Ok((out, candle_core::Shape::from(())))
     }
 }
 
@@ -391,45 +340,6 @@ mod tests {
             .iter()
             .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
             .collect()
-    }
-
-    #[test]
-    fn all_finite_finds_a_single_nan_or_inf_anywhere() {
-        let n = 3 * (1 << 15) + 5;
-        for dtype in [DType::F32, DType::F64] {
-            let ok: Vec<f64> = (0..n).map(|i| i as f64 * 1e-3 - 7.0).collect();
-            let t = Tensor::new(ok.as_slice(), &Device::Cpu)
-                .unwrap()
-                .to_dtype(dtype)
-                .unwrap();
-            assert!(all_finite(&t).unwrap(), "{dtype:?}");
-            for (at, bad) in [
-                (n - 1, f64::NAN),
-                (0, f64::INFINITY),
-                (n / 2, f64::NEG_INFINITY),
-            ] {
-                let mut v = ok.clone();
-                v[at] = bad;
-                let t = Tensor::new(v.as_slice(), &Device::Cpu)
-                    .unwrap()
-                    .to_dtype(dtype)
-                    .unwrap();
-                assert!(!all_finite(&t).unwrap(), "{dtype:?} {bad} at {at}");
-                // A strided view is checked too.
-                let m = t
-                    .narrow(0, 0, n - 5)
-                    .unwrap()
-                    .reshape((3, 1 << 15))
-                    .unwrap()
-                    .t()
-                    .unwrap();
-                assert_eq!(
-                    all_finite(&m).unwrap(),
-                    at >= n - 5,
-                    "{dtype:?} {bad} at {at} (view)"
-                );
-            }
-        }
     }
 
     #[test]
