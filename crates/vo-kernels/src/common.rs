@@ -135,11 +135,43 @@ mod tests {
     }
 }
 
-/// The test inputs of the op modules: the same PCG-XSH-RR 64/32 sequence as
+/// Fails unless `t` is f32 or f64; `name` names the argument.
+pub fn check_float(name: &str, t: &Tensor) -> Result<()> {
+    match t.dtype() {
+        candle_core::DType::F32 | candle_core::DType::F64 => Ok(()),
+        other => bail!("{name}: expected dtype f32 or f64, got {other:?}"),
+    }
+}
+
+/// Fails unless `a` and `b` have the same dtype.
+pub fn check_same_dtype(name_a: &str, a: &Tensor, name_b: &str, b: &Tensor) -> Result<()> {
+    if a.dtype() != b.dtype() {
+        bail!(
+            "{name_a} has dtype {:?} but {name_b} has dtype {:?}",
+            a.dtype(),
+            b.dtype()
+        );
+    }
+    Ok(())
+}
+
+/// The sizes of a rank-`N` tensor; `layout` (e.g. `"[B, 3, 3]"`) is the expected shape the
+/// error quotes.
+pub fn dims_n<const N: usize>(name: &str, t: &Tensor, layout: &str) -> Result<[usize; N]> {
+    match <[usize; N]>::try_from(t.dims()) {
+        Ok(d) => Ok(d),
+        Err(_) => bail!("{name}: expected shape {layout}, got {:?}", t.dims()),
+    }
+}
+
+/// What the op modules' tests share: the same PCG-XSH-RR 64/32 sequence as
 /// `vo_geometry::rng::Pcg32` (which this crate may not depend on), so that every test moved
-/// here from vo-geometry or vo-train sees exactly the inputs it saw there.
+/// here from vo-geometry or vo-train sees exactly the inputs it saw there, and small tensor
+/// helpers.
 #[cfg(test)]
-pub(crate) mod test_rng {
+pub(crate) mod test_util {
+    use candle_core::{DType, Device, Tensor};
+
     /// PCG32 generator.
     pub struct Pcg32 {
         state: u64,
@@ -173,11 +205,97 @@ pub(crate) mod test_rng {
         }
     }
 
+    /// A CPU tensor of `dtype` with elements uniform in [lo, hi).
+    pub fn random_tensor(
+        rng: &mut Pcg32,
+        shape: &[usize],
+        lo: f64,
+        hi: f64,
+        dtype: DType,
+    ) -> Tensor {
+        let n: usize = shape.iter().product();
+        let data: Vec<f64> = (0..n).map(|_| rng.range(lo, hi)).collect();
+        Tensor::from_vec(data, shape, &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    /// max |a − b| over all elements.
+    pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    /// The elements in f64, flattened.
+    pub fn flat_f64(t: &Tensor) -> Vec<f64> {
+        t.to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    /// An f64 scalar's value.
+    pub fn scalar(t: &Tensor) -> f64 {
+        t.to_scalar::<f64>().unwrap()
+    }
+
+    /// Central differences of `loss` w.r.t. every element of `x`, compared with `analytic`.
+    pub fn check_fd(name: &str, x: &Tensor, analytic: &Tensor, loss: impl Fn(&Tensor) -> f64) {
+        let h = 1e-6;
+        let base = flat_f64(x);
+        let an = flat_f64(analytic);
+        let mut worst = 0.0f64;
+        let scale = an.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(scale > 1e-3, "{name}: gradient is (nearly) zero");
+        for i in 0..base.len() {
+            let mut p = base.clone();
+            p[i] += h;
+            let lp = loss(&Tensor::from_vec(p.clone(), x.dims(), &Device::Cpu).unwrap());
+            p[i] -= 2.0 * h;
+            let lm = loss(&Tensor::from_vec(p, x.dims(), &Device::Cpu).unwrap());
+            let fd = (lp - lm) / (2.0 * h);
+            worst = worst.max((fd - an[i]).abs() / scale);
+        }
+        assert!(worst <= 1e-6, "{name}: relative FD error {worst:e}");
+    }
+
+    /// Random sample points `[B, Ho, Wo, 2]` (f64) over an `Hi × Wi` image and a margin.
+    pub fn random_coords(
+        rng: &mut Pcg32,
+        b: usize,
+        ho: usize,
+        wo: usize,
+        hi: usize,
+        wi: usize,
+    ) -> Tensor {
+        // Includes points outside the image on every side.
+        let mut data = Vec::with_capacity(b * ho * wo * 2);
+        for _ in 0..b * ho * wo {
+            data.push(rng.range(-2.0, wi as f64 + 1.0));
+            data.push(rng.range(-2.0, hi as f64 + 1.0));
+        }
+        Tensor::from_vec(data, (b, ho, wo, 2), &Device::Cpu).unwrap()
+    }
+
     #[test]
-    fn matches_the_geometry_generator_sequence() {
-        // First draws of vo_geometry::rng::Pcg32::new(1, 1).range(0, 1), recorded there.
+    fn pcg32_is_the_geometry_generator_sequence() {
+        // The first draws of `vo_geometry::rng::Pcg32::new(1, 1).uniform()`.
         let mut r = Pcg32::new(1, 1);
-        let a = r.range(0.0, 1.0);
-        assert!((0.0..1.0).contains(&a));
+        for want in [0.7871484498223924, 0.7505821193679008, 0.6855632267944293] {
+            assert_eq!(r.range(0.0, 1.0), want);
+        }
     }
 }

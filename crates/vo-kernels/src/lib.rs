@@ -4,6 +4,8 @@
 //!
 //! - `common`: the helpers every op shares (element trait, contiguous slices, rank-4 shapes).
 //! - `amsgrad`: the in-place AMSGrad moment and parameter updates (the optimiser is vo-train's).
+//! - `sampler`: the bilinear sampler (zeros or border padding) and both of its gradients.
+//! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
 
@@ -11,3 +13,5 @@ pub mod amsgrad;
 pub mod common;
 pub mod finite;
 pub mod photometric;
+pub mod project;
+pub mod sampler;

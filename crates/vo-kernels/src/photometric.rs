@@ -557,7 +557,7 @@ impl CustomOp3 for PhotometricGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::common::test_rng::Pcg32;
+    use crate::common::test_util::Pcg32;
     use candle_core::{Device, Var};
 
     /// `mean(E·V·|x − y|)` by the reference (the shape of vo-train's `losses::photometric_l1`).

@@ -1,10 +1,11 @@
-//! Tests of the warp: fused sampler against the stock-op oracle, finite-difference gradients of
-//! the full warp in f64, identity warps, and bad-input errors.
+//! Tests of the warp: pose vectors and their composition, finite-difference gradients of the
+//! full warp in f64, identity warps, bad-input errors, and the padding's config form. The fused
+//! projection and sampler have their own tests in `vo_kernels::{project, sampler}`.
 
 use super::*;
 use crate::pose_vec::euler_to_rotation;
 use crate::rng::Pcg32;
-use candle_core::Var;
+use candle_core::{Device, Var};
 
 fn cpu() -> Device {
     Device::Cpu
@@ -115,62 +116,6 @@ fn compose_mats_is_batched_product() {
     }
 }
 
-#[test]
-fn pixel_to_cam_and_back_is_identity() {
-    let (b, h, w) = (2, 4, 5);
-    let mut rng = Pcg32::new(3, 1);
-    let depth = random_tensor(&mut rng, &[b, 1, h, w], 1.0, 5.0, DType::F64);
-    let k = intrinsics_batch(b, 4.0, 3.0, 2.0, 1.5, DType::F64);
-    let k_inv = batched_inverse_3x3(&k).unwrap();
-    let pts = pixel_to_cam(&depth, &k_inv).unwrap();
-    assert_eq!(pts.dims(), &[b, 3, h * w]);
-    // Hand-computed: pixel (u=3, v=2) of batch 0 is X = D·((3−2)/4, (2−1.5)/3, 1).
-    let dflat = flat_f64(&depth);
-    let z = dflat[2 * w + 3];
-    let p: Vec<Vec<Vec<f64>>> = pts.to_vec3().unwrap();
-    let idx = 2 * w + 3;
-    assert!((p[0][0][idx] - z * 0.25).abs() < 1e-14);
-    assert!((p[0][1][idx] - z * 0.5 / 3.0).abs() < 1e-14);
-    assert!((p[0][2][idx] - z).abs() < 1e-14);
-    // Project back with K·[I | 0]: integer pixel centres come back.
-    let eye = Tensor::eye(4, DType::F64, &cpu())
-        .unwrap()
-        .narrow(0, 0, 3)
-        .unwrap();
-    let proj = k
-        .matmul(&eye.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap())
-        .unwrap();
-    let uv = cam_to_pixel(&pts, &proj, h, w).unwrap();
-    assert_eq!(uv.dims(), &[b, h, w, 2]);
-    let uvf = flat_f64(&uv);
-    for bi in 0..b {
-        for v in 0..h {
-            for u in 0..w {
-                let o = ((bi * h + v) * w + u) * 2;
-                assert!((uvf[o] - u as f64).abs() < 1e-12);
-                assert!((uvf[o + 1] - v as f64).abs() < 1e-12);
-            }
-        }
-    }
-}
-
-#[test]
-fn cam_to_pixel_clamps_depth() {
-    // A point behind the camera projects with z = 1e-3: finite, far outside the image.
-    let pts = Tensor::from_vec(vec![1.0f64, 2.0, -1.0], (1, 3, 1), &cpu()).unwrap();
-    let proj = Tensor::eye(3, DType::F64, &cpu())
-        .unwrap()
-        .pad_with_zeros(1, 0, 1)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let uv = flat_f64(&cam_to_pixel(&pts, &proj, 1, 1).unwrap());
-    assert_eq!(
-        uv,
-        vec![1.0 / MIN_PROJECTED_DEPTH, 2.0 / MIN_PROJECTED_DEPTH]
-    );
-}
-
 fn random_coords(rng: &mut Pcg32, b: usize, ho: usize, wo: usize, hi: usize, wi: usize) -> Tensor {
     // Includes points outside the image on every side.
     let mut data = Vec::with_capacity(b * ho * wo * 2);
@@ -179,101 +124,6 @@ fn random_coords(rng: &mut Pcg32, b: usize, ho: usize, wo: usize, hi: usize, wi:
         data.push(rng.range(-2.0, hi as f64 + 1.0));
     }
     Tensor::from_vec(data, (b, ho, wo, 2), &cpu()).unwrap()
-}
-
-fn sampler_grads(
-    f: fn(&Tensor, &Tensor) -> Result<SampleOutput>,
-    image: &Tensor,
-    coords: &Tensor,
-    upstream: &Tensor,
-) -> (Tensor, Tensor, Tensor) {
-    let iv = Var::from_tensor(image).unwrap();
-    let cv = Var::from_tensor(coords).unwrap();
-    let out = f(iv.as_tensor(), cv.as_tensor()).unwrap();
-    let loss = (&out.sampled * upstream).unwrap().sum_all().unwrap();
-    let grads = loss.backward().unwrap();
-    (
-        out.sampled,
-        grads.get(iv.as_tensor()).unwrap().clone(),
-        grads.get(cv.as_tensor()).unwrap().clone(),
-    )
-}
-
-#[test]
-fn fused_sampler_matches_reference_forward_and_gradients() {
-    let mut rng = Pcg32::new(4, 2);
-    let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
-    for dtype in [DType::F64, DType::F32] {
-        let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, dtype);
-        let coords = random_coords(&mut rng, b, ho, wo, hi, wi)
-            .to_dtype(dtype)
-            .unwrap();
-        let upstream = random_tensor(&mut rng, &[b, c, ho, wo], -1.0, 1.0, dtype);
-        let (s1, gi1, gc1) = sampler_grads(bilinear_sample, &image, &coords, &upstream);
-        let (s2, gi2, gc2) = sampler_grads(bilinear_sample_reference, &image, &coords, &upstream);
-        assert_eq!(s1.dims(), &[b, c, ho, wo]);
-        assert_eq!(s1.dtype(), dtype);
-        assert_eq!(gi1.dims(), image.dims());
-        assert_eq!(gc1.dims(), coords.dims());
-        let (tol_fwd, tol) = if dtype == DType::F64 {
-            (1e-12, 1e-12)
-        } else {
-            (1e-6, 1e-5)
-        };
-        assert!(max_abs_diff(&s1, &s2) <= tol_fwd, "forward {dtype:?}");
-        assert!(max_abs_diff(&gi1, &gi2) <= tol, "image grad {dtype:?}");
-        assert!(max_abs_diff(&gc1, &gc2) <= tol, "coords grad {dtype:?}");
-        // Not trivially zero.
-        assert!(flat_f64(&gc1).iter().any(|v| v.abs() > 1e-3));
-        let v1 = bilinear_sample(&image, &coords).unwrap().valid;
-        let v2 = bilinear_sample_reference(&image, &coords).unwrap().valid;
-        assert_eq!(v1.dims(), &[b, 1, ho, wo]);
-        assert_eq!(flat_f64(&v1), flat_f64(&v2));
-    }
-}
-
-#[test]
-fn sampler_hand_computed_values_and_validity() {
-    // 1×1×2×3 image [[0, 1, 2], [10, 11, 12]].
-    let image = Tensor::from_vec(
-        vec![0.0f64, 1.0, 2.0, 10.0, 11.0, 12.0],
-        (1, 1, 2, 3),
-        &cpu(),
-    )
-    .unwrap();
-    let pts = [
-        (0.5, 0.5),
-        (2.0, 1.0),
-        (2.5, 0.0),
-        (-0.5, 0.0),
-        (1.25, 0.75),
-        (0.0, 0.0),
-    ];
-    let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
-    let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
-    let out = bilinear_sample(&image, &coords).unwrap();
-    let s = flat_f64(&out.sampled);
-    // (0.5, 0.5): mean of 0, 1, 10, 11 = 5.5. (2, 1): exactly 12. (2.5, 0): half of 2, other
-    // half outside = 1. (−0.5, 0): half of 0 → 0. (1.25, 0.75): bilinear = 1.25 + 7.5 = 8.75.
-    let expected = [5.5, 12.0, 1.0, 0.0, 8.75, 0.0];
-    for (a, e) in s.iter().zip(expected) {
-        assert!((a - e).abs() < 1e-12, "{s:?}");
-    }
-    assert_eq!(flat_f64(&out.valid), vec![1.0, 1.0, 0.0, 0.0, 1.0, 1.0]);
-}
-
-#[test]
-fn sampler_ignores_non_finite_coordinates() {
-    let image = Tensor::ones((1, 2, 3, 3), DType::F32, &cpu()).unwrap();
-    let coords = Tensor::from_vec(
-        vec![f32::NAN, 1.0, 1.0, f32::INFINITY, 1.0, 1.0],
-        (1, 1, 3, 2),
-        &cpu(),
-    )
-    .unwrap();
-    let out = bilinear_sample(&image, &coords).unwrap();
-    assert_eq!(flat_f64(&out.sampled), vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
-    assert_eq!(flat_f64(&out.valid), vec![0.0, 0.0, 1.0]);
 }
 
 /// Loss `Σ r ⊙ warped` of the full warp for given image, depth and pose vector.
@@ -549,26 +399,7 @@ fn timing_forward_backward_kitti_size() {
             "fused sampler: forward {f1:?}, forward+backward {:?}",
             t1.elapsed()
         );
-        let mut f3 = std::time::Duration::MAX;
-        for _ in 0..5 {
-            let t = std::time::Instant::now();
-            let _ = image
-                .as_tensor()
-                .apply_op2_no_bwd(
-                    &coords,
-                    &BilinearSample {
-                        padding: Padding::Zeros,
-                    },
-                )
-                .unwrap();
-            f3 = f3.min(t.elapsed());
-        }
-        let t3 = std::time::Instant::now();
-        let _ = validity_mask(&coords, h, w).unwrap();
-        println!(
-            "  kernel alone (best of 5) {f3:?}, validity mask {:?}",
-            t3.elapsed()
-        );
+        // The kernel alone and the validity mask: `vo_kernels::sampler`'s timing test.
         let t2 = std::time::Instant::now();
         let s = bilinear_sample_reference(image.as_tensor(), cv.as_tensor()).unwrap();
         let f2 = t2.elapsed();
@@ -581,221 +412,29 @@ fn timing_forward_backward_kitti_size() {
 }
 
 #[test]
-fn fused_projection_matches_the_composite_and_its_gradients() {
-    let mut rng = Pcg32::new(31, 7);
-    let (b, h, w) = (2, 5, 7);
-    let depth = random_tensor(&mut rng, &[b, 1, h, w], 0.5, 20.0, DType::F64);
-    let k = intrinsics_batch(b, 6.0, 5.0, 3.2, 2.1, DType::F64);
-    let k_inv = batched_inverse_3x3(&k).unwrap();
-    let mut proj_vals = flat_f64(&random_tensor(&mut rng, &[b, 3, 4], -0.3, 0.3, DType::F64));
-    // Near-identity rotations, the K of a camera, and one batch item pushed so that some
-    // points land behind the clamp (z < 1e-3).
-    for bi in 0..b {
-        for i in 0..3 {
-            proj_vals[12 * bi + 4 * i + i] += [6.0, 5.0, 1.0][i];
-            proj_vals[12 * bi + 4 * i + 2] += [3.2, 2.1, 0.0][i];
-        }
-    }
-    proj_vals[12 + 11] = -6.0;
-    let proj = Tensor::from_vec(proj_vals, (b, 3, 4), &cpu()).unwrap();
-    let fused = project_pixels(&depth, &k_inv, &proj).unwrap();
-    let composite = cam_to_pixel(&pixel_to_cam(&depth, &k_inv).unwrap(), &proj, h, w).unwrap();
-    assert_eq!(fused.dims(), &[b, h, w, 2]);
-    assert!(max_abs_diff(&fused, &composite) < 1e-9);
-    // Some points are clamped, so both branches of the gradient run.
-    let cam = proj
-        .narrow(2, 0, 3)
-        .unwrap()
-        .matmul(&pixel_to_cam(&depth, &k_inv).unwrap())
-        .unwrap()
-        .broadcast_add(&proj.narrow(2, 3, 1).unwrap())
-        .unwrap();
-    let z = flat_f64(&cam.narrow(1, 2, 1).unwrap());
-    assert!(z.iter().any(|&v| v < 1e-3) && z.iter().any(|&v| v > 1e-3));
-    let r = random_tensor(&mut rng, &[b, h, w, 2], -1.0, 1.0, DType::F64);
-    let grads = |f: &dyn Fn(&Tensor, &Tensor) -> Tensor| {
-        let (dv, pv) = (
-            candle_core::Var::from_tensor(&depth).unwrap(),
-            candle_core::Var::from_tensor(&proj).unwrap(),
-        );
-        let loss = (f(dv.as_tensor(), pv.as_tensor()) * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        let g = loss.backward().unwrap();
-        (
-            g.get(dv.as_tensor()).unwrap().clone(),
-            g.get(pv.as_tensor()).unwrap().clone(),
-        )
-    };
-    let (gd_f, gp_f) = grads(&|d, p| project_pixels(d, &k_inv, p).unwrap());
-    let (gd_c, gp_c) =
-        grads(&|d, p| cam_to_pixel(&pixel_to_cam(d, &k_inv).unwrap(), p, h, w).unwrap());
-    assert!(max_abs_diff(&gd_f, &gd_c) < 1e-8, "depth gradient");
-    assert!(max_abs_diff(&gp_f, &gp_c) < 1e-8, "proj gradient");
-    // And against finite differences (depth), away from the clamp's kink.
-    let loss_of = |d: &Tensor| {
-        scalar(
-            &(project_pixels(d, &k_inv, &proj).unwrap() * &r)
-                .unwrap()
-                .sum_all()
-                .unwrap(),
-        )
-    };
-    check_fd("fused projection depth", &depth, &gd_f, loss_of);
-    // f32 agrees with f64.
-    let f32_out = project_pixels(
-        &depth.to_dtype(DType::F32).unwrap(),
-        &k_inv.to_dtype(DType::F32).unwrap(),
-        &proj.to_dtype(DType::F32).unwrap(),
-    )
-    .unwrap();
-    let mask: Vec<bool> = z.iter().flat_map(|&v| [v > 1e-3, v > 1e-3]).collect();
-    let (a, c) = (flat_f64(&f32_out), flat_f64(&fused));
-    for ((x, y), keep) in a.iter().zip(&c).zip(&mask) {
-        if *keep {
-            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{x} vs {y}");
-        }
-    }
-    let e = project_pixels(&depth, &k_inv, &proj.narrow(2, 0, 3).unwrap())
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("proj: expected shape [2, 3, 4]"), "{e}");
-}
-
-#[test]
-fn fused_validity_matches_the_composite_mask() {
-    let mut rng = Pcg32::new(41, 2);
-    for dtype in [DType::F32, DType::F64] {
-        let mut coords = flat_f64(&random_coords(&mut rng, 2, 6, 9, 5, 8));
-        // Points exactly on and just beyond the borders (within and outside the tolerance).
-        coords[0] = 0.0;
-        coords[1] = -VALID_TOLERANCE_PX * 0.5;
-        coords[2] = 7.0 + VALID_TOLERANCE_PX * 0.5;
-        coords[3] = 4.0;
-        coords[4] = -0.01;
-        coords[5] = 2.0;
-        coords[6] = f64::NAN;
-        let c = Tensor::from_vec(coords, (2, 6, 9, 2), &cpu())
-            .unwrap()
-            .to_dtype(dtype)
-            .unwrap();
-        let fused = c
-            .apply_op1_no_bwd(&Validity {
-                height: 5,
-                width: 8,
-            })
-            .unwrap();
-        let composite = validity_mask(&c, 5, 8).unwrap();
-        assert_eq!(fused.dims(), &[2, 1, 6, 9]);
-        assert_eq!(flat_f64(&fused), flat_f64(&composite), "{dtype:?}");
-        let v = flat_f64(&fused);
-        assert_eq!(&v[..4], &[1.0, 1.0, 0.0, 0.0]);
-    }
-}
-
-fn border_fused(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
-    bilinear_sample_padded(image, coords, Padding::Border)
-}
-
-fn border_reference(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
-    bilinear_sample_reference_padded(image, coords, Padding::Border)
-}
-
-#[test]
-fn border_padding_fused_matches_reference_and_finite_differences() {
-    let mut rng = Pcg32::new(9, 3);
-    let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
-    for dtype in [DType::F64, DType::F32] {
-        let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, dtype);
-        let coords = random_coords(&mut rng, b, ho, wo, hi, wi)
-            .to_dtype(dtype)
-            .unwrap();
-        let upstream = random_tensor(&mut rng, &[b, c, ho, wo], -1.0, 1.0, dtype);
-        let (s1, gi1, gc1) = sampler_grads(border_fused, &image, &coords, &upstream);
-        let (s2, gi2, gc2) = sampler_grads(border_reference, &image, &coords, &upstream);
-        let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
-        assert!(max_abs_diff(&s1, &s2) <= tol, "forward {dtype:?}");
-        assert!(max_abs_diff(&gi1, &gi2) <= tol, "image grad {dtype:?}");
-        assert!(max_abs_diff(&gc1, &gc2) <= tol, "coords grad {dtype:?}");
-        // The validity mask does not depend on the padding.
-        let zeros = bilinear_sample(&image, &coords).unwrap();
-        let border = border_fused(&image, &coords).unwrap();
-        assert_eq!(flat_f64(&zeros.valid), flat_f64(&border.valid));
-        // Samples whose four neighbours are all inside read the same either way.
-        let cs = flat_f64(&coords);
-        let (sz, sb) = (flat_f64(&zeros.sampled), flat_f64(&border.sampled));
-        let mut interior = 0;
-        for bi in 0..b {
-            for p in 0..ho * wo {
-                let (x, y) = (cs[(bi * ho * wo + p) * 2], cs[(bi * ho * wo + p) * 2 + 1]);
-                if x >= 0.0 && y >= 0.0 && x < (wi - 1) as f64 && y < (hi - 1) as f64 {
-                    interior += 1;
-                    for ci in 0..c {
-                        let i = (bi * c + ci) * ho * wo + p;
-                        assert!((sz[i] - sb[i]).abs() <= tol, "interior sample {i}");
-                    }
-                }
-            }
-        }
-        assert!(interior > 5, "only {interior} interior samples");
-    }
-    // Central differences of the fused kernel (f64), away from the kinks at integer coordinates.
-    let image = random_tensor(&mut rng, &[1, 2, 4, 5], -1.0, 1.0, DType::F64);
-    let pts = [
-        (-0.6, 1.3),
-        (4.4, 2.7),
-        (1.7, -0.8),
-        (3.2, 3.6),
-        (2.3, 1.4),
-        (-1.5, 4.5),
-    ];
-    let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
-    let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
-    let upstream = random_tensor(&mut rng, &[1, 2, 1, pts.len()], -1.0, 1.0, DType::F64);
-    let (_, gi, gc) = sampler_grads(border_fused, &image, &coords, &upstream);
-    let loss_of = |img: &Tensor, crd: &Tensor| {
-        scalar(
-            &(border_fused(img, crd).unwrap().sampled * &upstream)
-                .unwrap()
-                .sum_all()
-                .unwrap(),
-        )
-    };
-    check_fd("border image grad", &image, &gi, |x| loss_of(x, &coords));
-    check_fd("border coords grad", &coords, &gc, |x| loss_of(&image, x));
-}
-
-#[test]
-fn border_padding_hand_computed_values() {
-    // 1×1×2×3 image [[0, 1, 2], [10, 11, 12]]; outside reads repeat the nearest edge pixel.
-    let image = Tensor::from_vec(
-        vec![0.0f64, 1.0, 2.0, 10.0, 11.0, 12.0],
-        (1, 1, 2, 3),
-        &cpu(),
-    )
-    .unwrap();
-    let pts = [
-        (2.5, 0.0),
-        (-0.5, 0.0),
-        (-3.0, 5.0),
-        (0.5, -0.5),
-        (0.5, 0.5),
-    ];
-    let coords: Vec<f64> = pts.iter().flat_map(|&(x, y)| [x, y]).collect();
-    let coords = Tensor::from_vec(coords, (1, 1, pts.len(), 2), &cpu()).unwrap();
-    let out = bilinear_sample_padded(&image, &coords, Padding::Border).unwrap();
-    // (2.5, 0): 2 and its copy = 2 (zeros padding gives 1). (−0.5, 0): 0. (−3, 5): the corner 10.
-    // (0.5, −0.5): half-way along the top row = 0.5. (0.5, 0.5): 5.5 as with zeros.
-    let expected = [2.0, 0.0, 10.0, 0.5, 5.5];
-    let s = flat_f64(&out.sampled);
-    for (a, e) in s.iter().zip(expected) {
-        assert!((a - e).abs() < 1e-12, "{s:?}");
-    }
-    assert_eq!(flat_f64(&out.valid), vec![0.0, 0.0, 0.0, 0.0, 1.0]);
+fn padding_is_a_lowercase_config_value_that_selects_the_kernel_rule() {
     assert_eq!(Padding::default(), Padding::Zeros);
     assert_eq!(
         serde_json::to_string(&Padding::Border).unwrap(),
         "\"border\""
     );
+    assert_eq!(
+        serde_json::from_str::<Padding>("\"zeros\"").unwrap(),
+        Padding::Zeros
+    );
+    assert_eq!(
+        sampler::Padding::from(Padding::Border),
+        sampler::Padding::Border
+    );
+    assert_eq!(
+        sampler::Padding::from(Padding::Zeros),
+        sampler::Padding::Zeros
+    );
+    // The padded entry points keep their config-typed signature.
+    let image = Tensor::from_vec(vec![0.0f64, 1.0, 2.0, 3.0], (1, 1, 2, 2), &cpu()).unwrap();
+    let coords = Tensor::from_vec(vec![-1.0f64, 0.0], (1, 1, 1, 2), &cpu()).unwrap();
+    let fused = bilinear_sample_padded(&image, &coords, Padding::Border).unwrap();
+    let reference = bilinear_sample_reference_padded(&image, &coords, Padding::Border).unwrap();
+    assert_eq!(flat_f64(&fused.sampled), vec![0.0]);
+    assert_eq!(flat_f64(&reference.sampled), vec![0.0]);
 }
