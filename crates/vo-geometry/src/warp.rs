@@ -31,6 +31,8 @@ pub enum Padding {
     Border,
 }
 
+// The config value (serde, in run configs) maps onto the kernel's own rule: vo-kernels stays
+// free of serde.
 impl From<Padding> for sampler::Padding {
     #[inline]
     fn from(p: Padding) -> Self {

@@ -19,6 +19,7 @@ pub const MIN_PROJECTED_DEPTH: f64 = 1e-3;
 /// Sample points this far (in pixels) outside `[0, W−1] × [0, H−1]` still count as valid, so
 /// f32 round-off in `K·K⁻¹` does not drop the border pixels of an identity warp.
 pub const VALID_TOLERANCE_PX: f64 = 1e-3;
+
 /// Homogeneous pixel grid `[3, H·W]`: rows u, v, 1 with integer pixel centres, row-major order.
 fn pixel_grid(height: usize, width: usize, dtype: DType, device: &Device) -> Result<Tensor> {
     let n = height * width;
