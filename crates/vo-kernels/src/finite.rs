@@ -34,11 +34,11 @@ pub fn all_finite_reference(t: &Tensor) -> Result<bool> {
 struct AllFinite;
 
 impl AllFinite {
-    fn run<T: Real>(data: &[T]) -> CpuStorage {
-        // f32 → f64 keeps NaN and ±Inf, so one test serves both types.
+    /// `is_finite` is each type's own test (no conversion in the loop).
+    fn run<T: Real>(data: &[T], is_finite: impl Fn(T) -> bool + Sync) -> CpuStorage {
         let ok = data
             .par_chunks(CHUNK)
-            .all(|c| c.iter().all(|&x| Real::to_f64(x).is_finite()));
+            .all(|c| c.iter().all(|&x| is_finite(x)));
         T::into_storage(vec![<T as Real>::from_f64(if ok { 1.0 } else { 0.0 })])
     }
 }
@@ -49,19 +49,16 @@ impl CustomOp1 for AllFinite {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let what = ("all-finite", "the input");
         let out = match storage {
-            CpuStorage::F32(_) => Self::run(contiguous_slice::<f32>(
-                storage,
-                layout,
-                "all-finite",
-                "the input",
-            )?),
-            CpuStorage::F64(_) => Self::run(contiguous_slice::<f64>(
-                storage,
-                layout,
-                "all-finite",
-                "the input",
-            )?),
+            CpuStorage::F32(_) => Self::run(
+                contiguous_slice::<f32>(storage, layout, what.0, what.1)?,
+                f32::is_finite,
+            ),
+            CpuStorage::F64(_) => Self::run(
+                contiguous_slice::<f64>(storage, layout, what.0, what.1)?,
+                f64::is_finite,
+            ),
             _ => bail!("all-finite: only f32 and f64 are supported"),
         };
         Ok((out, Shape::from(())))
