@@ -14,7 +14,7 @@ pub mod intrinsics;
 pub mod npy;
 pub mod pose_vec;
 pub mod quat;
-pub mod rng;
+pub use vo_kernels::rng;
 pub mod se3;
 pub mod warp;
 

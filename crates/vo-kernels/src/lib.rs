@@ -12,11 +12,25 @@
 //!   parameter gradients out of candle's zero-filled gradient store.
 //! - `profile`: the kernels' wall-time counters (`take_kernel_times`) and the `VO_CONV_TRACE`
 //!   switch, the only environment switch the crate reads.
+//! - `amsgrad`: the in-place AMSGrad moment and parameter updates (the optimiser is vo-train's).
+//! - `sampler`: the bilinear sampler (zeros or border padding) and both of its gradients.
+//! - `project`: depth-map projection into another view and the validity of sample points.
+//! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
+//! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `rng`: the seedable PCG32 generator every random choice in vo draws from (re-exported as
+//!   `vo_geometry::rng`); `testutil` (feature `testutil`): seeded tensors, closeness and
+//!   finite-difference gradient checks for the tests of this crate and the crates above.
 
+pub mod amsgrad;
 pub mod capture;
 pub mod common;
 pub mod conv;
+pub mod finite;
+pub mod photometric;
 pub mod profile;
+pub mod project;
+pub mod rng;
+pub mod sampler;
 pub mod tensor_ops;
-#[cfg(test)]
-pub(crate) mod testutil;
+#[cfg(any(test, feature = "testutil"))]
+pub mod testutil;

@@ -3,42 +3,7 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
-/// The PCG-XSH-RR 64/32 generator of `vo_geometry::rng` (same streams, so the tests draw the
-/// same values they drew in `vo-models`); this crate sits below vo-geometry and cannot use it.
-#[derive(Debug, Clone, Copy)]
-pub struct Pcg32 {
-    state: u64,
-    inc: u64,
-}
-
-impl Pcg32 {
-    /// Seeds a generator on `stream`.
-    pub fn new(seed: u64, stream: u64) -> Self {
-        let mut rng = Pcg32 {
-            state: 0,
-            inc: (stream << 1) | 1,
-        };
-        rng.next_u32();
-        rng.state = rng.state.wrapping_add(seed);
-        rng.next_u32();
-        rng
-    }
-
-    /// Next 32 random bits.
-    pub fn next_u32(&mut self) -> u32 {
-        let old = self.state;
-        self.state = old.wrapping_mul(6364136223846793005).wrapping_add(self.inc);
-        let xorshifted = (((old >> 18) ^ old) >> 27) as u32;
-        xorshifted.rotate_right((old >> 59) as u32)
-    }
-
-    /// Uniform in [lo, hi).
-    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        let bits = ((self.next_u32() as u64) << 32) | self.next_u32() as u64;
-        let unit = (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-        lo + (hi - lo) * unit
-    }
-}
+pub use crate::rng::Pcg32;
 
 /// f64 tensor, uniform in [−1, 1), reproducible per seed.
 pub fn rand_tensor(shape: &[usize], seed: u64, dev: &Device) -> Tensor {
@@ -124,4 +89,76 @@ pub fn grad_check(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Result<Tensor>, to
         }
         assert!(any_nonzero, "input {i}: all finite differences are zero");
     }
+}
+
+
+
+/// A CPU tensor of `dtype` with elements uniform in [lo, hi).
+pub fn random_tensor(
+    rng: &mut Pcg32,
+    shape: &[usize],
+    lo: f64,
+    hi: f64,
+    dtype: DType,
+) -> Tensor {
+    let n: usize = shape.iter().product();
+    let data: Vec<f64> = (0..n).map(|_| rng.range(lo, hi)).collect();
+    Tensor::from_vec(data, shape, &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
+}
+
+
+/// The elements in f64, flattened.
+pub fn flat_f64(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// An f64 scalar's value.
+pub fn scalar(t: &Tensor) -> f64 {
+    t.to_scalar::<f64>().unwrap()
+}
+
+/// Central differences of `loss` w.r.t. every element of `x`, compared with `analytic`.
+pub fn check_fd(name: &str, x: &Tensor, analytic: &Tensor, loss: impl Fn(&Tensor) -> f64) {
+    let h = 1e-6;
+    let base = flat_f64(x);
+    let an = flat_f64(analytic);
+    let mut worst = 0.0f64;
+    let scale = an.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    assert!(scale > 1e-3, "{name}: gradient is (nearly) zero");
+    for i in 0..base.len() {
+        let mut p = base.clone();
+        p[i] += h;
+        let lp = loss(&Tensor::from_vec(p.clone(), x.dims(), &Device::Cpu).unwrap());
+        p[i] -= 2.0 * h;
+        let lm = loss(&Tensor::from_vec(p, x.dims(), &Device::Cpu).unwrap());
+        let fd = (lp - lm) / (2.0 * h);
+        worst = worst.max((fd - an[i]).abs() / scale);
+    }
+    assert!(worst <= 1e-6, "{name}: relative FD error {worst:e}");
+}
+
+/// Random sample points `[B, Ho, Wo, 2]` (f64) over an `Hi × Wi` image and a margin.
+pub fn random_coords(
+    rng: &mut Pcg32,
+    b: usize,
+    ho: usize,
+    wo: usize,
+    hi: usize,
+    wi: usize,
+) -> Tensor {
+    // Includes points outside the image on every side.
+    let mut data = Vec::with_capacity(b * ho * wo * 2);
+    for _ in 0..b * ho * wo {
+        data.push(rng.range(-2.0, wi as f64 + 1.0));
+        data.push(rng.range(-2.0, hi as f64 + 1.0));
+    }
+    Tensor::from_vec(data, (b, ho, wo, 2), &Device::Cpu).unwrap()
 }

@@ -126,7 +126,7 @@ impl DepthNet {
 mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
-    use crate::testutil::{assert_close, rand_tensor};
+    use vo_kernels::testutil::{assert_close, rand_tensor};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 

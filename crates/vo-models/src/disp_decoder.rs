@@ -266,7 +266,7 @@ pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
-    use crate::testutil::rand_tensor;
+    use vo_kernels::testutil::rand_tensor;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 

@@ -190,7 +190,7 @@ impl DispNet {
 mod tests {
     use super::*;
     use crate::init::{seeded_var_builder, trainable_param_count};
-    use crate::testutil::{rand_tensor, values};
+    use vo_kernels::testutil::{rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 

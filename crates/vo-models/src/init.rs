@@ -171,7 +171,7 @@ pub fn trainable_param_count(varmap: &VarMap) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::values;
+    use vo_kernels::testutil::values;
 
     #[test]
     fn same_seed_same_values_any_order() {

@@ -14,8 +14,6 @@ pub mod model;
 pub mod posenet;
 pub mod reestimation;
 pub mod resnet;
-#[cfg(test)]
-pub(crate) mod testutil;
 
 pub use depth::{DepthArch, DepthNet, DepthNetConfig, DepthOutput};
 pub use dispnet::{DispNet, DispNetConfig};

@@ -132,7 +132,7 @@ mod tests {
     use super::*;
     use crate::depth::DepthArch;
     use crate::init::named_vars;
-    use crate::testutil::{rand_tensor, values};
+    use vo_kernels::testutil::{rand_tensor, values};
 
     fn small_cfg() -> VoModelConfig {
         VoModelConfig {

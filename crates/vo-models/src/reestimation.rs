@@ -217,7 +217,7 @@ mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
     use crate::posenet::PoseNetConfig;
-    use crate::testutil::{max_abs_diff, rand_tensor, values};
+    use vo_kernels::testutil::{max_abs_diff, rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
     use vo_geometry::warp::inverse_warp;

@@ -186,7 +186,7 @@ impl ResNet50Depth {
 mod tests {
     use super::*;
     use crate::init::{named_vars, seeded_var_builder, trainable_param_count};
-    use crate::testutil::{rand_tensor, values};
+    use vo_kernels::testutil::{rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
