@@ -3,6 +3,7 @@
 
 mod bench;
 mod common;
+mod defaults;
 mod demo;
 mod eval_model;
 mod eval_pose_files;

@@ -59,11 +59,18 @@ pub fn device() -> Device {
     Device::Cpu
 }
 
-/// Loads the model named by `--checkpoint`, or the latest run under `runs/`.
+/// Loads the model named by `--checkpoint`, or the latest run at any depth under `runs/`.
 pub fn load(src: &ModelSource) -> Result<LoadedModel> {
     let path = match &src.checkpoint {
         Some(p) => p.clone(),
-        None => latest_run(Path::new(RUNS_DIR))?,
+        None => {
+            let run = latest_run(Path::new(RUNS_DIR))?;
+            eprintln!(
+                "no --checkpoint: using the latest run under {RUNS_DIR}/: {}",
+                run.display()
+            );
+            run
+        }
     };
     let model = load_model(&path, &device()).context("cannot load the model")?;
     let step = model

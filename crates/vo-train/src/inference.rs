@@ -57,6 +57,15 @@ pub enum InferenceError {
     /// The request does not fit the model or the data.
     #[error("{0}")]
     Input(String),
+    /// No run directory with a checkpoint exists under the runs folder.
+    #[error(
+        "{}: no trained run found (train one with `vo train`, or pass --checkpoint RUN_DIR|FILE)",
+        runs_root.display()
+    )]
+    NoTrainedRun {
+        /// The folder that was searched.
+        runs_root: PathBuf,
+    },
 }
 
 /// Result alias for inference.
@@ -101,33 +110,58 @@ impl LoadedModel {
     }
 }
 
-/// The run directory under `runs_root` whose checkpoint was written last.
-pub fn latest_run(runs_root: &Path) -> Result<PathBuf> {
-    let none = || {
-        ck_err(
-            runs_root,
-            "no trained run found (train one with `vo train`, or pass --checkpoint RUN_DIR|FILE)",
-        )
+/// How deep [`latest_run`] looks under the runs folder: deep enough for any layout a person
+/// makes (`runs/demo_*/train`, `runs/sweep/a/b/run`), shallow enough that a symlink loop ends.
+const MAX_RUN_DEPTH: usize = 16;
+
+/// When a run's checkpoint was last written (the newest `state.json` of its checkpoint folders).
+fn checkpoint_stamp(run_dir: &Path) -> std::time::SystemTime {
+    [CHECKPOINT_DIR, crate::checkpoint::OLD_CHECKPOINT_DIR]
+        .iter()
+        .filter_map(|d| std::fs::metadata(run_dir.join(d).join(STATE_FILE)).ok())
+        .filter_map(|m| m.modified().ok())
+        .max()
+        .unwrap_or(std::time::UNIX_EPOCH)
+}
+
+/// Every run directory at any depth under `dir` (a run's own folder is not searched further:
+/// runs do not nest).
+fn collect_runs(dir: &Path, depth: usize, found: &mut Vec<PathBuf>) {
+    if depth > MAX_RUN_DEPTH {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
     };
-    let entries = std::fs::read_dir(runs_root).map_err(|_| none())?;
-    let mut best: Option<(std::time::SystemTime, PathBuf)> = None;
     for entry in entries.flatten() {
-        let dir = entry.path();
-        if !dir.is_dir() || !has_checkpoint(&dir) {
+        let sub = entry.path();
+        if !sub.is_dir() {
             continue;
         }
-        let stamp = [CHECKPOINT_DIR, crate::checkpoint::OLD_CHECKPOINT_DIR]
-            .iter()
-            .filter_map(|d| std::fs::metadata(dir.join(d).join(STATE_FILE)).ok())
-            .filter_map(|m| m.modified().ok())
-            .max()
-            .unwrap_or(std::time::UNIX_EPOCH);
-        // Ties (same mtime) go to the lexicographically larger name: run names are timestamps.
+        if has_checkpoint(&sub) {
+            found.push(sub);
+        } else {
+            collect_runs(&sub, depth + 1, found);
+        }
+    }
+}
+
+/// The run directory at any depth under `runs_root` whose checkpoint was written last.
+pub fn latest_run(runs_root: &Path) -> Result<PathBuf> {
+    let mut runs = Vec::new();
+    collect_runs(runs_root, 1, &mut runs);
+    let mut best: Option<(std::time::SystemTime, PathBuf)> = None;
+    for dir in runs {
+        let stamp = checkpoint_stamp(&dir);
+        // Ties (same mtime) go to the lexicographically larger path: run names are timestamps.
         if best.as_ref().is_none_or(|(t, p)| (stamp, &dir) > (*t, p)) {
             best = Some((stamp, dir));
         }
     }
-    best.map(|(_, p)| p).ok_or_else(none)
+    best.map(|(_, p)| p)
+        .ok_or_else(|| InferenceError::NoTrainedRun {
+            runs_root: runs_root.to_path_buf(),
+        })
 }
 
 /// The `state` object of a checkpoint's `state.json` (without verifying the digests).
@@ -1258,6 +1292,34 @@ mod tests {
         .unwrap();
         assert_eq!(files.len(), 3);
         assert_eq!(files[1].data, d[1].data);
+    }
+
+    #[test]
+    fn latest_run_finds_runs_at_any_depth() {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |rel: &str| {
+            let run = dir.path().join(rel);
+            std::fs::create_dir_all(run.join(CHECKPOINT_DIR)).unwrap();
+            std::fs::write(run.join(CHECKPOINT_DIR).join(STATE_FILE), b"{}").unwrap();
+            run
+        };
+        assert!(matches!(
+            latest_run(dir.path()),
+            Err(InferenceError::NoTrainedRun { .. })
+        ));
+        let top = make("2026-01-01_000000");
+        assert_eq!(latest_run(dir.path()).unwrap(), top);
+        // A nested run written later wins (the layout of `make demo`: runs/demo_*/train).
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let nested = make("demo_2026-01-02_000000/train");
+        assert_eq!(latest_run(dir.path()).unwrap(), nested);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let deep = make("sweep/a/b/run");
+        assert_eq!(latest_run(dir.path()).unwrap(), deep);
+        assert!(matches!(
+            latest_run(&dir.path().join("absent")),
+            Err(InferenceError::NoTrainedRun { .. })
+        ));
     }
 
     #[test]
