@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use nalgebra::Matrix4;
 use vo_data::odometry::OdometrySequence;
+use vo_geometry::Se3;
 use vo_metrics::EvalOptions;
 use vo_train::inference::{
     evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
@@ -156,20 +156,10 @@ pub fn frame_paths(seq: &OdometrySequence) -> Vec<PathBuf> {
     (0..seq.len()).map(|i| seq.image_path(i)).collect()
 }
 
-/// A 3×4 row-major pose as a 4×4 matrix.
-pub fn mat4(row: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = row[4 * r + c];
-        }
-    }
-    m
-}
-
 /// GT `t_world_cam` of a sequence, if it has a poses file.
-pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Matrix4<f64>>> {
-    seq.gt_poses().map(|p| p.iter().map(mat4).collect())
+pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Se3>> {
+    seq.gt_poses()
+        .map(|p| p.iter().map(Se3::from_kitti_row).collect())
 }
 
 /// Runs the model over every snippet of `seq`.

@@ -87,7 +87,7 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
         let gt_pts: Vec<[f64; 3]>;
-        let pos = |m: &nalgebra::Matrix4<f64>| [m[(0, 3)], m[(1, 3)], m[(2, 3)]];
+        let pos = |m: &vo_geometry::Se3| m.translation.into();
         match eval_model::gt_poses(&seq) {
             Some(gt) => {
                 let assoc = Associated::from_poses(gt.clone(), traj.clone())?;

@@ -10,7 +10,6 @@ use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png};
 use vo_data::{DepthMap, RgbImage};
 use vo_geometry::intrinsics::Intrinsics;
-use vo_metrics::traj::inverse_rigid;
 use vo_metrics::{resize_bilinear, write_kitti};
 use vo_train::inference::{check_input_size, predict_depth_files, predict_sequence_poses};
 
@@ -299,7 +298,7 @@ pub fn run(args: Args) -> Result<()> {
         let poses = predict_sequence_poses(&model, &frames, &k_full, &opts)?;
         let rel = poses.relative_t_k_to_next(poses.steps)?;
         // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
-        let motion: Vec<_> = rel.iter().map(inverse_rigid).collect();
+        let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
         let traj = poses.trajectory(poses.steps)?;
         let rp = args.out.join("relative_poses.txt");
         let tp = args.out.join("trajectory.txt");

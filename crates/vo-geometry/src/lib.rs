@@ -2,7 +2,8 @@
 //! differentiable inverse warp (PROTOCOLS.md §1–3), plus small shared utilities (`.npy` I/O,
 //! a seedable RNG) that every other crate builds on.
 //!
-//! - `se3`: rigid transforms in f64 (compose, inverse, exp/log, KITTI rows) — §1.
+//! - `se3`: `Se3`, the pose type every crate passes: compose, inverse, exp/log, KITTI and TUM
+//!   rows, trajectory chaining, the chordal mean — §1, §7, §8.
 //! - `pose_vec`: the network's `(tx, ty, tz, rx, ry, rz)` vector, `R = Rx·Ry·Rz` — §1.
 //! - `quat`: rotation ↔ quaternion `(qx, qy, qz, qw)` for TUM files — §8.
 //! - `intrinsics`: `Intrinsics` and its resize / crop / flip / pyramid updates — §3, §5, §6.
@@ -20,4 +21,4 @@ pub mod warp;
 
 pub use error::GeometryError;
 pub use intrinsics::{Intrinsics, PrincipalPoint};
-pub use se3::Se3;
+pub use se3::{chain_t_k_to_next, Se3};

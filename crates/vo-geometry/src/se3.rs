@@ -1,8 +1,11 @@
 //! Rigid transforms SE(3) in f64 (PROTOCOLS.md §1): `T = [[R, t], [0, 0, 0, 1]]`, acting on
 //! column vectors, `X' = R·X + t`. Names follow the frame convention `t_dst_src`.
+//!
+//! `Se3` is the pose type every crate passes and stores: KITTI and TUM rows (PROTOCOLS.md §8),
+//! trajectory chaining and the chordal mean (§7) live here once.
 
 use crate::quat::rotation_to_quaternion;
-use nalgebra::{Matrix3, Matrix4, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix4, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector6};
 use std::ops::Mul;
 
 /// A rigid transform: rotation matrix and translation vector.
@@ -92,6 +95,49 @@ impl Se3 {
         ]
     }
 
+    /// The transform of a TUM pose `tx ty tz qx qy qz qw` (the quaternion is normalised; callers
+    /// check how far from unit it was).
+    pub fn from_tum_row(row: &[f64; 7]) -> Self {
+        let q = Quaternion::new(row[6], row[3], row[4], row[5]);
+        let rotation = UnitQuaternion::from_quaternion(q)
+            .to_rotation_matrix()
+            .into_inner();
+        Self {
+            rotation,
+            translation: Vector3::new(row[0], row[1], row[2]),
+        }
+    }
+
+    /// The 7 numbers of a TUM pose: `tx ty tz qx qy qz qw`.
+    pub fn to_tum_row(&self) -> [f64; 7] {
+        let q =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rotation));
+        let t = &self.translation;
+        [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
+    }
+
+    /// The mean of rigid transforms: translations averaged, the rotation the one nearest the
+    /// mean rotation matrix (the chordal L2 mean). One transform is returned as it is; none gives
+    /// the identity.
+    pub fn chordal_mean(all: &[Se3]) -> Se3 {
+        match all {
+            [] => return Se3::identity(),
+            [one] => return *one,
+            _ => {}
+        }
+        let n = all.len() as f64;
+        let mut t = Vector3::zeros();
+        let mut r = Matrix3::zeros();
+        for m in all {
+            t += m.translation;
+            r += m.rotation;
+        }
+        Se3 {
+            rotation: Rotation3::from_matrix(&(r / n)).into_inner(),
+            translation: t / n,
+        }
+    }
+
     /// The product `self · other` (apply `other` first): `t_a_c = t_a_b.compose(&t_b_c)`.
     pub fn compose(&self, other: &Se3) -> Se3 {
         Se3 {
@@ -161,6 +207,13 @@ impl Se3 {
         Vector6::new(rho.x, rho.y, rho.z, phi.x, phi.y, phi.z)
     }
 
+    /// The largest absolute difference between any entry of the two `[R | t]` matrices (what
+    /// tolerances on poses compare).
+    pub fn max_abs_diff(&self, other: &Se3) -> f64 {
+        let r = (self.rotation - other.rotation).abs().max();
+        r.max((self.translation - other.translation).abs().max())
+    }
+
     /// `R·p + t`.
     pub fn transform_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
         self.rotation * p + self.translation
@@ -176,6 +229,20 @@ impl Se3 {
         let c = (self.rotation.trace() - 1.0) / 2.0;
         c.clamp(-1.0, 1.0).acos()
     }
+}
+
+/// Chains consecutive relative poses into a trajectory (PROTOCOLS.md §7): from
+/// `t_k_to_next[k] = T_{k→k+1}` (frame k's points in frame k+1), `G_0 = I` and
+/// `G_{k+1} = G_k · inv(T_{k→k+1})`; returns `t_world_cam`, one more than its input.
+pub fn chain_t_k_to_next(t_k_to_next: &[Se3]) -> Vec<Se3> {
+    let mut t_world_cam = Vec::with_capacity(t_k_to_next.len() + 1);
+    let mut g = Se3::identity();
+    t_world_cam.push(g);
+    for t in t_k_to_next {
+        g = g.compose(&t.inverse());
+        t_world_cam.push(g);
+    }
+    t_world_cam
 }
 
 /// Rotation vector (axis · angle) of a rotation matrix, through the quaternion so it stays
@@ -322,6 +389,35 @@ mod tests {
         assert_eq!(m[(3, 3)], 1.0);
         assert_eq!(m[(3, 0)], 0.0);
         assert_eq!(Se3::from_matrix4(&m), t);
+    }
+
+    #[test]
+    fn chain_and_tum_rows_and_chordal_mean() {
+        let mut rng = Pcg32::new(3, 4);
+        let rel: Vec<Se3> = (0..5)
+            .map(|_| Se3::exp(&random_twist(&mut rng, 0.5)))
+            .collect();
+        let traj = chain_t_k_to_next(&rel);
+        assert_eq!(traj.len(), 6);
+        assert_eq!(traj[0], Se3::identity());
+        for k in 0..5 {
+            // T_{k→k+1} = inv(G_{k+1})·G_k.
+            let back = traj[k + 1].inverse().compose(&traj[k]);
+            assert!(max_diff(&back, &rel[k]) < 1e-12);
+        }
+        for t in &traj {
+            let again = Se3::from_tum_row(&t.to_tum_row());
+            assert!(max_diff(&again, t) < 1e-12);
+            assert!(t.to_tum_row()[6].abs() <= 1.0);
+        }
+        assert_eq!(Se3::chordal_mean(&rel[..1]), rel[0]);
+        assert_eq!(Se3::chordal_mean(&[]), Se3::identity());
+        let m = Se3::chordal_mean(&[rel[0], rel[0]]);
+        assert!(max_diff(&m, &rel[0]) < 1e-12);
+        let m = Se3::chordal_mean(&rel);
+        let rtr = m.rotation.transpose() * m.rotation;
+        assert!((rtr - Matrix3::identity()).abs().max() < 1e-12);
+        assert!(m.rotation.determinant() > 0.0);
     }
 
     #[test]

@@ -4,11 +4,11 @@
 use std::fmt;
 use std::str::FromStr;
 
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
+use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
-use crate::traj::{pose_from_rt, rotation, translation};
 
 /// How an estimate is aligned to the ground truth before errors are measured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -90,15 +90,15 @@ impl Sim3 {
     }
 
     /// Maps a camera pose `T_{world←cam}`: the position moves as a point, the orientation rotates.
-    pub fn apply_pose(&self, t_world_cam: &Matrix4<f64>) -> Matrix4<f64> {
-        pose_from_rt(
-            &(self.rotation * rotation(t_world_cam)),
-            &self.apply_point(&translation(t_world_cam)),
+    pub fn apply_pose(&self, t_world_cam: &Se3) -> Se3 {
+        Se3::new(
+            self.rotation * t_world_cam.rotation,
+            self.apply_point(&t_world_cam.translation),
         )
     }
 
     /// Maps every pose of a trajectory.
-    pub fn apply_poses(&self, t_world_cam: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
+    pub fn apply_poses(&self, t_world_cam: &[Se3]) -> Vec<Se3> {
         t_world_cam.iter().map(|m| self.apply_pose(m)).collect()
     }
 }
@@ -152,8 +152,8 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
 
 /// Fits the chosen alignment of `pred` onto `gt` (paired poses, same length).
 pub fn fit_alignment(
-    t_world_cam_gt: &[Matrix4<f64>],
-    t_world_cam_pred: &[Matrix4<f64>],
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred: &[Se3],
     alignment: Alignment,
 ) -> Result<Sim3> {
     if t_world_cam_gt.len() != t_world_cam_pred.len() || t_world_cam_gt.is_empty() {
@@ -165,22 +165,22 @@ pub fn fit_alignment(
     }
     let g0 = &t_world_cam_gt[0];
     let p0 = &t_world_cam_pred[0];
-    let r_origin = rotation(g0) * rotation(p0).transpose();
+    let r_origin = g0.rotation * p0.rotation.transpose();
     match alignment {
         Alignment::None => Ok(Sim3::identity()),
         Alignment::Origin => Ok(Sim3 {
             rotation: r_origin,
-            translation: translation(g0) - r_origin * translation(p0),
+            translation: g0.translation - r_origin * p0.translation,
             scale: 1.0,
         }),
         Alignment::Scale => {
             // Positions relative to the first frame, in the first camera's axes.
-            let rg = rotation(g0).transpose();
-            let rp = rotation(p0).transpose();
+            let rg = g0.rotation.transpose();
+            let rp = p0.rotation.transpose();
             let (mut gp, mut pp) = (0.0, 0.0);
             for (g, p) in t_world_cam_gt.iter().zip(t_world_cam_pred) {
-                let gr = rg * (translation(g) - translation(g0));
-                let pr = rp * (translation(p) - translation(p0));
+                let gr = rg * (g.translation - g0.translation);
+                let pr = rp * (p.translation - p0.translation);
                 gp += gr.dot(&pr);
                 pp += pr.norm_squared();
             }
@@ -192,13 +192,13 @@ pub fn fit_alignment(
             let scale = gp / pp;
             Ok(Sim3 {
                 rotation: r_origin,
-                translation: translation(g0) - scale * (r_origin * translation(p0)),
+                translation: g0.translation - scale * (r_origin * p0.translation),
                 scale,
             })
         }
         Alignment::Se3 | Alignment::Sim3 => {
-            let src: Vec<_> = t_world_cam_pred.iter().map(translation).collect();
-            let dst: Vec<_> = t_world_cam_gt.iter().map(translation).collect();
+            let src: Vec<_> = t_world_cam_pred.iter().map(|p| p.translation).collect();
+            let dst: Vec<_> = t_world_cam_gt.iter().map(|g| g.translation).collect();
             umeyama(&src, &dst, alignment == Alignment::Sim3)
         }
     }
@@ -213,14 +213,14 @@ mod tests {
         Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle).into_inner()
     }
 
-    fn sample_traj() -> Vec<Matrix4<f64>> {
+    fn sample_traj() -> Vec<Se3> {
         (0..12)
             .map(|k| {
                 let k = k as f64;
                 let r = rot(Vector3::new(0.1, 1.0, 0.2), 0.05 * k);
-                pose_from_rt(
-                    &r,
-                    &Vector3::new(0.3 * k.sin(), 0.05 * k, 1.2 * k + 0.1 * k * k),
+                Se3::new(
+                    r,
+                    Vector3::new(0.3 * k.sin(), 0.05 * k, 1.2 * k + 0.1 * k * k),
                 )
             })
             .collect()
@@ -289,14 +289,14 @@ mod tests {
         let pred = offset.apply_poses(&gt);
         // Origin: the first poses coincide after alignment.
         let o = fit_alignment(&gt, &pred, Alignment::Origin).unwrap();
-        assert!((o.apply_pose(&pred[0]) - gt[0]).abs().max() < 1e-12);
+        assert!(o.apply_pose(&pred[0]).max_abs_diff(&gt[0]) < 1e-12);
         assert_eq!(o.scale, 1.0);
         // Scale: the pred is a similarity of gt with scale 0.5, so the fitted scale is 2 and the
         // aligned trajectory reproduces gt.
         let s = fit_alignment(&gt, &pred, Alignment::Scale).unwrap();
         assert!((s.scale - 2.0).abs() < 1e-12);
         for (p, g) in s.apply_poses(&pred).iter().zip(&gt) {
-            assert!((p - g).abs().max() < 1e-10);
+            assert!(p.max_abs_diff(g) < 1e-10);
         }
         // None is the identity.
         assert_eq!(
@@ -307,7 +307,7 @@ mod tests {
 
     #[test]
     fn degenerate_inputs_are_errors() {
-        let still = vec![Matrix4::identity(); 4];
+        let still = vec![Se3::identity(); 4];
         let e = fit_alignment(&still, &still, Alignment::Sim3)
             .unwrap_err()
             .to_string();

@@ -1,12 +1,13 @@
 //! Absolute trajectory error (PROTOCOLS.md §7): the SfMLearner snippet ATE (sqrt(SSE)/n after a
 //! least-squares scale, per window) and the full-trajectory ATE after an [`Alignment`].
 
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix3, Vector3};
+use vo_geometry::Se3;
 
 use crate::align::{fit_alignment, Alignment, Sim3};
 use crate::error::{MetricsError, Result};
 use crate::stats::{mean_std, summarize, Summary};
-use crate::traj::{inverse_rigid, rotation, translation, Associated};
+use crate::traj::Associated;
 
 /// SfMLearner's ATE of one window: offset `pred` so its first position equals `gt`'s, fit
 /// `s = Σ gt·pred / Σ pred²`, return `sqrt(Σ‖s·pred_k − gt_k‖²) / n`.
@@ -34,43 +35,28 @@ pub fn snippet_ate_window(gt: &[Vector3<f64>], pred: &[Vector3<f64>]) -> Result<
 }
 
 /// Positions of a window's frames in its first frame: translations of `inv(G_first)·G_k`.
-pub fn window_positions(t_world_cam: &[Matrix4<f64>]) -> Vec<Vector3<f64>> {
+pub fn window_positions(t_world_cam: &[Se3]) -> Vec<Vector3<f64>> {
     let Some(first) = t_world_cam.first() else {
         return Vec::new();
     };
-    let inv_first = inverse_rigid(first);
+    let inv_first = first.inverse();
     t_world_cam
         .iter()
-        .map(|g| translation(&(inv_first * g)))
+        .map(|g| inv_first.compose(g).translation)
         .collect()
 }
 
 /// Positions of a network snippet's frames in its first frame, from the pose network's
 /// `pose_tgt_to_src[k] = T_{t→k}` for every frame k of the window (identity at the target):
 /// `P_k = T_{t→first} · inv(T_{t→k})`.
-pub fn window_positions_from_pose_tgt_to_src(
-    pose_tgt_to_src: &[Matrix4<f64>],
-) -> Vec<Vector3<f64>> {
+pub fn window_positions_from_pose_tgt_to_src(pose_tgt_to_src: &[Se3]) -> Vec<Vector3<f64>> {
     let Some(t_tgt_first) = pose_tgt_to_src.first() else {
         return Vec::new();
     };
     pose_tgt_to_src
         .iter()
-        .map(|t_tgt_k| translation(&(t_tgt_first * inverse_rigid(t_tgt_k))))
+        .map(|t_tgt_k| t_tgt_first.compose(&t_tgt_k.inverse()).translation)
         .collect()
-}
-
-/// Chains consecutive relative poses into a trajectory: from `pose_tgt_to_src[k] = T_{k→k+1}`
-/// (frame k's points in frame k+1), `G_0 = I` and `G_{k+1} = G_k · inv(T_{k→k+1})`.
-pub fn chain_pose_tgt_to_src(pose_tgt_to_src: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
-    let mut t_world_cam = Vec::with_capacity(pose_tgt_to_src.len() + 1);
-    let mut g = Matrix4::identity();
-    t_world_cam.push(g);
-    for t in pose_tgt_to_src {
-        g *= inverse_rigid(t);
-        t_world_cam.push(g);
-    }
-    t_world_cam
 }
 
 /// Snippet ATE over many windows: mean and population std of the per-window errors.
@@ -153,10 +139,7 @@ pub fn rotation_angle(r: &Matrix3<f64>) -> f64 {
 }
 
 /// ATE of already paired (and, if wanted, already aligned) poses.
-pub fn ate_of_poses(
-    t_world_cam_gt: &[Matrix4<f64>],
-    t_world_cam_pred: &[Matrix4<f64>],
-) -> Result<(Summary, f64)> {
+pub fn ate_of_poses(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<(Summary, f64)> {
     if t_world_cam_gt.len() != t_world_cam_pred.len() {
         return Err(MetricsError::input(format!(
             "ATE needs paired poses ({} and {})",
@@ -167,13 +150,13 @@ pub fn ate_of_poses(
     let errors: Vec<f64> = t_world_cam_gt
         .iter()
         .zip(t_world_cam_pred)
-        .map(|(g, p)| (translation(g) - translation(p)).norm())
+        .map(|(g, p)| (g.translation - p.translation).norm())
         .collect();
     let rot_sq: f64 = t_world_cam_gt
         .iter()
         .zip(t_world_cam_pred)
         .map(|(g, p)| {
-            rotation_angle(&(rotation(g).transpose() * rotation(p)))
+            rotation_angle(&(g.rotation.transpose() * p.rotation))
                 .to_degrees()
                 .powi(2)
         })
@@ -190,7 +173,7 @@ pub fn ate(assoc: &Associated, alignment: Alignment) -> Result<Ate> {
         .t_world_cam_gt
         .iter()
         .zip(&aligned)
-        .map(|(g, p)| (translation(g) - translation(p)).norm())
+        .map(|(g, p)| (g.translation - p.translation).norm())
         .collect();
     let (stats, rot_rmse_deg) = ate_of_poses(&assoc.t_world_cam_gt, &aligned)?;
     Ok(Ate {
@@ -205,12 +188,11 @@ pub fn ate(assoc: &Associated, alignment: Alignment) -> Result<Ate> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::traj::pose_from_rt;
     use nalgebra::{Rotation3, Unit};
 
-    fn pose(r: Vector3<f64>, t: Vector3<f64>) -> Matrix4<f64> {
+    fn pose(r: Vector3<f64>, t: Vector3<f64>) -> Se3 {
         let rot = Rotation3::from_axis_angle(&Unit::new_normalize(r), r.norm()).into_inner();
-        pose_from_rt(&rot, &t)
+        Se3::new(rot, t)
     }
 
     #[test]
@@ -256,10 +238,8 @@ mod tests {
         let pred: Vec<_> = gt
             .iter()
             .map(|g| {
-                let mut m = world * g;
-                for r in 0..3 {
-                    m[(r, 3)] *= 0.25;
-                }
+                let mut m = world * *g;
+                m.translation *= 0.25;
                 m
             })
             .collect();
@@ -301,7 +281,7 @@ mod tests {
                 )
             })
             .collect();
-        let t_tgt_src: Vec<_> = g.iter().map(|gk| inverse_rigid(gk) * g[2]).collect();
+        let t_tgt_src: Vec<_> = g.iter().map(|gk| gk.inverse() * g[2]).collect();
         let from_net = window_positions_from_pose_tgt_to_src(&t_tgt_src);
         let from_traj = window_positions(&g);
         for (a, b) in from_net.iter().zip(&from_traj) {
@@ -322,12 +302,12 @@ mod tests {
             })
             .collect();
         // T_{k→k+1} maps frame-k points into frame k+1: inv(G_{k+1})·G_k.
-        let rel: Vec<_> = g.windows(2).map(|w| inverse_rigid(&w[1]) * w[0]).collect();
-        let chained = chain_pose_tgt_to_src(&rel);
-        let g0_inv = inverse_rigid(&g[0]);
+        let rel: Vec<_> = g.windows(2).map(|w| w[1].inverse() * w[0]).collect();
+        let chained = vo_geometry::chain_t_k_to_next(&rel);
+        let g0_inv = g[0].inverse();
         assert_eq!(chained.len(), 6);
         for (c, gk) in chained.iter().zip(&g) {
-            assert!((c - g0_inv * gk).abs().max() < 1e-12);
+            assert!(c.max_abs_diff(&(g0_inv * *gk)) < 1e-12);
         }
     }
 
@@ -346,8 +326,8 @@ mod tests {
             .iter()
             .map(|g| {
                 let mut m = *g;
-                m[(2, 3)] *= 0.5;
-                m[(0, 3)] += 1.0;
+                m.translation.z *= 0.5;
+                m.translation.x += 1.0;
                 m
             })
             .collect();

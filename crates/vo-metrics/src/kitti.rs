@@ -3,9 +3,9 @@
 
 use nalgebra::Matrix4;
 use serde::Serialize;
+use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
-use crate::traj::{rotation, translation};
 
 /// The devkit's segment lengths in metres.
 pub const KITTI_LENGTHS: [f64; 8] = [100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0];
@@ -80,10 +80,7 @@ fn inverse(m: &Matrix4<f64>) -> Result<Matrix4<f64>> {
 
 /// The devkit's drift of paired poses (the devkit itself does no alignment: align beforehand to
 /// get the kitti-odom-eval variants).
-pub fn kitti_drift(
-    t_world_cam_gt: &[Matrix4<f64>],
-    t_world_cam_pred: &[Matrix4<f64>],
-) -> Result<KittiDrift> {
+pub fn kitti_drift(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<KittiDrift> {
     if t_world_cam_gt.len() != t_world_cam_pred.len() {
         return Err(MetricsError::input(format!(
             "KITTI drift needs paired poses ({} and {})",
@@ -96,7 +93,7 @@ pub fn kitti_drift(
     let mut acc = 0.0;
     for i in 0..n {
         if i > 0 {
-            acc += (translation(&t_world_cam_gt[i]) - translation(&t_world_cam_gt[i - 1])).norm();
+            acc += (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
         }
         dist.push(acc);
     }
@@ -109,15 +106,18 @@ pub fn kitti_drift(
             if last >= n {
                 continue;
             }
-            let delta_gt = inverse(&t_world_cam_gt[first])? * t_world_cam_gt[last];
-            let delta_pred = inverse(&t_world_cam_pred[first])? * t_world_cam_pred[last];
-            let e = inverse(&delta_pred)? * delta_gt;
-            let cos = ((rotation(&e).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+            // The devkit's arithmetic is on 4×4 matrices (see `inverse`).
+            let (gt_first, gt_last) = (t_world_cam_gt[first], t_world_cam_gt[last]);
+            let (pred_first, pred_last) = (t_world_cam_pred[first], t_world_cam_pred[last]);
+            let delta_gt = inverse(&gt_first.to_matrix4())? * gt_last.to_matrix4();
+            let delta_pred = inverse(&pred_first.to_matrix4())? * pred_last.to_matrix4();
+            let e = Se3::from_matrix4(&(inverse(&delta_pred)? * delta_gt));
+            let cos = ((e.rotation.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
             segments.push(Segment {
                 first,
                 last,
                 length_m: len,
-                t_err: translation(&e).norm() / len,
+                t_err: e.translation.norm() / len,
                 r_err: cos.acos() / len,
             });
         }
@@ -148,17 +148,11 @@ pub fn kitti_drift(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::traj::pose_from_rt;
     use nalgebra::{Matrix3, Vector3};
 
-    fn line(n: usize, step: f64) -> Vec<Matrix4<f64>> {
+    fn line(n: usize, step: f64) -> Vec<Se3> {
         (0..n)
-            .map(|k| {
-                pose_from_rt(
-                    &Matrix3::identity(),
-                    &Vector3::new(0.0, 0.0, step * k as f64),
-                )
-            })
+            .map(|k| Se3::new(Matrix3::identity(), Vector3::new(0.0, 0.0, step * k as f64)))
             .collect()
     }
 

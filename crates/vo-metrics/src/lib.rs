@@ -15,8 +15,8 @@ pub mod traj;
 
 pub use align::{fit_alignment, umeyama, Alignment, Sim3};
 pub use ate::{
-    ate, chain_pose_tgt_to_src, snippet_ate, snippet_ate_window, window_positions,
-    window_positions_from_pose_tgt_to_src, Ate, SnippetAte,
+    ate, snippet_ate, snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src,
+    Ate, SnippetAte,
 };
 pub use depth::{
     depth_errors, garg_crop_bounds, resize_bilinear, DepthAccumulator, DepthErrors,

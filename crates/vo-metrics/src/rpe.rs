@@ -5,13 +5,12 @@
 use std::fmt;
 use std::str::FromStr;
 
-use nalgebra::Matrix4;
 use serde::Serialize;
+use vo_geometry::Se3;
 
 use crate::ate::rotation_angle;
 use crate::error::{MetricsError, Result};
 use crate::stats::{summarize, Summary};
-use crate::traj::{inverse_rigid, rotation, translation};
 
 /// Unit of the RPE delta.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -73,11 +72,7 @@ pub struct Rpe {
 }
 
 /// The `(i, j)` pairs evo uses for `delta` in the given unit, chosen on the ground truth.
-pub fn rpe_pairs(
-    t_world_cam_gt: &[Matrix4<f64>],
-    delta: f64,
-    unit: RpeUnit,
-) -> Result<Vec<(usize, usize)>> {
+pub fn rpe_pairs(t_world_cam_gt: &[Se3], delta: f64, unit: RpeUnit) -> Result<Vec<(usize, usize)>> {
     let ids: Vec<usize> = match unit {
         RpeUnit::Frames => {
             if !(delta >= 1.0 && delta.fract() == 0.0 && delta < 1e9) {
@@ -99,8 +94,8 @@ pub fn rpe_pairs(
             let mut path = 0.0;
             for i in 0..t_world_cam_gt.len() {
                 if i > 0 {
-                    path += (translation(&t_world_cam_gt[i]) - translation(&t_world_cam_gt[i - 1]))
-                        .norm();
+                    path +=
+                        (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
                 }
                 if path >= delta {
                     ids.push(i);
@@ -115,8 +110,8 @@ pub fn rpe_pairs(
 
 /// RPE of paired (and, if wanted, aligned) poses.
 pub fn rpe(
-    t_world_cam_gt: &[Matrix4<f64>],
-    t_world_cam_pred: &[Matrix4<f64>],
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred: &[Se3],
     delta: f64,
     unit: RpeUnit,
 ) -> Result<Rpe> {
@@ -131,11 +126,11 @@ pub fn rpe(
     let mut trans = Vec::with_capacity(pairs.len());
     let mut rot = Vec::with_capacity(pairs.len());
     for &(i, j) in &pairs {
-        let rel_gt = inverse_rigid(&t_world_cam_gt[i]) * t_world_cam_gt[j];
-        let rel_pred = inverse_rigid(&t_world_cam_pred[i]) * t_world_cam_pred[j];
-        let e = inverse_rigid(&rel_gt) * rel_pred;
-        trans.push(translation(&e).norm());
-        rot.push(rotation_angle(&rotation(&e)).to_degrees());
+        let rel_gt = t_world_cam_gt[i].inverse() * t_world_cam_gt[j];
+        let rel_pred = t_world_cam_pred[i].inverse() * t_world_cam_pred[j];
+        let e = rel_gt.inverse() * rel_pred;
+        trans.push(e.translation.norm());
+        rot.push(rotation_angle(&e.rotation).to_degrees());
     }
     Ok(Rpe {
         delta,
@@ -151,15 +146,14 @@ pub fn rpe(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::traj::pose_from_rt;
     use nalgebra::{Rotation3, Vector3};
 
-    fn straight(n: usize, step: f64) -> Vec<Matrix4<f64>> {
+    fn straight(n: usize, step: f64) -> Vec<Se3> {
         (0..n)
             .map(|k| {
-                pose_from_rt(
-                    &nalgebra::Matrix3::identity(),
-                    &Vector3::new(0.0, 0.0, step * k as f64),
+                Se3::new(
+                    nalgebra::Matrix3::identity(),
+                    Vector3::new(0.0, 0.0, step * k as f64),
                 )
             })
             .collect()
@@ -201,7 +195,7 @@ mod tests {
             .map(|k| {
                 let r =
                     Rotation3::from_axis_angle(&Vector3::y_axis(), 0.01 * k as f64).into_inner();
-                pose_from_rt(&r, &Vector3::new(0.0, 0.0, 0.6 * k as f64))
+                Se3::new(r, Vector3::new(0.0, 0.0, 0.6 * k as f64))
             })
             .collect();
         let r = rpe(&gt, &pred, 1.0, RpeUnit::Frames).unwrap();

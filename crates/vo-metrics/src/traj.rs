@@ -5,7 +5,8 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use nalgebra::{Matrix3, Matrix4, Quaternion, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, Vector3};
+use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
 
@@ -75,14 +76,14 @@ pub enum FrameKeys {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trajectory {
     /// `T_{world←cam}` of each pose; its translation is the camera position.
-    pub t_world_cam: Vec<Matrix4<f64>>,
+    pub t_world_cam: Vec<Se3>,
     /// Frame index or timestamp of each pose.
     pub keys: FrameKeys,
 }
 
 impl Trajectory {
     /// A plain (sequential) trajectory.
-    pub fn sequential(t_world_cam: Vec<Matrix4<f64>>) -> Self {
+    pub fn sequential(t_world_cam: Vec<Se3>) -> Self {
         Trajectory {
             t_world_cam,
             keys: FrameKeys::Sequential,
@@ -101,32 +102,8 @@ impl Trajectory {
 
     /// Camera positions (the translations of the poses).
     pub fn positions(&self) -> Vec<Vector3<f64>> {
-        self.t_world_cam.iter().map(translation).collect()
+        self.t_world_cam.iter().map(|g| g.translation).collect()
     }
-}
-
-/// The translation part of a 4×4 pose.
-pub fn translation(m: &Matrix4<f64>) -> Vector3<f64> {
-    Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)])
-}
-
-/// The rotation part of a 4×4 pose.
-pub fn rotation(m: &Matrix4<f64>) -> Matrix3<f64> {
-    m.fixed_view::<3, 3>(0, 0).into_owned()
-}
-
-/// Builds `[[R, t], [0, 0, 0, 1]]`.
-pub fn pose_from_rt(r: &Matrix3<f64>, t: &Vector3<f64>) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
-    m.fixed_view_mut::<3, 1>(0, 3).copy_from(t);
-    m
-}
-
-/// Inverse of a rigid 4×4 pose (`[Rᵀ, −Rᵀt]`), exact for orthonormal R.
-pub fn inverse_rigid(m: &Matrix4<f64>) -> Matrix4<f64> {
-    let rt = rotation(m).transpose();
-    pose_from_rt(&rt, &(-rt * translation(m)))
 }
 
 /// A whitespace-separated token with its 1-based character column.
@@ -186,12 +163,13 @@ impl LineCtx<'_> {
     }
 
     /// Parses 12 tokens as a 3×4 row-major rigid pose and checks its rotation.
-    fn kitti_pose(&self, toks: &[Token<'_>]) -> Result<Matrix4<f64>> {
-        let mut m = Matrix4::identity();
+    fn kitti_pose(&self, toks: &[Token<'_>]) -> Result<Se3> {
+        let mut row = [0.0; 12];
         for (k, tok) in toks.iter().enumerate() {
-            m[(k / 4, k % 4)] = self.number(tok)?;
+            row[k] = self.number(tok)?;
         }
-        let r = rotation(&m);
+        let pose = Se3::from_kitti_row(&row);
+        let r = &pose.rotation;
         let dev = (r.transpose() * r - Matrix3::identity()).abs().max();
         if dev > ORTHONORMAL_TOL {
             return Err(self.err(
@@ -207,11 +185,11 @@ impl LineCtx<'_> {
                 "rotation has determinant −1 (a reflection, not a rotation)",
             ));
         }
-        Ok(m)
+        Ok(pose)
     }
 
     /// Parses 7 tokens `tx ty tz qx qy qz qw` as a pose.
-    fn tum_pose(&self, toks: &[Token<'_>]) -> Result<Matrix4<f64>> {
+    fn tum_pose(&self, toks: &[Token<'_>]) -> Result<Se3> {
         let mut v = [0.0; 7];
         for (k, tok) in toks.iter().enumerate() {
             v[k] = self.number(tok)?;
@@ -226,10 +204,7 @@ impl LineCtx<'_> {
                 ),
             ));
         }
-        let r = UnitQuaternion::from_quaternion(q)
-            .to_rotation_matrix()
-            .into_inner();
-        Ok(pose_from_rt(&r, &Vector3::new(v[0], v[1], v[2])))
+        Ok(Se3::from_tum_row(&v))
     }
 }
 
@@ -369,15 +344,13 @@ pub fn read_trajectory(path: &Path, hint: FormatHint) -> Result<Trajectory> {
     parse_trajectory(&text, &path.display().to_string(), hint)
 }
 
-fn push_kitti_numbers(out: &mut String, m: &Matrix4<f64>) {
-    for r in 0..3 {
-        for c in 0..4 {
-            if r + c > 0 {
-                out.push(' ');
-            }
-            // 17 significant digits: every f64 survives the round trip exactly.
-            let _ = write!(out, "{:.16e}", m[(r, c)]);
+fn push_kitti_numbers(out: &mut String, t_world_cam: &Se3) {
+    for (k, v) in t_world_cam.to_kitti_row().iter().enumerate() {
+        if k > 0 {
+            out.push(' ');
         }
+        // 17 significant digits: every f64 survives the round trip exactly.
+        let _ = write!(out, "{v:.16e}");
     }
 }
 
@@ -417,15 +390,11 @@ pub fn format_trajectory(traj: &Trajectory, format: TrajFormat) -> Result<String
                 ));
             };
             for (m, t) in traj.t_world_cam.iter().zip(stamps) {
-                let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
-                    rotation(m),
-                ));
-                let p = translation(m);
-                let _ = writeln!(
-                    out,
-                    "{t:.16e} {:.16e} {:.16e} {:.16e} {:.16e} {:.16e} {:.16e} {:.16e}",
-                    p.x, p.y, p.z, q.i, q.j, q.k, q.w
-                );
+                let _ = write!(out, "{t:.16e}");
+                for v in m.to_tum_row() {
+                    let _ = write!(out, " {v:.16e}");
+                }
+                out.push('\n');
             }
         }
     }
@@ -442,7 +411,7 @@ pub fn write_trajectory(path: &Path, traj: &Trajectory, format: TrajFormat) -> R
 }
 
 /// Writes poses as a plain 12-column KITTI file.
-pub fn write_kitti(path: &Path, t_world_cam: &[Matrix4<f64>]) -> Result<()> {
+pub fn write_kitti(path: &Path, t_world_cam: &[Se3]) -> Result<()> {
     write_trajectory(
         path,
         &Trajectory::sequential(t_world_cam.to_vec()),
@@ -451,7 +420,7 @@ pub fn write_kitti(path: &Path, t_world_cam: &[Matrix4<f64>]) -> Result<()> {
 }
 
 /// Writes timestamped poses as a TUM file.
-pub fn write_tum(path: &Path, stamps: &[f64], t_world_cam: &[Matrix4<f64>]) -> Result<()> {
+pub fn write_tum(path: &Path, stamps: &[f64], t_world_cam: &[Se3]) -> Result<()> {
     if stamps.len() != t_world_cam.len() {
         return Err(MetricsError::input(format!(
             "{} timestamps for {} poses",
@@ -470,9 +439,9 @@ pub fn write_tum(path: &Path, stamps: &[f64], t_world_cam: &[Matrix4<f64>]) -> R
 #[derive(Debug, Clone, PartialEq)]
 pub struct Associated {
     /// Ground-truth `T_{world←cam}` of each pair.
-    pub t_world_cam_gt: Vec<Matrix4<f64>>,
+    pub t_world_cam_gt: Vec<Se3>,
     /// Estimated `T_{world←cam}` of each pair (its own world frame).
-    pub t_world_cam_pred: Vec<Matrix4<f64>>,
+    pub t_world_cam_pred: Vec<Se3>,
     /// Ground-truth frame index of each pair when matched by index (None when matched by time).
     pub frame_index: Option<Vec<usize>>,
     /// Ground-truth timestamp of each pair when matched by time.
@@ -481,7 +450,7 @@ pub struct Associated {
 
 impl Associated {
     /// Pairs two equally long pose lists frame by frame (frame i with frame i).
-    pub fn from_poses(gt: Vec<Matrix4<f64>>, pred: Vec<Matrix4<f64>>) -> Result<Self> {
+    pub fn from_poses(gt: Vec<Se3>, pred: Vec<Se3>) -> Result<Self> {
         if gt.len() != pred.len() {
             return Err(MetricsError::input(format!(
                 "ground truth has {} poses but the estimate has {}",
@@ -635,14 +604,14 @@ fn associate_by_time(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Unit;
+    use nalgebra::{Rotation3, Unit};
 
-    fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Matrix4<f64> {
+    fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Se3 {
         let r = Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle).into_inner();
-        pose_from_rt(&r, &t)
+        Se3::new(r, t)
     }
 
-    fn sample(n: usize) -> Vec<Matrix4<f64>> {
+    fn sample(n: usize) -> Vec<Se3> {
         (0..n)
             .map(|k| {
                 let k = k as f64;
@@ -674,7 +643,7 @@ mod tests {
         let back = parse_trajectory(&text, "k", FormatHint::Auto).unwrap();
         assert_eq!(back.keys, FrameKeys::Sequential);
         for (a, b) in poses.iter().zip(&back.t_world_cam) {
-            assert!((a - b).abs().max() < 1e-9);
+            assert!(a.max_abs_diff(b) < 1e-9);
         }
         let tum = Trajectory {
             t_world_cam: poses.clone(),
@@ -689,7 +658,7 @@ mod tests {
             assert!((a - b).abs() < 1e-9);
         }
         for (a, b) in poses.iter().zip(&back.t_world_cam) {
-            assert!((a - b).abs().max() < 1e-9);
+            assert!(a.max_abs_diff(b) < 1e-9);
         }
         let indexed = Trajectory {
             t_world_cam: poses.clone(),
@@ -727,7 +696,7 @@ mod tests {
         assert_eq!(i.keys, FrameKeys::Indexed(vec![7]));
         let t = parse_trajectory("# c\n\n0.5 1 2 3 0 0 0 1\n", "t", FormatHint::Auto).unwrap();
         assert_eq!(t.keys, FrameKeys::Stamped(vec![0.5]));
-        assert_eq!(translation(&t.t_world_cam[0]), Vector3::new(1.0, 2.0, 3.0));
+        assert_eq!(t.t_world_cam[0].translation, Vector3::new(1.0, 2.0, 3.0));
         let e = parse_trajectory("0.5 1 2 3 0 0 0 1\n", "t.txt", FormatHint::Kitti)
             .unwrap_err()
             .to_string();

@@ -204,7 +204,7 @@ fn writers_round_trip_real_files() {
         let back = read_trajectory(&out, FormatHint::Auto).unwrap();
         assert_eq!(back.len(), traj.len());
         for (a, b) in traj.t_world_cam.iter().zip(&back.t_world_cam) {
-            assert!((a - b).abs().max() < 1e-9);
+            assert!(a.max_abs_diff(b) < 1e-9);
         }
     }
 }

@@ -11,47 +11,33 @@
 //! target's GT and predicted motion (the model's translation divided by its fitted scale).
 
 use candle_core::{DType, Device, Tensor};
-use nalgebra::{Matrix4, Vector3};
+use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
 use vo_data::image_io::read_depth_png;
 use vo_data::odometry::OdometrySequence;
+use vo_geometry::Se3;
 use vo_models::reestimation::{compositional_reestimation_with, ReestimationOptions};
 use vo_train::inference::{image_tensor, load_model, LoadedModel};
 use vo_train::losses::{masked_dssim, photometric_l1};
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
 
-fn mat_tensor(m: &Matrix4<f64>, dev: &Device) -> Res<Tensor> {
+fn mat_tensor(t_tgt_to_src: &Se3, dev: &Device) -> Res<Tensor> {
+    let m = t_tgt_to_src.to_matrix4();
     let v: Vec<f32> = (0..16).map(|i| m[(i / 4, i % 4)] as f32).collect();
     Ok(Tensor::from_vec(v, (1, 4, 4), dev)?)
 }
 
-fn pose_of(p: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = p[r * 4 + c];
-        }
-    }
-    m
-}
-
-fn rot(axis: Vector3<f64>, deg: f64) -> Matrix4<f64> {
+fn rot(axis: Vector3<f64>, deg: f64) -> Se3 {
     let r = nalgebra::Rotation3::from_axis_angle(
         &nalgebra::Unit::new_normalize(axis),
         deg.to_radians(),
     );
-    r.to_homogeneous()
+    Se3::new(r.into_inner(), Vector3::zeros())
 }
 
 /// Loss of warping `sources` into `target` with depth `depth` [1,1,h,w] and `t_tgt_to_src`.
-fn loss(
-    target: &Tensor,
-    sources: &[Tensor],
-    depth: &Tensor,
-    t: &[Matrix4<f64>],
-    k: &Tensor,
-) -> Res<f64> {
+fn loss(target: &Tensor, sources: &[Tensor], depth: &Tensor, t: &[Se3], k: &Tensor) -> Res<f64> {
     let mut total = 0.0;
     for (src, m) in sources.iter().zip(t) {
         let out = vo_geometry::warp::inverse_warp(src, depth, &mat_tensor(m, src.device())?, k)?;
@@ -75,16 +61,18 @@ fn main() -> Res<()> {
         Some(p) => Some(load_model(Path::new(p), &dev)?),
         None => None,
     };
-    let gt: Vec<Matrix4<f64>> = seq
+    let gt: Vec<Se3> = seq
         .gt_poses()
         .ok_or("no GT poses")?
         .iter()
-        .map(pose_of)
+        .map(Se3::from_kitti_row)
         .collect();
     let p2 = seq.calib().projection(2).ok_or("no P2")?;
     // cam0 → cam2: x_cam2 = x_cam0 + P2[3]/fx.
-    let mut c02 = Matrix4::identity();
-    c02[(0, 3)] = p2[3] / p2[0];
+    let c02 = Se3::new(
+        nalgebra::Matrix3::identity(),
+        Vector3::new(p2[3] / p2[0], 0.0, 0.0),
+    );
     let img0 = seq.load_image(0)?;
     let k_full = seq.intrinsics();
     let (sx, sy) = (w as f64 / img0.width as f64, h as f64 / img0.height as f64);
@@ -146,13 +134,10 @@ fn main() -> Res<()> {
             }
         }
         let gt_depth = Tensor::from_vec(dv.clone(), (1, 1, h, w), &dev)?;
-        let c20 = c02.try_inverse().ok_or("singular cam0 → cam2 transform")?;
-        let mut t_gt: Vec<Matrix4<f64>> = Vec::with_capacity(2);
+        let c20 = c02.inverse();
+        let mut t_gt: Vec<Se3> = Vec::with_capacity(2);
         for s in [t - 1, t + 1] {
-            let g_s_inv = gt[s]
-                .try_inverse()
-                .ok_or_else(|| format!("GT pose {s} is singular"))?;
-            t_gt.push(c02 * g_s_inv * gt[t] * c20);
+            t_gt.push(c02 * gt[s].inverse() * gt[t] * c20);
         }
         // ORACLE_TILT=θ: tilt the GT translations by θ rad in x and y (t += −θ·tz·(1, 1, 0)),
         // the direction bias a principal-point offset of θ·fx pixels would teach a network.
@@ -161,24 +146,18 @@ fn main() -> Res<()> {
             .and_then(|v| v.parse::<f64>().ok())
         {
             for m in t_gt.iter_mut() {
-                let tz = m[(2, 3)];
-                m[(0, 3)] -= theta * tz;
-                m[(1, 3)] -= theta * tz;
+                let tz = m.translation.z;
+                m.translation.x -= theta * tz;
+                m.translation.y -= theta * tz;
             }
         }
-        let scale_t = |f: f64| -> Vec<Matrix4<f64>> {
+        let scale_t = |f: f64| -> Vec<Se3> {
             t_gt.iter()
-                .map(|m| {
-                    let mut m = *m;
-                    for r in 0..3 {
-                        m[(r, 3)] *= f;
-                    }
-                    m
-                })
+                .map(|m| Se3::new(m.rotation, m.translation * f))
                 .collect()
         };
-        let pre = |r: Matrix4<f64>| -> Vec<Matrix4<f64>> { t_gt.iter().map(|m| r * m).collect() };
-        let ident = vec![Matrix4::identity(); 2];
+        let pre = |r: Se3| -> Vec<Se3> { t_gt.iter().map(|m| r * *m).collect() };
+        let ident = vec![Se3::identity(); 2];
         let mut vals: Vec<Option<f64>> = vec![
             Some(loss(&tgt, &srcs, &gt_depth, &t_gt, &k)?),
             Some(loss(&tgt, &srcs, &gt_depth, &ident, &k)?),
@@ -222,12 +201,14 @@ fn main() -> Res<()> {
                 2,
                 ReestimationOptions::POSES_ONLY,
             )?;
-            let mats = |step: usize| -> Res<Vec<Matrix4<f64>>> {
+            let mats = |step: usize| -> Res<Vec<Se3>> {
                 out.t_tgt_to_src[step]
                     .iter()
                     .map(|x| {
                         let v = x.to_dtype(DType::F64)?.to_vec3::<f64>()?;
-                        Ok(Matrix4::from_fn(|r, c| v[0][r][c]))
+                        Ok(Se3::from_matrix4(&nalgebra::Matrix4::from_fn(|r, c| {
+                            v[0][r][c]
+                        })))
                     })
                     .collect()
             };
@@ -269,8 +250,8 @@ fn main() -> Res<()> {
                 depth_err.0 += abs_rel / cnt as f64;
                 depth_err.1 += 1;
             }
-            let gt_norm: f64 = t_gt.iter().map(|m| m.fixed_view::<3, 1>(0, 3).norm()).sum();
-            let md_norm: f64 = last.iter().map(|m| m.fixed_view::<3, 1>(0, 3).norm()).sum();
+            let gt_norm: f64 = t_gt.iter().map(|m| m.translation.norm()).sum();
+            let md_norm: f64 = last.iter().map(|m| m.translation.norm()).sum();
             let s_t = if gt_norm > 1e-6 {
                 md_norm / gt_norm
             } else {
@@ -283,16 +264,13 @@ fn main() -> Res<()> {
                     s_d * s_t
                 );
                 for (g, m) in t_gt.iter().zip(&last) {
-                    let ga =
-                        nalgebra::Rotation3::from_matrix(&g.fixed_view::<3, 3>(0, 0).into_owned())
-                            .scaled_axis();
-                    let ma =
-                        nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned())
-                            .scaled_axis();
+                    let ga = nalgebra::Rotation3::from_matrix(&g.rotation).scaled_axis();
+                    let ma = nalgebra::Rotation3::from_matrix(&m.rotation).scaled_axis();
+                    let (gt_t, md_t) = (g.translation, m.translation / s_t);
                     println!(
                         "t={t} gt t=({:+.3},{:+.3},{:+.3}) r=({:+.4},{:+.4},{:+.4})  model t=({:+.3},{:+.3},{:+.3})x{:.2} r=({:+.4},{:+.4},{:+.4})",
-                        g[(0, 3)], g[(1, 3)], g[(2, 3)], ga[0], ga[1], ga[2],
-                        m[(0, 3)] / s_t, m[(1, 3)] / s_t, m[(2, 3)] / s_t, s_t, ma[0], ma[1], ma[2]
+                        gt_t.x, gt_t.y, gt_t.z, ga[0], ga[1], ga[2],
+                        md_t.x, md_t.y, md_t.z, s_t, ma[0], ma[1], ma[2]
                     );
                 }
             }
@@ -304,15 +282,9 @@ fn main() -> Res<()> {
             } else {
                 1.0
             };
-            let scaled: Vec<Matrix4<f64>> = last
+            let scaled: Vec<Se3> = last
                 .iter()
-                .map(|m| {
-                    let mut m = *m;
-                    for r in 0..3 {
-                        m[(r, 3)] *= inv;
-                    }
-                    m
-                })
+                .map(|m| Se3::new(m.rotation, m.translation * inv))
                 .collect();
             vals[11] = Some(loss(&tgt, &srcs, &gt_depth, &scaled, &k)?);
         }

@@ -18,8 +18,8 @@ use serde::Serialize;
 use vo_data::image_io::{image_size, load_rgb};
 use vo_data::{DepthMap, RgbImage};
 use vo_geometry::intrinsics::Intrinsics;
+use vo_geometry::{chain_t_k_to_next, Se3};
 use vo_metrics::report::{AteReport, SnippetAteReport};
-use vo_metrics::traj::{inverse_rigid, translation};
 use vo_metrics::{
     evaluate, median, snippet_ate, snippet_ate_window, window_positions,
     window_positions_from_pose_tgt_to_src, Associated, EvalOptions, PoseReport, SnippetAte,
@@ -330,7 +330,7 @@ pub struct SnippetPoses {
     /// The target (middle) frame.
     pub target: usize,
     /// `[step][source]`: accumulated `Tⁱ_{t→s}` after step i+1, sources in temporal order.
-    pub t_tgt_to_src: Vec<Vec<Matrix4<f64>>>,
+    pub t_tgt_to_src: Vec<Vec<Se3>>,
 }
 
 /// The poses of every full snippet of a sequence (targets `half..frames−half`, in order).
@@ -381,26 +381,6 @@ impl PairSource {
     }
 }
 
-/// The mean of rigid transforms: translations averaged, the rotation the one nearest the mean
-/// rotation matrix (chordal L2 mean).
-pub fn mean_rigid(all: &[Matrix4<f64>]) -> Matrix4<f64> {
-    if all.len() == 1 {
-        return all[0];
-    }
-    let n = all.len() as f64;
-    let mut t = nalgebra::Vector3::zeros();
-    let mut r = nalgebra::Matrix3::zeros();
-    for m in all {
-        t += m.fixed_view::<3, 1>(0, 3);
-        r += m.fixed_view::<3, 3>(0, 0);
-    }
-    let rot = nalgebra::Rotation3::from_matrix(&(r / n));
-    let mut out = Matrix4::identity();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&(t / n));
-    out
-}
-
 /// How the snippet-ATE windows were obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SnippetMethod {
@@ -430,12 +410,12 @@ impl SequencePoses {
     }
 
     /// `T_{t→k}` for every frame k of snippet `s` after `step` (1-based), identity at the target.
-    pub fn window_t_tgt_to_src(&self, s: &SnippetPoses, step: usize) -> Vec<Matrix4<f64>> {
+    pub fn window_t_tgt_to_src(&self, s: &SnippetPoses, step: usize) -> Vec<Se3> {
         let half = self.snippet_len / 2;
         let src = &s.t_tgt_to_src[step - 1];
         let mut all = Vec::with_capacity(self.snippet_len);
         all.extend_from_slice(&src[..half]);
-        all.push(Matrix4::identity());
+        all.push(Se3::identity());
         all.extend_from_slice(&src[half..]);
         all
     }
@@ -443,18 +423,18 @@ impl SequencePoses {
     /// `T_{k→k+1}` for k = 0..frames−2 after `step`, from the snippets `self.pairs` names:
     /// the one centred nearest k (`T_{k→k+1} = T_{c→k+1}·inv(T_{c→k})`), or the mean over every
     /// snippet that holds both frames.
-    pub fn relative_t_k_to_next(&self, step: usize) -> Result<Vec<Matrix4<f64>>> {
+    pub fn relative_t_k_to_next(&self, step: usize) -> Result<Vec<Se3>> {
         self.check_step(step)?;
         let half = self.snippet_len / 2;
         // One window per snippet, built once: each is read by up to snippet_len − 1 pairs.
-        let windows: Vec<Vec<Matrix4<f64>>> = self
+        let windows: Vec<Vec<Se3>> = self
             .snippets
             .iter()
             .map(|s| self.window_t_tgt_to_src(s, step))
             .collect();
         let estimate = |c: usize, k: usize| {
             let (w, first) = (&windows[c - half], c - half);
-            w[k + 1 - first] * inverse_rigid(&w[k - first])
+            w[k + 1 - first].compose(&w[k - first].inverse())
         };
         let mut out = Vec::with_capacity(self.frames - 1);
         for k in 0..self.frames - 1 {
@@ -464,8 +444,8 @@ impl SequencePoses {
                     // Centres c with c − half ≤ k and k + 1 ≤ c + half, among the full snippets.
                     let lo = (k + 1).saturating_sub(half).max(half);
                     let hi = (k + half).min(self.frames - 1 - half);
-                    let all: Vec<Matrix4<f64>> = (lo..=hi).map(|c| estimate(c, k)).collect();
-                    out.push(mean_rigid(&all));
+                    let all: Vec<Se3> = (lo..=hi).map(|c| estimate(c, k)).collect();
+                    out.push(Se3::chordal_mean(&all));
                 }
             }
         }
@@ -473,8 +453,8 @@ impl SequencePoses {
     }
 
     /// The chained trajectory `t_world_cam` after `step` (frame 0 at the origin).
-    pub fn trajectory(&self, step: usize) -> Result<Vec<Matrix4<f64>>> {
-        Ok(chain_trajectory(&self.relative_t_k_to_next(step)?))
+    pub fn trajectory(&self, step: usize) -> Result<Vec<Se3>> {
+        Ok(chain_t_k_to_next(&self.relative_t_k_to_next(step)?))
     }
 
     /// Snippet ATE after `step` over windows of `len` frames against `gt` (`t_world_cam`, one per
@@ -482,7 +462,7 @@ impl SequencePoses {
     pub fn snippet_ate(
         &self,
         step: usize,
-        gt: &[Matrix4<f64>],
+        gt: &[Se3],
         len: usize,
     ) -> Result<(SnippetAte, SnippetMethod)> {
         self.check_step(step)?;
@@ -526,18 +506,6 @@ impl SequencePoses {
             )
         }
     }
-}
-
-/// Chains relative poses: `G_0 = I`, `G_{k+1} = G_k · inv(T_{k→k+1})`.
-pub fn chain_trajectory(t_k_to_next: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
-    let mut out = Vec::with_capacity(t_k_to_next.len() + 1);
-    let mut g = Matrix4::identity();
-    out.push(g);
-    for t in t_k_to_next {
-        g *= inverse_rigid(t);
-        out.push(g);
-    }
-    out
 }
 
 /// Runs depth + `opts.steps` re-estimation steps on every full snippet of the frames in
@@ -632,7 +600,7 @@ pub fn predict_sequence_poses(
                 .map(|per_src| {
                     per_src
                         .iter()
-                        .map(|m| Matrix4::from_fn(|r, col| m[bi][r][col]))
+                        .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, col| m[bi][r][col])))
                         .collect()
                 })
                 .collect();
@@ -711,11 +679,11 @@ pub struct ConstantVelocity {
     /// Median over frames of the GT forward (camera z) step, metres.
     pub forward_step_m: f64,
     /// The baseline trajectory: straight ahead, `G_k = [I | (0, 0, k·step)]`.
-    pub t_world_cam: Vec<Matrix4<f64>>,
+    pub t_world_cam: Vec<Se3>,
 }
 
 /// The constant-velocity baseline for a GT trajectory (`t_world_cam`, at least two poses).
-pub fn constant_velocity_baseline(gt: &[Matrix4<f64>]) -> Result<ConstantVelocity> {
+pub fn constant_velocity_baseline(gt: &[Se3]) -> Result<ConstantVelocity> {
     if gt.len() < 2 {
         return Err(InferenceError::Input(format!(
             "the constant-velocity baseline needs at least 2 poses, got {}",
@@ -724,21 +692,21 @@ pub fn constant_velocity_baseline(gt: &[Matrix4<f64>]) -> Result<ConstantVelocit
     }
     let forward: Vec<f64> = gt
         .windows(2)
-        .map(|p| translation(&(inverse_rigid(&p[0]) * p[1])).z)
+        .map(|p| p[0].inverse().compose(&p[1]).translation.z)
         .collect();
     let mut step = median(&forward);
     if step.abs() < 1e-9 {
         // A mostly static sequence: fall back to the median step length so the path is not a point.
         let lengths: Vec<f64> = gt
             .windows(2)
-            .map(|p| (translation(&p[1]) - translation(&p[0])).norm())
+            .map(|p| (p[1].translation - p[0].translation).norm())
             .collect();
         step = median(&lengths).max(1e-3);
     }
     let t_world_cam = (0..gt.len())
         .map(|k| {
-            let mut m = Matrix4::identity();
-            m[(2, 3)] = k as f64 * step;
+            let mut m = Se3::identity();
+            m.translation.z = k as f64 * step;
             m
         })
         .collect();
@@ -798,7 +766,7 @@ pub struct ModelPoseReport {
 /// Scores a model's poses on a sequence with GT `gt` (`t_world_cam`, one per frame).
 pub fn evaluate_model_poses(
     poses: &SequencePoses,
-    gt: &[Matrix4<f64>],
+    gt: &[Se3],
     opts: &EvalOptions,
     sequence: &str,
     checkpoint: &str,
@@ -928,16 +896,16 @@ mod tests {
     use vo_geometry::pose_vec::euler_to_rotation;
 
     /// A curving GT path: yaw and forward motion vary per frame.
-    fn gt_path(n: usize) -> Vec<Matrix4<f64>> {
-        let mut g = Matrix4::identity();
+    fn gt_path(n: usize) -> Vec<Se3> {
+        let mut g = Se3::identity();
         let mut out = vec![g];
         for k in 1..n {
-            let mut step = Matrix4::identity();
             let r = euler_to_rotation(0.01, 0.05 * (k as f64 * 0.7).sin(), 0.002);
-            step.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-            step[(0, 3)] = 0.05;
-            step[(2, 3)] = 1.0 + 0.3 * (k as f64 * 0.4).cos();
-            g *= step;
+            let step = Se3::new(
+                r,
+                nalgebra::Vector3::new(0.05, 0.0, 1.0 + 0.3 * (k as f64 * 0.4).cos()),
+            );
+            g = g * step;
             out.push(g);
         }
         out
@@ -945,7 +913,7 @@ mod tests {
 
     /// Exact network outputs for `gt`: `T_{t→s} = inv(G_s)·G_t`, every step the same, except
     /// that steps before the last are perturbed by `noise` metres along x.
-    fn exact_poses(gt: &[Matrix4<f64>], n_model: usize, steps: usize, noise: f64) -> SequencePoses {
+    fn exact_poses(gt: &[Se3], n_model: usize, steps: usize, noise: f64) -> SequencePoses {
         let half = n_model / 2;
         let snippets = (half..gt.len() - half)
             .map(|t| {
@@ -954,9 +922,9 @@ mod tests {
                         (t - half..=t + half)
                             .filter(|&s| s != t)
                             .map(|s| {
-                                let mut m = inverse_rigid(&gt[s]) * gt[t];
+                                let mut m = gt[s].inverse() * gt[t];
                                 if step < steps {
-                                    m[(0, 3)] += noise * (s as f64 - t as f64);
+                                    m.translation.x += noise * (s as f64 - t as f64);
                                 }
                                 m
                             })
@@ -978,18 +946,18 @@ mod tests {
         }
     }
 
-    fn max_pose_diff(a: &[Matrix4<f64>], b: &[Matrix4<f64>]) -> f64 {
+    fn max_pose_diff(a: &[Se3], b: &[Se3]) -> f64 {
         a.iter()
             .zip(b)
-            .map(|(x, y)| (x - y).abs().max())
+            .map(|(x, y)| x.max_abs_diff(y))
             .fold(0.0, f64::max)
     }
 
     #[test]
     fn exact_poses_chain_back_to_the_ground_truth() {
         let gt = gt_path(12);
-        let inv0 = inverse_rigid(&gt[0]);
-        let rebased: Vec<_> = gt.iter().map(|g| inv0 * g).collect();
+        let inv0 = gt[0].inverse();
+        let rebased: Vec<_> = gt.iter().map(|g| inv0 * *g).collect();
         for (n_model, pairs) in [3, 5]
             .into_iter()
             .flat_map(|n| [(n, PairSource::Nearest), (n, PairSource::Mean)])
@@ -999,8 +967,8 @@ mod tests {
             let rel = poses.relative_t_k_to_next(2).unwrap();
             assert_eq!(rel.len(), 11);
             for (k, t) in rel.iter().enumerate() {
-                let want = inverse_rigid(&gt[k + 1]) * gt[k];
-                assert!((t - want).abs().max() < 1e-9, "n {n_model}, k {k}");
+                let want = gt[k + 1].inverse() * gt[k];
+                assert!(t.max_abs_diff(&want) < 1e-9, "n {n_model}, k {k}");
             }
             let traj = poses.trajectory(2).unwrap();
             assert!(max_pose_diff(&traj, &rebased) < 1e-9, "n {n_model}");
@@ -1023,12 +991,12 @@ mod tests {
     }
 
     #[test]
-    fn chain_trajectory_composes_inverse_relative_poses() {
-        let mut t = Matrix4::identity();
-        t[(2, 3)] = -2.0; // X_{k+1} = X_k − 2 z: the camera moved 2 m forward.
-        let traj = chain_trajectory(&[t, t]);
+    fn chaining_composes_inverse_relative_poses() {
+        let mut t = Se3::identity();
+        t.translation.z = -2.0; // X_{k+1} = X_k − 2 z: the camera moved 2 m forward.
+        let traj = chain_t_k_to_next(&[t, t]);
         assert_eq!(traj.len(), 3);
-        assert!((traj[2][(2, 3)] - 4.0).abs() < 1e-12);
+        assert!((traj[2].translation.z - 4.0).abs() < 1e-12);
     }
 
     #[test]
@@ -1042,12 +1010,12 @@ mod tests {
             let sign = if s.target % 2 == 0 { 1.0 } else { -1.0 };
             // T_{c→c+1} picks up sign·e; T_{c→c−1} is set so that T_{c−1→c} does too.
             let [prev, next] = [0, 1].map(|i| s.t_tgt_to_src[0][i]);
-            let mut shift = Matrix4::identity();
-            shift[(0, 3)] = sign * e;
+            let mut shift = Se3::identity();
+            shift.translation.x = sign * e;
             s.t_tgt_to_src[0][1] = shift * next;
-            s.t_tgt_to_src[0][0] = prev * inverse_rigid(&shift);
+            s.t_tgt_to_src[0][0] = prev * shift.inverse();
         }
-        let want: Vec<Matrix4<f64>> = (0..9).map(|k| inverse_rigid(&gt[k + 1]) * gt[k]).collect();
+        let want: Vec<Se3> = (0..9).map(|k| gt[k + 1].inverse() * gt[k]).collect();
         poses.pairs = PairSource::Nearest;
         let nearest = poses.relative_t_k_to_next(1).unwrap();
         assert!((max_pose_diff(&nearest, &want) - e).abs() < 1e-9);
@@ -1060,19 +1028,18 @@ mod tests {
     }
 
     #[test]
-    fn mean_rigid_is_a_rotation_between_its_inputs() {
+    fn chordal_mean_is_a_rotation_between_its_inputs() {
         let mk = |yaw: f64, tx: f64| {
-            let mut m = Matrix4::identity();
-            m.fixed_view_mut::<3, 3>(0, 0)
-                .copy_from(&euler_to_rotation(0.0, yaw, 0.0));
-            m[(0, 3)] = tx;
-            m
+            Se3::new(
+                euler_to_rotation(0.0, yaw, 0.0),
+                nalgebra::Vector3::new(tx, 0.0, 0.0),
+            )
         };
-        let m = mean_rigid(&[mk(0.1, 1.0), mk(0.3, 3.0)]);
-        assert!((m - mk(0.2, 2.0)).abs().max() < 1e-12);
-        let id = mean_rigid(&[mk(0.2, -1.0), mk(-0.2, 1.0)]);
-        assert!((id - Matrix4::identity()).abs().max() < 1e-12);
-        assert_eq!(mean_rigid(&[mk(0.4, 5.0)]), mk(0.4, 5.0));
+        let m = Se3::chordal_mean(&[mk(0.1, 1.0), mk(0.3, 3.0)]);
+        assert!(m.max_abs_diff(&mk(0.2, 2.0)) < 1e-12);
+        let id = Se3::chordal_mean(&[mk(0.2, -1.0), mk(-0.2, 1.0)]);
+        assert!(id.max_abs_diff(&Se3::identity()) < 1e-12);
+        assert_eq!(Se3::chordal_mean(&[mk(0.4, 5.0)]), mk(0.4, 5.0));
         assert_eq!(PairSource::parse("mean"), Ok(PairSource::Mean));
         assert_eq!(PairSource::parse("nearest"), Ok(PairSource::Nearest));
         assert!(PairSource::parse("both")
@@ -1087,7 +1054,7 @@ mod tests {
         let gt = gt_path(5);
         let poses = exact_poses(&gt, 5, 1, 0.0);
         let w = poses.window_t_tgt_to_src(&poses.snippets[0], 1);
-        assert_eq!(w[2], Matrix4::identity());
+        assert_eq!(w[2], Se3::identity());
         let p = window_positions_from_pose_tgt_to_src(&w);
         let g = window_positions(&gt);
         for (a, b) in p.iter().zip(&g) {
@@ -1150,16 +1117,16 @@ mod tests {
     fn constant_velocity_uses_the_median_forward_step() {
         let mut gt = Vec::new();
         for (k, z) in [0.0, 1.0, 2.0, 2.0, 4.0, 5.5].iter().enumerate() {
-            let mut m = Matrix4::identity();
-            m[(2, 3)] = *z;
-            m[(0, 3)] = 0.01 * k as f64;
+            let mut m = Se3::identity();
+            m.translation.z = *z;
+            m.translation.x = 0.01 * k as f64;
             gt.push(m);
         }
         // Forward steps 1, 1, 0, 2, 1.5 → median 1.
         let cv = constant_velocity_baseline(&gt).unwrap();
         assert!((cv.forward_step_m - 1.0).abs() < 1e-12);
         assert_eq!(cv.t_world_cam.len(), 6);
-        assert!((cv.t_world_cam[5][(2, 3)] - 5.0).abs() < 1e-12);
+        assert!((cv.t_world_cam[5].translation.z - 5.0).abs() < 1e-12);
         let e = constant_velocity_baseline(&gt[..1])
             .unwrap_err()
             .to_string();

@@ -10,6 +10,7 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use nalgebra::{Matrix4, Vector3};
 use vo_data::odometry::OdometrySequence;
+use vo_geometry::Se3;
 use vo_metrics::{
     snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte,
 };
@@ -59,16 +60,6 @@ impl ValidationResult {
             self.ate.std.unwrap_or(f64::NAN)
         )
     }
-}
-
-fn mat4_from_rows(p: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = p[4 * r + c];
-        }
-    }
-    m
 }
 
 fn vinvalid(msg: String) -> TrainError {
@@ -161,7 +152,7 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         Ok(t)
     };
     // T_{c→k} for every source k of every snippet, as f64 matrices.
-    let mut poses: Vec<Vec<Matrix4<f64>>> = Vec::with_capacity(snippets.len());
+    let mut poses: Vec<Vec<Se3>> = Vec::with_capacity(snippets.len());
     const CHUNK: usize = 8;
     for chunk in snippets.chunks(CHUNK) {
         let mut targets = Vec::with_capacity(chunk.len());
@@ -194,9 +185,9 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
             .collect::<candle_core::Result<_>>()?;
         for b in 0..chunk.len() {
-            let per_src: Vec<Matrix4<f64>> = mats
+            let per_src: Vec<Se3> = mats
                 .iter()
-                .map(|m| Matrix4::from_fn(|r, c| m[b][r][c]))
+                .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, c| m[b][r][c])))
                 .collect();
             poses.push(per_src);
         }
@@ -204,7 +195,9 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
     let mut errors = Vec::with_capacity(starts.len());
     let mut cursor = 0;
     for (wi, &a) in starts.iter().enumerate() {
-        let gt_w: Vec<Matrix4<f64>> = (a..a + window).map(|i| mat4_from_rows(&gt[i])).collect();
+        let gt_w: Vec<Se3> = (a..a + window)
+            .map(|i| Se3::from_kitti_row(&gt[i]))
+            .collect();
         let g = window_positions(&gt_w);
         let p: Vec<Vector3<f64>> = match method {
             ValidationMethod::Native => {
@@ -213,28 +206,31 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
                 // Window order with the identity at the target (middle).
                 let mut all = Vec::with_capacity(window);
                 all.extend_from_slice(&src[..half]);
-                all.push(Matrix4::identity());
+                all.push(Se3::identity());
                 all.extend_from_slice(&src[half..]);
                 window_positions_from_pose_tgt_to_src(&all)
             }
             ValidationMethod::Chained => {
-                let mut t_first_k = vec![Matrix4::identity()];
+                let mut t_first_k = vec![Se3::identity()];
                 while cursor < snippets.len() && snippets[cursor].0 == wi {
                     let src = &poses[cursor];
                     let (t_c_prev, t_c_next) = (src[0], src[1]);
                     let prev = *t_first_k.last().expect("starts with the identity");
                     let t_first_c = prev * t_c_prev;
-                    let inv_next = t_c_next.try_inverse().ok_or_else(|| {
-                        vinvalid("the model predicted a singular transform".into())
-                    })?;
+                    // The general inverse, not the rigid one: the predicted rotation is
+                    // orthonormal only to f32 precision, and validation numbers must not move.
+                    let inv_next = t_c_next
+                        .to_matrix4()
+                        .try_inverse()
+                        .map(|m| Se3::from_matrix4(&m))
+                        .ok_or_else(|| {
+                            vinvalid("the model predicted a singular transform".into())
+                        })?;
                     t_first_k.push(t_first_c);
                     t_first_k.push(t_first_c * inv_next);
                     cursor += 1;
                 }
-                t_first_k
-                    .iter()
-                    .map(|m| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]))
-                    .collect()
+                t_first_k.iter().map(|m| m.translation).collect()
             }
         };
         let e = snippet_ate_window(&g, &p).map_err(|e| vinvalid(e.to_string()))?;

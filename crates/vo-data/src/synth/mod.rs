@@ -56,12 +56,13 @@ mod world;
 mod tests;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use vo_geometry::rng::Pcg32;
+use vo_geometry::Se3;
 
 /// Version of the world generator, bumped whenever the output bytes change.
 pub const SYNTH_VERSION: u32 = 1;
@@ -403,24 +404,8 @@ fn sci_line(values: &[f64], digits: usize) -> String {
         .join(" ")
 }
 
-/// Row-major 3×4 of a rigid transform.
-fn row_major_3x4(t: &Matrix4<f64>) -> [f64; 12] {
-    let mut out = [0.0; 12];
-    for r in 0..3 {
-        for c in 0..4 {
-            out[r * 4 + c] = t[(r, c)];
-        }
-    }
-    out
-}
-
-fn rigid(rot: &Matrix3<f64>, t: [f64; 3]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(rot);
-    m[(0, 3)] = t[0];
-    m[(1, 3)] = t[1];
-    m[(2, 3)] = t[2];
-    m
+fn rigid(rot: &Matrix3<f64>, t: [f64; 3]) -> Se3 {
+    Se3::new(*rot, Vector3::from(t))
 }
 
 /// Velodyne (x forward, y left, z up) → camera (x right, y down, z forward) rotation.
@@ -429,7 +414,7 @@ fn r_cam_velo() -> Matrix3<f64> {
 }
 
 /// `T_{cam0←velo}`, the `Tr` / `calib_velo_to_cam.txt` transform.
-fn t_cam0_velo() -> Matrix4<f64> {
+fn t_cam0_velo() -> Se3 {
     rigid(
         &r_cam_velo(),
         [
@@ -441,7 +426,7 @@ fn t_cam0_velo() -> Matrix4<f64> {
 }
 
 /// `T_{cam2←cam0}`.
-fn t_cam2_cam0() -> Matrix4<f64> {
+fn t_cam2_cam0() -> Se3 {
     rigid(&Matrix3::identity(), B2)
 }
 
@@ -469,7 +454,7 @@ fn odometry_calib(config: &SynthConfig) -> String {
     for cam in 0..4 {
         let _ = writeln!(s, "P{cam}: {}", sci_line(&projection(config, cam), 12));
     }
-    let _ = writeln!(s, "Tr: {}", sci_line(&row_major_3x4(&t_cam0_velo()), 12));
+    let _ = writeln!(s, "Tr: {}", sci_line(&t_cam0_velo().to_kitti_row(), 12));
     s
 }
 
@@ -497,8 +482,7 @@ fn cam_to_cam_calib(config: &SynthConfig) -> String {
 }
 
 fn velo_to_cam_calib() -> String {
-    let t = t_cam0_velo();
-    let m = row_major_3x4(&t);
+    let m = t_cam0_velo().to_kitti_row();
     let r = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
     format!(
         "calib_time: 01-Jan-2000 12:00:00\nR: {}\nT: {}\ndelta_f: {}\ndelta_c: {}\n",
@@ -550,23 +534,28 @@ fn build_scene(config: &SynthConfig, spec: SequenceSpec) -> Scene {
 }
 
 /// Camera-0 poses of a scene relative to its first frame (`T_{0←i}`).
-fn cam0_poses(scene: &Scene) -> Vec<Matrix4<f64>> {
+fn cam0_poses(scene: &Scene) -> Vec<Se3> {
     let c2c0 = t_cam2_cam0();
-    let g: Vec<Matrix4<f64>> = scene
+    let g: Vec<Se3> = scene
         .trajectory
         .t_world_cam
         .iter()
-        .map(|t| t * c2c0)
+        .map(|t| t.compose(&c2c0))
         .collect();
-    let inv0 = g[0].try_inverse().unwrap_or_else(Matrix4::identity);
+    // The general 4×4 inverse, as the world files were always written with: their digits stay.
+    let inv0 = g[0]
+        .to_matrix4()
+        .try_inverse()
+        .map(|m| Se3::from_matrix4(&m))
+        .unwrap_or_else(Se3::identity);
     // Frame 0 is exactly the identity rather than inv(G0)·G0 with rounding residue.
     g.iter()
         .enumerate()
         .map(|(i, gi)| {
             if i == 0 {
-                Matrix4::identity()
+                Se3::identity()
             } else {
-                inv0 * gi
+                inv0.compose(gi)
             }
         })
         .collect()
@@ -579,7 +568,7 @@ fn static_frames(scene: &Scene) -> Vec<usize> {
         .trajectory
         .t_world_cam
         .iter()
-        .map(|t| Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]))
+        .map(|t| t.translation)
         .collect();
     (0..pos.len())
         .filter(|&k| {
@@ -684,7 +673,7 @@ fn write_frame(
         return Ok(());
     }
     let t_cam2_velo = rigid(&r_cam_velo(), VELO_IN_CAM2);
-    let points = scanner.scan(&scene.world, &(t_world_cam * t_cam2_velo));
+    let points = scanner.scan(&scene.world, &t_world_cam.compose(&t_cam2_velo));
     let bin: Vec<u8> = points.iter().flat_map(|v| v.to_le_bytes()).collect();
     write_file(
         &drive_dir
@@ -723,7 +712,7 @@ fn write_sequence_text(
     write_file(&seq_dir.join("times.txt"), times.as_bytes())?;
     let poses: String = cam0_poses(scene)
         .iter()
-        .map(|p| sci_line(&row_major_3x4(p), 9) + "\n")
+        .map(|p| sci_line(&p.to_kitti_row(), 9) + "\n")
         .collect();
     write_file(
         &out.join("odometry/poses").join(format!("{id:02}.txt")),
@@ -746,15 +735,11 @@ fn write_sequence_text(
     let length: f64 = t
         .windows(2)
         .map(|w| {
-            let d = Vector3::new(
-                w[1][(0, 3)] - w[0][(0, 3)],
-                w[1][(1, 3)] - w[0][(1, 3)],
-                w[1][(2, 3)] - w[0][(2, 3)],
-            );
+            let d = w[1].translation - w[0].translation;
             d.norm()
         })
         .sum();
-    let heading = |m: &Matrix4<f64>| m[(1, 2)].atan2(m[(0, 2)]);
+    let heading = |m: &Se3| m.rotation[(1, 2)].atan2(m.rotation[(0, 2)]);
     let mut turn = 0.0;
     for w in t.windows(2) {
         let mut d = heading(&w[1]) - heading(&w[0]);

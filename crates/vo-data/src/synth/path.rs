@@ -5,8 +5,9 @@
 //! headings are smooth; the camera's pose is a function of `s` only, so a stopped car gives
 //! exactly repeated frames.
 
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use vo_geometry::rng::Pcg32;
+use vo_geometry::Se3;
 
 /// Arc-length step of the sampled centre line (m).
 pub(crate) const PATH_STEP: f64 = 0.5;
@@ -155,7 +156,7 @@ impl Wobble {
 #[derive(Debug, Clone)]
 pub(crate) struct Trajectory {
     /// `T_world_cam` of the colour camera per frame (camera x right, y down, z forward).
-    pub t_world_cam: Vec<Matrix4<f64>>,
+    pub t_world_cam: Vec<Se3>,
 }
 
 /// Per-frame travelled distances (m per frame), in [0, 1.5], with stops.
@@ -239,12 +240,7 @@ pub(crate) fn trajectory(rng: &mut Pcg32, path: &Path, s: Vec<f64>) -> Trajector
             let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, p.cos(), -p.sin(), 0.0, p.sin(), p.cos());
             let rz = Matrix3::new(r.cos(), -r.sin(), 0.0, r.sin(), r.cos(), 0.0, 0.0, 0.0, 1.0);
             let rot = base * rx * rz;
-            let mut t = Matrix4::identity();
-            t.fixed_view_mut::<3, 3>(0, 0).copy_from(&rot);
-            t[(0, 3)] = x;
-            t[(1, 3)] = y;
-            t[(2, 3)] = CAMERA_HEIGHT + bump.at(si);
-            t
+            Se3::new(rot, Vector3::new(x, y, CAMERA_HEIGHT + bump.at(si)))
         })
         .collect();
     Trajectory { t_world_cam }
@@ -287,12 +283,12 @@ mod tests {
         let path = Path::generate(&mut rng, -10.0, 200.0);
         let traj = trajectory(&mut rng, &path, vec![0.0, 50.0, 120.0]);
         for t in &traj.t_world_cam {
-            let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+            let r = t.rotation;
             assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
             assert!((r.determinant() - 1.0).abs() < 1e-12);
             // Camera y (down) stays within a few degrees of world -z.
             assert!(r[(2, 1)] < -0.99);
-            assert!((t[(2, 3)] - CAMERA_HEIGHT).abs() < 0.05);
+            assert!((t.translation.z - CAMERA_HEIGHT).abs() < 0.05);
         }
     }
 }

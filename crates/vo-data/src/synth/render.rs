@@ -2,7 +2,8 @@
 
 use super::texture::{mix, smoothstep, Rgb};
 use super::world::{Hit, World, GROUND};
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix3, Vector3};
+use vo_geometry::Se3;
 
 /// Pinhole camera of the rendered (rectified colour) images.
 #[derive(Debug, Clone, Copy)]
@@ -163,13 +164,9 @@ fn surface_key(hit: &Option<Hit>) -> u64 {
 /// Renders the colour image and dense depth seen by a camera at `t_world_cam`. Depth is the
 /// pixel centre's; colour is anti-aliased by texture filtering everywhere and, on pixels whose
 /// neighbours see another surface, by averaging a rotated 4-sample pattern.
-pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Matrix4<f64>) -> Frame {
-    let rot: Matrix3<f64> = t_world_cam.fixed_view::<3, 3>(0, 0).into_owned();
-    let o = Vector3::new(
-        t_world_cam[(0, 3)],
-        t_world_cam[(1, 3)],
-        t_world_cam[(2, 3)],
-    );
+pub(crate) fn render(world: &World, cam: &Camera, t_world_cam: &Se3) -> Frame {
+    let rot: Matrix3<f64> = t_world_cam.rotation;
+    let o = t_world_cam.translation;
     let (tx, tiles) = tile_lists(world, cam, &rot, &o);
     let (w, h) = (cam.width, cam.height);
     let pixel_angle = 1.0 / cam.fx.min(cam.fy);
@@ -278,13 +275,9 @@ impl Scanner {
 
     /// One revolution from `t_world_velo` (velodyne x forward, y left, z up): float32 quadruples
     /// (x, y, z, reflectance) in velodyne coordinates, azimuth-major.
-    pub(crate) fn scan(&self, world: &World, t_world_velo: &Matrix4<f64>) -> Vec<f32> {
-        let rot: Matrix3<f64> = t_world_velo.fixed_view::<3, 3>(0, 0).into_owned();
-        let o = Vector3::new(
-            t_world_velo[(0, 3)],
-            t_world_velo[(1, 3)],
-            t_world_velo[(2, 3)],
-        );
+    pub(crate) fn scan(&self, world: &World, t_world_velo: &Se3) -> Vec<f32> {
+        let rot: Matrix3<f64> = t_world_velo.rotation;
+        let o = t_world_velo.translation;
         let n = self.azimuth_steps;
         let step = std::f64::consts::TAU / n as f64;
         // Azimuth bins: a ray hits a sphere only if its ground-plane projection hits the disk.

@@ -21,14 +21,8 @@ fn tiny() -> &'static (tempfile::TempDir, SynthSummary) {
     })
 }
 
-fn mat(p: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = p[r * 4 + c];
-        }
-    }
-    m
+fn mat(p: &[f64; 12]) -> Se3 {
+    Se3::from_kitti_row(p)
 }
 
 #[test]
@@ -98,15 +92,15 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
             p2[0], p2[1], p2[2], p2[4], p2[5], p2[6], p2[8], p2[9], p2[10],
         ];
         let b = rigid(&Matrix3::identity(), [p2[3] / p2[0], 0.0, 0.0]);
-        let b_inv = b.try_inverse().unwrap();
+        let b_inv = b.inverse();
         let poses = read_kitti_poses(&odo.join("poses").join(format!("{}.txt", s.id))).unwrap();
         for t in 0..s.frames - 1 {
             let (g_t, g_s) = (mat(&poses[t]), mat(&poses[t + 1]));
-            if (g_s.fixed_view::<3, 1>(0, 3) - g_t.fixed_view::<3, 1>(0, 3)).norm() < 0.3 {
+            if (g_s.translation - g_t.translation).norm() < 0.3 {
                 continue;
             }
             // Colour-camera motion from the cam0 poses and P2's offset.
-            let t_tgt_to_src = b * g_s.try_inverse().unwrap() * g_t * b_inv;
+            let t_tgt_to_src = (b * g_s.inverse() * g_t * b_inv).to_matrix4();
             let tgt = load_rgb(&seq_dir.join(format!("image_2/{t:06}.png"))).unwrap();
             let src = load_rgb(&seq_dir.join(format!("image_2/{:06}.png", t + 1))).unwrap();
             let depth = read_depth_png(&seq_dir.join(format!("depth_2/{t:06}.png"))).unwrap();
@@ -206,7 +200,7 @@ fn kitti_pose_files_parse_with_the_metrics_reader() {
         let traj =
             vo_metrics::traj::read_trajectory(&path, vo_metrics::traj::FormatHint::Kitti).unwrap();
         assert_eq!(traj.len(), s.frames);
-        assert!((traj.t_world_cam[0] - Matrix4::identity()).norm() < 1e-9);
+        assert!(traj.t_world_cam[0].max_abs_diff(&Se3::identity()) < 1e-9);
         // Camera z points along the direction of travel over the sequence (forward driving).
         let p = traj.positions();
         let moved = p[s.frames - 1] - p[0];
@@ -217,7 +211,7 @@ fn kitti_pose_files_parse_with_the_metrics_reader() {
             s.id
         );
         for t in &traj.t_world_cam {
-            let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+            let r = t.rotation;
             assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-6);
         }
     }
@@ -303,7 +297,7 @@ fn demo_preset_drives_like_a_car() {
         let centre = path::Path::generate(&mut rng, -70.0, s[s.len() - 1] + 180.0);
         let traj = path::trajectory(&mut rng, &centre, s);
         // Heading rate over 10 frames: count clear turns of each sign.
-        let heading = |m: &Matrix4<f64>| m[(1, 2)].atan2(m[(0, 2)]);
+        let heading = |m: &Se3| m.rotation[(1, 2)].atan2(m.rotation[(0, 2)]);
         for k in (10..spec.frames).step_by(10) {
             let mut d = heading(&traj.t_world_cam[k]) - heading(&traj.t_world_cam[k - 10]);
             d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
@@ -390,8 +384,6 @@ fn calibration_text_has_every_kitti_field() {
     assert_eq!(sci(0.0, 2), "0.00e+00");
     // The velodyne x axis is the colour camera's z axis and the offset has no z component.
     let t = t_cam2_cam0() * t_cam0_velo();
-    assert_eq!(
-        t.fixed_view::<1, 4>(2, 0).into_owned(),
-        nalgebra::RowVector4::new(1.0, 0.0, 0.0, 0.0)
-    );
+    let row = t.to_kitti_row();
+    assert_eq!(row[8..], [1.0, 0.0, 0.0, 0.0]);
 }
