@@ -8,9 +8,9 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use vo_data::splits::read_test_files;
 use vo_data::velodyne::gt_depths;
+use vo_eval::{predict_depth_files, PairSource, RunOptions};
 use vo_geometry::npy::read_npy;
 use vo_metrics::{depth_errors, resize_bilinear, DepthAccumulator, DepthEvalOptions};
-use vo_train::inference::{predict_depth_files, PairSource, RunOptions};
 
 use super::eval_model::{self, BUILTIN_WORLD};
 
@@ -225,7 +225,7 @@ pub fn run(args: Args) -> Result<()> {
         match depth_errors(&g.data, &resized, g.height, g.width, &opts) {
             Ok(e) => acc.add(&e),
             // An image whose scan leaves no valid pixel in the crop cannot be scored.
-            Err(vo_metrics::MetricsError::Input(msg)) if msg.contains("no valid ground-truth") => {
+            Err(vo_metrics::MetricsError::NoValidDepth { .. }) => {
                 skipped.push(f.image_path().display().to_string())
             }
             Err(e) => {

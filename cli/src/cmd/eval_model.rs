@@ -7,12 +7,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use vo_data::odometry::OdometrySequence;
-use vo_geometry::Se3;
-use vo_metrics::EvalOptions;
-use vo_train::inference::{
+use vo_eval::{
     evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
     RunOptions, SequencePoses,
 };
+use vo_geometry::Se3;
+use vo_metrics::EvalOptions;
 
 /// Where `vo train` puts its runs.
 pub const RUNS_DIR: &str = "runs";

@@ -9,9 +9,9 @@ use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png};
 use vo_data::{DepthMap, RgbImage};
+use vo_eval::{check_input_size, predict_depth_files, predict_sequence_poses};
 use vo_geometry::intrinsics::Intrinsics;
 use vo_metrics::{resize_bilinear, write_kitti};
-use vo_train::inference::{check_input_size, predict_depth_files, predict_sequence_poses};
 
 use super::eval_model::{self, ModelSource};
 

@@ -100,10 +100,10 @@ pub fn depth_errors(
         }
     }
     if idx.is_empty() {
-        return Err(MetricsError::input(format!(
-            "no valid ground-truth pixel ({} < depth < {} inside the evaluated area)",
-            opts.min_depth, opts.max_depth
-        )));
+        return Err(MetricsError::NoValidDepth {
+            min_depth: opts.min_depth,
+            max_depth: opts.max_depth,
+        });
     }
     let g: Vec<f64> = idx.iter().map(|&i| gt[i] as f64).collect();
     let mut p: Vec<f64> = idx.iter().map(|&i| pred[i] as f64).collect();
@@ -371,6 +371,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("no valid ground-truth pixel"), "{e}");
+        assert!(matches!(
+            depth_errors(&[0.0; 4], &[1.0; 4], 2, 2, &no_crop),
+            Err(MetricsError::NoValidDepth { .. })
+        ));
         let e = depth_errors(&[1.0; 4], &[0.0; 4], 2, 2, &no_crop)
             .unwrap_err()
             .to_string();

@@ -23,6 +23,17 @@ pub enum MetricsError {
         /// What is wrong there.
         reason: String,
     },
+    /// A depth map has no valid ground-truth pixel inside the evaluated area, so it cannot be
+    /// scored (callers skip such images).
+    #[error(
+        "no valid ground-truth pixel ({min_depth} < depth < {max_depth} inside the evaluated area)"
+    )]
+    NoValidDepth {
+        /// Smallest depth counted.
+        min_depth: f64,
+        /// Largest depth counted.
+        max_depth: f64,
+    },
     /// The inputs cannot be evaluated together (mismatched lengths, too few poses, degenerate data).
     #[error("{0}")]
     Input(String),

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use crate::checkpoint::write_atomic;
 use crate::losses::LossValues;
 
-/// The run configuration file.
-pub const CONFIG_FILE: &str = "config.json";
+/// The run configuration file (its name is vo-eval's, which reads it).
+pub use vo_eval::CONFIG_FILE;
 /// Per-step training metrics.
 pub const METRICS_FILE: &str = "metrics.csv";
 /// Periodic validation results.

@@ -1,0 +1,33 @@
+//! vo-eval: running a trained model and scoring it (PROTOCOLS.md §2, §7), below vo-train and the
+//! CLI: it reads run directories and checkpoints but needs no trainer state.
+//!
+//! - `checkpoint`: the on-disk checkpoint format (atomic folder swap, FNV-1a digests) — vo-train
+//!   writes it, everything loads it.
+//! - `model`: `load_model` for a run directory, checkpoint folder or `.safetensors` file,
+//!   `latest_run` (any depth under the runs folder), `RunConfig` (the configuration fields
+//!   inference needs), input tensors.
+//! - `poses`: snippet prediction, pair chaining (`PairSource`), the snippet ATE, the
+//!   constant-velocity baseline — §7.
+//! - `depth`: depth prediction for images and image files — §2.
+//! - `report`: the model-mode report of `vo eval-pose` — §7.
+
+pub mod checkpoint;
+pub mod depth;
+pub mod error;
+pub mod model;
+pub mod poses;
+pub mod report;
+
+/// The run directory's configuration file (written by `vo train`, read here).
+pub const CONFIG_FILE: &str = "config.json";
+
+pub use depth::{predict_depth, predict_depth_files};
+pub use error::{EvalError, Result};
+pub use model::{
+    check_input_size, image_tensor, latest_run, load_model, LoadedModel, RunConfig, RunOptions,
+};
+pub use poses::{
+    constant_velocity_baseline, predict_sequence_poses, ConstantVelocity, PairSource,
+    SequencePoses, SnippetMethod, SnippetPoses,
+};
+pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
