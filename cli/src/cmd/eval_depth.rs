@@ -5,12 +5,14 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
 use vo_data::splits::read_test_files;
 use vo_data::velodyne::gt_depths;
-use vo_eval::{predict_depth_files, PairSource, RunOptions};
+use vo_data::DepthMap;
+use vo_eval::{
+    predict_depth_files, score_depth, DepthReport, DepthScore, LoadedModel, PairSource, RunOptions,
+};
 use vo_geometry::npy::read_npy;
-use vo_metrics::{depth_errors, resize_bilinear, DepthAccumulator, DepthEvalOptions};
+use vo_metrics::DepthEvalOptions;
 
 use super::eval_model::{self, BUILTIN_WORLD};
 
@@ -48,26 +50,6 @@ pub struct Args {
     /// Also write the metrics as JSON to this file.
     #[arg(long, value_name = "OUT")]
     pub json: Option<PathBuf>,
-}
-
-/// The JSON written with `--json`.
-#[derive(Debug, Serialize)]
-struct DepthReport {
-    split: String,
-    split_file: String,
-    prediction: String,
-    count: usize,
-    skipped: usize,
-    abs_rel: f64,
-    sq_rel: f64,
-    rmse: f64,
-    rmse_log: f64,
-    a1: f64,
-    a2: f64,
-    a3: f64,
-    median_scaling: bool,
-    mean_scale: f64,
-    pixels: usize,
 }
 
 /// A raw folder: a synthetic world's (or a fetch_kitti.sh target's) `raw/`, or the folder itself.
@@ -114,24 +96,12 @@ fn split_file(args: &Args, raw: &Path) -> Result<PathBuf> {
     Ok(f)
 }
 
-/// Runs `vo eval-depth`.
-pub fn run(args: Args) -> Result<()> {
-    if args.batch_size == 0 {
-        bail!("--batch-size must be at least 1");
-    }
-    let model = match &args.pred_depth {
-        Some(_) => None,
-        None => Some(eval_model::load(&eval_model::ModelSource {
-            checkpoint: args.checkpoint.clone(),
-            steps: None,
-            batch_size: args.batch_size,
-            pairs: PairSource::default(),
-        })?),
-    };
+/// The raw folder: `--data`, else the one beside the model's training data, else the built-in
+/// world's.
+fn raw_folder(args: &Args, model: Option<&LoadedModel>) -> Result<PathBuf> {
     let raw = match &args.data {
         Some(d) => raw_of(d),
         None => model
-            .as_ref()
             .and_then(|m| m.config.data_root.as_deref())
             .and_then(raw_beside)
             .unwrap_or_else(|| Path::new(BUILTIN_WORLD).join("raw")),
@@ -143,109 +113,48 @@ pub fn run(args: Args) -> Result<()> {
             raw.display()
         );
     }
-    let split_path = split_file(&args, &raw)?;
-    let frames = read_test_files(&split_path)?;
-    if frames.is_empty() {
-        bail!("{}: the split lists no images", split_path.display());
-    }
-    eprintln!(
-        "split {}: {} images; GT from velodyne scans under {}",
-        split_path.display(),
-        frames.len(),
-        raw.display()
-    );
-    let gt = gt_depths(&raw, &frames, args.cache_dir.as_deref())
-        .context("computing GT depth from the velodyne scans")?;
-    eprintln!(
-        "GT depth {} {}",
-        if gt.from_cache {
-            "read from"
-        } else {
-            "cached in"
-        },
-        gt.cache_file.display()
-    );
+    Ok(raw)
+}
 
-    // Predictions as (h, w, row-major depths), one per test image.
-    let (preds, source): (Vec<(usize, usize, Vec<f32>)>, String) = match (&args.pred_depth, &model)
-    {
-        (Some(npy), _) => {
-            let arr = read_npy(npy)?;
-            if arr.shape.len() != 3 || arr.shape[0] != frames.len() {
-                bail!(
-                    "{}: shape {:?}, but the split {} has {} images: expected an N×h×w float32 \
-                     array with N = {} (one depth map per test image, in split order)",
-                    npy.display(),
-                    arr.shape,
-                    split_path.display(),
-                    frames.len(),
-                    frames.len()
-                );
-            }
-            let (h, w) = (arr.shape[1], arr.shape[2]);
-            if h == 0 || w == 0 {
-                bail!(
-                    "{}: shape {:?} has an empty depth map",
-                    npy.display(),
-                    arr.shape
-                );
-            }
-            let maps = arr
-                .data
-                .chunks_exact(h * w)
-                .map(|c| (h, w, c.to_vec()))
-                .collect();
-            (maps, npy.display().to_string())
-        }
-        (None, Some(m)) => {
-            let paths: Vec<PathBuf> = frames.iter().map(|f| raw.join(f.image_path())).collect();
-            let opts = RunOptions {
-                steps: 1,
-                batch_size: args.batch_size,
-                progress: true,
-                pairs: PairSource::default(),
-            };
-            let maps = predict_depth_files(m, &paths, &opts)?
-                .into_iter()
-                .map(|d| (d.height, d.width, d.data))
-                .collect();
-            (maps, m.weights.display().to_string())
-        }
-        (None, None) => bail!("give --checkpoint or --pred-depth"),
-    };
-
-    let opts = DepthEvalOptions {
-        median_scaling: !args.no_median_scaling,
-        ..DepthEvalOptions::default()
-    };
-    let mut acc = DepthAccumulator::new();
-    let mut skipped = Vec::new();
-    for ((f, g), (h, w, p)) in frames.iter().zip(&gt.maps).zip(&preds) {
-        let resized = resize_bilinear(p, *h, *w, g.height, g.width)?;
-        match depth_errors(&g.data, &resized, g.height, g.width, &opts) {
-            Ok(e) => acc.add(&e),
-            // An image whose scan leaves no valid pixel in the crop cannot be scored.
-            Err(vo_metrics::MetricsError::NoValidDepth { .. }) => {
-                skipped.push(f.image_path().display().to_string())
-            }
-            Err(e) => {
-                return Err(e).with_context(|| format!("scoring {}", f.image_path().display()))
-            }
-        }
-    }
-    let Some(m) = acc.mean() else {
-        bail!("no test image has valid GT depth in the evaluated area");
-    };
-    if !skipped.is_empty() {
-        eprintln!(
-            "note: {} image(s) without valid GT in the crop were skipped (first: {})",
-            skipped.len(),
-            skipped[0]
+/// The depth maps of a SfMLearner-style N×h×w float32 `.npy`, one per test image.
+fn npy_predictions(npy: &Path, n_frames: usize, split_path: &Path) -> Result<Vec<DepthMap>> {
+    let arr = read_npy(npy)?;
+    if arr.shape.len() != 3 || arr.shape[0] != n_frames {
+        bail!(
+            "{}: shape {:?}, but the split {} has {} images: expected an N×h×w float32 \
+             array with N = {} (one depth map per test image, in split order)",
+            npy.display(),
+            arr.shape,
+            split_path.display(),
+            n_frames,
+            n_frames
         );
     }
+    let (h, w) = (arr.shape[1], arr.shape[2]);
+    if h == 0 || w == 0 {
+        bail!(
+            "{}: shape {:?} has an empty depth map",
+            npy.display(),
+            arr.shape
+        );
+    }
+    Ok(arr
+        .data
+        .chunks_exact(h * w)
+        .map(|c| DepthMap {
+            width: w,
+            height: h,
+            data: c.to_vec(),
+        })
+        .collect())
+}
+
+/// Prints the one-line summary and the metrics table.
+fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthEvalOptions) {
+    let m = &score.mean;
     println!(
         "{} images ({}), {}Garg crop, {} < gt < {}",
-        acc.images(),
+        score.count,
         args.split_file
             .as_ref()
             .map(|_| split_path.display().to_string())
@@ -275,24 +184,90 @@ pub fn run(args: Args) -> Result<()> {
             .collect::<Vec<_>>()
             .join(" |")
     );
+}
+
+/// Runs `vo eval-depth`.
+pub fn run(args: Args) -> Result<()> {
+    if args.batch_size == 0 {
+        bail!("--batch-size must be at least 1");
+    }
+    let model = match &args.pred_depth {
+        Some(_) => None,
+        None => Some(eval_model::load(&eval_model::ModelSource {
+            checkpoint: args.checkpoint.clone(),
+            steps: None,
+            batch_size: args.batch_size,
+            pairs: PairSource::default(),
+        })?),
+    };
+    let raw = raw_folder(&args, model.as_ref())?;
+    let split_path = split_file(&args, &raw)?;
+    let frames = read_test_files(&split_path)?;
+    if frames.is_empty() {
+        bail!("{}: the split lists no images", split_path.display());
+    }
+    eprintln!(
+        "split {}: {} images; GT from velodyne scans under {}",
+        split_path.display(),
+        frames.len(),
+        raw.display()
+    );
+    let gt = gt_depths(&raw, &frames, args.cache_dir.as_deref())
+        .context("computing GT depth from the velodyne scans")?;
+    eprintln!(
+        "GT depth {} {}",
+        if gt.from_cache {
+            "read from"
+        } else {
+            "cached in"
+        },
+        gt.cache_file.display()
+    );
+    let (preds, source) = match (&args.pred_depth, &model) {
+        (Some(npy), _) => (
+            npy_predictions(npy, frames.len(), &split_path)?,
+            npy.display().to_string(),
+        ),
+        (None, Some(m)) => {
+            let paths: Vec<PathBuf> = frames.iter().map(|f| raw.join(f.image_path())).collect();
+            let opts = RunOptions {
+                steps: 1,
+                batch_size: args.batch_size,
+                progress: true,
+                pairs: PairSource::default(),
+            };
+            (
+                predict_depth_files(m, &paths, &opts)?,
+                m.weights.display().to_string(),
+            )
+        }
+        (None, None) => bail!("give --checkpoint or --pred-depth"),
+    };
+    let opts = DepthEvalOptions {
+        median_scaling: !args.no_median_scaling,
+        ..DepthEvalOptions::default()
+    };
+    let names: Vec<String> = frames
+        .iter()
+        .map(|f| f.image_path().display().to_string())
+        .collect();
+    let score = score_depth(&gt.maps, &preds, &names, &opts)?;
+    if !score.skipped.is_empty() {
+        eprintln!(
+            "note: {} image(s) without valid GT in the crop were skipped (first: {})",
+            score.skipped.len(),
+            score.skipped[0]
+        );
+    }
+    print_table(&args, &split_path, &score, &opts);
     if let Some(out) = &args.json {
-        let report = DepthReport {
-            split: args.split.clone(),
-            split_file: split_path.display().to_string(),
-            prediction: source,
-            count: acc.images(),
-            skipped: skipped.len(),
-            abs_rel: m.abs_rel,
-            sq_rel: m.sq_rel,
-            rmse: m.rmse,
-            rmse_log: m.rmse_log,
-            a1: m.a1,
-            a2: m.a2,
-            a3: m.a3,
-            median_scaling: opts.median_scaling,
-            mean_scale: m.scale,
-            pixels: m.pixels,
-        };
+        let report = DepthReport::new(
+            &args.split,
+            &split_path.display().to_string(),
+            &source,
+            &score,
+            opts.median_scaling,
+        );
         let text = serde_json::to_string_pretty(&report)? + "\n";
         std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
         println!("wrote {}", out.display());

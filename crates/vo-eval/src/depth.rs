@@ -1,12 +1,16 @@
 //! Depth prediction (PROTOCOLS.md §2): depth maps of images or image files at the network's
-//! input size, batched.
+//! input size, batched; and their Eigen scoring over a test split with its report (§7).
 
 use std::path::PathBuf;
 
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use vo_data::image_io::load_rgb;
 use vo_data::{DepthMap, RgbImage};
+use vo_metrics::{
+    depth_errors, resize_bilinear, DepthAccumulator, DepthErrors, DepthEvalOptions, MetricsError,
+};
 
 use crate::error::{EvalError, Result};
 use crate::model::{check_input_size, image_tensor, progress_bar, LoadedModel, RunOptions};
@@ -59,4 +63,122 @@ pub fn predict_depth_files(
     }
     pb.finish_and_clear();
     Ok(out)
+}
+
+/// The Eigen metrics over a test split (PROTOCOLS.md §7): the mean over scored images, and the
+/// images that could not be scored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthScore {
+    /// Mean metrics over the scored images (its `scale` is the mean median-scaling factor).
+    pub mean: DepthErrors,
+    /// Images scored.
+    pub count: usize,
+    /// Names of the images skipped because their scan leaves no valid pixel in the crop.
+    pub skipped: Vec<String>,
+}
+
+/// Scores predictions against GT maps, one pair per test image (`names` label them in errors):
+/// each prediction is resized to its GT map bilinearly, images without a valid GT pixel are
+/// skipped, and the metrics are averaged over the rest.
+pub fn score_depth(
+    gt: &[DepthMap],
+    predictions: &[DepthMap],
+    names: &[String],
+    opts: &DepthEvalOptions,
+) -> Result<DepthScore> {
+    if gt.len() != predictions.len() || gt.len() != names.len() {
+        return Err(EvalError::Input(format!(
+            "{} GT maps, {} predictions and {} names: one of each per test image",
+            gt.len(),
+            predictions.len(),
+            names.len()
+        )));
+    }
+    let mut acc = DepthAccumulator::new();
+    let mut skipped = Vec::new();
+    for ((g, p), name) in gt.iter().zip(predictions).zip(names) {
+        let resized = resize_bilinear(&p.data, p.height, p.width, g.height, g.width)?;
+        match depth_errors(&g.data, &resized, g.height, g.width, opts) {
+            Ok(e) => acc.add(&e),
+            // An image whose scan leaves no valid pixel in the crop cannot be scored.
+            Err(MetricsError::NoValidDepth { .. }) => skipped.push(name.clone()),
+            Err(cause) => {
+                return Err(EvalError::Scoring {
+                    what: name.clone(),
+                    cause,
+                })
+            }
+        }
+    }
+    let mean = acc.mean().ok_or(EvalError::NoScorableDepth)?;
+    Ok(DepthScore {
+        mean,
+        count: acc.images(),
+        skipped,
+    })
+}
+
+/// What `vo eval-depth --json` writes (and `vo report` reads back).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthReport {
+    /// The `--split` name.
+    pub split: String,
+    /// The test list that was read.
+    pub split_file: String,
+    /// The weights or prediction file scored.
+    pub prediction: String,
+    /// Images scored.
+    pub count: usize,
+    /// Images skipped (no valid GT in the crop).
+    pub skipped: usize,
+    /// mean(|g − p| / g).
+    pub abs_rel: f64,
+    /// mean((g − p)² / g).
+    pub sq_rel: f64,
+    /// sqrt(mean((g − p)²)).
+    pub rmse: f64,
+    /// sqrt(mean((log g − log p)²)).
+    pub rmse_log: f64,
+    /// Fraction with max(g/p, p/g) < 1.25.
+    pub a1: f64,
+    /// … < 1.25².
+    pub a2: f64,
+    /// … < 1.25³.
+    pub a3: f64,
+    /// Whether predictions were median-scaled.
+    pub median_scaling: bool,
+    /// Mean median-scaling factor.
+    pub mean_scale: f64,
+    /// GT pixels evaluated.
+    pub pixels: usize,
+}
+
+impl DepthReport {
+    /// The report of `score` on the split `split` (read from `split_file`) for `prediction`.
+    pub fn new(
+        split: &str,
+        split_file: &str,
+        prediction: &str,
+        score: &DepthScore,
+        median_scaling: bool,
+    ) -> Self {
+        let m = &score.mean;
+        DepthReport {
+            split: split.to_string(),
+            split_file: split_file.to_string(),
+            prediction: prediction.to_string(),
+            count: score.count,
+            skipped: score.skipped.len(),
+            abs_rel: m.abs_rel,
+            sq_rel: m.sq_rel,
+            rmse: m.rmse,
+            rmse_log: m.rmse_log,
+            a1: m.a1,
+            a2: m.a2,
+            a3: m.a3,
+            median_scaling,
+            mean_scale: m.scale,
+            pixels: m.pixels,
+        }
+    }
 }

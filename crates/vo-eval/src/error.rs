@@ -25,6 +25,17 @@ pub enum EvalError {
     /// A metric could not be computed.
     #[error(transparent)]
     Metrics(#[from] vo_metrics::MetricsError),
+    /// One image or sequence could not be scored.
+    #[error("scoring {what}: {cause}")]
+    Scoring {
+        /// What was being scored.
+        what: String,
+        /// Why it failed.
+        cause: vo_metrics::MetricsError,
+    },
+    /// No test image has a valid GT pixel in the evaluated area.
+    #[error("no test image has valid GT depth in the evaluated area")]
+    NoScorableDepth,
     /// The request does not fit the model or the data.
     #[error("{0}")]
     Input(String),

@@ -21,7 +21,7 @@ pub mod report;
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";
 
-pub use depth::{predict_depth, predict_depth_files};
+pub use depth::{predict_depth, predict_depth_files, score_depth, DepthReport, DepthScore};
 pub use error::{EvalError, Result};
 pub use model::{
     check_input_size, image_tensor, latest_run, load_model, LoadedModel, RunConfig, RunOptions,
