@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vo_geometry::Se3;
 use vo_metrics::report::{AteReport, SnippetAteReport};
 use vo_metrics::{evaluate, Associated, EvalOptions, PoseReport};
@@ -13,7 +13,7 @@ use crate::error::{ck_err, EvalError, Result};
 use crate::poses::{constant_velocity_baseline, SequencePoses};
 
 /// Snippet ATE after one re-estimation step (`"per_step"` entries).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepAte {
     /// The step (1-based).
     pub step: usize,
@@ -26,7 +26,7 @@ pub struct StepAte {
 }
 
 /// The constant-velocity baseline scored like the model (`"baseline"`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BaselineReport {
     /// What the baseline is.
     pub method: String,
@@ -39,7 +39,7 @@ pub struct BaselineReport {
 }
 
 /// What `vo eval-pose --seq` reports: the file-mode keys plus the model's sections.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelPoseReport {
     /// Every protocol on the model (snippet ATE from network snippets, the rest on the chained
     /// trajectory), with the same keys as `vo eval-pose` on files.
@@ -182,5 +182,30 @@ impl ModelPoseReport {
             let _ = writeln!(out, "  {name:<34}  {model:<20}  {baseline}");
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth::DepthReport;
+
+    fn fixture(name: &str) -> serde_json::Value {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures")
+            .join(name);
+        let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        serde_json::from_str(&text).unwrap()
+    }
+
+    #[test]
+    fn reports_written_by_todays_code_read_back_unchanged() {
+        let pose = fixture("run_tiny_v0.eval_pose.json");
+        let typed: ModelPoseReport = serde_json::from_value(pose.clone()).unwrap();
+        assert_eq!(typed.sequence, "09");
+        assert_eq!(serde_json::to_value(&typed).unwrap(), pose);
+        let depth = fixture("run_tiny_v0.eval_depth.json");
+        let typed: DepthReport = serde_json::from_value(depth.clone()).unwrap();
+        assert_eq!(serde_json::to_value(&typed).unwrap(), depth);
     }
 }

@@ -5,13 +5,13 @@ use std::fmt;
 use std::str::FromStr;
 
 use nalgebra::{Matrix3, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
 
 /// How an estimate is aligned to the ground truth before errors are measured.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Alignment {
     /// Poses compared as they are.

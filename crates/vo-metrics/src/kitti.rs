@@ -2,7 +2,7 @@
 //! over 100..800 m segments starting every 10th frame, averaged over all segments.
 
 use nalgebra::Matrix4;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
@@ -28,7 +28,7 @@ pub struct Segment {
 }
 
 /// Mean drift over the segments of one length.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LengthDrift {
     /// Segment length (metres).
     pub length_m: f64,

@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use serde::{Serialize, Serializer};
+use serde::{Deserialize, Serialize, Serializer};
 
 use crate::align::Alignment;
 use crate::ate::{ate, snippet_ate, SnippetAte};
@@ -38,7 +38,7 @@ impl Default for EvalOptions {
 }
 
 /// Snippet ATE section (`"snippet_ate"`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SnippetAteReport {
     /// Window length in frames.
     pub len: usize,
@@ -66,7 +66,7 @@ impl SnippetAteReport {
 }
 
 /// Full-trajectory ATE section (`"ate"`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AteReport {
     /// Alignment used.
     pub align: Alignment,
@@ -95,7 +95,7 @@ pub struct AteReport {
 }
 
 /// KITTI devkit drift section (`"kitti"`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KittiReport {
     /// Alignment applied before the devkit metric (`none` is the devkit itself).
     pub align: Alignment,
@@ -118,7 +118,7 @@ fn integral_as_int<S: Serializer>(v: &f64, s: S) -> std::result::Result<S::Ok, S
 }
 
 /// Relative pose error section (`"rpe"`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RpeReport {
     /// Delta between the poses of a pair (an integer for frames).
     #[serde(serialize_with = "integral_as_int")]
@@ -140,13 +140,13 @@ pub struct RpeReport {
 }
 
 /// Every pose protocol's result for one trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PoseReport {
     /// Ground-truth source (a file name, a sequence…).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gt: Option<String>,
     /// Estimate source.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pred: Option<String>,
     /// Number of associated pose pairs.
     pub pairs: usize,

@@ -5,7 +5,7 @@
 use std::fmt;
 use std::str::FromStr;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vo_geometry::Se3;
 
 use crate::ate::rotation_angle;
@@ -13,7 +13,7 @@ use crate::error::{MetricsError, Result};
 use crate::stats::{summarize, Summary};
 
 /// Unit of the RPE delta.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum RpeUnit {
     /// `delta` frames apart.
