@@ -9,7 +9,9 @@ use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png};
 use vo_data::{DepthMap, RgbImage};
-use vo_eval::{check_input_size, predict_depth_files, predict_sequence_poses};
+use vo_eval::{
+    check_input_size, predict_depth_files, predict_sequence_poses, LoadedModel, RunOptions,
+};
 use vo_geometry::intrinsics::Intrinsics;
 use vo_metrics::{resize_bilinear, write_kitti};
 
@@ -194,11 +196,9 @@ fn mkdir(p: &Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
 }
 
-/// Runs `vo infer`.
-pub fn run(args: Args) -> Result<()> {
-    let frames = list_frames(&args.images)?;
-    let (iw, ih) = image_size(&frames[0])?;
-    let (k_full, k_source) = match (&args.intrinsics, &args.calib) {
+/// The intrinsics at the frames' size and where they came from.
+fn frame_intrinsics(args: &Args, iw: usize, ih: usize) -> Result<(Intrinsics, String)> {
+    Ok(match (&args.intrinsics, &args.calib) {
         (Some(s), _) => (parse_intrinsics(s)?, "--intrinsics".to_string()),
         (None, Some(c)) => (calib_intrinsics(c)?, c.display().to_string()),
         (None, None) => {
@@ -212,7 +212,12 @@ pub fn run(args: Args) -> Result<()> {
                 "default (KITTI-like field of view)".to_string(),
             )
         }
-    };
+    })
+}
+
+/// Loads the model and sets its input size to `--height`/`--width` (default: training's);
+/// returns the model, its run options and the network input `(h, w)`.
+fn load_at_size(args: &Args, (iw, ih): (usize, usize)) -> Result<(LoadedModel, RunOptions)> {
     let mut model = eval_model::load(&args.model)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let (h, w) = (
@@ -236,16 +241,11 @@ pub fn run(args: Args) -> Result<()> {
              (aspect {ar_net:.2}): they are stretched, with the intrinsics scaled to match"
         );
     }
-    eprintln!(
-        "{} frames of {iw}×{ih} from {}",
-        frames.len(),
-        args.images.display()
-    );
+    Ok((model, opts))
+}
 
-    let depth_dir = args.out.join("depth");
-    let disp_dir = args.out.join("disp");
-    mkdir(&depth_dir)?;
-    mkdir(&disp_dir)?;
+/// Every frame must have the first frame's size.
+fn check_frame_sizes(frames: &[PathBuf], (iw, ih): (usize, usize)) -> Result<()> {
     for p in &frames[1..] {
         let s = image_size(p)?;
         if s != (iw, ih) {
@@ -257,9 +257,20 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
     }
-    let depths = predict_depth_files(&model, &frames, &opts)?;
+    Ok(())
+}
+
+/// Writes each frame's depth (16-bit PNG at the frame's size) and disparity image; returns the
+/// frames' file names.
+fn write_depths(
+    frames: &[PathBuf],
+    depths: &[DepthMap],
+    (iw, ih): (usize, usize),
+    depth_dir: &Path,
+    disp_dir: &Path,
+) -> Result<Vec<String>> {
     let mut names = Vec::with_capacity(frames.len());
-    for (p, d) in frames.iter().zip(&depths) {
+    for (p, d) in frames.iter().zip(depths) {
         let stem = p
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
@@ -280,39 +291,73 @@ pub fn run(args: Args) -> Result<()> {
                 .unwrap_or_default(),
         );
     }
+    Ok(names)
+}
+
+/// Writes the relative poses and the chained trajectory; returns their paths (None when there
+/// are fewer frames than a snippet).
+fn write_poses(
+    args: &Args,
+    model: &LoadedModel,
+    frames: &[PathBuf],
+    k_full: &Intrinsics,
+    opts: &RunOptions,
+) -> Result<(Option<String>, Option<String>)> {
+    let n_model = model.num_frames();
+    if frames.len() < n_model {
+        eprintln!(
+            "note: {} frame(s), fewer than the {n_model} a pose snippet needs: no poses written",
+            frames.len()
+        );
+        return Ok((None, None));
+    }
+    let poses = predict_sequence_poses(model, frames, k_full, opts)?;
+    let rel = poses.relative_t_k_to_next(poses.steps)?;
+    // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
+    let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
+    let traj = poses.trajectory(poses.steps)?;
+    let rp = args.out.join("relative_poses.txt");
+    let tp = args.out.join("trajectory.txt");
+    write_kitti(&rp, &motion)?;
+    write_kitti(&tp, &traj)?;
+    println!(
+        "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
+        rp.display(),
+        tp.display(),
+        poses.steps
+    );
+    Ok((
+        Some(rp.display().to_string()),
+        Some(tp.display().to_string()),
+    ))
+}
+
+/// Runs `vo infer`.
+pub fn run(args: Args) -> Result<()> {
+    let frames = list_frames(&args.images)?;
+    let (iw, ih) = image_size(&frames[0])?;
+    let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;
+    let (model, opts) = load_at_size(&args, (iw, ih))?;
+    let (h, w) = model.input_size();
+    eprintln!(
+        "{} frames of {iw}×{ih} from {}",
+        frames.len(),
+        args.images.display()
+    );
+    let depth_dir = args.out.join("depth");
+    let disp_dir = args.out.join("disp");
+    mkdir(&depth_dir)?;
+    mkdir(&disp_dir)?;
+    check_frame_sizes(&frames, (iw, ih))?;
+    let depths = predict_depth_files(&model, &frames, &opts)?;
+    let names = write_depths(&frames, &depths, (iw, ih), &depth_dir, &disp_dir)?;
     println!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",
         depths.len(),
         depth_dir.display(),
         disp_dir.display()
     );
-
-    let n_model = model.num_frames();
-    let (mut rel_path, mut traj_path) = (None, None);
-    if frames.len() < n_model {
-        eprintln!(
-            "note: {} frame(s), fewer than the {n_model} a pose snippet needs: no poses written",
-            frames.len()
-        );
-    } else {
-        let poses = predict_sequence_poses(&model, &frames, &k_full, &opts)?;
-        let rel = poses.relative_t_k_to_next(poses.steps)?;
-        // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
-        let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
-        let traj = poses.trajectory(poses.steps)?;
-        let rp = args.out.join("relative_poses.txt");
-        let tp = args.out.join("trajectory.txt");
-        write_kitti(&rp, &motion)?;
-        write_kitti(&tp, &traj)?;
-        println!(
-            "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
-            rp.display(),
-            tp.display(),
-            poses.steps
-        );
-        rel_path = Some(rp.display().to_string());
-        traj_path = Some(tp.display().to_string());
-    }
+    let (rel_path, traj_path) = write_poses(&args, &model, &frames, &k_full, &opts)?;
     let summary = InferSummary {
         images: names,
         image_size: [iw, ih],

@@ -92,43 +92,26 @@ pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig)
     Ok(())
 }
 
-/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
-pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
-    let cfg = trainer.config();
-    let vcfg = &cfg.validation;
-    let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
-    let gt = seq.gt_poses().ok_or_else(|| {
-        vinvalid(format!(
-            "sequence {} has no ground-truth poses ({})",
-            vcfg.sequence,
-            seq.poses_path().display()
-        ))
-    })?;
-    let n_model = cfg.model.pose.num_frames;
-    let window = vcfg.window;
-    let method = if n_model == window {
-        ValidationMethod::Native
+/// How windows of `window` frames are covered by an `n_model`-frame pose network.
+fn validation_method(n_model: usize, window: usize) -> Result<ValidationMethod> {
+    if n_model == window {
+        Ok(ValidationMethod::Native)
     } else if n_model == 3 && window % 2 == 1 && window >= 3 {
-        ValidationMethod::Chained
+        Ok(ValidationMethod::Chained)
     } else {
-        return Err(vinvalid(format!(
+        Err(vinvalid(format!(
             "a {n_model}-frame model cannot give {window}-frame windows (use window {n_model}, \
              or an odd window with a 3-frame model)"
-        )));
-    };
-    let (h, w) = (cfg.loader.height, cfg.loader.width);
-    let device = trainer.device();
-    let k_full = seq.intrinsics();
-    let starts = window_starts(seq.len(), window, vcfg.max_windows);
-    if starts.is_empty() {
-        return Err(vinvalid(format!(
-            "sequence {} has {} frames, fewer than one {window}-frame window",
-            vcfg.sequence,
-            seq.len()
-        )));
+        )))
     }
-    // Every snippet needed: (window index, centre frame).
-    let half = n_model / 2;
+}
+
+/// Every snippet the windows need: (window index, centre frame).
+fn snippet_centres(
+    starts: &[usize],
+    method: ValidationMethod,
+    window: usize,
+) -> Vec<(usize, usize)> {
     let mut snippets: Vec<(usize, usize)> = Vec::new();
     for (wi, &a) in starts.iter().enumerate() {
         match method {
@@ -140,6 +123,22 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             }
         }
     }
+    snippets
+}
+
+/// The final re-estimated `T_{c→k}` for every source k of every snippet (network input
+/// frames cached, 8 snippets per forward pass).
+fn predict_snippets(
+    trainer: &Trainer,
+    seq: &OdometrySequence,
+    snippets: &[(usize, usize)],
+) -> Result<Vec<Vec<Se3>>> {
+    let cfg = trainer.config();
+    let n_model = cfg.model.pose.num_frames;
+    let half = n_model / 2;
+    let (h, w) = (cfg.loader.height, cfg.loader.width);
+    let device = trainer.device();
+    let k_full = seq.intrinsics();
     let mut frame_cache: std::collections::HashMap<usize, Tensor> = Default::default();
     let mut load = |i: usize| -> Result<Tensor> {
         if let Some(t) = frame_cache.get(&i) {
@@ -172,8 +171,8 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             .iter()
             .map(|s| Tensor::cat(s, 0))
             .collect::<candle_core::Result<_>>()?;
-        let sx = w as f64 / seq_width(&seq)? as f64;
-        let sy = h as f64 / seq_height(&seq)? as f64;
+        let sx = w as f64 / seq_width(seq)? as f64;
+        let sy = h as f64 / seq_height(seq)? as f64;
         let k = k_full
             .resized(sx, sy, trainer.config().loader.principal_point)
             .to_tensor(device)?;
@@ -192,6 +191,19 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             poses.push(per_src);
         }
     }
+    Ok(poses)
+}
+
+/// The snippet ATE of each window from the snippets' poses.
+fn score_windows(
+    gt: &[[f64; 12]],
+    starts: &[usize],
+    window: usize,
+    method: ValidationMethod,
+    snippets: &[(usize, usize)],
+    poses: &[Vec<Se3>],
+) -> Result<Vec<f64>> {
+    let half = window / 2;
     let mut errors = Vec::with_capacity(starts.len());
     let mut cursor = 0;
     for (wi, &a) in starts.iter().enumerate() {
@@ -236,6 +248,35 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         let e = snippet_ate_window(&g, &p).map_err(|e| vinvalid(e.to_string()))?;
         errors.push(e);
     }
+    Ok(errors)
+}
+
+/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
+pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
+    let cfg = trainer.config();
+    let vcfg = &cfg.validation;
+    let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
+    let gt = seq.gt_poses().ok_or_else(|| {
+        vinvalid(format!(
+            "sequence {} has no ground-truth poses ({})",
+            vcfg.sequence,
+            seq.poses_path().display()
+        ))
+    })?;
+    let n_model = cfg.model.pose.num_frames;
+    let window = vcfg.window;
+    let method = validation_method(n_model, window)?;
+    let starts = window_starts(seq.len(), window, vcfg.max_windows);
+    if starts.is_empty() {
+        return Err(vinvalid(format!(
+            "sequence {} has {} frames, fewer than one {window}-frame window",
+            vcfg.sequence,
+            seq.len()
+        )));
+    }
+    let snippets = snippet_centres(&starts, method, window);
+    let poses = predict_snippets(trainer, &seq, &snippets)?;
+    let errors = score_windows(&gt, &starts, window, method, &snippets, &poses)?;
     Ok(ValidationResult {
         sequence: vcfg.sequence.clone(),
         method,
