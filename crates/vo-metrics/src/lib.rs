@@ -1,7 +1,8 @@
 //! vo-metrics: trajectory I/O and the evaluation protocols of PROTOCOLS.md §7–8 — KITTI / TUM
 //! trajectory files and their association, alignment (none, origin, scale, SE(3), Sim(3)), the
 //! SfMLearner snippet ATE, full-trajectory ATE, evo-style RPE, KITTI devkit drift, the Eigen
-//! depth metrics with OpenCV-style resizing, and the shared pose report (JSON + table).
+//! depth metrics with OpenCV-style resizing, and the shared pose report (JSON + table). Poses
+//! are `vo_geometry::Se3` throughout (`t_world_cam`).
 
 pub mod align;
 pub mod ate;

@@ -7,7 +7,9 @@
 //! - `bench`: what `vo bench` times, phase by phase (issue 8).
 //! - `amsgrad`: AMSGrad as a `candle_nn::Optimizer` with savable state — §5.
 //! - `config`: `TrainConfig` and its presets (`paper`, `paper-resnet`, `paper-5frame`, `tiny`).
-//! - `checkpoint`, `rundir`: atomic checkpoints, `config.json`, `metrics.csv`, `validation.csv`.
+//! - `checkpoint`, `rundir`: atomic checkpoints (the format is vo-eval's), `config.json`,
+//!   `metrics.csv`, `validation.csv`.
+//! - `inference`: the old path of vo-eval's loading and prediction (re-exported).
 //! - `trainer`: one guarded training step on a `Device`; `run`: the whole loop and resume.
 //! - `validation`: snippet ATE on a held-out sequence (native or chained 3-frame poses) — §7.
 
