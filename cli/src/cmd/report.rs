@@ -8,8 +8,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
 use serde_json::Value;
+pub use vo_eval::summary::{DepthSummary, PoseSummary, RunReport, TargetCheck, TrainSummary};
 
 /// The demo's pose target: the model's snippet ATE at most this fraction of the baseline's.
 pub const TARGET_SNIPPET_RATIO: f64 = 0.5;
@@ -36,134 +36,6 @@ pub struct Args {
     /// Also write the summary as JSON to this file.
     #[arg(long, value_name = "OUT")]
     pub json: Option<PathBuf>,
-}
-
-/// One training run directory, summarised.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct TrainSummary {
-    /// The run directory.
-    pub dir: String,
-    /// Preset the configuration started from.
-    pub preset: String,
-    /// Steps in metrics.csv (the last row's step).
-    pub steps_done: u64,
-    /// Compositional re-estimation steps r.
-    pub reest_steps: u64,
-    /// Frames per snippet.
-    pub frames: u64,
-    /// Input height × width.
-    pub size: [u64; 2],
-    /// Snippets per batch.
-    pub batch_size: u64,
-    /// Learning rate.
-    pub lr: f64,
-    /// Seed.
-    pub seed: u64,
-    /// Mean seconds per training step over metrics.csv.
-    pub mean_step_s: f64,
-    /// Sum of the step times (s).
-    pub train_time_s: f64,
-    /// Mean total loss of the first min(10, n) steps.
-    pub first_loss: f64,
-    /// Mean total loss of the last min(10, n) steps.
-    pub final_loss: f64,
-    /// Settings that differ from the paper's (`--preset paper`), as `path=value`: the variant
-    /// this run is (bookkeeping such as steps, seed or validation left out).
-    pub differs_from_paper: Vec<String>,
-}
-
-/// One `vo eval-pose` report, summarised.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PoseSummary {
-    /// The JSON file.
-    pub file: String,
-    /// Sequence (model mode) or the GT source (file mode).
-    pub sequence: String,
-    /// Snippet window length (frames).
-    pub snippet_len: u64,
-    /// How the snippet windows were formed (native 5-frame model, chained 3-frame poses…).
-    pub snippet_source: String,
-    /// Number of snippet windows.
-    pub windows: u64,
-    /// Snippet ATE mean.
-    pub snippet_mean: Option<f64>,
-    /// Snippet ATE population std.
-    pub snippet_std: Option<f64>,
-    /// Snippet ATE mean after each re-estimation step 1..=r (empty in file mode).
-    pub per_step_mean: Vec<Option<f64>>,
-    /// Alignment of the full ATE.
-    pub ate_align: String,
-    /// Full-trajectory ATE RMSE (m).
-    pub ate_rmse: f64,
-    /// KITTI drift pre-alignment.
-    pub kitti_align: String,
-    /// KITTI translation drift (%).
-    pub t_err_pct: Option<f64>,
-    /// KITTI rotation drift (deg/100 m).
-    pub r_err_deg_per_100m: Option<f64>,
-    /// Constant-velocity baseline snippet ATE mean (model mode only).
-    pub baseline_snippet_mean: Option<f64>,
-    /// Constant-velocity baseline snippet ATE std.
-    pub baseline_snippet_std: Option<f64>,
-    /// Constant-velocity baseline full ATE RMSE (m).
-    pub baseline_ate_rmse: Option<f64>,
-    /// Model snippet ATE / baseline snippet ATE.
-    pub ratio_to_baseline: Option<f64>,
-}
-
-/// One `vo eval-depth` report, summarised.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct DepthSummary {
-    /// The JSON file.
-    pub file: String,
-    /// Split name.
-    pub split: String,
-    /// Images scored.
-    pub count: u64,
-    /// Whether the prediction was median-scaled.
-    pub median_scaling: bool,
-    /// Mean absolute relative error.
-    pub abs_rel: f64,
-    /// Mean squared relative error.
-    pub sq_rel: f64,
-    /// RMSE (m).
-    pub rmse: f64,
-    /// RMSE of log depth.
-    pub rmse_log: f64,
-    /// Fraction with ratio < 1.25.
-    pub a1: f64,
-    /// Fraction with ratio < 1.25².
-    pub a2: f64,
-    /// Fraction with ratio < 1.25³.
-    pub a3: f64,
-}
-
-/// Whether one target was met.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct TargetCheck {
-    /// What is checked.
-    pub what: String,
-    /// The measured value.
-    pub value: f64,
-    /// The bound it must not exceed.
-    pub bound: f64,
-    /// `value <= bound`.
-    pub met: bool,
-}
-
-/// Everything reported under one label.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct RunReport {
-    /// The label.
-    pub label: String,
-    /// Training run, if given.
-    pub train: Option<TrainSummary>,
-    /// Pose reports in the order given.
-    pub poses: Vec<PoseSummary>,
-    /// Depth report, if given.
-    pub depth: Option<DepthSummary>,
-    /// The demo's learning targets (issue 7) that these reports allow to check.
-    pub targets: Vec<TargetCheck>,
 }
 
 /// Splits `LABEL=PATH`; a bare path (or one whose `=` belongs to an existing path) gets `run`.

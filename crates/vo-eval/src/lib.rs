@@ -10,6 +10,9 @@
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
+//! - `summary`: the results table's records (`vo report --json`), shared with the CLI.
+//!
+//! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
 
 pub mod checkpoint;
 pub mod depth;
@@ -17,6 +20,7 @@ pub mod error;
 pub mod model;
 pub mod poses;
 pub mod report;
+pub mod summary;
 
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";
