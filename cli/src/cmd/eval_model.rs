@@ -6,13 +6,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use nalgebra::Matrix4;
 use vo_data::odometry::OdometrySequence;
-use vo_metrics::EvalOptions;
-use vo_train::inference::{
+use vo_eval::{
     evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
     RunOptions, SequencePoses,
 };
+use vo_geometry::Se3;
+use vo_metrics::EvalOptions;
 
 /// Where `vo train` puts its runs.
 pub const RUNS_DIR: &str = "runs";
@@ -59,11 +59,18 @@ pub fn device() -> Device {
     Device::Cpu
 }
 
-/// Loads the model named by `--checkpoint`, or the latest run under `runs/`.
+/// Loads the model named by `--checkpoint`, or the latest run at any depth under `runs/`.
 pub fn load(src: &ModelSource) -> Result<LoadedModel> {
     let path = match &src.checkpoint {
         Some(p) => p.clone(),
-        None => latest_run(Path::new(RUNS_DIR))?,
+        None => {
+            let run = latest_run(Path::new(RUNS_DIR))?;
+            eprintln!(
+                "no --checkpoint: using the latest run under {RUNS_DIR}/: {}",
+                run.display()
+            );
+            run
+        }
     };
     let model = load_model(&path, &device()).context("cannot load the model")?;
     let step = model
@@ -149,20 +156,10 @@ pub fn frame_paths(seq: &OdometrySequence) -> Vec<PathBuf> {
     (0..seq.len()).map(|i| seq.image_path(i)).collect()
 }
 
-/// A 3×4 row-major pose as a 4×4 matrix.
-pub fn mat4(row: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = row[4 * r + c];
-        }
-    }
-    m
-}
-
 /// GT `t_world_cam` of a sequence, if it has a poses file.
-pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Matrix4<f64>>> {
-    seq.gt_poses().map(|p| p.iter().map(mat4).collect())
+pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Se3>> {
+    seq.gt_poses()
+        .map(|p| p.iter().map(Se3::from_kitti_row).collect())
 }
 
 /// Runs the model over every snippet of `seq`.

@@ -1,7 +1,8 @@
 //! vo-metrics: trajectory I/O and the evaluation protocols of PROTOCOLS.md §7–8 — KITTI / TUM
 //! trajectory files and their association, alignment (none, origin, scale, SE(3), Sim(3)), the
 //! SfMLearner snippet ATE, full-trajectory ATE, evo-style RPE, KITTI devkit drift, the Eigen
-//! depth metrics with OpenCV-style resizing, and the shared pose report (JSON + table).
+//! depth metrics with OpenCV-style resizing, and the shared pose report (JSON + table). Poses
+//! are `vo_geometry::Se3` throughout (`t_world_cam`).
 
 pub mod align;
 pub mod ate;
@@ -15,8 +16,8 @@ pub mod traj;
 
 pub use align::{fit_alignment, umeyama, Alignment, Sim3};
 pub use ate::{
-    ate, chain_pose_tgt_to_src, snippet_ate, snippet_ate_window, window_positions,
-    window_positions_from_pose_tgt_to_src, Ate, SnippetAte,
+    ate, snippet_ate, snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src,
+    Ate, SnippetAte,
 };
 pub use depth::{
     depth_errors, garg_crop_bounds, resize_bilinear, DepthAccumulator, DepthErrors,

@@ -10,6 +10,7 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use nalgebra::{Matrix4, Vector3};
 use vo_data::odometry::OdometrySequence;
+use vo_geometry::Se3;
 use vo_metrics::{
     snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte,
 };
@@ -61,16 +62,6 @@ impl ValidationResult {
     }
 }
 
-fn mat4_from_rows(p: &[f64; 12]) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = p[4 * r + c];
-        }
-    }
-    m
-}
-
 fn vinvalid(msg: String) -> TrainError {
     TrainError::Validation(msg)
 }
@@ -101,43 +92,26 @@ pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig)
     Ok(())
 }
 
-/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
-pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
-    let cfg = trainer.config();
-    let vcfg = &cfg.validation;
-    let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
-    let gt = seq.gt_poses().ok_or_else(|| {
-        vinvalid(format!(
-            "sequence {} has no ground-truth poses ({})",
-            vcfg.sequence,
-            seq.poses_path().display()
-        ))
-    })?;
-    let n_model = cfg.model.pose.num_frames;
-    let window = vcfg.window;
-    let method = if n_model == window {
-        ValidationMethod::Native
+/// How windows of `window` frames are covered by an `n_model`-frame pose network.
+fn validation_method(n_model: usize, window: usize) -> Result<ValidationMethod> {
+    if n_model == window {
+        Ok(ValidationMethod::Native)
     } else if n_model == 3 && window % 2 == 1 && window >= 3 {
-        ValidationMethod::Chained
+        Ok(ValidationMethod::Chained)
     } else {
-        return Err(vinvalid(format!(
+        Err(vinvalid(format!(
             "a {n_model}-frame model cannot give {window}-frame windows (use window {n_model}, \
              or an odd window with a 3-frame model)"
-        )));
-    };
-    let (h, w) = (cfg.loader.height, cfg.loader.width);
-    let device = trainer.device();
-    let k_full = seq.intrinsics();
-    let starts = window_starts(seq.len(), window, vcfg.max_windows);
-    if starts.is_empty() {
-        return Err(vinvalid(format!(
-            "sequence {} has {} frames, fewer than one {window}-frame window",
-            vcfg.sequence,
-            seq.len()
-        )));
+        )))
     }
-    // Every snippet needed: (window index, centre frame).
-    let half = n_model / 2;
+}
+
+/// Every snippet the windows need: (window index, centre frame).
+fn snippet_centres(
+    starts: &[usize],
+    method: ValidationMethod,
+    window: usize,
+) -> Vec<(usize, usize)> {
     let mut snippets: Vec<(usize, usize)> = Vec::new();
     for (wi, &a) in starts.iter().enumerate() {
         match method {
@@ -149,6 +123,22 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             }
         }
     }
+    snippets
+}
+
+/// The final re-estimated `T_{c→k}` for every source k of every snippet (network input
+/// frames cached, 8 snippets per forward pass).
+fn predict_snippets(
+    trainer: &Trainer,
+    seq: &OdometrySequence,
+    snippets: &[(usize, usize)],
+) -> Result<Vec<Vec<Se3>>> {
+    let cfg = trainer.config();
+    let n_model = cfg.model.pose.num_frames;
+    let half = n_model / 2;
+    let (h, w) = (cfg.loader.height, cfg.loader.width);
+    let device = trainer.device();
+    let k_full = seq.intrinsics();
     let mut frame_cache: std::collections::HashMap<usize, Tensor> = Default::default();
     let mut load = |i: usize| -> Result<Tensor> {
         if let Some(t) = frame_cache.get(&i) {
@@ -161,7 +151,7 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         Ok(t)
     };
     // T_{c→k} for every source k of every snippet, as f64 matrices.
-    let mut poses: Vec<Vec<Matrix4<f64>>> = Vec::with_capacity(snippets.len());
+    let mut poses: Vec<Vec<Se3>> = Vec::with_capacity(snippets.len());
     const CHUNK: usize = 8;
     for chunk in snippets.chunks(CHUNK) {
         let mut targets = Vec::with_capacity(chunk.len());
@@ -181,8 +171,8 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             .iter()
             .map(|s| Tensor::cat(s, 0))
             .collect::<candle_core::Result<_>>()?;
-        let sx = w as f64 / seq_width(&seq)? as f64;
-        let sy = h as f64 / seq_height(&seq)? as f64;
+        let sx = w as f64 / seq_width(seq)? as f64;
+        let sy = h as f64 / seq_height(seq)? as f64;
         let k = k_full
             .resized(sx, sy, trainer.config().loader.principal_point)
             .to_tensor(device)?;
@@ -194,17 +184,32 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
             .collect::<candle_core::Result<_>>()?;
         for b in 0..chunk.len() {
-            let per_src: Vec<Matrix4<f64>> = mats
+            let per_src: Vec<Se3> = mats
                 .iter()
-                .map(|m| Matrix4::from_fn(|r, c| m[b][r][c]))
+                .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, c| m[b][r][c])))
                 .collect();
             poses.push(per_src);
         }
     }
+    Ok(poses)
+}
+
+/// The snippet ATE of each window from the snippets' poses.
+fn score_windows(
+    gt: &[[f64; 12]],
+    starts: &[usize],
+    window: usize,
+    method: ValidationMethod,
+    snippets: &[(usize, usize)],
+    poses: &[Vec<Se3>],
+) -> Result<Vec<f64>> {
+    let half = window / 2;
     let mut errors = Vec::with_capacity(starts.len());
     let mut cursor = 0;
     for (wi, &a) in starts.iter().enumerate() {
-        let gt_w: Vec<Matrix4<f64>> = (a..a + window).map(|i| mat4_from_rows(&gt[i])).collect();
+        let gt_w: Vec<Se3> = (a..a + window)
+            .map(|i| Se3::from_kitti_row(&gt[i]))
+            .collect();
         let g = window_positions(&gt_w);
         let p: Vec<Vector3<f64>> = match method {
             ValidationMethod::Native => {
@@ -213,33 +218,65 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
                 // Window order with the identity at the target (middle).
                 let mut all = Vec::with_capacity(window);
                 all.extend_from_slice(&src[..half]);
-                all.push(Matrix4::identity());
+                all.push(Se3::identity());
                 all.extend_from_slice(&src[half..]);
                 window_positions_from_pose_tgt_to_src(&all)
             }
             ValidationMethod::Chained => {
-                let mut t_first_k = vec![Matrix4::identity()];
+                let mut t_first_k = vec![Se3::identity()];
                 while cursor < snippets.len() && snippets[cursor].0 == wi {
                     let src = &poses[cursor];
                     let (t_c_prev, t_c_next) = (src[0], src[1]);
                     let prev = *t_first_k.last().expect("starts with the identity");
                     let t_first_c = prev * t_c_prev;
-                    let inv_next = t_c_next.try_inverse().ok_or_else(|| {
-                        vinvalid("the model predicted a singular transform".into())
-                    })?;
+                    // The general inverse, not the rigid one: the predicted rotation is
+                    // orthonormal only to f32 precision, and validation numbers must not move.
+                    let inv_next = t_c_next
+                        .to_matrix4()
+                        .try_inverse()
+                        .map(|m| Se3::from_matrix4(&m))
+                        .ok_or_else(|| {
+                            vinvalid("the model predicted a singular transform".into())
+                        })?;
                     t_first_k.push(t_first_c);
                     t_first_k.push(t_first_c * inv_next);
                     cursor += 1;
                 }
-                t_first_k
-                    .iter()
-                    .map(|m| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]))
-                    .collect()
+                t_first_k.iter().map(|m| m.translation).collect()
             }
         };
         let e = snippet_ate_window(&g, &p).map_err(|e| vinvalid(e.to_string()))?;
         errors.push(e);
     }
+    Ok(errors)
+}
+
+/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
+pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
+    let cfg = trainer.config();
+    let vcfg = &cfg.validation;
+    let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
+    let gt = seq.gt_poses().ok_or_else(|| {
+        vinvalid(format!(
+            "sequence {} has no ground-truth poses ({})",
+            vcfg.sequence,
+            seq.poses_path().display()
+        ))
+    })?;
+    let n_model = cfg.model.pose.num_frames;
+    let window = vcfg.window;
+    let method = validation_method(n_model, window)?;
+    let starts = window_starts(seq.len(), window, vcfg.max_windows);
+    if starts.is_empty() {
+        return Err(vinvalid(format!(
+            "sequence {} has {} frames, fewer than one {window}-frame window",
+            vcfg.sequence,
+            seq.len()
+        )));
+    }
+    let snippets = snippet_centres(&starts, method, window);
+    let poses = predict_snippets(trainer, &seq, &snippets)?;
+    let errors = score_windows(&gt, &starts, window, method, &snippets, &poses)?;
     Ok(ValidationResult {
         sequence: vcfg.sequence.clone(),
         method,

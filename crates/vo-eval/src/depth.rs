@@ -1,0 +1,184 @@
+//! Depth prediction (PROTOCOLS.md §2): depth maps of images or image files at the network's
+//! input size, batched; and their Eigen scoring over a test split with its report (§7).
+
+use std::path::PathBuf;
+
+use candle_core::{DType, Tensor};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use vo_data::image_io::load_rgb;
+use vo_data::{DepthMap, RgbImage};
+use vo_metrics::{
+    depth_errors, resize_bilinear, DepthAccumulator, DepthErrors, DepthEvalOptions, MetricsError,
+};
+
+use crate::error::{EvalError, Result};
+use crate::model::{check_input_size, image_tensor, progress_bar, LoadedModel, RunOptions};
+
+/// Depth maps (metres, up to the monocular scale) of `images` at the network's input size.
+pub fn predict_depth(model: &LoadedModel, images: &[RgbImage]) -> Result<Vec<DepthMap>> {
+    if images.is_empty() {
+        return Ok(Vec::new());
+    }
+    let (h, w) = model.input_size();
+    check_input_size(h, w)?;
+    let batch = images
+        .iter()
+        .map(|img| image_tensor(img, h, w, &model.device))
+        .collect::<Result<Vec<_>>>()?;
+    let x = Tensor::cat(&batch, 0)?;
+    let depth = model.model.depth.forward(&x, false)?.depth(0)?;
+    let flat = depth
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(flat
+        .chunks_exact(h * w)
+        .map(|d| DepthMap {
+            width: w,
+            height: h,
+            data: d.to_vec(),
+        })
+        .collect())
+}
+
+/// Depth maps of image files at the network's input size, `opts.batch_size` per pass.
+pub fn predict_depth_files(
+    model: &LoadedModel,
+    paths: &[PathBuf],
+    opts: &RunOptions,
+) -> Result<Vec<DepthMap>> {
+    if opts.batch_size == 0 {
+        return Err(EvalError::Input("batch size must be at least 1".into()));
+    }
+    let pb = progress_bar(opts.progress, paths.len(), "images");
+    let mut out = Vec::with_capacity(paths.len());
+    for chunk in paths.chunks(opts.batch_size) {
+        let imgs = chunk
+            .par_iter()
+            .map(|p| load_rgb(p).map_err(EvalError::from))
+            .collect::<Result<Vec<_>>>()?;
+        out.extend(predict_depth(model, &imgs)?);
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+/// The Eigen metrics over a test split (PROTOCOLS.md §7): the mean over scored images, and the
+/// images that could not be scored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthScore {
+    /// Mean metrics over the scored images (its `scale` is the mean median-scaling factor).
+    pub mean: DepthErrors,
+    /// Images scored.
+    pub count: usize,
+    /// Names of the images skipped because their scan leaves no valid pixel in the crop.
+    pub skipped: Vec<String>,
+}
+
+/// Scores predictions against GT maps, one pair per test image (`names` label them in errors):
+/// each prediction is resized to its GT map bilinearly, images without a valid GT pixel are
+/// skipped, and the metrics are averaged over the rest.
+pub fn score_depth(
+    gt: &[DepthMap],
+    predictions: &[DepthMap],
+    names: &[String],
+    opts: &DepthEvalOptions,
+) -> Result<DepthScore> {
+    if gt.len() != predictions.len() || gt.len() != names.len() {
+        return Err(EvalError::Input(format!(
+            "{} GT maps, {} predictions and {} names: one of each per test image",
+            gt.len(),
+            predictions.len(),
+            names.len()
+        )));
+    }
+    let mut acc = DepthAccumulator::new();
+    let mut skipped = Vec::new();
+    for ((g, p), name) in gt.iter().zip(predictions).zip(names) {
+        let resized = resize_bilinear(&p.data, p.height, p.width, g.height, g.width)?;
+        match depth_errors(&g.data, &resized, g.height, g.width, opts) {
+            Ok(e) => acc.add(&e),
+            // An image whose scan leaves no valid pixel in the crop cannot be scored.
+            Err(MetricsError::NoValidDepth { .. }) => skipped.push(name.clone()),
+            Err(cause) => {
+                return Err(EvalError::Scoring {
+                    what: name.clone(),
+                    cause,
+                })
+            }
+        }
+    }
+    let mean = acc.mean().ok_or(EvalError::NoScorableDepth)?;
+    Ok(DepthScore {
+        mean,
+        count: acc.images(),
+        skipped,
+    })
+}
+
+/// What `vo eval-depth --json` writes (and `vo report` reads back).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthReport {
+    /// The `--split` name.
+    pub split: String,
+    /// The test list that was read.
+    pub split_file: String,
+    /// The weights or prediction file scored.
+    pub prediction: String,
+    /// Images scored.
+    pub count: usize,
+    /// Images skipped (no valid GT in the crop).
+    pub skipped: usize,
+    /// mean(|g − p| / g).
+    pub abs_rel: f64,
+    /// mean((g − p)² / g).
+    pub sq_rel: f64,
+    /// sqrt(mean((g − p)²)).
+    pub rmse: f64,
+    /// sqrt(mean((log g − log p)²)).
+    pub rmse_log: f64,
+    /// Fraction with max(g/p, p/g) < 1.25.
+    pub a1: f64,
+    /// … < 1.25².
+    pub a2: f64,
+    /// … < 1.25³.
+    pub a3: f64,
+    /// Whether predictions were median-scaled.
+    pub median_scaling: bool,
+    /// Mean median-scaling factor.
+    pub mean_scale: f64,
+    /// GT pixels evaluated.
+    pub pixels: usize,
+}
+
+impl DepthReport {
+    /// The report of `score` on the split `split` (read from `split_file`) for `prediction`.
+    pub fn new(
+        split: &str,
+        split_file: &str,
+        prediction: &str,
+        score: &DepthScore,
+        median_scaling: bool,
+    ) -> Self {
+        let m = &score.mean;
+        DepthReport {
+            split: split.to_string(),
+            split_file: split_file.to_string(),
+            prediction: prediction.to_string(),
+            count: score.count,
+            skipped: score.skipped.len(),
+            abs_rel: m.abs_rel,
+            sq_rel: m.sq_rel,
+            rmse: m.rmse,
+            rmse_log: m.rmse_log,
+            a1: m.a1,
+            a2: m.a2,
+            a3: m.a3,
+            median_scaling,
+            mean_scale: m.scale,
+            pixels: m.pixels,
+        }
+    }
+}
