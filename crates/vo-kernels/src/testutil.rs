@@ -91,16 +91,8 @@ pub fn grad_check(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Result<Tensor>, to
     }
 }
 
-
-
 /// A CPU tensor of `dtype` with elements uniform in [lo, hi).
-pub fn random_tensor(
-    rng: &mut Pcg32,
-    shape: &[usize],
-    lo: f64,
-    hi: f64,
-    dtype: DType,
-) -> Tensor {
+pub fn random_tensor(rng: &mut Pcg32, shape: &[usize], lo: f64, hi: f64, dtype: DType) -> Tensor {
     let n: usize = shape.iter().product();
     let data: Vec<f64> = (0..n).map(|_| rng.range(lo, hi)).collect();
     Tensor::from_vec(data, shape, &Device::Cpu)
@@ -108,7 +100,6 @@ pub fn random_tensor(
         .to_dtype(dtype)
         .unwrap()
 }
-
 
 /// The elements in f64, flattened.
 pub fn flat_f64(t: &Tensor) -> Vec<f64> {

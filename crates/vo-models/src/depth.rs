@@ -126,9 +126,9 @@ impl DepthNet {
 mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
-    use vo_kernels::testutil::{assert_close, rand_tensor};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::{assert_close, rand_tensor};
 
     #[test]
     fn config_roundtrip_and_both_archs() {

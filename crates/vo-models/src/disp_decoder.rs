@@ -266,9 +266,9 @@ pub fn disp_activation(x: &Tensor, scale: f64) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
-    use vo_kernels::testutil::rand_tensor;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::rand_tensor;
 
     fn config(upsampling: Upsampling) -> DispDecoderConfig {
         DispDecoderConfig {

@@ -190,9 +190,9 @@ impl DispNet {
 mod tests {
     use super::*;
     use crate::init::{seeded_var_builder, trainable_param_count};
-    use vo_kernels::testutil::{rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::{rand_tensor, values};
 
     #[test]
     fn full_width_parameter_count() {

@@ -429,9 +429,9 @@ impl<'a> ActivityLog<'a> {
 mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
-    use vo_kernels::testutil::{assert_close, rand_tensor};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::{assert_close, rand_tensor};
 
     #[test]
     fn config_constructors_read_as_the_layer() {

@@ -291,9 +291,9 @@ impl PoseNet {
 mod tests {
     use super::*;
     use crate::init::{seeded_var_builder, trainable_param_count};
-    use vo_kernels::testutil::{rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::{rand_tensor, values};
 
     fn count(mask: bool) -> usize {
         let vm = VarMap::new();

@@ -217,10 +217,10 @@ mod tests {
     use super::*;
     use crate::init::seeded_var_builder;
     use crate::posenet::PoseNetConfig;
-    use vo_kernels::testutil::{max_abs_diff, rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
     use vo_geometry::warp::inverse_warp;
+    use vo_kernels::testutil::{max_abs_diff, rand_tensor, values};
 
     const H: usize = 24;
     const W: usize = 40;

@@ -186,9 +186,9 @@ impl ResNet50Depth {
 mod tests {
     use super::*;
     use crate::init::{named_vars, seeded_var_builder, trainable_param_count};
-    use vo_kernels::testutil::{rand_tensor, values};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+    use vo_kernels::testutil::{rand_tensor, values};
 
     /// Parameter count from the architecture description (independent of the builder code).
     fn expected_params() -> usize {
