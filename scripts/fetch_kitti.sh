@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Download the KITTI data `vo` trains and evaluates on (PROTOCOLS.md §6):
+# Download the KITTI data `vo` trains and evaluates on (docs/protocols.md §6):
 #   - KITTI odometry: colour images, calibration, GT poses   -> TARGET/odometry/dataset/{sequences,poses}
 #   - KITTI raw drives (Eigen test scenes, a list, or all)  -> TARGET/raw/DATE/DATE_drive_DDDD_sync
 #     with each date's calibration                           -> TARGET/raw/DATE/calib_*.txt

@@ -2,7 +2,7 @@
 """What a chained trajectory's snippet ATE is made of: rotation, step direction or step length.
 
 Takes a predicted trajectory (KITTI format, e.g. from `vo export-trajectory`) and the ground truth,
-forms the consecutive relative poses of both, and re-scores the 5-frame snippet ATE of PROTOCOLS.md
+forms the consecutive relative poses of both, and re-scores the 5-frame snippet ATE of docs/protocols.md
 §7 (per-window least-squares scale, sqrt(SSE)/n) with parts of each predicted relative pose
 replaced by the ground truth's. With nothing replaced it reproduces `vo eval-pose`'s number for the
 same chaining. Also prints the scatter of the step lengths after the global scale fit.

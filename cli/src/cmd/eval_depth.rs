@@ -1,4 +1,4 @@
-//! `vo eval-depth`: the Eigen depth metrics of PROTOCOLS.md §7 for a trained model or a
+//! `vo eval-depth`: the Eigen depth metrics of docs/protocols.md §7 for a trained model or a
 //! SfMLearner-style prediction file (N×h×w float32 `.npy` in split order, §8), against GT
 //! from the velodyne scans (cached).
 

@@ -1,4 +1,4 @@
-//! `vo export-trajectory`: a trained model's chained full trajectory (PROTOCOLS.md §7,
+//! `vo export-trajectory`: a trained model's chained full trajectory (docs/protocols.md §7,
 //! `G_{k+1} = G_k·inv(T_{k→k+1})`) in KITTI or TUM format (§8), and a top-down plot.
 
 use std::path::PathBuf;

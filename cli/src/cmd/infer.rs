@@ -1,5 +1,5 @@
 //! `vo infer`: depth maps, relative poses and the chained trajectory for a folder of the user's
-//! own frames (PROTOCOLS.md §2, §7, §8). Frames of any size are resized to the network's input
+//! own frames (docs/protocols.md §2, §7, §8). Frames of any size are resized to the network's input
 //! with the intrinsics scaled to match.
 
 use std::path::{Path, PathBuf};

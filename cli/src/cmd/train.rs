@@ -1,4 +1,5 @@
-//! `vo train`: trains the depth and pose networks by view synthesis (PROTOCOLS.md §2, §5), in a
+//! `vo train`: trains the depth and pose networks by view synthesis (docs/protocols.md §2, §5), in
+//! a
 //! run directory holding `config.json`, `metrics.csv`, `validation.csv` and `checkpoint/`.
 
 use std::path::{Path, PathBuf};
@@ -89,7 +90,8 @@ pub struct Args {
     /// Depth architecture: dispnet or resnet50.
     #[arg(long, value_name = "ARCH")]
     pub depth_arch: Option<String>,
-    /// DispNet hidden nonlinearity: relu (the spec) or elu (never zero-gradient, so narrow layers cannot die)
+    /// DispNet hidden nonlinearity: relu (the spec) or elu (never zero-gradient, so narrow layers
+    /// cannot die)
     #[arg(long, value_name = "ACT", value_parser = vo_models::layers::Activation::parse)]
     pub depth_activation: Option<vo_models::layers::Activation>,
     /// Pose network hidden nonlinearity: relu (the spec) or elu

@@ -1,4 +1,4 @@
-//! KITTI calibration files (PROTOCOLS.md §6): a generic `key: values` parser, the odometry
+//! KITTI calibration files (docs/protocols.md §6): a generic `key: values` parser, the odometry
 //! `calib.txt`, and the raw `calib_cam_to_cam.txt` / `calib_velo_to_cam.txt`.
 
 use std::path::{Path, PathBuf};
@@ -401,7 +401,8 @@ Tr: 4.27e-04 -9.99e-01 -8.08e-03 -1.19e-02 -7.21e-03 8.08e-03 -9.99e-01 -5.40e-0
         };
         let m = calib.velo_to_image(2).unwrap();
         // Hand computation of P · Rrect · [I|t] applied to X = (1, 1, 1, 1):
-        // [I|t]X = (2, 3, 4); Rrect · (2,3,4) = (-3, 2, 4); P · (-3,2,4,1) = (-30+20+1, 40+24+2, 4+3).
+        // [I|t]X = (2, 3, 4); Rrect · (2,3,4) = (-3, 2, 4); P · (-3,2,4,1) = (-30+20+1, 40+24+2,
+        // 4+3).
         let x = [1.0, 1.0, 1.0, 1.0];
         let y: Vec<f64> = (0..3)
             .map(|i| (0..4).map(|j| m[4 * i + j] * x[j]).sum())

@@ -1,6 +1,6 @@
 //! Images: PNG → f32 RGB planar in [0, 1], resizing (area average when shrinking, bilinear with
 //! half-pixel centres when enlarging), crop and flip; 16-bit depth PNGs (value = depth·256,
-//! 0 = no value, PROTOCOLS.md §8).
+//! 0 = no value, docs/protocols.md §8).
 
 use std::path::Path;
 

@@ -1,7 +1,8 @@
 //! vo-data: KITTI readers, velodyne ground truth, splits, the synthetic world and the loader
-//! (PROTOCOLS.md §5–7).
+//! (docs/protocols.md §5–7).
 //!
-//! - `calib`: `key: values` calibration files (odometry `calib.txt`, raw cam-to-cam / velo-to-cam) — §6.
+//! - `calib`: `key: values` calibration files (odometry `calib.txt`, raw cam-to-cam / velo-to-cam)
+//!   — §6.
 //! - `odometry`, `raw`: KITTI odometry sequences and raw drives — §6.
 //! - `image_io`: PNG → planar f32 RGB, resizing, 16-bit depth PNGs — §6, §8.
 //! - `velodyne`: scans and the published Eigen GT-depth projection, cached on disk — §7.

@@ -1,4 +1,5 @@
-//! The training loader (PROTOCOLS.md §5–6): N-frame snippets (target in the middle) from odometry
+//! The training loader (docs/protocols.md §5–6): N-frame snippets (target in the middle) from
+//! odometry
 //! sequences or raw drives after static-frame removal, images resized to H×W with intrinsics
 //! scaled, SfMLearner augmentation (random scale + crop, optional flip), and shuffled batches in
 //! [−1, 1] decoded ahead by background threads.
@@ -46,7 +47,7 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Background decoding threads (0 = decode in `next_batch`, no threads).
     pub workers: usize,
-    /// How `K`'s principal point follows the resize and the flip (PROTOCOLS.md §6: `scaled`).
+    /// How `K`'s principal point follows the resize and the flip (docs/protocols.md §6: `scaled`).
     #[serde(default)]
     pub principal_point: PrincipalPoint,
 }
@@ -289,7 +290,8 @@ impl SnippetDataset {
         }
     }
 
-    /// Decodes snippet `i` with the given geometric transform: frames in [−1, 1] and the intrinsics.
+    /// Decodes snippet `i` with the given geometric transform: frames in [−1, 1] and the
+    /// intrinsics.
     fn load(
         &self,
         i: usize,
@@ -992,7 +994,8 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(msg.contains("no_list.txt"), "{msg}");
-        // A corrupt image surfaces from next_batch (threaded), again on the next call, and never hangs.
+        // A corrupt image surfaces from next_batch (threaded), again on the next call, and never
+        // hangs.
         for f in 0..4 {
             std::fs::write(
                 dir.path().join(format!("sequences/00/image_2/{f:06}.png")),

@@ -1,5 +1,6 @@
-//! KITTI raw drives (PROTOCOLS.md §6): `DATE/DATE_drive_DDDD_sync/{image_02/data/%010d.png,
-//! velodyne_points/data/%010d.bin}` with `DATE/calib_cam_to_cam.txt` and `DATE/calib_velo_to_cam.txt`.
+//! KITTI raw drives (docs/protocols.md §6): `DATE/DATE_drive_DDDD_sync/{image_02/data/%010d.png,
+//! velodyne_points/data/%010d.bin}` with `DATE/calib_cam_to_cam.txt` and
+//! `DATE/calib_velo_to_cam.txt`.
 
 use std::path::{Path, PathBuf};
 
@@ -12,7 +13,8 @@ use crate::odometry::count_contiguous_frames;
 use crate::splits::scene_of_drive;
 use crate::velodyne::read_velodyne;
 
-/// The full drive folder name for `drive` given as `DDDD`, `DATE_drive_DDDD` or `DATE_drive_DDDD_sync`.
+/// The full drive folder name for `drive` given as `DDDD`, `DATE_drive_DDDD` or
+/// `DATE_drive_DDDD_sync`.
 pub fn drive_folder_name(date: &str, drive: &str) -> String {
     if drive.len() == 4 && drive.chars().all(|c| c.is_ascii_digit()) {
         format!("{date}_drive_{drive}_sync")

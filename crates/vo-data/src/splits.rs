@@ -1,4 +1,5 @@
-//! Split files (PROTOCOLS.md §6): the Eigen test list, scene lists, SfMLearner's static-frame list,
+//! Split files (docs/protocols.md §6): the Eigen test list, scene lists, SfMLearner's static-frame
+//! list,
 //! and a seeded per-scene train/val split (whole scenes go to one side).
 
 use std::collections::{BTreeSet, HashSet};
@@ -46,7 +47,8 @@ impl TestFrame {
     }
 }
 
-/// A drive name without its `_sync` suffix (`2011_09_26_drive_0002_sync` → `2011_09_26_drive_0002`).
+/// A drive name without its `_sync` suffix (`2011_09_26_drive_0002_sync` →
+/// `2011_09_26_drive_0002`).
 pub fn scene_of_drive(drive: &str) -> &str {
     drive.strip_suffix("_sync").unwrap_or(drive)
 }
@@ -121,7 +123,8 @@ pub fn read_scenes(path: &Path) -> Result<Vec<String>> {
         .collect()
 }
 
-/// SfMLearner's static-frame list: lines `DATE DRIVE FRAME` (e.g. `2011_09_26 2011_09_26_drive_0009_sync 0000000386`).
+/// SfMLearner's static-frame list: lines `DATE DRIVE FRAME` (e.g. `2011_09_26
+/// 2011_09_26_drive_0009_sync 0000000386`).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StaticFrames {
     frames: HashSet<(String, u32)>,
@@ -182,7 +185,8 @@ pub struct SceneSplit {
 
 /// Splits whole scenes into train/val: `round(val_fraction · n)` scenes (at least one when the
 /// fraction is positive and there are two or more scenes) go to validation, chosen by a
-/// Pcg32 shuffle of the sorted, de-duplicated names, so the result depends only on the set and the seed.
+/// Pcg32 shuffle of the sorted, de-duplicated names, so the result depends only on the set and the
+/// seed.
 pub fn split_scenes(scenes: &[String], val_fraction: f64, seed: u64) -> Result<SceneSplit> {
     if !(0.0..1.0).contains(&val_fraction) {
         return Err(DataError::Config(format!(

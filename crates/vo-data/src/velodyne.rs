@@ -1,5 +1,5 @@
 //! Velodyne scans and the published ground-truth depth protocol of the Eigen split
-//! (PROTOCOLS.md §7), with an on-disk cache so a split's GT maps are computed once.
+//! (docs/protocols.md §7), with an on-disk cache so a split's GT maps are computed once.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -45,7 +45,8 @@ pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<()> {
 
 /// Projects a scan into camera `cam`'s rectified image, exactly as the published Eigen protocol:
 /// `P = P_rect_0cam · R_rect_00 · [R|T]`, points with velodyne x ≥ 0, depth = velodyne x,
-/// pixel = round(u) − 1, round(v) − 1 (ties to even, as numpy), inside the image, smallest depth wins.
+/// pixel = round(u) − 1, round(v) − 1 (ties to even, as numpy), inside the image, smallest depth
+/// wins.
 pub fn depth_from_velodyne(
     points: &[[f32; 4]],
     calib: &RawCalib,
@@ -284,7 +285,8 @@ pub(crate) mod tests {
         // Depth is velodyne x, not camera z: tilt the rectified frame about x (cos 0.8, sin 0.6).
         let mut tilted = calib.clone();
         tilted.cam_to_cam.cams[0].r_rect = [1.0, 0.0, 0.0, 0.0, 0.8, -0.6, 0.0, 0.6, 0.8];
-        // Velodyne (10, 0, −7.5) → cam (0, 7.5, 10) → rect (0, 0, 12.5): u = 5, v = 4, camera z 12.5.
+        // Velodyne (10, 0, −7.5) → cam (0, 7.5, 10) → rect (0, 0, 12.5): u = 5, v = 4, camera z
+        // 12.5.
         let d4 = depth_from_velodyne(&[[10.0, 0.0, -7.5, 1.0]], &tilted, 2, 8, 12).unwrap();
         assert_eq!(d4.get(3, 4), 10.0);
         let msg = depth_from_velodyne(&pts, &calib, 5, 8, 12)

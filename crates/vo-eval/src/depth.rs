@@ -1,4 +1,4 @@
-//! Depth prediction (PROTOCOLS.md §2): depth maps of images or image files at the network's
+//! Depth prediction (docs/protocols.md §2): depth maps of images or image files at the network's
 //! input size, batched; and their Eigen scoring over a test split with its report (§7).
 
 use std::path::PathBuf;
@@ -65,7 +65,7 @@ pub fn predict_depth_files(
     Ok(out)
 }
 
-/// The Eigen metrics over a test split (PROTOCOLS.md §7): the mean over scored images, and the
+/// The Eigen metrics over a test split (docs/protocols.md §7): the mean over scored images, and the
 /// images that could not be scored.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthScore {

@@ -1,4 +1,4 @@
-//! Loading a trained model for inference without any trainer state (PROTOCOLS.md §2): the
+//! Loading a trained model for inference without any trainer state (docs/protocols.md §2): the
 //! latest run at any depth under the runs folder, a run directory, its checkpoint folder or a
 //! bare `.safetensors` file with the configuration beside it; and how images become the
 //! network's input tensors.

@@ -1,4 +1,4 @@
-//! Pose prediction over a sequence (PROTOCOLS.md §2, §7): depth + r re-estimation steps over
+//! Pose prediction over a sequence (docs/protocols.md §2, §7): depth + r re-estimation steps over
 //! every snippet (batched, with a progress bar) keeping every step's `T_{t→s}`, pairwise
 //! relative poses from the snippets that hold each pair, the chained trajectory
 //! `G_{k+1} = G_k·inv(T_{k→k+1})`, the snippet ATE (native or chained) and the
@@ -50,7 +50,8 @@ pub struct SequencePoses {
 }
 
 /// Which network snippets give the relative pose of two consecutive frames when a 3-frame
-/// model's poses are chained (PROTOCOLS.md §7 leaves the choice open and asks that it be named).
+/// model's poses are chained (docs/protocols.md §7 leaves the choice open and asks that it be
+/// named).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PairSource {

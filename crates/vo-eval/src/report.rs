@@ -1,4 +1,4 @@
-//! The model-mode report of `vo eval-pose` (PROTOCOLS.md §7): the file-mode report of
+//! The model-mode report of `vo eval-pose` (docs/protocols.md §7): the file-mode report of
 //! vo-metrics plus per-step snippet ATE and the constant-velocity baseline, as JSON and a table.
 
 use std::fmt::Write as _;

@@ -1,4 +1,4 @@
-//! The typed records of the results table (`vo report`, PROTOCOLS.md §7): one summary per
+//! The typed records of the results table (`vo report`, docs/protocols.md §7): one summary per
 //! training run, pose report and depth report, the demo's learning targets, grouped under a
 //! label. `vo report --json` writes them; they read back with the same keys.
 

@@ -1,5 +1,5 @@
 //! Pinhole intrinsics and how they follow image resizing, cropping, flipping and the loss
-//! pyramid (PROTOCOLS.md §3, §5, §6).
+//! pyramid (docs/protocols.md §3, §5, §6).
 
 use crate::error::GeometryError;
 use candle_core::{Device, Tensor};
@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// Where the principal point goes when an image is resized, flipped or downsampled.
 ///
-/// Pixel centres are integers (PROTOCOLS.md §3). A resize by `s` that keeps the image's edges
+/// Pixel centres are integers (docs/protocols.md §3). A resize by `s` that keeps the image's edges
 /// (area or half-pixel bilinear, as every resize here does) maps a centre `u` to `(u + ½)·s − ½`,
 /// so `cx·s` (the spec's and SfMLearner's rule) puts the principal point `(1 − s)/2` pixels off:
 /// 0.375 px at 416 → 104, 0.33 px at 1242 → 416. The photometric loss then prefers a translation
@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PrincipalPoint {
-    /// `cx·s`, `cx → W − cx` on a flip, `cx / 2^s` in the pyramid (PROTOCOLS.md §5, §6).
+    /// `cx·s`, `cx → W − cx` on a flip, `cx / 2^s` in the pyramid (docs/protocols.md §5, §6).
     #[default]
     Scaled,
     /// `(cx + ½)·s − ½`, `cx → W − 1 − cx`: exactly where the resize moves the optical axis.
@@ -121,7 +121,7 @@ impl Intrinsics {
     }
 
     /// After a horizontal flip of an image `width` pixels wide: `cx → width − cx`
-    /// (the SfMLearner convention of PROTOCOLS.md §5).
+    /// (the SfMLearner convention of docs/protocols.md §5).
     pub fn flipped(&self, width: f64) -> Self {
         Self {
             cx: width - self.cx,

@@ -1,5 +1,5 @@
 //! vo-geometry: SE(3), the 6-vector pose convention, pinhole intrinsics, projection and the
-//! differentiable inverse warp (PROTOCOLS.md §1–3), plus small shared utilities (`.npy` I/O,
+//! differentiable inverse warp (docs/protocols.md §1–3), plus small shared utilities (`.npy` I/O,
 //! a seedable RNG) that every other crate builds on.
 //!
 //! - `se3`: `Se3`, the pose type every crate passes: compose, inverse, exp/log, KITTI and TUM

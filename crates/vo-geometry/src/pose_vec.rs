@@ -1,5 +1,5 @@
 //! The network's 6-vector pose `(tx, ty, tz, rx, ry, rz)` and its Euler convention
-//! `R = Rx(rx)·Ry(ry)·Rz(rz)` (PROTOCOLS.md §1), in f64 for evaluation and file I/O.
+//! `R = Rx(rx)·Ry(ry)·Rz(rz)` (docs/protocols.md §1), in f64 for evaluation and file I/O.
 //! The batched, differentiable tensor version is `warp::pose_vec_to_mat`.
 
 use crate::se3::Se3;

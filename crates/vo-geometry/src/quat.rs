@@ -1,4 +1,4 @@
-//! Rotation ↔ unit quaternion, in the TUM file order (qx, qy, qz, qw) (PROTOCOLS.md §8).
+//! Rotation ↔ unit quaternion, in the TUM file order (qx, qy, qz, qw) (docs/protocols.md §8).
 
 use crate::error::GeometryError;
 use nalgebra::Matrix3;

@@ -1,7 +1,7 @@
-//! Rigid transforms SE(3) in f64 (PROTOCOLS.md §1): `T = [[R, t], [0, 0, 0, 1]]`, acting on
+//! Rigid transforms SE(3) in f64 (docs/protocols.md §1): `T = [[R, t], [0, 0, 0, 1]]`, acting on
 //! column vectors, `X' = R·X + t`. Names follow the frame convention `t_dst_src`.
 //!
-//! `Se3` is the pose type every crate passes and stores: KITTI and TUM rows (PROTOCOLS.md §8),
+//! `Se3` is the pose type every crate passes and stores: KITTI and TUM rows (docs/protocols.md §8),
 //! trajectory chaining and the chordal mean (§7) live here once.
 
 use crate::quat::rotation_to_quaternion;
@@ -231,7 +231,7 @@ impl Se3 {
     }
 }
 
-/// Chains consecutive relative poses into a trajectory (PROTOCOLS.md §7): from
+/// Chains consecutive relative poses into a trajectory (docs/protocols.md §7): from
 /// `t_k_to_next[k] = T_{k→k+1}` (frame k's points in frame k+1), `G_0 = I` and
 /// `G_{k+1} = G_k · inv(T_{k→k+1})`; returns `t_world_cam`, one more than its input.
 pub fn chain_t_k_to_next(t_k_to_next: &[Se3]) -> Vec<Se3> {
@@ -365,7 +365,8 @@ mod tests {
 
     #[test]
     fn exp_matches_hand_computation() {
-        // 90° about z with ρ = (1, 0, 0): R maps x → y; V·ρ = (sinθ/θ, (1−cosθ)/θ, 0) = (2/π, 2/π, 0).
+        // 90° about z with ρ = (1, 0, 0): R maps x → y; V·ρ = (sinθ/θ, (1−cosθ)/θ, 0) = (2/π, 2/π,
+        // 0).
         let t = Se3::exp(&Vector6::new(1.0, 0.0, 0.0, 0.0, 0.0, PI / 2.0));
         let p = t.transform_point(&Vector3::new(1.0, 0.0, 0.0));
         let expected = Vector3::new(2.0 / PI, 2.0 / PI + 1.0, 0.0);

@@ -1,4 +1,5 @@
-//! Batched, differentiable inverse warp on candle tensors (PROTOCOLS.md §1, §3): pose vectors to
+//! Batched, differentiable inverse warp on candle tensors (docs/protocols.md §1, §3): pose vectors
+//! to
 //! 4×4 matrices, back-projection, projection, bilinear sampling and the full view synthesis.
 //!
 //! Every function works for `DType::F32` and `DType::F64` (the f64 path is what the
@@ -22,7 +23,8 @@ pub use vo_kernels::sampler::{bilinear_sample, bilinear_sample_reference, Sample
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Padding {
-    /// Out-of-image neighbours are 0 (PROTOCOLS §3, SfMLearner). A sample within a pixel of the
+    /// Out-of-image neighbours are 0 (docs/protocols.md §3, SfMLearner). A sample within a pixel of
+    /// the
     /// border blends toward black.
     #[default]
     Zeros,
@@ -66,7 +68,7 @@ pub fn pose_vec_to_mat(pose_vec: &Tensor) -> Result<Tensor> {
     let (sx, cx) = (rx.sin()?, rx.cos()?);
     let (sy, cy) = (ry.sin()?, ry.cos()?);
     let (sz, cz) = (rz.sin()?, rz.cos()?);
-    // R = Rx·Ry·Rz expanded (PROTOCOLS.md §1).
+    // R = Rx·Ry·Rz expanded (docs/protocols.md §1).
     let sx_sy = (&sx * &sy)?;
     let cx_sy = (&cx * &sy)?;
     let r00 = (&cy * &cz)?;

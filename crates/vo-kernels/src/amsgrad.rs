@@ -1,4 +1,4 @@
-//! The AMSGrad update of PROTOCOLS.md §5 as two in-place CPU kernels over a variable, its
+//! The AMSGrad update of docs/protocols.md §5 as two in-place CPU kernels over a variable, its
 //! gradient and its packed moments `state = [m | v | v̂_max]` (3·n elements). The optimiser
 //! itself (configuration, step counter, savable state) lives in vo-train and calls
 //! [`amsgrad_update`].

@@ -92,6 +92,35 @@ pub fn dims4(t: &Tensor, op: &str, what: &str) -> Result<[usize; 4]> {
     dims4_of_layout(t.layout(), op, what)
 }
 
+/// Fails unless `t` is f32 or f64; `name` names the argument.
+pub fn check_float(name: &str, t: &Tensor) -> Result<()> {
+    match t.dtype() {
+        candle_core::DType::F32 | candle_core::DType::F64 => Ok(()),
+        other => bail!("{name}: expected dtype f32 or f64, got {other:?}"),
+    }
+}
+
+/// Fails unless `a` and `b` have the same dtype.
+pub fn check_same_dtype(name_a: &str, a: &Tensor, name_b: &str, b: &Tensor) -> Result<()> {
+    if a.dtype() != b.dtype() {
+        bail!(
+            "{name_a} has dtype {:?} but {name_b} has dtype {:?}",
+            a.dtype(),
+            b.dtype()
+        );
+    }
+    Ok(())
+}
+
+/// The sizes of a rank-`N` tensor; `layout` (e.g. `"[B, 3, 3]"`) is the expected shape the
+/// error quotes.
+pub fn dims_n<const N: usize>(name: &str, t: &Tensor, layout: &str) -> Result<[usize; N]> {
+    match <[usize; N]>::try_from(t.dims()) {
+        Ok(d) => Ok(d),
+        Err(_) => bail!("{name}: expected shape {layout}, got {:?}", t.dims()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -132,34 +161,5 @@ mod tests {
             <f64 as Real>::into_storage(vec![1.0]),
             CpuStorage::F64(_)
         ));
-    }
-}
-
-/// Fails unless `t` is f32 or f64; `name` names the argument.
-pub fn check_float(name: &str, t: &Tensor) -> Result<()> {
-    match t.dtype() {
-        candle_core::DType::F32 | candle_core::DType::F64 => Ok(()),
-        other => bail!("{name}: expected dtype f32 or f64, got {other:?}"),
-    }
-}
-
-/// Fails unless `a` and `b` have the same dtype.
-pub fn check_same_dtype(name_a: &str, a: &Tensor, name_b: &str, b: &Tensor) -> Result<()> {
-    if a.dtype() != b.dtype() {
-        bail!(
-            "{name_a} has dtype {:?} but {name_b} has dtype {:?}",
-            a.dtype(),
-            b.dtype()
-        );
-    }
-    Ok(())
-}
-
-/// The sizes of a rank-`N` tensor; `layout` (e.g. `"[B, 3, 3]"`) is the expected shape the
-/// error quotes.
-pub fn dims_n<const N: usize>(name: &str, t: &Tensor, layout: &str) -> Result<[usize; N]> {
-    match <[usize; N]>::try_from(t.dims()) {
-        Ok(d) => Ok(d),
-        Err(_) => bail!("{name}: expected shape {layout}, got {:?}", t.dims()),
     }
 }

@@ -1,5 +1,5 @@
 //! `all_finite`: whether a tensor holds no NaN and no ±Inf, as one parallel read (the trainer's
-//! NaN/Inf guard, PROTOCOLS.md §5, runs it on every gradient of every step).
+//! NaN/Inf guard, docs/protocols.md §5, runs it on every gradient of every step).
 
 use crate::common::{contiguous_slice, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};

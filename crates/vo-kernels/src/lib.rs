@@ -6,7 +6,7 @@
 //! - `conv`: conv2d / conv_transpose2d (optionally with a fused ReLU) with correct gradients at
 //!   every stride and parity, on im2col + gemm and register-blocked AVX2 kernels (issue 8), tuned
 //!   by an explicit `ConvPolicy`; `conv::reference` is the plain-candle definition.
-//! - `tensor_ops`: the composite ops of CANDLE_NOTES.md (pooling, upsampling, padding, area
+//! - `tensor_ops`: the composite ops of docs/candle.md (pooling, upsampling, padding, area
 //!   resizing, the SSIM window mean, cropping) rebuilt from ops that train correctly.
 //! - `capture`: `backward_capturing`, the trainer's backward pass that keeps the convolutions'
 //!   parameter gradients out of candle's zero-filled gradient store.

@@ -1,4 +1,4 @@
-//! The masked photometric L1 and DSSIM terms of PROTOCOLS.md §5 as one fused CPU op with a
+//! The masked photometric L1 and DSSIM terms of docs/protocols.md §5 as one fused CPU op with a
 //! hand-written backward, instead of ~40 allocating candle ops plus autograd's bookkeeping per
 //! (scale, source). [`photometric_terms_reference`] is the same loss in plain candle ops (the
 //! oracle of the tests and the path on other devices); vo-train's `losses` keeps its own

@@ -1,4 +1,4 @@
-//! Projection of a depth map into another view (PROTOCOLS.md §3) and the validity of sample
+//! Projection of a depth map into another view (docs/protocols.md §3) and the validity of sample
 //! points: `X = D(p)·K_tgt⁻¹ p`, `p_s ~ P·X` with `P = K_src·[R | t]` and the camera depth
 //! clamped to `MIN_PROJECTED_DEPTH`, as one fused CPU op with its own backward
 //! ([`project_pixels`]); [`pixel_to_cam`] and [`cam_to_pixel`] are the same steps in plain

@@ -1,4 +1,4 @@
-//! The bilinear sampler of the inverse warp (PROTOCOLS.md §3): `image [B, C, Hi, Wi]` read at
+//! The bilinear sampler of the inverse warp (docs/protocols.md §3): `image [B, C, Hi, Wi]` read at
 //! real-valued pixel coordinates `coords [B, Ho, Wo, 2]` (x, y), as a fused CPU op with its own
 //! backward to both the image and the coordinates (candle has no `grid_sample`).
 //! [`bilinear_sample_reference`] is the same sampler in stock ops, the oracle of the tests and
@@ -18,7 +18,8 @@ const OP: &str = "bilinear sampler";
 /// 1 only where the sample point lies inside the image.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Padding {
-    /// Out-of-image neighbours are 0 (PROTOCOLS §3, SfMLearner). A sample within a pixel of the
+    /// Out-of-image neighbours are 0 (docs/protocols.md §3, SfMLearner). A sample within a pixel of
+    /// the
     /// border blends toward black.
     #[default]
     Zeros,

@@ -1,5 +1,5 @@
 //! Composite tensor ops whose candle 0.11.1 gradients are wrong or missing on CPU, rebuilt from
-//! ops that train correctly (CANDLE_NOTES.md): pooling, upsampling, padding, area resizing, the
+//! ops that train correctly (docs/candle.md): pooling, upsampling, padding, area resizing, the
 //! SSIM window mean and cropping. The networks and losses call only these, so a faster
 //! implementation can be swapped in at one place (the convolutions are in [`crate::conv`]).
 //!

@@ -1,4 +1,5 @@
-//! Trajectory alignment (PROTOCOLS.md §7): none, origin, least-squares scale, and Umeyama SE(3) /
+//! Trajectory alignment (docs/protocols.md §7): none, origin, least-squares scale, and Umeyama
+//! SE(3) /
 //! Sim(3). Every alignment is a similarity `x ↦ s·R·x + t` applied to the estimated poses.
 
 use std::fmt;
@@ -103,7 +104,8 @@ impl Sim3 {
     }
 }
 
-/// Umeyama's least-squares similarity mapping `src` onto `dst` (scale fixed to 1 unless `with_scale`).
+/// Umeyama's least-squares similarity mapping `src` onto `dst` (scale fixed to 1 unless
+/// `with_scale`).
 pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> Result<Sim3> {
     if src.len() != dst.len() || src.is_empty() {
         return Err(MetricsError::input(format!(
@@ -268,7 +270,8 @@ mod tests {
 
     #[test]
     fn umeyama_handles_a_reflection_case_with_a_proper_rotation() {
-        // Planar points mirrored: the best orthogonal map is a reflection; Umeyama must return det +1.
+        // Planar points mirrored: the best orthogonal map is a reflection; Umeyama must return det
+        // +1.
         let src: Vec<_> = [(0.0, 0.0), (1.0, 0.0), (0.0, 2.0), (1.0, 3.0)]
             .iter()
             .map(|&(x, y)| Vector3::new(x, y, 0.0))

@@ -1,4 +1,5 @@
-//! Absolute trajectory error (PROTOCOLS.md §7): the SfMLearner snippet ATE (sqrt(SSE)/n after a
+//! Absolute trajectory error (docs/protocols.md §7): the SfMLearner snippet ATE (sqrt(SSE)/n after
+//! a
 //! least-squares scale, per window) and the full-trajectory ATE after an [`Alignment`].
 
 use nalgebra::{Matrix3, Vector3};
@@ -200,7 +201,8 @@ mod tests {
         let gt: Vec<_> = (0..5)
             .map(|k| Vector3::new(0.1 * k as f64, -0.02 * k as f64, 1.0 * k as f64))
             .collect();
-        // pred = gt / 3 + an offset: the offset removes the first-position difference, scale 3 fits.
+        // pred = gt / 3 + an offset: the offset removes the first-position difference, scale 3
+        // fits.
         let off = Vector3::new(10.0, -4.0, 2.0);
         let pred: Vec<_> = gt.iter().map(|g| g / 3.0 + off).collect();
         assert!(snippet_ate_window(&gt, &pred).unwrap() < 1e-12);
@@ -350,7 +352,8 @@ mod tests {
             assert!(r.stats.max < 1e-9, "{a}: {}", r.stats.max);
             assert!((r.sim3.scale - 2.0).abs() < 1e-9);
         }
-        // se3 on collinear points: best rigid fit centres them; errors |k − 1.5| (z spacing 1 vs 2).
+        // se3 on collinear points: best rigid fit centres them; errors |k − 1.5| (z spacing 1 vs
+        // 2).
         let se3 = ate(&assoc, Alignment::Se3).unwrap();
         for (k, e) in se3.errors.iter().enumerate() {
             assert!((e - (k as f64 - 1.5).abs()).abs() < 1e-9, "{e}");

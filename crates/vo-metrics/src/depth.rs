@@ -1,4 +1,5 @@
-//! Eigen-split depth metrics (PROTOCOLS.md §7): mask `min < gt < max`, Garg crop, median scaling,
+//! Eigen-split depth metrics (docs/protocols.md §7): mask `min < gt < max`, Garg crop, median
+//! scaling,
 //! clipping (each switchable; the defaults are the published protocol), the seven metrics, their
 //! mean over images, and OpenCV-style bilinear resizing of a prediction to the GT size.
 
@@ -310,7 +311,8 @@ mod tests {
 
     #[test]
     fn median_scaling_and_clip() {
-        // pred = gt / 4 everywhere: median scaling makes it exact; the 100 m prediction clips to 80.
+        // pred = gt / 4 everywhere: median scaling makes it exact; the 100 m prediction clips to
+        // 80.
         let gt = [2.0, 4.0, 6.0, 8.0];
         let pred = [0.5, 1.0, 1.5, 2.0];
         let opts = DepthEvalOptions {

@@ -1,4 +1,4 @@
-//! vo-metrics: trajectory I/O and the evaluation protocols of PROTOCOLS.md §7–8 — KITTI / TUM
+//! vo-metrics: trajectory I/O and the evaluation protocols of docs/protocols.md §7–8 — KITTI / TUM
 //! trajectory files and their association, alignment (none, origin, scale, SE(3), Sim(3)), the
 //! SfMLearner snippet ATE, full-trajectory ATE, evo-style RPE, KITTI devkit drift, the Eigen
 //! depth metrics with OpenCV-style resizing, and the shared pose report (JSON + table). Poses

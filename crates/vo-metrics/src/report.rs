@@ -1,5 +1,5 @@
 //! The pose-evaluation report shared by `vo eval-pose` on files and on a model: one struct tree
-//! that serialises to the documented JSON and prints as one readable table (PROTOCOLS.md §7).
+//! that serialises to the documented JSON and prints as one readable table (docs/protocols.md §7).
 
 use std::fmt::Write as _;
 use std::path::Path;

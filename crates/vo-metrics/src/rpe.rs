@@ -1,4 +1,4 @@
-//! Relative pose error with evo's semantics (PROTOCOLS.md §7): pairs `(i, j)` chosen on the
+//! Relative pose error with evo's semantics (docs/protocols.md §7): pairs `(i, j)` chosen on the
 //! ground truth, every `delta` frames or every `delta` metres of travelled path (non-overlapping,
 //! consecutive), error `E = inv(inv(G_i)·G_j) · (inv(P_i)·P_j)`.
 

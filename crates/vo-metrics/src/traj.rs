@@ -1,4 +1,5 @@
-//! Trajectory files (PROTOCOLS.md §8): KITTI (12 numbers a line), KITTI with a leading frame index
+//! Trajectory files (docs/protocols.md §8): KITTI (12 numbers a line), KITTI with a leading frame
+//! index
 //! (13 numbers, as kitti-odom-eval writes) and TUM (`t tx ty tz qx qy qz qw`), their writers, and
 //! the association of an estimate with its ground truth (by frame index or by timestamp).
 
@@ -354,7 +355,8 @@ fn push_kitti_numbers(out: &mut String, t_world_cam: &Se3) {
     }
 }
 
-/// Formats a trajectory in the given layout (one line per pose, single spaces, 17 significant digits).
+/// Formats a trajectory in the given layout (one line per pose, single spaces, 17 significant
+/// digits).
 ///
 /// `KittiIndexed` uses the trajectory's frame indices (0..n for a sequential one); `Tum` needs
 /// timestamps.

@@ -47,7 +47,7 @@ pub struct DepthNetConfig {
     pub arch: DepthArch,
     /// Multiplies every channel count (1.0 = the published network).
     pub width_mult: f64,
-    /// Initial bias of the disparity heads: 0 is the published init (PROTOCOLS.md §4); the
+    /// Initial bias of the disparity heads: 0 is the published init (docs/protocols.md §4); the
     /// `tiny` preset starts lower because at 0 a small network's disparities sit near the
     /// maximum and depth collapses onto its 0.1 floor.
     #[serde(default)]
@@ -55,7 +55,7 @@ pub struct DepthNetConfig {
     /// No layer gets fewer channels than this (default 4, the built-in floor).
     #[serde(default = "crate::layers::default_min_channels")]
     pub min_channels: usize,
-    /// DispNet's hidden nonlinearity (PROTOCOLS.md §4: ReLU); the `tiny` preset uses ELU
+    /// DispNet's hidden nonlinearity (docs/protocols.md §4: ReLU); the `tiny` preset uses ELU
     /// because its 4–16-channel decoder layers die under ReLU and the depth goes flat.
     #[serde(default)]
     pub activation: crate::layers::Activation,

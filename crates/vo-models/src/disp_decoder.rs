@@ -1,4 +1,4 @@
-//! The multi-scale disparity decoder shared by both depth encoders (PROTOCOLS.md §4).
+//! The multi-scale disparity decoder shared by both depth encoders (docs/protocols.md §4).
 //!
 //! Level `L` (n … 1, coarsest first) doubles the resolution of the coarser features, crops them
 //! to encoder feature `L − 2` (the input image for level 1), concatenates that skip and, below

@@ -1,4 +1,4 @@
-//! DispNet (VGG encoder–decoder) depth network, PROTOCOLS.md §4: a VGG-style encoder in front
+//! DispNet (VGG encoder–decoder) depth network, docs/protocols.md §4: a VGG-style encoder in front
 //! of the shared [`crate::disp_decoder`] (transposed-conv upsampling).
 
 use candle_core::Tensor;
@@ -38,7 +38,7 @@ pub struct DispNetConfig {
     pub width_mult: f64,
     /// Input image channels (3 for RGB).
     pub in_channels: usize,
-    /// Initial bias of the disparity heads (PROTOCOLS.md §4: 0). Negative values start the
+    /// Initial bias of the disparity heads (docs/protocols.md §4: 0). Negative values start the
     /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
     #[serde(default)]
     pub disp_bias_init: f64,
@@ -46,7 +46,7 @@ pub struct DispNetConfig {
     /// multipliers 4-channel decoder layers can all die (ReLU), leaving a constant disparity.
     #[serde(default = "crate::layers::default_min_channels")]
     pub min_channels: usize,
-    /// Nonlinearity after every hidden conv and deconv (PROTOCOLS.md §4: ReLU).
+    /// Nonlinearity after every hidden conv and deconv (docs/protocols.md §4: ReLU).
     #[serde(default)]
     pub activation: Activation,
 }

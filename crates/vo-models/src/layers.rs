@@ -1,7 +1,7 @@
 //! Conv building blocks over [`vo_kernels::conv`]: every convolution of every network goes through
 //! `ops::conv2d` / `ops::conv_transpose2d`. Each layer is built from a config struct
 //! (`Conv2dConfig::new(c_in, c_out, 3).stride(2)`) and owns its activation, so the networks
-//! of PROTOCOLS.md §4 read as lists of layer shapes.
+//! of docs/protocols.md §4 read as lists of layer shapes.
 
 use candle_core::Tensor;
 use candle_nn::{BatchNorm, Init, ModuleT, VarBuilder};
@@ -38,7 +38,7 @@ pub fn check_width_mult(width_mult: f64) -> Result<()> {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Activation {
-    /// `max(0, x)`: PROTOCOLS.md §4 (fused into the CPU convolution kernels).
+    /// `max(0, x)`: docs/protocols.md §4 (fused into the CPU convolution kernels).
     #[default]
     Relu,
     /// `x` for x > 0, `exp(x) − 1` otherwise: never zero-gradient, so a narrow layer cannot die.

@@ -1,8 +1,8 @@
-//! vo-models: the networks of PROTOCOLS.md §4 (DispNet-VGG, ResNet50 depth, the pose network
+//! vo-models: the networks of docs/protocols.md §4 (DispNet-VGG, ResNet50 depth, the pose network
 //! with its mask decoder) and the compositional re-estimation of §2, and a seedable variable
 //! store for deterministic initialisation. Every network convolves, pools and upsamples through
 //! vo-kernels (`vo_kernels::conv`, `vo_kernels::tensor_ops`: the candle workaround ops of
-//! CANDLE_NOTES.md and the fast convolution kernels of issue 8).
+//! docs/candle.md and the fast convolution kernels of issue 8).
 
 pub mod depth;
 pub mod disp_decoder;

@@ -1,4 +1,4 @@
-//! Pose network with the explainability-mask decoder, PROTOCOLS.md §4.
+//! Pose network with the explainability-mask decoder, docs/protocols.md §4.
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
@@ -38,7 +38,7 @@ pub struct PoseNetConfig {
     pub width_mult: f64,
     /// Whether the explainability-mask decoder exists.
     pub mask: bool,
-    /// Nonlinearity after every hidden conv and deconv (PROTOCOLS.md §4: ReLU).
+    /// Nonlinearity after every hidden conv and deconv (docs/protocols.md §4: ReLU).
     #[serde(default)]
     pub activation: Activation,
 }

@@ -1,4 +1,4 @@
-//! ResNet50 depth network (GeoNet variant), PROTOCOLS.md §4.
+//! ResNet50 depth network (GeoNet variant), docs/protocols.md §4.
 //!
 //! GeoNet's quirks are kept: the stride-2 bottleneck is the LAST unit of each block and every
 //! unit has a 1×1 projection shortcut. Convs feeding a BatchNorm have no bias. The decoder is
@@ -31,7 +31,7 @@ pub struct ResNetDepthConfig {
     pub width_mult: f64,
     /// Input image channels (3 for RGB).
     pub in_channels: usize,
-    /// Initial bias of the disparity heads (PROTOCOLS.md §4: 0). Negative values start the
+    /// Initial bias of the disparity heads (docs/protocols.md §4: 0). Negative values start the
     /// sigmoid low, i.e. far depths, instead of near the maximum disparity.
     #[serde(default)]
     pub disp_bias_init: f64,

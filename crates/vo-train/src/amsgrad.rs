@@ -1,4 +1,5 @@
-//! AMSGrad ("On the Convergence of Adam and Beyond"), PROTOCOLS.md §5, as a `candle_nn::Optimizer`
+//! AMSGrad ("On the Convergence of Adam and Beyond"), docs/protocols.md §5, as a
+//! `candle_nn::Optimizer`
 //! whose whole state (m, v, v̂_max, step t) can be saved to and restored from safetensors.
 //!
 //! The update is PyTorch's `Adam(amsgrad=True)` with bias correction:

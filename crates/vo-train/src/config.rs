@@ -46,7 +46,7 @@ pub type Result<T> = std::result::Result<T, ConfigError>;
 /// The preset names.
 pub const PRESETS: [&str; 4] = ["paper", "paper-resnet", "paper-5frame", "tiny"];
 
-/// How static frames are removed before snippets are formed (PROTOCOLS.md §6).
+/// How static frames are removed before snippets are formed (docs/protocols.md §6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", deny_unknown_fields)]
 pub enum StaticRemovalConfig {
@@ -127,7 +127,8 @@ pub struct TrainConfig {
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
 /// `optimizer.lr`. The paper trains at a constant rate; short runs at a high rate end while the
-/// weights still hop around the optimum, and a final decay lets them settle (README, results).
+/// weights still hop around the optimum, and a final decay lets them settle
+/// (docs/experiments/2026-12-14-preset-variants.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LrSchedule {
@@ -254,7 +255,7 @@ impl LrSchedule {
 
 /// The tiny preset's training budget. At 6000 steps the demo's snippet-ATE ratios were 0.57 / 0.51
 /// (pairs chained as means); 12000 steps reached 0.46 / 0.44, under the 0.5 target on both
-/// held-out sequences (README, *Results*).
+/// held-out sequences (docs/results.md).
 pub const TINY_STEPS: u64 = 12000;
 
 /// The tiny preset's disparity-head bias: `10·sigmoid(−4) + 0.01 ≈ 0.19`, i.e. depths near 5
@@ -268,30 +269,34 @@ pub const TINY_LOSS_SCALES: usize = 2;
 
 /// The tiny preset's pose-network width: 1/2 of the paper's channels (8 in the first layer
 /// instead of 4 at 1/4). Over 6000 steps it took the snippet-ATE ratios from 0.90 / 0.84 to
-/// 0.78 / 0.64; full width (1.0) was slower and no better (README, results).
+/// 0.78 / 0.64; full width (1.0) was slower and no better
+/// (docs/experiments/2026-12-14-preset-variants.md).
 pub const TINY_POSE_WIDTH: f64 = 0.5;
 
 /// The tiny preset's warp padding: border instead of the spec's zeros. With zeros, a sample
 /// within a pixel of the source border blends toward black, and the gradient of that fringe
 /// pushes peripheral depths away until their samples stay inside: the bottom corners (near road
-/// and kerb) came out far, with abs_rel 0.84 there against 0.20 elsewhere (README, results).
+/// and kerb) came out far, with abs_rel 0.84 there against 0.20 elsewhere
+/// (docs/experiments/2026-12-14-depth-error-corners.md).
 pub const TINY_WARP_PADDING: vo_geometry::warp::Padding = vo_geometry::warp::Padding::Border;
 
 /// The tiny preset's depth activation: ELU instead of the spec's ReLU. Under ReLU its 4–16
 /// channel decoder layers died early in 5 of 6 training seeds (whole layers such as iconv2 4/4
 /// never firing again), leaving a flat disparity and a pose that drifted (snippet-ATE ratio
-/// 10.3 on 09 for seed 1); with ELU all six seeds trained (README, results).
+/// 10.3 on 09 for seed 1); with ELU all six seeds trained
+/// (docs/experiments/2026-12-14-relu-dead-layers.md).
 pub const TINY_DEPTH_ACTIVATION: vo_models::layers::Activation = vo_models::layers::Activation::Elu;
 
 /// The tiny preset's principal-point rule: pixel centres instead of the spec's `cx·s`. At
 /// 416 → 104 the spec's rule puts the principal point 0.375 px off, and the network learned
 /// translations tilted by about 0.006 rad to match; the correct rule took the seed-0 snippet-ATE
-/// ratios from 0.885 / 0.754 to 0.651 / 0.578 (README, results).
+/// ratios from 0.885 / 0.754 to 0.651 / 0.578 (docs/experiments/2026-12-14-principal-point.md).
 pub const TINY_PRINCIPAL_POINT: vo_geometry::PrincipalPoint =
     vo_geometry::PrincipalPoint::PixelCentres;
 
 /// The tiny preset's learning rate: 2.5× the paper's 2e-4, which the thin networks take without
-/// collapsing when the loss stops at 16×52 (1e-3 collapses; README, results).
+/// collapsing when the loss stops at 16×52 (1e-3 collapses;
+/// docs/experiments/2026-12-14-preset-variants.md).
 pub const TINY_LR: f64 = 5e-4;
 
 fn kitti_train_sequences() -> Vec<String> {
@@ -377,7 +382,7 @@ impl TrainConfig {
                 c.loader.workers = 1;
                 c.static_removal = StaticRemovalConfig::Motion { min_m: 0.1 };
                 // `make demo`'s budget: ~11 min of steps on an idle 2-core machine (0.11 s each);
-                // 200 steps (the earlier budget) learn nothing useful (README, results).
+                // 200 steps (the earlier budget) learn nothing useful (docs/results.md).
                 c.steps = TINY_STEPS;
                 c.checkpoint_every = 1000;
                 c.validate_every = 500;

@@ -1,4 +1,4 @@
-//! The masked photometric L1 and DSSIM terms of PROTOCOLS.md §5 as one fused kernel: the op is
+//! The masked photometric L1 and DSSIM terms of docs/protocols.md §5 as one fused kernel: the op is
 //! `vo_kernels::photometric`; this module fits it into the loss's error type.
 //!
 //! `photometric_terms` computes exactly what `losses::photometric_l1` and `losses::masked_dssim`

@@ -1,4 +1,5 @@
-//! Inference with a trained model lives in vo-eval (PROTOCOLS.md §2, §7); this module keeps the
+//! Inference with a trained model lives in vo-eval (docs/protocols.md §2, §7); this module keeps
+//! the
 //! old `vo_train::inference` paths and tests that what the trainer writes, vo-eval loads.
 
 /// The old name of [`vo_eval::EvalError`].

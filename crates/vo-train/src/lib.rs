@@ -1,4 +1,4 @@
-//! vo-train: the losses and optimiser of PROTOCOLS.md §5, the trainer, crash-safe checkpoints,
+//! vo-train: the losses and optimiser of docs/protocols.md §5, the trainer, crash-safe checkpoints,
 //! resume and run directories, and periodic snippet-ATE validation (§7).
 //!
 //! - `losses`: masked photometric L1, DSSIM, edge-aware smoothness, mask BCE, multi-scale — §5.

@@ -1,6 +1,6 @@
-//! The view-synthesis losses of PROTOCOLS.md §5 on plain tensors.
+//! The view-synthesis losses of docs/protocols.md §5 on plain tensors.
 //!
-//! Everything here uses only ops whose gradients are verified in CANDLE_NOTES.md (narrow,
+//! Everything here uses only ops whose gradients are verified in docs/candle.md (narrow,
 //! pad_with_zeros, broadcast arithmetic, abs, exp, log, clamp, matmul, means): no pooling and no
 //! upsampling ops. All functions are dtype-generic so the gradient tests can run in f64.
 
@@ -32,7 +32,7 @@ pub enum LossError {
 /// Result alias for the losses.
 pub type Result<T> = std::result::Result<T, LossError>;
 
-/// Weights of the loss terms (PROTOCOLS.md §5).
+/// Weights of the loss terms (docs/protocols.md §5).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossWeights {
@@ -44,7 +44,7 @@ pub struct LossWeights {
     pub smoothness: f64,
     /// λ_e: mask regularisation BCE(E, 1).
     pub mask: f64,
-    /// At most this many loss scales, finest first (PROTOCOLS.md §5: all 4; fewer drops the
+    /// At most this many loss scales, finest first (docs/protocols.md §5: all 4; fewer drops the
     /// coarsest, whose 1/8-size images are a few pixels tall at small input sizes).
     #[serde(default = "default_scales")]
     pub scales: usize,
@@ -415,7 +415,8 @@ pub struct MultiScaleInputs<'a> {
     pub principal_point: PrincipalPoint,
 }
 
-/// The loss of PROTOCOLS.md §5: at every disparity scale, the frames are area-downsampled to the
+/// The loss of docs/protocols.md §5: at every disparity scale, the frames are area-downsampled to
+/// the
 /// disparity's size, K is divided by 2^s and each source is warped with the final pose.
 pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Result<LossTerms> {
     if inp.sources.len() != inp.t_tgt_to_src.len() {

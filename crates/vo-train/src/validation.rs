@@ -1,4 +1,4 @@
-//! Periodic validation: the snippet ATE (PROTOCOLS.md §7) on a held-out odometry sequence.
+//! Periodic validation: the snippet ATE (docs/protocols.md §7) on a held-out odometry sequence.
 //!
 //! A model whose snippet length equals the window is evaluated natively (one snippet centred in
 //! each window). A 3-frame model covers an odd window by chaining its pairwise poses from the

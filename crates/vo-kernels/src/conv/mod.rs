@@ -1,5 +1,5 @@
-//! Convolutions with correct gradients at every stride and H/W parity (CANDLE_NOTES.md), and
-//! fast on the CPU (issue 8; CANDLE_NOTES.md "Cost").
+//! Convolutions with correct gradients at every stride and H/W parity (docs/candle.md), and
+//! fast on the CPU (issue 8; docs/candle.md "Cost").
 //!
 //! The public functions ([`conv2d`], [`conv2d_relu`], [`conv_transpose2d`],
 //! [`conv_transpose2d_relu`]) take CPU f32/f64 tensors through one fused `CustomOp3` on

@@ -1,4 +1,4 @@
-//! Plain-candle convolutions built only from ops whose gradients are right (CANDLE_NOTES.md):
+//! Plain-candle convolutions built only from ops whose gradients are right (docs/candle.md):
 //! the path [`super::conv2d`] and [`super::conv_transpose2d`] take off the CPU or for other
 //! dtypes, and the definition the fused kernels are tested against.
 
