@@ -1,7 +1,6 @@
 //! `vo eval-pose`: evaluates a trajectory against ground truth with every pose protocol of
 //! docs/protocols.md §7 (snippet ATE, full ATE, KITTI drift, RPE). File mode compares two
-//! trajectory
-//! files (KITTI 12/13 columns or TUM); the report itself lives in `vo_metrics::report`.
+//! trajectory files (KITTI 12/13 columns or TUM); the report itself lives in `vo_metrics::report`.
 //! Model mode (no --gt/--pred; `--seq`, default 09) runs a trained model: see `eval_model`.
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,5 @@
 //! `vo train`: trains the depth and pose networks by view synthesis (docs/protocols.md §2, §5), in
-//! a
-//! run directory holding `config.json`, `metrics.csv`, `validation.csv` and `checkpoint/`.
+//! a run directory holding `config.json`, `metrics.csv`, `validation.csv` and `checkpoint/`.
 
 use std::path::{Path, PathBuf};
 

@@ -1,8 +1,7 @@
 //! The training loader (docs/protocols.md §5–6): N-frame snippets (target in the middle) from
-//! odometry
-//! sequences or raw drives after static-frame removal, images resized to H×W with intrinsics
-//! scaled, SfMLearner augmentation (random scale + crop, optional flip), and shuffled batches in
-//! [−1, 1] decoded ahead by background threads.
+//! odometry sequences or raw drives after static-frame removal, images resized to H×W with
+//! intrinsics scaled, SfMLearner augmentation (random scale + crop, optional flip), and shuffled
+//! batches in [−1, 1] decoded ahead by background threads.
 //!
 //! Batch `k` is a pure function of `(seed, k)`: the epoch order comes from a Pcg32 seeded with
 //! `(seed, epoch)` and each snippet's augmentation from `(seed, k, slot)`, so a run resumed at

@@ -1,6 +1,5 @@
 //! KITTI odometry sequences (docs/protocols.md §6): `sequences/XX/{image_2/%06d.png, calib.txt,
-//! times.txt}`
-//! and the optional ground truth `poses/XX.txt` (sequences 00–10 only).
+//! times.txt}` and the optional ground truth `poses/XX.txt` (sequences 00–10 only).
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,5 @@
 //! Split files (docs/protocols.md §6): the Eigen test list, scene lists, SfMLearner's static-frame
-//! list,
-//! and a seeded per-scene train/val split (whole scenes go to one side).
+//! list, and a seeded per-scene train/val split (whole scenes go to one side).
 
 use std::collections::{BTreeSet, HashSet};
 use std::path::{Path, PathBuf};

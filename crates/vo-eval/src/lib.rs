@@ -1,6 +1,5 @@
 //! vo-eval: running a trained model and scoring it (docs/protocols.md §2, §7), below vo-train and
-//! the
-//! CLI: it reads run directories and checkpoints but needs no trainer state.
+//! the CLI: it reads run directories and checkpoints but needs no trainer state.
 //!
 //! - `checkpoint`: the on-disk checkpoint format (atomic folder swap, FNV-1a digests) — vo-train
 //!   writes it, everything loads it.

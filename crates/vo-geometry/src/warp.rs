@@ -1,6 +1,5 @@
 //! Batched, differentiable inverse warp on candle tensors (docs/protocols.md §1, §3): pose vectors
-//! to
-//! 4×4 matrices, back-projection, projection, bilinear sampling and the full view synthesis.
+//! to 4×4 matrices, back-projection, projection, bilinear sampling and the full view synthesis.
 //!
 //! Every function works for `DType::F32` and `DType::F64` (the f64 path is what the
 //! finite-difference tests use). The projection and the bilinear sampler are fused custom ops of
@@ -24,8 +23,7 @@ pub use vo_kernels::sampler::{bilinear_sample, bilinear_sample_reference, Sample
 #[serde(rename_all = "lowercase")]
 pub enum Padding {
     /// Out-of-image neighbours are 0 (docs/protocols.md §3, SfMLearner). A sample within a pixel of
-    /// the
-    /// border blends toward black.
+    /// the border blends toward black.
     #[default]
     Zeros,
     /// Out-of-image neighbours repeat the nearest edge pixel (monodepth2's `border` mode): no

@@ -19,8 +19,7 @@ const OP: &str = "bilinear sampler";
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Padding {
     /// Out-of-image neighbours are 0 (docs/protocols.md §3, SfMLearner). A sample within a pixel of
-    /// the
-    /// border blends toward black.
+    /// the border blends toward black.
     #[default]
     Zeros,
     /// Out-of-image neighbours repeat the nearest edge pixel (monodepth2's `border` mode).

@@ -1,6 +1,5 @@
 //! Trajectory alignment (docs/protocols.md §7): none, origin, least-squares scale, and Umeyama
-//! SE(3) /
-//! Sim(3). Every alignment is a similarity `x ↦ s·R·x + t` applied to the estimated poses.
+//! SE(3) / Sim(3). Every alignment is a similarity `x ↦ s·R·x + t` applied to the estimated poses.
 
 use std::fmt;
 use std::str::FromStr;

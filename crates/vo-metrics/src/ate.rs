@@ -1,6 +1,5 @@
 //! Absolute trajectory error (docs/protocols.md §7): the SfMLearner snippet ATE (sqrt(SSE)/n after
-//! a
-//! least-squares scale, per window) and the full-trajectory ATE after an [`Alignment`].
+//! a least-squares scale, per window) and the full-trajectory ATE after an [`Alignment`].
 
 use nalgebra::{Matrix3, Vector3};
 use vo_geometry::Se3;

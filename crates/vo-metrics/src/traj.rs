@@ -1,7 +1,6 @@
 //! Trajectory files (docs/protocols.md §8): KITTI (12 numbers a line), KITTI with a leading frame
-//! index
-//! (13 numbers, as kitti-odom-eval writes) and TUM (`t tx ty tz qx qy qz qw`), their writers, and
-//! the association of an estimate with its ground truth (by frame index or by timestamp).
+//! index (13 numbers, as kitti-odom-eval writes) and TUM (`t tx ty tz qx qy qz qw`), their writers,
+//! and the association of an estimate with its ground truth (by frame index or by timestamp).
 
 use std::fmt::Write as _;
 use std::path::Path;

@@ -1,6 +1,5 @@
 //! Inference with a trained model lives in vo-eval (docs/protocols.md §2, §7); this module keeps
-//! the
-//! old `vo_train::inference` paths and tests that what the trainer writes, vo-eval loads.
+//! the old `vo_train::inference` paths and tests that what the trainer writes, vo-eval loads.
 
 /// The old name of [`vo_eval::EvalError`].
 pub use vo_eval::EvalError as InferenceError;

@@ -416,8 +416,7 @@ pub struct MultiScaleInputs<'a> {
 }
 
 /// The loss of docs/protocols.md §5: at every disparity scale, the frames are area-downsampled to
-/// the
-/// disparity's size, K is divided by 2^s and each source is warped with the final pose.
+/// the disparity's size, K is divided by 2^s and each source is warped with the final pose.
 pub fn multiscale_loss(weights: LossWeights, inp: &MultiScaleInputs<'_>) -> Result<LossTerms> {
     if inp.sources.len() != inp.t_tgt_to_src.len() {
         return Err(LossError::Shape(format!(

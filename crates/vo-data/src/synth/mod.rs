@@ -1,6 +1,5 @@
 //! The synthetic driving world, written in KITTI's own odometry and raw layouts (docs/protocols.md
-//! §1,
-//! §6), so that every reader, the trainer and every evaluation run on it unchanged.
+//! §1, §6), so that every reader, the trainer and every evaluation run on it unchanged.
 //!
 //! Each sequence is its own procedural scene (its own random stream, so the held-out sequences
 //! 09 and 10 are never seen in training): a textured road plane with lane markings, sidewalks
@@ -28,8 +27,7 @@
 //! DIR/raw/DATE/calib_velo_to_cam.txt            calib_time, R (9), T (3): velodyne → cam0
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/image_02/data/NNNNNNNNNN.png         = image_2 frames
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/image_02/timestamps.txt
-//! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/data/NNNNNNNNNN.bin  float32 N×4 (test-split
-//! frames only)
+//! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/data/NNNNNNNNNN.bin  float32 N×4 (test-split frames only)
 //!                                               (x forward, y left, z up, reflectance), 64 beams
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/velodyne_points/timestamps.txt
 //! DIR/raw/DATE/DATE_drive_DDDD_sync/proj_depth/groundtruth/image_02/NNNNNNNNNN.png  = depth_2
@@ -46,9 +44,8 @@
 //! KITTI; `R_rect_00` is the identity. The velodyne sits 8 cm above the colour camera with its x
 //! axis along the camera's z axis, so a point's velodyne x is exactly its colour-camera depth
 //! (the Eigen ground-truth protocol of docs/protocols.md §7 is then exact up to its pixel
-//! rounding).
-//! Poses are of cam0 as in KITTI. Everything is a pure function of (preset, seed): the same
-//! seed gives the same bytes.
+//! rounding). Poses are of cam0 as in KITTI. Everything is a pure function of (preset, seed): the
+//! same seed gives the same bytes.
 
 mod path;
 mod render;
