@@ -1,4 +1,6 @@
-//! `vo`: unsupervised monocular visual odometry and depth with compositional re-estimation.
+//! `vo`: unsupervised monocular visual odometry and depth with compositional re-estimation, the
+//! method of "Unsupervised Learning of Camera Pose with Compositional Re-estimation" (WACV); what it
+//! computes is docs/protocols.md, how the crates fit together docs/architecture.md.
 
 use clap::{Parser, Subcommand};
 

@@ -1,5 +1,6 @@
 //! Velodyne scans and the published ground-truth depth protocol of the Eigen split
 //! (docs/protocols.md §7), with an on-disk cache so a split's GT maps are computed once.
+//! Implements the ground truth of eq. (16) of docs/protocols.md.
 
 use std::collections::HashMap;
 use std::io::Write;

@@ -1,6 +1,7 @@
 //! The network's 6-vector pose `(tx, ty, tz, rx, ry, rz)` and its Euler convention
 //! `R = Rx(rx)·Ry(ry)·Rz(rz)` (docs/protocols.md §1), in f64 for evaluation and file I/O.
 //! The batched, differentiable tensor version is `warp::pose_vec_to_mat`.
+//! Implements eq. (1) of docs/protocols.md.
 
 use crate::se3::Se3;
 use nalgebra::{Matrix3, Vector3};

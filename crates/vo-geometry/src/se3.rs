@@ -1,5 +1,6 @@
 //! Rigid transforms SE(3) in f64 (docs/protocols.md §1): `T = [[R, t], [0, 0, 0, 1]]`, acting on
 //! column vectors, `X' = R·X + t`. Names follow the frame convention `t_dst_src`.
+//! Implements eq. (14) (`chain_t_k_to_next`) of docs/protocols.md.
 //!
 //! `Se3` is the pose type every crate passes and stores: KITTI and TUM rows (docs/protocols.md §8),
 //! trajectory chaining and the chordal mean (§7) live here once.

@@ -1,5 +1,6 @@
 //! Batched, differentiable inverse warp on candle tensors (docs/protocols.md §1, §3): pose vectors
 //! to 4×4 matrices, back-projection, projection, bilinear sampling and the full view synthesis.
+//! Implements eqs. (1), (4)–(6) of docs/protocols.md.
 //!
 //! Every function works for `DType::F32` and `DType::F64` (the f64 path is what the
 //! finite-difference tests use). The projection and the bilinear sampler are fused custom ops of

@@ -2,6 +2,7 @@
 //! gradient and its packed moments `state = [m | v | v̂_max]` (3·n elements). The optimiser
 //! itself (configuration, step counter, savable state) lives in vo-train and calls
 //! [`amsgrad_update`].
+//! Implements eq. (12) of docs/protocols.md.
 //!
 //! The update is PyTorch's `Adam(amsgrad=True)` with bias correction:
 //! `m ← β1·m + (1−β1)·g`, `v ← β2·v + (1−β2)·g²`, `v̂ ← max(v̂, v)`,

@@ -4,6 +4,7 @@
 //! oracle of the tests and the path on other devices); vo-train's `losses` keeps its own
 //! composite as the trainer's oracle. Sums run in f64 whatever the storage dtype; work is split
 //! over (batch, channel) planes.
+//! Implements eqs. (8)–(9) of docs/protocols.md.
 
 use crate::common::{contiguous_part, dims4_of_layout, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};

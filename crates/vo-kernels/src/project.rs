@@ -4,6 +4,7 @@
 //! ([`project_pixels`]); [`pixel_to_cam`] and [`cam_to_pixel`] are the same steps in plain
 //! candle ops, its reference and the path on other devices. [`sample_validity`] marks the sample
 //! points inside the source image.
+//! Implements eq. (5) of docs/protocols.md.
 
 use crate::common::{
     check_float, check_same_dtype, contiguous_part, dims4_of_layout, dims_n, Real,

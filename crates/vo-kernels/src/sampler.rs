@@ -3,6 +3,7 @@
 //! backward to both the image and the coordinates (candle has no `grid_sample`).
 //! [`bilinear_sample_reference`] is the same sampler in stock ops, the oracle of the tests and
 //! the path on other devices.
+//! Implements eq. (6) of docs/protocols.md.
 
 use crate::common::{
     check_float, check_same_dtype, contiguous_part, dims4_of_layout, dims_n, Real,

@@ -1,5 +1,6 @@
 //! Absolute trajectory error (docs/protocols.md §7): the SfMLearner snippet ATE (sqrt(SSE)/n after
 //! a least-squares scale, per window) and the full-trajectory ATE after an [`Alignment`].
+//! Implements eq. (13) (snippet ATE) of docs/protocols.md.
 
 use nalgebra::{Matrix3, Vector3};
 use vo_geometry::Se3;

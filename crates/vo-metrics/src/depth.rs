@@ -1,6 +1,7 @@
 //! Eigen-split depth metrics (docs/protocols.md §7): mask `min < gt < max`, Garg crop, median
 //! scaling, clipping (each switchable; the defaults are the published protocol), the seven metrics,
 //! their mean over images, and OpenCV-style bilinear resizing of a prediction to the GT size.
+//! Implements eq. (16) of docs/protocols.md.
 
 use serde::Serialize;
 

@@ -1,5 +1,6 @@
 //! KITTI odometry devkit drift (docs/protocols.md §7): translation (%) and rotation (deg/100 m)
 //! errors over 100..800 m segments starting every 10th frame, averaged over all segments.
+//! Implements eq. (15) of docs/protocols.md.
 
 use nalgebra::Matrix4;
 use serde::{Deserialize, Serialize};

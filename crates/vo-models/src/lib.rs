@@ -1,7 +1,8 @@
 //! vo-models: the networks of docs/protocols.md §4 (DispNet-VGG, ResNet50 depth, the pose network
-//! with its mask decoder) and the compositional re-estimation of §2, and a seedable variable
-//! store for deterministic initialisation. Every network convolves, pools and upsamples through
-//! vo-kernels (`vo_kernels::conv`, `vo_kernels::tensor_ops`: the candle workaround ops of
+//! with its mask decoder) and the compositional re-estimation of §2 (the contribution of
+//! "Unsupervised Learning of Camera Pose with Compositional Re-estimation", WACV), and a seedable
+//! variable store for deterministic initialisation. Every network convolves, pools and upsamples
+//! through vo-kernels (`vo_kernels::conv`, `vo_kernels::tensor_ops`: the candle workaround ops of
 //! docs/candle.md and the fast convolution kernels of issue 8).
 
 pub mod depth;

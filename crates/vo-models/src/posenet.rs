@@ -1,4 +1,5 @@
 //! Pose network with the explainability-mask decoder, docs/protocols.md §4.
+//! Implements eq. (2), the ×0.01 scale of the increment of docs/protocols.md.
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;

@@ -1,4 +1,6 @@
-//! Compositional re-estimation (the paper's contribution), docs/protocols.md §2.
+//! Compositional re-estimation, the contribution of "Unsupervised Learning of Camera Pose with
+//! Compositional Re-estimation" (WACV), docs/protocols.md §2.
+//! Implements eqs. (2)–(4) of docs/protocols.md.
 //!
 //! `T⁰ = I`, `I⁰_s = I_s`; step i: `ΔTⁱ = PoseNet(I_t, I^{i−1}_s)`, `Tⁱ = ΔTⁱ·T^{i−1}` (ΔT on
 //! the left), `Iⁱ_s = inverse_warp(I_s, D_t, Tⁱ, K)` from the ORIGINAL source. Nothing is

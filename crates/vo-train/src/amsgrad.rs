@@ -1,6 +1,7 @@
 //! AMSGrad ("On the Convergence of Adam and Beyond"), docs/protocols.md §5, as a
 //! `candle_nn::Optimizer` whose whole state (m, v, v̂_max, step t) can be saved to and restored
 //! from safetensors.
+//! Implements eq. (12) of docs/protocols.md.
 //!
 //! The update is PyTorch's `Adam(amsgrad=True)` with bias correction:
 //! `m ← β1·m + (1−β1)·g`, `v ← β2·v + (1−β2)·g²`, `v̂ ← max(v̂, v)`,

@@ -1,4 +1,5 @@
 //! The view-synthesis losses of docs/protocols.md §5 on plain tensors.
+//! Implements eqs. (7)–(11) of docs/protocols.md.
 //!
 //! Everything here uses only ops whose gradients are verified in docs/candle.md (narrow,
 //! pad_with_zeros, broadcast arithmetic, abs, exp, log, clamp, matmul, means): no pooling and no
