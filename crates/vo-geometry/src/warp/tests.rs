@@ -6,18 +6,12 @@ use super::*;
 use crate::pose_vec::euler_to_rotation;
 use crate::rng::Pcg32;
 use candle_core::{Device, Var};
+use vo_kernels::testutil::{
+    check_fd, flat_f64, max_abs_diff, random_coords, random_tensor, scalar,
+};
 
 fn cpu() -> Device {
     Device::Cpu
-}
-
-fn random_tensor(rng: &mut Pcg32, shape: &[usize], lo: f64, hi: f64, dtype: DType) -> Tensor {
-    let n: usize = shape.iter().product();
-    let data: Vec<f64> = (0..n).map(|_| rng.range(lo, hi)).collect();
-    Tensor::from_vec(data, shape, &cpu())
-        .unwrap()
-        .to_dtype(dtype)
-        .unwrap()
 }
 
 /// A smooth image: a sum of low-frequency sinusoids per channel.
@@ -46,30 +40,6 @@ fn intrinsics_batch(b: usize, fx: f64, fy: f64, cx: f64, cy: f64, dtype: DType) 
     Tensor::from_vec(data, (b, 3, 3), &cpu())
         .unwrap()
         .to_dtype(dtype)
-        .unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
-
-fn flat_f64(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
         .unwrap()
 }
 
@@ -116,45 +86,11 @@ fn compose_mats_is_batched_product() {
     }
 }
 
-fn random_coords(rng: &mut Pcg32, b: usize, ho: usize, wo: usize, hi: usize, wi: usize) -> Tensor {
-    // Includes points outside the image on every side.
-    let mut data = Vec::with_capacity(b * ho * wo * 2);
-    for _ in 0..b * ho * wo {
-        data.push(rng.range(-2.0, wi as f64 + 1.0));
-        data.push(rng.range(-2.0, hi as f64 + 1.0));
-    }
-    Tensor::from_vec(data, (b, ho, wo, 2), &cpu()).unwrap()
-}
-
 /// Loss `Σ r ⊙ warped` of the full warp for given image, depth and pose vector.
 fn warp_loss(image: &Tensor, depth: &Tensor, pose_vec: &Tensor, k: &Tensor, r: &Tensor) -> Tensor {
     let t = pose_vec_to_mat(pose_vec).unwrap();
     let out = inverse_warp(image, depth, &t, k).unwrap();
     (out.warped * r).unwrap().sum_all().unwrap()
-}
-
-fn scalar(t: &Tensor) -> f64 {
-    t.to_scalar::<f64>().unwrap()
-}
-
-/// Central differences of `loss` w.r.t. every element of `x`, compared with `analytic`.
-fn check_fd(name: &str, x: &Tensor, analytic: &Tensor, loss: impl Fn(&Tensor) -> f64) {
-    let h = 1e-6;
-    let base = flat_f64(x);
-    let an = flat_f64(analytic);
-    let mut worst = 0.0f64;
-    let scale = an.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    assert!(scale > 1e-3, "{name}: gradient is (nearly) zero");
-    for i in 0..base.len() {
-        let mut p = base.clone();
-        p[i] += h;
-        let lp = loss(&Tensor::from_vec(p.clone(), x.dims(), &cpu()).unwrap());
-        p[i] -= 2.0 * h;
-        let lm = loss(&Tensor::from_vec(p, x.dims(), &cpu()).unwrap());
-        let fd = (lp - lm) / (2.0 * h);
-        worst = worst.max((fd - an[i]).abs() / scale);
-    }
-    assert!(worst <= 1e-6, "{name}: relative FD error {worst:e}");
 }
 
 #[test]
