@@ -10,6 +10,8 @@
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
+//! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
+//!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
 //! - `summary`: the results table's records (`vo report --json`), shared with the CLI.
 //!
 //! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
@@ -21,6 +23,7 @@ pub mod model;
 pub mod poses;
 pub mod report;
 pub mod summary;
+pub mod validation;
 
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";
@@ -32,6 +35,10 @@ pub use model::{
 };
 pub use poses::{
     constant_velocity_baseline, predict_sequence_poses, ConstantVelocity, PairSource,
-    SequencePoses, SnippetMethod, SnippetPoses,
+    PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
+pub use validation::{
+    validate_windows, ValidationMethod, ValidationRow, ValidationRowError, ValidationWindows,
+    VALIDATION_CSV_HEADER,
+};

@@ -7,18 +7,19 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde::Serialize;
 use vo_data::image_io::image_size;
-use vo_geometry::intrinsics::Intrinsics;
+use vo_geometry::intrinsics::{Intrinsics, PrincipalPoint};
+use vo_geometry::warp::Padding;
 use vo_geometry::{chain_t_k_to_next, Se3};
 use vo_metrics::{
     median, snippet_ate, snippet_ate_window, window_positions,
     window_positions_from_pose_tgt_to_src, Associated, SnippetAte,
 };
-use vo_models::{compositional_reestimation_with, ReestimationOptions};
+use vo_models::{compositional_reestimation_with, ReestimationOptions, VoModel};
 
 use crate::error::{EvalError, Result};
 use crate::model::{
@@ -32,6 +33,19 @@ pub struct SnippetPoses {
     pub target: usize,
     /// `[step][source]`: accumulated `Tⁱ_{t→s}` after step i+1, sources in temporal order.
     pub t_tgt_to_src: Vec<Vec<Se3>>,
+}
+
+impl SnippetPoses {
+    /// `T_{t→k}` for every frame k of the snippet after `step` (1-based), identity at the target.
+    pub fn window_t_tgt_to_src(&self, step: usize) -> Vec<Se3> {
+        let src = &self.t_tgt_to_src[step - 1];
+        let half = src.len() / 2;
+        let mut all = Vec::with_capacity(src.len() + 1);
+        all.extend_from_slice(&src[..half]);
+        all.push(Se3::identity());
+        all.extend_from_slice(&src[half..]);
+        all
+    }
 }
 
 /// The poses of every full snippet of a sequence (targets `half..frames−half`, in order).
@@ -112,13 +126,7 @@ impl SequencePoses {
 
     /// `T_{t→k}` for every frame k of snippet `s` after `step` (1-based), identity at the target.
     pub fn window_t_tgt_to_src(&self, s: &SnippetPoses, step: usize) -> Vec<Se3> {
-        let half = self.snippet_len / 2;
-        let src = &s.t_tgt_to_src[step - 1];
-        let mut all = Vec::with_capacity(self.snippet_len);
-        all.extend_from_slice(&src[..half]);
-        all.push(Se3::identity());
-        all.extend_from_slice(&src[half..]);
-        all
+        s.window_t_tgt_to_src(step)
     }
 
     /// `T_{k→k+1}` for k = 0..frames−2 after `step`, from the snippets `self.pairs` names:
@@ -209,6 +217,204 @@ impl SequencePoses {
     }
 }
 
+/// A pose network ready to run on image files: the networks, the input size they were trained
+/// at and how the intrinsics and the warps between re-estimation steps are set up. One loop
+/// serves `vo eval-pose` (a [`LoadedModel`]) and the trainer's validation (its in-memory model).
+#[derive(Debug, Clone, Copy)]
+pub struct PosePredictor<'a> {
+    /// The networks.
+    pub model: &'a VoModel,
+    /// Network input height.
+    pub height: usize,
+    /// Network input width.
+    pub width: usize,
+    /// How the principal point follows a resize (training's convention).
+    pub principal_point: PrincipalPoint,
+    /// The sampler's out-of-image rule for the warps between re-estimation steps.
+    pub padding: Padding,
+    /// Where the networks live.
+    pub device: &'a Device,
+}
+
+impl<'a> PosePredictor<'a> {
+    /// The predictor of a loaded checkpoint, as `vo eval-pose` has always run it: the warps
+    /// between steps pad with zeros whatever `model.warp_padding` says.
+    pub fn for_loaded(model: &'a LoadedModel) -> Self {
+        let (height, width) = model.input_size();
+        PosePredictor {
+            model: &model.model,
+            height,
+            width,
+            principal_point: model.config.loader.principal_point,
+            padding: ReestimationOptions::POSES_ONLY.padding,
+            device: &model.device,
+        }
+    }
+
+    /// Frames per snippet of the pose network.
+    pub fn num_frames(&self) -> usize {
+        self.model.config.pose.num_frames
+    }
+
+    /// Runs depth + `steps` re-estimation steps on the snippets centred at `targets` (sorted and
+    /// deduplicated here) of the frames in `paths` (one sequence, all one size; `k_full` are the
+    /// intrinsics at that size), `batch_size` snippets per forward pass. The snippets come back
+    /// in ascending target order.
+    pub fn predict_snippets(
+        &self,
+        paths: &[PathBuf],
+        k_full: &Intrinsics,
+        targets: &[usize],
+        steps: usize,
+        batch_size: usize,
+        progress: bool,
+    ) -> Result<Vec<SnippetPoses>> {
+        let n_model = self.num_frames();
+        let half = n_model / 2;
+        let n = paths.len();
+        if steps == 0 || batch_size == 0 {
+            return Err(EvalError::Input(format!(
+                "steps ({steps}) and batch size ({batch_size}) must be at least 1"
+            )));
+        }
+        let mut targets = targets.to_vec();
+        targets.sort_unstable();
+        targets.dedup();
+        if let Some(&bad) = targets.iter().find(|&&t| t < half || t + half >= n) {
+            return Err(EvalError::Input(format!(
+                "no full {n_model}-frame snippet is centred at frame {bad} of {n}"
+            )));
+        }
+        let (h, w) = (self.height, self.width);
+        check_input_size(h, w)?;
+        let size = image_size(&paths[0])?;
+        let k = k_full.resized(
+            w as f64 / size.0 as f64,
+            h as f64 / size.1 as f64,
+            self.principal_point,
+        );
+        let dev = self.device;
+        let k_t = k.to_tensor(dev)?.unsqueeze(0)?;
+        let opts = ReestimationOptions {
+            padding: self.padding,
+            ..ReestimationOptions::POSES_ONLY
+        };
+        let pb = progress_bar(progress, targets.len(), "snippets");
+        // Targets ascend, so a frame below the chunk's first snippet is never read again.
+        let mut cache: BTreeMap<usize, Tensor> = BTreeMap::new();
+        let mut snippets = Vec::with_capacity(targets.len());
+        for chunk in targets.chunks(batch_size) {
+            let lo = chunk[0] - half;
+            cache.retain(|&i, _| i >= lo);
+            let missing: Vec<usize> = chunk
+                .iter()
+                .flat_map(|&c| c - half..=c + half)
+                .collect::<std::collections::BTreeSet<usize>>()
+                .into_iter()
+                .filter(|i| !cache.contains_key(i))
+                .collect();
+            let imgs = missing
+                .par_iter()
+                .map(|&i| load_checked(&paths[i], size))
+                .collect::<Result<Vec<_>>>()?;
+            for (i, img) in missing.into_iter().zip(&imgs) {
+                cache.insert(i, image_tensor(img, h, w, dev)?);
+            }
+            let b = chunk.len();
+            let target = Tensor::cat(
+                &chunk.iter().map(|c| cache[c].clone()).collect::<Vec<_>>(),
+                0,
+            )?;
+            let mut sources = Vec::with_capacity(n_model - 1);
+            for off in (0..n_model).filter(|&off| off != half) {
+                let frames: Vec<Tensor> = chunk
+                    .iter()
+                    .map(|c| cache[&(c - half + off)].clone())
+                    .collect();
+                sources.push(Tensor::cat(&frames, 0)?);
+            }
+            let depth = self.model.depth.forward(&target, false)?.depth(0)?;
+            let k_b = k_t.repeat((b, 1, 1))?;
+            let out = compositional_reestimation_with(
+                &self.model.pose,
+                &target,
+                &sources,
+                &depth,
+                &k_b,
+                steps,
+                opts,
+            )?;
+            snippets.extend(snippet_poses(&out.t_tgt_to_src, chunk)?);
+            pb.inc(b as u64);
+        }
+        pb.finish_and_clear();
+        Ok(snippets)
+    }
+
+    /// Every full snippet of the frames in `paths` (see [`predict_sequence_poses`]).
+    pub fn predict_sequence(
+        &self,
+        paths: &[PathBuf],
+        k_full: &Intrinsics,
+        opts: &RunOptions,
+    ) -> Result<SequencePoses> {
+        let n_model = self.num_frames();
+        let half = n_model / 2;
+        let n = paths.len();
+        if n < n_model {
+            return Err(EvalError::Input(format!(
+                "{n} frame(s): the {n_model}-frame pose model needs at least {n_model}"
+            )));
+        }
+        let targets: Vec<usize> = (half..n - half).collect();
+        let snippets = self.predict_snippets(
+            paths,
+            k_full,
+            &targets,
+            opts.steps,
+            opts.batch_size,
+            opts.progress,
+        )?;
+        Ok(SequencePoses {
+            frames: n,
+            snippet_len: n_model,
+            steps: opts.steps,
+            pairs: opts.pairs,
+            snippets,
+        })
+    }
+}
+
+/// One [`SnippetPoses`] per target of a batch from the network's `[step][source]` `[B, 4, 4]`
+/// transforms.
+fn snippet_poses(t_tgt_to_src: &[Vec<Tensor>], targets: &[usize]) -> Result<Vec<SnippetPoses>> {
+    let mats: Vec<Vec<Vec<Vec<Vec<f64>>>>> = t_tgt_to_src
+        .iter()
+        .map(|per_src| {
+            per_src
+                .iter()
+                .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
+                .collect::<candle_core::Result<Vec<_>>>()
+        })
+        .collect::<candle_core::Result<_>>()?;
+    Ok(targets
+        .iter()
+        .enumerate()
+        .map(|(bi, &c)| SnippetPoses {
+            target: c,
+            t_tgt_to_src: mats
+                .iter()
+                .map(|per_src| {
+                    per_src
+                        .iter()
+                        .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, col| m[bi][r][col])))
+                        .collect()
+                })
+                .collect(),
+        })
+        .collect())
+}
+
 /// Runs depth + `opts.steps` re-estimation steps on every full snippet of the frames in
 /// `paths` (one sequence, all the same size); `k_full` are the intrinsics at the images' size.
 pub fn predict_sequence_poses(
@@ -217,109 +423,7 @@ pub fn predict_sequence_poses(
     k_full: &Intrinsics,
     opts: &RunOptions,
 ) -> Result<SequencePoses> {
-    let n_model = model.num_frames();
-    let half = n_model / 2;
-    let n = paths.len();
-    if n < n_model {
-        return Err(EvalError::Input(format!(
-            "{n} frame(s): the {n_model}-frame pose model needs at least {n_model}"
-        )));
-    }
-    if opts.steps == 0 || opts.batch_size == 0 {
-        return Err(EvalError::Input(format!(
-            "steps ({}) and batch size ({}) must be at least 1",
-            opts.steps, opts.batch_size
-        )));
-    }
-    let (h, w) = model.input_size();
-    check_input_size(h, w)?;
-    let size = image_size(&paths[0])?;
-    let k = k_full.resized(
-        w as f64 / size.0 as f64,
-        h as f64 / size.1 as f64,
-        model.config.loader.principal_point,
-    );
-    let dev = &model.device;
-    let k_t = k.to_tensor(dev)?.unsqueeze(0)?;
-    let targets: Vec<usize> = (half..n - half).collect();
-    let pb = progress_bar(opts.progress, targets.len(), "snippets");
-    let mut cache: BTreeMap<usize, Tensor> = BTreeMap::new();
-    let mut snippets = Vec::with_capacity(targets.len());
-    for chunk in targets.chunks(opts.batch_size) {
-        let lo = chunk[0] - half;
-        let hi = chunk[chunk.len() - 1] + half;
-        cache.retain(|&i, _| i >= lo);
-        let missing: Vec<usize> = (lo..=hi).filter(|i| !cache.contains_key(i)).collect();
-        let imgs = missing
-            .par_iter()
-            .map(|&i| load_checked(&paths[i], size))
-            .collect::<Result<Vec<_>>>()?;
-        for (i, img) in missing.into_iter().zip(&imgs) {
-            cache.insert(i, image_tensor(img, h, w, dev)?);
-        }
-        let b = chunk.len();
-        let target = Tensor::cat(
-            &chunk.iter().map(|c| cache[c].clone()).collect::<Vec<_>>(),
-            0,
-        )?;
-        let mut sources = Vec::with_capacity(n_model - 1);
-        for off in 0..n_model {
-            if off == half {
-                continue;
-            }
-            let frames: Vec<Tensor> = chunk
-                .iter()
-                .map(|c| cache[&(c - half + off)].clone())
-                .collect();
-            sources.push(Tensor::cat(&frames, 0)?);
-        }
-        let depth = model.model.depth.forward(&target, false)?.depth(0)?;
-        let k_b = k_t.repeat((b, 1, 1))?;
-        let out = compositional_reestimation_with(
-            &model.model.pose,
-            &target,
-            &sources,
-            &depth,
-            &k_b,
-            opts.steps,
-            ReestimationOptions::POSES_ONLY,
-        )?;
-        // [step][source] → per batch item 4×4 matrices.
-        let mats: Vec<Vec<Vec<Vec<Vec<f64>>>>> = out
-            .t_tgt_to_src
-            .iter()
-            .map(|per_src| {
-                per_src
-                    .iter()
-                    .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
-                    .collect::<candle_core::Result<Vec<_>>>()
-            })
-            .collect::<candle_core::Result<_>>()?;
-        for (bi, &c) in chunk.iter().enumerate() {
-            let t_tgt_to_src = mats
-                .iter()
-                .map(|per_src| {
-                    per_src
-                        .iter()
-                        .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, col| m[bi][r][col])))
-                        .collect()
-                })
-                .collect();
-            snippets.push(SnippetPoses {
-                target: c,
-                t_tgt_to_src,
-            });
-        }
-        pb.inc(b as u64);
-    }
-    pb.finish_and_clear();
-    Ok(SequencePoses {
-        frames: n,
-        snippet_len: n_model,
-        steps: opts.steps,
-        pairs: opts.pairs,
-        snippets,
-    })
+    PosePredictor::for_loaded(model).predict_sequence(paths, k_full, opts)
 }
 
 /// The constant-velocity baseline: every frame repeats the sequence's median forward step.

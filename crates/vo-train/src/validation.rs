@@ -1,40 +1,19 @@
-//! Periodic validation: the snippet ATE (PROTOCOLS.md §7) on a held-out odometry sequence.
-//!
-//! A model whose snippet length equals the window is evaluated natively (one snippet centred in
-//! each window). A 3-frame model covers an odd window by chaining its pairwise poses from the
-//! snippets centred at the window's 2nd, 4th, … frames: with `T_{c→k}` the final re-estimated
-//! pose, `T_{first←c} = T_{first←c−1}·T_{c→c−1}` and `T_{first←c+1} = T_{first←c}·T_{c→c+1}⁻¹`.
+//! Periodic validation: the snippet ATE (PROTOCOLS.md §7) on a held-out odometry sequence,
+//! predicted and scored by vo-eval's pose predictor on the trainer's in-memory model
+//! (`vo_eval::validation`), and the depth network's collapse checks.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
-use nalgebra::{Matrix4, Vector3};
 use vo_data::odometry::OdometrySequence;
+use vo_eval::validation::{validate_windows, window_starts, ValidationWindows};
+use vo_eval::PosePredictor;
 use vo_geometry::Se3;
-use vo_metrics::{
-    snippet_ate_window, window_positions, window_positions_from_pose_tgt_to_src, SnippetAte,
-};
+use vo_metrics::SnippetAte;
 
 use crate::trainer::{Result, TrainError, Trainer};
 
-/// How a window's poses were obtained.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ValidationMethod {
-    /// One snippet as long as the window.
-    Native,
-    /// Chained pairwise poses of a 3-frame model.
-    Chained,
-}
-
-impl ValidationMethod {
-    /// The name written to `validation.csv`.
-    pub fn name(self) -> &'static str {
-        match self {
-            ValidationMethod::Native => "native",
-            ValidationMethod::Chained => "chained-3frame",
-        }
-    }
-}
+pub use vo_eval::validation::{ValidationMethod, ValidationRow};
 
 /// The result of one validation pass.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,34 +27,19 @@ pub struct ValidationResult {
 }
 
 impl ValidationResult {
+    /// The typed `validation.csv` row for `step`.
+    pub fn row(&self, step: u64) -> ValidationRow {
+        ValidationRow::new(step, &self.sequence, self.method, &self.ate)
+    }
+
     /// The `validation.csv` line for `step` (see [`crate::rundir::VALIDATION_HEADER`]).
     pub fn csv_line(&self, step: u64) -> String {
-        format!(
-            "{step},{},{},{},{},{},{}",
-            self.sequence,
-            self.ate.count(),
-            self.ate.len,
-            self.method.name(),
-            self.ate.mean.unwrap_or(f64::NAN),
-            self.ate.std.unwrap_or(f64::NAN)
-        )
+        self.row(step).to_csv_line()
     }
 }
 
 fn vinvalid(msg: String) -> TrainError {
     TrainError::Validation(msg)
-}
-
-/// First frames of the windows to evaluate: all, or `max` evenly spaced.
-fn window_starts(n_frames: usize, window: usize, max: usize) -> Vec<usize> {
-    if n_frames < window {
-        return Vec::new();
-    }
-    let all = n_frames - window + 1;
-    if max == 0 || all <= max {
-        return (0..all).collect();
-    }
-    (0..max).map(|i| i * (all - 1) / (max - 1).max(1)).collect()
 }
 
 /// Checks that the validation sequence exists and has GT poses (before a run starts).
@@ -92,165 +56,6 @@ pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig)
     Ok(())
 }
 
-/// How windows of `window` frames are covered by an `n_model`-frame pose network.
-fn validation_method(n_model: usize, window: usize) -> Result<ValidationMethod> {
-    if n_model == window {
-        Ok(ValidationMethod::Native)
-    } else if n_model == 3 && window % 2 == 1 && window >= 3 {
-        Ok(ValidationMethod::Chained)
-    } else {
-        Err(vinvalid(format!(
-            "a {n_model}-frame model cannot give {window}-frame windows (use window {n_model}, \
-             or an odd window with a 3-frame model)"
-        )))
-    }
-}
-
-/// Every snippet the windows need: (window index, centre frame).
-fn snippet_centres(
-    starts: &[usize],
-    method: ValidationMethod,
-    window: usize,
-) -> Vec<(usize, usize)> {
-    let mut snippets: Vec<(usize, usize)> = Vec::new();
-    for (wi, &a) in starts.iter().enumerate() {
-        match method {
-            ValidationMethod::Native => snippets.push((wi, a + window / 2)),
-            ValidationMethod::Chained => {
-                for c in (a + 1..a + window - 1).step_by(2) {
-                    snippets.push((wi, c));
-                }
-            }
-        }
-    }
-    snippets
-}
-
-/// The final re-estimated `T_{c→k}` for every source k of every snippet (network input
-/// frames cached, 8 snippets per forward pass).
-fn predict_snippets(
-    trainer: &Trainer,
-    seq: &OdometrySequence,
-    snippets: &[(usize, usize)],
-) -> Result<Vec<Vec<Se3>>> {
-    let cfg = trainer.config();
-    let n_model = cfg.model.pose.num_frames;
-    let half = n_model / 2;
-    let (h, w) = (cfg.loader.height, cfg.loader.width);
-    let device = trainer.device();
-    let k_full = seq.intrinsics();
-    let mut frame_cache: std::collections::HashMap<usize, Tensor> = Default::default();
-    let mut load = |i: usize| -> Result<Tensor> {
-        if let Some(t) = frame_cache.get(&i) {
-            return Ok(t.clone());
-        }
-        let img = seq.load_image(i)?.resized(h, w);
-        let data: Vec<f32> = img.data.iter().map(|v| 2.0 * v - 1.0).collect();
-        let t = Tensor::from_vec(data, (1, 3, h, w), device)?;
-        frame_cache.insert(i, t.clone());
-        Ok(t)
-    };
-    // T_{c→k} for every source k of every snippet, as f64 matrices.
-    let mut poses: Vec<Vec<Se3>> = Vec::with_capacity(snippets.len());
-    const CHUNK: usize = 8;
-    for chunk in snippets.chunks(CHUNK) {
-        let mut targets = Vec::with_capacity(chunk.len());
-        let mut sources: Vec<Vec<Tensor>> = vec![Vec::with_capacity(chunk.len()); n_model - 1];
-        for &(_, c) in chunk {
-            targets.push(load(c)?);
-            let mut j = 0;
-            for f in c - half..=c + half {
-                if f != c {
-                    sources[j].push(load(f)?);
-                    j += 1;
-                }
-            }
-        }
-        let target = Tensor::cat(&targets, 0)?;
-        let sources: Vec<Tensor> = sources
-            .iter()
-            .map(|s| Tensor::cat(s, 0))
-            .collect::<candle_core::Result<_>>()?;
-        let sx = w as f64 / seq_width(seq)? as f64;
-        let sy = h as f64 / seq_height(seq)? as f64;
-        let k = k_full
-            .resized(sx, sy, trainer.config().loader.principal_point)
-            .to_tensor(device)?;
-        let k = k.unsqueeze(0)?.repeat((chunk.len(), 1, 1))?;
-        let out = trainer.model().forward(&target, &sources, &k, false)?;
-        let last = out.reestimation.final_t_tgt_to_src();
-        let mats: Vec<Vec<Vec<Vec<f64>>>> = last
-            .iter()
-            .map(|t| t.to_dtype(DType::F64)?.to_vec3::<f64>())
-            .collect::<candle_core::Result<_>>()?;
-        for b in 0..chunk.len() {
-            let per_src: Vec<Se3> = mats
-                .iter()
-                .map(|m| Se3::from_matrix4(&Matrix4::from_fn(|r, c| m[b][r][c])))
-                .collect();
-            poses.push(per_src);
-        }
-    }
-    Ok(poses)
-}
-
-/// The snippet ATE of each window from the snippets' poses.
-fn score_windows(
-    gt: &[[f64; 12]],
-    starts: &[usize],
-    window: usize,
-    method: ValidationMethod,
-    snippets: &[(usize, usize)],
-    poses: &[Vec<Se3>],
-) -> Result<Vec<f64>> {
-    let half = window / 2;
-    let mut errors = Vec::with_capacity(starts.len());
-    let mut cursor = 0;
-    for (wi, &a) in starts.iter().enumerate() {
-        let gt_w: Vec<Se3> = (a..a + window)
-            .map(|i| Se3::from_kitti_row(&gt[i]))
-            .collect();
-        let g = window_positions(&gt_w);
-        let p: Vec<Vector3<f64>> = match method {
-            ValidationMethod::Native => {
-                let src = &poses[cursor];
-                cursor += 1;
-                // Window order with the identity at the target (middle).
-                let mut all = Vec::with_capacity(window);
-                all.extend_from_slice(&src[..half]);
-                all.push(Se3::identity());
-                all.extend_from_slice(&src[half..]);
-                window_positions_from_pose_tgt_to_src(&all)
-            }
-            ValidationMethod::Chained => {
-                let mut t_first_k = vec![Se3::identity()];
-                while cursor < snippets.len() && snippets[cursor].0 == wi {
-                    let src = &poses[cursor];
-                    let (t_c_prev, t_c_next) = (src[0], src[1]);
-                    let prev = *t_first_k.last().expect("starts with the identity");
-                    let t_first_c = prev * t_c_prev;
-                    // The general inverse, not the rigid one: the predicted rotation is
-                    // orthonormal only to f32 precision, and validation numbers must not move.
-                    let inv_next = t_c_next
-                        .to_matrix4()
-                        .try_inverse()
-                        .map(|m| Se3::from_matrix4(&m))
-                        .ok_or_else(|| {
-                            vinvalid("the model predicted a singular transform".into())
-                        })?;
-                    t_first_k.push(t_first_c);
-                    t_first_k.push(t_first_c * inv_next);
-                    cursor += 1;
-                }
-                t_first_k.iter().map(|m| m.translation).collect()
-            }
-        };
-        let e = snippet_ate_window(&g, &p).map_err(|e| vinvalid(e.to_string()))?;
-        errors.push(e);
-    }
-    Ok(errors)
-}
-
 /// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
 pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
     let cfg = trainer.config();
@@ -263,9 +68,10 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             seq.poses_path().display()
         ))
     })?;
-    let n_model = cfg.model.pose.num_frames;
+    let eval_err = |e: vo_eval::EvalError| vinvalid(e.to_string());
     let window = vcfg.window;
-    let method = validation_method(n_model, window)?;
+    let method =
+        ValidationMethod::for_window(cfg.model.pose.num_frames, window).map_err(eval_err)?;
     let starts = window_starts(seq.len(), window, vcfg.max_windows);
     if starts.is_empty() {
         return Err(vinvalid(format!(
@@ -274,22 +80,29 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             seq.len()
         )));
     }
-    let snippets = snippet_centres(&starts, method, window);
-    let poses = predict_snippets(trainer, &seq, &snippets)?;
-    let errors = score_windows(&gt, &starts, window, method, &snippets, &poses)?;
+    let predictor = PosePredictor {
+        model: trainer.model(),
+        height: cfg.loader.height,
+        width: cfg.loader.width,
+        principal_point: cfg.loader.principal_point,
+        // Validation runs the model as it trains, warps between steps included.
+        padding: cfg.model.warp_padding,
+        device: trainer.device(),
+    };
+    let paths: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
+    let gt: Vec<Se3> = gt.iter().map(Se3::from_kitti_row).collect();
+    let windows = ValidationWindows {
+        starts,
+        window,
+        method,
+    };
+    let ate =
+        validate_windows(&predictor, &paths, &seq.intrinsics(), &gt, &windows).map_err(eval_err)?;
     Ok(ValidationResult {
         sequence: vcfg.sequence.clone(),
         method,
-        ate: SnippetAte::from_window_errors(window, errors),
+        ate,
     })
-}
-
-fn seq_width(seq: &OdometrySequence) -> Result<usize> {
-    Ok(vo_data::image_io::image_size(&seq.image_path(0))?.0)
-}
-
-fn seq_height(seq: &OdometrySequence) -> Result<usize> {
-    Ok(vo_data::image_io::image_size(&seq.image_path(0))?.1)
 }
 
 /// Below this coefficient of variation a disparity map counts as collapsed to a constant: the
@@ -409,6 +222,14 @@ mod tests {
         assert_eq!(window_starts(105, 5, 3), vec![0, 50, 100]);
         assert_eq!(window_starts(6, 5, 10), vec![0, 1]);
     }
+
+    #[test]
+    fn the_csv_header_is_the_typed_rows() {
+        assert_eq!(
+            crate::rundir::VALIDATION_HEADER,
+            vo_eval::validation::VALIDATION_CSV_HEADER
+        );
+    }
 }
 
 #[cfg(test)]
@@ -514,6 +335,7 @@ mod world_tests {
         assert_eq!((v.ate.count(), v.ate.len), (4, 5));
         assert!(v.ate.per_window.iter().all(|e| e.is_finite() && *e >= 0.0));
         assert!(v.csv_line(7).starts_with("7,09,4,5,chained-3frame,"));
+        assert_eq!(ValidationRow::parse_csv_line(&v.csv_line(7)), Ok(v.row(7)));
         cfg.model.pose.num_frames = 5;
         cfg.loader.num_frames = 5;
         let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
