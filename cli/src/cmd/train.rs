@@ -453,10 +453,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "validation snippet ATE on {} ({}, {} windows of {} frames): {:.4} ± {:.4}",
             v.sequence,
             v.method.name(),
-            v.ate.count(),
-            v.ate.len,
-            v.ate.mean.unwrap_or(f64::NAN),
-            v.ate.std.unwrap_or(f64::NAN)
+            v.windows,
+            v.frames,
+            v.ate_mean.unwrap_or(f64::NAN),
+            v.ate_std.unwrap_or(f64::NAN)
         );
     }
     println!("checkpoint: {}", summary.checkpoint.display());

@@ -6,7 +6,8 @@
 //! - `model`: `load_model` for a run directory, checkpoint folder or `.safetensors` file,
 //!   `latest_run` (any depth under the runs folder), `RunConfig` (the configuration fields
 //!   inference needs), input tensors.
-//! - `poses`: snippet prediction, pair chaining (`PairSource`), the snippet ATE, the
+//! - `poses`: snippet prediction (`PosePredictor`, the one loop for a loaded checkpoint and for
+//!   the trainer's in-memory model), pair chaining (`PairSource`), the snippet ATE, the
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.

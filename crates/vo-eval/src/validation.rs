@@ -348,8 +348,9 @@ mod tests {
             };
             let centres = w.snippet_centres();
             if n_model == 3 {
-                // Windows 0, 2, 5, 7: centres 1,3 / 3,5 / 6,8 / 8,10, each predicted once.
-                assert_eq!(centres, vec![1, 3, 5, 6, 8, 10]);
+                // Windows 0, 2, 4, 7: centres 1,3 / 3,5 / 5,7 / 8,10, each predicted once.
+                assert_eq!(w.starts, vec![0, 2, 4, 7]);
+                assert_eq!(centres, vec![1, 3, 5, 7, 8, 10]);
             }
             let ate = w.score(&gt, &exact(&gt, n_model, &centres), 1).unwrap();
             assert_eq!((ate.count(), ate.len), (4, 5));

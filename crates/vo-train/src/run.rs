@@ -16,7 +16,7 @@ use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
 use crate::trainer::{Result, StepOutcome, TrainError, TrainState, Trainer};
 use crate::validation::{
     check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
-    validate, ValidationResult,
+    validate, ValidationResult, ValidationRow,
 };
 
 /// Where a run starts from.
@@ -44,8 +44,9 @@ pub struct RunOptions {
     pub device: Device,
 }
 
-/// What a finished run reports.
-#[derive(Debug, Clone)]
+/// What a finished run reports (`vo train`'s closing lines), serialisable for tools that read
+/// runs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunSummary {
     /// The run directory.
     pub run_dir: PathBuf,
@@ -67,8 +68,8 @@ pub struct RunSummary {
     pub mean_step_s: f64,
     /// Total seconds spent waiting for data.
     pub data_wait_s: f64,
-    /// The last validation, if any ran.
-    pub validation: Option<ValidationResult>,
+    /// The last validation's `validation.csv` row, if any ran.
+    pub validation: Option<ValidationRow>,
 }
 
 fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
@@ -147,7 +148,7 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
                 pb: &pb,
                 step,
             };
-            validation = Some(probe.validate(&mut run, &batch.target)?);
+            validation = Some(probe.validate(&mut run, &batch.target)?.row(step));
         }
     }
     pb.finish_and_clear();
@@ -446,6 +447,30 @@ pub(crate) mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("nowhere"), "{err}");
+    }
+
+    #[test]
+    fn the_summary_carries_the_last_validation_row() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(2);
+        cfg.validate_every = 1;
+        cfg.validation.max_windows = 2;
+        let s = run(tmp.path(), RunStart::New(Box::new(cfg))).unwrap();
+        let csv = std::fs::read_to_string(tmp.path().join(crate::rundir::VALIDATION_FILE)).unwrap();
+        let rows: Vec<ValidationRow> = csv
+            .lines()
+            .skip(1)
+            .map(|l| ValidationRow::parse_csv_line(l).unwrap())
+            .collect();
+        assert_eq!(rows.iter().map(|r| r.step).collect::<Vec<_>>(), [1, 2]);
+        assert_eq!(s.validation.as_ref(), rows.last());
+        // serde_json (without its float_roundtrip feature) may move a float's last digit.
+        let json = serde_json::to_string(&s).unwrap();
+        let back: RunSummary = serde_json::from_str(&json).unwrap();
+        assert_eq!((back.run_dir, back.end_step), (s.run_dir.clone(), 2));
+        let (b, v) = (back.validation.unwrap(), s.validation.unwrap());
+        assert_eq!((b.step, b.windows, b.method), (v.step, v.windows, v.method));
+        assert!((b.ate_mean.unwrap() - v.ate_mean.unwrap()).abs() < 1e-12);
     }
 
     #[test]
