@@ -40,6 +40,6 @@ pub use poses::{
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
 pub use validation::{
-    validate_windows, ValidationMethod, ValidationRow, ValidationRowError, ValidationWindows,
-    VALIDATION_CSV_HEADER,
+    parse_validation_csv, validate_windows, ValidationMethod, ValidationRow, ValidationRowError,
+    ValidationWindows, VALIDATION_CSV_HEADER,
 };

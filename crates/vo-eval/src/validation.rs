@@ -195,6 +195,9 @@ pub struct ValidationRow {
 /// Why a `validation.csv` line could not be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ValidationRowError {
+    /// The file does not start with [`VALIDATION_CSV_HEADER`].
+    #[error("validation.csv header is '{0}', expected '{VALIDATION_CSV_HEADER}'")]
+    Header(String),
     /// The line does not have the header's seven columns.
     #[error("validation.csv line has {0} columns, expected 7 ({VALIDATION_CSV_HEADER})")]
     Columns(usize),
@@ -268,6 +271,21 @@ impl ValidationRow {
             ate_std: opt("ate_std", std)?,
         })
     }
+}
+
+/// Every row of a `validation.csv` file's text (its header line first).
+pub fn parse_validation_csv(
+    text: &str,
+) -> std::result::Result<Vec<ValidationRow>, ValidationRowError> {
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    if header.trim_end() != VALIDATION_CSV_HEADER {
+        return Err(ValidationRowError::Header(header.to_string()));
+    }
+    lines
+        .filter(|l| !l.trim().is_empty())
+        .map(ValidationRow::parse_csv_line)
+        .collect()
 }
 
 #[cfg(test)]
@@ -390,5 +408,15 @@ mod tests {
             })
         ));
         assert_eq!(VALIDATION_CSV_HEADER.split(',').count(), 7);
+        let file = format!(
+            "{VALIDATION_CSV_HEADER}\n{}\n{}\n",
+            row.to_csv_line(),
+            empty.to_csv_line()
+        );
+        assert_eq!(parse_validation_csv(&file).unwrap(), [row.clone(), empty]);
+        assert!(matches!(
+            parse_validation_csv("step,ate\n1,2\n"),
+            Err(ValidationRowError::Header(_))
+        ));
     }
 }

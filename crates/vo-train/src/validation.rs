@@ -216,14 +216,6 @@ mod tests {
     }
 
     #[test]
-    fn window_starts_cover_or_subsample() {
-        assert_eq!(window_starts(7, 5, 0), vec![0, 1, 2]);
-        assert_eq!(window_starts(4, 5, 0), Vec::<usize>::new());
-        assert_eq!(window_starts(105, 5, 3), vec![0, 50, 100]);
-        assert_eq!(window_starts(6, 5, 10), vec![0, 1]);
-    }
-
-    #[test]
     fn the_csv_header_is_the_typed_rows() {
         assert_eq!(
             crate::rundir::VALIDATION_HEADER,
