@@ -6,10 +6,13 @@
 //! - `model`: `load_model` for a run directory, checkpoint folder or `.safetensors` file,
 //!   `latest_run` (any depth under the runs folder), `RunConfig` (the configuration fields
 //!   inference needs), input tensors.
-//! - `poses`: snippet prediction, pair chaining (`PairSource`), the snippet ATE, the
+//! - `poses`: snippet prediction (`PosePredictor`, the one loop for a loaded checkpoint and for
+//!   the trainer's in-memory model), pair chaining (`PairSource`), the snippet ATE, the
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
+//! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
+//!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
 //! - `summary`: the results table's records (`vo report --json`), shared with the CLI.
 //!
 //! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
@@ -21,6 +24,7 @@ pub mod model;
 pub mod poses;
 pub mod report;
 pub mod summary;
+pub mod validation;
 
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";
@@ -32,6 +36,10 @@ pub use model::{
 };
 pub use poses::{
     constant_velocity_baseline, predict_sequence_poses, ConstantVelocity, PairSource,
-    SequencePoses, SnippetMethod, SnippetPoses,
+    PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
+pub use validation::{
+    parse_validation_csv, validate_windows, ValidationMethod, ValidationRow, ValidationRowError,
+    ValidationWindows, VALIDATION_CSV_HEADER,
+};
