@@ -1,16 +1,19 @@
 //! Tests of `vo report`: grouping, tables, targets and error messages.
 
 use super::*;
+use serde_json::Value;
+use vo_eval::summary::differs_from_paper;
 
 #[test]
 fn variants_are_named_against_the_paper_setup() {
     let cfg =
         |name: &str| serde_json::to_value(vo_train::TrainConfig::preset(name).unwrap()).unwrap();
-    assert!(differs_from_paper(&cfg("paper")).unwrap().is_empty());
+    let paper = cfg("paper");
+    assert!(differs_from_paper(&paper, &paper).is_empty());
     let mut tiny = cfg("tiny");
     tiny["seed"] = 7.into();
     tiny["model"]["warp_padding"] = "border".into();
-    let d = differs_from_paper(&tiny).unwrap();
+    let d = differs_from_paper(&tiny, &paper);
     for want in [
         "loss.scales=2",
         "model.pose.width_mult=0.5",
@@ -36,7 +39,7 @@ fn variants_are_named_against_the_paper_setup() {
         .unwrap()
         .remove("activation");
     old.as_object_mut().unwrap().remove("lr_schedule");
-    assert!(differs_from_paper(&old).unwrap().is_empty());
+    assert!(differs_from_paper(&old, &paper).is_empty());
 }
 use serde_json::json;
 
@@ -185,13 +188,19 @@ fn bad_inputs_are_clear_errors() {
     p["ate"].as_object_mut().unwrap().remove("rmse");
     let p = write(tmp.path(), "p.json", &p);
     let err = format!("{:#}", collect(&[p]).unwrap_err());
-    assert!(err.contains("p.json: missing key `ate/rmse`"), "{err}");
+    assert!(
+        err.contains("p.json at `ate`: missing field `rmse`"),
+        "{err}"
+    );
 
     let mut d = depth_json(0.1);
     d["a1"] = json!("high");
     let d = write(tmp.path(), "d.json", &d);
     let err = format!("{:#}", collect(&[d]).unwrap_err());
-    assert!(err.contains("`a1` is not a number"), "{err}");
+    assert!(
+        err.contains("d.json at `a1`: invalid type: string \"high\""),
+        "{err}"
+    );
 
     let dir = run_dir(tmp.path(), &[(1, 1.0, 0.1)]);
     std::fs::write(
