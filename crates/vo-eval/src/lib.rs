@@ -10,7 +10,8 @@
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
-//! - `summary`: the results table's records (`vo report --json`), shared with the CLI.
+//! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
+//!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
 //! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
 

@@ -140,12 +140,12 @@ pub enum ReportError {
     },
 }
 
-/// ` at `a.b`` for a named field, nothing at the top level.
+/// What could not be read: the field `a.b`, or the report as a whole at the top level.
 fn at_field(field: &str) -> String {
     if field.is_empty() {
-        String::new()
+        ": cannot read the report".into()
     } else {
-        format!(" at `{field}`")
+        format!(": cannot read `{field}`")
     }
 }
 

@@ -1,7 +1,11 @@
 //! The reading side of the reports `vo report` summarises (PROTOCOLS.md §7): the fields of
 //! `ModelPoseReport` / vo-metrics' `PoseReport` and of `DepthReport` that the results table
-//! shows. Every field an older report, a file-mode report (`vo eval-pose --gt … --pred …`) or a
-//! report with an undefined value lacks is optional here, so one shape reads them all.
+//! shows, with their keys. One shape reads both pose modes: the model-mode sections (sequence,
+//! per-step, baseline) are optional, and so is every field the string-path reader before these
+//! structs did not require (window source, alignments, split, median scaling), so any file that
+//! reader took still reads. Why not the writers' structs themselves: they require every field
+//! (rotation matrices, RPE, per-length drift) the table never shows, and `ModelPoseReport`'s
+//! `#[serde(flatten)]` hides the JSON path of a bad field from `serde_path_to_error`.
 
 use std::path::Path;
 
@@ -24,7 +28,7 @@ pub struct SnippetAteIn {
     /// Population std over the windows.
     #[serde(default)]
     pub std: Option<f64>,
-    /// How the windows were formed (absent in reports from before it was recorded).
+    /// How the windows were formed.
     #[serde(default)]
     pub source: Option<String>,
 }
@@ -121,7 +125,7 @@ pub struct DepthReportIn {
     pub split: Option<String>,
     /// Images scored.
     pub count: u64,
-    /// Whether the prediction was median-scaled (reports from before it was recorded were).
+    /// Whether the prediction was median-scaled (read as yes when absent).
     #[serde(default)]
     pub median_scaling: Option<bool>,
     /// Mean absolute relative error.

@@ -337,7 +337,7 @@ fn bad_inputs_are_clear_errors() {
     assert_eq!(field_of(&err), Some("ate"), "{err}");
     let chain = format!("{err}: {}", std::error::Error::source(&err).unwrap());
     assert!(
-        chain.contains("p.json at `ate`: missing field `rmse`"),
+        chain.contains("p.json: cannot read `ate`: missing field `rmse`"),
         "{chain}"
     );
 
@@ -349,7 +349,7 @@ fn bad_inputs_are_clear_errors() {
     assert_eq!(field_of(&err), Some("a1"), "{err}");
     let chain = format!("{err}: {}", std::error::Error::source(&err).unwrap());
     assert!(
-        chain.contains("d.json at `a1`: invalid type: string"),
+        chain.contains("d.json: cannot read `a1`: invalid type: string"),
         "{chain}"
     );
 
@@ -400,5 +400,8 @@ fn bad_inputs_are_clear_errors() {
     std::fs::write(&cfg, json!({"seed": 1, "model": {}}).to_string()).unwrap();
     let err = one_label(&[dir]).unwrap_err();
     assert_eq!(field_of(&err), Some("model"), "{err}");
-    assert!(err.to_string().contains("config.json at `model`"), "{err}");
+    assert!(
+        err.to_string().contains("config.json: cannot read `model`"),
+        "{err}"
+    );
 }
