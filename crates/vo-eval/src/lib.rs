@@ -13,7 +13,8 @@
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
 //! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
 //!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
-//! - `summary`: the results table's records (`vo report --json`), shared with the CLI.
+//! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
+//!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
 //! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
 
