@@ -1,4 +1,4 @@
-//! The reading side of the reports `vo report` summarises (PROTOCOLS.md §7): the fields of
+//! The reading side of the reports `vo report` summarises (docs/protocols.md §7): the fields of
 //! `ModelPoseReport` / vo-metrics' `PoseReport` and of `DepthReport` that the results table
 //! shows, with their keys. One shape reads both pose modes: the model-mode sections (sequence,
 //! per-step, baseline) are optional, and so is every field the string-path reader before these

@@ -1,4 +1,4 @@
-//! The results table of `vo report` (PROTOCOLS.md §7): the detailed table of one run and the
+//! The results table of `vo report` (docs/protocols.md §7): the detailed table of one run and the
 //! comparison of several, rendered from the typed records.
 
 use std::fmt::Write as _;

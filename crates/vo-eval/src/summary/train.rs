@@ -1,4 +1,4 @@
-//! A training run directory summarised from its `config.json` and `metrics.csv` (PROTOCOLS.md
+//! A training run directory summarised from its `config.json` and `metrics.csv` (docs/protocols.md
 //! §7's results table), and the settings in which it differs from the paper's.
 
 use std::collections::BTreeMap;
