@@ -44,7 +44,7 @@ impl CalibFile {
     /// Parses calibration text; `path` is used only in error messages.
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let mut entries = Vec::new();
-        for (i, raw) in text.lines().enumerate() {
+        for (i, raw) in crate::odometry::strip_bom(text).lines().enumerate() {
             let line = raw.trim();
             if line.is_empty() {
                 continue;
@@ -92,6 +92,13 @@ impl CalibFile {
         })?;
         match &entry.value {
             CalibValue::Floats(v) if v.len() == N => {
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(DataError::NonFiniteCalib {
+                        path: self.path.clone(),
+                        line: entry.line,
+                        key: key.to_string(),
+                    });
+                }
                 let mut out = [0.0; N];
                 out.copy_from_slice(v);
                 Ok(out)
@@ -107,6 +114,30 @@ impl CalibFile {
                 format!("`{key}` should be {N} numbers, found `{t}`"),
             )),
         }
+    }
+
+    /// A matrix under `key` whose entries at `fx_at` and `fy_at` (row-major) are focal lengths:
+    /// a zero or negative one is an error naming the file, line and key.
+    pub fn matrix_with_focal<const N: usize>(
+        &self,
+        key: &str,
+        fx_at: usize,
+        fy_at: usize,
+    ) -> Result<[f64; N]> {
+        let m = self.floats::<N>(key)?;
+        for (which, at) in [("fx", fx_at), ("fy", fy_at)] {
+            let value = m.get(at).copied().unwrap_or(0.0);
+            if !(value > 0.0) {
+                return Err(DataError::BadFocal {
+                    path: self.path.clone(),
+                    line: self.get(key).map_or(0, |e| e.line),
+                    key: key.to_string(),
+                    which,
+                    value,
+                });
+            }
+        }
+        Ok(m)
     }
 
     /// The raw text under `key` (numbers are rendered back as written by `{}`).
@@ -146,10 +177,10 @@ impl OdometryCalib {
     pub fn read(path: &Path) -> Result<Self> {
         let f = CalibFile::read(path)?;
         Ok(OdometryCalib {
-            p0: f.floats("P0")?,
-            p1: f.floats("P1")?,
-            p2: f.floats("P2")?,
-            p3: f.floats("P3")?,
+            p0: f.matrix_with_focal("P0", 0, 5)?,
+            p1: f.matrix_with_focal("P1", 0, 5)?,
+            p2: f.matrix_with_focal("P2", 0, 5)?,
+            p3: f.matrix_with_focal("P3", 0, 5)?,
             tr: f.floats("Tr")?,
         })
     }
@@ -200,13 +231,13 @@ impl CamToCam {
             let k = |name: &str| format!("{name}_{i:02}");
             Ok(CameraCalib {
                 s: f.floats(&k("S"))?,
-                k: f.floats(&k("K"))?,
+                k: f.matrix_with_focal(&k("K"), 0, 4)?,
                 d: f.floats(&k("D"))?,
                 r: f.floats(&k("R"))?,
                 t: f.floats(&k("T"))?,
                 s_rect: f.floats(&k("S_rect"))?,
                 r_rect: f.floats(&k("R_rect"))?,
-                p_rect: f.floats(&k("P_rect"))?,
+                p_rect: f.matrix_with_focal(&k("P_rect"), 0, 5)?,
             })
         };
         let [corner_dist] = f.floats::<1>("corner_dist")?;

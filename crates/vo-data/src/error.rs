@@ -37,6 +37,72 @@ pub enum DataError {
         /// What is wrong.
         msg: String,
     },
+    /// A token of a text file is malformed at a known 1-based line and character column.
+    #[error("{}:{line}:{column}: {msg}", path.display())]
+    ParseAt {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// 1-based character column.
+        column: usize,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A 3×4 pose of a trajectory file is not finite or not a proper rotation (the validator and
+    /// tolerance vo-metrics' file-mode reader uses).
+    #[error("{}:{line}: {source}", path.display())]
+    BadPose {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong with the pose.
+        #[source]
+        source: vo_geometry::GeometryError,
+    },
+    /// A timestamp is not later than the one before it.
+    #[error(
+        "{}:{line}: timestamp {time} does not increase (previous {previous}); times must be strictly increasing",
+        path.display()
+    )]
+    TimeNotIncreasing {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// This line's time in seconds.
+        time: f64,
+        /// The previous line's time.
+        previous: f64,
+    },
+    /// A calibration value is NaN or infinite.
+    #[error("{}:{line}: `{key}` holds a non-finite number", path.display())]
+    NonFiniteCalib {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// The key.
+        key: String,
+    },
+    /// A projection or intrinsics matrix has a zero (or negative) focal length.
+    #[error(
+        "{}:{line}: `{key}` has {which} = {value}; a camera needs a positive focal length",
+        path.display()
+    )]
+    BadFocal {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// The key (e.g. `P2`).
+        key: String,
+        /// `fx` or `fy`.
+        which: &'static str,
+        /// The value found.
+        value: f64,
+    },
     /// A calibration file lacks a key.
     #[error("{}: missing key `{key}`", path.display())]
     MissingKey {

@@ -9,20 +9,61 @@ use crate::calib::OdometryCalib;
 use crate::error::{DataError, Result};
 use crate::image_io::{load_rgb, RgbImage};
 
+/// The text without a leading UTF-8 byte-order mark (as Windows editors save).
+pub(crate) fn strip_bom(text: &str) -> &str {
+    text.strip_prefix('\u{feff}').unwrap_or(text)
+}
+
+/// Whitespace-separated tokens of `line` with their 1-based character columns.
+fn tokens_with_columns(line: &str) -> impl Iterator<Item = (usize, &str)> {
+    let mut rest = line;
+    let mut column = 1;
+    std::iter::from_fn(move || {
+        let lead = rest.len() - rest.trim_start().len();
+        column += rest[..lead].chars().count();
+        rest = &rest[lead..];
+        if rest.is_empty() {
+            return None;
+        }
+        let end = rest.find(char::is_whitespace).unwrap_or(rest.len());
+        let (tok, tail) = rest.split_at(end);
+        let at = column;
+        column += tok.chars().count();
+        rest = tail;
+        Some((at, tok))
+    })
+}
+
 /// Reads a KITTI trajectory: one 3×4 row-major matrix (12 numbers) per line.
 pub fn read_kitti_poses(path: &Path) -> Result<Vec<[f64; 12]>> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    parse_kitti_poses(&text, path)
+}
+
+/// Parses KITTI trajectory text; `path` only names the source in errors. Every number must be
+/// finite and every rotation orthonormal within `vo_geometry::validate::ORTHONORMAL_TOL`, the
+/// checks of vo-metrics' file-mode reader.
+pub fn parse_kitti_poses(text: &str, path: &Path) -> Result<Vec<[f64; 12]>> {
     let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
+    for (i, line) in strip_bom(text).lines().enumerate() {
         if line.trim().is_empty() {
             continue;
         }
         let mut row = [0.0; 12];
         let mut n = 0;
-        for tok in line.split_whitespace() {
+        for (column, tok) in tokens_with_columns(line) {
+            let at = |msg: String| DataError::ParseAt {
+                path: path.to_path_buf(),
+                line: i + 1,
+                column,
+                msg,
+            };
             let v: f64 = tok
                 .parse()
-                .map_err(|_| DataError::parse(path, i + 1, format!("`{tok}` is not a number")))?;
+                .map_err(|_| at(format!("`{tok}` is not a number")))?;
+            if !v.is_finite() {
+                return Err(at(format!("`{tok}` is not a finite number")));
+            }
             if n < 12 {
                 row[n] = v;
             }
@@ -35,6 +76,11 @@ pub fn read_kitti_poses(path: &Path) -> Result<Vec<[f64; 12]>> {
                 format!("expected 12 numbers (3×4 row-major), found {n}"),
             ));
         }
+        vo_geometry::validate::checked_kitti_row(&row).map_err(|source| DataError::BadPose {
+            path: path.to_path_buf(),
+            line: i + 1,
+            source,
+        })?;
         out.push(row);
     }
     Ok(out)
@@ -43,19 +89,41 @@ pub fn read_kitti_poses(path: &Path) -> Result<Vec<[f64; 12]>> {
 /// Reads `times.txt`: one timestamp in seconds per line.
 pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            l.trim().parse::<f64>().map_err(|_| {
-                DataError::parse(
-                    path,
-                    i + 1,
-                    format!("`{}` is not a time in seconds", l.trim()),
-                )
-            })
-        })
-        .collect()
+    parse_times(&text, path)
+}
+
+/// Parses `times.txt` text; `path` only names the source in errors. Times must be finite and
+/// strictly increasing (a repeated or backward stamp breaks TUM export and association).
+pub fn parse_times(text: &str, path: &Path) -> Result<Vec<f64>> {
+    let mut out: Vec<f64> = Vec::new();
+    for (i, l) in strip_bom(text).lines().enumerate() {
+        let tok = l.trim();
+        if tok.is_empty() {
+            continue;
+        }
+        let t: f64 = tok.parse().map_err(|_| {
+            DataError::parse(path, i + 1, format!("`{tok}` is not a time in seconds"))
+        })?;
+        if !t.is_finite() {
+            return Err(DataError::parse(
+                path,
+                i + 1,
+                format!("`{tok}` is not a finite time in seconds"),
+            ));
+        }
+        if let Some(&previous) = out.last() {
+            if t <= previous {
+                return Err(DataError::TimeNotIncreasing {
+                    path: path.to_path_buf(),
+                    line: i + 1,
+                    time: t,
+                    previous,
+                });
+            }
+        }
+        out.push(t);
+    }
+    Ok(out)
 }
 
 /// Counts the contiguous frames `0..n` named by `name_of(i)` in `dir`; a gap is an error naming

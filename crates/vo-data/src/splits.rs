@@ -52,14 +52,18 @@ pub fn scene_of_drive(drive: &str) -> &str {
     drive.strip_suffix("_sync").unwrap_or(drive)
 }
 
-fn read_lines(path: &Path) -> Result<Vec<(usize, String)>> {
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    Ok(text
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
+}
+
+/// The non-blank lines of `text`, trimmed, with their 1-based numbers.
+fn lines_of(text: &str) -> Vec<(usize, String)> {
+    crate::odometry::strip_bom(text)
         .lines()
         .enumerate()
         .map(|(i, l)| (i + 1, l.trim().to_string()))
         .filter(|(_, l)| !l.is_empty())
-        .collect())
+        .collect()
 }
 
 fn parse_test_line(path: &Path, line: usize, text: &str) -> Result<TestFrame> {
@@ -98,7 +102,12 @@ fn parse_test_line(path: &Path, line: usize, text: &str) -> Result<TestFrame> {
 
 /// Reads an Eigen-style test list (e.g. `test_files_eigen.txt`, 697 lines), in file order.
 pub fn read_test_files(path: &Path) -> Result<Vec<TestFrame>> {
-    read_lines(path)?
+    parse_test_files(&read_text(path)?, path)
+}
+
+/// Parses test-list text; `path` only names the source in errors.
+pub fn parse_test_files(text: &str, path: &Path) -> Result<Vec<TestFrame>> {
+    lines_of(text)
         .iter()
         .map(|(n, l)| parse_test_line(path, *n, l))
         .collect()
@@ -106,7 +115,12 @@ pub fn read_test_files(path: &Path) -> Result<Vec<TestFrame>> {
 
 /// Reads a scene list (one `DATE_drive_DDDD` per line, e.g. `test_scenes_eigen.txt`).
 pub fn read_scenes(path: &Path) -> Result<Vec<String>> {
-    read_lines(path)?
+    parse_scenes(&read_text(path)?, path)
+}
+
+/// Parses scene-list text; `path` only names the source in errors.
+pub fn parse_scenes(text: &str, path: &Path) -> Result<Vec<String>> {
+    lines_of(text)
         .into_iter()
         .map(|(n, l)| {
             if l.contains(char::is_whitespace) || !l.contains("_drive_") {
@@ -132,8 +146,13 @@ pub struct StaticFrames {
 impl StaticFrames {
     /// Reads the list; a line without three fields or with a non-numeric frame is an error.
     pub fn read(path: &Path) -> Result<Self> {
+        Self::parse(&read_text(path)?, path)
+    }
+
+    /// Parses static-frame text; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let mut frames = HashSet::new();
-        for (n, l) in read_lines(path)? {
+        for (n, l) in lines_of(text) {
             let f: Vec<&str> = l.split_whitespace().collect();
             let frame = (f.len() == 3)
                 .then(|| f[2].parse::<u32>().ok())

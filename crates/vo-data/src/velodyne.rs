@@ -16,6 +16,11 @@ use crate::splits::TestFrame;
 /// Reads a velodyne `.bin`: little-endian float32 records (x forward, y left, z up, reflectance).
 pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    parse_velodyne(&bytes, path)
+}
+
+/// Parses the bytes of a velodyne `.bin`; `path` only names the source in errors.
+pub fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
     if bytes.len() % 16 != 0 {
         return Err(DataError::VelodyneSize {
             path: path.to_path_buf(),

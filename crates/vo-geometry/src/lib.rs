@@ -17,6 +17,7 @@ pub mod pose_vec;
 pub mod quat;
 pub use vo_kernels::rng;
 pub mod se3;
+pub mod validate;
 pub mod warp;
 
 pub use error::GeometryError;

@@ -16,13 +16,78 @@ pub enum NpyError {
         /// Underlying error.
         source: std::io::Error,
     },
-    /// The file is not a valid `.npy` array of a supported type.
+    /// The array handed to the writer does not match its shape.
     #[error("{path}: {reason}")]
     Format {
         /// File that failed.
         path: String,
         /// What is wrong with it.
         reason: String,
+    },
+    /// The file is not a valid `.npy` array of a supported type.
+    #[error("{path}: {problem}")]
+    Invalid {
+        /// File that failed.
+        path: String,
+        /// What is wrong with it.
+        problem: NpyProblem,
+    },
+}
+
+/// What is wrong with the bytes of a `.npy` file.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NpyProblem {
+    /// The file does not start with `\x93NUMPY`.
+    #[error("not a .npy file (bad magic)")]
+    BadMagic,
+    /// A format version this reader does not know.
+    #[error("unsupported .npy version {0}")]
+    Version(u8),
+    /// The file ends inside its header.
+    #[error("truncated header")]
+    TruncatedHeader,
+    /// The header is not text.
+    #[error("header is not text")]
+    HeaderNotText,
+    /// The header is not a `{...}` dictionary.
+    #[error("header is not a dictionary: `{0}`")]
+    HeaderNotDict(String),
+    /// A required header key is absent.
+    #[error("header has no '{0}'")]
+    MissingKey(&'static str),
+    /// A dtype other than little-endian float32 / float64.
+    #[error("unsupported dtype {0}; expected little-endian float32 or float64")]
+    Dtype(String),
+    /// `fortran_order` is `True`.
+    #[error("Fortran-order arrays are not supported")]
+    FortranOrder,
+    /// `fortran_order` is neither `True` nor `False`.
+    #[error("fortran_order must be True or False, found `{0}`")]
+    BadFortranOrder(String),
+    /// The shape is not a `( … )` tuple.
+    #[error("malformed shape `{0}`: expected a tuple like (2, 3)")]
+    MalformedShape(String),
+    /// A shape entry is not a non-negative integer.
+    #[error("bad shape entry '{0}'")]
+    ShapeEntry(String),
+    /// The shape is `()` (a scalar).
+    #[error("shape () is a scalar; expected an array")]
+    ScalarShape,
+    /// An axis of length 0.
+    #[error("shape {0:?} has an axis of length 0 (an empty array)")]
+    ZeroDimension(Vec<usize>),
+    /// The element count or byte size does not fit in memory addresses.
+    #[error("shape {0:?} is too large (its byte size overflows)")]
+    ShapeOverflow(Vec<usize>),
+    /// The data section does not match the shape.
+    #[error("data is {got} bytes, shape {shape:?} needs {want}")]
+    DataSize {
+        /// Bytes after the header.
+        got: usize,
+        /// The header's shape.
+        shape: Vec<usize>,
+        /// Bytes the shape needs.
+        want: usize,
     },
 }
 
@@ -42,11 +107,52 @@ fn fmt_err(path: &Path, reason: impl Into<String>) -> NpyError {
     }
 }
 
-fn header_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
-    let pos = header.find(&format!("'{key}'"))?;
-    let rest = &header[pos + key.len() + 2..];
-    let colon = rest.find(':')?;
-    Some(rest[colon + 1..].trim_start())
+/// The text after `'key':` in the header; an absent key is an error naming it.
+fn header_value<'a>(header: &'a str, key: &'static str) -> Result<&'a str, NpyProblem> {
+    let quoted = format!("'{key}'");
+    let pos = header.find(&quoted).ok_or(NpyProblem::MissingKey(key))?;
+    let rest = &header[pos + quoted.len()..];
+    let rest = rest
+        .trim_start()
+        .strip_prefix(':')
+        .ok_or(NpyProblem::MissingKey(key))?;
+    Ok(rest.trim_start())
+}
+
+/// Parses the `'shape': (a, b, …)` tuple with checked arithmetic on the element count.
+fn parse_shape(value: &str) -> Result<Vec<usize>, NpyProblem> {
+    let snippet = || value.chars().take(40).collect::<String>();
+    let inner = value
+        .strip_prefix('(')
+        .and_then(|v| v.split_once(')'))
+        .map(|(inner, _)| inner)
+        .ok_or_else(|| NpyProblem::MalformedShape(snippet()))?;
+    if inner.contains('(') {
+        return Err(NpyProblem::MalformedShape(snippet()));
+    }
+    let mut shape = Vec::new();
+    let parts: Vec<&str> = inner.split(',').collect();
+    for (k, part) in parts.iter().enumerate() {
+        let p = part.trim();
+        // Only the last part may be empty: `(3,)` is a tuple, `(,3)` and `(3,,4)` are not.
+        if p.is_empty() && k + 1 == parts.len() && k > 0 {
+            continue;
+        }
+        if p.is_empty() && parts.len() == 1 {
+            continue;
+        }
+        let d = p
+            .parse::<usize>()
+            .map_err(|_| NpyProblem::ShapeEntry(p.chars().take(40).collect()))?;
+        shape.push(d);
+    }
+    if shape.is_empty() {
+        return Err(NpyProblem::ScalarShape);
+    }
+    if shape.contains(&0) {
+        return Err(NpyProblem::ZeroDimension(shape));
+    }
+    Ok(shape)
 }
 
 /// Reads a little-endian `<f4` or `<f8` C-order `.npy` file into f32 values.
@@ -58,67 +164,80 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, NpyError> {
     let mut file = std::fs::File::open(path).map_err(io)?;
     let mut bytes = Vec::new();
     file.read_to_end(&mut bytes).map_err(io)?;
-    parse_npy(&bytes).map_err(|reason| fmt_err(path, reason))
+    parse_npy(&bytes, path)
 }
 
-fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
+/// Parses the bytes of a `.npy` file; `path` only names the source in errors. Never panics:
+/// every malformed header, shape or size is an [`NpyError::Invalid`].
+pub fn parse_npy(bytes: &[u8], path: &Path) -> Result<NpyArray, NpyError> {
+    parse_npy_bytes(bytes).map_err(|problem| NpyError::Invalid {
+        path: path.display().to_string(),
+        problem,
+    })
+}
+
+fn parse_npy_bytes(bytes: &[u8]) -> Result<NpyArray, NpyProblem> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err("not a .npy file (bad magic)".into());
+        return Err(NpyProblem::BadMagic);
     }
-    let major = bytes[6];
-    let (hlen, hstart) = match major {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+    let (hlen, hstart) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10usize),
         2 | 3 => {
-            if bytes.len() < 12 {
-                return Err("truncated header".into());
-            }
-            (
-                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-                12,
-            )
+            let b = bytes.get(8..12).ok_or(NpyProblem::TruncatedHeader)?;
+            (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize, 12)
         }
-        v => return Err(format!("unsupported .npy version {v}")),
+        v => return Err(NpyProblem::Version(v)),
     };
-    let header = bytes.get(hstart..hstart + hlen).ok_or("truncated header")?;
-    let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
-    let descr = header_value(header, "descr").ok_or("header has no 'descr'")?;
+    let hend = hstart
+        .checked_add(hlen)
+        .ok_or(NpyProblem::TruncatedHeader)?;
+    let header = bytes.get(hstart..hend).ok_or(NpyProblem::TruncatedHeader)?;
+    let header = std::str::from_utf8(header).map_err(|_| NpyProblem::HeaderNotText)?;
+    let dict = header.trim();
+    if !(dict.starts_with('{') && dict.ends_with('}')) {
+        return Err(NpyProblem::HeaderNotDict(dict.chars().take(40).collect()));
+    }
+    let descr = header_value(header, "descr")?;
     let elem = if descr.starts_with("'<f4'") {
         4
     } else if descr.starts_with("'<f8'") {
         8
     } else {
-        return Err(format!(
-            "unsupported dtype {}; expected little-endian float32 or float64",
-            descr.split(',').next().unwrap_or("")
-        ));
+        let shown: String = descr
+            .split(',')
+            .next()
+            .unwrap_or("")
+            .chars()
+            .take(40)
+            .collect();
+        return Err(NpyProblem::Dtype(shown));
     };
-    let fortran = header_value(header, "fortran_order").ok_or("header has no 'fortran_order'")?;
+    let fortran = header_value(header, "fortran_order")?;
     if fortran.starts_with("True") {
-        return Err("Fortran-order arrays are not supported".into());
+        return Err(NpyProblem::FortranOrder);
     }
-    let shape_s = header_value(header, "shape").ok_or("header has no 'shape'")?;
-    let open = shape_s.find('(').ok_or("malformed shape")?;
-    let close = shape_s.find(')').ok_or("malformed shape")?;
-    let mut shape = Vec::new();
-    for part in shape_s[open + 1..close].split(',') {
-        let p = part.trim();
-        if p.is_empty() {
-            continue;
-        }
-        shape.push(
-            p.parse::<usize>()
-                .map_err(|_| format!("bad shape entry '{p}'"))?,
-        );
+    if !fortran.starts_with("False") {
+        let shown: String = fortran
+            .split(',')
+            .next()
+            .unwrap_or("")
+            .chars()
+            .take(40)
+            .collect();
+        return Err(NpyProblem::BadFortranOrder(shown));
     }
-    let count: usize = shape.iter().product();
-    let body = &bytes[hstart + hlen..];
-    if body.len() != count * elem {
-        return Err(format!(
-            "data is {} bytes, shape {:?} needs {}",
-            body.len(),
+    let shape = parse_shape(header_value(header, "shape")?)?;
+    let want = shape
+        .iter()
+        .try_fold(elem, |acc: usize, &d| acc.checked_mul(d))
+        .ok_or_else(|| NpyProblem::ShapeOverflow(shape.clone()))?;
+    let body = &bytes[hend..];
+    if body.len() != want {
+        return Err(NpyProblem::DataSize {
+            got: body.len(),
             shape,
-            count * elem
-        ));
+            want,
+        });
     }
     let data = if elem == 4 {
         body.chunks_exact(4)
@@ -126,7 +245,11 @@ fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
             .collect()
     } else {
         body.chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().expect("chunk of 8")) as f32)
+            .map(|c| {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(c);
+                f64::from_le_bytes(b) as f32
+            })
             .collect()
     };
     Ok(NpyArray { shape, data })
@@ -191,15 +314,132 @@ mod tests {
 
     #[test]
     fn rejects_garbage_and_wrong_size() {
-        assert!(parse_npy(b"hello world").is_err());
+        assert!(parse_npy(b"hello world", Path::new("h.npy")).is_err());
         let dir = std::env::temp_dir().join(format!("vo-npy2-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("b.npy");
         write_npy_f32(&p, &[4], &[1.0, 2.0, 3.0, 4.0]).unwrap();
         let mut bytes = std::fs::read(&p).unwrap();
         bytes.truncate(bytes.len() - 4);
-        let err = parse_npy(&bytes).unwrap_err();
+        let err = parse_npy(&bytes, &p).unwrap_err().to_string();
         assert!(err.contains("needs"), "{err}");
+    }
+
+    /// A format-1.0 file with the given header dictionary and `body` bytes of data.
+    fn npy_with_header(dict: &str, body: usize) -> Vec<u8> {
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        let header = format!("{dict}\n");
+        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        out.extend_from_slice(header.as_bytes());
+        out.extend(std::iter::repeat_n(0u8, body));
+        out
+    }
+
+    fn problem(dict: &str, body: usize) -> (NpyProblem, String) {
+        let e = parse_npy(&npy_with_header(dict, body), Path::new("x/d.npy")).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.starts_with("x/d.npy: "), "{msg}");
+        match e {
+            NpyError::Invalid { problem, .. } => (problem, msg),
+            other => panic!("expected Invalid, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn header_problems_are_typed_errors_naming_the_file() {
+        let ok = "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }";
+        let a = parse_npy(&npy_with_header(ok, 24), Path::new("a.npy")).unwrap();
+        assert_eq!(a.shape, vec![2, 3]);
+        let one = "{'descr': '<f8', 'fortran_order': False, 'shape': (3,), }";
+        assert_eq!(
+            parse_npy(&npy_with_header(one, 24), Path::new("a"))
+                .unwrap()
+                .shape,
+            vec![3]
+        );
+
+        // Overflow of the element count and of the byte size.
+        let (p, msg) = problem(
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (18446744073709551615, 2), }",
+            0,
+        );
+        assert!(matches!(p, NpyProblem::ShapeOverflow(_)), "{msg}");
+        assert!(msg.contains("too large"), "{msg}");
+        let (p, _) = problem(
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (4611686018427387904,), }",
+            0,
+        );
+        assert!(matches!(p, NpyProblem::ShapeOverflow(_)));
+        // A shape entry beyond usize.
+        let (p, msg) = problem(
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (99999999999999999999999,), }",
+            0,
+        );
+        assert!(matches!(p, NpyProblem::ShapeEntry(_)), "{msg}");
+        // Zero dimensions: an empty axis and a scalar.
+        let (p, msg) = problem(
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (0, 3), }",
+            0,
+        );
+        assert_eq!(p, NpyProblem::ZeroDimension(vec![0, 3]));
+        assert!(msg.contains("axis of length 0"), "{msg}");
+        let (p, msg) = problem("{'descr': '<f4', 'fortran_order': False, 'shape': (), }", 4);
+        assert_eq!(p, NpyProblem::ScalarShape, "{msg}");
+        // Reversed and missing brackets, empty entries.
+        for bad in [")2, 3(", "[2, 3]", "(2, 3", "(,3)", "(2,,3)", "((2, 3))"] {
+            let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {bad}, }}");
+            let (p, msg) = problem(&dict, 24);
+            assert!(
+                matches!(p, NpyProblem::MalformedShape(_) | NpyProblem::ShapeEntry(_)),
+                "{bad}: {msg}"
+            );
+        }
+        // Fortran order, a bad fortran_order and wrong dtypes.
+        let (p, msg) = problem(
+            "{'descr': '<f4', 'fortran_order': True, 'shape': (2,), }",
+            8,
+        );
+        assert_eq!(p, NpyProblem::FortranOrder);
+        assert!(
+            msg.contains("Fortran-order arrays are not supported"),
+            "{msg}"
+        );
+        let (p, _) = problem("{'descr': '<f4', 'fortran_order': 1, 'shape': (2,), }", 8);
+        assert_eq!(p, NpyProblem::BadFortranOrder("1".into()));
+        for dtype in ["'>f4'", "'<i4'", "'|u1'", "'<f2'"] {
+            let dict = format!("{{'descr': {dtype}, 'fortran_order': False, 'shape': (2,), }}");
+            let (p, msg) = problem(&dict, 8);
+            assert_eq!(p, NpyProblem::Dtype(dtype.into()));
+            assert!(
+                msg.contains("expected little-endian float32 or float64"),
+                "{msg}"
+            );
+        }
+        // Missing keys, not a dictionary, truncated and non-text headers, unknown versions.
+        let (p, _) = problem("{'descr': '<f4', 'shape': (2,), }", 8);
+        assert_eq!(p, NpyProblem::MissingKey("fortran_order"));
+        let (p, _) = problem("'descr': '<f4'", 8);
+        assert!(matches!(p, NpyProblem::HeaderNotDict(_)));
+        let mut trunc = npy_with_header(ok, 24);
+        trunc[8] = 0xff;
+        trunc[9] = 0xff;
+        let e = parse_npy(&trunc, Path::new("t.npy"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "t.npy: truncated header");
+        let mut v9 = npy_with_header(ok, 24);
+        v9[6] = 9;
+        let e = parse_npy(&v9, Path::new("v.npy")).unwrap_err().to_string();
+        assert_eq!(e, "v.npy: unsupported .npy version 9");
+        let mut v2 = npy_with_header(ok, 24);
+        v2[6] = 2;
+        v2.truncate(11);
+        let e = parse_npy(&v2, Path::new("v.npy")).unwrap_err().to_string();
+        assert_eq!(e, "v.npy: truncated header");
+        let mut bin = npy_with_header(ok, 24);
+        bin[12] = 0xff;
+        let e = parse_npy(&bin, Path::new("b.npy")).unwrap_err().to_string();
+        assert_eq!(e, "b.npy: header is not text");
     }
 
     #[test]

@@ -5,13 +5,14 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use nalgebra::{Matrix3, Quaternion, Vector3};
+use nalgebra::{Quaternion, Vector3};
 use vo_geometry::Se3;
 
 use crate::error::{MetricsError, Result};
 
-/// Largest tolerated `max |RᵀR − I|` entry of a rotation read from a KITTI file.
-pub const ORTHONORMAL_TOL: f64 = 1e-6;
+/// Largest tolerated `max |RᵀR − I|` entry of a rotation read from a KITTI file (the one
+/// validator vo-data's `poses/XX.txt` reader shares).
+pub use vo_geometry::validate::ORTHONORMAL_TOL;
 /// Largest tolerated `| |q| − 1 |` of a TUM quaternion (published TUM ground truth has 4 decimals,
 /// so its quaternions are off by up to ~1e-4; they are normalised after this check).
 pub const QUATERNION_NORM_TOL: f64 = 1e-3;
@@ -169,22 +170,8 @@ impl LineCtx<'_> {
             row[k] = self.number(tok)?;
         }
         let pose = Se3::from_kitti_row(&row);
-        let r = &pose.rotation;
-        let dev = (r.transpose() * r - Matrix3::identity()).abs().max();
-        if dev > ORTHONORMAL_TOL {
-            return Err(self.err(
-                toks[0].column,
-                format!(
-                    "rotation is not orthonormal (max |RᵀR − I| = {dev:.3e} > {ORTHONORMAL_TOL:e})"
-                ),
-            ));
-        }
-        if r.determinant() < 0.0 {
-            return Err(self.err(
-                toks[0].column,
-                "rotation has determinant −1 (a reflection, not a rotation)",
-            ));
-        }
+        vo_geometry::validate::check_rotation(&pose.rotation)
+            .map_err(|e| self.err(toks[0].column, e.to_string()))?;
         Ok(pose)
     }
 
@@ -210,6 +197,8 @@ impl LineCtx<'_> {
 
 /// Parses trajectory text; `path` only names the source in errors.
 pub fn parse_trajectory(text: &str, path: &str, hint: FormatHint) -> Result<Trajectory> {
+    // Editors on Windows save a UTF-8 byte-order mark; it is not part of the first number.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut format: Option<TrajFormat> = None;
     let mut first_line = 0;
     let mut poses = Vec::new();
