@@ -175,7 +175,16 @@ pub struct OdometryCalib {
 impl OdometryCalib {
     /// Reads `calib.txt`; missing or truncated matrices are errors naming the file and line.
     pub fn read(path: &Path) -> Result<Self> {
-        let f = CalibFile::read(path)?;
+        Self::from_calib(&CalibFile::read(path)?)
+    }
+
+    /// Parses `calib.txt` text; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        Self::from_calib(&CalibFile::parse(text, path)?)
+    }
+
+    /// The matrices of an already parsed `calib.txt`.
+    pub fn from_calib(f: &CalibFile) -> Result<Self> {
         Ok(OdometryCalib {
             p0: f.matrix_with_focal("P0", 0, 5)?,
             p1: f.matrix_with_focal("P1", 0, 5)?,
@@ -226,7 +235,16 @@ pub struct CamToCam {
 impl CamToCam {
     /// Reads `calib_cam_to_cam.txt`.
     pub fn read(path: &Path) -> Result<Self> {
-        let f = CalibFile::read(path)?;
+        Self::from_calib(&CalibFile::read(path)?)
+    }
+
+    /// Parses `calib_cam_to_cam.txt` text; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        Self::from_calib(&CalibFile::parse(text, path)?)
+    }
+
+    /// The fields of an already parsed `calib_cam_to_cam.txt`.
+    pub fn from_calib(f: &CalibFile) -> Result<Self> {
         let cam = |i: usize| -> Result<CameraCalib> {
             let k = |name: &str| format!("{name}_{i:02}");
             Ok(CameraCalib {
@@ -261,7 +279,16 @@ pub struct VeloToCam {
 impl VeloToCam {
     /// Reads `calib_velo_to_cam.txt`.
     pub fn read(path: &Path) -> Result<Self> {
-        let f = CalibFile::read(path)?;
+        Self::from_calib(&CalibFile::read(path)?)
+    }
+
+    /// Parses `calib_velo_to_cam.txt` text; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        Self::from_calib(&CalibFile::parse(text, path)?)
+    }
+
+    /// The fields of an already parsed `calib_velo_to_cam.txt`.
+    pub fn from_calib(f: &CalibFile) -> Result<Self> {
         Ok(VeloToCam {
             r: f.floats("R")?,
             t: f.floats("T")?,

@@ -119,9 +119,22 @@ fn header_value<'a>(header: &'a str, key: &'static str) -> Result<&'a str, NpyPr
     Ok(rest.trim_start())
 }
 
+/// At most 40 characters of header text, control characters escaped, for one-line messages.
+fn shown(text: &str) -> String {
+    let mut out = String::new();
+    for c in text.chars().take(40) {
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// Parses the `'shape': (a, b, …)` tuple with checked arithmetic on the element count.
 fn parse_shape(value: &str) -> Result<Vec<usize>, NpyProblem> {
-    let snippet = || value.chars().take(40).collect::<String>();
+    let snippet = || shown(value);
     let inner = value
         .strip_prefix('(')
         .and_then(|v| v.split_once(')'))
@@ -143,7 +156,7 @@ fn parse_shape(value: &str) -> Result<Vec<usize>, NpyProblem> {
         }
         let d = p
             .parse::<usize>()
-            .map_err(|_| NpyProblem::ShapeEntry(p.chars().take(40).collect()))?;
+            .map_err(|_| NpyProblem::ShapeEntry(shown(p)))?;
         shape.push(d);
     }
     if shape.is_empty() {
@@ -195,7 +208,7 @@ fn parse_npy_bytes(bytes: &[u8]) -> Result<NpyArray, NpyProblem> {
     let header = std::str::from_utf8(header).map_err(|_| NpyProblem::HeaderNotText)?;
     let dict = header.trim();
     if !(dict.starts_with('{') && dict.ends_with('}')) {
-        return Err(NpyProblem::HeaderNotDict(dict.chars().take(40).collect()));
+        return Err(NpyProblem::HeaderNotDict(shown(dict)));
     }
     let descr = header_value(header, "descr")?;
     let elem = if descr.starts_with("'<f4'") {
@@ -203,28 +216,18 @@ fn parse_npy_bytes(bytes: &[u8]) -> Result<NpyArray, NpyProblem> {
     } else if descr.starts_with("'<f8'") {
         8
     } else {
-        let shown: String = descr
-            .split(',')
-            .next()
-            .unwrap_or("")
-            .chars()
-            .take(40)
-            .collect();
-        return Err(NpyProblem::Dtype(shown));
+        return Err(NpyProblem::Dtype(shown(
+            descr.split(',').next().unwrap_or(""),
+        )));
     };
     let fortran = header_value(header, "fortran_order")?;
     if fortran.starts_with("True") {
         return Err(NpyProblem::FortranOrder);
     }
     if !fortran.starts_with("False") {
-        let shown: String = fortran
-            .split(',')
-            .next()
-            .unwrap_or("")
-            .chars()
-            .take(40)
-            .collect();
-        return Err(NpyProblem::BadFortranOrder(shown));
+        return Err(NpyProblem::BadFortranOrder(shown(
+            fortran.split(',').next().unwrap_or(""),
+        )));
     }
     let shape = parse_shape(header_value(header, "shape")?)?;
     let want = shape

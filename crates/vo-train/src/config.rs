@@ -38,6 +38,15 @@ pub enum ConfigError {
     /// The configuration is inconsistent.
     #[error("invalid training configuration: {0}")]
     Invalid(String),
+    /// An inconsistent configuration or unknown preset read from a file.
+    #[error("config file {}: {source}", path.display())]
+    InFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with its contents.
+        #[source]
+        source: Box<ConfigError>,
+    },
 }
 
 /// Result alias for configurations.
@@ -401,11 +410,23 @@ impl TrainConfig {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_json_str(&text, default_preset).map_err(|e| match e {
+        Self::parse_json_at(&text, path, default_preset)
+    }
+
+    /// As [`TrainConfig::from_json_str`], with every error naming `path` (used only in
+    /// messages).
+    pub fn parse_json_at(text: &str, path: &Path, default_preset: &str) -> Result<Self> {
+        Self::from_json_str(text, default_preset).map_err(|e| match e {
             ConfigError::Parse { msg, .. } => ConfigError::Parse {
                 path: path.to_path_buf(),
                 msg,
             },
+            other @ (ConfigError::Invalid(_) | ConfigError::UnknownPreset(_)) => {
+                ConfigError::InFile {
+                    path: path.to_path_buf(),
+                    source: Box::new(other),
+                }
+            }
             other => other,
         })
     }
@@ -416,6 +437,8 @@ impl TrainConfig {
             path: PathBuf::from("<json>"),
             msg,
         };
+        // A UTF-8 byte-order mark (Windows editors) is not part of the JSON.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         let patch: serde_json::Value =
             serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
         let obj = patch
