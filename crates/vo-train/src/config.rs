@@ -540,6 +540,20 @@ impl TrainConfig {
     }
 }
 
+/// What a number or boolean field wants when the patch gives another JSON kind (`null` is left
+/// to serde: it is valid for optional fields), so the message names the field.
+fn scalar_kind_mismatch(
+    base: &serde_json::Value,
+    patch: &serde_json::Value,
+) -> Option<&'static str> {
+    match (base, patch) {
+        (_, serde_json::Value::Null) => None,
+        (serde_json::Value::Number(_), p) if !p.is_number() => Some("a number"),
+        (serde_json::Value::Bool(_), p) if !p.is_boolean() => Some("true or false"),
+        _ => None,
+    }
+}
+
 /// Merges `patch` into `base` recursively (objects merge, everything else replaces); a key that
 /// `base` lacks is an error naming its path, so typos are caught.
 fn merge_json(
@@ -566,7 +580,12 @@ fn merge_json(
                         *slot = v.clone()
                     }
                     Some(slot) if slot.is_object() && v.is_object() => merge_json(slot, v, &sub)?,
-                    Some(slot) => *slot = v.clone(),
+                    Some(slot) => {
+                        if let Some(want) = scalar_kind_mismatch(slot, v) {
+                            return Err(format!("`{sub}`: invalid type: {v}, expected {want}"));
+                        }
+                        *slot = v.clone()
+                    }
                     None => {
                         let known: Vec<&str> = b.keys().map(|s| s.as_str()).collect();
                         return Err(format!(
@@ -588,6 +607,33 @@ fn merge_json(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_value_of_the_wrong_kind_names_its_field_and_the_file() {
+        let path = Path::new("runs/a/config.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&TrainConfig::preset("tiny").unwrap().to_json()).unwrap();
+        let obj = v.as_object_mut().unwrap();
+        let (key, leaf) = obj
+            .iter()
+            .find_map(|(k, x)| {
+                x.as_object()?
+                    .iter()
+                    .find(|(_, y)| y.is_number())
+                    .map(|(l, _)| (k.clone(), l.clone()))
+            })
+            .expect("a nested number field");
+        let text = format!("{{\"{key}\": {{\"{leaf}\": \"abc\"}}}}");
+        let e = TrainConfig::parse_json_at(&text, path, "tiny")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "config file runs/a/config.json: `{key}.{leaf}`: invalid type: \"abc\", expected a number"
+            )
+        );
+    }
 
     #[test]
     fn presets_are_valid_and_distinct() {
