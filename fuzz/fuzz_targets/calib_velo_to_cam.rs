@@ -1,0 +1,26 @@
+//! Fuzz target `calib_velo_to_cam`: the parser the property tests call, fed arbitrary bytes; a panic or an
+//! error that does not name the file is a finding (see fuzz/README.md).
+
+#![no_main]
+
+use std::path::Path;
+
+use libfuzzer_sys::fuzz_target;
+use vo_data::calib::VeloToCam;
+
+const PATH: &str = "fuzz/input";
+
+/// Every error must name the file it is about, on one line.
+fn named<T, E: std::fmt::Display>(r: Result<T, E>) {
+    if let Err(e) = r {
+        let msg = e.to_string();
+        assert!(msg.contains(PATH) && !msg.contains('\n'), "{msg}");
+    }
+}
+
+fuzz_target!(|data: &[u8]| {
+    named(VeloToCam::parse(
+        &String::from_utf8_lossy(data),
+        Path::new(PATH),
+    ));
+});
