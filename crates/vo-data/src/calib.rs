@@ -127,7 +127,8 @@ impl CalibFile {
         let m = self.floats::<N>(key)?;
         for (which, at) in [("fx", fx_at), ("fy", fy_at)] {
             let value = m.get(at).copied().unwrap_or(0.0);
-            if !(value > 0.0) {
+            // `floats` has already rejected NaN, so `<=` catches every non-positive focal length.
+            if value <= 0.0 {
                 return Err(DataError::BadFocal {
                     path: self.path.clone(),
                     line: self.get(key).map_or(0, |e| e.line),

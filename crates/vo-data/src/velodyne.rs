@@ -21,7 +21,7 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
 
 /// Parses the bytes of a velodyne `.bin`; `path` only names the source in errors.
 pub fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(DataError::VelodyneSize {
             path: path.to_path_buf(),
             size: bytes.len() as u64,
