@@ -7,6 +7,7 @@
 //! - `pose_vec`: the network's `(tx, ty, tz, rx, ry, rz)` vector, `R = Rx·Ry·Rz` — §1.
 //! - `quat`: rotation ↔ quaternion `(qx, qy, qz, qw)` for TUM files — §8.
 //! - `intrinsics`: `Intrinsics` and its resize / crop / flip / pyramid updates — §3, §5, §6.
+//! - `validate`: the finiteness and orthonormality check every pose-file reader shares — §8.
 //! - `warp`: batched candle ops (f32 and f64): `pose_vec_to_mat`, `compose_mats`, projection,
 //!   a fused bilinear sampler with its own backward, and `inverse_warp` — §2, §3.
 
