@@ -38,6 +38,15 @@ pub enum ConfigError {
     /// The configuration is inconsistent.
     #[error("invalid training configuration: {0}")]
     Invalid(String),
+    /// An inconsistent configuration or unknown preset read from a file.
+    #[error("config file {}: {source}", path.display())]
+    InFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with its contents.
+        #[source]
+        source: Box<ConfigError>,
+    },
 }
 
 /// Result alias for configurations.
@@ -401,11 +410,23 @@ impl TrainConfig {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_json_str(&text, default_preset).map_err(|e| match e {
+        Self::parse_json_at(&text, path, default_preset)
+    }
+
+    /// As [`TrainConfig::from_json_str`], with every error naming `path` (used only in
+    /// messages).
+    pub fn parse_json_at(text: &str, path: &Path, default_preset: &str) -> Result<Self> {
+        Self::from_json_str(text, default_preset).map_err(|e| match e {
             ConfigError::Parse { msg, .. } => ConfigError::Parse {
                 path: path.to_path_buf(),
                 msg,
             },
+            other @ (ConfigError::Invalid(_) | ConfigError::UnknownPreset(_)) => {
+                ConfigError::InFile {
+                    path: path.to_path_buf(),
+                    source: Box::new(other),
+                }
+            }
             other => other,
         })
     }
@@ -416,6 +437,8 @@ impl TrainConfig {
             path: PathBuf::from("<json>"),
             msg,
         };
+        // A UTF-8 byte-order mark (Windows editors) is not part of the JSON.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         let patch: serde_json::Value =
             serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
         let obj = patch
@@ -517,6 +540,20 @@ impl TrainConfig {
     }
 }
 
+/// What a number or boolean field wants when the patch gives another JSON kind (`null` is left
+/// to serde: it is valid for optional fields), so the message names the field.
+fn scalar_kind_mismatch(
+    base: &serde_json::Value,
+    patch: &serde_json::Value,
+) -> Option<&'static str> {
+    match (base, patch) {
+        (_, serde_json::Value::Null) => None,
+        (serde_json::Value::Number(_), p) if !p.is_number() => Some("a number"),
+        (serde_json::Value::Bool(_), p) if !p.is_boolean() => Some("true or false"),
+        _ => None,
+    }
+}
+
 /// Merges `patch` into `base` recursively (objects merge, everything else replaces); a key that
 /// `base` lacks is an error naming its path, so typos are caught.
 fn merge_json(
@@ -543,7 +580,12 @@ fn merge_json(
                         *slot = v.clone()
                     }
                     Some(slot) if slot.is_object() && v.is_object() => merge_json(slot, v, &sub)?,
-                    Some(slot) => *slot = v.clone(),
+                    Some(slot) => {
+                        if let Some(want) = scalar_kind_mismatch(slot, v) {
+                            return Err(format!("`{sub}`: invalid type: {v}, expected {want}"));
+                        }
+                        *slot = v.clone()
+                    }
                     None => {
                         let known: Vec<&str> = b.keys().map(|s| s.as_str()).collect();
                         return Err(format!(
@@ -565,6 +607,33 @@ fn merge_json(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_value_of_the_wrong_kind_names_its_field_and_the_file() {
+        let path = Path::new("runs/a/config.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&TrainConfig::preset("tiny").unwrap().to_json()).unwrap();
+        let obj = v.as_object_mut().unwrap();
+        let (key, leaf) = obj
+            .iter()
+            .find_map(|(k, x)| {
+                x.as_object()?
+                    .iter()
+                    .find(|(_, y)| y.is_number())
+                    .map(|(l, _)| (k.clone(), l.clone()))
+            })
+            .expect("a nested number field");
+        let text = format!("{{\"{key}\": {{\"{leaf}\": \"abc\"}}}}");
+        let e = TrainConfig::parse_json_at(&text, path, "tiny")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "config file runs/a/config.json: `{key}.{leaf}`: invalid type: \"abc\", expected a number"
+            )
+        );
+    }
 
     #[test]
     fn presets_are_valid_and_distinct() {
