@@ -159,7 +159,6 @@ pub fn frame_paths(seq: &OdometrySequence) -> Vec<PathBuf> {
 /// GT `t_world_cam` of a sequence, if it has a poses file.
 pub fn gt_poses(seq: &OdometrySequence) -> Option<Vec<Se3>> {
     seq.gt_poses()
-        .map(|p| p.iter().map(Se3::from_kitti_row).collect())
 }
 
 /// Runs the model over every snippet of `seq`.

@@ -18,8 +18,8 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use vo_geometry::rng::Pcg32;
-use vo_geometry::Intrinsics;
 use vo_geometry::PrincipalPoint;
+use vo_geometry::{Intrinsics, Se3};
 
 use crate::error::{DataError, Result};
 use crate::image_io::load_rgb;
@@ -106,8 +106,8 @@ pub struct FrameSequence {
     pub image_paths: Vec<PathBuf>,
     /// Full-resolution intrinsics of those images.
     pub intrinsics: Intrinsics,
-    /// GT poses `T_{world←cam}` (3×4 row-major) per frame, if known.
-    pub t_world_cam: Option<Vec<[f64; 12]>>,
+    /// GT poses `T_{world←cam}` per frame, if known.
+    pub t_world_cam: Option<Vec<Se3>>,
     /// Raw-drive identity (drive without `_sync`, frame number) per frame, for static lists.
     pub raw_frames: Option<Vec<(String, u32)>>,
 }
@@ -145,7 +145,10 @@ fn kept_frames(
                     seq.name
                 ))
             })?;
-            let pos = |i: usize| [poses[i][3], poses[i][7], poses[i][11]];
+            let pos = |i: usize| {
+                let t = &poses[i].translation;
+                [t.x, t.y, t.z]
+            };
             let mut kept = Vec::new();
             for i in 0..n {
                 let keep = match kept.last() {

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use vo_geometry::Intrinsics;
+use vo_geometry::{Intrinsics, Se3};
 
 use crate::calib::OdometryCalib;
 use crate::error::{DataError, Result};
@@ -34,8 +34,8 @@ fn tokens_with_columns(line: &str) -> impl Iterator<Item = (usize, &str)> {
     })
 }
 
-/// Reads a KITTI trajectory: one 3×4 row-major matrix (12 numbers) per line.
-pub fn read_kitti_poses(path: &Path) -> Result<Vec<[f64; 12]>> {
+/// Reads a KITTI trajectory: one 3×4 row-major matrix (12 numbers) per line, as `T_{0←i}`.
+pub fn read_kitti_poses(path: &Path) -> Result<Vec<Se3>> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
     parse_kitti_poses(&text, path)
 }
@@ -43,7 +43,7 @@ pub fn read_kitti_poses(path: &Path) -> Result<Vec<[f64; 12]>> {
 /// Parses KITTI trajectory text; `path` only names the source in errors. Every number must be
 /// finite and every rotation orthonormal within `vo_geometry::validate::ORTHONORMAL_TOL`, the
 /// checks of vo-metrics' file-mode reader.
-pub fn parse_kitti_poses(text: &str, path: &Path) -> Result<Vec<[f64; 12]>> {
+pub fn parse_kitti_poses(text: &str, path: &Path) -> Result<Vec<Se3>> {
     let mut out = Vec::new();
     for (i, line) in strip_bom(text).lines().enumerate() {
         if line.trim().is_empty() {
@@ -76,12 +76,14 @@ pub fn parse_kitti_poses(text: &str, path: &Path) -> Result<Vec<[f64; 12]>> {
                 format!("expected 12 numbers (3×4 row-major), found {n}"),
             ));
         }
-        vo_geometry::validate::checked_kitti_row(&row).map_err(|source| DataError::BadPose {
-            path: path.to_path_buf(),
-            line: i + 1,
-            source,
+        let t_world_cam = vo_geometry::validate::checked_kitti_row(&row).map_err(|source| {
+            DataError::BadPose {
+                path: path.to_path_buf(),
+                line: i + 1,
+                source,
+            }
         })?;
-        out.push(row);
+        out.push(t_world_cam);
     }
     Ok(out)
 }
@@ -161,7 +163,7 @@ pub struct OdometrySequence {
     calib: OdometryCalib,
     times: Vec<f64>,
     len: usize,
-    poses: Option<Vec<[f64; 12]>>,
+    poses: Option<Vec<Se3>>,
     poses_path: PathBuf,
 }
 
@@ -268,8 +270,8 @@ impl OdometrySequence {
         Intrinsics::from_projection(&self.calib.p2)
     }
 
-    /// GT poses `T_{0←i}` (3×4 row-major), when `poses/XX.txt` exists.
-    pub fn gt_poses(&self) -> Option<Vec<[f64; 12]>> {
+    /// GT poses `t_world_cam = T_{0←i}`, when `poses/XX.txt` exists.
+    pub fn gt_poses(&self) -> Option<Vec<Se3>> {
         self.poses.clone()
     }
 
@@ -371,7 +373,7 @@ Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n";
         assert!((img.get(0, 0, 1) - 21.0 / 255.0).abs() < 1e-6);
         let poses = s.gt_poses().unwrap();
         assert_eq!(poses.len(), 4);
-        assert_eq!(poses[3][11], 3.0);
+        assert_eq!(poses[3].translation.z, 3.0);
         // No poses file: still opens.
         write_sequence(dir.path(), "11", 2, 8, 4, None);
         assert!(OdometrySequence::open(dir.path(), "11")
@@ -460,8 +462,11 @@ Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n";
         }
         let poses = read_kitti_poses(&p).unwrap();
         assert_eq!(poses.len(), 1591);
-        assert_eq!((poses[0][0], poses[0][11]), (1.0, 2.220446e-16));
-        assert_eq!(poses[1][3], 2.138869e-02);
+        assert_eq!(
+            (poses[0].rotation[(0, 0)], poses[0].translation.z),
+            (1.0, 2.220446e-16)
+        );
+        assert_eq!(poses[1].translation.x, 2.138869e-02);
     }
 
     #[test]

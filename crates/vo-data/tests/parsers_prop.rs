@@ -88,7 +88,7 @@ proptest! {
         let t0 = Instant::now();
         let r = parse_kitti_poses(&text, Path::new(PATH));
         if let Ok(rows) = &r {
-            prop_assert!(rows.iter().flatten().all(|v| v.is_finite()));
+            prop_assert!(rows.iter().flat_map(|t| t.to_kitti_row()).all(|v| v.is_finite()));
         }
         mutations::check(r, PATH, t0)?;
     }

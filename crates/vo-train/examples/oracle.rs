@@ -284,12 +284,7 @@ fn main() -> Res<()> {
         Some(p) => Some(load_model(Path::new(p), &dev)?),
         None => None,
     };
-    let gt: Vec<Se3> = seq
-        .gt_poses()
-        .ok_or("no GT poses")?
-        .iter()
-        .map(Se3::from_kitti_row)
-        .collect();
+    let gt: Vec<Se3> = seq.gt_poses().ok_or("no GT poses")?;
     let p2 = seq.calib().projection(2).ok_or("no P2")?;
     // cam0 → cam2: x_cam2 = x_cam0 + P2[3]/fx.
     let c02 = Se3::new(

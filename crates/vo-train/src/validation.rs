@@ -8,7 +8,6 @@ use candle_core::{DType, Tensor};
 use vo_data::odometry::OdometrySequence;
 use vo_eval::validation::{validate_windows, window_starts, ValidationWindows};
 use vo_eval::PosePredictor;
-use vo_geometry::Se3;
 use vo_metrics::SnippetAte;
 
 use crate::trainer::{Result, TrainError, Trainer};
@@ -90,7 +89,6 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         device: trainer.device(),
     };
     let paths: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
-    let gt: Vec<Se3> = gt.iter().map(Se3::from_kitti_row).collect();
     let windows = ValidationWindows {
         starts,
         window,

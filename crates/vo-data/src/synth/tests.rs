@@ -21,10 +21,6 @@ fn tiny() -> &'static (tempfile::TempDir, SynthSummary) {
     })
 }
 
-fn mat(p: &[f64; 12]) -> Se3 {
-    Se3::from_kitti_row(p)
-}
-
 #[test]
 fn tiny_layout_is_read_by_the_odometry_and_raw_readers() {
     let (dir, summary) = tiny();
@@ -95,7 +91,7 @@ fn warping_with_gt_depth_and_pose_cuts_photometric_error_fourfold() {
         let b_inv = b.inverse();
         let poses = read_kitti_poses(&odo.join("poses").join(format!("{}.txt", s.id))).unwrap();
         for t in 0..s.frames - 1 {
-            let (g_t, g_s) = (mat(&poses[t]), mat(&poses[t + 1]));
+            let (g_t, g_s) = (poses[t], poses[t + 1]);
             if (g_s.translation - g_t.translation).norm() < 0.3 {
                 continue;
             }
