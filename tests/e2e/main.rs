@@ -10,3 +10,4 @@ mod eval_pose_files;
 mod fixture_run;
 mod synth;
 mod train;
+mod train_signals;

@@ -5,12 +5,17 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use candle_core::Device;
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
 use vo_data::synth::{generate, Preset};
 use vo_geometry::warp::Padding;
 use vo_models::DepthArch;
 use vo_train::config::StaticRemovalConfig;
+
+use signal_hook::consts::{SIGINT, SIGTERM};
 use vo_train::{
-    resolve_data_root, train_run, LrSchedule, RunOptions, RunStart, TrainConfig, PRESETS,
+    resolve_data_root, train_run_until, LrSchedule, RunOptions, RunStart, TrainConfig, PRESETS,
 };
 
 /// Where `vo train` without `--data` finds (or renders) the synthetic world.
@@ -113,6 +118,10 @@ pub struct Args {
     /// Write a checkpoint every N steps (0 = only at the end).
     #[arg(long, value_name = "N")]
     pub checkpoint_every: Option<u64>,
+    /// Also write a checkpoint whenever M minutes of wall time passed since the last one
+    /// (0 = off) [default: 10].
+    #[arg(long, value_name = "M")]
+    pub checkpoint_minutes: Option<f64>,
     /// Validate (snippet ATE) every N steps (0 = never).
     #[arg(long, value_name = "N")]
     pub validate_every: Option<u64>,
@@ -176,6 +185,7 @@ impl Args {
             || self.warp_padding.is_some()
             || self.principal_point.is_some()
             || self.checkpoint_every.is_some()
+            || self.checkpoint_minutes.is_some()
             || self.validate_every.is_some()
             || self.validation_seq.is_some()
             || self.validation_windows.is_some()
@@ -260,6 +270,9 @@ impl Args {
         }
         if let Some(v) = self.checkpoint_every {
             c.checkpoint_every = v;
+        }
+        if let Some(v) = self.checkpoint_minutes {
+            c.checkpoint_every_minutes = v;
         }
         if let Some(v) = self.validate_every {
             c.validate_every = v;
@@ -419,12 +432,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         run_dir.display()
     );
-    let summary = train_run(RunOptions {
-        run_dir: run_dir.clone(),
-        start,
-        progress: !args.quiet,
-        device: Device::Cpu,
-    })
+    let stop = StopSignals::install()?;
+    let summary = train_run_until(
+        RunOptions {
+            run_dir: run_dir.clone(),
+            start,
+            progress: !args.quiet,
+            device: Device::Cpu,
+        },
+        &stop.requested,
+    )
     .with_context(|| format!("training run {}", run_dir.display()))?;
     let fmt = |l: &vo_train::LossValues| {
         format!(
@@ -462,7 +479,67 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!("checkpoint: {}", summary.checkpoint.display());
     println!("run directory: {}", summary.run_dir.display());
+    if summary.interrupted {
+        let (name, code) = stop.received();
+        eprintln!(
+            "{name}: stopped after step {} (checkpoint {}); resume with:\n  vo train --resume {}",
+            summary.end_step,
+            summary.checkpoint.display(),
+            shell_word(&summary.run_dir.display().to_string())
+        );
+        // Nothing is buffered past this point: exit with the conventional 128 + signal code.
+        let _ = std::io::stdout().flush();
+        std::process::exit(code);
+    }
     Ok(())
+}
+
+/// SIGINT / SIGTERM handling of `vo train`: the first signal asks the run to stop after its
+/// current step (with a checkpoint); a second one exits at once with 128 + its number.
+struct StopSignals {
+    /// Set by the first signal; the training loop polls it after each step.
+    requested: Arc<AtomicBool>,
+    /// The number of the signal that set `requested`.
+    signal: Arc<AtomicUsize>,
+}
+
+impl StopSignals {
+    /// Registers the handlers (for the life of the process).
+    fn install() -> anyhow::Result<Self> {
+        let requested = Arc::new(AtomicBool::new(false));
+        let signal = Arc::new(AtomicUsize::new(0));
+        for sig in [SIGINT, SIGTERM] {
+            // Registered first, so it sees the flag as the previous signal left it: a second
+            // signal exits before the flag is set again.
+            signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, requested.clone())
+                .context("installing the signal handlers")?;
+            signal_hook::flag::register_usize(sig, signal.clone(), sig as usize)
+                .context("installing the signal handlers")?;
+            signal_hook::flag::register(sig, requested.clone())
+                .context("installing the signal handlers")?;
+        }
+        Ok(StopSignals { requested, signal })
+    }
+
+    /// Name and exit code (128 + number) of the signal that stopped the run.
+    fn received(&self) -> (&'static str, i32) {
+        match self.signal.load(Ordering::SeqCst) as i32 {
+            SIGTERM => ("SIGTERM", 128 + SIGTERM),
+            _ => ("SIGINT", 128 + SIGINT),
+        }
+    }
+}
+
+/// `word` quoted for a POSIX shell when it holds anything but plain path characters.
+fn shell_word(word: &str) -> String {
+    let plain = word
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || "/._-+=:,@".contains(c));
+    if plain && !word.is_empty() {
+        word.to_string()
+    } else {
+        format!("'{}'", word.replace('\'', "'\\''"))
+    }
 }
 
 /// `--warp-padding`'s parser.

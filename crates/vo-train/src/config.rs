@@ -97,6 +97,13 @@ pub struct ValidationConfig {
     pub max_windows: usize,
 }
 
+/// Default of [`TrainConfig::checkpoint_every_minutes`] (issue 21: at least every 10 minutes).
+pub const DEFAULT_CHECKPOINT_MINUTES: f64 = 10.0;
+
+fn default_checkpoint_minutes() -> f64 {
+    DEFAULT_CHECKPOINT_MINUTES
+}
+
 /// Everything a training run needs; serialised as the run's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -122,6 +129,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Write a checkpoint every this many steps (and always at the end); 0 = only at the end.
     pub checkpoint_every: u64,
+    /// Also write one when this many minutes of wall time passed since the last (0 = off), so a
+    /// `kill -9` or a power cut costs at most that much of a long run.
+    #[serde(default = "default_checkpoint_minutes")]
+    pub checkpoint_every_minutes: f64,
     /// Validate every this many steps (and at the end); 0 = never.
     pub validate_every: u64,
     /// Validation sequence and window.
@@ -352,6 +363,7 @@ impl TrainConfig {
             steps: 200_000,
             seed: 0,
             checkpoint_every: 5_000,
+            checkpoint_every_minutes: DEFAULT_CHECKPOINT_MINUTES,
             validate_every: 5_000,
             validation: ValidationConfig {
                 sequence: "09".into(),
@@ -518,6 +530,12 @@ impl TrainConfig {
         }
         if self.model.depth.width_mult <= 0.0 || self.model.pose.width_mult <= 0.0 {
             return bad("width multipliers must be > 0".into());
+        }
+        let m = self.checkpoint_every_minutes;
+        if !(m.is_finite() && m >= 0.0) {
+            return bad(format!(
+                "checkpoint_every_minutes must be finite and ≥ 0 (0 = off), got {m}"
+            ));
         }
         if self.nan_patience == 0 {
             return bad("nan_patience must be ≥ 1".into());

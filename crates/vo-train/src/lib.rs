@@ -28,5 +28,5 @@ pub mod validation;
 pub use amsgrad::{AmsGrad, AmsGradConfig};
 pub use config::{LrSchedule, TrainConfig, PRESETS};
 pub use losses::{LossTerms, LossValues, LossWeights};
-pub use run::{resolve_data_root, train_run, RunOptions, RunStart, RunSummary};
+pub use run::{resolve_data_root, train_run, train_run_until, RunOptions, RunStart, RunSummary};
 pub use trainer::{TrainError, TrainState, Trainer};

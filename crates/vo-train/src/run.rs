@@ -2,8 +2,9 @@
 //! periodic checkpoints and validation, and resume.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -70,6 +71,10 @@ pub struct RunSummary {
     pub data_wait_s: f64,
     /// The last validation's `validation.csv` row, if any ran.
     pub validation: Option<ValidationRow>,
+    /// True when a stop request ended the run before its configured step count (the checkpoint
+    /// then holds `end_step`, and `--resume` continues it).
+    #[serde(default)]
+    pub interrupted: bool,
 }
 
 fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
@@ -88,6 +93,13 @@ fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
 
 /// Runs (or resumes) training to the configured number of steps.
 pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
+    train_run_until(opts, &AtomicBool::new(false))
+}
+
+/// Like [`train_run`], but ends early once `stop` is set: the current step finishes (with its
+/// validation when one is due), a checkpoint of it is written and the summary says
+/// `interrupted`, so `--resume` continues exactly as if never stopped.
+pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary> {
     let root = &opts.run_dir;
     // Everything that can fail on user input (config, data, model) is checked before the run
     // directory is created, so a failed start leaves nothing behind.
@@ -105,6 +117,8 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
     let mut totals = LoopTotals::default();
     let mut validation = None;
     let mut checkpoint_dir = None;
+    let mut interrupted = false;
+    let mut timer = CheckpointTimer::new(cfg.checkpoint_every_minutes, Instant::now());
     while trainer.step() < cfg.steps {
         let wait0 = loader.wait_seconds();
         let batch = loader.next_batch()?;
@@ -138,9 +152,9 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         pb.set_message(format!("loss {:.4}", outcome.loss.total));
         pb.set_position(step);
         let at_end = step >= cfg.steps;
-        if at_end || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) {
-            checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
-        }
+        // Validation comes before the step's checkpoint: a run killed between the two resumes
+        // from the previous checkpoint and redoes (and re-logs) this validation, so every
+        // validation row is written exactly once.
         if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
             let probe = Probe {
                 trainer: &trainer,
@@ -149,6 +163,19 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
                 step,
             };
             validation = Some(probe.validate(&mut run, &batch.target)?.row(step));
+        }
+        let stopping = !at_end && stop.load(Ordering::SeqCst);
+        if at_end
+            || stopping
+            || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0)
+            || timer.due(Instant::now())
+        {
+            checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
+            timer.saved(Instant::now());
+        }
+        if stopping {
+            interrupted = true;
+            break;
         }
     }
     pb.finish_and_clear();
@@ -169,7 +196,35 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         mean_step_s: totals.mean_step_s(),
         data_wait_s: loader.wait_seconds(),
         validation,
+        interrupted,
     })
+}
+
+/// When a checkpoint is due by wall time: `every` after the last one (or the run's start).
+#[derive(Debug, Clone, Copy)]
+struct CheckpointTimer {
+    /// `None` when wall-time checkpoints are off.
+    every: Option<Duration>,
+    last: Instant,
+}
+
+impl CheckpointTimer {
+    /// A timer of `minutes` (0 = off) started at `now`.
+    fn new(minutes: f64, now: Instant) -> Self {
+        let every = (minutes > 0.0).then(|| Duration::from_secs_f64(minutes * 60.0));
+        CheckpointTimer { every, last: now }
+    }
+
+    /// True when at least `every` has passed since the last checkpoint.
+    fn due(&self, now: Instant) -> bool {
+        self.every
+            .is_some_and(|e| now.saturating_duration_since(self.last) >= e)
+    }
+
+    /// Records a checkpoint written at `now`.
+    fn saved(&mut self, now: Instant) {
+        self.last = now;
+    }
 }
 
 /// The trainer a run starts with and where its data stream resumes.
@@ -471,6 +526,48 @@ pub(crate) mod tests {
         let (b, v) = (back.validation.unwrap(), s.validation.unwrap());
         assert_eq!((b.step, b.windows, b.method), (v.step, v.windows, v.method));
         assert!((b.ate_mean.unwrap() - v.ate_mean.unwrap()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wall_time_checkpoints_fall_due_after_their_interval() {
+        let t0 = Instant::now();
+        let at = |s: u64| t0 + Duration::from_secs(s);
+        let mut timer = CheckpointTimer::new(10.0, t0);
+        assert!(!timer.due(t0) && !timer.due(at(599)));
+        assert!(timer.due(at(600)) && timer.due(at(5000)));
+        // A checkpoint (by steps or by time) restarts the interval.
+        timer.saved(at(400));
+        assert!(!timer.due(at(999)) && timer.due(at(1000)));
+        // A clock read before the last checkpoint is not "due" (no underflow).
+        assert!(!timer.due(t0));
+        let off = CheckpointTimer::new(0.0, t0);
+        assert!(!off.due(at(1_000_000)));
+        let fractional = CheckpointTimer::new(0.5, t0);
+        assert!(!fractional.due(at(29)) && fractional.due(at(30)));
+    }
+
+    #[test]
+    fn checkpoint_minutes_are_named_in_the_config_and_checked() {
+        let c = tiny_config(1);
+        assert_eq!(c.checkpoint_every_minutes, 10.0);
+        let json: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        assert_eq!(json["checkpoint_every_minutes"], 10.0);
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            let mut b = tiny_config(1);
+            b.checkpoint_every_minutes = bad;
+            let err = b.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("checkpoint_every_minutes must be finite and ≥ 0"),
+                "{err}"
+            );
+        }
+        // A config.json written before the field existed loads with the default.
+        let mut old = json.clone();
+        old.as_object_mut()
+            .unwrap()
+            .remove("checkpoint_every_minutes");
+        let back: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(back.checkpoint_every_minutes, 10.0);
     }
 
     #[test]

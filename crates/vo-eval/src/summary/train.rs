@@ -133,11 +133,12 @@ pub fn train_summary(dir: &Path, paper: &Value) -> Result<TrainSummary, ReportEr
 }
 
 /// Keys of a run's config.json that say how it is run, not what is trained.
-const BOOKKEEPING: [&str; 11] = [
+const BOOKKEEPING: [&str; 12] = [
     "preset",
     "steps",
     "seed",
     "checkpoint_every",
+    "checkpoint_every_minutes",
     "validate_every",
     "validation",
     "nan_patience",
