@@ -128,6 +128,17 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
         let step_time = t0.elapsed().as_secs_f64();
         let outcome = match outcome {
             Ok(o) => o,
+            Err(TrainError::Diverged { count, step }) => {
+                pb.abandon();
+                // Skipped steps change no parameter: the trainer still holds the last finite
+                // update's, so the checkpoint keeps them (and the run stays resumable).
+                let checkpoint = trainer.save_checkpoint(root, loader.next_index())?;
+                return Err(TrainError::DivergedSaved {
+                    count,
+                    step,
+                    checkpoint,
+                });
+            }
             Err(e) => {
                 pb.abandon();
                 return Err(e);
@@ -179,10 +190,12 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
         }
     }
     pb.finish_and_clear();
-    // A resume with nothing left to do still reports the existing checkpoint.
+    // A resume with nothing left to do still reports the existing checkpoint; a new run of 0
+    // steps writes its initial state, so it can be resumed rather than be a dead end.
     let checkpoint = match checkpoint_dir {
         Some(d) => d,
-        None => load_checkpoint::<TrainState>(root)?.dir,
+        None if resume_step.is_some() => load_checkpoint::<TrainState>(root)?.dir,
+        None => trainer.save_checkpoint(root, loader.next_index())?,
     };
     Ok(RunSummary {
         run_dir: root.clone(),
@@ -526,6 +539,88 @@ pub(crate) mod tests {
         let (b, v) = (back.validation.unwrap(), s.validation.unwrap());
         assert_eq!((b.step, b.windows, b.method), (v.step, v.windows, v.method));
         assert!((b.ate_mean.unwrap() - v.ate_mean.unwrap()).abs() < 1e-12);
+    }
+
+    /// Every trainable value of a trainer, in a fixed order.
+    fn all_weights(t: &Trainer) -> Vec<f32> {
+        let data = t.varmap().data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names
+            .iter()
+            .flat_map(|n| data[*n].flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn a_zero_step_run_checkpoints_and_resumes_like_a_straight_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+        run(&straight, RunStart::New(Box::new(tiny_config(2)))).unwrap();
+        let z = run(&split, RunStart::New(Box::new(tiny_config(0)))).unwrap();
+        assert_eq!((z.end_step, z.interrupted), (0, false));
+        assert!(z.checkpoint.ends_with("checkpoint"));
+        let r = run(&split, RunStart::Resume { steps: Some(2) }).unwrap();
+        assert_eq!((r.start_step, r.end_step), (0, 2));
+        let ra = read_metrics(&straight.join(METRICS_FILE)).unwrap();
+        let rb = read_metrics(&split.join(METRICS_FILE)).unwrap();
+        assert_eq!(ra.len(), 2);
+        for (x, y) in ra.iter().zip(&rb) {
+            assert_eq!((x.step, x.loss), (y.step, y.loss));
+        }
+    }
+
+    #[test]
+    fn a_run_without_a_checkpoint_restarts_in_the_same_folder() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("r");
+        run(&dir, RunStart::New(Box::new(tiny_config(2)))).unwrap();
+        // As if it had failed before its first checkpoint: logs, no checkpoint.
+        std::fs::remove_dir_all(dir.join(crate::checkpoint::CHECKPOINT_DIR)).unwrap();
+        let err = run(&dir, RunStart::Resume { steps: None })
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no usable checkpoint"), "{err}");
+        let s = run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap();
+        assert_eq!(s.end_step, 1);
+        let rows = read_metrics(&dir.join(METRICS_FILE)).unwrap();
+        assert_eq!(rows.iter().map(|r| r.step).collect::<Vec<_>>(), [1]);
+    }
+
+    #[test]
+    fn divergence_saves_the_last_finite_parameters() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(6);
+        cfg.nan_patience = 2;
+        // Beyond f32: every loss is infinite, so no update is ever applied.
+        cfg.loss.photometric = 1e300;
+        let init = all_weights(&Trainer::new(cfg.clone(), Device::Cpu).unwrap());
+        let err = run(tmp.path(), RunStart::New(Box::new(cfg))).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                TrainError::DivergedSaved {
+                    count: 2,
+                    step: 2,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let msg = err.to_string();
+        let ck = tmp.path().join(crate::checkpoint::CHECKPOINT_DIR);
+        assert!(
+            msg.contains("training diverged: 2 consecutive steps (up to step 2)")
+                && msg.contains(&format!("saved in {}", ck.display())),
+            "{msg}"
+        );
+        let loaded = load_checkpoint::<TrainState>(tmp.path()).unwrap();
+        assert_eq!(loaded.state.step, 2);
+        let restored = Trainer::from_checkpoint(&loaded, Device::Cpu).unwrap();
+        assert!(
+            all_weights(&restored) == init,
+            "saved weights are not the last finite ones"
+        );
     }
 
     #[test]

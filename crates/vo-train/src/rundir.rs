@@ -44,6 +44,15 @@ pub enum RunDirError {
         /// What is wrong.
         msg: String,
     },
+    /// A new run was asked for in a folder whose run already has a checkpoint.
+    #[error(
+        "{root} already holds a run with a checkpoint: continue it with `vo train --resume {root}`, \
+         or choose another --out"
+    )]
+    HoldsRun {
+        /// The run directory.
+        root: PathBuf,
+    },
     /// Writing a checkpoint-style file failed.
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::CheckpointError),
@@ -165,18 +174,20 @@ pub struct RunDir {
 }
 
 impl RunDir {
-    /// Creates `root` (and parents) for a new run; refuses a folder that already holds a run.
+    /// Creates `root` (and parents) for a new run; refuses a folder whose run has a checkpoint.
+    /// A run that stopped before its first checkpoint is started afresh (its logs replaced), so
+    /// it is never a dead end.
     pub fn create(root: &Path, config_json: &str) -> Result<Self> {
         fs::create_dir_all(root).map_err(io_err(root))?;
         let metrics_path = root.join(METRICS_FILE);
-        if metrics_path.exists() || crate::checkpoint::has_checkpoint(root) {
-            return Err(RunDirError::Io {
-                path: root.to_path_buf(),
-                source: std::io::Error::new(
-                    std::io::ErrorKind::AlreadyExists,
-                    "already holds a run (use --resume to continue it, or choose another --out)",
-                ),
+        if crate::checkpoint::has_checkpoint(root) {
+            return Err(RunDirError::HoldsRun {
+                root: root.to_path_buf(),
             });
+        }
+        let val_path = root.join(VALIDATION_FILE);
+        if val_path.exists() {
+            fs::remove_file(&val_path).map_err(io_err(&val_path))?;
         }
         write_atomic(&root.join(CONFIG_FILE), config_json.as_bytes())?;
         let mut metrics = File::create(&metrics_path).map_err(io_err(&metrics_path))?;
@@ -313,8 +324,30 @@ mod tests {
     fn create_refuses_an_existing_run() {
         let dir = tempfile::tempdir().unwrap();
         RunDir::create(dir.path(), "{}").unwrap();
+        fs::create_dir(dir.path().join(crate::checkpoint::CHECKPOINT_DIR)).unwrap();
         let err = RunDir::create(dir.path(), "{}").unwrap_err().to_string();
         assert!(err.contains("already holds a run"), "{err}");
+        assert!(
+            err.contains(&format!("vo train --resume {}", dir.path().display())),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn create_restarts_a_run_that_never_checkpointed() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::create(dir.path(), "{}").unwrap();
+        run.log_metrics(&row(1, 1.0)).unwrap();
+        run.log_validation("1,09,10,5,chained,0.1,0.01").unwrap();
+        drop(run);
+        let mut run = RunDir::create(dir.path(), "{\"steps\": 2}").unwrap();
+        run.log_metrics(&row(1, 7.0)).unwrap();
+        let rows = read_metrics(&dir.path().join(METRICS_FILE)).unwrap();
+        assert_eq!(rows.len(), 1);
+        assert_eq!(rows[0].loss.total, 7.0);
+        assert!(!dir.path().join(VALIDATION_FILE).exists());
+        let cfg = fs::read_to_string(dir.path().join(CONFIG_FILE)).unwrap();
+        assert_eq!(cfg, "{\"steps\": 2}");
     }
 
     #[test]

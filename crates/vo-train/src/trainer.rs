@@ -62,6 +62,19 @@ pub enum TrainError {
         /// The step at which training stopped.
         step: u64,
     },
+    /// Training diverged and the run saved its last finite parameters.
+    #[error(
+        "training diverged: {count} consecutive steps (up to step {step}) had a non-finite loss or \
+         gradient; the last finite parameters are saved in {checkpoint} (try a lower --lr)"
+    )]
+    DivergedSaved {
+        /// Consecutive skipped steps.
+        count: usize,
+        /// The step at which training stopped.
+        step: u64,
+        /// The checkpoint holding the parameters of the last finite update.
+        checkpoint: PathBuf,
+    },
     /// Run-directory I/O failed.
     #[error(transparent)]
     RunDir(#[from] crate::rundir::RunDirError),
