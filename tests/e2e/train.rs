@@ -315,3 +315,49 @@ fn lr_schedule_and_warp_padding_reach_the_run_and_bad_values_are_refused() {
         stderr(&o)
     );
 }
+
+#[test]
+fn a_zero_step_run_resumes_and_a_checkpointed_out_is_refused_with_the_command() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tiny_world(tmp.path());
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let new_run = |steps: &str| {
+        run_vo(&[
+            "train",
+            "--data",
+            &world,
+            "--preset",
+            "tiny",
+            "--steps",
+            steps,
+            "--out",
+            run_s,
+            "--validate-every",
+            "0",
+            "--quiet",
+        ])
+    };
+    let o = new_run("0");
+    assert!(o.status.success(), "--steps 0: {}", stderr(&o));
+    assert!(run.join("checkpoint/state.json").is_file());
+    let o = run_vo(&["train", "--resume", run_s, "--steps", "2", "--quiet"]);
+    assert!(o.status.success(), "resume of a 0-step run: {}", stderr(&o));
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 3, "{metrics}");
+    let o = new_run("2");
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains(&format!(
+            "already holds a run with a checkpoint: continue it with `vo train --resume {run_s}`"
+        )),
+        "{}",
+        stderr(&o)
+    );
+    // Without its checkpoint (a run that failed before its first one) the folder is reused.
+    std::fs::remove_dir_all(run.join("checkpoint")).unwrap();
+    let o = new_run("1");
+    assert!(o.status.success(), "restart: {}", stderr(&o));
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 2, "{metrics}");
+}
