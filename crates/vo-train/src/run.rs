@@ -111,6 +111,9 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
     let cfg = trainer.config().clone();
     let (data_root, mut loader) = open_data(&cfg, root, next_batch, &opts.device)?;
     let mut run = open_run_dir(root, &cfg, resume_step)?;
+    for w in run.warnings() {
+        eprintln!("{w}");
+    }
 
     let start_step = trainer.step();
     let pb = progress_bar(opts.progress, start_step, cfg.steps);
@@ -621,6 +624,30 @@ pub(crate) mod tests {
             all_weights(&restored) == init,
             "saved weights are not the last finite ones"
         );
+    }
+
+    #[test]
+    fn a_resumed_run_has_every_validation_row_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(2);
+        cfg.validate_every = 1;
+        cfg.checkpoint_every = 2;
+        cfg.validation.max_windows = 2;
+        run(tmp.path(), RunStart::New(Box::new(cfg))).unwrap();
+        // A run killed after step 3's validation but before its checkpoint left its row.
+        let vpath = tmp.path().join(crate::rundir::VALIDATION_FILE);
+        let mut text = std::fs::read_to_string(&vpath).unwrap();
+        let row3 = text.lines().last().unwrap().replacen("2,", "3,", 1);
+        text.push_str(&format!("{row3}\n"));
+        std::fs::write(&vpath, text).unwrap();
+        run(tmp.path(), RunStart::Resume { steps: Some(4) }).unwrap();
+        let steps: Vec<u64> = std::fs::read_to_string(&vpath)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| ValidationRow::parse_csv_line(l).unwrap().step)
+            .collect();
+        assert_eq!(steps, [1, 2, 3, 4]);
     }
 
     #[test]

@@ -53,6 +53,17 @@ pub enum RunDirError {
         /// The run directory.
         root: PathBuf,
     },
+    /// `--resume` found a checkpoint but no `metrics.csv`.
+    #[error(
+        "{path} is missing: the run's log of steps 1 to {step} is gone (restore it, or start a \
+         new run); refusing to restart the log at step {}", step + 1
+    )]
+    MissingLog {
+        /// The missing log.
+        path: PathBuf,
+        /// The checkpoint's step.
+        step: u64,
+    },
     /// Writing a checkpoint-style file failed.
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::CheckpointError),
@@ -140,9 +151,29 @@ impl MetricsRow {
 /// Reads every row of a `metrics.csv`.
 pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
     let f = File::open(path).map_err(io_err(path))?;
+    let lines = BufReader::new(f)
+        .lines()
+        .collect::<std::io::Result<Vec<String>>>()
+        .map_err(io_err(path))?;
+    parse_metrics(path, lines.iter().map(String::as_str))
+}
+
+/// `text` without a last line that has no newline: a row torn by a stopped run (it belongs to
+/// a step past the checkpoint, so it is dropped anyway); also says whether there was one.
+fn without_torn_row(text: &str) -> (&str, bool) {
+    if text.is_empty() || text.ends_with('\n') {
+        return (text, false);
+    }
+    match text.rfind('\n') {
+        Some(i) => (&text[..=i], true),
+        None => ("", true),
+    }
+}
+
+/// Parses the lines of a `metrics.csv` (`path` names it in errors).
+fn parse_metrics<'a>(path: &Path, lines: impl Iterator<Item = &'a str>) -> Result<Vec<MetricsRow>> {
     let mut rows = Vec::new();
-    for (i, line) in BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(io_err(path))?;
+    for (i, line) in lines.enumerate() {
         if i == 0 {
             if line.trim() != METRICS_HEADER {
                 return Err(RunDirError::Malformed {
@@ -156,7 +187,7 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
         if line.trim().is_empty() {
             continue;
         }
-        let row = MetricsRow::from_csv(&line).map_err(|msg| RunDirError::Malformed {
+        let row = MetricsRow::from_csv(line).map_err(|msg| RunDirError::Malformed {
             path: path.to_path_buf(),
             line: i + 1,
             msg,
@@ -171,6 +202,16 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
 pub struct RunDir {
     root: PathBuf,
     metrics: File,
+    warnings: Vec<String>,
+}
+
+/// The warning for a torn last row of `path` dropped on resuming at `step`.
+fn torn_warning(path: &Path, step: u64) -> String {
+    format!(
+        "warning: {}: dropped a partial last row (written as the run stopped; the run resumes \
+         after step {step})",
+        path.display()
+    )
 }
 
 impl RunDir {
@@ -196,17 +237,28 @@ impl RunDir {
         Ok(RunDir {
             root: root.to_path_buf(),
             metrics,
+            warnings: Vec::new(),
         })
     }
 
-    /// Reopens an existing run to continue after `step`: rows with a larger step are dropped.
+    /// Reopens an existing run to continue after `step`: rows with a larger step are dropped,
+    /// and so is a torn last row (with a warning, see [`RunDir::warnings`]). A missing
+    /// `metrics.csv` is an error: a log restarted at `step` would silently lose its rows.
     pub fn reopen(root: &Path, step: u64) -> Result<Self> {
         let metrics_path = root.join(METRICS_FILE);
-        let rows = if metrics_path.exists() {
-            read_metrics(&metrics_path)?
-        } else {
-            Vec::new()
-        };
+        if !metrics_path.exists() {
+            return Err(RunDirError::MissingLog {
+                path: metrics_path,
+                step,
+            });
+        }
+        let mut warnings = Vec::new();
+        let text = fs::read_to_string(&metrics_path).map_err(io_err(&metrics_path))?;
+        let (whole, torn) = without_torn_row(&text);
+        if torn {
+            warnings.push(torn_warning(&metrics_path, step));
+        }
+        let rows = parse_metrics(&metrics_path, whole.lines())?;
         let mut text = String::from(METRICS_HEADER);
         text.push('\n');
         for r in rows.iter().filter(|r| r.step <= step) {
@@ -217,8 +269,12 @@ impl RunDir {
         let val_path = root.join(VALIDATION_FILE);
         if val_path.exists() {
             let content = fs::read_to_string(&val_path).map_err(io_err(&val_path))?;
+            let (whole, torn) = without_torn_row(&content);
+            if torn {
+                warnings.push(torn_warning(&val_path, step));
+            }
             let mut kept = String::new();
-            for (i, line) in content.lines().enumerate() {
+            for (i, line) in whole.lines().enumerate() {
                 let keep = i == 0
                     || line
                         .split(',')
@@ -239,7 +295,13 @@ impl RunDir {
         Ok(RunDir {
             root: root.to_path_buf(),
             metrics,
+            warnings,
         })
+    }
+
+    /// What reopening the run repaired (torn rows dropped), one line each, for the user.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     /// The run directory.
@@ -318,6 +380,63 @@ mod tests {
         assert_eq!(rows[3].loss.total, 40.0);
         let val = fs::read_to_string(dir.path().join(VALIDATION_FILE)).unwrap();
         assert_eq!(val.lines().count(), 2, "{val}");
+    }
+
+    #[test]
+    fn reopen_drops_torn_rows_with_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::create(dir.path(), "{}").unwrap();
+        for s in 1..=3 {
+            run.log_metrics(&row(s, s as f64)).unwrap();
+        }
+        run.log_validation("2,09,10,5,chained,0.1,0.01").unwrap();
+        drop(run);
+        let mpath = dir.path().join(METRICS_FILE);
+        let mut f = OpenOptions::new().append(true).open(&mpath).unwrap();
+        write!(f, "4,0.12,0.0").unwrap();
+        let vpath = dir.path().join(VALIDATION_FILE);
+        let mut f = OpenOptions::new().append(true).open(&vpath).unwrap();
+        write!(f, "4,09,1").unwrap();
+        let mut run = RunDir::reopen(dir.path(), 3).unwrap();
+        let w = run.warnings().join("\n");
+        assert_eq!(run.warnings().len(), 2, "{w}");
+        assert!(
+            w.contains("metrics.csv: dropped a partial last row")
+                && w.contains("validation.csv: dropped a partial last row")
+                && w.contains("resumes after step 3"),
+            "{w}"
+        );
+        run.log_metrics(&row(4, 40.0)).unwrap();
+        let rows = read_metrics(&mpath).unwrap();
+        assert_eq!(
+            rows.iter().map(|r| r.step).collect::<Vec<_>>(),
+            [1, 2, 3, 4]
+        );
+        let val = fs::read_to_string(&vpath).unwrap();
+        assert_eq!(
+            val,
+            format!("{VALIDATION_HEADER}\n2,09,10,5,chained,0.1,0.01\n")
+        );
+        // A malformed row that is not torn (it ends in a newline) stays an error.
+        fs::write(&mpath, format!("{METRICS_HEADER}\n1,2,3\n")).unwrap();
+        let err = RunDir::reopen(dir.path(), 3).unwrap_err().to_string();
+        assert!(err.contains("line 2: expected 10 fields"), "{err}");
+    }
+
+    #[test]
+    fn reopen_refuses_a_missing_metrics_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = RunDir::reopen(dir.path(), 7).unwrap_err();
+        assert!(
+            matches!(err, RunDirError::MissingLog { step: 7, .. }),
+            "{err}"
+        );
+        let msg = err.to_string();
+        assert!(
+            msg.contains("metrics.csv is missing: the run's log of steps 1 to 7 is gone")
+                && msg.contains("refusing to restart the log at step 8"),
+            "{msg}"
+        );
     }
 
     #[test]
