@@ -210,3 +210,39 @@ fn a_second_signal_exits_at_once() {
     assert_eq!(o.status.code(), Some(143), "{err}");
     assert!(!err.contains("resume with"), "{err}");
 }
+
+#[test]
+fn a_second_train_on_a_running_directory_is_refused_naming_the_holder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tiny_world(tmp.path());
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let mut args = train_args(&world, run_s);
+    args[6] = "1000";
+    let child = spawn_train(&args);
+    wait_for("the first metrics row", || metric_rows(&run) >= 1);
+    let o = run_vo(&["train", "--resume", run_s, "--quiet"]);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    send(&child, "INT");
+    let first = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!(
+            "{run_s} is in use by another process (PID {})",
+            first_pid(&first, &run)
+        )),
+        "{err}"
+    );
+    assert_eq!(first.status.code(), Some(130));
+    // The holder's lock ends with it.
+    let o = run_vo(&["train", "--resume", run_s, "--steps", "2", "--quiet"]);
+    assert!(o.status.success(), "{o:?}");
+}
+
+/// The PID the first run wrote into its lock file (it is still there after it exits).
+fn first_pid(_first: &std::process::Output, run: &Path) -> String {
+    std::fs::read_to_string(run.join(".lock"))
+        .unwrap()
+        .trim()
+        .to_string()
+}

@@ -132,7 +132,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp"));
+    // Per process: two writers never share (and truncate) one temporary file.
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
     write_synced(&tmp, bytes)?;
     fs::rename(&tmp, path).map_err(io_err(path))?;
     if !dir.as_os_str().is_empty() {
@@ -395,5 +396,10 @@ mod tests {
         write_atomic(&p, b"two").unwrap();
         assert_eq!(fs::read_to_string(&p).unwrap(), "two");
         assert!(!dir.path().join(".config.json.tmp").exists());
+        let names: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["config.json"], "no temporary file is left");
     }
 }

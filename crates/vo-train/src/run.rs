@@ -13,7 +13,7 @@ use vo_data::loader::{Loader, SnippetDataset};
 use crate::checkpoint::{load_checkpoint, write_atomic};
 use crate::config::TrainConfig;
 use crate::losses::LossValues;
-use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
+use crate::rundir::{MetricsRow, RunDir, RunLock, CONFIG_FILE};
 use crate::trainer::{Result, StepOutcome, TrainError, TrainState, Trainer};
 use crate::validation::{
     check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
@@ -101,6 +101,12 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
 /// `interrupted`, so `--resume` continues exactly as if never stopped.
 pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary> {
     let root = &opts.run_dir;
+    // A resume reads the checkpoint the holder may be writing: it locks first. A new run locks
+    // only once its inputs are checked (below), so a failed start creates no folder.
+    let resume_lock = match opts.start {
+        RunStart::Resume { .. } if root.is_dir() => Some(RunLock::acquire(root)?),
+        _ => None,
+    };
     // Everything that can fail on user input (config, data, model) is checked before the run
     // directory is created, so a failed start leaves nothing behind.
     let Start {
@@ -110,6 +116,11 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
     } = start_trainer(&opts)?;
     let cfg = trainer.config().clone();
     let (data_root, mut loader) = open_data(&cfg, root, next_batch, &opts.device)?;
+    // Taken before anything in the folder is written, and held until the run returns.
+    let _lock = match resume_lock {
+        Some(l) => l,
+        None => RunLock::acquire(root)?,
+    };
     let mut run = open_run_dir(root, &cfg, resume_step)?;
     for w in run.warnings() {
         eprintln!("{w}");

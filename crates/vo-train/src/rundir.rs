@@ -4,7 +4,7 @@
 //! rows past the checkpoint's step are dropped (they belong to steps that will be redone).
 
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
 use crate::checkpoint::write_atomic;
@@ -22,6 +22,10 @@ pub const METRICS_HEADER: &str =
     "step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped";
 /// Header of `validation.csv`.
 pub const VALIDATION_HEADER: &str = "step,sequence,windows,frames,method,ate_mean,ate_std";
+
+/// The lock file that makes one process the run directory's only writer; it holds the PID of
+/// the process that holds the lock.
+pub const LOCK_FILE: &str = ".lock";
 
 /// Errors of run-directory files.
 #[derive(Debug, thiserror::Error)]
@@ -52,6 +56,17 @@ pub enum RunDirError {
     HoldsRun {
         /// The run directory.
         root: PathBuf,
+    },
+    /// Another process holds the run directory's lock.
+    #[error(
+        "{root} is in use by another process ({holder}): one `vo train` at a time may write a run \
+         directory; wait for it to finish, or stop it first"
+    )]
+    Locked {
+        /// The run directory.
+        root: PathBuf,
+        /// "PID n" of the holder, as its lock file says.
+        holder: String,
     },
     /// `--resume` found a checkpoint but no `metrics.csv`.
     #[error(
@@ -195,6 +210,43 @@ fn parse_metrics<'a>(path: &Path, lines: impl Iterator<Item = &'a str>) -> Resul
         rows.push(row);
     }
     Ok(rows)
+}
+
+/// An exclusive lock on a run directory, held until dropped (or the process ends: the OS
+/// releases it then, also after `kill -9`, so a stale lock file never blocks a later run).
+#[derive(Debug)]
+pub struct RunLock {
+    _file: File,
+}
+
+impl RunLock {
+    /// Creates `root` if needed and takes its lock, or says which process holds it.
+    pub fn acquire(root: &Path) -> Result<Self> {
+        fs::create_dir_all(root).map_err(io_err(root))?;
+        let path = root.join(LOCK_FILE);
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        if !fs4::fs_std::FileExt::try_lock_exclusive(&file).map_err(io_err(&path))? {
+            let mut text = String::new();
+            let holder = match file.read_to_string(&mut text).ok().map(|_| text.trim()) {
+                Some(pid) if !pid.is_empty() => format!("PID {pid}"),
+                _ => "PID unknown".to_string(),
+            };
+            return Err(RunDirError::Locked {
+                root: root.to_path_buf(),
+                holder,
+            });
+        }
+        file.set_len(0).map_err(io_err(&path))?;
+        writeln!(file, "{}", std::process::id()).map_err(io_err(&path))?;
+        file.flush().map_err(io_err(&path))?;
+        Ok(RunLock { _file: file })
+    }
 }
 
 /// An open run directory.
@@ -437,6 +489,25 @@ mod tests {
                 && msg.contains("refusing to restart the log at step 8"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn a_locked_run_directory_names_its_holder() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        let held = RunLock::acquire(&root).unwrap();
+        let err = RunLock::acquire(&root).unwrap_err();
+        assert!(matches!(err, RunDirError::Locked { .. }), "{err}");
+        let msg = err.to_string();
+        assert!(
+            msg.contains(&format!(
+                "is in use by another process (PID {})",
+                std::process::id()
+            )) && msg.contains("one `vo train` at a time"),
+            "{msg}"
+        );
+        drop(held);
+        let _again = RunLock::acquire(&root).unwrap();
     }
 
     #[test]
