@@ -361,3 +361,57 @@ fn a_zero_step_run_resumes_and_a_checkpointed_out_is_refused_with_the_command() 
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 2, "{metrics}");
 }
+
+#[test]
+fn a_run_that_fails_before_its_first_checkpoint_restarts_with_the_same_out() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tiny_world(tmp.path());
+    let run = tmp.path().join("run");
+    let frames: Vec<_> = (0..9)
+        .map(|s| Path::new(&world).join(format!("odometry/sequences/{s:02}/image_2/000004.png")))
+        .collect();
+    let good: Vec<Vec<u8>> = frames.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    // A truncated frame: its header (and size) still reads, its pixels do not decode.
+    for (f, bytes) in frames.iter().zip(&good) {
+        std::fs::write(f, &bytes[..60]).unwrap();
+    }
+    let train = || {
+        run_vo(&[
+            "train",
+            "--data",
+            &world,
+            "--preset",
+            "tiny",
+            "--steps",
+            "2",
+            "--checkpoint-every",
+            "100",
+            "--validate-every",
+            "0",
+            "--out",
+            run.to_str().unwrap(),
+            "--quiet",
+        ])
+    };
+    let o = train();
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("cannot decode image") && stderr(&o).contains("000004.png"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!run.join("checkpoint").exists());
+    let o = run_vo(&["train", "--resume", run.to_str().unwrap()]);
+    assert!(
+        stderr(&o).contains("the run stopped before its first one; start it afresh"),
+        "{}",
+        stderr(&o)
+    );
+    for (f, bytes) in frames.iter().zip(&good) {
+        std::fs::write(f, bytes).unwrap();
+    }
+    let o = train();
+    assert!(o.status.success(), "restart: {}", stderr(&o));
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 3, "{metrics}");
+}

@@ -10,7 +10,7 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use vo_data::loader::{Loader, SnippetDataset};
 
-use crate::checkpoint::{load_checkpoint, write_atomic};
+use crate::checkpoint::{has_checkpoint, load_checkpoint, write_atomic};
 use crate::config::TrainConfig;
 use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, RunLock, CONFIG_FILE};
@@ -279,7 +279,16 @@ fn start_trainer(opts: &RunOptions) -> Result<Start> {
             }
         }
         RunStart::Resume { steps } => {
-            let mut ck = load_checkpoint::<TrainState>(root)?;
+            let mut ck = match load_checkpoint::<TrainState>(root) {
+                Ok(ck) => ck,
+                // A run that began (its config and log exist) but never checkpointed.
+                Err(_) if !has_checkpoint(root) && root.join(CONFIG_FILE).is_file() => {
+                    return Err(TrainError::NeverCheckpointed {
+                        run_dir: root.clone(),
+                    })
+                }
+                Err(e) => return Err(e.into()),
+            };
             if let Some(s) = steps {
                 if *s < ck.state.step {
                     return Err(TrainError::Resume {
@@ -591,10 +600,15 @@ pub(crate) mod tests {
         run(&dir, RunStart::New(Box::new(tiny_config(2)))).unwrap();
         // As if it had failed before its first checkpoint: logs, no checkpoint.
         std::fs::remove_dir_all(dir.join(crate::checkpoint::CHECKPOINT_DIR)).unwrap();
-        let err = run(&dir, RunStart::Resume { steps: None })
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("no usable checkpoint"), "{err}");
+        let err = run(&dir, RunStart::Resume { steps: None }).unwrap_err();
+        assert!(matches!(err, TrainError::NeverCheckpointed { .. }), "{err}");
+        let err = err.to_string();
+        assert!(
+            err.contains("no usable checkpoint")
+                && err.contains("stopped before its first one")
+                && err.contains(&format!("same flags and --out {}", dir.display())),
+            "{err}"
+        );
         let s = run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap();
         assert_eq!(s.end_step, 1);
         let rows = read_metrics(&dir.join(METRICS_FILE)).unwrap();

@@ -75,6 +75,15 @@ pub enum TrainError {
         /// The checkpoint holding the parameters of the last finite update.
         checkpoint: PathBuf,
     },
+    /// `--resume` of a run that stopped before its first checkpoint.
+    #[error(
+        "no usable checkpoint in {run_dir}: the run stopped before its first one; start it afresh \
+         with `vo train` and the same flags and --out {run_dir}"
+    )]
+    NeverCheckpointed {
+        /// The run directory.
+        run_dir: PathBuf,
+    },
     /// Run-directory I/O failed.
     #[error(transparent)]
     RunDir(#[from] crate::rundir::RunDirError),
