@@ -2,17 +2,18 @@
 //! periodic checkpoints and validation, and resume.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use vo_data::loader::{Loader, SnippetDataset};
 
-use crate::checkpoint::{load_checkpoint, write_atomic};
+use crate::checkpoint::{has_checkpoint, load_checkpoint, write_atomic};
 use crate::config::TrainConfig;
 use crate::losses::LossValues;
-use crate::rundir::{MetricsRow, RunDir, CONFIG_FILE};
+use crate::rundir::{MetricsRow, RunDir, RunLock, CONFIG_FILE};
 use crate::trainer::{Result, StepOutcome, TrainError, TrainState, Trainer};
 use crate::validation::{
     check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
@@ -70,6 +71,10 @@ pub struct RunSummary {
     pub data_wait_s: f64,
     /// The last validation's `validation.csv` row, if any ran.
     pub validation: Option<ValidationRow>,
+    /// True when a stop request ended the run before its configured step count (the checkpoint
+    /// then holds `end_step`, and `--resume` continues it).
+    #[serde(default)]
+    pub interrupted: bool,
 }
 
 fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
@@ -88,7 +93,20 @@ fn progress_bar(show: bool, start: u64, total: u64) -> ProgressBar {
 
 /// Runs (or resumes) training to the configured number of steps.
 pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
+    train_run_until(opts, &AtomicBool::new(false))
+}
+
+/// Like [`train_run`], but ends early once `stop` is set: the current step finishes (with its
+/// validation when one is due), a checkpoint of it is written and the summary says
+/// `interrupted`, so `--resume` continues exactly as if never stopped.
+pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary> {
     let root = &opts.run_dir;
+    // A resume reads the checkpoint the holder may be writing: it locks first. A new run locks
+    // only once its inputs are checked (below), so a failed start creates no folder.
+    let resume_lock = match opts.start {
+        RunStart::Resume { .. } if root.is_dir() => Some(RunLock::acquire(root)?),
+        _ => None,
+    };
     // Everything that can fail on user input (config, data, model) is checked before the run
     // directory is created, so a failed start leaves nothing behind.
     let Start {
@@ -98,13 +116,23 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
     } = start_trainer(&opts)?;
     let cfg = trainer.config().clone();
     let (data_root, mut loader) = open_data(&cfg, root, next_batch, &opts.device)?;
+    // Taken before anything in the folder is written, and held until the run returns.
+    let _lock = match resume_lock {
+        Some(l) => l,
+        None => RunLock::acquire(root)?,
+    };
     let mut run = open_run_dir(root, &cfg, resume_step)?;
+    for w in run.warnings() {
+        eprintln!("{w}");
+    }
 
     let start_step = trainer.step();
     let pb = progress_bar(opts.progress, start_step, cfg.steps);
     let mut totals = LoopTotals::default();
     let mut validation = None;
     let mut checkpoint_dir = None;
+    let mut interrupted = false;
+    let mut timer = CheckpointTimer::new(cfg.checkpoint_every_minutes, Instant::now());
     while trainer.step() < cfg.steps {
         let wait0 = loader.wait_seconds();
         let batch = loader.next_batch()?;
@@ -114,6 +142,17 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         let step_time = t0.elapsed().as_secs_f64();
         let outcome = match outcome {
             Ok(o) => o,
+            Err(TrainError::Diverged { count, step }) => {
+                pb.abandon();
+                // Skipped steps change no parameter: the trainer still holds the last finite
+                // update's, so the checkpoint keeps them (and the run stays resumable).
+                let checkpoint = trainer.save_checkpoint(root, loader.next_index())?;
+                return Err(TrainError::DivergedSaved {
+                    count,
+                    step,
+                    checkpoint,
+                });
+            }
             Err(e) => {
                 pb.abandon();
                 return Err(e);
@@ -138,9 +177,9 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         pb.set_message(format!("loss {:.4}", outcome.loss.total));
         pb.set_position(step);
         let at_end = step >= cfg.steps;
-        if at_end || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) {
-            checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
-        }
+        // Validation comes before the step's checkpoint: a run killed between the two resumes
+        // from the previous checkpoint and redoes (and re-logs) this validation, so every
+        // validation row is written exactly once.
         if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
             let probe = Probe {
                 trainer: &trainer,
@@ -150,12 +189,27 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
             };
             validation = Some(probe.validate(&mut run, &batch.target)?.row(step));
         }
+        let stopping = !at_end && stop.load(Ordering::SeqCst);
+        if at_end
+            || stopping
+            || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0)
+            || timer.due(Instant::now())
+        {
+            checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
+            timer.saved(Instant::now());
+        }
+        if stopping {
+            interrupted = true;
+            break;
+        }
     }
     pb.finish_and_clear();
-    // A resume with nothing left to do still reports the existing checkpoint.
+    // A resume with nothing left to do still reports the existing checkpoint; a new run of 0
+    // steps writes its initial state, so it can be resumed rather than be a dead end.
     let checkpoint = match checkpoint_dir {
         Some(d) => d,
-        None => load_checkpoint::<TrainState>(root)?.dir,
+        None if resume_step.is_some() => load_checkpoint::<TrainState>(root)?.dir,
+        None => trainer.save_checkpoint(root, loader.next_index())?,
     };
     Ok(RunSummary {
         run_dir: root.clone(),
@@ -169,7 +223,35 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
         mean_step_s: totals.mean_step_s(),
         data_wait_s: loader.wait_seconds(),
         validation,
+        interrupted,
     })
+}
+
+/// When a checkpoint is due by wall time: `every` after the last one (or the run's start).
+#[derive(Debug, Clone, Copy)]
+struct CheckpointTimer {
+    /// `None` when wall-time checkpoints are off.
+    every: Option<Duration>,
+    last: Instant,
+}
+
+impl CheckpointTimer {
+    /// A timer of `minutes` (0 = off) started at `now`.
+    fn new(minutes: f64, now: Instant) -> Self {
+        let every = (minutes > 0.0).then(|| Duration::from_secs_f64(minutes * 60.0));
+        CheckpointTimer { every, last: now }
+    }
+
+    /// True when at least `every` has passed since the last checkpoint.
+    fn due(&self, now: Instant) -> bool {
+        self.every
+            .is_some_and(|e| now.saturating_duration_since(self.last) >= e)
+    }
+
+    /// Records a checkpoint written at `now`.
+    fn saved(&mut self, now: Instant) {
+        self.last = now;
+    }
 }
 
 /// The trainer a run starts with and where its data stream resumes.
@@ -197,7 +279,16 @@ fn start_trainer(opts: &RunOptions) -> Result<Start> {
             }
         }
         RunStart::Resume { steps } => {
-            let mut ck = load_checkpoint::<TrainState>(root)?;
+            let mut ck = match load_checkpoint::<TrainState>(root) {
+                Ok(ck) => ck,
+                // A run that began (its config and log exist) but never checkpointed.
+                Err(_) if !has_checkpoint(root) && root.join(CONFIG_FILE).is_file() => {
+                    return Err(TrainError::NeverCheckpointed {
+                        run_dir: root.clone(),
+                    })
+                }
+                Err(e) => return Err(e.into()),
+            };
             if let Some(s) = steps {
                 if *s < ck.state.step {
                     return Err(TrainError::Resume {
@@ -471,6 +562,159 @@ pub(crate) mod tests {
         let (b, v) = (back.validation.unwrap(), s.validation.unwrap());
         assert_eq!((b.step, b.windows, b.method), (v.step, v.windows, v.method));
         assert!((b.ate_mean.unwrap() - v.ate_mean.unwrap()).abs() < 1e-12);
+    }
+
+    /// Every trainable value of a trainer, in a fixed order.
+    fn all_weights(t: &Trainer) -> Vec<f32> {
+        let data = t.varmap().data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names
+            .iter()
+            .flat_map(|n| data[*n].flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn a_zero_step_run_checkpoints_and_resumes_like_a_straight_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
+        run(&straight, RunStart::New(Box::new(tiny_config(2)))).unwrap();
+        let z = run(&split, RunStart::New(Box::new(tiny_config(0)))).unwrap();
+        assert_eq!((z.end_step, z.interrupted), (0, false));
+        assert!(z.checkpoint.ends_with("checkpoint"));
+        let r = run(&split, RunStart::Resume { steps: Some(2) }).unwrap();
+        assert_eq!((r.start_step, r.end_step), (0, 2));
+        let ra = read_metrics(&straight.join(METRICS_FILE)).unwrap();
+        let rb = read_metrics(&split.join(METRICS_FILE)).unwrap();
+        assert_eq!(ra.len(), 2);
+        for (x, y) in ra.iter().zip(&rb) {
+            assert_eq!((x.step, x.loss), (y.step, y.loss));
+        }
+    }
+
+    #[test]
+    fn a_run_without_a_checkpoint_restarts_in_the_same_folder() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("r");
+        run(&dir, RunStart::New(Box::new(tiny_config(2)))).unwrap();
+        // As if it had failed before its first checkpoint: logs, no checkpoint.
+        std::fs::remove_dir_all(dir.join(crate::checkpoint::CHECKPOINT_DIR)).unwrap();
+        let err = run(&dir, RunStart::Resume { steps: None }).unwrap_err();
+        assert!(matches!(err, TrainError::NeverCheckpointed { .. }), "{err}");
+        let err = err.to_string();
+        assert!(
+            err.contains("no usable checkpoint")
+                && err.contains("stopped before its first one")
+                && err.contains(&format!("same flags and --out {}", dir.display())),
+            "{err}"
+        );
+        let s = run(&dir, RunStart::New(Box::new(tiny_config(1)))).unwrap();
+        assert_eq!(s.end_step, 1);
+        let rows = read_metrics(&dir.join(METRICS_FILE)).unwrap();
+        assert_eq!(rows.iter().map(|r| r.step).collect::<Vec<_>>(), [1]);
+    }
+
+    #[test]
+    fn divergence_saves_the_last_finite_parameters() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(6);
+        cfg.nan_patience = 2;
+        // Beyond f32: every loss is infinite, so no update is ever applied.
+        cfg.loss.photometric = 1e300;
+        let init = all_weights(&Trainer::new(cfg.clone(), Device::Cpu).unwrap());
+        let err = run(tmp.path(), RunStart::New(Box::new(cfg))).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                TrainError::DivergedSaved {
+                    count: 2,
+                    step: 2,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let msg = err.to_string();
+        let ck = tmp.path().join(crate::checkpoint::CHECKPOINT_DIR);
+        assert!(
+            msg.contains("training diverged: 2 consecutive steps (up to step 2)")
+                && msg.contains(&format!("saved in {}", ck.display())),
+            "{msg}"
+        );
+        let loaded = load_checkpoint::<TrainState>(tmp.path()).unwrap();
+        assert_eq!(loaded.state.step, 2);
+        let restored = Trainer::from_checkpoint(&loaded, Device::Cpu).unwrap();
+        assert!(
+            all_weights(&restored) == init,
+            "saved weights are not the last finite ones"
+        );
+    }
+
+    #[test]
+    fn a_resumed_run_has_every_validation_row_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(2);
+        cfg.validate_every = 1;
+        cfg.checkpoint_every = 2;
+        cfg.validation.max_windows = 2;
+        run(tmp.path(), RunStart::New(Box::new(cfg))).unwrap();
+        // A run killed after step 3's validation but before its checkpoint left its row.
+        let vpath = tmp.path().join(crate::rundir::VALIDATION_FILE);
+        let mut text = std::fs::read_to_string(&vpath).unwrap();
+        let row3 = text.lines().last().unwrap().replacen("2,", "3,", 1);
+        text.push_str(&format!("{row3}\n"));
+        std::fs::write(&vpath, text).unwrap();
+        run(tmp.path(), RunStart::Resume { steps: Some(4) }).unwrap();
+        let steps: Vec<u64> = std::fs::read_to_string(&vpath)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| ValidationRow::parse_csv_line(l).unwrap().step)
+            .collect();
+        assert_eq!(steps, [1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn wall_time_checkpoints_fall_due_after_their_interval() {
+        let t0 = Instant::now();
+        let at = |s: u64| t0 + Duration::from_secs(s);
+        let mut timer = CheckpointTimer::new(10.0, t0);
+        assert!(!timer.due(t0) && !timer.due(at(599)));
+        assert!(timer.due(at(600)) && timer.due(at(5000)));
+        // A checkpoint (by steps or by time) restarts the interval.
+        timer.saved(at(400));
+        assert!(!timer.due(at(999)) && timer.due(at(1000)));
+        // A clock read before the last checkpoint is not "due" (no underflow).
+        assert!(!timer.due(t0));
+        let off = CheckpointTimer::new(0.0, t0);
+        assert!(!off.due(at(1_000_000)));
+        let fractional = CheckpointTimer::new(0.5, t0);
+        assert!(!fractional.due(at(29)) && fractional.due(at(30)));
+    }
+
+    #[test]
+    fn checkpoint_minutes_are_named_in_the_config_and_checked() {
+        let c = tiny_config(1);
+        assert_eq!(c.checkpoint_every_minutes, 10.0);
+        let json: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        assert_eq!(json["checkpoint_every_minutes"], 10.0);
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            let mut b = tiny_config(1);
+            b.checkpoint_every_minutes = bad;
+            let err = b.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("checkpoint_every_minutes must be finite and ≥ 0"),
+                "{err}"
+            );
+        }
+        // A config.json written before the field existed loads with the default.
+        let mut old = json.clone();
+        old.as_object_mut()
+            .unwrap()
+            .remove("checkpoint_every_minutes");
+        let back: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(back.checkpoint_every_minutes, 10.0);
     }
 
     #[test]

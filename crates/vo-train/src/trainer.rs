@@ -62,6 +62,28 @@ pub enum TrainError {
         /// The step at which training stopped.
         step: u64,
     },
+    /// Training diverged and the run saved its last finite parameters.
+    #[error(
+        "training diverged: {count} consecutive steps (up to step {step}) had a non-finite loss or \
+         gradient; the last finite parameters are saved in {checkpoint} (try a lower --lr)"
+    )]
+    DivergedSaved {
+        /// Consecutive skipped steps.
+        count: usize,
+        /// The step at which training stopped.
+        step: u64,
+        /// The checkpoint holding the parameters of the last finite update.
+        checkpoint: PathBuf,
+    },
+    /// `--resume` of a run that stopped before its first checkpoint.
+    #[error(
+        "no usable checkpoint in {run_dir}: the run stopped before its first one; start it afresh \
+         with `vo train` and the same flags and --out {run_dir}"
+    )]
+    NeverCheckpointed {
+        /// The run directory.
+        run_dir: PathBuf,
+    },
     /// Run-directory I/O failed.
     #[error(transparent)]
     RunDir(#[from] crate::rundir::RunDirError),
