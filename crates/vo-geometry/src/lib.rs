@@ -6,6 +6,7 @@
 //!   rows, trajectory chaining, the chordal mean — §1, §7, §8.
 //! - `pose_vec`: the network's `(tx, ty, tz, rx, ry, rz)` vector, `R = Rx·Ry·Rz` — §1.
 //! - `quat`: rotation ↔ quaternion `(qx, qy, qz, qw)` for TUM files — §8.
+//! - `io`: `write_atomic`, the temp-file + fsync + rename writer every output goes through.
 //! - `intrinsics`: `Intrinsics` and its resize / crop / flip / pyramid updates — §3, §5, §6.
 //! - `validate`: the finiteness and orthonormality check every pose-file reader shares — §8.
 //! - `warp`: batched candle ops (f32 and f64): `pose_vec_to_mat`, `compose_mats`, projection,
@@ -13,6 +14,7 @@
 
 pub mod error;
 pub mod intrinsics;
+pub mod io;
 pub mod npy;
 pub mod pose_vec;
 pub mod quat;

@@ -2,7 +2,7 @@
 //!
 //! Used for SfMLearner-style depth predictions (N×h×w float32) and the test fixtures.
 
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::Path;
 
 /// Errors from reading or writing a `.npy` file.
@@ -291,12 +291,10 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), N
     for v in data {
         out.extend_from_slice(&v.to_le_bytes());
     }
-    let io = |source| NpyError::Io {
+    crate::io::write_atomic(path, &out).map_err(|e| NpyError::Io {
         path: path.display().to_string(),
-        source,
-    };
-    let mut f = std::fs::File::create(path).map_err(io)?;
-    f.write_all(&out).map_err(io)
+        source: e.source,
+    })
 }
 
 #[cfg(test)]
