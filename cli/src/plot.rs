@@ -144,23 +144,44 @@ pub fn plot_lines(
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let size = (900, 800);
-    match kind_of(path)? {
-        Kind::Png => draw(
-            BitMapBackend::new(path, size).into_drawing_area(),
-            series,
-            title,
-            labels,
-            equal_axes,
-        ),
-        Kind::Svg => draw(
-            SVGBackend::new(path, size).into_drawing_area(),
-            series,
-            title,
-            labels,
-            equal_axes,
-        ),
-    }
-    .with_context(|| format!("writing plot {}", path.display()))
+    // Drawn in memory, then written atomically: a failed write never leaves half a plot.
+    let bytes = match kind_of(path)? {
+        Kind::Png => {
+            let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
+            draw(
+                BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area(),
+                series,
+                title,
+                labels,
+                equal_axes,
+            )
+            .with_context(|| format!("drawing plot {}", path.display()))?;
+            encode_png(rgb, size).with_context(|| format!("encoding plot {}", path.display()))?
+        }
+        Kind::Svg => {
+            let mut svg = String::new();
+            draw(
+                SVGBackend::with_string(&mut svg, size).into_drawing_area(),
+                series,
+                title,
+                labels,
+                equal_axes,
+            )
+            .with_context(|| format!("drawing plot {}", path.display()))?;
+            svg.into_bytes()
+        }
+    };
+    vo_geometry::io::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+/// An RGB buffer as PNG bytes.
+fn encode_png(rgb: Vec<u8>, (w, h): (u32, u32)) -> Result<Vec<u8>> {
+    let img = image::RgbImage::from_raw(w, h, rgb)
+        .ok_or_else(|| anyhow::anyhow!("buffer does not hold {w}×{h} RGB pixels"))?;
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)?;
+    Ok(out.into_inner())
 }
 
 /// Top-down (x–z) view of trajectories given as camera positions (x, y, z).

@@ -261,8 +261,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let text = serde_json::to_string_pretty(&report)?;
     if let Some(out) = &args.json {
-        std::fs::write(out, format!("{text}\n"))
-            .with_context(|| format!("cannot write {}", out.display()))?;
+        vo_geometry::io::write_atomic(out, format!("{text}\n").as_bytes())?;
         eprintln!("wrote {}", out.display());
     }
     println!("{text}");

@@ -269,7 +269,7 @@ pub fn run(args: Args) -> Result<()> {
             opts.median_scaling,
         );
         let text = serde_json::to_string_pretty(&report)? + "\n";
-        std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+        vo_geometry::io::write_atomic(out, text.as_bytes())?;
         println!("wrote {}", out.display());
     }
     Ok(())

@@ -375,8 +375,8 @@ pub fn run(args: Args) -> Result<()> {
         trajectory: traj_path,
     };
     let sp = args.out.join("infer.json");
-    std::fs::write(&sp, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("writing {}", sp.display()))?;
+    let text = serde_json::to_string_pretty(&summary)? + "\n";
+    vo_geometry::io::write_atomic(&sp, text.as_bytes())?;
     println!("wrote {}", sp.display());
     Ok(())
 }

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use vo_eval::summary::{comparison_table, detailed_table, target_lines, RunReport};
 
 /// Arguments of `vo report`.
@@ -72,8 +72,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(out) = &args.json {
         let text = serde_json::to_string_pretty(&runs)?;
-        std::fs::write(out, text + "\n")
-            .with_context(|| format!("cannot write {}", out.display()))?;
+        vo_geometry::io::write_atomic(out, (text + "\n").as_bytes())?;
         println!("wrote {}", out.display());
     }
     Ok(())

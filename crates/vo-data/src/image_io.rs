@@ -108,7 +108,23 @@ pub fn save_rgb(path: &Path, img: &RgbImage) -> Result<()> {
     }
     let buf = image::RgbImage::from_raw(w as u32, h as u32, raw)
         .ok_or_else(|| image_err(path, "buffer size does not match the image size"))?;
-    buf.save(path).map_err(|e| image_err(path, e))
+    write_png(path, &buf)
+}
+
+/// Encodes an image as PNG in memory and writes it atomically (temp file, fsync, rename).
+fn write_png<P, C>(path: &Path, buf: &image::ImageBuffer<P, C>) -> Result<()>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+    C: std::ops::Deref<Target = [P::Subpixel]>,
+{
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    buf.write_to(&mut bytes, image::ImageFormat::Png)
+        .map_err(|e| image_err(path, e))?;
+    vo_geometry::io::write_atomic(path, bytes.get_ref()).map_err(|e| DataError::Write {
+        path: e.path,
+        source: e.source,
+    })
 }
 
 /// Per output index, the (source index, weight) pairs of a 1-D resampling from `n_in` to `n_out`.
@@ -270,10 +286,7 @@ pub fn write_depth_png(path: &Path, depth: &DepthMap) -> Result<()> {
         raw,
     )
     .ok_or_else(|| image_err(path, "buffer size does not match the depth map size"))?;
-    buf.save(path).map_err(|e| DataError::Write {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e.to_string()),
-    })
+    write_png(path, &buf)
 }
 
 #[cfg(test)]

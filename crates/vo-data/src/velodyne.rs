@@ -3,7 +3,6 @@
 //! Implements the ground truth of eq. (16) of docs/protocols.md.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
@@ -43,10 +42,15 @@ pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<()> {
         .iter()
         .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes()))
         .collect();
-    std::fs::write(path, bytes).map_err(|e| DataError::Write {
-        path: path.to_path_buf(),
-        source: e,
-    })
+    vo_geometry::io::write_atomic(path, &bytes).map_err(write_err)
+}
+
+/// The crate's error for a failed atomic write (the message names the path once).
+fn write_err(e: vo_geometry::io::AtomicWriteError) -> DataError {
+    DataError::Write {
+        path: e.path,
+        source: e.source,
+    }
 }
 
 /// Projects a scan into camera `cam`'s rectified image, exactly as the published Eigen protocol:
@@ -160,7 +164,6 @@ fn write_cache(path: &Path, maps: &[DepthMap]) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| werr(dir, e))?;
     }
-    let tmp = path.with_extension("bin.tmp");
     let mut out = Vec::new();
     out.extend_from_slice(CACHE_MAGIC);
     out.extend_from_slice(&(maps.len() as u64).to_le_bytes());
@@ -171,11 +174,8 @@ fn write_cache(path: &Path, maps: &[DepthMap]) -> Result<()> {
             out.extend_from_slice(&v.to_le_bytes());
         }
     }
-    let mut f = std::fs::File::create(&tmp).map_err(|e| werr(&tmp, e))?;
-    f.write_all(&out).map_err(|e| werr(&tmp, e))?;
-    drop(f);
-    // Rename so that a reader never sees a half-written cache.
-    std::fs::rename(&tmp, path).map_err(|e| werr(path, e))
+    // Atomic so that a reader never sees a half-written cache.
+    vo_geometry::io::write_atomic(path, &out).map_err(write_err)
 }
 
 /// GT depth for every frame of a test list under `raw_root`, cached in `cache_dir`

@@ -123,7 +123,9 @@ impl ModelPoseReport {
 
     /// Writes the JSON report to `path`.
     pub fn write_json(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.to_json() + "\n").map_err(|e| ck_err(path, e.to_string()))
+        let text = self.to_json() + "\n";
+        vo_geometry::io::write_atomic(path, text.as_bytes())
+            .map_err(|e| ck_err(&e.path, e.source.to_string()))
     }
 
     /// The file-mode table, then the per-step ablation and the baseline beside the model.

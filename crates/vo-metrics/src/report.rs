@@ -245,10 +245,8 @@ impl PoseReport {
 
     /// Writes the JSON report to a file.
     pub fn write_json(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.to_json() + "\n").map_err(|source| MetricsError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        let text = self.to_json() + "\n";
+        crate::traj::write_file(path, text.as_bytes())
     }
 
     /// One readable table: every protocol with its name, its alignment and the fitted scale.

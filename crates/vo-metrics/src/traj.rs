@@ -394,9 +394,15 @@ pub fn format_trajectory(traj: &Trajectory, format: TrajFormat) -> Result<String
 /// Writes a trajectory file in the given layout (see [`format_trajectory`]).
 pub fn write_trajectory(path: &Path, traj: &Trajectory, format: TrajFormat) -> Result<()> {
     let text = format_trajectory(traj, format)?;
-    std::fs::write(path, text).map_err(|source| MetricsError::Io {
-        path: path.display().to_string(),
-        source,
+    write_file(path, text.as_bytes())
+}
+
+/// Writes `bytes` to `path` atomically (temp file, fsync, rename); every file this crate writes
+/// goes through here.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    vo_geometry::io::write_atomic(path, bytes).map_err(|e| MetricsError::Io {
+        path: e.path.display().to_string(),
+        source: e.source,
     })
 }
 

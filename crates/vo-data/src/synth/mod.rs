@@ -374,7 +374,7 @@ fn mkdir(path: &Path) -> Result<(), SynthError> {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
-    std::fs::write(path, bytes).map_err(io_err(path))
+    vo_geometry::io::write_atomic(path, bytes).map_err(|e| io_err(path)(e.source))
 }
 
 /// Makes `dst` the same file as `src` (a hard link, else a copy of `bytes`).
