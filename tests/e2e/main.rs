@@ -8,5 +8,6 @@ mod demo;
 mod eval_model;
 mod eval_pose_files;
 mod fixture_run;
+mod outputs;
 mod synth;
 mod train;

@@ -202,6 +202,17 @@ pub fn run(args: Args) -> Result<()> {
     };
     let raw = raw_folder(&args, model.as_ref())?;
     let split_path = split_file(&args, &raw)?;
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--json", args.json.as_deref())],
+        &[
+            ("predicted depth (--pred-depth)", args.pred_depth.as_deref()),
+            ("split file", Some(&split_path)),
+            (
+                "checkpoint weights",
+                model.as_ref().map(|m| m.weights.as_path()),
+            ),
+        ],
+    )?;
     let frames = read_test_files(&split_path)?;
     if frames.is_empty() {
         bail!("{}: the split lists no images", split_path.display());

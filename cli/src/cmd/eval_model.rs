@@ -184,6 +184,13 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
     let root = odometry_root(args.data.as_deref(), &model)?;
     let seq_name = args.seq.as_deref().unwrap_or("09");
     let seq = open_sequence(&root, seq_name)?;
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--json", json)],
+        &[
+            ("checkpoint weights", Some(&model.weights)),
+            ("ground truth", Some(seq.poses_path())),
+        ],
+    )?;
     let gt = gt_poses(&seq).with_context(|| {
         format!(
             "sequence {seq_name} has no ground-truth poses ({} is missing): use \
@@ -202,9 +209,8 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
     .context("scoring the model's poses")?;
     print!("{}", report.table());
     if let Some(path) = json {
-        report
-            .write_json(path)
-            .with_context(|| format!("writing {}", path.display()))?;
+        // The error already names the path.
+        report.write_json(path)?;
         println!("wrote {}", path.display());
     }
     Ok(())

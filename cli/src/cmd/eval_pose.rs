@@ -125,6 +125,13 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     };
     // Metric errors already name the file (and line, column): no extra context, so the
     // message stays on one line.
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--json", args.json.as_deref())],
+        &[
+            ("ground truth (--gt)", Some(gt_path)),
+            ("estimate (--pred)", Some(pred_path)),
+        ],
+    )?;
     let gt = read_trajectory(gt_path, hint)?;
     let pred = read_trajectory(pred_path, hint)?;
     let assoc = associate(&gt, &pred, TUM_MAX_DT)?;

@@ -59,14 +59,22 @@ pub fn run(args: Args) -> Result<()> {
     let opts = eval_model::run_options(&args.model, &model)?;
     let root = eval_model::odometry_root(args.data.as_deref(), &model)?;
     let seq = eval_model::open_sequence(&root, &args.seq)?;
-    let poses = eval_model::predict(&model, &seq, &opts)?;
-    let traj = poses.trajectory(poses.steps)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from(match args.format {
             Format::Kitti => format!("{}.txt", args.seq),
             Format::Tum => format!("{}.tum.txt", args.seq),
         })
     });
+    // Checked before the (slow) prediction, so a refused run costs nothing.
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--out", Some(&out)), ("--plot", args.plot.as_deref())],
+        &[
+            ("checkpoint weights", Some(&model.weights)),
+            ("ground truth", Some(seq.poses_path())),
+        ],
+    )?;
+    let poses = eval_model::predict(&model, &seq, &opts)?;
+    let traj = poses.trajectory(poses.steps)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }

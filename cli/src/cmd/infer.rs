@@ -346,6 +346,21 @@ pub fn run(args: Args) -> Result<()> {
     );
     let depth_dir = args.out.join("depth");
     let disp_dir = args.out.join("disp");
+    let outputs = ["infer.json", "relative_poses.txt", "trajectory.txt"].map(|n| args.out.join(n));
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[
+            ("--out depth folder", Some(&depth_dir)),
+            ("--out disparity folder", Some(&disp_dir)),
+            ("--out summary", Some(&outputs[0])),
+            ("--out relative poses", Some(&outputs[1])),
+            ("--out trajectory", Some(&outputs[2])),
+        ],
+        &[
+            ("image folder (--images)", Some(&args.images)),
+            ("calibration (--calib)", args.calib.as_deref()),
+            ("checkpoint weights", Some(&model.weights)),
+        ],
+    )?;
     mkdir(&depth_dir)?;
     mkdir(&disp_dir)?;
     check_frame_sizes(&frames, (iw, ih))?;

@@ -59,6 +59,12 @@ pub fn collect(inputs: &[String]) -> Result<Vec<RunReport>> {
 
 /// Runs `vo report`.
 pub fn run(args: Args) -> Result<()> {
+    let read: Vec<PathBuf> = args.inputs.iter().map(|s| split_input(s).1).collect();
+    let inputs: Vec<(&str, Option<&Path>)> = read
+        .iter()
+        .map(|p| ("report being read", Some(p.as_path())))
+        .collect();
+    vo_geometry::io::refuse_overwriting_inputs(&[("--json", args.json.as_deref())], &inputs)?;
     let runs = collect(&args.inputs)?;
     if let Some(t) = &args.title {
         println!("{t}");

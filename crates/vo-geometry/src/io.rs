@@ -86,6 +86,49 @@ fn sync_dir(path: &Path) -> io::Result<()> {
     Ok(())
 }
 
+/// An output flag that names a file the same command reads (issue 21: no command overwrites
+/// one of its own inputs).
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{output_role} {} is the {input_role} this command reads; refusing to overwrite an input \
+     (write the output to another file)",
+    path.display()
+)]
+pub struct OverwritesInput {
+    /// The output's role, e.g. `--json`.
+    pub output_role: String,
+    /// The input's role, e.g. `ground truth (--gt)`.
+    pub input_role: String,
+    /// The output path as given.
+    pub path: PathBuf,
+}
+
+/// Refuses when any output names the same file as any input (canonicalised paths, so `./a`,
+/// `a` and symlinks to it compare equal). Missing paths cannot be inputs and pass.
+pub fn refuse_overwriting_inputs(
+    outputs: &[(&str, Option<&Path>)],
+    inputs: &[(&str, Option<&Path>)],
+) -> Result<(), OverwritesInput> {
+    let canon: Vec<(&str, PathBuf)> = inputs
+        .iter()
+        .filter_map(|(role, p)| Some((*role, fs::canonicalize((*p)?).ok()?)))
+        .collect();
+    for (out_role, out) in outputs {
+        let Some(out) = out else { continue };
+        let Ok(out_canon) = fs::canonicalize(out) else {
+            continue;
+        };
+        if let Some((in_role, _)) = canon.iter().find(|(_, c)| *c == out_canon) {
+            return Err(OverwritesInput {
+                output_role: out_role.to_string(),
+                input_role: in_role.to_string(),
+                path: out.to_path_buf(),
+            });
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,6 +183,28 @@ mod tests {
         let msg = write_atomic(&p, b"x").unwrap_err().to_string();
         assert!(msg.starts_with(&p.display().to_string()), "{msg}");
         assert_eq!(msg.matches("x.txt").count(), 1, "{msg}");
+    }
+
+    #[test]
+    fn outputs_naming_an_input_are_refused_with_both_roles() {
+        let dir = tempfile::tempdir().unwrap();
+        let gt = dir.path().join("gt.txt");
+        fs::write(&gt, "x").unwrap();
+        let spelled = dir.path().join(".").join("gt.txt");
+        let fresh = dir.path().join("out.json");
+        let err = refuse_overwriting_inputs(
+            &[("--plot", Some(&fresh)), ("--json", Some(&spelled))],
+            &[
+                ("estimate (--pred)", None),
+                ("ground truth (--gt)", Some(&gt)),
+            ],
+        )
+        .unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.starts_with("--json "), "{msg}");
+        assert!(msg.contains("ground truth (--gt)"), "{msg}");
+        assert_eq!(err.path, spelled);
+        refuse_overwriting_inputs(&[("--json", Some(&fresh))], &[("gt", Some(&gt))]).unwrap();
     }
 
     #[test]
