@@ -103,6 +103,75 @@ impl Sim3 {
     }
 }
 
+/// Means, source variance and cross-covariance `Σ (y − ȳ)(x − x̄)ᵀ / n` of paired point sets.
+struct Moments {
+    mean_x: Vector3<f64>,
+    mean_y: Vector3<f64>,
+    sigma_x: f64,
+    cov: Matrix3<f64>,
+}
+
+fn moments(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Moments {
+    let n = src.len() as f64;
+    let mean_x = src.iter().sum::<Vector3<f64>>() / n;
+    let mean_y = dst.iter().sum::<Vector3<f64>>() / n;
+    let sigma_x = src.iter().map(|x| (x - mean_x).norm_squared()).sum::<f64>() / n;
+    let mut cov = Matrix3::zeros();
+    for (x, y) in src.iter().zip(dst) {
+        cov += (y - mean_y) * (x - mean_x).transpose();
+    }
+    cov /= n;
+    Moments {
+        mean_x,
+        mean_y,
+        sigma_x,
+        cov,
+    }
+}
+
+/// Relative size below which a singular value of the cross-covariance counts as zero.
+const RANK_TOL: f64 = 1e-9;
+
+/// Why an SE(3) / Sim(3) fit of `pred` onto `gt` is not unique, or `None` when it is.
+///
+/// Umeyama determines the rotation only when the cross-covariance has rank ≥ 2; with two poses,
+/// or positions on one straight line, any rotation about that line fits equally well, so the
+/// fitted rotation (and every orientation error measured after it) is arbitrary.
+pub fn alignment_degeneracy(
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred: &[Se3],
+    alignment: Alignment,
+) -> Option<String> {
+    if !matches!(alignment, Alignment::Se3 | Alignment::Sim3)
+        || t_world_cam_gt.len() != t_world_cam_pred.len()
+        || t_world_cam_gt.is_empty()
+    {
+        return None;
+    }
+    let src: Vec<_> = t_world_cam_pred.iter().map(|p| p.translation).collect();
+    let dst: Vec<_> = t_world_cam_gt.iter().map(|g| g.translation).collect();
+    let mut d: Vec<f64> = moments(&src, &dst)
+        .cov
+        .singular_values()
+        .iter()
+        .copied()
+        .collect();
+    d.sort_by(|a, b| b.total_cmp(a));
+    let rank = d.iter().filter(|&&v| v > RANK_TOL * d[0]).count();
+    if rank >= 2 {
+        return None;
+    }
+    let shape = if src.len() <= 2 {
+        format!("{} poses", src.len())
+    } else {
+        "positions on a straight line".to_string()
+    };
+    Some(format!(
+        "{shape}: the cross-covariance has rank {rank} < 2, so the {alignment} rotation about \
+         the line is arbitrary and the orientation errors after it are not meaningful"
+    ))
+}
+
 /// Umeyama's least-squares similarity mapping `src` onto `dst` (scale fixed to 1 unless
 /// `with_scale`).
 pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> Result<Sim3> {
@@ -113,20 +182,17 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
             dst.len()
         )));
     }
-    let n = src.len() as f64;
-    let mean_x = src.iter().sum::<Vector3<f64>>() / n;
-    let mean_y = dst.iter().sum::<Vector3<f64>>() / n;
-    let sigma_x = src.iter().map(|x| (x - mean_x).norm_squared()).sum::<f64>() / n;
+    let Moments {
+        mean_x,
+        mean_y,
+        sigma_x,
+        cov,
+    } = moments(src, dst);
     if sigma_x <= f64::MIN_POSITIVE {
         return Err(MetricsError::input(
             "cannot align: the estimated positions are all identical",
         ));
     }
-    let mut cov = Matrix3::zeros();
-    for (x, y) in src.iter().zip(dst) {
-        cov += (y - mean_y) * (x - mean_x).transpose();
-    }
-    cov /= n;
     let svd = cov.svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
         return Err(MetricsError::input("SVD of the cross-covariance failed"));
@@ -225,6 +291,28 @@ mod tests {
                 )
             })
             .collect()
+    }
+
+    #[test]
+    fn straight_lines_and_two_poses_are_degenerate() {
+        let line: Vec<Se3> = (0..10)
+            .map(|k| Se3::new(Matrix3::identity(), Vector3::new(0.0, 0.0, k as f64)))
+            .collect();
+        let scaled: Vec<Se3> = line
+            .iter()
+            .map(|m| Se3::new(m.rotation, 0.5 * m.translation))
+            .collect();
+        let why = alignment_degeneracy(&line, &scaled, Alignment::Sim3).unwrap();
+        assert!(
+            why.contains("straight line") && why.contains("rank 1"),
+            "{why}"
+        );
+        let why = alignment_degeneracy(&line[..2], &scaled[..2], Alignment::Se3).unwrap();
+        assert!(why.starts_with("2 poses"), "{why}");
+        // Alignments that take the rotation from the first pose are not affected.
+        assert!(alignment_degeneracy(&line, &scaled, Alignment::Scale).is_none());
+        let t = sample_traj();
+        assert!(alignment_degeneracy(&t, &t, Alignment::Sim3).is_none());
     }
 
     #[test]

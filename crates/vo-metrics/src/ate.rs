@@ -5,7 +5,7 @@
 use nalgebra::{Matrix3, Vector3};
 use vo_geometry::Se3;
 
-use crate::align::{fit_alignment, Alignment, Sim3};
+use crate::align::{alignment_degeneracy, fit_alignment, Alignment, Sim3};
 use crate::error::{MetricsError, Result};
 use crate::stats::{mean_std, summarize, Summary};
 use crate::traj::Associated;
@@ -127,6 +127,8 @@ pub struct Ate {
     pub stats: Summary,
     /// RMSE of the rotation angle of `inv(G_k)·P_k` (degrees; evo's rotation APE).
     pub rot_rmse_deg: f64,
+    /// Why the fitted alignment is not unique (see [`alignment_degeneracy`]), if it is not.
+    pub degenerate: Option<String>,
 }
 
 /// Rotation angle of a rotation matrix in radians, accurate for small angles (atan2 form).
@@ -177,12 +179,15 @@ pub fn ate(assoc: &Associated, alignment: Alignment) -> Result<Ate> {
         .map(|(g, p)| (g.translation - p.translation).norm())
         .collect();
     let (stats, rot_rmse_deg) = ate_of_poses(&assoc.t_world_cam_gt, &aligned)?;
+    let degenerate =
+        alignment_degeneracy(&assoc.t_world_cam_gt, &assoc.t_world_cam_pred, alignment);
     Ok(Ate {
         alignment,
         sim3,
         errors,
         stats,
         rot_rmse_deg,
+        degenerate,
     })
 }
 

@@ -92,6 +92,17 @@ pub struct AteReport {
     pub rot_rmse_deg: f64,
     /// Number of poses.
     pub count: usize,
+    /// True when the fitted rotation is not unique (two poses, or a straight line); absent
+    /// otherwise, so the reports of well-posed fits are unchanged.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub degenerate: bool,
+    /// Why the alignment is degenerate (present only with `degenerate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub degenerate_reason: Option<String>,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// KITTI devkit drift section (`"kitti"`).
@@ -208,6 +219,8 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
             ],
             rot_rmse_deg: a.rot_rmse_deg,
             count: a.stats.count,
+            degenerate: a.degenerate.is_some(),
+            degenerate_reason: a.degenerate.clone(),
         },
         kitti: KittiReport {
             align: opts.alignment,
@@ -284,8 +297,18 @@ impl PoseReport {
                     format!("{} (scale {:.6})", a.align, a.scale),
                     format!(
                         "rmse {:.6} m, mean {:.6}, median {:.6}, std {:.6}, min {:.6}, max {:.6}; \
-                         rotation rmse {:.4} deg",
-                        a.rmse, a.mean, a.median, a.std, a.min, a.max, a.rot_rmse_deg
+                         rotation rmse {}",
+                        a.rmse,
+                        a.mean,
+                        a.median,
+                        a.std,
+                        a.min,
+                        a.max,
+                        if a.degenerate {
+                            "n/a (degenerate alignment)".to_string()
+                        } else {
+                            format!("{:.4} deg", a.rot_rmse_deg)
+                        }
                     ),
                 ],
                 [
@@ -333,6 +356,13 @@ impl PoseReport {
         for r in &rows {
             let _ = writeln!(out, "{:<w0$}  {:<w1$}  {}", r[0], r[1], r[2]);
         }
+        if let Some(why) = &self.ate.degenerate_reason {
+            let _ = writeln!(
+                out,
+                "warning: degenerate {} alignment: {why}",
+                self.ate.align
+            );
+        }
         if self.kitti.segments > 0 {
             let _ = writeln!(out, "KITTI drift per segment length:");
             let _ = writeln!(out, "  length  segments  t_err %  r_err deg/100m");
@@ -355,5 +385,57 @@ impl PoseReport {
             );
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Vector3};
+    use vo_geometry::Se3;
+
+    fn line(n: usize, scale: f64) -> Vec<Se3> {
+        (0..n)
+            .map(|k| {
+                Se3::new(
+                    Matrix3::identity(),
+                    Vector3::new(0.0, 0.0, scale * k as f64),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn degenerate_alignment_is_reported_in_json_and_text() {
+        for n in [2, 12] {
+            let assoc = Associated::from_poses(line(n, 1.0), line(n, 0.5)).unwrap();
+            let report = evaluate(&assoc, &EvalOptions::default()).unwrap();
+            let v: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
+            assert_eq!(v["ate"]["degenerate"], true, "{v}");
+            let why = v["ate"]["degenerate_reason"].as_str().unwrap();
+            assert!(why.contains("rank"), "{why}");
+            assert!(v["ate"]["rmse"].is_number());
+            let table = report.table();
+            assert!(
+                table.contains("warning: degenerate sim3 alignment"),
+                "{table}"
+            );
+            assert!(table.contains("rotation rmse n/a"), "{table}");
+        }
+    }
+
+    #[test]
+    fn well_posed_reports_have_no_degenerate_keys() {
+        let curve: Vec<Se3> = (0..12)
+            .map(|k| {
+                let k = k as f64;
+                Se3::new(Matrix3::identity(), Vector3::new(k.sin(), 0.1 * k, k))
+            })
+            .collect();
+        let assoc = Associated::from_poses(curve.clone(), curve).unwrap();
+        let json = evaluate(&assoc, &EvalOptions::default()).unwrap().to_json();
+        assert!(!json.contains("degenerate"), "{json}");
+        let back: PoseReport = serde_json::from_str(&json).unwrap();
+        assert!(!back.ate.degenerate);
     }
 }
