@@ -134,3 +134,65 @@ fn failed_report_write_names_the_path_once_and_leaves_no_temp_file() {
     assert!(left.is_empty(), "{left:?}");
     assert!(json.is_dir());
 }
+
+#[test]
+fn overflowing_trajectory_is_an_error_naming_the_inputs_not_a_null_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.txt");
+    let pred = dir.path().join("huge.txt");
+    write_curve(&gt, 30, 1.0);
+    write_curve(&pred, 30, 1e160);
+    let json = dir.path().join("report.json");
+    let out = run_vo(&[
+        "eval-pose",
+        "--gt",
+        gt.to_str().unwrap(),
+        "--pred",
+        pred.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success(), "exit 0 on 1e160 positions");
+    let msg = stderr(&out);
+    assert!(msg.contains("huge.txt") && msg.contains("gt.txt"), "{msg}");
+    assert!(msg.contains("rescale"), "{msg}");
+    assert!(!json.exists(), "a report was written");
+}
+
+#[test]
+fn straight_line_alignment_is_flagged_degenerate_in_json_and_text() {
+    let dir = tempfile::tempdir().unwrap();
+    let line = |path: &Path, s: f64| {
+        let text: String = (0..20)
+            .map(|i| format!("1 0 0 0 0 1 0 0 0 0 1 {}\n", s * i as f64))
+            .collect();
+        std::fs::write(path, text).unwrap();
+    };
+    let gt = dir.path().join("gt.txt");
+    let pred = dir.path().join("pred.txt");
+    line(&gt, 1.0);
+    line(&pred, 0.5);
+    let json = dir.path().join("report.json");
+    let out = run_vo(&[
+        "eval-pose",
+        "--gt",
+        gt.to_str().unwrap(),
+        "--pred",
+        pred.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("warning: degenerate sim3 alignment"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["ate"]["degenerate"], true);
+    assert!(v["ate"]["degenerate_reason"]
+        .as_str()
+        .unwrap()
+        .contains("straight line"));
+}

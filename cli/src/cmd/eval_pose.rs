@@ -141,7 +141,15 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
         rpe_delta: args.rpe_delta,
         rpe_unit: args.rpe_unit.into(),
     };
-    let mut report = evaluate(&assoc, &opts)?;
+    let mut report = evaluate(&assoc, &opts).map_err(|e| match e {
+        // Which input is out of range is not knowable from the numbers alone: name both.
+        vo_metrics::MetricsError::NonFinite(msg) => anyhow::anyhow!(
+            "{} against {}: {msg}",
+            pred_path.display(),
+            gt_path.display()
+        ),
+        e => e.into(),
+    })?;
     report.gt = Some(gt_path.display().to_string());
     report.pred = Some(pred_path.display().to_string());
     print!("{}", report.table());

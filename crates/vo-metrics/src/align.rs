@@ -188,6 +188,14 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
         sigma_x,
         cov,
     } = moments(src, dst);
+    if !sigma_x.is_finite() || cov.iter().any(|v| !v.is_finite()) {
+        // An SVD of infinities yields NaN; refuse before it.
+        return Err(MetricsError::NonFinite(
+            "cannot align: the positions' squares overflow double precision (magnitudes near \
+             1e154 or more) — rescale the trajectories"
+                .into(),
+        ));
+    }
     if sigma_x <= f64::MIN_POSITIVE {
         return Err(MetricsError::input(
             "cannot align: the estimated positions are all identical",
@@ -210,11 +218,27 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
     } else {
         1.0
     };
-    Ok(Sim3 {
+    checked_sim3(Sim3 {
         rotation: r,
         translation: mean_y - scale * (r * mean_x),
         scale,
     })
+}
+
+/// Refuses a fit holding NaN or an infinity, or a scale that underflowed to 0 (positions near
+/// 1e160 overflow their squares; positions near 1e-160 underflow them).
+fn checked_sim3(fit: Sim3) -> Result<Sim3> {
+    let finite = fit.rotation.iter().all(|v| v.is_finite())
+        && fit.translation.iter().all(|v| v.is_finite())
+        && fit.scale.is_finite();
+    if !finite || fit.scale == 0.0 {
+        return Err(MetricsError::NonFinite(format!(
+            "cannot align: the fitted similarity is not finite (scale {:e}); the positions are \
+             too large or too small for double precision — rescale the trajectories",
+            fit.scale
+        )));
+    }
+    Ok(fit)
 }
 
 /// Fits the chosen alignment of `pred` onto `gt` (paired poses, same length).
@@ -257,7 +281,7 @@ pub fn fit_alignment(
                 ));
             }
             let scale = gp / pp;
-            Ok(Sim3 {
+            checked_sim3(Sim3 {
                 rotation: r_origin,
                 translation: g0.translation - scale * (r_origin * p0.translation),
                 scale,
@@ -291,6 +315,39 @@ mod tests {
                 )
             })
             .collect()
+    }
+
+    #[test]
+    fn huge_and_tiny_positions_are_errors_not_nan_or_zero_scale() {
+        let t = sample_traj();
+        let times = |f: f64| -> Vec<Se3> {
+            t.iter()
+                .map(|m| Se3::new(m.rotation, f * m.translation))
+                .collect()
+        };
+        for (gt, pred) in [(t.clone(), times(1e160)), (times(1e160), t.clone())] {
+            for a in [Alignment::Sim3, Alignment::Se3, Alignment::Scale] {
+                // Either an error naming the cause, or a fit that is finite throughout (a scale
+                // of 1e160 onto a huge ground truth is a true result).
+                match fit_alignment(&gt, &pred, a) {
+                    Err(err) => {
+                        assert!(matches!(err, MetricsError::NonFinite(_)), "{a}: {err}");
+                        assert!(err.to_string().contains("rescale"), "{err}");
+                    }
+                    Ok(fit) => {
+                        assert!(fit.scale.is_finite() && fit.scale > 0.0, "{a}: {fit:?}");
+                        assert!(fit
+                            .rotation
+                            .iter()
+                            .chain(fit.translation.iter())
+                            .all(|v| v.is_finite()));
+                    }
+                }
+            }
+        }
+        // A scale that underflows to 0 is refused too.
+        let err = fit_alignment(&times(1e-200), &t, Alignment::Sim3).unwrap_err();
+        assert!(matches!(err, MetricsError::NonFinite(_)), "{err}");
     }
 
     #[test]

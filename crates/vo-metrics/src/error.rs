@@ -37,6 +37,10 @@ pub enum MetricsError {
     /// The inputs cannot be evaluated together (mismatched lengths, too few poses, degenerate data).
     #[error("{0}")]
     Input(String),
+    /// A result came out NaN, infinite, or as a scale that underflowed to 0: the inputs'
+    /// magnitudes are beyond what double precision evaluates (callers add the file names).
+    #[error("{0}")]
+    NonFinite(String),
 }
 
 impl MetricsError {

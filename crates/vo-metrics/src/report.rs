@@ -101,6 +101,46 @@ pub struct AteReport {
     pub degenerate_reason: Option<String>,
 }
 
+/// Refuses a report holding NaN or an infinity where a number belongs (absent values, such as
+/// a drift with no segment, stay `None`): a report that exits 0 never prints `null` for a number.
+fn check_finite(report: &PoseReport) -> Result<()> {
+    let a = &report.ate;
+    let s = &report.snippet_ate;
+    let k = &report.kitti;
+    let r = &report.rpe;
+    let mut named: Vec<(&str, f64)> = vec![
+        ("ate.rmse", a.rmse),
+        ("ate.mean", a.mean),
+        ("ate.median", a.median),
+        ("ate.std", a.std),
+        ("ate.min", a.min),
+        ("ate.max", a.max),
+        ("ate.scale", a.scale),
+        ("ate.rot_rmse_deg", a.rot_rmse_deg),
+    ];
+    named.extend(a.rotation.iter().flatten().map(|&v| ("ate.rotation", v)));
+    named.extend(a.translation.iter().map(|&v| ("ate.translation", v)));
+    for (name, v) in [
+        ("snippet_ate.mean", s.mean),
+        ("snippet_ate.std", s.std),
+        ("kitti.t_err_pct", k.t_err_pct),
+        ("kitti.r_err_deg_per_100m", k.r_err_deg_per_100m),
+        ("rpe.trans_rmse", r.trans_rmse),
+        ("rpe.rot_rmse_deg", r.rot_rmse_deg),
+        ("rpe.trans_mean", r.trans_mean),
+        ("rpe.rot_mean_deg", r.rot_mean_deg),
+    ] {
+        named.extend(v.map(|v| (name, v)));
+    }
+    match named.into_iter().find(|(_, v)| !v.is_finite()) {
+        Some((name, v)) => Err(MetricsError::NonFinite(format!(
+            "{name} came out {v}: the trajectories' numbers are too large or too small for \
+             double precision — rescale them"
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn is_false(b: &bool) -> bool {
     !*b
 }
@@ -190,7 +230,7 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
         opts.rpe_unit,
     )?;
     let m = a.sim3.rotation;
-    Ok(PoseReport {
+    let report = PoseReport {
         gt: None,
         pred: None,
         pairs: assoc.len(),
@@ -239,7 +279,9 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
             rot_mean_deg: r.rot_deg.map(|s| s.mean),
             pairs: r.pairs.len(),
         },
-    })
+    };
+    check_finite(&report)?;
+    Ok(report)
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -422,6 +464,50 @@ mod tests {
             );
             assert!(table.contains("rotation rmse n/a"), "{table}");
         }
+    }
+
+    #[test]
+    fn overflowing_positions_are_an_error_not_a_null_in_the_report() {
+        let curve = |f: f64| -> Vec<Se3> {
+            (0..12)
+                .map(|k| {
+                    let k = k as f64;
+                    Se3::new(
+                        Matrix3::identity(),
+                        Vector3::new(f * k.sin(), f * 0.1 * k, f * k),
+                    )
+                })
+                .collect()
+        };
+        let mut refused = 0;
+        for a in [
+            Alignment::None,
+            Alignment::Origin,
+            Alignment::Scale,
+            Alignment::Se3,
+            Alignment::Sim3,
+        ] {
+            for (gt, pred) in [(curve(1.0), curve(1e160)), (curve(1e160), curve(1.0))] {
+                let assoc = Associated::from_poses(gt, pred).unwrap();
+                let opts = EvalOptions {
+                    alignment: a,
+                    ..EvalOptions::default()
+                };
+                match evaluate(&assoc, &opts) {
+                    Err(MetricsError::NonFinite(msg)) => {
+                        assert!(msg.contains("rescale"), "{msg}");
+                        refused += 1;
+                    }
+                    Err(e) => panic!("{a}: not a NonFinite error: {e}"),
+                    // A finite result computed stably is the other acceptable outcome.
+                    Ok(r) => {
+                        check_finite(&r).unwrap();
+                        assert!(!r.to_json().contains("NaN"));
+                    }
+                }
+            }
+        }
+        assert!(refused >= 5, "only {refused} of 10 refused");
     }
 
     #[test]
