@@ -103,7 +103,8 @@ pub struct GtDepths {
     pub cache_file: PathBuf,
 }
 
-const CACHE_MAGIC: &[u8; 8] = b"VOGTD001";
+/// Version 2 stores a stamp of every input after the count (version 1 caches are recomputed).
+const CACHE_MAGIC: &[u8; 8] = b"VOGTD002";
 /// Bumped whenever the projection protocol changes, so stale caches are not reused.
 const PROTOCOL_TAG: &str = "eigen-velodyne-x-round-minus-1-min-v1";
 
@@ -125,16 +126,77 @@ pub fn gt_cache_path(cache_dir: &Path, frames: &[TestFrame]) -> PathBuf {
     cache_dir.join(format!("gt_depth_{h:016x}.bin"))
 }
 
-fn read_cache(path: &Path, n: usize) -> Option<Vec<DepthMap>> {
+/// Every file a list's GT depth is computed from: each date's two calibration files, then each
+/// frame's scan and image (whose size sets the map's size).
+fn cache_inputs(raw_root: &Path, frames: &[TestFrame]) -> Vec<PathBuf> {
+    let mut dates: Vec<&str> = frames.iter().map(|f| f.date.as_str()).collect();
+    dates.sort_unstable();
+    dates.dedup();
+    let mut files: Vec<PathBuf> = dates
+        .iter()
+        .flat_map(|d| {
+            let dir = raw_root.join(d);
+            [
+                dir.join("calib_cam_to_cam.txt"),
+                dir.join("calib_velo_to_cam.txt"),
+            ]
+        })
+        .collect();
+    for f in frames {
+        files.push(raw_root.join(f.velodyne_path()));
+        files.push(raw_root.join(f.image_path()));
+    }
+    files
+}
+
+/// Stamp used when a file is absent.
+const MISSING: u64 = 0;
+
+/// A file's size and modification time folded into one number (`MISSING` when absent): a
+/// rewritten scan or calibration changes it, so its cached GT depth is not reused.
+fn file_stamp(path: &Path) -> u64 {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return MISSING;
+    };
+    let mtime_ns = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos() as u64);
+    let h = fnv1a(&meta.len().to_le_bytes(), 0xcbf29ce484222325);
+    // Never collide with MISSING.
+    fnv1a(&mtime_ns.to_le_bytes(), h).max(1)
+}
+
+/// True when no input that exists now differs from when the cache was written. An input that
+/// has since been removed does not invalidate it: the cache is then all that is left of it.
+fn stamps_match(stored: &[u64], now: &[u64]) -> bool {
+    stored.len() == now.len()
+        && stored
+            .iter()
+            .zip(now)
+            .all(|(&s, &n)| n == MISSING || s == n)
+}
+
+fn read_cache(path: &Path, n: usize, stamps: &[u64]) -> Option<Vec<DepthMap>> {
     let bytes = std::fs::read(path).ok()?;
-    if bytes.len() < 16 || &bytes[..8] != CACHE_MAGIC {
+    if bytes.len() < 24 || &bytes[..8] != CACHE_MAGIC {
         return None;
     }
     let count = u64::from_le_bytes(bytes[8..16].try_into().ok()?) as usize;
     if count != n {
         return None;
     }
-    let mut pos = 16;
+    let n_stamps = u64::from_le_bytes(bytes[16..24].try_into().ok()?) as usize;
+    let stamp_bytes = bytes.get(24..24 + n_stamps.checked_mul(8)?)?;
+    let stored: Vec<u64> = stamp_bytes
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+        .collect();
+    if !stamps_match(&stored, stamps) {
+        return None;
+    }
+    let mut pos = 24 + 8 * n_stamps;
     let mut maps = Vec::with_capacity(n);
     for _ in 0..n {
         let hdr = bytes.get(pos..pos + 8)?;
@@ -156,7 +218,7 @@ fn read_cache(path: &Path, n: usize) -> Option<Vec<DepthMap>> {
     (pos == bytes.len()).then_some(maps)
 }
 
-fn write_cache(path: &Path, maps: &[DepthMap]) -> Result<()> {
+fn write_cache(path: &Path, maps: &[DepthMap], stamps: &[u64]) -> Result<()> {
     let werr = |p: &Path, e: std::io::Error| DataError::Write {
         path: p.to_path_buf(),
         source: e,
@@ -167,6 +229,10 @@ fn write_cache(path: &Path, maps: &[DepthMap]) -> Result<()> {
     let mut out = Vec::new();
     out.extend_from_slice(CACHE_MAGIC);
     out.extend_from_slice(&(maps.len() as u64).to_le_bytes());
+    out.extend_from_slice(&(stamps.len() as u64).to_le_bytes());
+    for s in stamps {
+        out.extend_from_slice(&s.to_le_bytes());
+    }
     for m in maps {
         out.extend_from_slice(&(m.height as u32).to_le_bytes());
         out.extend_from_slice(&(m.width as u32).to_le_bytes());
@@ -191,7 +257,11 @@ pub fn gt_depths(
         .map(Path::to_path_buf)
         .unwrap_or_else(|| raw_root.join(".vo-cache"));
     let cache_file = gt_cache_path(&cache_dir, frames);
-    if let Some(maps) = read_cache(&cache_file, frames.len()) {
+    let stamps: Vec<u64> = cache_inputs(raw_root, frames)
+        .iter()
+        .map(|p| file_stamp(p))
+        .collect();
+    if let Some(maps) = read_cache(&cache_file, frames.len(), &stamps) {
         return Ok(GtDepths {
             maps,
             from_cache: true,
@@ -221,7 +291,7 @@ pub fn gt_depths(
             depth_from_velodyne(&pts, calib, f.camera, h, w)
         })
         .collect::<Result<Vec<_>>>()?;
-    write_cache(&cache_file, &maps)?;
+    write_cache(&cache_file, &maps, &stamps)?;
     Ok(GtDepths {
         maps,
         from_cache: false,
@@ -379,5 +449,57 @@ T_{i:02}: 0 0 0\nS_rect_{i:02}: 12 8\nR_rect_{i:02}: 1 0 0 0 1 0 0 0 1\nP_rect_{
         // A corrupt cache is not trusted.
         std::fs::write(&first.cache_file, b"VOGTD001garbage").unwrap();
         assert!(gt_depths(root, &frames, None).is_err());
+    }
+
+    /// Sets a file's modification time, so the test does not depend on the clock's granularity.
+    fn touch(path: &Path, secs: u64) {
+        let f = std::fs::OpenOptions::new().append(true).open(path).unwrap();
+        f.set_modified(std::time::UNIX_EPOCH + std::time::Duration::from_secs(secs))
+            .unwrap();
+    }
+
+    #[test]
+    fn a_changed_scan_or_calibration_invalidates_the_cached_gt_depth() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let date = root.join("2011_09_26");
+        let drive = date.join("2011_09_26_drive_0001_sync");
+        std::fs::create_dir_all(drive.join("velodyne_points/data")).unwrap();
+        write_calib_files(&date);
+        let frame = TestFrame {
+            date: "2011_09_26".into(),
+            drive: "2011_09_26_drive_0001_sync".into(),
+            camera: 2,
+            frame: 0,
+        };
+        let frames = [frame];
+        let scan = root.join(frames[0].velodyne_path());
+        write_velodyne(&scan, &[[10.0, 0.0, 0.0, 1.0]]).unwrap();
+        touch(&scan, 1_000);
+        let first = gt_depths(root, &frames, None).unwrap();
+        assert!(!first.from_cache);
+        assert_eq!(first.maps[0].get(3, 4), 10.0);
+        assert!(gt_depths(root, &frames, None).unwrap().from_cache);
+
+        // Same path, new content (same size: the modification time tells them apart).
+        write_velodyne(&scan, &[[12.0, 0.0, 0.0, 1.0]]).unwrap();
+        touch(&scan, 2_000);
+        let second = gt_depths(root, &frames, None).unwrap();
+        assert!(
+            !second.from_cache,
+            "a rewritten scan reused the stale cache"
+        );
+        assert_eq!(second.maps[0].get(3, 4), 12.0);
+        assert_eq!(second.cache_file, first.cache_file);
+        assert!(gt_depths(root, &frames, None).unwrap().from_cache);
+
+        // A rewritten calibration invalidates it too.
+        let c2c = date.join("calib_cam_to_cam.txt");
+        let text = std::fs::read_to_string(&c2c).unwrap();
+        std::fs::write(&c2c, text + "\n").unwrap();
+        assert!(!gt_depths(root, &frames, None).unwrap().from_cache);
+        touch(&date.join("calib_velo_to_cam.txt"), 3_000);
+        assert!(!gt_depths(root, &frames, None).unwrap().from_cache);
+        assert!(gt_depths(root, &frames, None).unwrap().from_cache);
     }
 }
