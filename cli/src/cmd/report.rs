@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use vo_eval::summary::{comparison_table, detailed_table, target_lines, RunReport};
 
 /// Arguments of `vo report`.
@@ -59,6 +59,12 @@ pub fn collect(inputs: &[String]) -> Result<Vec<RunReport>> {
 
 /// Runs `vo report`.
 pub fn run(args: Args) -> Result<()> {
+    let read: Vec<PathBuf> = args.inputs.iter().map(|s| split_input(s).1).collect();
+    let inputs: Vec<(&str, Option<&Path>)> = read
+        .iter()
+        .map(|p| ("report being read", Some(p.as_path())))
+        .collect();
+    vo_geometry::io::refuse_overwriting_inputs(&[("--json", args.json.as_deref())], &inputs)?;
     let runs = collect(&args.inputs)?;
     if let Some(t) = &args.title {
         println!("{t}");
@@ -72,8 +78,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(out) = &args.json {
         let text = serde_json::to_string_pretty(&runs)?;
-        std::fs::write(out, text + "\n")
-            .with_context(|| format!("cannot write {}", out.display()))?;
+        vo_geometry::io::write_atomic(out, (text + "\n").as_bytes())?;
         println!("wrote {}", out.display());
     }
     Ok(())

@@ -103,6 +103,75 @@ impl Sim3 {
     }
 }
 
+/// Means, source variance and cross-covariance `Σ (y − ȳ)(x − x̄)ᵀ / n` of paired point sets.
+struct Moments {
+    mean_x: Vector3<f64>,
+    mean_y: Vector3<f64>,
+    sigma_x: f64,
+    cov: Matrix3<f64>,
+}
+
+fn moments(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Moments {
+    let n = src.len() as f64;
+    let mean_x = src.iter().sum::<Vector3<f64>>() / n;
+    let mean_y = dst.iter().sum::<Vector3<f64>>() / n;
+    let sigma_x = src.iter().map(|x| (x - mean_x).norm_squared()).sum::<f64>() / n;
+    let mut cov = Matrix3::zeros();
+    for (x, y) in src.iter().zip(dst) {
+        cov += (y - mean_y) * (x - mean_x).transpose();
+    }
+    cov /= n;
+    Moments {
+        mean_x,
+        mean_y,
+        sigma_x,
+        cov,
+    }
+}
+
+/// Relative size below which a singular value of the cross-covariance counts as zero.
+const RANK_TOL: f64 = 1e-9;
+
+/// Why an SE(3) / Sim(3) fit of `pred` onto `gt` is not unique, or `None` when it is.
+///
+/// Umeyama determines the rotation only when the cross-covariance has rank ≥ 2; with two poses,
+/// or positions on one straight line, any rotation about that line fits equally well, so the
+/// fitted rotation (and every orientation error measured after it) is arbitrary.
+pub fn alignment_degeneracy(
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred: &[Se3],
+    alignment: Alignment,
+) -> Option<String> {
+    if !matches!(alignment, Alignment::Se3 | Alignment::Sim3)
+        || t_world_cam_gt.len() != t_world_cam_pred.len()
+        || t_world_cam_gt.is_empty()
+    {
+        return None;
+    }
+    let src: Vec<_> = t_world_cam_pred.iter().map(|p| p.translation).collect();
+    let dst: Vec<_> = t_world_cam_gt.iter().map(|g| g.translation).collect();
+    let mut d: Vec<f64> = moments(&src, &dst)
+        .cov
+        .singular_values()
+        .iter()
+        .copied()
+        .collect();
+    d.sort_by(|a, b| b.total_cmp(a));
+    let rank = d.iter().filter(|&&v| v > RANK_TOL * d[0]).count();
+    if rank >= 2 {
+        return None;
+    }
+    let shape = if src.len() <= 2 {
+        format!("{} poses", src.len())
+    } else {
+        "positions on a straight line".to_string()
+    };
+    Some(format!(
+        "{shape}: the cross-covariance has rank {rank} < 2, so the {alignment} rotation about \
+         the line is arbitrary and the orientation errors after it are not meaningful"
+    ))
+}
+
 /// Umeyama's least-squares similarity mapping `src` onto `dst` (scale fixed to 1 unless
 /// `with_scale`).
 pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> Result<Sim3> {
@@ -113,20 +182,25 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
             dst.len()
         )));
     }
-    let n = src.len() as f64;
-    let mean_x = src.iter().sum::<Vector3<f64>>() / n;
-    let mean_y = dst.iter().sum::<Vector3<f64>>() / n;
-    let sigma_x = src.iter().map(|x| (x - mean_x).norm_squared()).sum::<f64>() / n;
+    let Moments {
+        mean_x,
+        mean_y,
+        sigma_x,
+        cov,
+    } = moments(src, dst);
+    if !sigma_x.is_finite() || cov.iter().any(|v| !v.is_finite()) {
+        // An SVD of infinities yields NaN; refuse before it.
+        return Err(MetricsError::NonFinite(
+            "cannot align: the positions' squares overflow double precision (magnitudes near \
+             1e154 or more) — rescale the trajectories"
+                .into(),
+        ));
+    }
     if sigma_x <= f64::MIN_POSITIVE {
         return Err(MetricsError::input(
             "cannot align: the estimated positions are all identical",
         ));
     }
-    let mut cov = Matrix3::zeros();
-    for (x, y) in src.iter().zip(dst) {
-        cov += (y - mean_y) * (x - mean_x).transpose();
-    }
-    cov /= n;
     let svd = cov.svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
         return Err(MetricsError::input("SVD of the cross-covariance failed"));
@@ -144,11 +218,27 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
     } else {
         1.0
     };
-    Ok(Sim3 {
+    checked_sim3(Sim3 {
         rotation: r,
         translation: mean_y - scale * (r * mean_x),
         scale,
     })
+}
+
+/// Refuses a fit holding NaN or an infinity, or a scale that underflowed to 0 (positions near
+/// 1e160 overflow their squares; positions near 1e-160 underflow them).
+fn checked_sim3(fit: Sim3) -> Result<Sim3> {
+    let finite = fit.rotation.iter().all(|v| v.is_finite())
+        && fit.translation.iter().all(|v| v.is_finite())
+        && fit.scale.is_finite();
+    if !finite || fit.scale == 0.0 {
+        return Err(MetricsError::NonFinite(format!(
+            "cannot align: the fitted similarity is not finite (scale {:e}); the positions are \
+             too large or too small for double precision — rescale the trajectories",
+            fit.scale
+        )));
+    }
+    Ok(fit)
 }
 
 /// Fits the chosen alignment of `pred` onto `gt` (paired poses, same length).
@@ -191,7 +281,7 @@ pub fn fit_alignment(
                 ));
             }
             let scale = gp / pp;
-            Ok(Sim3 {
+            checked_sim3(Sim3 {
                 rotation: r_origin,
                 translation: g0.translation - scale * (r_origin * p0.translation),
                 scale,
@@ -225,6 +315,61 @@ mod tests {
                 )
             })
             .collect()
+    }
+
+    #[test]
+    fn huge_and_tiny_positions_are_errors_not_nan_or_zero_scale() {
+        let t = sample_traj();
+        let times = |f: f64| -> Vec<Se3> {
+            t.iter()
+                .map(|m| Se3::new(m.rotation, f * m.translation))
+                .collect()
+        };
+        for (gt, pred) in [(t.clone(), times(1e160)), (times(1e160), t.clone())] {
+            for a in [Alignment::Sim3, Alignment::Se3, Alignment::Scale] {
+                // Either an error naming the cause, or a fit that is finite throughout (a scale
+                // of 1e160 onto a huge ground truth is a true result).
+                match fit_alignment(&gt, &pred, a) {
+                    Err(err) => {
+                        assert!(matches!(err, MetricsError::NonFinite(_)), "{a}: {err}");
+                        assert!(err.to_string().contains("rescale"), "{err}");
+                    }
+                    Ok(fit) => {
+                        assert!(fit.scale.is_finite() && fit.scale > 0.0, "{a}: {fit:?}");
+                        assert!(fit
+                            .rotation
+                            .iter()
+                            .chain(fit.translation.iter())
+                            .all(|v| v.is_finite()));
+                    }
+                }
+            }
+        }
+        // A scale that underflows to 0 is refused too.
+        let err = fit_alignment(&times(1e-200), &t, Alignment::Sim3).unwrap_err();
+        assert!(matches!(err, MetricsError::NonFinite(_)), "{err}");
+    }
+
+    #[test]
+    fn straight_lines_and_two_poses_are_degenerate() {
+        let line: Vec<Se3> = (0..10)
+            .map(|k| Se3::new(Matrix3::identity(), Vector3::new(0.0, 0.0, k as f64)))
+            .collect();
+        let scaled: Vec<Se3> = line
+            .iter()
+            .map(|m| Se3::new(m.rotation, 0.5 * m.translation))
+            .collect();
+        let why = alignment_degeneracy(&line, &scaled, Alignment::Sim3).unwrap();
+        assert!(
+            why.contains("straight line") && why.contains("rank 1"),
+            "{why}"
+        );
+        let why = alignment_degeneracy(&line[..2], &scaled[..2], Alignment::Se3).unwrap();
+        assert!(why.starts_with("2 poses"), "{why}");
+        // Alignments that take the rotation from the first pose are not affected.
+        assert!(alignment_degeneracy(&line, &scaled, Alignment::Scale).is_none());
+        let t = sample_traj();
+        assert!(alignment_degeneracy(&t, &t, Alignment::Sim3).is_none());
     }
 
     #[test]

@@ -92,6 +92,57 @@ pub struct AteReport {
     pub rot_rmse_deg: f64,
     /// Number of poses.
     pub count: usize,
+    /// True when the fitted rotation is not unique (two poses, or a straight line); absent
+    /// otherwise, so the reports of well-posed fits are unchanged.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub degenerate: bool,
+    /// Why the alignment is degenerate (present only with `degenerate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub degenerate_reason: Option<String>,
+}
+
+/// Refuses a report holding NaN or an infinity where a number belongs (absent values, such as
+/// a drift with no segment, stay `None`): a report that exits 0 never prints `null` for a number.
+fn check_finite(report: &PoseReport) -> Result<()> {
+    let a = &report.ate;
+    let s = &report.snippet_ate;
+    let k = &report.kitti;
+    let r = &report.rpe;
+    let mut named: Vec<(&str, f64)> = vec![
+        ("ate.rmse", a.rmse),
+        ("ate.mean", a.mean),
+        ("ate.median", a.median),
+        ("ate.std", a.std),
+        ("ate.min", a.min),
+        ("ate.max", a.max),
+        ("ate.scale", a.scale),
+        ("ate.rot_rmse_deg", a.rot_rmse_deg),
+    ];
+    named.extend(a.rotation.iter().flatten().map(|&v| ("ate.rotation", v)));
+    named.extend(a.translation.iter().map(|&v| ("ate.translation", v)));
+    for (name, v) in [
+        ("snippet_ate.mean", s.mean),
+        ("snippet_ate.std", s.std),
+        ("kitti.t_err_pct", k.t_err_pct),
+        ("kitti.r_err_deg_per_100m", k.r_err_deg_per_100m),
+        ("rpe.trans_rmse", r.trans_rmse),
+        ("rpe.rot_rmse_deg", r.rot_rmse_deg),
+        ("rpe.trans_mean", r.trans_mean),
+        ("rpe.rot_mean_deg", r.rot_mean_deg),
+    ] {
+        named.extend(v.map(|v| (name, v)));
+    }
+    match named.into_iter().find(|(_, v)| !v.is_finite()) {
+        Some((name, v)) => Err(MetricsError::NonFinite(format!(
+            "{name} came out {v}: the trajectories' numbers are too large or too small for \
+             double precision — rescale them"
+        ))),
+        None => Ok(()),
+    }
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// KITTI devkit drift section (`"kitti"`).
@@ -179,7 +230,7 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
         opts.rpe_unit,
     )?;
     let m = a.sim3.rotation;
-    Ok(PoseReport {
+    let report = PoseReport {
         gt: None,
         pred: None,
         pairs: assoc.len(),
@@ -208,6 +259,8 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
             ],
             rot_rmse_deg: a.rot_rmse_deg,
             count: a.stats.count,
+            degenerate: a.degenerate.is_some(),
+            degenerate_reason: a.degenerate.clone(),
         },
         kitti: KittiReport {
             align: opts.alignment,
@@ -226,7 +279,9 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
             rot_mean_deg: r.rot_deg.map(|s| s.mean),
             pairs: r.pairs.len(),
         },
-    })
+    };
+    check_finite(&report)?;
+    Ok(report)
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -245,10 +300,8 @@ impl PoseReport {
 
     /// Writes the JSON report to a file.
     pub fn write_json(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.to_json() + "\n").map_err(|source| MetricsError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        let text = self.to_json() + "\n";
+        crate::traj::write_file(path, text.as_bytes())
     }
 
     /// One readable table: every protocol with its name, its alignment and the fitted scale.
@@ -286,8 +339,18 @@ impl PoseReport {
                     format!("{} (scale {:.6})", a.align, a.scale),
                     format!(
                         "rmse {:.6} m, mean {:.6}, median {:.6}, std {:.6}, min {:.6}, max {:.6}; \
-                         rotation rmse {:.4} deg",
-                        a.rmse, a.mean, a.median, a.std, a.min, a.max, a.rot_rmse_deg
+                         rotation rmse {}",
+                        a.rmse,
+                        a.mean,
+                        a.median,
+                        a.std,
+                        a.min,
+                        a.max,
+                        if a.degenerate {
+                            "n/a (degenerate alignment)".to_string()
+                        } else {
+                            format!("{:.4} deg", a.rot_rmse_deg)
+                        }
                     ),
                 ],
                 [
@@ -335,6 +398,13 @@ impl PoseReport {
         for r in &rows {
             let _ = writeln!(out, "{:<w0$}  {:<w1$}  {}", r[0], r[1], r[2]);
         }
+        if let Some(why) = &self.ate.degenerate_reason {
+            let _ = writeln!(
+                out,
+                "warning: degenerate {} alignment: {why}",
+                self.ate.align
+            );
+        }
         if self.kitti.segments > 0 {
             let _ = writeln!(out, "KITTI drift per segment length:");
             let _ = writeln!(out, "  length  segments  t_err %  r_err deg/100m");
@@ -357,5 +427,101 @@ impl PoseReport {
             );
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Vector3};
+    use vo_geometry::Se3;
+
+    fn line(n: usize, scale: f64) -> Vec<Se3> {
+        (0..n)
+            .map(|k| {
+                Se3::new(
+                    Matrix3::identity(),
+                    Vector3::new(0.0, 0.0, scale * k as f64),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn degenerate_alignment_is_reported_in_json_and_text() {
+        for n in [2, 12] {
+            let assoc = Associated::from_poses(line(n, 1.0), line(n, 0.5)).unwrap();
+            let report = evaluate(&assoc, &EvalOptions::default()).unwrap();
+            let v: serde_json::Value = serde_json::from_str(&report.to_json()).unwrap();
+            assert_eq!(v["ate"]["degenerate"], true, "{v}");
+            let why = v["ate"]["degenerate_reason"].as_str().unwrap();
+            assert!(why.contains("rank"), "{why}");
+            assert!(v["ate"]["rmse"].is_number());
+            let table = report.table();
+            assert!(
+                table.contains("warning: degenerate sim3 alignment"),
+                "{table}"
+            );
+            assert!(table.contains("rotation rmse n/a"), "{table}");
+        }
+    }
+
+    #[test]
+    fn overflowing_positions_are_an_error_not_a_null_in_the_report() {
+        let curve = |f: f64| -> Vec<Se3> {
+            (0..12)
+                .map(|k| {
+                    let k = k as f64;
+                    Se3::new(
+                        Matrix3::identity(),
+                        Vector3::new(f * k.sin(), f * 0.1 * k, f * k),
+                    )
+                })
+                .collect()
+        };
+        let mut refused = 0;
+        for a in [
+            Alignment::None,
+            Alignment::Origin,
+            Alignment::Scale,
+            Alignment::Se3,
+            Alignment::Sim3,
+        ] {
+            for (gt, pred) in [(curve(1.0), curve(1e160)), (curve(1e160), curve(1.0))] {
+                let assoc = Associated::from_poses(gt, pred).unwrap();
+                let opts = EvalOptions {
+                    alignment: a,
+                    ..EvalOptions::default()
+                };
+                match evaluate(&assoc, &opts) {
+                    Err(MetricsError::NonFinite(msg)) => {
+                        assert!(msg.contains("rescale"), "{msg}");
+                        refused += 1;
+                    }
+                    Err(e) => panic!("{a}: not a NonFinite error: {e}"),
+                    // A finite result computed stably is the other acceptable outcome.
+                    Ok(r) => {
+                        check_finite(&r).unwrap();
+                        assert!(!r.to_json().contains("NaN"));
+                    }
+                }
+            }
+        }
+        assert!(refused >= 5, "only {refused} of 10 refused");
+    }
+
+    #[test]
+    fn well_posed_reports_have_no_degenerate_keys() {
+        let curve: Vec<Se3> = (0..12)
+            .map(|k| {
+                let k = k as f64;
+                Se3::new(Matrix3::identity(), Vector3::new(k.sin(), 0.1 * k, k))
+            })
+            .collect();
+        let assoc = Associated::from_poses(curve.clone(), curve).unwrap();
+        let json = evaluate(&assoc, &EvalOptions::default()).unwrap().to_json();
+        assert!(!json.contains("degenerate"), "{json}");
+        let back: PoseReport = serde_json::from_str(&json).unwrap();
+        assert!(!back.ate.degenerate);
     }
 }
