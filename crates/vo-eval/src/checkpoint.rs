@@ -125,21 +125,13 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
     f.sync_all().map_err(io_err(path))
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename.
+/// Writes `bytes` to `path` atomically (the one helper every output of vo uses,
+/// `vo_geometry::io::write_atomic`: per-process temp file, fsync, rename, nothing left on error).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    // Per process: two writers never share (and truncate) one temporary file.
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    write_synced(&tmp, bytes)?;
-    fs::rename(&tmp, path).map_err(io_err(path))?;
-    if !dir.as_os_str().is_empty() {
-        fsync_path(dir)?;
-    }
-    Ok(())
+    vo_geometry::io::write_atomic(path, bytes).map_err(|e| CheckpointError::Io {
+        path: e.path,
+        source: e.source,
+    })
 }
 
 /// Writes a checkpoint into `run_dir` crash-safely.
