@@ -1,6 +1,6 @@
 //! Shared helpers for the end-to-end tests.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 /// Path of the built `vo` binary.
@@ -25,4 +25,39 @@ pub fn shared_data() -> Option<PathBuf> {
         eprintln!("SKIPPED: {} not found (../shared/data absent)", p.display());
         None
     }
+}
+
+/// A process's stdout and stderr, labelled, for assertion messages.
+pub fn text(o: &Output) -> String {
+    format!(
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// A process's stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A JSON file, parsed; panics naming the file.
+pub fn json(path: &Path) -> serde_json::Value {
+    let s = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&s).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Renders the tiny synthetic world into `dir/world` and returns its path.
+pub fn tiny_world(dir: &Path) -> String {
+    let world = dir.join("world");
+    let o = run_vo(&[
+        "synth",
+        "--preset",
+        "tiny",
+        "--out",
+        world.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "vo synth failed: {}", stderr(&o));
+    world.to_str().unwrap().to_string()
 }

@@ -5,9 +5,9 @@
 //! `data/synth/demo` and its run to `runs/demo_e2e/` under it, and every command then runs from
 //! there exactly as a user types it.
 
-use crate::common::vo_bin;
+use crate::common::{text, vo_bin};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 /// The user commands, run from the demo's root, each with no `--checkpoint`.
 pub const README_COMMANDS: [&[&str]; 4] = [
@@ -20,14 +20,6 @@ pub const README_COMMANDS: [&[&str]; 4] = [
         "data/synth/demo/odometry/sequences/09/image_2",
     ],
 ];
-
-fn text(o: &Output) -> String {
-    format!(
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
 
 /// scripts/demo.sh in miniature (tiny world, two steps) with its world and run under `root`.
 fn miniature_demo(root: &Path) -> PathBuf {

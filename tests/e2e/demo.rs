@@ -1,7 +1,7 @@
 //! `make demo` and `make ablation` in miniature: scripts/demo.sh and scripts/ablation.sh on the
 //! tiny world with a couple of training steps; every artefact must exist and be well-formed.
 
-use crate::common::vo_bin;
+use crate::common::{json, text, vo_bin};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -29,19 +29,6 @@ fn run_script(name: &str, tmp: &Path, extra_env: &[(&str, &str)]) -> Output {
         cmd.env(k, v);
     }
     cmd.output().expect("failed to start bash")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    let s = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&s).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 fn finite(v: &serde_json::Value, what: &str) -> f64 {

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use crate::common::vo_bin;
+use crate::common::{json, text, vo_bin};
 use vo_metrics::{read_trajectory, FormatHint};
 
 /// Runs `vo` in `cwd` (the defaults are relative to the working directory).
@@ -16,14 +16,6 @@ fn vo_in(cwd: &Path, args: &[&str]) -> Output {
         .args(args)
         .output()
         .expect("failed to start the vo binary")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 fn ok(cwd: &Path, args: &[&str]) -> Output {
@@ -43,10 +35,6 @@ fn fails(cwd: &Path, args: &[&str]) -> String {
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(err.contains("error:"), "{err}");
     err
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 #[test]

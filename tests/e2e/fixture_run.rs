@@ -3,16 +3,11 @@
 //! seed 1), must keep loading and keep giving the numbers it gave then: checkpoints outlive
 //! refactors. The expected reports were written by that build's `vo eval-pose` / `vo eval-depth`.
 
-use crate::common::run_vo;
+use crate::common::{json, run_vo};
 use std::path::{Path, PathBuf};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
-}
-
-fn read_json(path: &Path) -> serde_json::Value {
-    let s = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&s).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -92,8 +87,8 @@ fn a_run_directory_from_before_the_refactor_loads_and_scores_as_it_did() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     same_numbers(
-        &read_json(&fixtures().join("run_tiny_v0.eval_pose.json")),
-        &read_json(&pose_json),
+        &json(&fixtures().join("run_tiny_v0.eval_pose.json")),
+        &json(&pose_json),
         "eval-pose",
     );
 
@@ -109,8 +104,8 @@ fn a_run_directory_from_before_the_refactor_loads_and_scores_as_it_did() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     same_numbers(
-        &read_json(&fixtures().join("run_tiny_v0.eval_depth.json")),
-        &read_json(&depth_json),
+        &json(&fixtures().join("run_tiny_v0.eval_depth.json")),
+        &json(&depth_json),
         "eval-depth",
     );
 }

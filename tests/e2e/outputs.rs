@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use crate::common::run_vo;
+use crate::common::{run_vo, stderr};
 
 /// A KITTI trajectory of `n` poses on a planar curve (identity rotations), scaled by `scale`.
 fn write_curve(path: &Path, n: usize, scale: f64) {
@@ -14,10 +14,6 @@ fn write_curve(path: &Path, n: usize, scale: f64) {
         text.push_str(&format!("1 0 0 {x} 0 1 0 0 0 0 1 {z}\n"));
     }
     std::fs::write(path, text).unwrap();
-}
-
-fn stderr(o: &std::process::Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 #[test]

@@ -1,29 +1,11 @@
 //! `vo train` end to end: a tiny synthetic world, three steps, the run directory's files,
 //! resume, and clear errors for bad configuration files and flags.
 
-use crate::common::run_vo;
+use crate::common::{run_vo, stderr, tiny_world};
 use std::path::Path;
-
-fn stderr(o: &std::process::Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 fn stdout(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn tiny_world(dir: &Path) -> String {
-    let world = dir.join("world");
-    let o = run_vo(&[
-        "synth",
-        "--preset",
-        "tiny",
-        "--out",
-        world.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "vo synth failed: {}", stderr(&o));
-    world.to_str().unwrap().to_string()
 }
 
 #[test]

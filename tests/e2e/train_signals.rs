@@ -2,26 +2,12 @@
 //! its step, checkpoints, says how to resume and exits 130 / 143; the resumed run is
 //! bit-identical to one never interrupted. A second signal exits at once.
 
-use crate::common::{run_vo, vo_bin};
+use crate::common::{run_vo, tiny_world, vo_bin};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const STEPS: &str = "8";
-
-fn tiny_world(dir: &Path) -> String {
-    let world = dir.join("world");
-    let o = run_vo(&[
-        "synth",
-        "--preset",
-        "tiny",
-        "--out",
-        world.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "vo synth failed: {o:?}");
-    world.to_str().unwrap().to_string()
-}
 
 /// The flags of every run here: validation every 2 steps, checkpoints every 3, so stops land
 /// between checkpoints, on validation steps and on checkpoint steps.
