@@ -15,9 +15,9 @@ use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
 use vo_data::image_io::read_depth_png;
 use vo_data::odometry::OdometrySequence;
+use vo_eval::{image_tensor, load_model, LoadedModel};
 use vo_geometry::Se3;
 use vo_models::reestimation::{compositional_reestimation_with, ReestimationOptions};
-use vo_train::inference::{image_tensor, load_model, LoadedModel};
 use vo_train::losses::{masked_dssim, photometric_l1};
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;

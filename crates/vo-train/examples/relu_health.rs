@@ -9,8 +9,8 @@
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
 use vo_data::odometry::OdometrySequence;
+use vo_eval::{image_tensor, load_model};
 use vo_models::DepthNet;
-use vo_train::inference::{image_tensor, load_model};
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
 

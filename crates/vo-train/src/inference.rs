@@ -1,13 +1,7 @@
-//! Inference with a trained model lives in vo-eval (docs/protocols.md §2, §7); this module keeps
-//! the old `vo_train::inference` paths and tests that what the trainer writes, vo-eval loads.
+//! Tests that what the trainer writes, vo-eval loads and predicts with (docs/protocols.md §2, §7):
+//! they need the `Trainer`, which sits above vo-eval, so they live here.
 
-/// The old name of [`vo_eval::EvalError`].
-pub use vo_eval::EvalError as InferenceError;
-pub use vo_eval::*;
-
-#[cfg(test)]
 mod tests {
-    use super::*;
     use crate::checkpoint::{CHECKPOINT_DIR, MODEL_FILE};
     use crate::config::TrainConfig;
     use crate::trainer::Trainer;
@@ -15,6 +9,7 @@ mod tests {
     use std::path::{Path, PathBuf};
     use vo_data::image_io::load_rgb;
     use vo_data::RgbImage;
+    use vo_eval::*;
     use vo_geometry::intrinsics::Intrinsics;
     use vo_geometry::Se3;
 

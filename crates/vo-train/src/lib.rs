@@ -9,7 +9,6 @@
 //! - `config`: `TrainConfig` and its presets (`paper`, `paper-resnet`, `paper-5frame`, `tiny`).
 //! - `checkpoint`, `rundir`: atomic checkpoints (the format is vo-eval's), `config.json`,
 //!   `metrics.csv`, `validation.csv`.
-//! - `inference`: the old path of vo-eval's loading and prediction (re-exported).
 //! - `trainer`: one guarded training step on a `Device`; `run`: the whole loop and resume.
 //! - `validation`: snippet ATE on a held-out sequence (native or chained 3-frame poses) — §7.
 
@@ -18,7 +17,8 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod fused_loss;
-pub mod inference;
+#[cfg(test)]
+mod inference;
 pub mod losses;
 pub mod run;
 pub mod rundir;

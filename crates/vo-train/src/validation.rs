@@ -230,7 +230,7 @@ mod world_tests {
 
     fn img_of_tiny_world() -> Tensor {
         let seq = OdometrySequence::open(tiny_world(), "00").unwrap();
-        crate::inference::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu).unwrap()
+        vo_eval::model::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu).unwrap()
     }
 
     #[test]
@@ -287,9 +287,8 @@ mod world_tests {
             None
         );
         let seq = OdometrySequence::open(tiny_world(), "00").unwrap();
-        let img =
-            crate::inference::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu)
-                .unwrap();
+        let img = vo_eval::model::image_tensor(&seq.load_image(0).unwrap(), 32, 104, &Device::Cpu)
+            .unwrap();
         assert_eq!(disparity_collapse_warning(&t, &img).unwrap(), None);
         // Dead last decoder layer: the finest head sees only zeros and outputs its bias everywhere.
         {
