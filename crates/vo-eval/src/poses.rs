@@ -238,8 +238,9 @@ pub struct PosePredictor<'a> {
 }
 
 impl<'a> PosePredictor<'a> {
-    /// The predictor of a loaded checkpoint, as `vo eval-pose` has always run it: the warps
-    /// between steps pad with zeros whatever `model.warp_padding` says.
+    /// The predictor of a loaded checkpoint: the warps between re-estimation steps read outside
+    /// the sources as the model was trained to (`model.warp_padding`, docs/protocols.md §3), so
+    /// evaluation sees the inputs training did.
     pub fn for_loaded(model: &'a LoadedModel) -> Self {
         let (height, width) = model.input_size();
         PosePredictor {
@@ -247,7 +248,7 @@ impl<'a> PosePredictor<'a> {
             height,
             width,
             principal_point: model.config.loader.principal_point,
-            padding: ReestimationOptions::POSES_ONLY.padding,
+            padding: model.config.model.warp_padding,
             device: &model.device,
         }
     }
@@ -526,6 +527,17 @@ mod tests {
             pairs: PairSource::Nearest,
             snippets,
         }
+    }
+
+    #[test]
+    fn a_loaded_model_is_evaluated_with_its_training_padding() {
+        // Regression: eval-pose warped between re-estimation steps with zeros even for a model
+        // trained with border padding (the tiny preset), so it saw inputs training never did.
+        let run = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures/run_tiny_v0");
+        let loaded = crate::load_model(&run, &candle_core::Device::Cpu).unwrap();
+        assert_eq!(loaded.config.model.warp_padding, Padding::Border);
+        assert_eq!(PosePredictor::for_loaded(&loaded).padding, Padding::Border);
     }
 
     fn max_pose_diff(a: &[Se3], b: &[Se3]) -> f64 {
