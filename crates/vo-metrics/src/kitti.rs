@@ -1,6 +1,7 @@
 //! KITTI odometry devkit drift (docs/protocols.md §7): translation (%) and rotation (deg/100 m)
 //! errors over 100..800 m segments starting every 10th frame, averaged over all segments.
-//! Implements eq. (15) of docs/protocols.md.
+//! Implements eq. (15) of docs/protocols.md; an estimate that covers only part of the sequence
+//! follows kitti-odom-eval's segment rule ([`kitti_drift_partial`], issue 20).
 
 use nalgebra::Matrix4;
 use serde::{Deserialize, Serialize};
@@ -16,9 +17,10 @@ pub const KITTI_STEP: usize = 10;
 /// One segment's errors.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Segment {
-    /// First frame (position in the paired list).
+    /// First frame: its position in the ground-truth sequence (for a full trajectory, also its
+    /// position in the paired list).
     pub first: usize,
-    /// Last frame.
+    /// Last frame (same numbering as `first`).
     pub last: usize,
     /// Segment length (metres).
     pub length_m: f64,
@@ -89,6 +91,27 @@ pub fn kitti_drift(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<K
             t_world_cam_pred.len()
         )));
     }
+    let pred_at: Vec<Option<Se3>> = t_world_cam_pred.iter().copied().map(Some).collect();
+    kitti_drift_partial(t_world_cam_gt, &pred_at)
+}
+
+/// The drift of an estimate that may cover only some frames of the sequence, by
+/// kitti-odom-eval's rule (docs/protocols.md §7): first frames are the ground-truth frames 0, 10,
+/// 20, … of the whole sequence, distances run along the whole ground truth, and a segment counts
+/// only when the estimate holds both its first and its last frame. `t_world_cam_pred_at[i]` is
+/// the estimate at ground-truth frame i, if any. With every frame present this is exactly
+/// [`kitti_drift`].
+pub fn kitti_drift_partial(
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred_at: &[Option<Se3>],
+) -> Result<KittiDrift> {
+    if t_world_cam_gt.len() != t_world_cam_pred_at.len() {
+        return Err(MetricsError::input(format!(
+            "KITTI drift needs one estimate slot per ground-truth frame ({} and {})",
+            t_world_cam_gt.len(),
+            t_world_cam_pred_at.len()
+        )));
+    }
     let n = t_world_cam_gt.len();
     let mut dist = Vec::with_capacity(n);
     let mut acc = 0.0;
@@ -107,9 +130,13 @@ pub fn kitti_drift(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<K
             if last >= n {
                 continue;
             }
+            let (Some(pred_first), Some(pred_last)) =
+                (t_world_cam_pred_at[first], t_world_cam_pred_at[last])
+            else {
+                continue;
+            };
             // The devkit's arithmetic is on 4×4 matrices (see `inverse`).
             let (gt_first, gt_last) = (t_world_cam_gt[first], t_world_cam_gt[last]);
-            let (pred_first, pred_last) = (t_world_cam_pred[first], t_world_cam_pred[last]);
             let delta_gt = inverse(&gt_first.to_matrix4())? * gt_last.to_matrix4();
             let delta_pred = inverse(&pred_first.to_matrix4())? * pred_last.to_matrix4();
             let e = Se3::from_matrix4(&(inverse(&delta_pred)? * delta_gt));
@@ -175,6 +202,31 @@ mod tests {
         assert!(d.r_err_deg_per_100m.unwrap().abs() < 1e-9);
         let seg = d.segments[0];
         assert_eq!((seg.first, seg.last), (0, 101));
+    }
+
+    #[test]
+    fn partial_estimate_counts_segments_with_both_ends_present() {
+        let gt = line(251, 1.0);
+        let mut pred_at: Vec<Option<Se3>> = line(251, 1.1).into_iter().map(Some).collect();
+        // Every frame present: exactly the paired drift.
+        let full = kitti_drift_partial(&gt, &pred_at).unwrap();
+        assert_eq!(full, kitti_drift(&gt, &line(251, 1.1)).unwrap());
+        // Without frame 0 the segments starting there go; without frame 111 the 100 m segment
+        // from frame 10 (which ends there) goes too; first frames stay 10, 20, … of the GT.
+        pred_at[0] = None;
+        pred_at[111] = None;
+        pred_at[55] = None; // inside segments only: no effect
+        let d = kitti_drift_partial(&gt, &pred_at).unwrap();
+        assert_eq!(d.per_length[0].segments, 13);
+        assert_eq!(d.per_length[1].segments, 4);
+        assert!(d.segments.iter().all(|s| s.first % 10 == 0 && s.first > 0));
+        assert!(!d.segments.iter().any(|s| s.last == 111));
+        let want100 = 0.1 * 101.0 / 100.0 * 100.0;
+        assert!((d.per_length[0].t_err_pct.unwrap() - want100).abs() < 1e-9);
+        let e = kitti_drift_partial(&gt, &pred_at[1..])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("251 and 250"), "{e}");
     }
 
     #[test]

@@ -24,8 +24,8 @@ pub use depth::{
     DepthEvalOptions,
 };
 pub use error::{MetricsError, Result};
-pub use kitti::{kitti_drift, KittiDrift};
-pub use report::{evaluate, EvalOptions, PoseReport};
+pub use kitti::{kitti_drift, kitti_drift_partial, KittiDrift};
+pub use report::{evaluate, EvalOptions, PoseReport, ScaleNote};
 pub use rpe::{rpe, Rpe, RpeUnit};
 pub use stats::{median, summarize, Summary};
 pub use traj::{

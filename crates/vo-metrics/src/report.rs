@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize, Serializer};
 use crate::align::Alignment;
 use crate::ate::{ate, snippet_ate, SnippetAte};
 use crate::error::{MetricsError, Result};
-use crate::kitti::{kitti_drift, LengthDrift, KITTI_LENGTHS};
+use crate::kitti::{kitti_drift, kitti_drift_partial, KittiDrift, LengthDrift, KITTI_LENGTHS};
 use crate::rpe::{rpe, RpeUnit};
 use crate::traj::Associated;
 
@@ -190,6 +190,21 @@ pub struct RpeReport {
     pub pairs: usize,
 }
 
+/// How the estimate was brought to a scale before the protocols ran (`--scale`, issue 20;
+/// docs/protocols.md §7 "Scale and units").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScaleNote {
+    /// The mode: `gt`, `median`, `camera-height:H` or `none`.
+    pub mode: String,
+    /// The factor applied to the estimated positions (null for `gt`, where each protocol fits
+    /// its own).
+    pub factor: Option<f64>,
+    /// Units of the scaled estimate.
+    pub units: String,
+    /// How the factor was found and what it changes.
+    pub how: String,
+}
+
 /// Every pose protocol's result for one trajectory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PoseReport {
@@ -209,6 +224,30 @@ pub struct PoseReport {
     pub kitti: KittiReport,
     /// Relative pose error.
     pub rpe: RpeReport,
+    /// The scale mode (set by the caller; absent in reports written before issue 20).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale: Option<ScaleNote>,
+}
+
+/// The KITTI drift of the aligned estimate: over the whole ground-truth sequence when the
+/// association kept it (kitti-odom-eval's rule for a partial estimate), else over the pairs.
+fn drift_of(assoc: &Associated, aligned: &[vo_geometry::Se3]) -> Result<KittiDrift> {
+    match (&assoc.gt_sequence, &assoc.frame_index) {
+        (Some(gt_seq), Some(ix)) => {
+            let mut pred_at = vec![None; gt_seq.len()];
+            for (&i, p) in ix.iter().zip(aligned) {
+                let slot = pred_at.get_mut(i).ok_or_else(|| {
+                    MetricsError::input(format!(
+                        "estimated frame {i} is beyond the {} ground-truth frames",
+                        gt_seq.len()
+                    ))
+                })?;
+                *slot = Some(*p);
+            }
+            kitti_drift_partial(gt_seq, &pred_at)
+        }
+        _ => kitti_drift(&assoc.t_world_cam_gt, aligned),
+    }
 }
 
 /// Runs every pose protocol on associated poses (snippet windows taken from the trajectory).
@@ -222,7 +261,7 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
     let snip = snippet_ate(assoc, opts.snippet_len)?;
     let a = ate(assoc, opts.alignment)?;
     let aligned = a.sim3.apply_poses(&assoc.t_world_cam_pred);
-    let drift = kitti_drift(&assoc.t_world_cam_gt, &aligned)?;
+    let drift = drift_of(assoc, &aligned)?;
     let r = rpe(
         &assoc.t_world_cam_gt,
         &aligned,
@@ -279,6 +318,7 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
             rot_mean_deg: r.rot_deg.map(|s| s.mean),
             pairs: r.pairs.len(),
         },
+        scale: None,
     };
     check_finite(&report)?;
     Ok(report)
@@ -312,6 +352,13 @@ impl PoseReport {
             let _ = writeln!(out, "estimate:     {p}");
         }
         let _ = writeln!(out, "associated pose pairs: {}", self.pairs);
+        if let Some(sc) = &self.scale {
+            let factor = sc
+                .factor
+                .map(|f| format!(", factor {f:.6}"))
+                .unwrap_or_default();
+            let _ = writeln!(out, "scale: {}{factor}, {}; {}", sc.mode, sc.units, sc.how);
+        }
         let rows: Vec<[String; 3]> = {
             let s = &self.snippet_ate;
             let a = &self.ate;

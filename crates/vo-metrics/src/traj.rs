@@ -442,6 +442,10 @@ pub struct Associated {
     pub frame_index: Option<Vec<usize>>,
     /// Ground-truth timestamp of each pair when matched by time.
     pub stamps: Option<Vec<f64>>,
+    /// The whole ground-truth sequence (frame i at position i) when a plain KITTI ground truth
+    /// was matched by index, so the KITTI drift can follow kitti-odom-eval's segment rule for a
+    /// partial estimate (docs/protocols.md §7); None when the pairs are the whole sequence.
+    pub gt_sequence: Option<Vec<Se3>>,
 }
 
 impl Associated {
@@ -460,6 +464,7 @@ impl Associated {
             t_world_cam_pred: pred,
             frame_index: Some((0..n).collect()),
             stamps: None,
+            gt_sequence: None,
         })
     }
 
@@ -542,6 +547,8 @@ pub fn associate(gt: &Trajectory, pred: &Trajectory, max_dt: f64) -> Result<Asso
                 t_world_cam_pred: out_pred,
                 frame_index: Some(out_ix),
                 stamps: None,
+                gt_sequence: matches!(gt.keys, FrameKeys::Sequential)
+                    .then(|| gt.t_world_cam.clone()),
             })
         }
     }
@@ -572,6 +579,7 @@ fn associate_by_time(
         t_world_cam_pred: Vec::new(),
         frame_index: None,
         stamps: Some(Vec::new()),
+        gt_sequence: None,
     };
     for (i, &t) in short.iter().enumerate() {
         let j = nearest(long, t);
