@@ -5,12 +5,18 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use vo_data::calib::CamToCam;
+use vo_data::image_io::image_size;
 use vo_data::splits::read_test_files;
+use vo_data::splits::TestFrame;
 use vo_data::velodyne::gt_depths;
 use vo_data::DepthMap;
+use vo_eval::scale::{scale_depth_predictions, DepthScaling};
+use vo_eval::ScaleMode;
 use vo_eval::{
     predict_depth_files, score_depth, DepthReport, DepthScore, LoadedModel, PairSource, RunOptions,
 };
+use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::npy::read_npy;
 use vo_metrics::DepthEvalOptions;
 
@@ -41,9 +47,16 @@ pub struct Args {
     /// Images per forward pass.
     #[arg(long, value_name = "B", default_value_t = 8)]
     pub batch_size: usize,
-    /// Do not median-scale the prediction (for metric-scale predictions).
-    #[arg(long)]
+    /// Do not median-scale the prediction (for metric-scale predictions); the same as
+    /// `--scale none`.
+    #[arg(long, conflicts_with = "scale")]
     pub no_median_scaling: bool,
+    /// How predictions are scaled before the metrics: median (each image by its median ratio to
+    /// the GT, the Eigen protocol), gt (one factor for the split from the GT), camera-height:H
+    /// (each image from the ground plane in its predicted depth, the camera H metres above it,
+    /// e.g. camera-height:1.65 on KITTI) or none [default: median].
+    #[arg(long, value_name = "MODE", value_parser = ScaleMode::parse)]
+    pub scale: Option<ScaleMode>,
     /// Where the velodyne GT cache lives [default: RAW_DIR/.vo-cache].
     #[arg(long, value_name = "DIR")]
     pub cache_dir: Option<PathBuf>,
@@ -150,7 +163,13 @@ fn npy_predictions(npy: &Path, n_frames: usize, split_path: &Path) -> Result<Vec
 }
 
 /// Prints the one-line summary and the metrics table.
-fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthEvalOptions) {
+fn print_table(
+    args: &Args,
+    split_path: &Path,
+    score: &DepthScore,
+    opts: &DepthEvalOptions,
+    (mode, scaling): (ScaleMode, &DepthScaling),
+) {
     let m = &score.mean;
     println!(
         "{} images ({}), {}Garg crop, {} < gt < {}",
@@ -166,6 +185,15 @@ fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthE
         },
         opts.min_depth,
         opts.max_depth
+    );
+    println!(
+        "scale: {mode}{}, {}; {}",
+        scaling
+            .mean_factor()
+            .map(|f| format!(" (mean factor {f:.4})"))
+            .unwrap_or_default(),
+        mode.units(),
+        scaling.how
     );
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
     let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
@@ -184,6 +212,43 @@ fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthE
             .collect::<Vec<_>>()
             .join(" |")
     );
+}
+
+/// The scale mode: `--scale`, else `none` under `--no-median-scaling`, else the Eigen protocol's
+/// per-image median.
+fn scale_mode(args: &Args) -> ScaleMode {
+    match (args.scale, args.no_median_scaling) {
+        (Some(m), _) => m,
+        (None, true) => ScaleMode::None,
+        (None, false) => ScaleMode::Median,
+    }
+}
+
+/// Each prediction's intrinsics at its own size, for `--scale camera-height:H`: `P_rect_02` of
+/// the frame's date, scaled from the image's size to the prediction's.
+fn prediction_intrinsics(
+    raw: &Path,
+    frames: &[TestFrame],
+    preds: &[DepthMap],
+) -> Result<Vec<Intrinsics>> {
+    let mut by_date: std::collections::HashMap<String, Intrinsics> = Default::default();
+    let mut out = Vec::with_capacity(frames.len());
+    for (f, p) in frames.iter().zip(preds) {
+        let k = match by_date.get(&f.date) {
+            Some(k) => *k,
+            None => {
+                let calib = raw.join(&f.date).join("calib_cam_to_cam.txt");
+                let c = CamToCam::read(&calib)
+                    .with_context(|| format!("--scale camera-height needs {}", calib.display()))?;
+                let k = Intrinsics::from_projection(&c.cams[f.camera.min(3)].p_rect);
+                by_date.insert(f.date.clone(), k);
+                k
+            }
+        };
+        let (iw, ih) = image_size(&raw.join(f.image_path()))?;
+        out.push(k.scaled(p.width as f64 / iw as f64, p.height as f64 / ih as f64));
+    }
+    Ok(out)
 }
 
 /// Runs `vo eval-depth`.
@@ -254,14 +319,28 @@ pub fn run(args: Args) -> Result<()> {
         }
         (None, None) => bail!("give --checkpoint or --pred-depth"),
     };
-    let opts = DepthEvalOptions {
-        median_scaling: !args.no_median_scaling,
-        ..DepthEvalOptions::default()
-    };
     let names: Vec<String> = frames
         .iter()
         .map(|f| f.image_path().display().to_string())
         .collect();
+    let mode = scale_mode(&args);
+    let mut preds = preds;
+    let k_pred = match mode {
+        ScaleMode::CameraHeight(_) => Some(prediction_intrinsics(&raw, &frames, &preds)?),
+        _ => None,
+    };
+    let scaling = scale_depth_predictions(
+        mode,
+        &gt.maps,
+        &mut preds,
+        k_pred.as_deref(),
+        &names,
+        &DepthEvalOptions::default(),
+    )?;
+    let opts = DepthEvalOptions {
+        median_scaling: scaling.per_image_median,
+        ..DepthEvalOptions::default()
+    };
     let score = score_depth(&gt.maps, &preds, &names, &opts)?;
     if !score.skipped.is_empty() {
         eprintln!(
@@ -270,15 +349,16 @@ pub fn run(args: Args) -> Result<()> {
             score.skipped[0]
         );
     }
-    print_table(&args, &split_path, &score, &opts);
+    print_table(&args, &split_path, &score, &opts, (mode, &scaling));
     if let Some(out) = &args.json {
-        let report = DepthReport::new(
+        let mut report = DepthReport::new(
             &args.split,
             &split_path.display().to_string(),
             &source,
             &score,
             opts.median_scaling,
         );
+        report.set_scale(mode, &scaling);
         let text = serde_json::to_string_pretty(&report)? + "\n";
         vo_geometry::io::write_atomic(out, text.as_bytes())?;
         println!("wrote {}", out.display());

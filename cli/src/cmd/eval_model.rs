@@ -7,12 +7,16 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use vo_data::odometry::OdometrySequence;
+use vo_data::DepthMap;
+use vo_eval::scale::{note, scale_free, scale_positions, trajectory_factor, ScaleInputs};
+use vo_eval::ScaleMode;
 use vo_eval::{
     evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
     RunOptions, SequencePoses,
 };
+use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::Se3;
-use vo_metrics::EvalOptions;
+use vo_metrics::{Associated, EvalOptions};
 
 /// Where `vo train` puts its runs.
 pub const RUNS_DIR: &str = "runs";
@@ -177,8 +181,80 @@ pub fn predict(
         .with_context(|| format!("running the model on sequence {}", seq.name()))
 }
 
+/// At most this many frames, evenly spread, give the sequence's camera-height scale.
+pub const MAX_SCALE_FRAMES: usize = 100;
+
+/// The model's depth maps of up to [`MAX_SCALE_FRAMES`] of `frames`, with the intrinsics at the
+/// depth maps' size (`k_full` is at the frames' size): what `--scale camera-height:H` fits.
+pub fn depth_for_scale(
+    model: &LoadedModel,
+    frames: &[PathBuf],
+    k_full: &Intrinsics,
+    opts: &RunOptions,
+) -> Result<(Vec<DepthMap>, Intrinsics)> {
+    let n = frames.len();
+    let take = n.min(MAX_SCALE_FRAMES).max(1);
+    let picked: Vec<PathBuf> = (0..take).map(|i| frames[i * n / take].clone()).collect();
+    let (iw, ih) = vo_data::image_io::image_size(&picked[0])?;
+    let depths = vo_eval::predict_depth_files(model, &picked, opts)?;
+    let (h, w) = model.input_size();
+    Ok((
+        depths,
+        k_full.scaled(w as f64 / iw as f64, h as f64 / ih as f64),
+    ))
+}
+
+/// `vo eval-pose --seq --scale MODE` for a mode other than `gt`: the chained trajectory,
+/// brought to the mode's scale, scored like a trajectory file (docs/protocols.md §7).
+fn run_scaled(
+    model: &LoadedModel,
+    seq: &OdometrySequence,
+    (poses, gt): (&SequencePoses, &[Se3]),
+    (opts, run_opts): (&EvalOptions, &RunOptions),
+    mode: ScaleMode,
+) -> Result<vo_metrics::PoseReport> {
+    let traj = poses.trajectory(poses.steps)?;
+    let depth = match mode {
+        ScaleMode::CameraHeight(_) => Some(depth_for_scale(
+            model,
+            &frame_paths(seq),
+            &seq.intrinsics(),
+            run_opts,
+        )?),
+        _ => None,
+    };
+    let inputs = ScaleInputs {
+        t_world_cam_gt: Some(gt),
+        depths: depth.as_ref().map(|d| d.0.as_slice()),
+        k_depth: depth.as_ref().map(|d| d.1),
+    };
+    let (factor, how) = trajectory_factor(mode, &traj, &inputs, "eval-pose")?;
+    let assoc = Associated::from_poses(gt.to_vec(), scale_positions(&traj, factor))?;
+    let opts = EvalOptions {
+        alignment: scale_free(opts.alignment),
+        ..*opts
+    };
+    let mut report = vo_metrics::evaluate(&assoc, &opts)?;
+    report.gt = Some(seq.poses_path().display().to_string());
+    report.pred = Some(format!(
+        "{} on sequence {} (chained, r = {})",
+        model.weights.display(),
+        seq.name(),
+        poses.steps
+    ));
+    report.scale = Some(note(
+        mode,
+        Some(factor),
+        &format!(
+ "{how}, applied to the chained trajectory; alignment {} (the snippet ATE uses trajectory windows with their per-window scale)",
+            opts.alignment
+        ),
+    ));
+    Ok(report)
+}
+
 /// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline.
-pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
+pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>) -> Result<()> {
     let model = load(&args.model)?;
     let run_opts = run_options(&args.model, &model)?;
     let root = odometry_root(args.data.as_deref(), &model)?;
@@ -199,7 +275,22 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
         )
     })?;
     let poses = predict(&model, &seq, &run_opts)?;
-    let report = evaluate_model_poses(
+    if mode != ScaleMode::Gt {
+        let report = run_scaled(
+            &model,
+            &seq,
+            (&poses, gt.as_slice()),
+            (opts, &run_opts),
+            mode,
+        )?;
+        print!("{}", report.table());
+        if let Some(path) = json {
+            report.write_json(path)?;
+            println!("wrote {}", path.display());
+        }
+        return Ok(());
+    }
+    let mut report = evaluate_model_poses(
         &poses,
         &gt,
         opts,
@@ -207,6 +298,12 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
         &model.weights.display().to_string(),
     )
     .context("scoring the model's poses")?;
+    report.report.scale = Some(note(
+        mode,
+        None,
+        "each protocol fits its own scale to the ground truth (snippet ATE: per-window least \
+         squares; ATE, drift, RPE: the alignment)",
+    ));
     print!("{}", report.table());
     if let Some(path) = json {
         // The error already names the path.

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::ValueEnum;
+use vo_eval::scale::{note, scale_free, scale_positions, trajectory_factor, ScaleInputs};
+use vo_eval::ScaleMode;
 use vo_metrics::traj::TUM_MAX_DT;
 use vo_metrics::{
     associate, evaluate, read_trajectory, Alignment, EvalOptions, FormatHint, RpeUnit,
@@ -94,6 +96,13 @@ pub struct Args {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// How the estimate is scaled: gt (each protocol fits its own scale to the GT: per-window
+    /// least squares, the alignment's Sim(3)), median (one factor, the median GT/estimate step
+    /// ratio), camera-height:H (model mode: from the ground plane in the model's depth, the
+    /// camera H metres above it) or none; a fixed factor turns sim3 into se3 and scale into
+    /// origin [default: gt].
+    #[arg(long, value_name = "MODE", default_value = "gt", value_parser = ScaleMode::parse)]
+    pub scale: ScaleMode,
     /// Model mode (used when neither --gt nor --pred is given).
     #[command(flatten)]
     pub model: super::eval_model::Args,
@@ -110,7 +119,7 @@ pub fn run(args: Args) -> Result<()> {
                 rpe_delta: args.rpe_delta,
                 rpe_unit: args.rpe_unit.into(),
             };
-            super::eval_model::run(args.model, &opts, args.json.as_deref())
+            super::eval_model::run(args.model, &opts, args.scale, args.json.as_deref())
         }
         _ => bail!("give --gt and --pred (the ground-truth and estimated trajectory files)"),
     }
@@ -134,13 +143,14 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     )?;
     let gt = read_trajectory(gt_path, hint)?;
     let pred = read_trajectory(pred_path, hint)?;
-    let assoc = associate(&gt, &pred, TUM_MAX_DT)?;
-    let opts = EvalOptions {
+    let mut assoc = associate(&gt, &pred, TUM_MAX_DT)?;
+    let mut opts = EvalOptions {
         alignment: args.align.into(),
         snippet_len: args.snippet_len,
         rpe_delta: args.rpe_delta,
         rpe_unit: args.rpe_unit.into(),
     };
+    let scale_note = apply_file_scale(args.scale, &mut assoc, &mut opts)?;
     let mut report = evaluate(&assoc, &opts).map_err(|e| match e {
         // Which input is out of range is not knowable from the numbers alone: name both.
         vo_metrics::MetricsError::NonFinite(msg) => anyhow::anyhow!(
@@ -152,10 +162,47 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     })?;
     report.gt = Some(gt_path.display().to_string());
     report.pred = Some(pred_path.display().to_string());
+    report.scale = Some(scale_note);
     print!("{}", report.table());
     if let Some(out) = &args.json {
         report.write_json(out)?;
         println!("wrote {}", out.display());
     }
     Ok(())
+}
+
+/// File mode's `--scale`: `gt` leaves the protocols their own scale fits; another mode scales
+/// the estimated positions by one factor and drops the alignment's scale fit.
+fn apply_file_scale(
+    mode: ScaleMode,
+    assoc: &mut vo_metrics::Associated,
+    opts: &mut EvalOptions,
+) -> Result<vo_metrics::ScaleNote> {
+    if mode == ScaleMode::Gt {
+        return Ok(note(
+            mode,
+            None,
+            "each protocol fits its own scale to the ground truth (snippet ATE: per-window least squares; ATE, drift, RPE: the alignment)",
+        ));
+    }
+    if let ScaleMode::CameraHeight(_) = mode {
+        bail!(
+            "--scale {mode} needs the model's depth maps, which trajectory files do not have (evaluate the model with --seq, or use gt, median or none)"
+        );
+    }
+    let inputs = ScaleInputs {
+        t_world_cam_gt: Some(&assoc.t_world_cam_gt),
+        ..ScaleInputs::default()
+    };
+    let (factor, how) = trajectory_factor(mode, &assoc.t_world_cam_pred, &inputs, "eval-pose")?;
+    assoc.t_world_cam_pred = scale_positions(&assoc.t_world_cam_pred, factor);
+    opts.alignment = scale_free(opts.alignment);
+    Ok(note(
+        mode,
+        Some(factor),
+        &format!(
+            "{how}, applied to the estimate; alignment {} (the snippet ATE still fits its per-window scale)",
+            opts.alignment
+        ),
+    ))
 }

@@ -6,7 +6,11 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 use plotters::prelude::{BLACK, RED};
-use vo_metrics::{ate, write_kitti, write_tum, Alignment, Associated};
+use vo_eval::scale::{scale_positions, trajectory_factor, ScaleInputs};
+use vo_eval::{LoadedModel, RunOptions, ScaleMode};
+use vo_geometry::Se3;
+use vo_metrics::traj::format_trajectory;
+use vo_metrics::{ate, write_kitti, Alignment, Associated, FrameKeys, TrajFormat, Trajectory};
 
 use super::eval_model::{self, ModelSource};
 
@@ -38,10 +42,68 @@ pub struct Args {
     /// Output file [default: XX.txt for KITTI, XX.tum.txt for TUM].
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
+    /// Scale of the written trajectory: none (the network's units), camera-height:H (metres,
+    /// from the ground plane in the model's depth with the camera H metres above it, e.g.
+    /// camera-height:1.65 on KITTI), gt (the Sim(3) scale fitted to the sequence's GT) or median
+    /// (the median GT/estimate step ratio); gt and median need GT poses [default: none].
+    #[arg(long, value_name = "MODE", default_value = "none", value_parser = ScaleMode::parse)]
+    pub scale: ScaleMode,
     /// Also plot the top-down (x–z) path, with the ground truth and the sim3-aligned ATE when
     /// the sequence has poses (.png or .svg).
     #[arg(long, value_name = "FILE.png|.svg")]
     pub plot: Option<PathBuf>,
+}
+
+/// The trajectory brought to `--scale`, with the factor applied and how it was found.
+fn scaled_trajectory(
+    args: &Args,
+    model: &LoadedModel,
+    seq: &vo_data::odometry::OdometrySequence,
+    opts: &RunOptions,
+    traj: Vec<Se3>,
+) -> Result<(Vec<Se3>, f64, String)> {
+    let gt = eval_model::gt_poses(seq);
+    let depth = match args.scale {
+        ScaleMode::CameraHeight(_) => Some(eval_model::depth_for_scale(
+            model,
+            &eval_model::frame_paths(seq),
+            &seq.intrinsics(),
+            opts,
+        )?),
+        _ => None,
+    };
+    let inputs = ScaleInputs {
+        t_world_cam_gt: gt.as_deref(),
+        depths: depth.as_ref().map(|d| d.0.as_slice()),
+        k_depth: depth.as_ref().map(|d| d.1),
+    };
+    let command = format!("sequence {} (no poses file)", seq.name());
+    let (factor, how) = trajectory_factor(args.scale, &traj, &inputs, &command)?;
+    Ok((scale_positions(&traj, factor), factor, how))
+}
+
+/// A TUM file (the sequence's times.txt stamps) opened by a `#` line naming scale and units;
+/// TUM readers (evo's, vo's) skip `#` lines.
+fn write_tum_with_header(
+    path: &std::path::Path,
+    header: &str,
+    stamps: &[f64],
+    t_world_cam: &[Se3],
+) -> Result<()> {
+    if stamps.len() != t_world_cam.len() {
+        anyhow::bail!(
+            "{} timestamps for {} poses",
+            stamps.len(),
+            t_world_cam.len()
+        );
+    }
+    let traj = Trajectory {
+        t_world_cam: t_world_cam.to_vec(),
+        keys: FrameKeys::Stamped(stamps.to_vec()),
+    };
+    let body = format_trajectory(&traj, TrajFormat::Tum)?;
+    vo_geometry::io::write_atomic(path, format!("{header}\n{body}").as_bytes())?;
+    Ok(())
 }
 
 /// Runs `vo export-trajectory`.
@@ -75,23 +137,31 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     let poses = eval_model::predict(&model, &seq, &opts)?;
     let traj = poses.trajectory(poses.steps)?;
+    let (traj, factor, how) = scaled_trajectory(&args, &model, &seq, &opts, traj)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
+    let header = format!(
+        "# vo export-trajectory: sequence {}, scale {} (factor {factor:.6}), {}; {how}",
+        args.seq,
+        args.scale,
+        args.scale.units()
+    );
     match args.format {
         Format::Kitti => write_kitti(&out, &traj)?,
-        Format::Tum => write_tum(&out, seq.times(), &traj)?,
+        Format::Tum => write_tum_with_header(&out, &header, seq.times(), &traj)?,
     }
     println!(
-        "wrote {} ({} poses, {} format, r = {} steps)",
+        "wrote {} ({} poses, {}, r = {} steps)",
         out.display(),
         traj.len(),
         match args.format {
-            Format::Kitti => "KITTI",
-            Format::Tum => "TUM",
+            Format::Kitti => "KITTI format",
+            Format::Tum => "TUM format, stamps from the sequence's times.txt",
         },
         poses.steps
     );
+    println!("{}", &header[2..]);
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
         let gt_pts: Vec<[f64; 3]>;

@@ -9,11 +9,14 @@ use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png};
 use vo_data::{DepthMap, RgbImage};
+use vo_eval::scale::{scale_positions, trajectory_factor, ScaleInputs};
+use vo_eval::ScaleMode;
 use vo_eval::{
     check_input_size, predict_depth_files, predict_sequence_poses, LoadedModel, RunOptions,
 };
 use vo_geometry::intrinsics::Intrinsics;
-use vo_metrics::{resize_bilinear, write_kitti};
+use vo_geometry::npy::write_npy_f32;
+use vo_metrics::{resize_bilinear, write_kitti, write_tum};
 
 use super::eval_model::{self, ModelSource};
 
@@ -42,6 +45,90 @@ pub struct Args {
     /// Network input width [default: the training width].
     #[arg(long, value_name = "W")]
     pub width: Option<usize>,
+    /// Scale of the depth maps and the trajectory: none (the network's units) or
+    /// camera-height:H (metres, from the ground plane in the predicted depth with the camera H
+    /// metres above it, e.g. camera-height:1.65 for KITTI's car); median and gt need ground
+    /// truth, which infer does not have [default: none].
+    #[arg(long, value_name = "MODE", default_value = "none", value_parser = ScaleMode::parse)]
+    pub scale: ScaleMode,
+    /// Frame rate for the TUM trajectory's stamps (frame k at k / FPS s) [default: the
+    /// sequence's times.txt beside or above the frames, else the frame index].
+    #[arg(long, value_name = "FPS")]
+    pub fps: Option<f64>,
+}
+
+/// The TUM stamps of the frames and where they came from (a video reader fills them with the
+/// frames' decode times).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameTimes {
+    /// One time in seconds per frame.
+    pub stamps: Vec<f64>,
+    /// Where they came from, as infer.json names it.
+    pub source: String,
+}
+
+/// The stamps of `n` frames in `dir`: `--fps`, else a times.txt in the folder or its parent (a
+/// KITTI odometry sequence's `image_2/..`) with one line per frame, else the frame index.
+pub fn frame_times(dir: &Path, n: usize, fps: Option<f64>) -> Result<FrameTimes> {
+    if let Some(f) = fps {
+        if !(f.is_finite() && f > 0.0) {
+            bail!("--fps {f}: must be a positive number of frames per second");
+        }
+        return Ok(FrameTimes {
+            stamps: (0..n).map(|k| k as f64 / f).collect(),
+            source: format!("frame index / --fps {f}"),
+        });
+    }
+    let candidates = [
+        Some(dir.join("times.txt")),
+        dir.parent().map(|p| p.join("times.txt")),
+    ];
+    for path in candidates.into_iter().flatten().filter(|p| p.is_file()) {
+        let stamps = vo_data::odometry::read_times(&path)?;
+        if stamps.len() != n {
+            bail!(
+                "{}: {} timestamps for {n} frames in {} (fix it, or pass --fps)",
+                path.display(),
+                stamps.len(),
+                dir.display()
+            );
+        }
+        return Ok(FrameTimes {
+            stamps,
+            source: path.display().to_string(),
+        });
+    }
+    Ok(FrameTimes {
+        stamps: (0..n).map(|k| k as f64).collect(),
+        source: "frame index (no times.txt and no --fps)".to_string(),
+    })
+}
+
+/// Multiplies every depth by `factor` (the `--scale` factor; 1 leaves them as they are).
+fn scale_depths(depths: &mut [DepthMap], factor: f64) {
+    if factor != 1.0 {
+        for d in depths {
+            d.data
+                .iter_mut()
+                .for_each(|v| *v = (*v as f64 * factor) as f32);
+        }
+    }
+}
+
+/// The `--scale` factor for the predicted depths (at the network's size, `k_net`).
+fn infer_scale(mode: ScaleMode, depths: &[DepthMap], k_net: &Intrinsics) -> Result<(f64, String)> {
+    let inputs = ScaleInputs {
+        depths: Some(depths),
+        k_depth: Some(*k_net),
+        ..ScaleInputs::default()
+    };
+    Ok(trajectory_factor(mode, &[], &inputs, "vo infer")?)
+}
+
+/// Writes one depth map as a float32 `.npy` (h×w, the PNG's depth without its 1/256 steps).
+fn write_depth_npy(path: &Path, depth: &DepthMap) -> Result<()> {
+    write_npy_f32(path, &[depth.height, depth.width], &depth.data)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `infer.json`: what was run on what.
@@ -60,6 +147,16 @@ struct InferSummary {
     disparity_dir: String,
     relative_poses: Option<String>,
     trajectory: Option<String>,
+    /// The `--scale` mode, its factor and the units of depths and trajectory.
+    scale_mode: ScaleMode,
+    scale_factor: f64,
+    scale_how: String,
+    units: String,
+    /// Float32 depth maps (.npy, h×w, in `units`).
+    depth_npy_dir: String,
+    /// The TUM trajectory and where its stamps came from.
+    trajectory_tum: Option<String>,
+    timestamps: String,
 }
 
 /// Parses `fx,fy,cx,cy` (four finite numbers, positive focal lengths).
@@ -266,8 +363,7 @@ fn write_depths(
     frames: &[PathBuf],
     depths: &[DepthMap],
     (iw, ih): (usize, usize),
-    depth_dir: &Path,
-    disp_dir: &Path,
+    (depth_dir, disp_dir, npy_dir): (&Path, &Path, &Path),
 ) -> Result<Vec<String>> {
     let mut names = Vec::with_capacity(frames.len());
     for (p, d) in frames.iter().zip(depths) {
@@ -281,6 +377,7 @@ fn write_depths(
             data: resize_bilinear(&d.data, d.height, d.width, ih, iw)?,
         };
         write_depth_png(&depth_dir.join(format!("{stem}.png")), &full)?;
+        write_depth_npy(&npy_dir.join(format!("{stem}.npy")), &full)?;
         save_rgb(
             &disp_dir.join(format!("{stem}.png")),
             &disparity_image(&full),
@@ -300,8 +397,8 @@ fn write_poses(
     args: &Args,
     model: &LoadedModel,
     frames: &[PathBuf],
-    k_full: &Intrinsics,
-    opts: &RunOptions,
+    (k_full, opts): (&Intrinsics, &RunOptions),
+    (factor, times): (f64, &FrameTimes),
 ) -> Result<(Option<String>, Option<String>)> {
     let n_model = model.num_frames();
     if frames.len() < n_model {
@@ -315,11 +412,15 @@ fn write_poses(
     let rel = poses.relative_t_k_to_next(poses.steps)?;
     // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
     let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
-    let traj = poses.trajectory(poses.steps)?;
+    let motion = scale_positions(&motion, factor);
+    let traj = scale_positions(&poses.trajectory(poses.steps)?, factor);
     let rp = args.out.join("relative_poses.txt");
     let tp = args.out.join("trajectory.txt");
     write_kitti(&rp, &motion)?;
     write_kitti(&tp, &traj)?;
+    let tum = args.out.join("trajectory.tum.txt");
+    write_tum(&tum, &times.stamps, &traj)?;
+    println!("wrote {} (stamps: {})", tum.display(), times.source);
     println!(
         "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
         rp.display(),
@@ -334,7 +435,11 @@ fn write_poses(
 
 /// Runs `vo infer`.
 pub fn run(args: Args) -> Result<()> {
+    let mode = args
+        .scale
+        .require_no_gt("vo infer", "none or camera-height:H")?;
     let frames = list_frames(&args.images)?;
+    let times = frame_times(&args.images, frames.len(), args.fps)?;
     let (iw, ih) = image_size(&frames[0])?;
     let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;
     let (model, opts) = load_at_size(&args, (iw, ih))?;
@@ -346,7 +451,14 @@ pub fn run(args: Args) -> Result<()> {
     );
     let depth_dir = args.out.join("depth");
     let disp_dir = args.out.join("disp");
-    let outputs = ["infer.json", "relative_poses.txt", "trajectory.txt"].map(|n| args.out.join(n));
+    let npy_dir = args.out.join("depth_npy");
+    let outputs = [
+        "infer.json",
+        "relative_poses.txt",
+        "trajectory.txt",
+        "trajectory.tum.txt",
+    ]
+    .map(|n| args.out.join(n));
     vo_geometry::io::refuse_overwriting_inputs(
         &[
             ("--out depth folder", Some(&depth_dir)),
@@ -354,6 +466,8 @@ pub fn run(args: Args) -> Result<()> {
             ("--out summary", Some(&outputs[0])),
             ("--out relative poses", Some(&outputs[1])),
             ("--out trajectory", Some(&outputs[2])),
+            ("--out TUM trajectory", Some(&outputs[3])),
+            ("--out .npy depth folder", Some(&npy_dir)),
         ],
         &[
             ("image folder (--images)", Some(&args.images)),
@@ -363,16 +477,29 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     mkdir(&depth_dir)?;
     mkdir(&disp_dir)?;
+    mkdir(&npy_dir)?;
     check_frame_sizes(&frames, (iw, ih))?;
-    let depths = predict_depth_files(&model, &frames, &opts)?;
-    let names = write_depths(&frames, &depths, (iw, ih), &depth_dir, &disp_dir)?;
+    let mut depths = predict_depth_files(&model, &frames, &opts)?;
+    let k_net = k_full.scaled(w as f64 / iw as f64, h as f64 / ih as f64);
+    let (factor, scale_how) = infer_scale(mode, &depths, &k_net)?;
+    scale_depths(&mut depths, factor);
+    let names = write_depths(
+        &frames,
+        &depths,
+        (iw, ih),
+        (&depth_dir, &disp_dir, &npy_dir),
+    )?;
     println!(
-        "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",
+        "wrote {} depth maps (16-bit PNG, depth·256) to {}, float32 .npy to {} and disparity \
+         images to {}; scale {mode} (factor {factor:.6}), {}",
         depths.len(),
         depth_dir.display(),
-        disp_dir.display()
+        npy_dir.display(),
+        disp_dir.display(),
+        mode.units()
     );
-    let (rel_path, traj_path) = write_poses(&args, &model, &frames, &k_full, &opts)?;
+    let (rel_path, traj_path) =
+        write_poses(&args, &model, &frames, (&k_full, &opts), (factor, &times))?;
     let summary = InferSummary {
         images: names,
         image_size: [iw, ih],
@@ -386,8 +513,15 @@ pub fn run(args: Args) -> Result<()> {
             .map(|_| opts.pairs.describe().to_string()),
         depth_dir: depth_dir.display().to_string(),
         disparity_dir: disp_dir.display().to_string(),
+        trajectory_tum: traj_path.as_ref().map(|_| outputs[3].display().to_string()),
         relative_poses: rel_path,
         trajectory: traj_path,
+        scale_mode: mode,
+        scale_factor: factor,
+        scale_how,
+        units: mode.units(),
+        depth_npy_dir: npy_dir.display().to_string(),
+        timestamps: times.source,
     };
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";

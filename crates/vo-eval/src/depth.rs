@@ -147,10 +147,23 @@ pub struct DepthReport {
     pub a3: f64,
     /// Whether predictions were median-scaled.
     pub median_scaling: bool,
-    /// Mean median-scaling factor.
+    /// Mean scale factor: of the median scaling, or the one applied beforehand by `--scale`.
     pub mean_scale: f64,
     /// GT pixels evaluated.
     pub pixels: usize,
+    /// The `--scale` mode (reports from before issue 20 read as `median`).
+    #[serde(default = "median_mode")]
+    pub scale_mode: String,
+    /// Units of the scaled predictions.
+    #[serde(default)]
+    pub units: String,
+    /// How the scale was found.
+    #[serde(default)]
+    pub scale_how: String,
+}
+
+fn median_mode() -> String {
+    "median".to_string()
 }
 
 impl DepthReport {
@@ -179,6 +192,23 @@ impl DepthReport {
             median_scaling,
             mean_scale: m.scale,
             pixels: m.pixels,
+            scale_mode: median_mode(),
+            units: crate::scale::ScaleMode::Median.units(),
+            scale_how: String::new(),
+        }
+    }
+
+    /// Names the scale mode, and for modes that scale beforehand their mean factor.
+    pub fn set_scale(
+        &mut self,
+        mode: crate::scale::ScaleMode,
+        scaling: &crate::scale::DepthScaling,
+    ) {
+        self.scale_mode = mode.to_string();
+        self.units = mode.units();
+        self.scale_how = scaling.how.clone();
+        if let Some(f) = scaling.mean_factor() {
+            self.mean_scale = f;
         }
     }
 }

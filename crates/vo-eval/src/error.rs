@@ -36,6 +36,9 @@ pub enum EvalError {
     /// No test image has a valid GT pixel in the evaluated area.
     #[error("no test image has valid GT depth in the evaluated area")]
     NoScorableDepth,
+    /// A scale mode could not be used or a scale not recovered.
+    #[error(transparent)]
+    Scale(#[from] crate::scale::ScaleError),
     /// The request does not fit the model or the data.
     #[error("{0}")]
     Input(String),

@@ -11,6 +11,8 @@
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
+//! - `scale`: the `--scale` modes and units, the camera-height scale from a ground plane fitted
+//!   to predicted depth — §7 "Scale and units" (issue 20).
 //! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
 //!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
 //! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
@@ -24,6 +26,7 @@ pub mod error;
 pub mod model;
 pub mod poses;
 pub mod report;
+pub mod scale;
 pub mod summary;
 pub mod validation;
 
@@ -40,6 +43,7 @@ pub use poses::{
     PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
+pub use scale::{ScaleError, ScaleMode};
 pub use validation::{
     parse_validation_csv, validate_windows, ValidationMethod, ValidationRow, ValidationRowError,
     ValidationWindows, VALIDATION_CSV_HEADER,
