@@ -241,9 +241,16 @@ fn eval_depth_scale_modes_recover_a_known_factor() {
         let want = if mode == "none" { 1.0 } else { 1.0 / 0.37 };
         // The ground plane does not see the velodyne GT, so it recovers the factor closely; the
         // median ratios against the scan are a few % off (its round−1 pixel shift at 208×64).
-        let tol = if mode.starts_with("camera-height") { 0.02 } else { 0.08 };
+        let tol = if mode.starts_with("camera-height") {
+            0.02
+        } else {
+            0.08
+        };
         println!("{mode}: mean scale {s:.4} (want {want:.4})");
-        assert!((s / want - 1.0).abs() < tol, "{mode}: mean scale {s}, want {want}");
+        assert!(
+            (s / want - 1.0).abs() < tol,
+            "{mode}: mean scale {s}, want {want}"
+        );
         if mode != "none" {
             assert!(d["a1"].as_f64().unwrap() > 0.9, "{mode}: {d}");
         }

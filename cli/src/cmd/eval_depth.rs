@@ -251,6 +251,33 @@ fn prediction_intrinsics(
     Ok(out)
 }
 
+/// Brings the predictions to `mode`'s scale; returns how, and the metric options that go with it.
+fn apply_scale(
+    mode: ScaleMode,
+    raw: &Path,
+    frames: &[TestFrame],
+    (gt, preds): (&[DepthMap], &mut [DepthMap]),
+    names: &[String],
+) -> Result<(DepthScaling, DepthEvalOptions)> {
+    let k_pred = match mode {
+        ScaleMode::CameraHeight(_) => Some(prediction_intrinsics(raw, frames, preds)?),
+        _ => None,
+    };
+    let scaling = scale_depth_predictions(
+        mode,
+        gt,
+        preds,
+        k_pred.as_deref(),
+        names,
+        &DepthEvalOptions::default(),
+    )?;
+    let opts = DepthEvalOptions {
+        median_scaling: scaling.per_image_median,
+        ..DepthEvalOptions::default()
+    };
+    Ok((scaling, opts))
+}
+
 /// Runs `vo eval-depth`.
 pub fn run(args: Args) -> Result<()> {
     if args.batch_size == 0 {
@@ -325,22 +352,7 @@ pub fn run(args: Args) -> Result<()> {
         .collect();
     let mode = scale_mode(&args);
     let mut preds = preds;
-    let k_pred = match mode {
-        ScaleMode::CameraHeight(_) => Some(prediction_intrinsics(&raw, &frames, &preds)?),
-        _ => None,
-    };
-    let scaling = scale_depth_predictions(
-        mode,
-        &gt.maps,
-        &mut preds,
-        k_pred.as_deref(),
-        &names,
-        &DepthEvalOptions::default(),
-    )?;
-    let opts = DepthEvalOptions {
-        median_scaling: scaling.per_image_median,
-        ..DepthEvalOptions::default()
-    };
+    let (scaling, opts) = apply_scale(mode, &raw, &frames, (&gt.maps, &mut preds), &names)?;
     let score = score_depth(&gt.maps, &preds, &names, &opts)?;
     if !score.skipped.is_empty() {
         eprintln!(

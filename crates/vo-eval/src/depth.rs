@@ -151,19 +151,15 @@ pub struct DepthReport {
     pub mean_scale: f64,
     /// GT pixels evaluated.
     pub pixels: usize,
-    /// The `--scale` mode (reports from before issue 20 read as `median`).
-    #[serde(default = "median_mode")]
-    pub scale_mode: String,
+    /// The `--scale` mode (absent in reports from before issue 20, which used `median`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_mode: Option<String>,
     /// Units of the scaled predictions.
-    #[serde(default)]
-    pub units: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub units: Option<String>,
     /// How the scale was found.
-    #[serde(default)]
-    pub scale_how: String,
-}
-
-fn median_mode() -> String {
-    "median".to_string()
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_how: Option<String>,
 }
 
 impl DepthReport {
@@ -192,9 +188,9 @@ impl DepthReport {
             median_scaling,
             mean_scale: m.scale,
             pixels: m.pixels,
-            scale_mode: median_mode(),
-            units: crate::scale::ScaleMode::Median.units(),
-            scale_how: String::new(),
+            scale_mode: None,
+            units: None,
+            scale_how: None,
         }
     }
 
@@ -204,9 +200,9 @@ impl DepthReport {
         mode: crate::scale::ScaleMode,
         scaling: &crate::scale::DepthScaling,
     ) {
-        self.scale_mode = mode.to_string();
-        self.units = mode.units();
-        self.scale_how = scaling.how.clone();
+        self.scale_mode = Some(mode.to_string());
+        self.units = Some(mode.units());
+        self.scale_how = Some(scaling.how.clone());
         if let Some(f) = scaling.mean_factor() {
             self.mean_scale = f;
         }
