@@ -147,10 +147,19 @@ pub struct DepthReport {
     pub a3: f64,
     /// Whether predictions were median-scaled.
     pub median_scaling: bool,
-    /// Mean median-scaling factor.
+    /// Mean scale factor: of the median scaling, or the one applied beforehand by `--scale`.
     pub mean_scale: f64,
     /// GT pixels evaluated.
     pub pixels: usize,
+    /// The `--scale` mode (absent in reports from before issue 20, which used `median`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_mode: Option<String>,
+    /// Units of the scaled predictions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub units: Option<String>,
+    /// How the scale was found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_how: Option<String>,
 }
 
 impl DepthReport {
@@ -179,6 +188,23 @@ impl DepthReport {
             median_scaling,
             mean_scale: m.scale,
             pixels: m.pixels,
+            scale_mode: None,
+            units: None,
+            scale_how: None,
+        }
+    }
+
+    /// Names the scale mode, and for modes that scale beforehand their mean factor.
+    pub fn set_scale(
+        &mut self,
+        mode: crate::scale::ScaleMode,
+        scaling: &crate::scale::DepthScaling,
+    ) {
+        self.scale_mode = Some(mode.to_string());
+        self.units = Some(mode.units());
+        self.scale_how = Some(scaling.how.clone());
+        if let Some(f) = scaling.mean_factor() {
+            self.mean_scale = f;
         }
     }
 }
