@@ -9,6 +9,8 @@ mod eval_model;
 mod eval_pose_files;
 mod fixture_run;
 mod outputs;
+mod ply;
+mod strips;
 mod synth;
 mod train;
 mod train_signals;

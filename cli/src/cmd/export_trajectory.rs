@@ -42,6 +42,38 @@ pub struct Args {
     /// the sequence has poses (.png or .svg).
     #[arg(long, value_name = "FILE.png|.svg")]
     pub plot: Option<PathBuf>,
+    /// Also run the depth network on every frame and write coloured point clouds (binary PLY)
+    /// to DIR: one per frame in its camera's frame and fused.ply along the exported trajectory
+    /// in the first camera's frame.
+    #[arg(long, value_name = "DIR")]
+    pub ply: Option<PathBuf>,
+    /// Point-cloud settings.
+    #[command(flatten)]
+    pub ply_options: super::ply::PlyOptions,
+}
+
+/// `--ply DIR`: the depth network on every frame of `seq`, fused along `traj`.
+fn write_trajectory_clouds(
+    args: &Args,
+    model: &vo_eval::LoadedModel,
+    seq: &vo_data::odometry::OdometrySequence,
+    traj: &[vo_geometry::Se3],
+    opts: &vo_eval::RunOptions,
+) -> Result<()> {
+    let Some(dir) = &args.ply else {
+        return Ok(());
+    };
+    let frames: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
+    let job = super::ply::CloudJob {
+        dir,
+        frames: &frames,
+        depths: None,
+        k_full: &seq.intrinsics(),
+        t_world_cam: Some(traj),
+        frames_source: format!("sequence {}", args.seq),
+    };
+    super::ply::write_clouds(&job, model, opts, &args.ply_options)?;
+    Ok(())
 }
 
 /// Runs `vo export-trajectory`.
@@ -55,6 +87,9 @@ pub fn run(args: Args) -> Result<()> {
             anyhow::bail!("{}: --plot file must end in .png or .svg", p.display());
         }
     }
+    if args.ply.is_some() {
+        args.ply_options.check()?;
+    }
     let model = eval_model::load(&args.model)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let root = eval_model::odometry_root(args.data.as_deref(), &model)?;
@@ -67,7 +102,11 @@ pub fn run(args: Args) -> Result<()> {
     });
     // Checked before the (slow) prediction, so a refused run costs nothing.
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--out", Some(&out)), ("--plot", args.plot.as_deref())],
+        &[
+            ("--out", Some(&out)),
+            ("--plot", args.plot.as_deref()),
+            ("--ply", args.ply.as_deref()),
+        ],
         &[
             ("checkpoint weights", Some(&model.weights)),
             ("ground truth", Some(seq.poses_path())),
@@ -92,6 +131,7 @@ pub fn run(args: Args) -> Result<()> {
         },
         poses.steps
     );
+    write_trajectory_clouds(&args, &model, &seq, &traj, &opts)?;
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
         let gt_pts: Vec<[f64; 3]>;

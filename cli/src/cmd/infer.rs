@@ -42,6 +42,13 @@ pub struct Args {
     /// Network input width [default: the training width].
     #[arg(long, value_name = "W")]
     pub width: Option<usize>,
+    /// Also write coloured point clouds (binary PLY) to OUT/ply/: one per frame in its camera's
+    /// frame and fused.ply along the chained trajectory in the first camera's frame.
+    #[arg(long)]
+    pub ply: bool,
+    /// Point-cloud settings.
+    #[command(flatten)]
+    pub ply_options: super::ply::PlyOptions,
 }
 
 /// `infer.json`: what was run on what.
@@ -60,6 +67,9 @@ struct InferSummary {
     disparity_dir: String,
     relative_poses: Option<String>,
     trajectory: Option<String>,
+    /// The `--ply` folder, absent without `--ply`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    point_clouds: Option<super::ply::CloudSummary>,
 }
 
 /// Parses `fx,fy,cx,cy` (four finite numbers, positive focal lengths).
@@ -332,8 +342,45 @@ fn write_poses(
     ))
 }
 
+/// `--ply`: the clouds of `frames`, fused along the trajectory just written (when there is one).
+fn write_infer_clouds(
+    args: &Args,
+    model: &LoadedModel,
+    frames: &[PathBuf],
+    depths: &[DepthMap],
+    k_full: &Intrinsics,
+    opts: &RunOptions,
+) -> Result<Option<super::ply::CloudSummary>> {
+    if !args.ply {
+        return Ok(None);
+    }
+    let t_world_cam = if frames.len() >= model.num_frames() {
+        Some(predict_sequence_poses(model, frames, k_full, opts)?.trajectory(opts.steps)?)
+    } else {
+        None
+    };
+    let dir = args.out.join("ply");
+    let job = super::ply::CloudJob {
+        dir: &dir,
+        frames,
+        depths: Some(depths),
+        k_full,
+        t_world_cam: t_world_cam.as_deref(),
+        frames_source: args.images.display().to_string(),
+    };
+    let out = super::ply::write_clouds(&job, model, opts, &args.ply_options)?;
+    Ok(Some(super::ply::CloudSummary::new(
+        &dir,
+        &out,
+        &args.ply_options,
+    )))
+}
+
 /// Runs `vo infer`.
 pub fn run(args: Args) -> Result<()> {
+    if args.ply {
+        args.ply_options.check()?;
+    }
     let frames = list_frames(&args.images)?;
     let (iw, ih) = image_size(&frames[0])?;
     let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;
@@ -354,6 +401,10 @@ pub fn run(args: Args) -> Result<()> {
             ("--out summary", Some(&outputs[0])),
             ("--out relative poses", Some(&outputs[1])),
             ("--out trajectory", Some(&outputs[2])),
+            (
+                "--out point clouds",
+                args.ply.then(|| args.out.join("ply")).as_deref(),
+            ),
         ],
         &[
             ("image folder (--images)", Some(&args.images)),
@@ -373,6 +424,7 @@ pub fn run(args: Args) -> Result<()> {
         disp_dir.display()
     );
     let (rel_path, traj_path) = write_poses(&args, &model, &frames, &k_full, &opts)?;
+    let point_clouds = write_infer_clouds(&args, &model, &frames, &depths, &k_full, &opts)?;
     let summary = InferSummary {
         images: names,
         image_size: [iw, ih],
@@ -388,6 +440,7 @@ pub fn run(args: Args) -> Result<()> {
         disparity_dir: disp_dir.display().to_string(),
         relative_poses: rel_path,
         trajectory: traj_path,
+        point_clouds,
     };
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";

@@ -6,6 +6,7 @@ pub mod eval_model;
 pub mod eval_pose;
 pub mod export_trajectory;
 pub mod infer;
+pub mod ply;
 pub mod report;
 pub mod synth;
 pub mod train;

@@ -131,6 +131,13 @@ pub struct Args {
     /// At most this many validation windows (0 = all).
     #[arg(long, value_name = "N")]
     pub validation_windows: Option<usize>,
+    /// Held-out snippets drawn in the image strip written at every validation
+    /// (RUN/images/val_stepSSSSSSS.png: target, disparity, warps, masks, error) [default: 3].
+    #[arg(long, value_name = "N", conflicts_with = "no_images")]
+    pub image_strips: Option<usize>,
+    /// Write no image strips at validation (same as --image-strips 0).
+    #[arg(long)]
+    pub no_images: bool,
     /// Abort after K consecutive non-finite steps (each is skipped).
     #[arg(long, value_name = "K")]
     pub nan_patience: Option<usize>,
@@ -189,6 +196,8 @@ impl Args {
             || self.validate_every.is_some()
             || self.validation_seq.is_some()
             || self.validation_windows.is_some()
+            || self.image_strips.is_some()
+            || self.no_images
             || self.nan_patience.is_some()
             || self.train_seqs.is_some()
             || self.workers.is_some()
@@ -282,6 +291,12 @@ impl Args {
         }
         if let Some(v) = self.validation_windows {
             c.validation.max_windows = v;
+        }
+        if let Some(v) = self.image_strips {
+            c.validation.image_strips = v;
+        }
+        if self.no_images {
+            c.validation.image_strips = 0;
         }
         if let Some(v) = self.nan_patience {
             c.nan_patience = v;

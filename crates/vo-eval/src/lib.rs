@@ -10,9 +10,14 @@
 //!   the trainer's in-memory model), pair chaining (`PairSource`), the snippet ATE, the
 //!   constant-velocity baseline — §7.
 //! - `depth`: depth prediction for images and image files — §2.
+//! - `pointcloud`: back-projected, fused (voxel grid) coloured point clouds and their binary
+//!   PLY files — §9.
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
 //! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
 //!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
+//! - `vis`: the validation image strip (one forward pass on a few held-out snippets: target,
+//!   disparity with its scale bar, GT disparity on the synthetic world, final warps, masks,
+//!   photometric error), its colour maps and panel layout — §9.
 //! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
 //!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
@@ -22,10 +27,12 @@ pub mod checkpoint;
 pub mod depth;
 pub mod error;
 pub mod model;
+pub mod pointcloud;
 pub mod poses;
 pub mod report;
 pub mod summary;
 pub mod validation;
+pub mod vis;
 
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";

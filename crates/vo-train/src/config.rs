@@ -95,6 +95,17 @@ pub struct ValidationConfig {
     pub window: usize,
     /// At most this many windows, evenly spaced over the sequence (0 = all), to bound its cost.
     pub max_windows: usize,
+    /// Held-out frames drawn as one PNG strip row each at every validation
+    /// (`RUN/images/val_stepSSSSSSS.png`; 0 = none), issue 19.
+    #[serde(default = "default_image_strips")]
+    pub image_strips: usize,
+}
+
+/// Default of [`ValidationConfig::image_strips`]: a handful of frames keeps it cheap.
+pub const DEFAULT_IMAGE_STRIPS: usize = 3;
+
+fn default_image_strips() -> usize {
+    DEFAULT_IMAGE_STRIPS
 }
 
 /// Default of [`TrainConfig::checkpoint_every_minutes`] (issue 21: at least every 10 minutes).
@@ -369,6 +380,7 @@ impl TrainConfig {
                 sequence: "09".into(),
                 window: 5,
                 max_windows: 200,
+                image_strips: DEFAULT_IMAGE_STRIPS,
             },
             nan_patience: 20,
             data_root: None,

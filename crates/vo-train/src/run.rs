@@ -17,7 +17,7 @@ use crate::rundir::{MetricsRow, RunDir, RunLock, CONFIG_FILE};
 use crate::trainer::{Result, StepOutcome, TrainError, TrainState, Trainer};
 use crate::validation::{
     check_validation_data, collapse_check_due, dead_decoder_warning, disparity_collapse_warning,
-    validate, ValidationResult, ValidationRow,
+    validate, write_image_strip, ValidationResult, ValidationRow,
 };
 
 /// Where a run starts from.
@@ -413,6 +413,9 @@ impl Probe<'_> {
         let (step, pb) = (self.step, self.pb);
         let v = validate(self.trainer, self.data_root)?;
         run.log_validation(&v.csv_line(step))?;
+        if self.trainer.config().validation.image_strips > 0 {
+            write_image_strip(self.trainer, self.data_root, run.root(), step)?;
+        }
         pb.println(format!(
             "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
             v.sequence,
@@ -673,6 +676,48 @@ pub(crate) mod tests {
             .map(|l| ValidationRow::parse_csv_line(l).unwrap().step)
             .collect();
         assert_eq!(steps, [1, 2, 3, 4]);
+    }
+
+    fn strip_names(run_dir: &Path) -> Vec<String> {
+        let Ok(rd) = std::fs::read_dir(run_dir.join(crate::validation::IMAGES_DIR)) else {
+            return Vec::new();
+        };
+        let mut names: Vec<String> = rd
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
+
+    #[test]
+    fn image_strips_follow_every_validation_through_a_resume_and_are_off_at_zero() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(2);
+        cfg.validate_every = 1;
+        cfg.checkpoint_every = 2;
+        cfg.validation.max_windows = 1;
+        cfg.validation.image_strips = 1;
+        let dir = tmp.path().join("on");
+        run(&dir, RunStart::New(Box::new(cfg.clone()))).unwrap();
+        assert_eq!(
+            strip_names(&dir),
+            ["val_step0000001.png", "val_step0000002.png"]
+        );
+        // A resumed run adds the strips of its own validations and keeps the earlier ones.
+        run(&dir, RunStart::Resume { steps: Some(3) }).unwrap();
+        assert_eq!(
+            strip_names(&dir),
+            [
+                "val_step0000001.png",
+                "val_step0000002.png",
+                "val_step0000003.png"
+            ]
+        );
+        cfg.validation.image_strips = 0;
+        let off = tmp.path().join("off");
+        run(&off, RunStart::New(Box::new(cfg))).unwrap();
+        assert!(!off.join(crate::validation::IMAGES_DIR).exists());
     }
 
     #[test]

@@ -1,12 +1,16 @@
 //! Periodic validation: the snippet ATE (docs/protocols.md §7) on a held-out odometry sequence,
 //! predicted and scored by vo-eval's pose predictor on the trainer's in-memory model
-//! (`vo_eval::validation`), and the depth network's collapse checks.
+//! (`vo_eval::validation`), the depth network's collapse checks, and the image strip of a few
+//! held-out snippets drawn at every validation (issue 19, `vo_eval::vis`).
 
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
+use vo_data::image_io::{read_depth_png, resize_planar, save_rgb};
 use vo_data::odometry::OdometrySequence;
+use vo_data::DepthMap;
 use vo_eval::validation::{validate_windows, window_starts, ValidationWindows};
+use vo_eval::vis::{validation_strip, StripFrame, StripNet};
 use vo_eval::PosePredictor;
 use vo_metrics::SnippetAte;
 
@@ -101,6 +105,116 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         method,
         ate,
     })
+}
+
+/// The run directory's folder of image strips.
+pub const IMAGES_DIR: &str = "images";
+
+/// Where the image strip of validation `step` goes: `RUN/images/val_stepSSSSSSS.png` (the name
+/// `vo report --html` looks for).
+pub fn strip_path(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir
+        .join(IMAGES_DIR)
+        .join(format!("val_step{step:07}.png"))
+}
+
+/// `count` snippet targets spread evenly over a `len`-frame sequence (first and last full
+/// snippet included), for a `num_frames`-frame model; the same frames at every validation.
+pub fn strip_targets(len: usize, num_frames: usize, count: usize) -> Vec<usize> {
+    let half = num_frames / 2;
+    if count == 0 || len < num_frames {
+        return Vec::new();
+    }
+    let (lo, hi) = (half, len - 1 - half);
+    let mut t: Vec<usize> = (0..count)
+        .map(|k| {
+            if count == 1 {
+                (lo + hi) / 2
+            } else {
+                lo + ((hi - lo) as f64 * k as f64 / (count - 1) as f64).round() as usize
+            }
+        })
+        .collect();
+    t.dedup();
+    t
+}
+
+/// The synthetic world's dense GT depth of frame `i` (`depth_2/`), resized to `h`×`w` as
+/// disparity (so sky, 0, stays infinitely far), or `None` for data without it (KITTI).
+fn strip_gt_depth(image_path: &Path, i: usize, h: usize, w: usize) -> Result<Option<DepthMap>> {
+    let Some(seq_dir) = image_path.parent().and_then(Path::parent) else {
+        return Ok(None);
+    };
+    let p = seq_dir.join("depth_2").join(format!("{i:06}.png"));
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let d = read_depth_png(&p)?;
+    let disp: Vec<f32> = d
+        .data
+        .iter()
+        .map(|&z| if z > 0.0 { 1.0 / z } else { 0.0 })
+        .collect();
+    let disp = resize_planar(&disp, 1, d.height, d.width, h, w);
+    Ok(Some(DepthMap {
+        width: w,
+        height: h,
+        data: disp
+            .iter()
+            .map(|&v| if v > 1e-6 { 1.0 / v } else { 0.0 })
+            .collect(),
+    }))
+}
+
+/// Draws the image strip of the trainer's current model on `validation.image_strips` fixed
+/// snippets of the validation sequence and writes it to [`strip_path`]; `None` when the config
+/// asks for no strip or the sequence is shorter than one snippet. Forward passes only.
+pub fn write_image_strip(
+    trainer: &Trainer,
+    data_root: &Path,
+    run_dir: &Path,
+    step: u64,
+) -> Result<Option<PathBuf>> {
+    let cfg = trainer.config();
+    let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
+    let n = cfg.model.pose.num_frames;
+    let targets = strip_targets(seq.len(), n, cfg.validation.image_strips);
+    if targets.is_empty() {
+        return Ok(None);
+    }
+    let (h, w) = (cfg.loader.height, cfg.loader.width);
+    let first = seq.load_image(0)?;
+    let k = seq.intrinsics().resized(
+        w as f64 / first.width as f64,
+        h as f64 / first.height as f64,
+        cfg.loader.principal_point,
+    );
+    let mut frames = Vec::with_capacity(targets.len());
+    for &t in &targets {
+        let imgs = (t - n / 2..=t + n / 2)
+            .map(|i| seq.load_image(i).map(|img| img.resized(h, w)))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        frames.push(StripFrame {
+            index: t,
+            frames: imgs,
+            gt_depth: strip_gt_depth(&seq.image_path(t), t, h, w)?,
+        });
+    }
+    let net = StripNet {
+        model: trainer.model(),
+        k,
+        steps: cfg.model.steps,
+        padding: cfg.model.warp_padding,
+        device: trainer.device(),
+    };
+    let img = validation_strip(&net, &frames).map_err(|e| vinvalid(format!("image strip: {e}")))?;
+    let path = strip_path(run_dir, step);
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| vinvalid(format!("creating {}: {e}", dir.display())))?;
+    }
+    save_rgb(&path, &img)?;
+    Ok(Some(path))
 }
 
 /// Below this coefficient of variation a disparity map counts as collapsed to a constant: the
@@ -312,6 +426,76 @@ mod world_tests {
             .unwrap()
             .expect("a dead-layer warning");
         assert!(w.contains("iconv1 (4/4)"), "{w}");
+    }
+
+    #[test]
+    fn strip_targets_are_spread_over_the_full_snippets() {
+        assert_eq!(strip_targets(14, 3, 3), [1, 7, 12]);
+        assert_eq!(strip_targets(14, 5, 2), [2, 11]);
+        assert_eq!(strip_targets(14, 3, 1), [6]);
+        assert_eq!(strip_targets(3, 3, 5), [1]);
+        assert!(strip_targets(2, 3, 3).is_empty() && strip_targets(14, 3, 0).is_empty());
+    }
+
+    #[test]
+    fn the_image_strip_has_one_row_per_frame_and_shows_the_frames_themselves() {
+        use vo_eval::vis::strip::{GAP, SCALE_BAR_W, TITLE_H};
+        let mut cfg = tiny_config(1);
+        cfg.validation.image_strips = 2;
+        let t = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = write_image_strip(&t, tiny_world(), dir.path(), 5)
+            .unwrap()
+            .expect("a strip");
+        assert_eq!(path, dir.path().join("images/val_step0000005.png"));
+        let img = vo_data::image_io::load_rgb(&path).unwrap();
+        let (h, w) = (cfg.loader.height, cfg.loader.width);
+        // target, disparity, GT disparity, 2 warped sources, 2 masks, error; and the scale bar.
+        assert!(t.model().pose.has_mask());
+        let panels = 8;
+        assert_eq!(
+            (img.width, img.height),
+            (
+                panels * w + SCALE_BAR_W + panels * GAP,
+                2 * (TITLE_H + h) + GAP
+            )
+        );
+        // Row 2's target panel is frame 12 of sequence 09 (8-bit rounding apart).
+        let seq = OdometrySequence::open(tiny_world(), "09").unwrap();
+        let frame = seq.load_image(12).unwrap().resized(h, w);
+        let y0 = 2 * TITLE_H + h + GAP;
+        let mut worst = 0.0f32;
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    worst = worst.max((img.get(c, y0 + y, x) - frame.get(c, y, x)).abs());
+                }
+            }
+        }
+        assert!(
+            worst <= 0.5 / 255.0 + 1e-6,
+            "target panel differs by {worst}"
+        );
+        // The mask panels (after disparity, scale, GT and two warps) are grey: r = g = b.
+        let x_mask = 3 * (w + GAP) + SCALE_BAR_W + GAP + 2 * (w + GAP);
+        for y in TITLE_H..TITLE_H + h {
+            for x in x_mask..x_mask + 2 * w + GAP {
+                let (r, g, b) = (img.get(0, y, x), img.get(1, y, x), img.get(2, y, x));
+                assert!(r == g && g == b, "mask pixel ({x}, {y}) is not grey");
+            }
+        }
+        // The GT panel exists only where the world has GT depth.
+        assert!(strip_gt_depth(&seq.image_path(0), 0, h, w)
+            .unwrap()
+            .is_some());
+        let none = strip_gt_depth(&dir.path().join("a/b/000000.png"), 0, h, w).unwrap();
+        assert!(none.is_none());
+        cfg.validation.image_strips = 0;
+        let t = Trainer::new(cfg, Device::Cpu).unwrap();
+        assert_eq!(
+            write_image_strip(&t, tiny_world(), dir.path(), 6).unwrap(),
+            None
+        );
     }
 
     #[test]
