@@ -59,14 +59,20 @@ fn per_item(t: &Tensor) -> candle_core::Result<Vec<Vec<f32>>> {
     Ok(flat.chunks_exact(n.max(1)).map(<[f32]>::to_vec).collect())
 }
 
+/// The last step's masks on the host: per item `[N−1, h, w]`, with that `(h, w)`.
+struct HostMasks {
+    per_item: Vec<Vec<f32>>,
+    size: (usize, usize),
+}
+
 /// What the forward pass gave for one batch, on the host.
 struct Outputs {
     disp: Vec<Vec<f32>>,
     /// `[source][item]`, planar RGB in [−1, 1].
     warped: Vec<Vec<Vec<f32>>>,
     valid: Vec<Vec<Vec<f32>>>,
-    /// `[item]`, `[N−1, h, w]` at the finest mask scale, with that `(h, w)`.
-    masks: Option<(Vec<Vec<f32>>, (usize, usize))>,
+    /// The finest mask scale's masks, when the pose network has the decoder.
+    masks: Option<HostMasks>,
 }
 
 fn forward(net: &StripNet, frames: &[StripFrame]) -> Result<Outputs, VisError> {
@@ -110,7 +116,10 @@ fn forward(net: &StripNet, frames: &[StripFrame]) -> Result<Outputs, VisError> {
     let masks = match out.masks.as_ref().and_then(|m| m.first()) {
         Some(m) => {
             let (_, _, h, w) = m.dims4()?;
-            Some((per_item(m)?, (h, w)))
+            Some(HostMasks {
+                per_item: per_item(m)?,
+                size: (h, w),
+            })
         }
         None => None,
     };
@@ -196,11 +205,12 @@ fn row(f: &StripFrame, out: &Outputs, b: usize) -> Vec<Panel> {
             img,
         ));
     }
-    if let Some((masks, (mh, mw))) = &out.masks {
+    if let Some(masks) = &out.masks {
+        let (mh, mw) = masks.size;
         let per = mh * mw;
         for (s, &j) in sources.iter().enumerate() {
-            let m = &masks[b][s * per..(s + 1) * per];
-            let m = resize_planar(m, 1, *mh, *mw, h, w);
+            let m = &masks.per_item[b][s * per..(s + 1) * per];
+            let m = resize_planar(m, 1, mh, mw, h, w);
             panels.push(Panel::new(
                 format!("{} mask", source_label(j, half)),
                 colourise(&m, w, h, (0.0, 1.0), ColourMap::Grey),

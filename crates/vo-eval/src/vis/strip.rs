@@ -130,7 +130,7 @@ pub fn compose(rows: &[Vec<Panel>]) -> Result<RgbImage, VisError> {
         let mut x0 = 0;
         for p in row {
             blit(&mut buf, w, &p.image, x0, y0 + TITLE_H);
-            texts.push((x0 + 1, y0, p.title.clone(), RGBColor(230, 230, 230)));
+            texts.push((x0 + 2, y0 + 1, p.title.clone(), RGBColor(230, 230, 230)));
             for (x, y, t) in &p.overlay {
                 texts.push((x0 + x, y0 + TITLE_H + y, t.clone(), WHITE));
             }
