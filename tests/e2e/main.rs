@@ -10,6 +10,8 @@ mod eval_pose_files;
 mod fixture_run;
 mod outputs;
 mod scale;
+mod ply;
+mod strips;
 mod synth;
 mod train;
 mod train_signals;

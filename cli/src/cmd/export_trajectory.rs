@@ -52,6 +52,43 @@ pub struct Args {
     /// the sequence has poses (.png or .svg).
     #[arg(long, value_name = "FILE.png|.svg")]
     pub plot: Option<PathBuf>,
+    /// Also run the depth network on every frame and write coloured point clouds (binary PLY)
+    /// to DIR: one per frame in its camera's frame and fused.ply along the exported trajectory
+    /// in the first camera's frame.
+    #[arg(long, value_name = "DIR")]
+    pub ply: Option<PathBuf>,
+    /// Point-cloud settings.
+    #[command(flatten)]
+    pub ply_options: super::ply::PlyOptions,
+}
+
+/// `--ply DIR`: the depth network on every frame of `seq` (scaled by `factor`, the trajectory's
+/// `--scale` factor), fused along `traj`.
+fn write_trajectory_clouds(
+    args: &Args,
+    model: &vo_eval::LoadedModel,
+    seq: &vo_data::odometry::OdometrySequence,
+    traj: &[vo_geometry::Se3],
+    opts: &vo_eval::RunOptions,
+    factor: f64,
+) -> Result<()> {
+    let Some(dir) = &args.ply else {
+        return Ok(());
+    };
+    let frames: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
+    let job = super::ply::CloudJob {
+        dir,
+        frames: &frames,
+        depths: None,
+        // The trajectory was brought to --scale: the depth follows it by the same factor.
+        depth_factor: factor,
+        units: super::ply::units(args.scale, factor),
+        k_full: &seq.intrinsics(),
+        t_world_cam: Some(traj),
+        frames_source: format!("sequence {}", args.seq),
+    };
+    super::ply::write_clouds(&job, model, opts, &args.ply_options)?;
+    Ok(())
 }
 
 /// The trajectory brought to `--scale`, with the factor applied and how it was found.
@@ -117,6 +154,9 @@ pub fn run(args: Args) -> Result<()> {
             anyhow::bail!("{}: --plot file must end in .png or .svg", p.display());
         }
     }
+    if args.ply.is_some() {
+        args.ply_options.check()?;
+    }
     let model = eval_model::load(&args.model)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let root = eval_model::odometry_root(args.data.as_deref(), &model)?;
@@ -129,7 +169,11 @@ pub fn run(args: Args) -> Result<()> {
     });
     // Checked before the (slow) prediction, so a refused run costs nothing.
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--out", Some(&out)), ("--plot", args.plot.as_deref())],
+        &[
+            ("--out", Some(&out)),
+            ("--plot", args.plot.as_deref()),
+            ("--ply", args.ply.as_deref()),
+        ],
         &[
             ("checkpoint weights", Some(&model.weights)),
             ("ground truth", Some(seq.poses_path())),
@@ -162,6 +206,7 @@ pub fn run(args: Args) -> Result<()> {
         poses.steps
     );
     println!("{}", &header[2..]);
+    write_trajectory_clouds(&args, &model, &seq, &traj, &opts, factor)?;
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
         let gt_pts: Vec<[f64; 3]>;

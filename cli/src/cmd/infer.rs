@@ -55,6 +55,13 @@ pub struct Args {
     /// sequence's times.txt beside or above the frames, else the frame index].
     #[arg(long, value_name = "FPS")]
     pub fps: Option<f64>,
+    /// Also write coloured point clouds (binary PLY) to OUT/ply/: one per frame in its camera's
+    /// frame and fused.ply along the chained trajectory in the first camera's frame.
+    #[arg(long)]
+    pub ply: bool,
+    /// Point-cloud settings.
+    #[command(flatten)]
+    pub ply_options: super::ply::PlyOptions,
 }
 
 /// The TUM stamps of the frames and where they came from (a video reader fills them with the
@@ -157,6 +164,9 @@ struct InferSummary {
     /// The TUM trajectory and where its stamps came from.
     trajectory_tum: Option<String>,
     timestamps: String,
+    /// The `--ply` folder, absent without `--ply`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    point_clouds: Option<super::ply::CloudSummary>,
 }
 
 /// Parses `fx,fy,cx,cy` (four finite numbers, positive focal lengths).
@@ -391,22 +401,32 @@ fn write_depths(
     Ok(names)
 }
 
-/// Writes the relative poses and the chained trajectory; returns their paths (None when there
-/// are fewer frames than a snippet).
+/// What [`write_poses`] wrote (all `None` when there are fewer frames than a snippet).
+#[derive(Default)]
+struct PosesWritten {
+    /// The relative poses file.
+    relative: Option<String>,
+    /// The chained KITTI trajectory file.
+    trajectory: Option<String>,
+    /// The chained trajectory as written (scaled), for `--ply`'s fusion.
+    t_world_cam: Option<Vec<vo_geometry::Se3>>,
+}
+
+/// Writes the relative poses and the chained trajectory (KITTI and TUM), scaled by `factor`.
 fn write_poses(
     args: &Args,
     model: &LoadedModel,
     frames: &[PathBuf],
     (k_full, opts): (&Intrinsics, &RunOptions),
     (factor, times): (f64, &FrameTimes),
-) -> Result<(Option<String>, Option<String>)> {
+) -> Result<PosesWritten> {
     let n_model = model.num_frames();
     if frames.len() < n_model {
         eprintln!(
             "note: {} frame(s), fewer than the {n_model} a pose snippet needs: no poses written",
             frames.len()
         );
-        return Ok((None, None));
+        return Ok(PosesWritten::default());
     }
     let poses = predict_sequence_poses(model, frames, k_full, opts)?;
     let rel = poses.relative_t_k_to_next(poses.steps)?;
@@ -427,10 +447,43 @@ fn write_poses(
         tp.display(),
         poses.steps
     );
-    Ok((
-        Some(rp.display().to_string()),
-        Some(tp.display().to_string()),
-    ))
+    Ok(PosesWritten {
+        relative: Some(rp.display().to_string()),
+        trajectory: Some(tp.display().to_string()),
+        t_world_cam: Some(traj),
+    })
+}
+
+/// `--ply`: the clouds of `frames` (their depths already brought to `--scale`), fused along the
+/// trajectory just written (when there is one, scaled by the same factor).
+fn write_infer_clouds(
+    args: &Args,
+    model: &LoadedModel,
+    frames: &[PathBuf],
+    depths: &[DepthMap],
+    (k_full, opts): (&Intrinsics, &RunOptions),
+    (t_world_cam, mode, factor): (Option<&[vo_geometry::Se3]>, ScaleMode, f64),
+) -> Result<Option<super::ply::CloudSummary>> {
+    if !args.ply {
+        return Ok(None);
+    }
+    let dir = args.out.join("ply");
+    let job = super::ply::CloudJob {
+        dir: &dir,
+        frames,
+        depths: Some(depths),
+        depth_factor: 1.0,
+        units: super::ply::units(mode, factor),
+        k_full,
+        t_world_cam,
+        frames_source: args.images.display().to_string(),
+    };
+    let out = super::ply::write_clouds(&job, model, opts, &args.ply_options)?;
+    Ok(Some(super::ply::CloudSummary::new(
+        &dir,
+        &out,
+        &args.ply_options,
+    )))
 }
 
 /// Runs `vo infer`.
@@ -438,6 +491,9 @@ pub fn run(args: Args) -> Result<()> {
     let mode = args
         .scale
         .require_no_gt("vo infer", "none or camera-height:H")?;
+    if args.ply {
+        args.ply_options.check()?;
+    }
     let frames = list_frames(&args.images)?;
     let times = frame_times(&args.images, frames.len(), args.fps)?;
     let (iw, ih) = image_size(&frames[0])?;
@@ -468,6 +524,10 @@ pub fn run(args: Args) -> Result<()> {
             ("--out trajectory", Some(&outputs[2])),
             ("--out TUM trajectory", Some(&outputs[3])),
             ("--out .npy depth folder", Some(&npy_dir)),
+            (
+                "--out point clouds",
+                args.ply.then(|| args.out.join("ply")).as_deref(),
+            ),
         ],
         &[
             ("image folder (--images)", Some(&args.images)),
@@ -498,8 +558,17 @@ pub fn run(args: Args) -> Result<()> {
         disp_dir.display(),
         mode.units()
     );
-    let (rel_path, traj_path) =
+    let poses_out =
         write_poses(&args, &model, &frames, (&k_full, &opts), (factor, &times))?;
+    let point_clouds = write_infer_clouds(
+        &args,
+        &model,
+        &frames,
+        &depths,
+        (&k_full, &opts),
+        (poses_out.t_world_cam.as_deref(), mode, factor),
+    )?;
+    let (rel_path, traj_path) = (poses_out.relative, poses_out.trajectory);
     let summary = InferSummary {
         images: names,
         image_size: [iw, ih],
@@ -522,6 +591,7 @@ pub fn run(args: Args) -> Result<()> {
         units: mode.units(),
         depth_npy_dir: npy_dir.display().to_string(),
         timestamps: times.source,
+        point_clouds,
     };
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";
