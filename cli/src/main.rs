@@ -2,8 +2,13 @@
 //! method of "Unsupervised Learning of Camera Pose with Compositional Re-estimation" (WACV); what it
 //! computes is docs/protocols.md, how the crates fit together docs/architecture.md.
 
-use clap::{Parser, Subcommand};
+// Every stdout write goes through `outln!` / `out!` (cli/src/out.rs), which cannot panic.
+#![deny(clippy::print_stdout)]
 
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+
+#[macro_use]
+mod out;
 mod cmd;
 mod plot;
 
@@ -71,10 +76,73 @@ fn configure_threads() {
     }
 }
 
+/// Lets every flag that takes a value take a negative number (`--rpe-delta -1` reaches the
+/// validation that names the bad delta instead of clap's "unexpected argument '-1'").
+fn allow_negative_values(cmd: clap::Command) -> clap::Command {
+    cmd.mut_args(|arg| {
+        if !arg.get_action().takes_values() {
+            return arg;
+        }
+        // A comma-separated list of numbers (`--intrinsics fx,fy,cx,cy`) may start with a minus
+        // sign too; it is not a number to clap, so it needs hyphen values.
+        let number_list = arg
+            .get_value_names()
+            .is_some_and(|names| names.iter().any(|n| n.as_str().contains(',')));
+        arg.allow_negative_numbers(true)
+            .allow_hyphen_values(number_list)
+    })
+    .mut_subcommands(allow_negative_values)
+}
+
+/// Parses the command line; help and version go to stdout through a checked write (a full
+/// stdout is exit 1, not a panic), usage errors to stderr with clap's exit code (2).
+fn parse_cli() -> Result<Cli, i32> {
+    let matches = allow_negative_values(Cli::command()).try_get_matches();
+    let err = match matches.and_then(|m| Cli::from_arg_matches(&m)) {
+        Ok(cli) => return Ok(cli),
+        Err(err) => err,
+    };
+    let text = err.render().to_string();
+    if err.use_stderr() {
+        eprint!("{text}");
+        return Err(err.exit_code());
+    }
+    match out!("{text}") {
+        Ok(()) => Err(0),
+        Err(e) => {
+            report(&anyhow::Error::new(e));
+            Err(1)
+        }
+    }
+}
+
+/// Prints an error and its causes on one line, `error: outer: inner: ...`, from their Display
+/// texts: never `{:?}`, so no backtrace even with `RUST_BACKTRACE` / `RUST_LIB_BACKTRACE` set.
+fn report(err: &anyhow::Error) {
+    let mut line = String::from("error: ");
+    let mut shown = String::new();
+    for cause in err.chain() {
+        // Library errors often embed their source in their own message: say it once.
+        let text = cause.to_string();
+        if shown.contains(&text) {
+            continue;
+        }
+        if !shown.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+        shown = text;
+    }
+    eprintln!("{line}");
+}
+
 fn main() {
     configure_allocator();
     configure_threads();
-    let cli = Cli::parse();
+    let cli = match parse_cli() {
+        Ok(cli) => cli,
+        Err(code) => std::process::exit(code),
+    };
     let result = match cli.command {
         Command::Synth(args) => cmd::synth::run(args),
         Command::Train(args) => cmd::train::run(*args),
@@ -86,15 +154,12 @@ fn main() {
         Command::Report(args) => cmd::report::run(args),
     };
     if let Err(err) = result {
-        let mut shown = err.to_string();
-        eprintln!("error: {shown}");
-        for cause in err.chain().skip(1) {
-            // Library errors often embed their source in their own message: say it once.
-            let text = cause.to_string();
-            if !shown.contains(&text) {
-                eprintln!("  caused by: {text}");
-            }
-            shown = text;
+        // A reader that closed the pipe (`vo ... | head -c1`) asked for no more: exit 1 quietly.
+        let closed = err
+            .downcast_ref::<out::StdoutError>()
+            .is_some_and(out::StdoutError::is_broken_pipe);
+        if !closed {
+            report(&err);
         }
         std::process::exit(1);
     }

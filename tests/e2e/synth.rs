@@ -113,7 +113,7 @@ fn synth_reports_an_unwritable_output_folder() {
         "{stderr}"
     );
     assert!(
-        stderr.contains("caused by: cannot write") && stderr.contains("plain_file"),
+        stderr.contains(": cannot write") && stderr.contains("plain_file") && stderr.lines().count() == 1,
         "{stderr}"
     );
 }

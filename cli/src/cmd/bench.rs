@@ -264,7 +264,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vo_geometry::io::write_atomic(out, format!("{text}\n").as_bytes())?;
         eprintln!("wrote {}", out.display());
     }
-    println!("{text}");
+    outln!("{text}")?;
     Ok(())
 }
 

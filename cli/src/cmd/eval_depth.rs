@@ -150,9 +150,14 @@ fn npy_predictions(npy: &Path, n_frames: usize, split_path: &Path) -> Result<Vec
 }
 
 /// Prints the one-line summary and the metrics table.
-fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthEvalOptions) {
+fn print_table(
+    args: &Args,
+    split_path: &Path,
+    score: &DepthScore,
+    opts: &DepthEvalOptions,
+) -> Result<()> {
     let m = &score.mean;
-    println!(
+    outln!(
         "{} images ({}), {}Garg crop, {} < gt < {}",
         score.count,
         args.split_file
@@ -166,24 +171,25 @@ fn print_table(args: &Args, split_path: &Path, score: &DepthScore, opts: &DepthE
         },
         opts.min_depth,
         opts.max_depth
-    );
+    )?;
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
     let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
-    println!(
+    outln!(
         "{}",
         names
             .iter()
             .map(|n| format!("{n:>9}"))
             .collect::<Vec<_>>()
             .join(" |")
-    );
-    println!(
+    )?;
+    outln!(
         "{}",
         vals.iter()
             .map(|v| format!("{v:>9.4}"))
             .collect::<Vec<_>>()
             .join(" |")
-    );
+    )?;
+    Ok(())
 }
 
 /// Runs `vo eval-depth`.
@@ -270,7 +276,7 @@ pub fn run(args: Args) -> Result<()> {
             score.skipped[0]
         );
     }
-    print_table(&args, &split_path, &score, &opts);
+    print_table(&args, &split_path, &score, &opts)?;
     if let Some(out) = &args.json {
         let report = DepthReport::new(
             &args.split,
@@ -281,7 +287,7 @@ pub fn run(args: Args) -> Result<()> {
         );
         let text = serde_json::to_string_pretty(&report)? + "\n";
         vo_geometry::io::write_atomic(out, text.as_bytes())?;
-        println!("wrote {}", out.display());
+        outln!("wrote {}", out.display())?;
     }
     Ok(())
 }

@@ -207,11 +207,11 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
         &model.weights.display().to_string(),
     )
     .context("scoring the model's poses")?;
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     if let Some(path) = json {
         // The error already names the path.
         report.write_json(path)?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display())?;
     }
     Ok(())
 }

@@ -152,10 +152,10 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     })?;
     report.gt = Some(gt_path.display().to_string());
     report.pred = Some(pred_path.display().to_string());
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     if let Some(out) = &args.json {
         report.write_json(out)?;
-        println!("wrote {}", out.display());
+        outln!("wrote {}", out.display())?;
     }
     Ok(())
 }

@@ -82,7 +82,7 @@ pub fn run(args: Args) -> Result<()> {
         Format::Kitti => write_kitti(&out, &traj)?,
         Format::Tum => write_tum(&out, seq.times(), &traj)?,
     }
-    println!(
+    outln!(
         "wrote {} ({} poses, {} format, r = {} steps)",
         out.display(),
         traj.len(),
@@ -91,7 +91,7 @@ pub fn run(args: Args) -> Result<()> {
             Format::Tum => "TUM",
         },
         poses.steps
-    );
+    )?;
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
         let gt_pts: Vec<[f64; 3]>;
@@ -114,7 +114,7 @@ pub fn run(args: Args) -> Result<()> {
                     ],
                     &title,
                 )?;
-                println!("ATE (sim3) {:.6} m", a.stats.rmse);
+                outln!("ATE (sim3) {:.6} m", a.stats.rmse)?;
             }
             None => {
                 est = traj.iter().map(pos).collect();
@@ -122,7 +122,7 @@ pub fn run(args: Args) -> Result<()> {
                 crate::plot::plot_topdown(plot, &[("estimate", &est, RED)], &title)?;
             }
         }
-        println!("wrote {}", plot.display());
+        outln!("wrote {}", plot.display())?;
     }
     Ok(())
 }

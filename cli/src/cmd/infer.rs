@@ -320,12 +320,12 @@ fn write_poses(
     let tp = args.out.join("trajectory.txt");
     write_kitti(&rp, &motion)?;
     write_kitti(&tp, &traj)?;
-    println!(
+    outln!(
         "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
         rp.display(),
         tp.display(),
         poses.steps
-    );
+    )?;
     Ok((
         Some(rp.display().to_string()),
         Some(tp.display().to_string()),
@@ -366,12 +366,12 @@ pub fn run(args: Args) -> Result<()> {
     check_frame_sizes(&frames, (iw, ih))?;
     let depths = predict_depth_files(&model, &frames, &opts)?;
     let names = write_depths(&frames, &depths, (iw, ih), &depth_dir, &disp_dir)?;
-    println!(
+    outln!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",
         depths.len(),
         depth_dir.display(),
         disp_dir.display()
-    );
+    )?;
     let (rel_path, traj_path) = write_poses(&args, &model, &frames, &k_full, &opts)?;
     let summary = InferSummary {
         images: names,
@@ -392,7 +392,7 @@ pub fn run(args: Args) -> Result<()> {
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";
     vo_geometry::io::write_atomic(&sp, text.as_bytes())?;
-    println!("wrote {}", sp.display());
+    outln!("wrote {}", sp.display())?;
     Ok(())
 }
 

@@ -67,19 +67,19 @@ pub fn run(args: Args) -> Result<()> {
     vo_geometry::io::refuse_overwriting_inputs(&[("--json", args.json.as_deref())], &inputs)?;
     let runs = collect(&args.inputs)?;
     if let Some(t) = &args.title {
-        println!("{t}");
-        println!("{}", "=".repeat(t.chars().count()));
+        outln!("{t}")?;
+        outln!("{}", "=".repeat(t.chars().count()))?;
     }
     if runs.len() == 1 {
-        print!("{}", detailed_table(&runs[0]));
+        out!("{}", detailed_table(&runs[0]))?;
     } else {
-        print!("{}", comparison_table(&runs));
-        print!("{}", target_lines(&runs));
+        out!("{}", comparison_table(&runs))?;
+        out!("{}", target_lines(&runs))?;
     }
     if let Some(out) = &args.json {
         let text = serde_json::to_string_pretty(&runs)?;
         vo_geometry::io::write_atomic(out, (text + "\n").as_bytes())?;
-        println!("wrote {}", out.display());
+        outln!("wrote {}", out.display())?;
     }
     Ok(())
 }

@@ -38,7 +38,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
     })?;
     let secs = start.elapsed().as_secs_f64();
-    println!(
+    outln!(
         "wrote the '{}' world (seed {}) to {}: {} sequences, {} frames at {}x{}, {} test frames, in {:.1} s",
         summary.preset,
         summary.seed,
@@ -49,12 +49,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         summary.image_height,
         summary.test_frames,
         secs
-    );
-    println!(
+    )?;
+    outln!(
         "  odometry: {}  raw: {}  split: {}",
         args.out.join("odometry").display(),
         args.out.join("raw").display(),
         args.out.join(&summary.test_split).display()
-    );
+    )?;
     Ok(())
 }

@@ -423,7 +423,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (dir, RunStart::New(Box::new(config)))
         }
     };
-    println!(
+    outln!(
         "{} run {}",
         if args.resume.is_some() {
             "resuming"
@@ -431,7 +431,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "training"
         },
         run_dir.display()
-    );
+    )?;
     let stop = StopSignals::install()?;
     let summary = train_run_until(
         RunOptions {
@@ -449,25 +449,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             l.total, l.photometric, l.ssim, l.smoothness, l.mask
         )
     };
-    println!(
+    outln!(
         "steps {}..{} in {:.3} s/step ({:.1} s waiting for data), {} skipped",
         summary.start_step,
         summary.end_step,
         summary.mean_step_s,
         summary.data_wait_s,
         summary.skipped
-    );
+    )?;
     if let Some(l) = &summary.first_loss {
-        println!("first loss: {}", fmt(l));
+        outln!("first loss: {}", fmt(l))?;
     }
     if let Some(l) = &summary.last_loss {
-        println!("final loss: {}", fmt(l));
+        outln!("final loss: {}", fmt(l))?;
     }
     if let Some(m) = summary.last_mean_total {
-        println!("final loss (mean of the last 10 steps): {m:.5}");
+        outln!("final loss (mean of the last 10 steps): {m:.5}")?;
     }
     if let Some(v) = &summary.validation {
-        println!(
+        outln!(
             "validation snippet ATE on {} ({}, {} windows of {} frames): {:.4} ± {:.4}",
             v.sequence,
             v.method.name(),
@@ -475,10 +475,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             v.frames,
             v.ate_mean.unwrap_or(f64::NAN),
             v.ate_std.unwrap_or(f64::NAN)
-        );
+        )?;
     }
-    println!("checkpoint: {}", summary.checkpoint.display());
-    println!("run directory: {}", summary.run_dir.display());
+    outln!("checkpoint: {}", summary.checkpoint.display())?;
+    outln!("run directory: {}", summary.run_dir.display())?;
     if summary.interrupted {
         let (name, code) = stop.received();
         eprintln!(

@@ -127,6 +127,25 @@ pub enum DataError {
         /// Its size in bytes.
         size: u64,
     },
+    /// A velodyne point holds NaN or inf (KITTI scans never do: the file is corrupt).
+    #[error("{}: point {index} has a non-finite value {value} (velodyne scans hold finite float32 x y z reflectance)", path.display())]
+    VelodyneNonFinite {
+        /// The file.
+        path: PathBuf,
+        /// The point's index (0-based record number).
+        index: usize,
+        /// The first non-finite number of the point.
+        value: f32,
+    },
+    /// The ground-truth depth cache could not be written (e.g. a read-only dataset).
+    #[error("cannot write the ground-truth depth cache {}: {source} (a read-only dataset? put the cache elsewhere with --cache-dir DIR)", path.display())]
+    CacheWrite {
+        /// The cache file or its folder.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
     /// A data set is inconsistent (e.g. fewer images than poses) or cannot be used as asked.
     #[error("{}: {msg}", path.display())]
     Invalid {

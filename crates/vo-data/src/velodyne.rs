@@ -26,14 +26,24 @@ pub fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
             size: bytes.len() as u64,
         });
     }
-    Ok(bytes
+    bytes
         .chunks_exact(16)
-        .map(|r| {
+        .enumerate()
+        .map(|(index, r)| {
             let f =
                 |i: usize| f32::from_le_bytes([r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]]);
-            [f(0), f(1), f(2), f(3)]
+            let point = [f(0), f(1), f(2), f(3)];
+            // Dropping such a point silently would hide a corrupt scan (issue 21).
+            match point.iter().find(|v| !v.is_finite()) {
+                Some(&value) => Err(DataError::VelodyneNonFinite {
+                    path: path.to_path_buf(),
+                    index,
+                    value,
+                }),
+                None => Ok(point),
+            }
         })
-        .collect())
+        .collect()
 }
 
 /// Writes points as a velodyne `.bin` (for fixtures and tools).
@@ -219,7 +229,7 @@ fn read_cache(path: &Path, n: usize, stamps: &[u64]) -> Option<Vec<DepthMap>> {
 }
 
 fn write_cache(path: &Path, maps: &[DepthMap], stamps: &[u64]) -> Result<()> {
-    let werr = |p: &Path, e: std::io::Error| DataError::Write {
+    let werr = |p: &Path, e: std::io::Error| DataError::CacheWrite {
         path: p.to_path_buf(),
         source: e,
     };
@@ -241,7 +251,7 @@ fn write_cache(path: &Path, maps: &[DepthMap], stamps: &[u64]) -> Result<()> {
         }
     }
     // Atomic so that a reader never sees a half-written cache.
-    vo_geometry::io::write_atomic(path, &out).map_err(write_err)
+    vo_geometry::io::write_atomic(path, &out).map_err(|e| werr(&e.path, e.source))
 }
 
 /// GT depth for every frame of a test list under `raw_root`, cached in `cache_dir`
@@ -369,6 +379,59 @@ pub(crate) mod tests {
             .unwrap_err()
             .to_string();
         assert!(msg.contains("camera index 5"), "{msg}");
+    }
+
+    #[test]
+    fn a_non_finite_point_is_an_error_naming_the_file_and_point() {
+        let dir = tempfile::tempdir().unwrap();
+        for (index, bad) in [(1, f32::NAN), (2, f32::INFINITY), (0, f32::NEG_INFINITY)] {
+            let p = dir.path().join(format!("scan{index}.bin"));
+            let mut pts = vec![[1.0, 2.0, 3.0, 0.5]; 3];
+            pts[index][index % 4] = bad;
+            write_velodyne(&p, &pts).unwrap();
+            let e = read_velodyne(&p).unwrap_err();
+            assert!(
+                matches!(e, DataError::VelodyneNonFinite { index: i, .. } if i == index),
+                "{e}"
+            );
+            let msg = e.to_string();
+            assert!(
+                msg.starts_with(&format!("{}: point {index} has a non-finite value", p.display())),
+                "{msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_unwritable_gt_cache_names_its_path_and_the_cache_dir_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let date = root.join("2011_09_26");
+        let drive = date.join("2011_09_26_drive_0001_sync");
+        std::fs::create_dir_all(drive.join("velodyne_points/data")).unwrap();
+        write_calib_files(&date);
+        let frame = TestFrame {
+            date: "2011_09_26".into(),
+            drive: "2011_09_26_drive_0001_sync".into(),
+            camera: 2,
+            frame: 0,
+        };
+        write_velodyne(&root.join(frame.velodyne_path()), &[[10.0, 0.0, 0.0, 1.0]]).unwrap();
+        // A folder under a plain file cannot be created, also as root (a chmod'ed read-only
+        // dataset is writable by root).
+        let file = root.join("plain_file");
+        std::fs::write(&file, b"").unwrap();
+        let cache = file.join("cache");
+        let e = gt_depths(root, std::slice::from_ref(&frame), Some(&cache)).unwrap_err();
+        assert!(matches!(e, DataError::CacheWrite { .. }), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.starts_with(&format!(
+                "cannot write the ground-truth depth cache {}",
+                cache.display()
+            )) && msg.contains("--cache-dir DIR"),
+            "{msg}"
+        );
     }
 
     #[test]

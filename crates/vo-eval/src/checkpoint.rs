@@ -134,25 +134,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// Writes a checkpoint into `run_dir` crash-safely.
-///
-/// `write_model` and `write_optimizer` receive the path to write their safetensors file to.
-pub fn save_checkpoint<S, FM, FO>(
-    run_dir: &Path,
-    state: &S,
-    write_model: FM,
-    write_optimizer: FO,
-) -> Result<PathBuf>
+/// Writes the checkpoint's three files into the temp folder `tmp`, each fsynced.
+fn assemble<S, FM, FO>(tmp: &Path, state: &S, write_model: FM, write_optimizer: FO) -> Result<()>
 where
     S: Serialize,
     FM: FnOnce(&Path) -> std::result::Result<(), String>,
     FO: FnOnce(&Path) -> std::result::Result<(), String>,
 {
-    let tmp = run_dir.join(TMP_CHECKPOINT_DIR);
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    fs::create_dir_all(tmp).map_err(io_err(tmp))?;
     let model = tmp.join(MODEL_FILE);
     write_model(&model).map_err(|msg| CheckpointError::Write {
         path: model.clone(),
@@ -178,7 +167,32 @@ where
         msg: e.to_string(),
     })?;
     write_synced(&tmp.join(STATE_FILE), &json)?;
-    fsync_path(&tmp)?;
+    fsync_path(tmp)
+}
+
+/// Writes a checkpoint into `run_dir` crash-safely.
+///
+/// `write_model` and `write_optimizer` receive the path to write their safetensors file to.
+pub fn save_checkpoint<S, FM, FO>(
+    run_dir: &Path,
+    state: &S,
+    write_model: FM,
+    write_optimizer: FO,
+) -> Result<PathBuf>
+where
+    S: Serialize,
+    FM: FnOnce(&Path) -> std::result::Result<(), String>,
+    FO: FnOnce(&Path) -> std::result::Result<(), String>,
+{
+    let tmp = run_dir.join(TMP_CHECKPOINT_DIR);
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    // A failed write (a full disk) leaves the previous checkpoint as it was and no temp folder.
+    if let Err(e) = assemble(&tmp, state, write_model, write_optimizer) {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
 
     let current = run_dir.join(CHECKPOINT_DIR);
     let old = run_dir.join(OLD_CHECKPOINT_DIR);

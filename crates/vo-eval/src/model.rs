@@ -137,12 +137,30 @@ fn state_of(state_json: &Path) -> Result<RunState> {
         .get("state")
         .cloned()
         .ok_or_else(|| ck_err(state_json, "malformed: no `state` object"))?;
-    serde_json::from_value(state).map_err(|e| ck_err(state_json, format!("malformed: {e}")))
+    named_fields(state, "state.").map_err(|e| ck_err(state_json, format!("malformed: {e}")))
 }
 
 fn config_file(path: &Path) -> Result<RunConfig> {
     let text = std::fs::read_to_string(path).map_err(|e| ck_err(path, e.to_string()))?;
-    serde_json::from_str(&text).map_err(|e| ck_err(path, format!("malformed configuration: {e}")))
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| ck_err(path, format!("malformed configuration: {e}")))?;
+    named_fields(value, "").map_err(|e| ck_err(path, format!("malformed configuration: {e}")))
+}
+
+/// Deserialises `value`, naming the JSON path of a field that does not fit (issue 21:
+/// `config.json` fields are named when a value is invalid); `prefix` is where `value` sits.
+fn named_fields<T: serde::de::DeserializeOwned>(
+    value: serde_json::Value,
+    prefix: &str,
+) -> std::result::Result<T, String> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let field = e.path().to_string();
+        if field == "." {
+            e.inner().to_string()
+        } else {
+            format!("`{prefix}{field}`: {}", e.inner())
+        }
+    })
 }
 
 /// Finds the weights file and its configuration for a run directory, a checkpoint folder or a
@@ -203,6 +221,16 @@ fn locate(path: &Path) -> Result<(PathBuf, RunConfig, Option<u64>)> {
 /// Loads a trained model from a run directory, a checkpoint folder or a `.safetensors` file.
 pub fn load_model(path: &Path, device: &Device) -> Result<LoadedModel> {
     let (weights, config, step) = locate(path)?;
+    if config.loader.num_frames != config.model.pose.num_frames {
+        // A hand-edited config.json: the snippet length must be the pose network's.
+        return Err(ck_err(
+            &weights,
+            format!(
+                "its configuration has `loader.num_frames` = {} but `model.pose.num_frames` = {}",
+                config.loader.num_frames, config.model.pose.num_frames
+            ),
+        ));
+    }
     let tensors = candle_core::safetensors::load(&weights, device)
         .map_err(|e| ck_err(&weights, format!("cannot read weights: {e}")))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
@@ -267,7 +295,10 @@ pub fn check_input_size(height: usize, width: usize) -> Result<()> {
             "the networks cannot take a {height}×{width} input: both sides must be at least 16 pixels"
         )));
     }
-    Ok(())
+    // Before anything is allocated: a huge size is an error naming the estimate, not an abort.
+    vo_models::MemoryEstimate::inference(height, width, 1, 1.0)
+        .check(height, width, vo_models::memory_limit_bytes())
+        .map_err(|e| EvalError::Input(e.to_string()))
 }
 
 pub(crate) fn load_checked(path: &Path, size: (usize, usize)) -> Result<RgbImage> {
@@ -316,5 +347,19 @@ mod tests {
             latest_run(&dir.path().join("absent")),
             Err(EvalError::NoTrainedRun { .. })
         ));
+    }
+
+    #[test]
+    fn an_invalid_config_value_names_its_field_and_the_file() {
+        let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/run_tiny_v0");
+        let text = std::fs::read_to_string(Path::new(fixture).join(CONFIG_FILE)).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["loader"]["height"] = serde_json::json!(-4);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(CONFIG_FILE);
+        std::fs::write(&path, v.to_string()).unwrap();
+        let e = config_file(&path).unwrap_err().to_string();
+        assert!(e.contains(&path.display().to_string()), "{e}");
+        assert!(e.contains("`loader.height`: invalid value: integer `-4`"), "{e}");
     }
 }

@@ -76,6 +76,30 @@ impl Se3 {
         }
     }
 
+    /// The same transform with its rotation replaced by the nearest proper rotation (polar
+    /// factor `U·Vᵀ` of the SVD, in f64): long chains of float32-derived increments drift off
+    /// SO(3), and a written trajectory must pass vo's own validator
+    /// (`validate::ORTHONORMAL_TOL`, docs/protocols.md §8). A non-finite rotation is returned
+    /// as it is, for the validator to name.
+    pub fn orthonormalised(&self) -> Self {
+        if !self.rotation.iter().all(|v| v.is_finite()) {
+            return *self;
+        }
+        let svd = self.rotation.svd(true, true);
+        let (Some(mut u), Some(v_t)) = (svd.u, svd.v_t) else {
+            return *self;
+        };
+        if (u * v_t).determinant() < 0.0 {
+            // The nearest matrix is a reflection: flip the axis of the smallest singular value.
+            let k = svd.singular_values.imin();
+            u.column_mut(k).neg_mut();
+        }
+        Self {
+            rotation: u * v_t,
+            translation: self.translation,
+        }
+    }
+
     /// The 12 numbers of a KITTI pose line (3×4 `[R | t]`, row-major).
     pub fn to_kitti_row(&self) -> [f64; 12] {
         let r = &self.rotation;
@@ -281,6 +305,40 @@ mod tests {
     use super::*;
     use crate::rng::Pcg32;
     use std::f64::consts::PI;
+
+    /// A float32 round trip of every increment's rotation, as a network's output has.
+    fn through_f32(t: &Se3) -> Se3 {
+        Se3::new(t.rotation.map(|v| v as f32 as f64), t.translation)
+    }
+
+    #[test]
+    fn a_long_chain_drifts_off_so3_and_orthonormalised_brings_it_back() {
+        use crate::validate::{check_rotation, ORTHONORMAL_TOL};
+        let mut rng = Pcg32::new(21, 1);
+        let mut t_world_cam = Se3::identity();
+        for _ in 0..20_000 {
+            let inc = through_f32(&Se3::exp(&random_twist(&mut rng, 0.05)));
+            t_world_cam = t_world_cam.compose(&inc);
+        }
+        let deviation = |r: &Matrix3<f64>| (r.transpose() * r - Matrix3::identity()).amax();
+        assert!(
+            deviation(&t_world_cam.rotation) > ORTHONORMAL_TOL,
+            "the premise: the chain drifted only {:e}",
+            deviation(&t_world_cam.rotation)
+        );
+        assert!(check_rotation(&t_world_cam.rotation).is_err());
+        let fixed = t_world_cam.orthonormalised();
+        assert!(deviation(&fixed.rotation) < 1e-14, "{:e}", deviation(&fixed.rotation));
+        check_rotation(&fixed.rotation).unwrap();
+        assert_eq!(fixed.translation, t_world_cam.translation);
+        // The nearest rotation moves the matrix by about its deviation, no more.
+        assert!((fixed.rotation - t_world_cam.rotation).amax() < 10.0 * deviation(&t_world_cam.rotation));
+        // An exact rotation is kept (to rounding); a reflection becomes a proper rotation.
+        let exact = Se3::exp(&random_twist(&mut rng, 1.0));
+        assert!(exact.orthonormalised().max_abs_diff(&exact) < 1e-14);
+        let flip = Se3::new(Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)), Vector3::zeros());
+        assert!(flip.orthonormalised().rotation.determinant() > 0.0);
+    }
 
     fn random_twist(rng: &mut Pcg32, max_angle: f64) -> Vector6<f64> {
         let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();

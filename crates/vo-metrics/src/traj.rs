@@ -334,7 +334,8 @@ pub fn read_trajectory(path: &Path, hint: FormatHint) -> Result<Trajectory> {
 }
 
 fn push_kitti_numbers(out: &mut String, t_world_cam: &Se3) {
-    for (k, v) in t_world_cam.to_kitti_row().iter().enumerate() {
+    // What vo writes, vo reads: the rotation leaves SO(3)'s tolerance only by drift (issue 21).
+    for (k, v) in t_world_cam.orthonormalised().to_kitti_row().iter().enumerate() {
         if k > 0 {
             out.push(' ');
         }
@@ -381,7 +382,7 @@ pub fn format_trajectory(traj: &Trajectory, format: TrajFormat) -> Result<String
             };
             for (m, t) in traj.t_world_cam.iter().zip(stamps) {
                 let _ = write!(out, "{t:.16e}");
-                for v in m.to_tum_row() {
+                for v in m.orthonormalised().to_tum_row() {
                     let _ = write!(out, " {v:.16e}");
                 }
                 out.push('\n');

@@ -14,7 +14,7 @@ use crate::layers::{
 };
 
 /// Encoder stages: (kernel, channels); each stage is a stride-2 conv then a stride-1 conv.
-const ENCODER: [(usize, usize); 7] = [
+pub(crate) const ENCODER: [(usize, usize); 7] = [
     (7, 32),
     (5, 64),
     (3, 128),
@@ -24,7 +24,7 @@ const ENCODER: [(usize, usize); 7] = [
     (3, 512),
 ];
 /// Decoder channels of levels 7, 6, …, 1.
-const DECODER: [usize; 7] = [512, 512, 256, 128, 64, 32, 16];
+pub(crate) const DECODER: [usize; 7] = [512, 512, 256, 128, 64, 32, 16];
 /// `disp = DISP_SCALE · sigmoid + 0.01`.
 const DISP_SCALE: f64 = 10.0;
 /// Disparity heads on levels 4 … 1 (scales 1/8 … 1).

@@ -12,6 +12,9 @@ pub enum ModelError {
     /// Inputs whose number or shapes do not fit the network.
     #[error("invalid model input: {0}")]
     Input(String),
+    /// An input size whose activations exceed the size bound or the memory limit.
+    #[error("input too large: {0}")]
+    InputTooLarge(String),
     /// The geometry (pose vector → matrix, inverse warp) failed.
     #[error("geometry: {0}")]
     Geometry(String),

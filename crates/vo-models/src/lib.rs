@@ -11,6 +11,7 @@ pub mod dispnet;
 pub mod error;
 pub mod init;
 pub mod layers;
+pub mod memory;
 pub mod model;
 pub mod posenet;
 pub mod reestimation;
@@ -20,6 +21,7 @@ pub use depth::{DepthArch, DepthNet, DepthNetConfig, DepthOutput};
 pub use dispnet::{DispNet, DispNetConfig};
 pub use error::{ModelError, Result};
 pub use init::{seeded_var_builder, trainable_param_count, trainable_vars};
+pub use memory::{memory_limit_bytes, MemoryEstimate, MAX_INPUT_SIDE};
 pub use model::{VoForward, VoModel, VoModelConfig};
 pub use posenet::{PoseNet, PoseNetConfig, PoseOutput};
 pub use reestimation::{

@@ -497,6 +497,19 @@ impl TrainConfig {
         if self.loader.batch_size == 0 {
             return bad("loader.batch_size must be ≥ 1".into());
         }
+        // Before anything is allocated: a huge size is an error naming the estimate (issue 21).
+        let (h, w) = (self.loader.height, self.loader.width);
+        let width_mult = self.model.depth.width_mult.max(self.model.pose.width_mult);
+        let estimate = vo_models::MemoryEstimate::training(
+            h,
+            w,
+            self.loader.batch_size,
+            self.loader.num_frames,
+            width_mult,
+        );
+        if let Err(e) = estimate.check(h, w, vo_models::memory_limit_bytes()) {
+            return bad(format!("loader.height × loader.width: {e}"));
+        }
         if self.model.depth.arch == DepthArch::ResNet50
             && self.model.depth.activation != vo_models::layers::Activation::Relu
         {

@@ -652,6 +652,80 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn divergence_after_finite_updates_saves_the_last_finite_parameters() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (diverged, stopped) = (tmp.path().join("diverged"), tmp.path().join("stopped"));
+        let mut cfg = tiny_config(6);
+        cfg.nan_patience = 2;
+        cfg.checkpoint_every = 100;
+        cfg.checkpoint_every_minutes = 0.0;
+        // Steps 1-3 update the parameters; steps 4 and 5 have a non-finite loss.
+        crate::trainer::POISON_LOSS_FROM_STEP.set(Some(4));
+        let err = run(&diverged, RunStart::New(Box::new(cfg.clone()))).unwrap_err();
+        crate::trainer::POISON_LOSS_FROM_STEP.set(None);
+        assert!(
+            matches!(err, TrainError::DivergedSaved { count: 2, step: 5, .. }),
+            "{err}"
+        );
+        let msg = err.to_string();
+        let ck = diverged.join(crate::checkpoint::CHECKPOINT_DIR);
+        assert!(
+            msg.contains("training diverged: 2 consecutive steps (up to step 5)")
+                && msg.contains(&format!("saved in {}", ck.display())),
+            "{msg}"
+        );
+        // The same run stopped after step 3 (k − 1): the parameters it saved are the same bits.
+        crate::trainer::POISON_LOSS_FROM_STEP.set(Some(u64::MAX));
+        let mut cfg3 = cfg.clone();
+        cfg3.steps = 3;
+        run(&stopped, RunStart::New(Box::new(cfg3))).unwrap();
+        crate::trainer::POISON_LOSS_FROM_STEP.set(None);
+        let a = load_checkpoint::<TrainState>(&diverged).unwrap();
+        let b = load_checkpoint::<TrainState>(&stopped).unwrap();
+        assert_eq!((a.state.step, b.state.step), (5, 3));
+        let wa = all_weights(&Trainer::from_checkpoint(&a, Device::Cpu).unwrap());
+        let wb = all_weights(&Trainer::from_checkpoint(&b, Device::Cpu).unwrap());
+        assert!(wa == wb, "the saved weights are not those of the last finite step");
+        let init = all_weights(&Trainer::new(cfg, Device::Cpu).unwrap());
+        assert!(wa != init, "the finite steps must have changed the weights");
+    }
+
+    #[test]
+    fn a_full_disk_at_a_checkpoint_keeps_the_previous_one_and_the_run_resumes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("r");
+        let mut cfg = tiny_config(6);
+        cfg.checkpoint_every = 3;
+        cfg.checkpoint_every_minutes = 0.0;
+        crate::trainer::FULL_DISK_AT_STEP.set(Some(6));
+        let err = run(&dir, RunStart::New(Box::new(cfg))).unwrap_err();
+        crate::trainer::FULL_DISK_AT_STEP.set(None);
+        let msg = err.to_string();
+        let tmp_model = dir
+            .join(crate::checkpoint::TMP_CHECKPOINT_DIR)
+            .join(crate::checkpoint::MODEL_FILE);
+        let named = tmp_model.display().to_string();
+        assert!(
+            msg.contains(&named) && msg.contains("No space left on device"),
+            "{msg}"
+        );
+        assert_eq!(msg.matches(&named).count(), 1, "the path is named once: {msg}");
+        assert!(
+            !dir.join(crate::checkpoint::TMP_CHECKPOINT_DIR).exists(),
+            "no temp folder is left"
+        );
+        let kept = load_checkpoint::<TrainState>(&dir).unwrap();
+        assert_eq!(kept.state.step, 3, "the previous checkpoint is intact");
+        let r = run(&dir, RunStart::Resume { steps: None }).unwrap();
+        assert_eq!((r.start_step, r.end_step), (3, 6));
+        let rows = read_metrics(&dir.join(METRICS_FILE)).unwrap();
+        assert_eq!(
+            rows.iter().map(|r| r.step).collect::<Vec<_>>(),
+            [1, 2, 3, 4, 5, 6]
+        );
+    }
+
+    #[test]
     fn a_resumed_run_has_every_validation_row_once() {
         let tmp = tempfile::tempdir().unwrap();
         let mut cfg = tiny_config(2);

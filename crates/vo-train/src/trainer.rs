@@ -125,6 +125,17 @@ pub struct StepOutcome {
     pub skipped: bool,
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Test hook: from this step on, every loss counts as non-finite (divergence after finite
+    /// updates, issue 21).
+    pub(crate) static POISON_LOSS_FROM_STEP: std::cell::Cell<Option<u64>> =
+        const { std::cell::Cell::new(None) };
+    /// Test hook: the checkpoint of this step fails as a full disk would, after a partial write.
+    pub(crate) static FULL_DISK_AT_STEP: std::cell::Cell<Option<u64>> =
+        const { std::cell::Cell::new(None) };
+}
+
 /// Depth and pose networks with their optimiser.
 pub struct Trainer {
     config: TrainConfig,
@@ -283,6 +294,10 @@ impl Trainer {
         let terms = self.loss(batch)?;
         let loss = terms.values()?;
         let mut finite = loss.is_finite();
+        #[cfg(test)]
+        if POISON_LOSS_FROM_STEP.get().is_some_and(|k| self.step + 1 >= k) {
+            finite = false;
+        }
         let grads = if finite {
             // The fused convolutions' parameter gradients skip candle's zero-fill-and-add.
             Some(vo_kernels::capture::backward_capturing(&terms.total)?)
@@ -333,7 +348,14 @@ impl Trainer {
         Ok(checkpoint::save_checkpoint(
             run_dir,
             &state,
-            |p| self.varmap.save(p).map_err(|e| e.to_string()),
+            |p| {
+                #[cfg(test)]
+                if FULL_DISK_AT_STEP.get() == Some(self.step) {
+                    std::fs::write(p, b"partial").map_err(|e| e.to_string())?;
+                    return Err(std::io::Error::from_raw_os_error(28).to_string());
+                }
+                self.varmap.save(p).map_err(|e| e.to_string())
+            },
             |p| self.optimizer.save(p).map_err(|e| e.to_string()),
         )?)
     }
