@@ -17,7 +17,7 @@ if [ $# -ne 2 ]; then
     exit 2
 fi
 VO=$(realpath "$1")
-REPO=$(cd "$(dirname "$0")/.." && pwd)
+REPO=${VO_REPO:-$(cd "$(dirname "$0")/.." && pwd)}
 mkdir -p "$2"
 S=$(realpath "$2")
 cd "$S" || exit 2
@@ -351,7 +351,7 @@ for f in c/*.txt; do
     case $name in good | bom | crlf) expect=any ;; *) expect=fail ;; esac
     case_vo "$expect" "infer --calib $name.txt" infer --images frames --checkpoint "$RUN" --calib "$f" --out "o_c_$name"
 done
-case_vo fail "infer --out = an input image folder" infer --images frames --checkpoint "$RUN" --out frames/..
+case_vo any "infer --out = the image folder (outputs go to its depth/ and disp/; no image is touched)" infer --images frames --checkpoint "$RUN" --out frames
 case_vo fail "infer --out under a file" infer --images frames --checkpoint "$RUN" --out plain_file/x
 case_sh fail "infer > /dev/full" '$VO infer --images frames --checkpoint '"$RUN"' --out o_full >/dev/full'
 
@@ -432,11 +432,11 @@ case_sh any "train: SIGINT at 2 s, then --resume" '
 case_sh any "train: SIGTERM at 2 s (exit 143)" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --out sig_term --steps 400 & p=$!
     sleep 2; kill -TERM $p; wait $p; rc=$?; echo "exit $rc" >&2; [ $rc = 143 ]'
-case_sh any "train: kill -9 at 3 s, then --resume" '
+case_sh any "train: kill -9 at 3 s, then --resume continues" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --checkpoint-every 1 --out sig_kill --steps 400 & p=$!
     sleep 3; kill -9 $p; wait $p; echo "killed: $?" >&2
-    $VO train --resume sig_kill --steps 2 --quiet >/dev/null 2>&1 || $VO train --resume sig_kill --quiet --steps 400 >/dev/null & q=$!
-    sleep 2; kill -INT $q; wait $q; rc=$?; [ $rc = 0 ] || [ $rc = 130 ]'
+    $VO train --resume sig_kill --steps 400 --quiet >/dev/null & q=$!
+    sleep 3; kill -INT $q; wait $q; rc=$?; echo "resumed run stopped by SIGINT: exit $rc" >&2; [ $rc = 130 ]'
 case_sh fail "train: a second train on a locked run dir" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --out locked --steps 400 & p=$!
     sleep 2; $VO train --resume locked --steps 401 --quiet; rc=$?; kill -9 $p; wait $p 2>/dev/null; exit $rc'
@@ -448,7 +448,8 @@ head -c 500 /dev/urandom >rep_binary.json
 printf '{"kind": "nothing"}\n' >rep_wrong.json
 printf '{"ate": {"rmse": "abc"}}\n' >rep_badfield.json
 head -c 40 ep.json >rep_trunc.json
-for f in rep_empty.json rep_binary.json rep_wrong.json rep_badfield.json rep_trunc.json nope.json empty_data r_no_ckpt; do
+case_vo any "report r_no_ckpt (a run without its checkpoint: its logs are reported)" report r_no_ckpt
+for f in rep_empty.json rep_binary.json rep_wrong.json rep_badfield.json rep_trunc.json nope.json empty_data; do
     case_vo fail "report $f" report "$f"
 done
 case_vo any "report ep.json RUN (valid)" report ep.json "$RUN"
@@ -457,10 +458,12 @@ case_vo fail "report ep.json --json ep.json (overwrite its input)" report ep.jso
 case_sh fail "report ep.json > /dev/full" '$VO report ep.json >/dev/full'
 
 # ---------------------------------------------------------------- bench and top level
-for a in "--preset bogus" "--iters 0" "--iters -1" "--threads 0" "--threads -2" "--data nope"; do
+for a in "--preset bogus" "--iters 0" "--iters -1" "--threads 0" "--threads -2"; do
     # shellcheck disable=SC2086
-    case_vo fail "bench --skip-loader $a" bench --skip-loader $a
+    case_vo fail "bench --skip-loader --preset tiny --iters 1 --warmup 0 $a" bench --skip-loader --preset tiny --iters 1 --warmup 0 $a
 done
+case_vo fail "bench --skip-loader --data DIR (the flags conflict)" bench --skip-loader --data "$ODOM"
+case_vo fail "bench --preset tiny --data nope" bench --preset tiny --iters 1 --warmup 0 --data nope
 case_vo fail "vo (no subcommand)" 
 case_vo fail "vo bogus-subcommand" bogus-subcommand
 case_vo fail "vo --bogus" --bogus

@@ -46,7 +46,11 @@ fn export_and_read_back(run: &Path, world: &Path, out: &Path, pair_rules: &[&str
                 "--out",
                 file.to_str().unwrap(),
             ]);
-            assert!(o.status.success(), "export {pairs} {format}: {}", stderr(&o));
+            assert!(
+                o.status.success(),
+                "export {pairs} {format}: {}",
+                stderr(&o)
+            );
             let gt_for = if format == "kitti" { &gt } else { &file };
             let o = run_vo(&[
                 "eval-pose",
@@ -55,7 +59,11 @@ fn export_and_read_back(run: &Path, world: &Path, out: &Path, pair_rules: &[&str
                 "--pred",
                 file.to_str().unwrap(),
             ]);
-            assert!(o.status.success(), "eval-pose {pairs} {format}: {}", stderr(&o));
+            assert!(
+                o.status.success(),
+                "eval-pose {pairs} {format}: {}",
+                stderr(&o)
+            );
         }
     }
 }

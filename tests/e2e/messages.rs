@@ -177,13 +177,23 @@ fn a_huge_input_size_names_the_memory_it_would_need() {
     let err = stderr(&o);
     let last = err.lines().last().unwrap_or_default();
     assert!(
-        last.starts_with("error: choose another --height/--width: input too large: a 40000×40000 input"),
+        last.starts_with(
+            "error: choose another --height/--width: input too large: a 40000×40000 input"
+        ),
         "{err}"
     );
-    assert!(err.contains("GiB") && err.contains("16384 pixels a side"), "{err}");
+    assert!(
+        err.contains("GiB") && err.contains("16384 pixels a side"),
+        "{err}"
+    );
     // Within the side bound but past the memory limit: the estimate and the limit are named.
     let o = Command::new(vo_bin())
-        .args(["infer", "--images", frames.to_str().unwrap(), "--checkpoint"])
+        .args([
+            "infer",
+            "--images",
+            frames.to_str().unwrap(),
+            "--checkpoint",
+        ])
         .arg(&fixture)
         .args(["--out", tmp.path().join("out").to_str().unwrap()])
         .args(["--height", "4096", "--width", "8192"])

@@ -113,7 +113,9 @@ fn synth_reports_an_unwritable_output_folder() {
         "{stderr}"
     );
     assert!(
-        stderr.contains(": cannot write") && stderr.contains("plain_file") && stderr.lines().count() == 1,
+        stderr.contains(": cannot write")
+            && stderr.contains("plain_file")
+            && stderr.lines().count() == 1,
         "{stderr}"
     );
 }

@@ -42,7 +42,7 @@ pub struct Args {
     pub skip_loader: bool,
     /// Time the loader on this world or KITTI odometry root instead of a freshly rendered
     /// synthetic world at KITTI's frame size.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", conflicts_with = "skip_loader")]
     pub data: Option<PathBuf>,
     /// Also time each phase of the training step (depth, pose steps, loss, backward, optimiser).
     #[arg(long)]

@@ -396,7 +396,10 @@ pub(crate) mod tests {
             );
             let msg = e.to_string();
             assert!(
-                msg.starts_with(&format!("{}: point {index} has a non-finite value", p.display())),
+                msg.starts_with(&format!(
+                    "{}: point {index} has a non-finite value",
+                    p.display()
+                )),
                 "{msg}"
             );
         }

@@ -351,7 +351,10 @@ mod tests {
 
     #[test]
     fn an_invalid_config_value_names_its_field_and_the_file() {
-        let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/run_tiny_v0");
+        let fixture = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../tests/fixtures/run_tiny_v0"
+        );
         let text = std::fs::read_to_string(Path::new(fixture).join(CONFIG_FILE)).unwrap();
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["loader"]["height"] = serde_json::json!(-4);
@@ -360,6 +363,9 @@ mod tests {
         std::fs::write(&path, v.to_string()).unwrap();
         let e = config_file(&path).unwrap_err().to_string();
         assert!(e.contains(&path.display().to_string()), "{e}");
-        assert!(e.contains("`loader.height`: invalid value: integer `-4`"), "{e}");
+        assert!(
+            e.contains("`loader.height`: invalid value: integer `-4`"),
+            "{e}"
+        );
     }
 }

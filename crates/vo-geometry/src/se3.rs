@@ -328,15 +328,25 @@ mod tests {
         );
         assert!(check_rotation(&t_world_cam.rotation).is_err());
         let fixed = t_world_cam.orthonormalised();
-        assert!(deviation(&fixed.rotation) < 1e-14, "{:e}", deviation(&fixed.rotation));
+        assert!(
+            deviation(&fixed.rotation) < 1e-14,
+            "{:e}",
+            deviation(&fixed.rotation)
+        );
         check_rotation(&fixed.rotation).unwrap();
         assert_eq!(fixed.translation, t_world_cam.translation);
         // The nearest rotation moves the matrix by about its deviation, no more.
-        assert!((fixed.rotation - t_world_cam.rotation).amax() < 10.0 * deviation(&t_world_cam.rotation));
+        assert!(
+            (fixed.rotation - t_world_cam.rotation).amax()
+                < 10.0 * deviation(&t_world_cam.rotation)
+        );
         // An exact rotation is kept (to rounding); a reflection becomes a proper rotation.
         let exact = Se3::exp(&random_twist(&mut rng, 1.0));
         assert!(exact.orthonormalised().max_abs_diff(&exact) < 1e-14);
-        let flip = Se3::new(Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)), Vector3::zeros());
+        let flip = Se3::new(
+            Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)),
+            Vector3::zeros(),
+        );
         assert!(flip.orthonormalised().rotation.determinant() > 0.0);
     }
 

@@ -335,7 +335,12 @@ pub fn read_trajectory(path: &Path, hint: FormatHint) -> Result<Trajectory> {
 
 fn push_kitti_numbers(out: &mut String, t_world_cam: &Se3) {
     // What vo writes, vo reads: the rotation leaves SO(3)'s tolerance only by drift (issue 21).
-    for (k, v) in t_world_cam.orthonormalised().to_kitti_row().iter().enumerate() {
+    for (k, v) in t_world_cam
+        .orthonormalised()
+        .to_kitti_row()
+        .iter()
+        .enumerate()
+    {
         if k > 0 {
             out.push(' ');
         }

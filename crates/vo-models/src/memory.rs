@@ -134,8 +134,14 @@ mod tests {
     fn a_huge_input_names_the_estimate_and_the_limit() {
         let e = MemoryEstimate::inference(4000, 4000, 1, 1.0);
         let msg = e.check(4000, 4000, 1 << 30).unwrap_err().to_string();
-        assert!(msg.starts_with("input too large: a 4000×4000 input needs about "), "{msg}");
-        assert!(msg.contains("GiB of network activations, more than the limit of 1.0 GiB"), "{msg}");
+        assert!(
+            msg.starts_with("input too large: a 4000×4000 input needs about "),
+            "{msg}"
+        );
+        assert!(
+            msg.contains("GiB of network activations, more than the limit of 1.0 GiB"),
+            "{msg}"
+        );
         assert!(msg.contains("VO_MEMORY_LIMIT_MB"), "{msg}");
         let huge = MemoryEstimate::inference(40000, 40000, 1, 1.0);
         let msg = huge.check(40000, 40000, u64::MAX).unwrap_err().to_string();

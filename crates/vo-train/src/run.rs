@@ -664,7 +664,14 @@ pub(crate) mod tests {
         let err = run(&diverged, RunStart::New(Box::new(cfg.clone()))).unwrap_err();
         crate::trainer::POISON_LOSS_FROM_STEP.set(None);
         assert!(
-            matches!(err, TrainError::DivergedSaved { count: 2, step: 5, .. }),
+            matches!(
+                err,
+                TrainError::DivergedSaved {
+                    count: 2,
+                    step: 5,
+                    ..
+                }
+            ),
             "{err}"
         );
         let msg = err.to_string();
@@ -685,7 +692,10 @@ pub(crate) mod tests {
         assert_eq!((a.state.step, b.state.step), (5, 3));
         let wa = all_weights(&Trainer::from_checkpoint(&a, Device::Cpu).unwrap());
         let wb = all_weights(&Trainer::from_checkpoint(&b, Device::Cpu).unwrap());
-        assert!(wa == wb, "the saved weights are not those of the last finite step");
+        assert!(
+            wa == wb,
+            "the saved weights are not those of the last finite step"
+        );
         let init = all_weights(&Trainer::new(cfg, Device::Cpu).unwrap());
         assert!(wa != init, "the finite steps must have changed the weights");
     }
@@ -709,7 +719,11 @@ pub(crate) mod tests {
             msg.contains(&named) && msg.contains("No space left on device"),
             "{msg}"
         );
-        assert_eq!(msg.matches(&named).count(), 1, "the path is named once: {msg}");
+        assert_eq!(
+            msg.matches(&named).count(),
+            1,
+            "the path is named once: {msg}"
+        );
         assert!(
             !dir.join(crate::checkpoint::TMP_CHECKPOINT_DIR).exists(),
             "no temp folder is left"

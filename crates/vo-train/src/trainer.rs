@@ -295,7 +295,10 @@ impl Trainer {
         let loss = terms.values()?;
         let mut finite = loss.is_finite();
         #[cfg(test)]
-        if POISON_LOSS_FROM_STEP.get().is_some_and(|k| self.step + 1 >= k) {
+        if POISON_LOSS_FROM_STEP
+            .get()
+            .is_some_and(|k| self.step + 1 >= k)
+        {
             finite = false;
         }
         let grads = if finite {
