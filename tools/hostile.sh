@@ -31,7 +31,8 @@ PER_CASE_TIMEOUT=${HOSTILE_TIMEOUT:-60}
 # row EXPECT DESC EXIT STDERR_FILE
 row() {
     local expect=$1 desc=$2 rc=$3 err=$4 first verdict=ok
-    first=$(grep -m1 -v '^\s*$' "$err" | cut -c1-150 | sed 's/|/\\|/g; s/`/'"'"'/g')
+    # The error line when there is one (notes about the model or intrinsics may come first).
+    first=$( (grep -m1 '^error' "$err" || grep -m1 -v '^\s*$' "$err") | cut -c1-150 | sed 's/|/\\|/g; s/`/'"'"'/g')
     if grep -q 'panicked at' "$err" || [ "$rc" = 101 ]; then
         verdict=PANIC
     elif [ "$rc" = 124 ] || [ "$rc" = 137 ]; then
@@ -311,7 +312,7 @@ case_vo fail "eval-pose --json in a missing dir" eval-pose --gt "$GT" --pred "$G
 case_vo fail "eval-pose --json under a file" eval-pose --gt "$GT" --pred "$GT" --json plain_file/x.json
 case_vo fail "eval-pose --json /proc/version (not writable)" eval-pose --gt "$GT" --pred "$GT" --json /proc/version
 case_sh fail "eval-pose GT GT > /dev/full" '$VO eval-pose --gt '"$GT"' --pred '"$GT"' >/dev/full'
-case_sh any "eval-pose GT GT | head -c1 (EPIPE: exit 1, quiet)" 'set -o pipefail; $VO eval-pose --gt '"$GT"' --pred '"$GT"' | (exec 0<&-; true)'
+case_sh fail "eval-pose GT GT into a pipe whose reader is gone (EPIPE: exit 1, no message)" 'python3 -c "import os, subprocess, sys; r, w = os.pipe(); os.close(r); sys.exit(subprocess.call(sys.argv[1:], stdout=w))" $VO eval-pose --gt '"$GT"' --pred '"$GT"
 case_sh fail "eval-pose with RUST_BACKTRACE=1 (missing file)" 'RUST_BACKTRACE=1 RUST_LIB_BACKTRACE=1 $VO eval-pose --gt nope --pred nope'
 case_vo fail "eval-pose --checkpoint RUN --data ODOM --seq 99" eval-pose --checkpoint "$RUN" --data "$ODOM" --seq 99
 case_vo fail "eval-pose --checkpoint RUN --data missing --seq 09" eval-pose --checkpoint "$RUN" --data nope --seq 09
@@ -428,7 +429,8 @@ case_sh any "train: SIGINT at 2 s, then --resume" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --out sig_int --steps 400 & p=$!
     sleep 2; kill -INT $p; wait $p; rc=$?; echo "first run exit $rc" >&2
     [ $rc = 130 ] || exit 1
-    $VO train --resume sig_int --steps 3 --quiet >/dev/null'
+    $VO train --resume sig_int --steps 400 --quiet >/dev/null & q=$!
+    sleep 3; kill -INT $q; wait $q; rc=$?; echo "resumed run stopped by SIGINT: exit $rc" >&2; [ $rc = 130 ]'
 case_sh any "train: SIGTERM at 2 s (exit 143)" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --out sig_term --steps 400 & p=$!
     sleep 2; kill -TERM $p; wait $p; rc=$?; echo "exit $rc" >&2; [ $rc = 143 ]'

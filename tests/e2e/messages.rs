@@ -6,7 +6,7 @@ use std::fs::File;
 use std::path::Path;
 use std::process::{Command, Stdio};
 
-use crate::common::{run_vo, stderr, text, vo_bin};
+use crate::common::{run_vo, stderr, text, tiny_world, vo_bin};
 
 /// A short, smooth KITTI trajectory (a gentle left turn) for commands that need one.
 fn write_trajectory(path: &Path) {
@@ -208,8 +208,12 @@ fn a_huge_input_size_names_the_memory_it_would_need() {
             && err.contains("VO_MEMORY_LIMIT_MB"),
         "{err}"
     );
+    // With --data: the default world would be rendered first (slow, and into data/).
+    let world = tiny_world(tmp.path());
     let o = run_vo(&[
         "train",
+        "--data",
+        &world,
         "--preset",
         "tiny",
         "--height",
