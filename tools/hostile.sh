@@ -259,15 +259,16 @@ head -c 300 /dev/urandom >t/binary.json
 printf '[1, 2, 3]\n' >t/array.json
 printf '\xef\xbb\xbf{"steps": 1}\n' >t/bom.json
 # A raw world with a NaN velodyne point.
-cp -r "$RAW" raw_nan
-SCAN=$(find raw_nan -name '*.bin' | sort | head -1)
+# Whole copies of the world: eval-depth finds the split in the world's splits/ folder.
+cp -r world world_nan
+SCAN=$(find world_nan/raw -name '*.bin' | sort | head -1)
 python3 - "$SCAN" <<'EOF'
 import struct, sys
 b = bytearray(open(sys.argv[1], "rb").read())
 b[16:20] = struct.pack("<f", float("nan"))
 open(sys.argv[1], "wb").write(bytes(b))
 EOF
-cp -r "$RAW" raw_ro
+cp -r world world_ro
 touch plain_file
 
 echo "# vo hostile inputs"
@@ -361,11 +362,11 @@ for f in n/*.npy; do
     case_vo fail "eval-depth --pred-depth $(basename "$f")" eval-depth --data "$RAW" --pred-depth "$f" --cache-dir cache
 done
 case_vo any "eval-depth --checkpoint RUN (valid)" eval-depth --data "$RAW" --checkpoint "$RUN" --cache-dir cache
-case_vo fail "eval-depth on a raw world with a NaN velodyne point" eval-depth --data raw_nan --checkpoint "$RUN"
+case_vo fail "eval-depth on a raw world with a NaN velodyne point" eval-depth --data world_nan/raw --checkpoint "$RUN"
 case_vo fail "eval-depth --cache-dir under a file (read-only dataset)" eval-depth --data "$RAW" --checkpoint "$RUN" --cache-dir plain_file/cache
-chmod -R a-w raw_ro
-case_vo any "eval-depth on a chmod a-w dataset (root may still write)" eval-depth --data raw_ro --checkpoint "$RUN"
-chmod -R u+w raw_ro
+chmod -R a-w world_ro
+case_vo any "eval-depth on a chmod a-w dataset (root may still write)" eval-depth --data world_ro/raw --checkpoint "$RUN"
+chmod -R u+w world_ro
 case_vo fail "eval-depth --split bogus" eval-depth --data "$RAW" --checkpoint "$RUN" --split bogus
 case_vo fail "eval-depth --split-file missing" eval-depth --data "$RAW" --checkpoint "$RUN" --split-file nope.txt
 printf 'garbage line\n' >bad_split.txt
