@@ -171,7 +171,7 @@ fn print_table(
     (mode, scaling): (ScaleMode, &DepthScaling),
 ) {
     let m = &score.mean;
-    println!(
+    outln!(
         "{} images ({}), {}Garg crop, {} < gt < {}",
         score.count,
         args.split_file
@@ -185,8 +185,8 @@ fn print_table(
         },
         opts.min_depth,
         opts.max_depth
-    );
-    println!(
+    )?;
+    outln!(
         "scale: {mode}{}, {}; {}",
         scaling
             .mean_factor()
@@ -194,24 +194,24 @@ fn print_table(
             .unwrap_or_default(),
         mode.units(),
         scaling.how
-    );
+    )?;
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
     let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
-    println!(
+    outln!(
         "{}",
         names
             .iter()
             .map(|n| format!("{n:>9}"))
             .collect::<Vec<_>>()
             .join(" |")
-    );
-    println!(
+    )?;
+    outln!(
         "{}",
         vals.iter()
             .map(|v| format!("{v:>9.4}"))
             .collect::<Vec<_>>()
             .join(" |")
-    );
+    )?;
 }
 
 /// The scale mode: `--scale`, else `none` under `--no-median-scaling`, else the Eigen protocol's
@@ -373,7 +373,7 @@ pub fn run(args: Args) -> Result<()> {
         report.set_scale(mode, &scaling);
         let text = serde_json::to_string_pretty(&report)? + "\n";
         vo_geometry::io::write_atomic(out, text.as_bytes())?;
-        println!("wrote {}", out.display());
+        outln!("wrote {}", out.display())?;
     }
     Ok(())
 }

@@ -283,10 +283,10 @@ pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>)
             (opts, &run_opts),
             mode,
         )?;
-        print!("{}", report.table());
+        out!("{}", report.table())?;
         if let Some(path) = json {
             report.write_json(path)?;
-            println!("wrote {}", path.display());
+            outln!("wrote {}", path.display())?;
         }
         return Ok(());
     }
@@ -304,11 +304,11 @@ pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>)
         "each protocol fits its own scale to the ground truth (snippet ATE: per-window least \
          squares; ATE, drift, RPE: the alignment)",
     ));
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     if let Some(path) = json {
         // The error already names the path.
         report.write_json(path)?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display())?;
     }
     Ok(())
 }

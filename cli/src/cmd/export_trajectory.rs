@@ -195,7 +195,7 @@ pub fn run(args: Args) -> Result<()> {
         Format::Kitti => write_kitti(&out, &traj)?,
         Format::Tum => write_tum_with_header(&out, &header, seq.times(), &traj)?,
     }
-    println!(
+    outln!(
         "wrote {} ({} poses, {}, r = {} steps)",
         out.display(),
         traj.len(),
@@ -204,8 +204,8 @@ pub fn run(args: Args) -> Result<()> {
             Format::Tum => "TUM format, stamps from the sequence's times.txt",
         },
         poses.steps
-    );
-    println!("{}", &header[2..]);
+    )?;
+    outln!("{}", &header[2..])?;
     write_trajectory_clouds(&args, &model, &seq, &traj, &opts, factor)?;
     if let Some(plot) = &args.plot {
         let est: Vec<[f64; 3]>;
@@ -229,7 +229,7 @@ pub fn run(args: Args) -> Result<()> {
                     ],
                     &title,
                 )?;
-                println!("ATE (sim3) {:.6} m", a.stats.rmse);
+                outln!("ATE (sim3) {:.6} m", a.stats.rmse)?;
             }
             None => {
                 est = traj.iter().map(pos).collect();
@@ -237,7 +237,7 @@ pub fn run(args: Args) -> Result<()> {
                 crate::plot::plot_topdown(plot, &[("estimate", &est, RED)], &title)?;
             }
         }
-        println!("wrote {}", plot.display());
+        outln!("wrote {}", plot.display())?;
     }
     Ok(())
 }

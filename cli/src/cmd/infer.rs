@@ -440,13 +440,13 @@ fn write_poses(
     write_kitti(&tp, &traj)?;
     let tum = args.out.join("trajectory.tum.txt");
     write_tum(&tum, &times.stamps, &traj)?;
-    println!("wrote {} (stamps: {})", tum.display(), times.source);
-    println!(
+    outln!("wrote {} (stamps: {})", tum.display(), times.source)?;
+    outln!(
         "wrote {} (line k: frame k+1 in frame k) and {} (KITTI format, r = {} steps)",
         rp.display(),
         tp.display(),
         poses.steps
-    );
+    )?;
     Ok(PosesWritten {
         relative: Some(rp.display().to_string()),
         trajectory: Some(tp.display().to_string()),
@@ -549,7 +549,7 @@ pub fn run(args: Args) -> Result<()> {
         (iw, ih),
         (&depth_dir, &disp_dir, &npy_dir),
     )?;
-    println!(
+    outln!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {}, float32 .npy to {} and disparity \
          images to {}; scale {mode} (factor {factor:.6}), {}",
         depths.len(),
@@ -557,7 +557,7 @@ pub fn run(args: Args) -> Result<()> {
         npy_dir.display(),
         disp_dir.display(),
         mode.units()
-    );
+    )?;
     let poses_out =
         write_poses(&args, &model, &frames, (&k_full, &opts), (factor, &times))?;
     let point_clouds = write_infer_clouds(
@@ -596,7 +596,7 @@ pub fn run(args: Args) -> Result<()> {
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";
     vo_geometry::io::write_atomic(&sp, text.as_bytes())?;
-    println!("wrote {}", sp.display());
+    outln!("wrote {}", sp.display())?;
     Ok(())
 }
 

@@ -144,20 +144,20 @@ pub fn write_clouds(
         }
     }
     let out = clouds.finish()?;
-    println!(
+    outln!(
         "wrote {} point clouds (binary PLY, camera frame, {}, depth ≤ {}) to {}",
         out.frames.len(),
         job.units,
         ply.ply_max_depth,
         job.dir.display()
-    );
+    )?;
     if let Some(f) = &out.fused {
-        println!(
+        outln!(
             "wrote {} ({} points fused along the trajectory in the first camera's frame, voxel {})",
             f.display(),
             out.fused_points,
             ply.ply_voxel
-        );
+        )?;
     }
     Ok(out)
 }
