@@ -169,7 +169,7 @@ fn print_table(
     score: &DepthScore,
     opts: &DepthEvalOptions,
     (mode, scaling): (ScaleMode, &DepthScaling),
-) {
+) -> Result<()> {
     let m = &score.mean;
     outln!(
         "{} images ({}), {}Garg crop, {} < gt < {}",
@@ -212,6 +212,7 @@ fn print_table(
             .collect::<Vec<_>>()
             .join(" |")
     )?;
+    Ok(())
 }
 
 /// The scale mode: `--scale`, else `none` under `--no-median-scaling`, else the Eigen protocol's
@@ -361,7 +362,7 @@ pub fn run(args: Args) -> Result<()> {
             score.skipped[0]
         );
     }
-    print_table(&args, &split_path, &score, &opts, (mode, &scaling));
+    print_table(&args, &split_path, &score, &opts, (mode, &scaling))?;
     if let Some(out) = &args.json {
         let mut report = DepthReport::new(
             &args.split,
