@@ -193,7 +193,7 @@ pub fn depth_for_scale(
     opts: &RunOptions,
 ) -> Result<(Vec<DepthMap>, Intrinsics)> {
     let n = frames.len();
-    let take = n.min(MAX_SCALE_FRAMES).max(1);
+    let take = n.clamp(1, MAX_SCALE_FRAMES);
     let picked: Vec<PathBuf> = (0..take).map(|i| frames[i * n / take].clone()).collect();
     let (iw, ih) = vo_data::image_io::image_size(&picked[0])?;
     let depths = vo_eval::predict_depth_files(model, &picked, opts)?;

@@ -83,7 +83,7 @@ pub fn frame_times(dir: &Path, n: usize, fps: Option<f64>) -> Result<FrameTimes>
         Some(dir.join("times.txt")),
         dir.parent().map(|p| p.join("times.txt")),
     ];
-    for path in candidates.into_iter().flatten().filter(|p| p.is_file()) {
+    if let Some(path) = candidates.into_iter().flatten().find(|p| p.is_file()) {
         let stamps = vo_data::odometry::read_times(&path)?;
         if stamps.len() != n {
             bail!(
