@@ -468,3 +468,34 @@ fn export_trajectory_and_model_eval_pose_apply_and_name_the_scale() {
         assert_eq!(r["ate"]["align"], if mode == "gt" { "sim3" } else { "se3" });
     }
 }
+
+#[test]
+fn bad_frame_times_are_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cwd = tmp.path();
+    let frames = cwd.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let img = vo_data::RgbImage {
+        width: 8,
+        height: 8,
+        data: vec![0.5; 3 * 64],
+    };
+    for k in 0..3 {
+        vo_data::image_io::save_rgb(&frames.join(format!("{k:06}.png")), &img).unwrap();
+    }
+    let f = frames.to_str().unwrap();
+    for bad in ["0", "-5", "inf"] {
+        let e = fails_in(cwd, &["infer", "--images", f, &format!("--fps={bad}")]);
+        assert!(
+            e.contains(&format!("--fps {bad}: must be a positive number")),
+            "{e}"
+        );
+    }
+    // A times.txt beside the frames with the wrong number of lines.
+    std::fs::write(frames.join("times.txt"), "0.0\n0.1\n").unwrap();
+    let e = fails_in(cwd, &["infer", "--images", f]);
+    assert!(
+        e.contains("times.txt: 2 timestamps for 3 frames") && e.contains("pass --fps"),
+        "{e}"
+    );
+}
