@@ -41,6 +41,10 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Print one results table from eval-pose / eval-depth JSON and run directories.
     Report(cmd::report::Args),
+    /// Turn another project's checkpoints (SfmLearner-Pytorch) into a vo run directory.
+    Import(cmd::import::Args),
+    /// Write a run's weights in another project's format (SfmLearner-Pytorch .pth.tar).
+    ExportWeights(cmd::export_weights::Args),
 }
 
 /// `mi_option_purge_delay` in mimalloc's `mimalloc.h` (v2 and v3).
@@ -84,6 +88,8 @@ fn main() {
         Command::Infer(args) => cmd::infer::run(args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Report(args) => cmd::report::run(args),
+        Command::Import(args) => cmd::import::run(args),
+        Command::ExportWeights(args) => cmd::export_weights::run(args),
     };
     if let Err(err) = result {
         let mut shown = err.to_string();

@@ -8,6 +8,7 @@ mod demo;
 mod eval_model;
 mod eval_pose_files;
 mod fixture_run;
+mod import;
 mod outputs;
 mod synth;
 mod train;

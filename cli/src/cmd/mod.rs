@@ -5,6 +5,8 @@ pub mod eval_depth;
 pub mod eval_model;
 pub mod eval_pose;
 pub mod export_trajectory;
+pub mod export_weights;
+pub mod import;
 pub mod infer;
 pub mod report;
 pub mod synth;

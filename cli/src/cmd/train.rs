@@ -158,6 +158,10 @@ pub struct Args {
     /// Do not draw the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Start from this run's weights (any run directory, or one `vo import` wrote) with a fresh
+    /// optimiser at step 0; takes its networks and input size (override e.g. --reest-steps).
+    #[arg(long, value_name = "RUN", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
 }
 
 impl Args {
@@ -197,6 +201,7 @@ impl Args {
             || self.static_list.is_some()
             || self.static_motion.is_some()
             || self.keep_static
+            || self.init.is_some()
     }
 
     /// Applies the flags to a configuration.
@@ -411,6 +416,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 }
                 None => TrainConfig::preset(default_preset)?,
             };
+            if let Some(init) = &args.init {
+                config.init_from(init)?;
+            }
             args.apply(&mut config)?;
             if args.data.is_some() || config.data_root.is_none() {
                 config.data_root = Some(data_root(args.data.as_deref(), args.quiet)?);

@@ -16,11 +16,15 @@
 //! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
 //!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
+//! - `import`: `vo import --from sfmlearner-pytorch` (checkpoints → run directory) and
+//!   `vo export-weights --to sfmlearner-pytorch` (run → checkpoints) — §4, issue 20.
+//!
 //! Every report type here (and vo-metrics' `PoseReport`) derives `Serialize + Deserialize`.
 
 pub mod checkpoint;
 pub mod depth;
 pub mod error;
+pub mod import;
 pub mod model;
 pub mod poses;
 pub mod report;

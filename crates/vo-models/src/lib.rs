@@ -3,7 +3,8 @@
 //! "Unsupervised Learning of Camera Pose with Compositional Re-estimation", WACV), and a seedable
 //! variable store for deterministic initialisation. Every network convolves, pools and upsamples
 //! through vo-kernels (`vo_kernels::conv`, `vo_kernels::tensor_ops`: the candle workaround ops of
-//! docs/candle.md and the fast convolution kernels of issue 8).
+//! docs/candle.md and the fast convolution kernels of issue 8). `torch` reads and writes
+//! SfmLearner-Pytorch checkpoints of the same networks (issue 20).
 
 pub mod depth;
 pub mod disp_decoder;
@@ -15,6 +16,7 @@ pub mod model;
 pub mod posenet;
 pub mod reestimation;
 pub mod resnet;
+pub mod torch;
 
 pub use depth::{DepthArch, DepthNet, DepthNetConfig, DepthOutput};
 pub use dispnet::{DispNet, DispNetConfig};

@@ -38,6 +38,14 @@ pub enum ConfigError {
     /// The configuration is inconsistent.
     #[error("invalid training configuration: {0}")]
     Invalid(String),
+    /// The run named by `--init` cannot be loaded.
+    #[error("--init {}: {source}", run.display())]
+    Init {
+        /// The run as given.
+        run: PathBuf,
+        /// Why it cannot be loaded.
+        source: Box<vo_eval::EvalError>,
+    },
     /// An inconsistent configuration or unknown preset read from a file.
     #[error("config file {}: {source}", path.display())]
     InFile {
@@ -143,6 +151,10 @@ pub struct TrainConfig {
     pub data_root: Option<PathBuf>,
     /// Training sequences.
     pub train_sequences: Vec<String>,
+    /// The run (or imported run, `vo import`) whose weights a new run starts from, with a fresh
+    /// optimiser at step 0 (`vo train --init`, issue 20); `None`: seeded random weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
@@ -373,6 +385,7 @@ impl TrainConfig {
             nan_patience: 20,
             data_root: None,
             train_sequences: kitti_train_sequences(),
+            init: None,
         };
         Ok(match name {
             "paper" => paper,
@@ -413,6 +426,24 @@ impl TrainConfig {
             }
             other => return Err(ConfigError::UnknownPreset(other.to_string())),
         })
+    }
+
+    /// Starts from `run`'s weights (`vo train --init`): takes its networks, input size and
+    /// snippet length, so the weights fit; later overrides may still change them (re-estimation
+    /// steps freely; a shape change is refused when the weights are loaded).
+    pub fn init_from(&mut self, run: &Path) -> Result<()> {
+        let src = vo_eval::load_model(run, &candle_core::Device::Cpu).map_err(|e| {
+            ConfigError::Init {
+                run: run.to_path_buf(),
+                source: Box::new(e),
+            }
+        })?;
+        self.model = src.config.model;
+        self.loader.height = src.config.loader.height;
+        self.loader.width = src.config.loader.width;
+        self.loader.num_frames = src.config.loader.num_frames;
+        self.init = Some(run.to_path_buf());
+        Ok(())
     }
 
     /// The preset named in `file` (key `preset`, else `default_preset`) with the file's fields

@@ -272,8 +272,10 @@ fn start_trainer(opts: &RunOptions) -> Result<Start> {
         RunStart::New(config) => {
             let config = (**config).clone();
             config.validate()?;
+            let mut trainer = Trainer::new(config, opts.device.clone())?;
+            trainer.load_init_weights()?;
             Start {
-                trainer: Trainer::new(config, opts.device.clone())?,
+                trainer,
                 next_batch: 0,
                 resume_step: None,
             }

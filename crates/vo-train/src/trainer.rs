@@ -175,6 +175,21 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Sets the weights of `config.init`'s run (`vo train --init`), if the config names one;
+    /// every variable must be there with the shape this run's networks have.
+    pub fn load_init_weights(&mut self) -> Result<()> {
+        let Some(run) = self.config.init.clone() else {
+            return Ok(());
+        };
+        let src = vo_eval::load_model(&run, &self.device).map_err(|e| {
+            crate::config::ConfigError::Init {
+                run: run.clone(),
+                source: Box::new(e),
+            }
+        })?;
+        self.load_weights(&src.weights)
+    }
+
     /// Loads model weights (every variable must be present with its shape).
     pub fn load_weights(&mut self, path: &Path) -> Result<()> {
         let err = |msg: String| TrainError::Weights {
