@@ -207,7 +207,10 @@ def make_fixture(out):
                os.path.join(out, "exp_pose_model_best.pth.tar"))
     torch.save({"epoch": 3, "state_dict": pose.state_dict()},
                os.path.join(out, "exp_pose_legacy.pth.tar"), _use_new_zipfile_serialization=False)
-    torch.save({"epoch": 0, "state_dict": Hostile()}, os.path.join(out, "hostile_os_system.pth.tar"))
+    # Legacy format: the zip crate vo uses rejects torch's zip64 records in an archive without any
+    # storage record ("Invalid Central Directory header"), which would hide the pickle check.
+    torch.save({"epoch": 0, "state_dict": Hostile()}, os.path.join(out, "hostile_os_system.pth.tar"),
+               _use_new_zipfile_serialization=False)
     tgt, refs = fixture_inputs()
     save_npy(os.path.join(out, "input_target.npy"), tgt)
     save_npy(os.path.join(out, "input_sources.npy"), torch.cat(refs, 0).unsqueeze(0))

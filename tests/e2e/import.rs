@@ -33,27 +33,55 @@ fn import_evaluate_export_and_fine_tune_from_the_cli() {
         fixture("exp_pose_model_best.pth.tar"),
     );
     let o = run_vo(&[
-        "import", "--from", "sfmlearner-pytorch", "--disp", &disp, "--pose", &pose, "--out", r,
-        "--height", "64", "--width", "208", "--json",
+        "import",
+        "--from",
+        "sfmlearner-pytorch",
+        "--disp",
+        &disp,
+        "--pose",
+        &pose,
+        "--out",
+        r,
+        "--height",
+        "64",
+        "--width",
+        "208",
+        "--json",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let summary: serde_json::Value = serde_json::from_str(&text(&o)).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&String::from_utf8_lossy(&o.stdout)).unwrap();
     assert_eq!(summary["format"], "sfmlearner-pytorch");
     assert_eq!(summary["model"]["depth"]["width_mult"], 0.0625);
-    assert_eq!(json(&run.join("config.json"))["imported_from"]["disp"]["epoch"], 3);
+    assert_eq!(
+        json(&run.join("config.json"))["imported_from"]["disp"]["epoch"],
+        3
+    );
 
     let world = tiny_world(tmp.path());
     let report = tmp.path().join("ep.json");
     let o = run_vo(&[
-        "eval-pose", "--checkpoint", r, "--data", &format!("{world}/odometry"), "--seq", "09",
-        "--json", report.to_str().unwrap(),
+        "eval-pose",
+        "--checkpoint",
+        r,
+        "--data",
+        &format!("{world}/odometry"),
+        "--seq",
+        "09",
+        "--json",
+        report.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(report.is_file());
 
     let out = tmp.path().join("torch");
     let o = run_vo(&[
-        "export-weights", r, "--to", "sfmlearner-pytorch", "--out", out.to_str().unwrap(),
+        "export-weights",
+        r,
+        "--to",
+        "sfmlearner-pytorch",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(text(&o).contains("reduced-width"), "{}", text(&o));
@@ -64,8 +92,20 @@ fn import_evaluate_export_and_fine_tune_from_the_cli() {
     // Fine-tune: a 0-step run from the imported weights keeps them exactly, with r = 2.
     let tuned = tmp.path().join("tuned");
     let o = run_vo(&[
-        "train", "--init", r, "--data", &world, "--steps", "0", "--reest-steps", "2",
-        "--validate-every", "0", "--out", tuned.to_str().unwrap(), "--quiet",
+        "train",
+        "--init",
+        r,
+        "--data",
+        &world,
+        "--steps",
+        "0",
+        "--reest-steps",
+        "2",
+        "--validate-every",
+        "0",
+        "--out",
+        tuned.to_str().unwrap(),
+        "--quiet",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let cfg = json(&tuned.join("config.json"));
@@ -76,12 +116,23 @@ fn import_evaluate_export_and_fine_tune_from_the_cli() {
 
     // --init of something that is not a run: a clear error, no run created.
     let o = run_vo(&[
-        "train", "--init", &disp, "--data", &world, "--steps", "0", "--out",
-        tmp.path().join("x").to_str().unwrap(), "--quiet",
+        "train",
+        "--init",
+        &disp,
+        "--data",
+        &world,
+        "--steps",
+        "0",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--quiet",
     ]);
     assert!(!o.status.success());
     let e = stderr(&o);
-    assert!(e.contains("--init") && e.contains("dispnet_model_best.pth.tar"), "{e}");
+    assert!(
+        e.contains("--init") && e.contains("dispnet_model_best.pth.tar"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -89,10 +140,15 @@ fn a_checkpoint_naming_os_system_is_refused_without_running_it() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let o = run_vo(&[
-        "import", "--from", "sfmlearner-pytorch",
-        "--disp", &fixture("hostile_os_system.pth.tar"),
-        "--pose", &fixture("exp_pose_model_best.pth.tar"),
-        "--out", out.to_str().unwrap(),
+        "import",
+        "--from",
+        "sfmlearner-pytorch",
+        "--disp",
+        &fixture("hostile_os_system.pth.tar"),
+        "--pose",
+        &fixture("exp_pose_model_best.pth.tar"),
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(!o.status.success());
     let e = stderr(&o);
@@ -102,6 +158,6 @@ fn a_checkpoint_naming_os_system_is_refused_without_running_it() {
             && !e.contains("panicked"),
         "{e}"
     );
-    assert!(!text(&o).contains("this checkpoint ran code"));
+    assert!(!String::from_utf8_lossy(&o.stdout).contains("this checkpoint ran code"));
     assert!(!out.exists());
 }

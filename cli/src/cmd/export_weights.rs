@@ -40,7 +40,11 @@ pub fn run(args: Args) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
         return Ok(());
     }
-    println!("exported {} → {}", summary.weights.display(), summary.format);
+    println!(
+        "exported {} → {}",
+        summary.weights.display(),
+        summary.format
+    );
     println!("  DispNetS:   {}", summary.disp.display());
     println!("  PoseExpNet: {}", summary.pose.display());
     for note in &summary.notes {

@@ -79,9 +79,7 @@ fn torch_err(e: TorchError) -> EvalError {
     match e {
         TorchError::Io { path, source } => ck_err(&path, source.to_string()),
         TorchError::Pickle { path, source } => ck_err(&path, source.to_string()),
-        TorchError::Format { path, msg } | TorchError::Mapping { path, msg } => {
-            ck_err(&path, msg)
-        }
+        TorchError::Format { path, msg } | TorchError::Mapping { path, msg } => ck_err(&path, msg),
     }
 }
 
@@ -100,8 +98,8 @@ pub fn import_sfmlearner(opts: &ImportOptions) -> Result<ImportSummary> {
     let disp = read_pth(&opts.disp).map_err(torch_err)?;
     let pose = read_pth(&opts.pose).map_err(torch_err)?;
     let model = infer_config(&disp, &pose, opts.steps);
-    let tensors = to_vo_tensors(&model, (&opts.disp, &disp), (&opts.pose, &pose))
-        .map_err(torch_err)?;
+    let tensors =
+        to_vo_tensors(&model, (&opts.disp, &disp), (&opts.pose, &pose)).map_err(torch_err)?;
     let file = |path: &Path, ck: &vo_models::torch::PthCheckpoint| ImportedFile {
         path: path.to_path_buf(),
         container: ck.format,
@@ -188,10 +186,7 @@ pub fn export_sfmlearner(run: &Path, out_dir: &Path) -> Result<ExportSummary> {
     let loaded = load_model(run, &Device::Cpu)?;
     let m = loaded.config.model;
     if let Some(why) = export_blocker(&m) {
-        return Err(ck_err(
-            run,
-            format!("cannot export to {SFM_FORMAT}: {why}"),
-        ));
+        return Err(ck_err(run, format!("cannot export to {SFM_FORMAT}: {why}")));
     }
     let tensors = candle_core::safetensors::load(&loaded.weights, &Device::Cpu)
         .map_err(|e| ck_err(&loaded.weights, format!("cannot read weights: {e}")))?;

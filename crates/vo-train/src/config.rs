@@ -432,12 +432,11 @@ impl TrainConfig {
     /// snippet length, so the weights fit; later overrides may still change them (re-estimation
     /// steps freely; a shape change is refused when the weights are loaded).
     pub fn init_from(&mut self, run: &Path) -> Result<()> {
-        let src = vo_eval::load_model(run, &candle_core::Device::Cpu).map_err(|e| {
-            ConfigError::Init {
+        let src =
+            vo_eval::load_model(run, &candle_core::Device::Cpu).map_err(|e| ConfigError::Init {
                 run: run.to_path_buf(),
                 source: Box::new(e),
-            }
-        })?;
+            })?;
         self.model = src.config.model;
         self.loader.height = src.config.loader.height;
         self.loader.width = src.config.loader.width;

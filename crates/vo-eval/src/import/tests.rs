@@ -60,14 +60,30 @@ fn imported_networks_compute_what_pytorch_computed() {
     assert_eq!(model.input_size(), (64, 208));
     let target = npy_tensor("input_target.npy");
     let sources = npy_tensor("input_sources.npy");
-    let sources: Vec<Tensor> = (0..2).map(|i| sources.get(0).unwrap().get(i).unwrap().unsqueeze(0).unwrap()).collect();
+    let sources: Vec<Tensor> = (0..2)
+        .map(|i| {
+            sources
+                .get(0)
+                .unwrap()
+                .get(i)
+                .unwrap()
+                .unsqueeze(0)
+                .unwrap()
+        })
+        .collect();
     let depth = model.model.depth.forward(&target, false).unwrap();
     let pose = model.model.pose.forward(&target, &sources, true).unwrap();
     let mut worst = 0f32;
     for s in 0..4 {
-        let d = max_abs_diff(&depth.disparities[s], &npy_tensor(&format!("expected_disp{}.npy", s + 1)));
+        let d = max_abs_diff(
+            &depth.disparities[s],
+            &npy_tensor(&format!("expected_disp{}.npy", s + 1)),
+        );
         let masks = pose.masks.as_ref().unwrap();
-        let m = max_abs_diff(&masks[s], &npy_tensor(&format!("expected_mask{}.npy", s + 1)));
+        let m = max_abs_diff(
+            &masks[s],
+            &npy_tensor(&format!("expected_mask{}.npy", s + 1)),
+        );
         worst = worst.max(d).max(m);
     }
     let p = max_abs_diff(&pose.pose_tgt_to_src, &npy_tensor("expected_pose.npy"));
@@ -88,7 +104,11 @@ fn import_export_import_gives_identical_tensors() {
     import_to(&a);
     let exported = dir.path().join("exported");
     let ex = export_sfmlearner(&a, &exported).unwrap();
-    assert!(ex.notes.iter().any(|n| n.contains("reduced-width")), "{:?}", ex.notes);
+    assert!(
+        ex.notes.iter().any(|n| n.contains("reduced-width")),
+        "{:?}",
+        ex.notes
+    );
     let b = dir.path().join("b");
     import_sfmlearner(&ImportOptions {
         disp: ex.disp.clone(),
@@ -147,7 +167,10 @@ fn hostile_truncated_and_mismatched_checkpoints_are_clear_errors() {
             && msg.contains("data, not code"),
         "{msg}"
     );
-    assert!(!dir.path().join("h").exists(), "nothing is written on error");
+    assert!(
+        !dir.path().join("h").exists(),
+        "nothing is written on error"
+    );
     // Truncated: half the file.
     let bytes = std::fs::read(fixture(SFM_DISP_FILE)).unwrap();
     let cut = dir.path().join("cut.pth.tar");
@@ -178,12 +201,8 @@ fn hostile_truncated_and_mismatched_checkpoints_are_clear_errors() {
     }
     // An existing run is never overwritten.
     import_to(&dir.path().join("ok"));
-    let e = import_sfmlearner(&opts(
-        fixture(SFM_DISP_FILE),
-        fixture(SFM_POSE_FILE),
-        "ok",
-    ))
-    .unwrap_err()
-    .to_string();
+    let e = import_sfmlearner(&opts(fixture(SFM_DISP_FILE), fixture(SFM_POSE_FILE), "ok"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("already holds a run"), "{e}");
 }

@@ -208,7 +208,10 @@ fn read_legacy<R: Read>(path: &Path, mut r: R, file_len: u64) -> Result<PthCheck
         if numel != s.numel {
             return Err(format_err(
                 path,
-                format!("storage {key} holds {numel} elements, the pickle claims {}", s.numel),
+                format!(
+                    "storage {key} holds {numel} elements, the pickle claims {}",
+                    s.numel
+                ),
             ));
         }
         let bytes = storage_bytes(path, s, file_len)?;
@@ -221,7 +224,10 @@ fn read_legacy<R: Read>(path: &Path, mut r: R, file_len: u64) -> Result<PthCheck
     let mut tensors = Vec::with_capacity(refs.len());
     for (name, t) in refs {
         let data = storages.get(&t.storage.key).ok_or_else(|| {
-            format_err(path, format!("tensor {name}: storage {} is missing", t.storage.key))
+            format_err(
+                path,
+                format!("tensor {name}: storage {} is missing", t.storage.key),
+            )
         })?;
         tensors.push((name.clone(), materialise(path, &name, &t, data)?));
     }
@@ -253,7 +259,10 @@ fn state_dict_of(path: &Path, root: Value) -> Result<StateRefs> {
     let mut refs = Vec::with_capacity(entries.len());
     for (k, v) in entries {
         let Some(name) = k.as_str() else {
-            return Err(format_err(path, format!("a state dict key {k:?} is not a string")));
+            return Err(format_err(
+                path,
+                format!("a state dict key {k:?} is not a string"),
+            ));
         };
         match v {
             Value::Tensor(t) => refs.push((name.to_string(), t)),
@@ -297,7 +306,10 @@ fn materialise(path: &Path, name: &str, t: &TensorRef, data: &[u8]) -> Result<To
         }
         expect = expect.saturating_mul(d);
     }
-    let end = t.offset.checked_add(numel).filter(|&e| e <= t.storage.numel);
+    let end = t
+        .offset
+        .checked_add(numel)
+        .filter(|&e| e <= t.storage.numel);
     let Some(end) = end else {
         return Err(bad(format!(
             "elements {}..{} lie outside its storage of {}",
@@ -518,7 +530,10 @@ mod tests {
         let p = dir.path().join("big.pth");
         std::fs::write(&p, &big).unwrap();
         let e = read_pth(&p).unwrap_err().to_string();
-        assert!(e.contains("big.pth") && e.contains("claims 2147483647 elements"), "{e}");
+        assert!(
+            e.contains("big.pth") && e.contains("claims 2147483647 elements"),
+            "{e}"
+        );
         // A storage record shorter than its claim.
         let t = vec![(
             "w".to_string(),

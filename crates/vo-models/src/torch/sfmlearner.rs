@@ -321,7 +321,8 @@ mod tests {
         };
         let shapes = vo_shapes(&cfg).unwrap();
         let mut disp = fake(&dispnet_names(), &shapes);
-        disp.tensors.retain(|(n, _)| n != "iconv3.0.bias" && n != "conv2.2.weight");
+        disp.tensors
+            .retain(|(n, _)| n != "iconv3.0.bias" && n != "conv2.2.weight");
         disp.tensors[0].1.shape = vec![1, 2, 3];
         disp.tensors.push((
             "bn.running_mean".into(),

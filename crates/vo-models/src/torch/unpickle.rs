@@ -409,7 +409,12 @@ impl Machine {
     }
 
     /// Executes one opcode (all but `STOP`).
-    fn step<R: Read>(&mut self, op: u8, at: u64, input: &mut Counted<R>) -> Result<(), PickleError> {
+    fn step<R: Read>(
+        &mut self,
+        op: u8,
+        at: u64,
+        input: &mut Counted<R>,
+    ) -> Result<(), PickleError> {
         match op {
             0x80 => {
                 let proto = input.u8()?;
@@ -547,7 +552,12 @@ impl Machine {
                     _ => return Err(input.malformed("BUILD of an object other than a dict")),
                 }
             }
-            _ => return Err(PickleError::Opcode { opcode: op, offset: at }),
+            _ => {
+                return Err(PickleError::Opcode {
+                    opcode: op,
+                    offset: at,
+                })
+            }
         }
         Ok(())
     }
