@@ -315,10 +315,13 @@ mod tests {
 
     #[test]
     fn every_missing_extra_and_misshapen_tensor_is_named() {
-        let cfg = VoModelConfig {
+        // Width 1/16 (the parity fixture's): the full-width shapes are checked above.
+        let mut cfg = VoModelConfig {
             steps: 1,
             ..VoModelConfig::default()
         };
+        cfg.depth.width_mult = 0.0625;
+        cfg.pose.width_mult = 0.0625;
         let shapes = vo_shapes(&cfg).unwrap();
         let mut disp = fake(&dispnet_names(), &shapes);
         disp.tensors
@@ -338,9 +341,9 @@ mod tests {
         let e = e.to_string();
         for part in [
             "dispnet_model_best.pth.tar",
-            "missing 2: conv2.2.weight [64, 64, 5, 5], iconv3.0.bias [64]",
+            "missing 2: conv2.2.weight [4, 4, 5, 5], iconv3.0.bias [4]",
             "unexpected 1: bn.running_mean",
-            "wrong shape 1: conv1.0.weight is [1, 2, 3], expected [32, 3, 7, 7]",
+            "wrong shape 1: conv1.0.weight is [1, 2, 3], expected [4, 3, 7, 7]",
         ] {
             assert!(e.contains(part), "{part} not in {e}");
         }
