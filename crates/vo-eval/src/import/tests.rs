@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use vo_geometry::npy::read_npy;
 
 /// Largest |vo − PyTorch| allowed on any output (float32, different summation orders: the
-/// measured worst is ~1e-6 on disparities up to 10).
+/// measured worst is 3.8e-6, on disparities up to 10).
 const PARITY_TOL: f32 = 1e-4;
 
 fn fixture(name: &str) -> PathBuf {

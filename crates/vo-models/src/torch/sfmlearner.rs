@@ -26,6 +26,9 @@ pub const DISPNETS_PARAMS: usize = 31_596_900;
 /// Parameters of the published `PoseExpNet(nb_ref_imgs=2, output_exp=True)`.
 pub const POSEEXPNET_PARAMS: usize = 3_340_388;
 
+/// A PyTorch state dict: name → tensor, in module order.
+pub type StateDict = Vec<(String, TorchTensor)>;
+
 /// `(torch name, vo name)` of every `DispNetS` tensor, in its `state_dict` order.
 pub fn dispnet_names() -> Vec<(String, String)> {
     let mut out = Vec::new();
@@ -231,7 +234,7 @@ pub fn to_vo_tensors(
 pub fn from_vo_tensors(
     tensors: &HashMap<String, Tensor>,
     mask: bool,
-) -> std::result::Result<(Vec<(String, TorchTensor)>, Vec<(String, TorchTensor)>), String> {
+) -> std::result::Result<(StateDict, StateDict), String> {
     let convert = |names: Vec<(String, String)>| {
         names
             .into_iter()

@@ -379,7 +379,7 @@ impl Machine {
         match (self.top_mut(at)?, dict) {
             (Value::List(v), false) => v.extend(items),
             (Value::Dict(kv), true) => {
-                if items.len() % 2 != 0 {
+                if !items.len().is_multiple_of(2) {
                     return Err(bad("an odd number of SETITEMS entries"));
                 }
                 let mut it = items.into_iter();
@@ -429,44 +429,6 @@ impl Machine {
             b']' => self.push(Value::List(Vec::new()), at)?,
             b')' => self.push(Value::Tuple(Vec::new()), at)?,
             b'(' => self.push(Value::Mark, at)?,
-            b'N' => self.push(Value::None, at)?,
-            0x88 => self.push(Value::Bool(true), at)?,
-            0x89 => self.push(Value::Bool(false), at)?,
-            b'K' => {
-                let v = input.u8()?;
-                self.push(Value::Int(v.into()), at)?
-            }
-            b'M' => {
-                let v = input.u16()?;
-                self.push(Value::Int(v.into()), at)?
-            }
-            b'J' => {
-                let v = input.u32()? as i32;
-                self.push(Value::Int(v.into()), at)?
-            }
-            0x8a => {
-                let n = input.u8()? as usize;
-                let b = input.bytes(n)?;
-                self.push(long_value(b), at)?
-            }
-            b'G' => {
-                let b = input.bytes(8)?;
-                let v = f64::from_be_bytes(b.try_into().unwrap_or([0; 8]));
-                self.push(Value::Float(v), at)?
-            }
-            b'X' | 0x8c | b'U' | b'T' | 0x8d => {
-                let n = match op {
-                    b'X' | b'T' => input.u32()? as u64,
-                    0x8d => {
-                        let b = input.bytes(8)?;
-                        u64::from_le_bytes(b.try_into().unwrap_or([0; 8]))
-                    }
-                    _ => input.u8()? as u64,
-                };
-                let n = usize::try_from(n).map_err(|_| input.malformed("string too long"))?;
-                let b = input.bytes(n)?;
-                self.push(Value::Str(String::from_utf8_lossy(&b).into_owned()), at)?
-            }
             b'c' => {
                 let module = input.line()?;
                 let name = input.line()?;
@@ -551,6 +513,57 @@ impl Machine {
                     (Value::Dict(_), Value::Dict(_) | Value::None) => {}
                     _ => return Err(input.malformed("BUILD of an object other than a dict")),
                 }
+            }
+            _ => self.step_scalar(op, at, input)?,
+        }
+        Ok(())
+    }
+
+    /// Executes one opcode that pushes a scalar or a string.
+    fn step_scalar<R: Read>(
+        &mut self,
+        op: u8,
+        at: u64,
+        input: &mut Counted<R>,
+    ) -> Result<(), PickleError> {
+        match op {
+            b'N' => self.push(Value::None, at)?,
+            0x88 => self.push(Value::Bool(true), at)?,
+            0x89 => self.push(Value::Bool(false), at)?,
+            b'K' => {
+                let v = input.u8()?;
+                self.push(Value::Int(v.into()), at)?
+            }
+            b'M' => {
+                let v = input.u16()?;
+                self.push(Value::Int(v.into()), at)?
+            }
+            b'J' => {
+                let v = input.u32()? as i32;
+                self.push(Value::Int(v.into()), at)?
+            }
+            0x8a => {
+                let n = input.u8()? as usize;
+                let b = input.bytes(n)?;
+                self.push(long_value(b), at)?
+            }
+            b'G' => {
+                let b = input.bytes(8)?;
+                let v = f64::from_be_bytes(b.try_into().unwrap_or([0; 8]));
+                self.push(Value::Float(v), at)?
+            }
+            b'X' | 0x8c | b'U' | b'T' | 0x8d => {
+                let n = match op {
+                    b'X' | b'T' => input.u32()? as u64,
+                    0x8d => {
+                        let b = input.bytes(8)?;
+                        u64::from_le_bytes(b.try_into().unwrap_or([0; 8]))
+                    }
+                    _ => input.u8()? as u64,
+                };
+                let n = usize::try_from(n).map_err(|_| input.malformed("string too long"))?;
+                let b = input.bytes(n)?;
+                self.push(Value::Str(String::from_utf8_lossy(&b).into_owned()), at)?
             }
             _ => {
                 return Err(PickleError::Opcode {
