@@ -10,6 +10,7 @@ mod eval_pose_files;
 mod export_roundtrip;
 mod fixture_run;
 mod messages;
+mod import;
 mod outputs;
 mod scale;
 mod ply;
