@@ -119,6 +119,23 @@ pub enum DataError {
         /// The decoder's message.
         msg: String,
     },
+    /// The video decoder cannot be started (issue 20: video goes through ffmpeg on the PATH).
+    #[error(
+        "cannot run `{program}`: not found; vo decodes video through ffmpeg \
+         (install it: `apt-get install ffmpeg` on Debian/Ubuntu, `brew install ffmpeg` on macOS)"
+    )]
+    FfmpegMissing {
+        /// The program that was looked for.
+        program: String,
+    },
+    /// ffmpeg could not decode a video; `msg` ends with the tail of ffmpeg's stderr.
+    #[error("cannot decode video {}: {msg}", path.display())]
+    VideoDecode {
+        /// The video file.
+        path: PathBuf,
+        /// What went wrong and ffmpeg's last stderr lines.
+        msg: String,
+    },
     /// A velodyne `.bin` is not a whole number of float32 N×4 records.
     #[error("{}: size {size} bytes is not a multiple of 16 (velodyne scans are float32 N×4)", path.display())]
     VelodyneSize {

@@ -1,8 +1,9 @@
-//! Images: PNG → f32 RGB planar in [0, 1], resizing (area average when shrinking, bilinear with
+//! Images: PNG (8- or 16-bit) and JPEG → f32 RGB planar in [0, 1] (the format is read from the
+//! content, so a JPEG named `.png` still decodes; issue 20), resizing (area average when shrinking, bilinear with
 //! half-pixel centres when enlarging), crop and flip; 16-bit depth PNGs (value = depth·256,
 //! 0 = no value, docs/protocols.md §8).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::error::{DataError, Result};
 
@@ -61,14 +62,53 @@ fn open_image(path: &Path) -> Result<image::DynamicImage> {
 
 /// The (width, height) of an image file, read from its header only.
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
-    let (w, h) = image::image_dimensions(path).map_err(|e| match e {
+    let reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
+    let reader = reader
+        .with_guessed_format()
+        .map_err(|e| DataError::io(path, e))?;
+    let (w, h) = reader.into_dimensions().map_err(|e| match e {
         image::ImageError::IoError(io) => DataError::io(path, io),
         other => image_err(path, other),
     })?;
     Ok((w as usize, h as usize))
 }
 
-/// Decodes a PNG (grey, RGB or RGBA, 8 or 16 bit) into planar RGB in [0, 1].
+/// File extensions (lower case) of the frame formats vo decodes, in the order a numbered frame
+/// folder is searched.
+pub const FRAME_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
+
+/// Whether `path`'s extension (any case) is one of [`FRAME_EXTENSIONS`].
+pub fn is_frame_file(path: &Path) -> bool {
+    path.extension()
+        .and_then(|x| x.to_str())
+        .is_some_and(|x| FRAME_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str()))
+}
+
+/// The extension of the numbered frames in `dir`: the first of [`FRAME_EXTENSIONS`] under which
+/// `dir/<stem>.<ext>` exists (`stem` = the first frame's name), `png` when none does (so that the
+/// "no frames" error names the format KITTI ships).
+pub fn frame_extension(dir: &Path, stem: &str) -> &'static str {
+    FRAME_EXTENSIONS
+        .into_iter()
+        .find(|ext| dir.join(format!("{stem}.{ext}")).is_file())
+        .unwrap_or("png")
+}
+
+/// `path` when it exists, else the same name with the first other frame extension that exists
+/// (test lists name KITTI's `.png`; users often store the frames as JPEG), else `path`.
+pub fn existing_frame_path(path: PathBuf) -> PathBuf {
+    if path.exists() {
+        return path;
+    }
+    let found = FRAME_EXTENSIONS
+        .into_iter()
+        .map(|ext| path.with_extension(ext))
+        .find(|p| p.is_file());
+    found.unwrap_or(path)
+}
+
+/// Decodes a PNG (grey, RGB or RGBA, 8 or 16 bit; 16-bit values are scaled by 1/65535) or a JPEG
+/// (grey or RGB) into planar RGB in [0, 1].
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     let img = open_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
@@ -95,6 +135,72 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
         height: h,
         data,
     })
+}
+
+impl RgbImage {
+    /// Planar RGB in [0, 1] from interleaved 8-bit RGB (`rgb24`, e.g. a decoded video frame);
+    /// `None` when `bytes` is not 3·`width`·`height` long.
+    pub fn from_rgb24(width: usize, height: usize, bytes: &[u8]) -> Option<RgbImage> {
+        if bytes.len() != 3 * width * height {
+            return None;
+        }
+        const INV: f32 = 1.0 / 255.0;
+        let n = width * height;
+        let mut data = vec![0.0f32; 3 * n];
+        for (i, px) in bytes.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                data[c * n + i] = px[c] as f32 * INV;
+            }
+        }
+        Some(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+}
+
+/// The frames of one sequence, all one size: image files decoded on demand, or frames already in
+/// memory (a decoded video). Predictors take any source, so `vo infer` treats both alike.
+pub trait FrameSource: Sync {
+    /// Number of frames.
+    fn frame_count(&self) -> usize;
+    /// What frame `i` is called in messages (its file, or the video and frame time).
+    fn frame_name(&self, i: usize) -> String;
+    /// The (width, height) of frame `i`, cheaply where possible (a file's header).
+    fn frame_size(&self, i: usize) -> Result<(usize, usize)>;
+    /// Frame `i`, decoded.
+    fn frame(&self, i: usize) -> Result<RgbImage>;
+}
+
+impl FrameSource for [PathBuf] {
+    fn frame_count(&self) -> usize {
+        self.len()
+    }
+    fn frame_name(&self, i: usize) -> String {
+        self[i].display().to_string()
+    }
+    fn frame_size(&self, i: usize) -> Result<(usize, usize)> {
+        image_size(&self[i])
+    }
+    fn frame(&self, i: usize) -> Result<RgbImage> {
+        load_rgb(&self[i])
+    }
+}
+
+impl FrameSource for [RgbImage] {
+    fn frame_count(&self) -> usize {
+        self.len()
+    }
+    fn frame_name(&self, i: usize) -> String {
+        format!("frame {i}")
+    }
+    fn frame_size(&self, i: usize) -> Result<(usize, usize)> {
+        Ok((self[i].width, self[i].height))
+    }
+    fn frame(&self, i: usize) -> Result<RgbImage> {
+        Ok(self[i].clone())
+    }
 }
 
 /// Writes a planar RGB image as an 8-bit PNG (values clamped to [0, 1]).
@@ -347,6 +453,86 @@ mod tests {
             msg.contains("gone.png") && msg.contains("cannot read"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn jpeg_frames_decode_by_content_whatever_their_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let buf = image::RgbImage::from_pixel(16, 8, image::Rgb([200, 100, 50]));
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 100)
+            .encode_image(&buf)
+            .unwrap();
+        for name in ["a.jpg", "b.JPEG", "misnamed.png"] {
+            let p = dir.path().join(name);
+            std::fs::write(&p, bytes.get_ref()).unwrap();
+            assert!(is_frame_file(&p), "{name}");
+            assert_eq!(image_size(&p).unwrap(), (16, 8), "{name}");
+            let img = load_rgb(&p).unwrap();
+            assert_eq!((img.width, img.height), (16, 8));
+            // Quality-100 JPEG of a flat colour: within a few grey levels.
+            for (c, want) in [200.0, 100.0, 50.0].into_iter().enumerate() {
+                let v = img.get(c, 4, 8) * 255.0;
+                assert!((v - want).abs() < 3.0, "{name} channel {c}: {v} vs {want}");
+            }
+        }
+        assert!(!is_frame_file(&dir.path().join("notes.txt")));
+        let p = dir.path().join("cut.jpg");
+        std::fs::write(&p, &bytes.get_ref()[..40]).unwrap();
+        let msg = load_rgb(&p).unwrap_err().to_string();
+        assert!(
+            msg.contains("cut.jpg") && msg.contains("cannot decode"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn sixteen_bit_pngs_scale_to_unit_range() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("rgb16.png");
+        let mut buf = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::new(2, 1);
+        buf.put_pixel(0, 0, image::Rgb([65535, 32768, 0]));
+        buf.put_pixel(1, 0, image::Rgb([257, 13107, 65535]));
+        buf.save(&p).unwrap();
+        let img = load_rgb(&p).unwrap();
+        let want = [[1.0, 32768.0 / 65535.0, 0.0], [1.0 / 255.0, 0.2, 1.0]];
+        for (x, px) in want.iter().enumerate() {
+            for (c, w) in px.iter().enumerate() {
+                assert!((img.get(c, 0, x) - w).abs() < 1e-6, "x {x} c {c}");
+            }
+        }
+        let q = dir.path().join("grey16.png");
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_pixel(1, 1, image::Luma([16384]))
+            .save(&q)
+            .unwrap();
+        let g = load_rgb(&q).unwrap();
+        assert!(g.data.iter().all(|v| (v - 16384.0 / 65535.0).abs() < 1e-6));
+    }
+
+    #[test]
+    fn numbered_frames_are_found_under_any_frame_extension() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(frame_extension(dir.path(), "000000"), "png");
+        std::fs::write(dir.path().join("000000.jpg"), b"x").unwrap();
+        assert_eq!(frame_extension(dir.path(), "000000"), "jpg");
+        let listed = dir.path().join("000000.png");
+        assert_eq!(existing_frame_path(listed), dir.path().join("000000.jpg"));
+        let gone = dir.path().join("000001.png");
+        assert_eq!(existing_frame_path(gone.clone()), gone);
+    }
+
+    #[test]
+    fn rgb24_bytes_become_planar_frames() {
+        let img = RgbImage::from_rgb24(2, 1, &[255, 0, 51, 0, 255, 0]).unwrap();
+        assert_eq!(img.get(0, 0, 0), 1.0);
+        assert!((img.get(2, 0, 0) - 0.2).abs() < 1e-6);
+        assert_eq!(img.get(1, 0, 1), 1.0);
+        assert!(RgbImage::from_rgb24(2, 2, &[0; 6]).is_none());
+        let frames = [img.clone()];
+        let src: &[RgbImage] = &frames;
+        assert_eq!(src.frame_count(), 1);
+        assert_eq!(src.frame_size(0).unwrap(), (2, 1));
+        assert_eq!(src.frame(0).unwrap(), img);
     }
 
     #[test]

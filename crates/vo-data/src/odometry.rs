@@ -163,6 +163,8 @@ pub struct OdometrySequence {
     calib: OdometryCalib,
     times: Vec<f64>,
     len: usize,
+    /// The frames' extension (`png`, or `jpg`/`jpeg` for KITTI stored as JPEG).
+    ext: &'static str,
     poses: Option<Vec<Se3>>,
     poses_path: PathBuf,
 }
@@ -176,16 +178,20 @@ impl OdometrySequence {
         let times_path = dir.join("times.txt");
         let times = read_times(&times_path)?;
         let image_dir = dir.join("image_2");
+        let ext = crate::image_io::frame_extension(&image_dir, "000000");
         let len = count_contiguous_frames(
             &image_dir,
             |n| {
-                let stem = n.strip_suffix(".png")?;
+                let stem = n.strip_suffix(ext)?.strip_suffix('.')?;
                 (stem.len() == 6).then(|| stem.parse().ok()).flatten()
             },
-            |i| format!("{i:06}.png"),
+            |i| format!("{i:06}.{ext}"),
         )?;
         if len == 0 {
-            return Err(DataError::invalid(&image_dir, "no %06d.png images"));
+            return Err(DataError::invalid(
+                &image_dir,
+                "no %06d.png (or .jpg) images",
+            ));
         }
         if times.len() != len {
             return Err(DataError::invalid(
@@ -225,6 +231,7 @@ impl OdometrySequence {
             calib,
             times,
             len,
+            ext,
             poses,
             poses_path,
         })
@@ -245,9 +252,11 @@ impl OdometrySequence {
         self.len == 0
     }
 
-    /// Path of colour image `i` (`image_2/%06d.png`).
+    /// Path of colour image `i` (`image_2/%06d.png`, or `.jpg` where the sequence is JPEG).
     pub fn image_path(&self, i: usize) -> PathBuf {
-        self.dir.join("image_2").join(format!("{i:06}.png"))
+        self.dir
+            .join("image_2")
+            .join(format!("{i:06}.{}", self.ext))
     }
 
     /// Decodes colour image `i`.
@@ -352,6 +361,41 @@ Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n";
             }
             std::fs::write(root.join("poses").join(format!("{seq}.txt")), text).unwrap();
         }
+    }
+
+    /// Re-encodes every PNG of `dir` as a JPEG (quality 95) and deletes the PNG.
+    pub(crate) fn pngs_to_jpegs(dir: &Path) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "png") {
+                let img = image::open(&p).unwrap().to_rgb8();
+                let out = std::fs::File::create(p.with_extension("jpg")).unwrap();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(out, 95)
+                    .encode_image(&img)
+                    .unwrap();
+                std::fs::remove_file(&p).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn opens_a_jpeg_sequence() {
+        let dir = tempfile::tempdir().unwrap();
+        write_sequence(dir.path(), "03", 3, 16, 8, None);
+        let image_dir = dir.path().join("sequences/03/image_2");
+        pngs_to_jpegs(&image_dir);
+        let s = OdometrySequence::open(dir.path(), "03").unwrap();
+        assert_eq!(s.len(), 3);
+        assert!(s.image_path(1).ends_with("image_2/000001.jpg"));
+        assert_eq!(s.load_image(2).unwrap().width, 16);
+        std::fs::remove_file(image_dir.join("000001.jpg")).unwrap();
+        let msg = OdometrySequence::open(dir.path(), "03")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("000001.jpg") && msg.contains("missing frame"),
+            "{msg}"
+        );
     }
 
     #[test]

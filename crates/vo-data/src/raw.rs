@@ -59,6 +59,8 @@ pub struct RawDrive {
     dir: PathBuf,
     calib: RawCalib,
     len: usize,
+    /// The frames' extension (`png`, or `jpg`/`jpeg` for drives stored as JPEG).
+    ext: &'static str,
 }
 
 impl RawDrive {
@@ -75,16 +77,20 @@ impl RawDrive {
         let dir = date_dir.join(&drive);
         let calib = RawCalib::read(&date_dir)?;
         let image_dir = dir.join("image_02").join("data");
+        let ext = crate::image_io::frame_extension(&image_dir, "0000000000");
         let len = count_contiguous_frames(
             &image_dir,
             |n| {
-                let stem = n.strip_suffix(".png")?;
+                let stem = n.strip_suffix(ext)?.strip_suffix('.')?;
                 (stem.len() == 10).then(|| stem.parse().ok()).flatten()
             },
-            |i| format!("{i:010}.png"),
+            |i| format!("{i:010}.{ext}"),
         )?;
         if len == 0 {
-            return Err(DataError::invalid(&image_dir, "no %010d.png images"));
+            return Err(DataError::invalid(
+                &image_dir,
+                "no %010d.png (or .jpg) images",
+            ));
         }
         Ok(RawDrive {
             date: date.to_string(),
@@ -92,6 +98,7 @@ impl RawDrive {
             dir,
             calib,
             len,
+            ext,
         })
     }
 
@@ -133,9 +140,11 @@ impl RawDrive {
         self.len == 0
     }
 
-    /// Path of colour image `i` of camera 2.
+    /// Path of colour image `i` of camera 2 (`.png`, or `.jpg` where the drive is JPEG).
     pub fn image_path(&self, i: usize) -> PathBuf {
-        self.dir.join("image_02/data").join(format!("{i:010}.png"))
+        self.dir
+            .join("image_02/data")
+            .join(format!("{i:010}.{}", self.ext))
     }
 
     /// Path of velodyne scan `i`.
@@ -203,6 +212,26 @@ T: -4.0e-03 -7.6e-02 -2.7e-01\ndelta_f: 0 0\ndelta_c: 0 0\n",
             });
             img.save(dir.join(format!("{i:010}.png"))).unwrap();
         }
+    }
+
+    #[test]
+    fn opens_a_jpeg_drive() {
+        let dir = tempfile::tempdir().unwrap();
+        let drive = "2011_09_26_drive_0001_sync";
+        write_drive(dir.path(), drive, 3, 16, 8);
+        let data = dir
+            .path()
+            .join("2011_09_26")
+            .join(drive)
+            .join("image_02/data");
+        crate::odometry::tests::pngs_to_jpegs(&data);
+        let d = RawDrive::open_named(dir.path(), drive).unwrap();
+        assert_eq!(d.len(), 3);
+        assert!(d.image_path(2).ends_with("image_02/data/0000000002.jpg"));
+        assert_eq!(
+            crate::image_io::load_rgb(&d.image_path(2)).unwrap().height,
+            8
+        );
     }
 
     #[test]
