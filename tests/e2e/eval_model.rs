@@ -448,9 +448,9 @@ fn missing_checkpoints_are_clear_errors() {
     std::fs::create_dir_all(cwd.join("empty")).unwrap();
     let e = fails(cwd, &["eval-pose", "--checkpoint", "empty"]);
     assert!(e.contains("holds no checkpoint"), "{e}");
-    // Frames folder without PNGs.
-    std::fs::create_dir_all(cwd.join("jpgs")).unwrap();
-    std::fs::write(cwd.join("jpgs/a.jpg"), b"").unwrap();
-    let e = fails(cwd, &["infer", "--images", "jpgs"]);
-    assert!(e.contains("PNG frames only"), "{e}");
+    // Frames folder with neither PNG nor JPEG frames.
+    std::fs::create_dir_all(cwd.join("tifs")).unwrap();
+    std::fs::write(cwd.join("tifs/a.tif"), b"").unwrap();
+    let e = fails(cwd, &["infer", "--images", "tifs"]);
+    assert!(e.contains("tifs") && e.contains("no PNG or JPEG"), "{e}");
 }

@@ -240,7 +240,11 @@ pub fn run(args: Args) -> Result<()> {
             npy.display().to_string(),
         ),
         (None, Some(m)) => {
-            let paths: Vec<PathBuf> = frames.iter().map(|f| raw.join(f.image_path())).collect();
+            // Test lists name KITTI's .png; a raw tree stored as JPEG is read as such (issue 20).
+            let paths: Vec<PathBuf> = frames
+                .iter()
+                .map(|f| vo_data::image_io::existing_frame_path(raw.join(f.image_path())))
+                .collect();
             let opts = RunOptions {
                 steps: 1,
                 batch_size: args.batch_size,

@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
+use vo_data::layout::Layout;
+use vo_data::loader::FrameSequence;
 use vo_data::odometry::OdometrySequence;
 use vo_eval::{
     evaluate_model_poses, latest_run, load_model, predict_sequence_poses, LoadedModel, PairSource,
@@ -181,6 +183,9 @@ pub fn predict(
 pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
     let model = load(&args.model)?;
     let run_opts = run_options(&args.model, &model)?;
+    if let Some((dir, layout)) = scene_layout(args.data.as_deref(), &model)? {
+        return run_scene(&args, &model, &run_opts, (&dir, layout), opts, json);
+    }
     let root = odometry_root(args.data.as_deref(), &model)?;
     let seq_name = args.seq.as_deref().unwrap_or("09");
     let seq = open_sequence(&root, seq_name)?;
@@ -210,6 +215,95 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
     print!("{}", report.table());
     if let Some(path) = json {
         // The error already names the path.
+        report.write_json(path)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// The data folder and its layout when it is an SfMLearner or folders dataset (issue 20), None
+/// for KITTI roots and synthetic worlds.
+fn scene_layout(data: Option<&Path>, model: &LoadedModel) -> Result<Option<(PathBuf, Layout)>> {
+    let dir = match data {
+        Some(d) => d.to_path_buf(),
+        None => match &model.config.data_root {
+            Some(r) if r.is_dir() => r.clone(),
+            _ => return Ok(None),
+        },
+    };
+    if !dir.is_dir() {
+        return Ok(None);
+    }
+    Ok(match Layout::detect(&dir) {
+        Ok(Layout::Kitti) | Err(_) => None,
+        Ok(layout) => Some((dir, layout)),
+    })
+}
+
+/// `vo eval-pose` on a scene of an SfMLearner / folders dataset: `--seq` names the scene
+/// [default: the first held-out one]; scoring needs the scene's `poses.txt`.
+fn run_scene(
+    args: &Args,
+    model: &LoadedModel,
+    run_opts: &RunOptions,
+    (dir, layout): (&Path, Layout),
+    opts: &EvalOptions,
+    json: Option<&Path>,
+) -> Result<()> {
+    let split = vo_data::layout::open_split(dir, layout)
+        .with_context(|| format!("--data {} ({} layout)", dir.display(), layout.name()))?;
+    let all: Vec<&FrameSequence> = split.val.iter().chain(&split.train).collect();
+    let scene = match args.seq.as_deref() {
+        Some(name) => all
+            .iter()
+            .find(|s| s.name == name)
+            .copied()
+            .with_context(|| {
+                let names: Vec<&str> = all.iter().map(|s| s.name.as_str()).collect();
+                format!(
+                    "unknown scene '{name}' in {} (available: {})",
+                    dir.display(),
+                    names.join(", ")
+                )
+            })?,
+        None => all[0],
+    };
+    let poses_file = dir.join(&scene.name).join("poses.txt");
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--json", json)],
+        &[
+            ("checkpoint weights", Some(&model.weights)),
+            ("ground truth", Some(&poses_file)),
+        ],
+    )?;
+    let gt = scene.t_world_cam.as_ref().with_context(|| {
+        format!(
+            "scene {} has no ground-truth poses ({} is missing): ATE, RPE and KITTI drift \
+             need them; `vo infer --images {}` writes the scene's depth and trajectory without them",
+            scene.name,
+            poses_file.display(),
+            dir.join(&scene.name).display()
+        )
+    })?;
+    eprintln!(
+        "scene {} ({} layout): {} frames, r = {} re-estimation steps",
+        scene.name,
+        layout.name(),
+        scene.image_paths.len(),
+        run_opts.steps
+    );
+    let poses = predict_sequence_poses(model, &scene.image_paths, &scene.intrinsics, run_opts)
+        .with_context(|| format!("running the model on scene {}", scene.name))?;
+    let report = evaluate_model_poses(
+        &poses,
+        gt,
+        opts,
+        &scene.name,
+        &model.weights.display().to_string(),
+    )
+    .context("scoring the model's poses")?;
+    print!("{}", report.table());
+    if let Some(path) = json {
         report.write_json(path)?;
         println!("wrote {}", path.display());
     }

@@ -1,28 +1,48 @@
 //! `vo infer`: depth maps, relative poses and the chained trajectory for a folder of the user's
-//! own frames (docs/protocols.md §2, §7, §8). Frames of any size are resized to the network's input
-//! with the intrinsics scaled to match.
+//! own frames or a video (docs/protocols.md §2, §7, §8; issue 20). Frames of any size are resized
+//! to the network's input with the intrinsics scaled to match.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
-use vo_data::image_io::{image_size, save_rgb, write_depth_png};
+use vo_data::image_io::{image_size, save_rgb, write_depth_png, FrameSource};
+use vo_data::video::{decode_resized, DecodedVideo, VideoOptions};
 use vo_data::{DepthMap, RgbImage};
 use vo_eval::{
-    check_input_size, predict_depth_files, predict_sequence_poses, LoadedModel, RunOptions,
+    check_input_size, predict_depth_frames, predict_sequence_poses_from, LoadedModel, RunOptions,
 };
 use vo_geometry::intrinsics::Intrinsics;
-use vo_metrics::{resize_bilinear, write_kitti};
+use vo_metrics::{resize_bilinear, write_kitti, write_tum};
 
 use super::eval_model::{self, ModelSource};
 
 /// Arguments of `vo infer`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Folder of consecutive frames (PNG), taken in file-name order.
-    #[arg(long, value_name = "DIR")]
-    pub images: PathBuf,
+    /// Folder of consecutive frames (PNG or JPEG), taken in file-name order; a `cam.txt` in it
+    /// gives the intrinsics when neither --intrinsics nor --calib is given.
+    #[arg(
+        long,
+        value_name = "DIR",
+        required_unless_present = "video",
+        conflicts_with = "video"
+    )]
+    pub images: Option<PathBuf>,
+    /// A video file instead of --images, decoded through ffmpeg on the PATH; the frames' times
+    /// become the trajectory's timestamps (trajectory_tum.txt, infer.json).
+    #[arg(long, value_name = "FILE")]
+    pub video: Option<PathBuf>,
+    /// With --video: keep every K-th frame of the selected time range [default: 1].
+    #[arg(long, value_name = "K")]
+    pub stride: Option<usize>,
+    /// With --video: seconds into the video of the first frame [default: 0].
+    #[arg(long, value_name = "SECONDS")]
+    pub start: Option<f64>,
+    /// With --video: seconds of video to read from --start [default: to the end].
+    #[arg(long, value_name = "SECONDS")]
+    pub duration: Option<f64>,
     /// Camera intrinsics at the images' size, in pixels [default: a KITTI-like field of view,
     /// fx = fy = 0.58·width, principal point at the centre].
     #[arg(long, value_name = "fx,fy,cx,cy", conflicts_with = "calib")]
@@ -60,6 +80,21 @@ struct InferSummary {
     disparity_dir: String,
     relative_poses: Option<String>,
     trajectory: Option<String>,
+    /// The video the frames came from (absent for --images).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    video: Option<VideoSummary>,
+}
+
+/// The video part of `infer.json`: which frames were read and when they were shown.
+#[derive(Debug, Serialize)]
+struct VideoSummary {
+    file: String,
+    /// How the frames were chosen (stride, start, duration).
+    selection: String,
+    /// Presentation time in seconds of each frame, in the order of `images`.
+    frame_times: Vec<f64>,
+    /// The trajectory with those times (TUM: `time tx ty tz qx qy qz qw`).
+    trajectory_tum: Option<String>,
 }
 
 /// Parses `fx,fy,cx,cy` (four finite numbers, positive focal lengths).
@@ -99,40 +134,37 @@ fn calib_intrinsics(path: &Path) -> Result<Intrinsics> {
     }
 }
 
-/// The PNG frames of `dir`, sorted by name.
+/// The PNG and JPEG frames of `dir`, sorted by name.
 fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir)
         .with_context(|| format!("--images {}: cannot read the folder", dir.display()))?;
-    let mut pngs = Vec::new();
+    let mut frames = Vec::new();
     let mut others = 0usize;
     for e in rd.flatten() {
         let p = e.path();
         if !p.is_file() {
             continue;
         }
-        match p
-            .extension()
-            .and_then(|x| x.to_str())
-            .map(|x| x.to_ascii_lowercase())
-            .as_deref()
-        {
-            Some("png") => pngs.push(p),
-            Some("jpg") | Some("jpeg") | Some("bmp") | Some("tif") | Some("tiff") => others += 1,
-            _ => {}
+        if vo_data::image_io::is_frame_file(&p) {
+            frames.push(p);
+        } else if p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+            ["bmp", "tif", "tiff", "webp"].contains(&x.to_ascii_lowercase().as_str())
+        }) {
+            others += 1;
         }
     }
-    pngs.sort();
-    if pngs.is_empty() {
+    frames.sort();
+    if frames.is_empty() {
         if others > 0 {
             bail!(
-                "--images {}: {others} non-PNG image(s) but no PNG; vo reads PNG frames only \
-                 (convert them, e.g. `mogrify -format png *.jpg`)",
+                "--images {}: {others} image(s) but no PNG or JPEG; vo reads PNG and JPEG frames \
+                 (convert them, e.g. `mogrify -format png *.tif`)",
                 dir.display()
             );
         }
-        bail!("--images {}: no .png frames found", dir.display());
+        bail!("--images {}: no .png or .jpg frames found", dir.display());
     }
-    Ok(pngs)
+    Ok(frames)
 }
 
 fn lerp(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -196,11 +228,24 @@ fn mkdir(p: &Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
 }
 
+/// The `cam.txt` (or `intrinsics.txt`) of an SfMLearner scene or sequence folder given as
+/// --images (issue 20).
+fn folder_intrinsics(args: &Args) -> Option<PathBuf> {
+    vo_data::layout::folders::intrinsics_file(args.images.as_deref()?)
+}
+
 /// The intrinsics at the frames' size and where they came from.
 fn frame_intrinsics(args: &Args, iw: usize, ih: usize) -> Result<(Intrinsics, String)> {
     Ok(match (&args.intrinsics, &args.calib) {
         (Some(s), _) => (parse_intrinsics(s)?, "--intrinsics".to_string()),
         (None, Some(c)) => (calib_intrinsics(c)?, c.display().to_string()),
+        (None, None) if folder_intrinsics(args).is_some() => {
+            let f = folder_intrinsics(args).expect("checked");
+            (
+                vo_data::layout::read_intrinsics_file(&f)?,
+                f.display().to_string(),
+            )
+        }
         (None, None) => {
             let f = 0.58 * iw as f64;
             eprintln!(
@@ -216,8 +261,8 @@ fn frame_intrinsics(args: &Args, iw: usize, ih: usize) -> Result<(Intrinsics, St
 }
 
 /// Loads the model and sets its input size to `--height`/`--width` (default: training's);
-/// returns the model, its run options and the network input `(h, w)`.
-fn load_at_size(args: &Args, (iw, ih): (usize, usize)) -> Result<(LoadedModel, RunOptions)> {
+/// returns the model and its run options.
+fn load_at_size(args: &Args) -> Result<(LoadedModel, RunOptions)> {
     let mut model = eval_model::load(&args.model)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let (h, w) = (
@@ -234,6 +279,11 @@ fn load_at_size(args: &Args, (iw, ih): (usize, usize)) -> Result<(LoadedModel, R
     }
     model.config.loader.height = h;
     model.config.loader.width = w;
+    Ok((model, opts))
+}
+
+/// Says so when the frames are stretched noticeably to the network's aspect ratio.
+fn aspect_note((iw, ih): (usize, usize), (h, w): (usize, usize)) {
     let (ar_img, ar_net) = (iw as f64 / ih as f64, w as f64 / h as f64);
     if (ar_img / ar_net - 1.0).abs() > 0.25 {
         eprintln!(
@@ -241,7 +291,6 @@ fn load_at_size(args: &Args, (iw, ih): (usize, usize)) -> Result<(LoadedModel, R
              (aspect {ar_net:.2}): they are stretched, with the intrinsics scaled to match"
         );
     }
-    Ok((model, opts))
 }
 
 /// Every frame must have the first frame's size.
@@ -260,21 +309,136 @@ fn check_frame_sizes(frames: &[PathBuf], (iw, ih): (usize, usize)) -> Result<()>
     Ok(())
 }
 
-/// Writes each frame's depth (16-bit PNG at the frame's size) and disparity image; returns the
-/// frames' file names.
+/// Where the frames come from.
+enum Frames {
+    /// Image files (--images), decoded as the predictors need them.
+    Files(Vec<PathBuf>),
+    /// A decoded video (--video), its frames already at the network's input size.
+    Video(DecodedVideo),
+}
+
+impl Frames {
+    /// The names in `infer.json` (file names, or the depth files of a video's frames).
+    fn names(&self) -> Vec<String> {
+        match self {
+            Frames::Files(p) => p
+                .iter()
+                .map(|p| {
+                    p.file_name()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .unwrap_or_default()
+                })
+                .collect(),
+            Frames::Video(v) => (0..v.frames.len()).map(|k| format!("{k:06}.png")).collect(),
+        }
+    }
+
+    /// The output file stem of each frame.
+    fn stems(&self) -> Vec<String> {
+        match self {
+            Frames::Files(p) => p
+                .iter()
+                .map(|p| {
+                    p.file_stem()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .unwrap_or_default()
+                })
+                .collect(),
+            Frames::Video(v) => (0..v.frames.len()).map(|k| format!("{k:06}")).collect(),
+        }
+    }
+
+    /// The intrinsics at the size the predictors see the frames: `k_full` (at the frames' own
+    /// size) for files, scaled to the network's input for a video's pre-resized frames.
+    fn predictor_intrinsics(&self, k_full: &Intrinsics, model: &LoadedModel) -> Intrinsics {
+        match self {
+            Frames::Files(_) => *k_full,
+            Frames::Video(v) => {
+                let (h, w) = model.input_size();
+                k_full.resized(
+                    w as f64 / v.frame_size.0 as f64,
+                    h as f64 / v.frame_size.1 as f64,
+                    model.config.loader.principal_point,
+                )
+            }
+        }
+    }
+}
+
+/// The video's frame selection from the flags.
+fn video_options(args: &Args) -> VideoOptions {
+    VideoOptions {
+        stride: args.stride.unwrap_or(1),
+        start: args.start.unwrap_or(0.0),
+        duration: args.duration,
+        ..VideoOptions::default()
+    }
+}
+
+/// Reads the frames (listing a folder, or decoding the video at the network's input size) and
+/// loads the model; returns the frames, their own size, the model and its run options.
+fn open_frames(args: &Args) -> Result<(Frames, (usize, usize), LoadedModel, RunOptions)> {
+    if let Some(video) = &args.video {
+        let vopts = video_options(args);
+        vopts.validate()?;
+        let (model, opts) = load_at_size(args)?;
+        let decoded = decode_resized(video, &vopts, model.input_size(), true)?;
+        let size = decoded.frame_size;
+        eprintln!(
+            "{} frames of {}×{} from {} ({})",
+            decoded.frames.len(),
+            size.0,
+            size.1,
+            video.display(),
+            describe_selection(&vopts)
+        );
+        return Ok((Frames::Video(decoded), size, model, opts));
+    }
+    if args.stride.is_some() || args.start.is_some() || args.duration.is_some() {
+        bail!(
+            "--stride, --start and --duration select frames of a --video; --images takes every \
+             frame"
+        );
+    }
+    let dir = args
+        .images
+        .as_ref()
+        .context("give --images DIR or --video FILE")?;
+    let paths = list_frames(dir)?;
+    let size = image_size(&paths[0])?;
+    let (model, opts) = load_at_size(args)?;
+    eprintln!(
+        "{} frames of {}×{} from {}",
+        paths.len(),
+        size.0,
+        size.1,
+        dir.display()
+    );
+    Ok((Frames::Files(paths), size, model, opts))
+}
+
+/// The frame selection in words, for the console and `infer.json`.
+fn describe_selection(v: &VideoOptions) -> String {
+    let every = match v.stride {
+        1 => "every frame".to_string(),
+        k => format!("1 frame in {k}"),
+    };
+    let span = match v.duration {
+        Some(d) => format!("{d} s from {} s", v.start),
+        None => format!("from {} s to the end", v.start),
+    };
+    format!("{every}, {span}; times from ffmpeg's presentation timestamps")
+}
+
+/// Writes each frame's depth (16-bit PNG at the frame's size) and disparity image.
 fn write_depths(
-    frames: &[PathBuf],
+    stems: &[String],
     depths: &[DepthMap],
     (iw, ih): (usize, usize),
     depth_dir: &Path,
     disp_dir: &Path,
-) -> Result<Vec<String>> {
-    let mut names = Vec::with_capacity(frames.len());
-    for (p, d) in frames.iter().zip(depths) {
-        let stem = p
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
+) -> Result<()> {
+    for (stem, d) in stems.iter().zip(depths) {
         let full = DepthMap {
             width: iw,
             height: ih,
@@ -285,33 +449,37 @@ fn write_depths(
             &disp_dir.join(format!("{stem}.png")),
             &disparity_image(&full),
         )?;
-        names.push(
-            p.file_name()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-        );
     }
-    Ok(names)
+    Ok(())
 }
 
-/// Writes the relative poses and the chained trajectory; returns their paths (None when there
-/// are fewer frames than a snippet).
-fn write_poses(
+/// The pose files written (all None when there are fewer frames than a snippet).
+#[derive(Debug, Default)]
+struct PoseOutputs {
+    relative_poses: Option<String>,
+    trajectory: Option<String>,
+    trajectory_tum: Option<String>,
+}
+
+/// Writes the relative poses and the chained trajectory, and with frame `times` the trajectory
+/// in TUM format with those times.
+fn write_poses<F: FrameSource + ?Sized>(
     args: &Args,
     model: &LoadedModel,
-    frames: &[PathBuf],
-    k_full: &Intrinsics,
+    frames: &F,
+    k: &Intrinsics,
     opts: &RunOptions,
-) -> Result<(Option<String>, Option<String>)> {
+    times: Option<&[f64]>,
+) -> Result<PoseOutputs> {
     let n_model = model.num_frames();
-    if frames.len() < n_model {
+    if frames.frame_count() < n_model {
         eprintln!(
             "note: {} frame(s), fewer than the {n_model} a pose snippet needs: no poses written",
-            frames.len()
+            frames.frame_count()
         );
-        return Ok((None, None));
+        return Ok(PoseOutputs::default());
     }
-    let poses = predict_sequence_poses(model, frames, k_full, opts)?;
+    let poses = predict_sequence_poses_from(model, frames, k, opts)?;
     let rel = poses.relative_t_k_to_next(poses.steps)?;
     // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
     let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
@@ -326,27 +494,40 @@ fn write_poses(
         tp.display(),
         poses.steps
     );
-    Ok((
-        Some(rp.display().to_string()),
-        Some(tp.display().to_string()),
-    ))
+    let tum = match times {
+        Some(times) => {
+            let p = args.out.join("trajectory_tum.txt");
+            write_tum(&p, times, &traj)?;
+            println!(
+                "wrote {} (TUM format, the video's frame times)",
+                p.display()
+            );
+            Some(p.display().to_string())
+        }
+        None => None,
+    };
+    Ok(PoseOutputs {
+        relative_poses: Some(rp.display().to_string()),
+        trajectory: Some(tp.display().to_string()),
+        trajectory_tum: tum,
+    })
 }
 
 /// Runs `vo infer`.
 pub fn run(args: Args) -> Result<()> {
-    let frames = list_frames(&args.images)?;
-    let (iw, ih) = image_size(&frames[0])?;
-    let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;
-    let (model, opts) = load_at_size(&args, (iw, ih))?;
+    let (frames, (iw, ih), model, opts) = open_frames(&args)?;
     let (h, w) = model.input_size();
-    eprintln!(
-        "{} frames of {iw}×{ih} from {}",
-        frames.len(),
-        args.images.display()
-    );
+    aspect_note((iw, ih), (h, w));
+    let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;
     let depth_dir = args.out.join("depth");
     let disp_dir = args.out.join("disp");
-    let outputs = ["infer.json", "relative_poses.txt", "trajectory.txt"].map(|n| args.out.join(n));
+    let outputs = [
+        "infer.json",
+        "relative_poses.txt",
+        "trajectory.txt",
+        "trajectory_tum.txt",
+    ]
+    .map(|n| args.out.join(n));
     vo_geometry::io::refuse_overwriting_inputs(
         &[
             ("--out depth folder", Some(&depth_dir)),
@@ -354,40 +535,64 @@ pub fn run(args: Args) -> Result<()> {
             ("--out summary", Some(&outputs[0])),
             ("--out relative poses", Some(&outputs[1])),
             ("--out trajectory", Some(&outputs[2])),
+            ("--out TUM trajectory", Some(&outputs[3])),
         ],
         &[
-            ("image folder (--images)", Some(&args.images)),
+            ("image folder (--images)", args.images.as_deref()),
+            ("video (--video)", args.video.as_deref()),
             ("calibration (--calib)", args.calib.as_deref()),
             ("checkpoint weights", Some(&model.weights)),
         ],
     )?;
     mkdir(&depth_dir)?;
     mkdir(&disp_dir)?;
-    check_frame_sizes(&frames, (iw, ih))?;
-    let depths = predict_depth_files(&model, &frames, &opts)?;
-    let names = write_depths(&frames, &depths, (iw, ih), &depth_dir, &disp_dir)?;
+    if let Frames::Files(paths) = &frames {
+        check_frame_sizes(paths, (iw, ih))?;
+    }
+    let depths = match &frames {
+        Frames::Files(p) => predict_depth_frames(&model, p.as_slice(), &opts)?,
+        Frames::Video(v) => predict_depth_frames(&model, v.frames.as_slice(), &opts)?,
+    };
+    write_depths(&frames.stems(), &depths, (iw, ih), &depth_dir, &disp_dir)?;
     println!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {} and disparity images to {}",
         depths.len(),
         depth_dir.display(),
         disp_dir.display()
     );
-    let (rel_path, traj_path) = write_poses(&args, &model, &frames, &k_full, &opts)?;
+    let times = match &frames {
+        Frames::Video(v) => Some(v.times.as_slice()),
+        Frames::Files(_) => None,
+    };
+    let k_pred = frames.predictor_intrinsics(&k_full, &model);
+    let poses = match &frames {
+        Frames::Files(p) => write_poses(&args, &model, p.as_slice(), &k_pred, &opts, times)?,
+        Frames::Video(v) => write_poses(&args, &model, v.frames.as_slice(), &k_pred, &opts, times)?,
+    };
+    let has_poses = poses.trajectory.is_some();
+    let video = match (&frames, &args.video) {
+        (Frames::Video(v), Some(path)) => Some(VideoSummary {
+            file: path.display().to_string(),
+            selection: describe_selection(&video_options(&args)),
+            frame_times: v.times.clone(),
+            trajectory_tum: poses.trajectory_tum.clone(),
+        }),
+        _ => None,
+    };
     let summary = InferSummary {
-        images: names,
+        images: frames.names(),
         image_size: [iw, ih],
         intrinsics: [k_full.fx, k_full.fy, k_full.cx, k_full.cy],
         intrinsics_source: k_source,
         network_input: [w, h],
         checkpoint: model.weights.display().to_string(),
-        steps: traj_path.as_ref().map(|_| opts.steps),
-        pairs: traj_path
-            .as_ref()
-            .map(|_| opts.pairs.describe().to_string()),
+        steps: has_poses.then_some(opts.steps),
+        pairs: has_poses.then(|| opts.pairs.describe().to_string()),
         depth_dir: depth_dir.display().to_string(),
         disparity_dir: disp_dir.display().to_string(),
-        relative_poses: rel_path,
-        trajectory: traj_path,
+        relative_poses: poses.relative_poses,
+        trajectory: poses.trajectory,
+        video,
     };
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";

@@ -8,6 +8,7 @@ use candle_core::Device;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
+use vo_data::layout::Layout;
 use vo_data::synth::{generate, Preset};
 use vo_geometry::warp::Padding;
 use vo_models::DepthArch;
@@ -41,6 +42,11 @@ pub struct Args {
     /// `sequences/` and `poses/`). Default: data/synth/demo, rendered on first use.
     #[arg(long, value_name = "DIR")]
     pub data: Option<PathBuf>,
+    /// How --data is organised: kitti (odometry root or synthetic world), sfmlearner (scene
+    /// folders with cam.txt, listed by train.txt / val.txt) or folders (sequence folders, each
+    /// with frames and cam.txt) [default: detected from the folder].
+    #[arg(long, value_name = "L", value_parser = parse_layout, requires = "data")]
+    pub layout: Option<Layout>,
     /// Starting configuration: paper, paper-resnet, paper-5frame or tiny [default: tiny, or the
     /// config file's `preset`].
     #[arg(long, value_name = "P")]
@@ -164,6 +170,7 @@ impl Args {
     /// True when any flag other than --steps / --quiet would change the configuration.
     fn has_overrides(&self) -> bool {
         self.data.is_some()
+            || self.layout.is_some()
             || self.preset.is_some()
             || self.config.is_some()
             || self.seed.is_some()
@@ -375,6 +382,26 @@ fn data_root(arg: Option<&Path>, quiet: bool) -> anyhow::Result<PathBuf> {
     resolve_data_root(&dir).map_err(|m| anyhow::anyhow!(m))
 }
 
+/// The data root and its layout: `--layout`, or detected from `--data` (issue 20); KITTI roots
+/// and synthetic worlds resolve as [`data_root`] does.
+fn data_and_layout(args: &Args) -> anyhow::Result<(PathBuf, Layout)> {
+    if let Some(d) = args.data.as_deref().filter(|d| d.exists()) {
+        let layout = match args.layout {
+            Some(l) => l,
+            None => Layout::detect(d).with_context(|| format!("--data {}", d.display()))?,
+        };
+        if layout != Layout::Kitti {
+            return Ok((d.to_path_buf(), layout));
+        }
+    }
+    Ok((data_root(args.data.as_deref(), args.quiet)?, Layout::Kitti))
+}
+
+/// Parses `--layout`.
+fn parse_layout(text: &str) -> Result<Layout, String> {
+    Layout::parse(text).ok_or_else(|| format!("'{text}': expected kitti, sfmlearner or folders"))
+}
+
 /// Runs `vo train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (run_dir, start) = match &args.resume {
@@ -413,7 +440,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             };
             args.apply(&mut config)?;
             if args.data.is_some() || config.data_root.is_none() {
-                config.data_root = Some(data_root(args.data.as_deref(), args.quiet)?);
+                let (root, layout) = data_and_layout(&args)?;
+                if layout != Layout::Kitti {
+                    // config.json names the scenes the layout gave (read here, so that a bad
+                    // dataset fails before the run folder exists).
+                    let split = vo_data::layout::open_split(&root, layout)
+                        .with_context(|| format!("--data {}", root.display()))?;
+                    config.train_sequences = split.train.iter().map(|s| s.name.clone()).collect();
+                    if let Some(v) = split.val.first() {
+                        config.validation.sequence = v.name.clone();
+                    }
+                    let no_gt = split.train.iter().any(|s| s.t_world_cam.is_none());
+                    if no_gt
+                        && args.static_motion.is_none()
+                        && matches!(config.static_removal, StaticRemovalConfig::Motion { .. })
+                    {
+                        eprintln!(
+                            "note: the {} layout's scenes have no GT poses to find static frames \
+                             by motion: keeping every frame",
+                            layout.name()
+                        );
+                        config.static_removal = StaticRemovalConfig::None;
+                    }
+                }
+                config.data_root = Some(root);
+                config.layout = layout;
             }
             config.validate()?;
             let dir = args
@@ -467,15 +518,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("final loss (mean of the last 10 steps): {m:.5}");
     }
     if let Some(v) = &summary.validation {
-        println!(
-            "validation snippet ATE on {} ({}, {} windows of {} frames): {:.4} ± {:.4}",
-            v.sequence,
-            v.method.name(),
-            v.windows,
-            v.frames,
-            v.ate_mean.unwrap_or(f64::NAN),
-            v.ate_std.unwrap_or(f64::NAN)
-        );
+        if let Some(p) = v.photometric {
+            println!(
+                "validation photometric loss on held-out {}: {p:.5} (photometric + DSSIM terms, \
+                 unaugmented snippets)",
+                v.sequence
+            );
+        }
+        if v.photometric.is_none() || v.windows > 0 {
+            println!(
+                "validation snippet ATE on {} ({}, {} windows of {} frames): {:.4} ± {:.4}",
+                v.sequence,
+                v.method.name(),
+                v.windows,
+                v.frames,
+                v.ate_mean.unwrap_or(f64::NAN),
+                v.ate_std.unwrap_or(f64::NAN)
+            );
+        }
     }
     println!("checkpoint: {}", summary.checkpoint.display());
     println!("run directory: {}", summary.run_dir.display());

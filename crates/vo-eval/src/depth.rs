@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use vo_data::image_io::load_rgb;
+use vo_data::image_io::FrameSource;
 use vo_data::{DepthMap, RgbImage};
 use vo_metrics::{
     depth_errors, resize_bilinear, DepthAccumulator, DepthErrors, DepthEvalOptions, MetricsError,
@@ -48,15 +48,26 @@ pub fn predict_depth_files(
     paths: &[PathBuf],
     opts: &RunOptions,
 ) -> Result<Vec<DepthMap>> {
+    predict_depth_frames(model, paths, opts)
+}
+
+/// [`predict_depth_files`] over any frame source (files, or a video's frames in memory).
+pub fn predict_depth_frames<F: FrameSource + ?Sized>(
+    model: &LoadedModel,
+    frames: &F,
+    opts: &RunOptions,
+) -> Result<Vec<DepthMap>> {
     if opts.batch_size == 0 {
         return Err(EvalError::Input("batch size must be at least 1".into()));
     }
-    let pb = progress_bar(opts.progress, paths.len(), "images");
-    let mut out = Vec::with_capacity(paths.len());
-    for chunk in paths.chunks(opts.batch_size) {
+    let n = frames.frame_count();
+    let pb = progress_bar(opts.progress, n, "images");
+    let mut out = Vec::with_capacity(n);
+    let indices: Vec<usize> = (0..n).collect();
+    for chunk in indices.chunks(opts.batch_size) {
         let imgs = chunk
             .par_iter()
-            .map(|p| load_rgb(p).map_err(EvalError::from))
+            .map(|&i| frames.frame(i).map_err(EvalError::from))
             .collect::<Result<Vec<_>>>()?;
         out.extend(predict_depth(model, &imgs)?);
         pb.inc(chunk.len() as u64);

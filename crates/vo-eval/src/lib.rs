@@ -30,14 +30,16 @@ pub mod validation;
 /// The run directory's configuration file (written by `vo train`, read here).
 pub const CONFIG_FILE: &str = "config.json";
 
-pub use depth::{predict_depth, predict_depth_files, score_depth, DepthReport, DepthScore};
+pub use depth::{
+    predict_depth, predict_depth_files, predict_depth_frames, score_depth, DepthReport, DepthScore,
+};
 pub use error::{EvalError, Result};
 pub use model::{
     check_input_size, image_tensor, latest_run, load_model, LoadedModel, RunConfig, RunOptions,
 };
 pub use poses::{
-    constant_velocity_baseline, predict_sequence_poses, ConstantVelocity, PairSource,
-    PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
+    constant_velocity_baseline, predict_sequence_poses, predict_sequence_poses_from,
+    ConstantVelocity, PairSource, PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
 pub use validation::{

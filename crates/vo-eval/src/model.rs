@@ -9,7 +9,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::Deserialize;
-use vo_data::image_io::load_rgb;
 use vo_data::loader::LoaderConfig;
 use vo_data::RgbImage;
 use vo_models::{VoModel, VoModelConfig};
@@ -268,22 +267,6 @@ pub fn check_input_size(height: usize, width: usize) -> Result<()> {
         )));
     }
     Ok(())
-}
-
-pub(crate) fn load_checked(path: &Path, size: (usize, usize)) -> Result<RgbImage> {
-    let img = load_rgb(path)?;
-    if (img.width, img.height) != size {
-        return Err(EvalError::Input(format!(
-            "{}: image is {}×{} but the first frame is {}×{} (every frame of a sequence must have \
-             one size)",
-            path.display(),
-            img.width,
-            img.height,
-            size.0,
-            size.1
-        )));
-    }
-    Ok(img)
 }
 
 #[cfg(test)]

@@ -11,7 +11,8 @@ use candle_core::{DType, Device, Tensor};
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde::Serialize;
-use vo_data::image_io::image_size;
+use vo_data::image_io::FrameSource;
+use vo_data::RgbImage;
 use vo_geometry::intrinsics::{Intrinsics, PrincipalPoint};
 use vo_geometry::warp::Padding;
 use vo_geometry::{chain_t_k_to_next, Se3};
@@ -22,9 +23,7 @@ use vo_metrics::{
 use vo_models::{compositional_reestimation_with, ReestimationOptions, VoModel};
 
 use crate::error::{EvalError, Result};
-use crate::model::{
-    check_input_size, image_tensor, load_checked, progress_bar, LoadedModel, RunOptions,
-};
+use crate::model::{check_input_size, image_tensor, progress_bar, LoadedModel, RunOptions};
 
 /// One snippet's poses: every step's `T_{t→s}` for its sources.
 #[derive(Debug, Clone, PartialEq)]
@@ -270,9 +269,23 @@ impl<'a> PosePredictor<'a> {
         batch_size: usize,
         progress: bool,
     ) -> Result<Vec<SnippetPoses>> {
+        self.predict_snippets_from(paths, k_full, targets, steps, batch_size, progress)
+    }
+
+    /// [`Self::predict_snippets`] over any frame source (image files, or a video's frames held
+    /// in memory; issue 20).
+    pub fn predict_snippets_from<F: FrameSource + ?Sized>(
+        &self,
+        frames: &F,
+        k_full: &Intrinsics,
+        targets: &[usize],
+        steps: usize,
+        batch_size: usize,
+        progress: bool,
+    ) -> Result<Vec<SnippetPoses>> {
         let n_model = self.num_frames();
         let half = n_model / 2;
-        let n = paths.len();
+        let n = frames.frame_count();
         if steps == 0 || batch_size == 0 {
             return Err(EvalError::Input(format!(
                 "steps ({steps}) and batch size ({batch_size}) must be at least 1"
@@ -288,7 +301,7 @@ impl<'a> PosePredictor<'a> {
         }
         let (h, w) = (self.height, self.width);
         check_input_size(h, w)?;
-        let size = image_size(&paths[0])?;
+        let size = frames.frame_size(0)?;
         let k = k_full.resized(
             w as f64 / size.0 as f64,
             h as f64 / size.1 as f64,
@@ -316,7 +329,7 @@ impl<'a> PosePredictor<'a> {
                 .collect();
             let imgs = missing
                 .par_iter()
-                .map(|&i| load_checked(&paths[i], size))
+                .map(|&i| frame_checked(frames, i, size))
                 .collect::<Result<Vec<_>>>()?;
             for (i, img) in missing.into_iter().zip(&imgs) {
                 cache.insert(i, image_tensor(img, h, w, dev)?);
@@ -359,17 +372,27 @@ impl<'a> PosePredictor<'a> {
         k_full: &Intrinsics,
         opts: &RunOptions,
     ) -> Result<SequencePoses> {
+        self.predict_sequence_from(paths, k_full, opts)
+    }
+
+    /// [`Self::predict_sequence`] over any frame source.
+    pub fn predict_sequence_from<F: FrameSource + ?Sized>(
+        &self,
+        frames: &F,
+        k_full: &Intrinsics,
+        opts: &RunOptions,
+    ) -> Result<SequencePoses> {
         let n_model = self.num_frames();
         let half = n_model / 2;
-        let n = paths.len();
+        let n = frames.frame_count();
         if n < n_model {
             return Err(EvalError::Input(format!(
                 "{n} frame(s): the {n_model}-frame pose model needs at least {n_model}"
             )));
         }
         let targets: Vec<usize> = (half..n - half).collect();
-        let snippets = self.predict_snippets(
-            paths,
+        let snippets = self.predict_snippets_from(
+            frames,
             k_full,
             &targets,
             opts.steps,
@@ -425,6 +448,37 @@ pub fn predict_sequence_poses(
     opts: &RunOptions,
 ) -> Result<SequencePoses> {
     PosePredictor::for_loaded(model).predict_sequence(paths, k_full, opts)
+}
+
+/// [`predict_sequence_poses`] over any frame source (e.g. `vo infer --video`'s decoded frames).
+pub fn predict_sequence_poses_from<F: FrameSource + ?Sized>(
+    model: &LoadedModel,
+    frames: &F,
+    k_full: &Intrinsics,
+    opts: &RunOptions,
+) -> Result<SequencePoses> {
+    PosePredictor::for_loaded(model).predict_sequence_from(frames, k_full, opts)
+}
+
+/// Frame `i` of `frames`, which must be `size` like the first frame.
+fn frame_checked<F: FrameSource + ?Sized>(
+    frames: &F,
+    i: usize,
+    size: (usize, usize),
+) -> Result<RgbImage> {
+    let img = frames.frame(i)?;
+    if (img.width, img.height) != size {
+        return Err(EvalError::Input(format!(
+            "{}: image is {}×{} but the first frame is {}×{} (every frame of a sequence must have \
+             one size)",
+            frames.frame_name(i),
+            img.width,
+            img.height,
+            size.0,
+            size.1
+        )));
+    }
+    Ok(img)
 }
 
 /// The constant-velocity baseline: every frame repeats the sequence's median forward step.

@@ -20,8 +20,14 @@ use vo_metrics::{
 use crate::error::{EvalError, Result};
 use crate::poses::{PosePredictor, SnippetPoses};
 
-/// The header of `validation.csv`, the columns of [`ValidationRow::to_csv_line`].
-pub const VALIDATION_CSV_HEADER: &str = "step,sequence,windows,frames,method,ate_mean,ate_std";
+/// The header of `validation.csv`, the columns of [`ValidationRow::to_csv_line`]. `photometric`
+/// (issue 20: the held-out scenes' photometric loss where there is no GT) came last and later;
+/// files of older runs lack it and still read.
+pub const VALIDATION_CSV_HEADER: &str =
+    "step,sequence,windows,frames,method,ate_mean,ate_std,photometric";
+
+/// The header of runs written before the `photometric` column.
+pub const VALIDATION_CSV_HEADER_V0: &str = "step,sequence,windows,frames,method,ate_mean,ate_std";
 
 /// Snippets per forward pass during validation.
 pub const VALIDATION_BATCH: usize = 8;
@@ -190,6 +196,9 @@ pub struct ValidationRow {
     pub ate_mean: Option<f64>,
     /// Snippet ATE population std over the windows.
     pub ate_std: Option<f64>,
+    /// Mean photometric loss over held-out snippets (scene layouts; `NaN` in the CSV otherwise).
+    #[serde(default)]
+    pub photometric: Option<f64>,
 }
 
 /// Why a `validation.csv` line could not be read.
@@ -198,8 +207,8 @@ pub enum ValidationRowError {
     /// The file does not start with [`VALIDATION_CSV_HEADER`].
     #[error("validation.csv header is '{0}', expected '{VALIDATION_CSV_HEADER}'")]
     Header(String),
-    /// The line does not have the header's seven columns.
-    #[error("validation.csv line has {0} columns, expected 7 ({VALIDATION_CSV_HEADER})")]
+    /// The line does not have the header's eight columns (or the seven of older runs).
+    #[error("validation.csv line has {0} columns, expected 8 ({VALIDATION_CSV_HEADER}) or 7")]
     Columns(usize),
     /// A column does not hold a value of its type.
     #[error("validation.csv column {column}: cannot read '{value}'")]
@@ -222,28 +231,32 @@ impl ValidationRow {
             method,
             ate_mean: ate.mean,
             ate_std: ate.std,
+            photometric: None,
         }
     }
 
     /// The `validation.csv` line (columns of [`VALIDATION_CSV_HEADER`], no newline).
     pub fn to_csv_line(&self) -> String {
         format!(
-            "{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{}",
             self.step,
             self.sequence,
             self.windows,
             self.frames,
             self.method.name(),
             self.ate_mean.unwrap_or(f64::NAN),
-            self.ate_std.unwrap_or(f64::NAN)
+            self.ate_std.unwrap_or(f64::NAN),
+            self.photometric.unwrap_or(f64::NAN)
         )
     }
 
     /// Reads a line written by [`to_csv_line`](Self::to_csv_line).
     pub fn parse_csv_line(line: &str) -> std::result::Result<Self, ValidationRowError> {
         let cols: Vec<&str> = line.trim_end().split(',').collect();
-        let [step, sequence, windows, frames, method, mean, std] = cols[..] else {
-            return Err(ValidationRowError::Columns(cols.len()));
+        let (step, sequence, windows, frames, method, mean, std, photometric) = match cols[..] {
+            [a, b, c, d, e, f, g] => (a, b, c, d, e, f, g, "nan"),
+            [a, b, c, d, e, f, g, h] => (a, b, c, d, e, f, g, h),
+            _ => return Err(ValidationRowError::Columns(cols.len())),
         };
         fn num<T: std::str::FromStr>(
             column: &'static str,
@@ -269,6 +282,7 @@ impl ValidationRow {
             })?,
             ate_mean: opt("ate_mean", mean)?,
             ate_std: opt("ate_std", std)?,
+            photometric: opt("photometric", photometric)?,
         })
     }
 }
@@ -279,7 +293,7 @@ pub fn parse_validation_csv(
 ) -> std::result::Result<Vec<ValidationRow>, ValidationRowError> {
     let mut lines = text.lines();
     let header = lines.next().unwrap_or_default();
-    if header.trim_end() != VALIDATION_CSV_HEADER {
+    if ![VALIDATION_CSV_HEADER, VALIDATION_CSV_HEADER_V0].contains(&header.trim_end()) {
         return Err(ValidationRowError::Header(header.to_string()));
     }
     lines
@@ -392,8 +406,23 @@ mod tests {
             &SnippetAte::from_window_errors(3, vec![]),
         );
         let line = empty.to_csv_line();
-        assert_eq!(line, "7,00,0,3,native,NaN,NaN");
+        assert_eq!(line, "7,00,0,3,native,NaN,NaN,NaN");
         assert_eq!(ValidationRow::parse_csv_line(&line).unwrap(), empty);
+        // A scene layout's row without GT: photometric loss only.
+        let photo = ValidationRow {
+            photometric: Some(0.375),
+            ..empty.clone()
+        };
+        assert_eq!(photo.to_csv_line(), "7,00,0,3,native,NaN,NaN,0.375");
+        assert_eq!(
+            ValidationRow::parse_csv_line(&photo.to_csv_line()).unwrap(),
+            photo
+        );
+        // Rows of runs from before the photometric column still read.
+        assert_eq!(
+            ValidationRow::parse_csv_line("7,00,0,3,native,NaN,NaN").unwrap(),
+            empty
+        );
         let json = serde_json::to_string(&row).unwrap();
         assert_eq!(serde_json::from_str::<ValidationRow>(&json).unwrap(), row);
         assert_eq!(
@@ -407,7 +436,9 @@ mod tests {
                 ..
             })
         ));
-        assert_eq!(VALIDATION_CSV_HEADER.split(',').count(), 7);
+        assert_eq!(VALIDATION_CSV_HEADER.split(',').count(), 8);
+        let old = format!("{VALIDATION_CSV_HEADER_V0}\n7,00,0,3,native,NaN,NaN\n");
+        assert_eq!(parse_validation_csv(&old).unwrap(), [empty.clone()]);
         let file = format!(
             "{VALIDATION_CSV_HEADER}\n{}\n{}\n",
             row.to_csv_line(),

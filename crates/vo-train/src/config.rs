@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use vo_data::layout::Layout;
 use vo_data::loader::{LoaderConfig, StaticRemoval};
 use vo_models::{DepthArch, DepthNetConfig, PoseNetConfig, VoModelConfig};
 
@@ -143,6 +144,11 @@ pub struct TrainConfig {
     pub data_root: Option<PathBuf>,
     /// Training sequences.
     pub train_sequences: Vec<String>,
+    /// How `data_root` is organised (issue 20): `kitti` (KITTI odometry or a synthetic world),
+    /// `sfmlearner` or `folders`; the last two take their training and validation scenes from
+    /// the layout (docs/protocols.md §6), not from `train_sequences` / `validation.sequence`.
+    #[serde(default)]
+    pub layout: Layout,
 }
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
@@ -373,6 +379,7 @@ impl TrainConfig {
             nan_patience: 20,
             data_root: None,
             train_sequences: kitti_train_sequences(),
+            layout: Layout::Kitti,
         };
         Ok(match name {
             "paper" => paper,

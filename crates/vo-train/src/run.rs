@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use vo_data::layout::{open_split, Layout};
 use vo_data::loader::{Loader, SnippetDataset};
 
 use crate::checkpoint::{has_checkpoint, load_checkpoint, write_atomic};
@@ -322,12 +323,20 @@ fn open_data(
         path: root.to_path_buf(),
         msg: "the configuration has no data_root".into(),
     })?;
-    let dataset = SnippetDataset::from_odometry(
-        &data_root,
-        &cfg.train_sequences,
-        cfg.loader.num_frames,
-        &cfg.static_removal.to_loader(),
-    )?;
+    let dataset = match cfg.layout {
+        Layout::Kitti => SnippetDataset::from_odometry(
+            &data_root,
+            &cfg.train_sequences,
+            cfg.loader.num_frames,
+            &cfg.static_removal.to_loader(),
+        )?,
+        // SfMLearner / folders (issue 20): the layout names its training scenes.
+        layout => SnippetDataset::from_sequences(
+            open_split(&data_root, layout)?.train,
+            cfg.loader.num_frames,
+            &cfg.static_removal.to_loader(),
+        )?,
+    };
     let loader = Loader::new(
         Arc::new(dataset),
         cfg.loader.clone(),
@@ -413,15 +422,21 @@ impl Probe<'_> {
         let (step, pb) = (self.step, self.pb);
         let v = validate(self.trainer, self.data_root)?;
         run.log_validation(&v.csv_line(step))?;
-        pb.println(format!(
-            "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
-            v.sequence,
-            v.method.name(),
-            v.ate.count(),
-            v.ate.len,
-            v.ate.mean.unwrap_or(f64::NAN),
-            v.ate.std.unwrap_or(f64::NAN)
-        ));
+        pb.println(match v.photometric {
+            Some(p) if v.ate.count() == 0 => format!(
+                "step {step}: validation photometric loss on held-out {} (no GT poses): {p:.5}",
+                v.sequence
+            ),
+            _ => format!(
+                "step {step}: validation snippet ATE ({} {}, {} windows of {}) {:.4} ± {:.4}",
+                v.sequence,
+                v.method.name(),
+                v.ate.count(),
+                v.ate.len,
+                v.ate.mean.unwrap_or(f64::NAN),
+                v.ate.std.unwrap_or(f64::NAN)
+            ),
+        });
         // On stderr even with --quiet: these are failures of the run, not progress.
         if collapse_check_due(step) {
             if let Some(w) = disparity_collapse_warning(self.trainer, target)? {

@@ -21,7 +21,8 @@ pub const VALIDATION_FILE: &str = "validation.csv";
 pub const METRICS_HEADER: &str =
     "step,total,photometric,ssim,smoothness,mask,lr,step_time_s,data_wait_s,skipped";
 /// Header of `validation.csv`.
-pub const VALIDATION_HEADER: &str = "step,sequence,windows,frames,method,ate_mean,ate_std";
+pub const VALIDATION_HEADER: &str =
+    "step,sequence,windows,frames,method,ate_mean,ate_std,photometric";
 
 /// The lock file that makes one process the run directory's only writer; it holds the PID of
 /// the process that holds the lock.

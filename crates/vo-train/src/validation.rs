@@ -1,10 +1,14 @@
 //! Periodic validation: the snippet ATE (docs/protocols.md §7) on a held-out odometry sequence,
 //! predicted and scored by vo-eval's pose predictor on the trainer's in-memory model
-//! (`vo_eval::validation`), and the depth network's collapse checks.
+//! (`vo_eval::validation`), and the depth network's collapse checks. On an SfMLearner or folders
+//! layout (issue 20) the held-out scenes need no GT poses: validation reports the photometric
+//! loss on them, and the snippet ATE too where the first held-out scene has `poses.txt`.
 
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
+use vo_data::layout::{open_split, Layout};
+use vo_data::loader::{batch_at, FrameSequence, LoaderConfig, SnippetDataset, StaticRemoval};
 use vo_data::odometry::OdometrySequence;
 use vo_eval::validation::{validate_windows, window_starts, ValidationWindows};
 use vo_eval::PosePredictor;
@@ -21,14 +25,18 @@ pub struct ValidationResult {
     pub sequence: String,
     /// How poses were obtained.
     pub method: ValidationMethod,
-    /// The snippet ATE over the evaluated windows.
+    /// The snippet ATE over the evaluated windows (no windows without GT poses).
     pub ate: SnippetAte,
+    /// Mean photometric loss over the held-out snippets (layouts other than KITTI only).
+    pub photometric: Option<f64>,
 }
 
 impl ValidationResult {
     /// The typed `validation.csv` row for `step`.
     pub fn row(&self, step: u64) -> ValidationRow {
-        ValidationRow::new(step, &self.sequence, self.method, &self.ate)
+        let mut row = ValidationRow::new(step, &self.sequence, self.method, &self.ate);
+        row.photometric = self.photometric;
+        row
     }
 
     /// The `validation.csv` line for `step` (see [`crate::rundir::VALIDATION_HEADER`]).
@@ -41,8 +49,13 @@ fn vinvalid(msg: String) -> TrainError {
     TrainError::Validation(msg)
 }
 
-/// Checks that the validation sequence exists and has GT poses (before a run starts).
+/// Checks that the validation sequence exists and has GT poses (before a run starts); on a
+/// scene layout, that there is a held-out scene with at least one snippet.
 pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig) -> Result<()> {
+    if cfg.layout != Layout::Kitti {
+        held_out_scenes(data_root, cfg)?;
+        return Ok(());
+    }
     let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
     if seq.gt_poses().is_none() {
         return Err(vinvalid(format!(
@@ -55,9 +68,127 @@ pub fn check_validation_data(data_root: &Path, cfg: &crate::config::TrainConfig)
     Ok(())
 }
 
-/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`.
+/// The held-out scenes of a scene layout and their snippets (an error when there are none).
+fn held_out_scenes(
+    data_root: &Path,
+    cfg: &crate::config::TrainConfig,
+) -> Result<(Vec<FrameSequence>, SnippetDataset)> {
+    let split = open_split(data_root, cfg.layout)?;
+    let none = || {
+        vinvalid(format!(
+            "{}: no held-out scene with {} or more frames to validate on ({} layout: list scenes \
+             in val.txt, or give two or more sequence folders); or train with --validate-every 0",
+            data_root.display(),
+            cfg.loader.num_frames,
+            cfg.layout.name()
+        ))
+    };
+    if split.val.is_empty() {
+        return Err(none());
+    }
+    let snippets = SnippetDataset::from_sequences(
+        split.val.clone(),
+        cfg.loader.num_frames,
+        &StaticRemoval::None,
+    )?;
+    if snippets.is_empty() {
+        return Err(none());
+    }
+    Ok((split.val, snippets))
+}
+
+/// Validation on a scene layout: the mean photometric loss (the training loss's photometric and
+/// DSSIM terms, as weighted there) over at most `max_windows` held-out snippets, unaugmented;
+/// plus the snippet ATE on the first held-out scene when it has GT poses.
+fn validate_scenes(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
+    let cfg = trainer.config();
+    let (val, snippets) = held_out_scenes(data_root, cfg)?;
+    let batch = cfg.loader.batch_size.min(snippets.len());
+    let loader_cfg = LoaderConfig {
+        batch_size: batch,
+        augment: false,
+        flip: false,
+        prefetch: 0,
+        workers: 0,
+        ..cfg.loader.clone()
+    };
+    let cap = match cfg.validation.max_windows {
+        0 => usize::MAX,
+        m => m.div_ceil(batch),
+    };
+    let batches = (snippets.len() / batch).clamp(1, cap.max(1));
+    let mut sum = 0.0;
+    for k in 0..batches {
+        let b = batch_at(&snippets, &loader_cfg, cfg.seed, k as u64, trainer.device())?;
+        let v = trainer.loss(&b)?.values()?;
+        sum += v.photometric + v.ssim;
+    }
+    let photometric = Some(sum / batches as f64);
+    let first = &val[0];
+    let method = ValidationMethod::for_window(cfg.model.pose.num_frames, cfg.validation.window)
+        .map_err(|e| vinvalid(e.to_string()))?;
+    let ate = match &first.t_world_cam {
+        Some(gt) => scene_ate(trainer, first, gt, method)?,
+        None => SnippetAte::from_window_errors(cfg.validation.window, Vec::new()),
+    };
+    let names: Vec<&str> = val.iter().map(|s| s.name.as_str()).collect();
+    Ok(ValidationResult {
+        sequence: names.join("+"),
+        method,
+        ate,
+        photometric,
+    })
+}
+
+/// The snippet ATE of a held-out scene with GT poses.
+fn scene_ate(
+    trainer: &Trainer,
+    seq: &FrameSequence,
+    gt: &[vo_geometry::Se3],
+    method: ValidationMethod,
+) -> Result<SnippetAte> {
+    let cfg = trainer.config();
+    let window = cfg.validation.window;
+    let starts = window_starts(seq.image_paths.len(), window, cfg.validation.max_windows);
+    if starts.is_empty() {
+        return Ok(SnippetAte::from_window_errors(window, Vec::new()));
+    }
+    let windows = ValidationWindows {
+        starts,
+        window,
+        method,
+    };
+    validate_windows(
+        &predictor(trainer),
+        &seq.image_paths,
+        &seq.intrinsics,
+        gt,
+        &windows,
+    )
+    .map_err(|e| vinvalid(e.to_string()))
+}
+
+/// vo-eval's pose predictor on the trainer's in-memory model, run as it trains.
+fn predictor(trainer: &Trainer) -> PosePredictor<'_> {
+    let cfg = trainer.config();
+    PosePredictor {
+        model: trainer.model(),
+        height: cfg.loader.height,
+        width: cfg.loader.width,
+        principal_point: cfg.loader.principal_point,
+        // Validation runs the model as it trains, warps between steps included.
+        padding: cfg.model.warp_padding,
+        device: trainer.device(),
+    }
+}
+
+/// Computes the snippet ATE of the trainer's current model on `data_root/sequences/<seq>`
+/// (KITTI), or the held-out scenes' photometric loss (other layouts).
 pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult> {
     let cfg = trainer.config();
+    if cfg.layout != Layout::Kitti {
+        return validate_scenes(trainer, data_root);
+    }
     let vcfg = &cfg.validation;
     let seq = OdometrySequence::open(data_root, &vcfg.sequence)?;
     let gt = seq.gt_poses().ok_or_else(|| {
@@ -79,15 +210,7 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
             seq.len()
         )));
     }
-    let predictor = PosePredictor {
-        model: trainer.model(),
-        height: cfg.loader.height,
-        width: cfg.loader.width,
-        principal_point: cfg.loader.principal_point,
-        // Validation runs the model as it trains, warps between steps included.
-        padding: cfg.model.warp_padding,
-        device: trainer.device(),
-    };
+    let predictor = predictor(trainer);
     let paths: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
     let windows = ValidationWindows {
         starts,
@@ -100,6 +223,7 @@ pub fn validate(trainer: &Trainer, data_root: &Path) -> Result<ValidationResult>
         sequence: vcfg.sequence.clone(),
         method,
         ate,
+        photometric: None,
     })
 }
 
