@@ -117,18 +117,14 @@ fn parse_showinfo(line: &str) -> Option<std::result::Result<FrameInfo, String>> 
     Some(parsed)
 }
 
-/// A message from the stderr thread.
-enum StderrEvent {
-    Frame(std::result::Result<FrameInfo, String>),
-}
-
 /// The frames of a video file, decoded by ffmpeg as they are read.
 pub struct VideoReader {
     path: PathBuf,
     opts: VideoOptions,
     child: Child,
     stdout: ChildStdout,
-    frames: Receiver<StderrEvent>,
+    /// Each frame's `showinfo` line, parsed on the stderr thread.
+    frames: Receiver<std::result::Result<FrameInfo, String>>,
     stderr_thread: Option<JoinHandle<Vec<String>>>,
     /// The first frame's size; every frame is decoded at it.
     size: Option<(usize, usize)>,
@@ -202,7 +198,7 @@ impl VideoReader {
                 let Ok(line) = line else { break };
                 match parse_showinfo(&line) {
                     Some(info) => {
-                        let _ = tx.send(StderrEvent::Frame(info));
+                        let _ = tx.send(info);
                     }
                     None if line.contains("Parsed_showinfo") => {}
                     None => {
@@ -262,8 +258,8 @@ impl VideoReader {
     /// The next frame ffmpeg decodes, None at the end of the stream.
     fn next_decoded(&mut self) -> Result<Option<(FrameInfo, Vec<u8>)>> {
         let info = match self.frames.recv() {
-            Ok(StderrEvent::Frame(Ok(info))) => info,
-            Ok(StderrEvent::Frame(Err(why))) => return Err(self.decode_error(why)),
+            Ok(Ok(info)) => info,
+            Ok(Err(why)) => return Err(self.decode_error(why)),
             Err(_) => {
                 // stderr closed: ffmpeg is done. A non-zero exit is a decode failure.
                 let (status, tail) = self.finish(false);
@@ -311,7 +307,7 @@ impl VideoReader {
             }
             let k = self.kept_in_range;
             self.kept_in_range += 1;
-            if k % self.opts.stride != 0 {
+            if !k.is_multiple_of(self.opts.stride) {
                 continue;
             }
             let (w, h) = self.size.expect("set by the first frame");
@@ -424,15 +420,23 @@ pub fn program_available(program: &str) -> bool {
 mod tests {
     use super::*;
 
-    /// Makes a `seconds`-long `w`×`h` test clip at `fps`, or None (printing the skip reason)
-    /// when ffmpeg is absent and not required.
+    /// Whether ffmpeg is on the PATH; without it, fails under `VO_REQUIRE_FFMPEG` and otherwise
+    /// prints why the test is skipped.
+    fn have_ffmpeg() -> bool {
+        if program_available("ffmpeg") {
+            return true;
+        }
+        assert!(
+            std::env::var_os("VO_REQUIRE_FFMPEG").is_none(),
+            "VO_REQUIRE_FFMPEG is set but ffmpeg is not on PATH"
+        );
+        println!("skipped: ffmpeg not on PATH (apt-get install ffmpeg)");
+        false
+    }
+
+    /// Makes a `seconds`-long 32×24 test clip at `fps`, or None when ffmpeg is absent.
     fn clip(dir: &Path, seconds: f64, fps: u32) -> Option<PathBuf> {
-        if !program_available("ffmpeg") {
-            assert!(
-                std::env::var_os("VO_REQUIRE_FFMPEG").is_none(),
-                "VO_REQUIRE_FFMPEG is set but ffmpeg is not on PATH"
-            );
-            println!("skipped: ffmpeg not on PATH (apt-get install ffmpeg)");
+        if !have_ffmpeg() {
             return None;
         }
         let p = dir.join("clip.mp4");
@@ -582,8 +586,7 @@ mod tests {
             msg.contains("none.mp4") && msg.contains("no such video"),
             "{msg}"
         );
-        if !program_available("ffmpeg") {
-            println!("skipped: ffmpeg not on PATH (apt-get install ffmpeg)");
+        if !have_ffmpeg() {
             return;
         }
         let e = VideoReader::open(&p, &VideoOptions::default())

@@ -438,7 +438,10 @@ mod tests {
         ));
         assert_eq!(VALIDATION_CSV_HEADER.split(',').count(), 8);
         let old = format!("{VALIDATION_CSV_HEADER_V0}\n7,00,0,3,native,NaN,NaN\n");
-        assert_eq!(parse_validation_csv(&old).unwrap(), [empty.clone()]);
+        assert_eq!(
+            parse_validation_csv(&old).unwrap(),
+            std::slice::from_ref(&empty)
+        );
         let file = format!(
             "{VALIDATION_CSV_HEADER}\n{}\n{}\n",
             row.to_csv_line(),
