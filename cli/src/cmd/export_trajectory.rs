@@ -76,9 +76,18 @@ fn write_trajectory_clouds(
         return Ok(());
     };
     let frames: Vec<PathBuf> = (0..seq.len()).map(|i| seq.image_path(i)).collect();
+    let stems: Vec<String> = frames
+        .iter()
+        .map(|p| {
+            p.file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        })
+        .collect();
     let job = super::ply::CloudJob {
         dir,
-        frames: &frames,
+        frames: frames.as_slice(),
+        stems: &stems,
         depths: None,
         // The trajectory was brought to --scale: the depth follows it by the same factor.
         depth_factor: factor,

@@ -2,16 +2,16 @@
 //! back-projected into coloured binary PLY point clouds, one per frame and one fused along the
 //! chained trajectory (docs/protocols.md §9); the computation lives in `vo_eval::pointcloud`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
-use vo_data::image_io::load_rgb;
-use vo_data::DepthMap;
+use vo_data::image_io::FrameSource;
+use vo_data::{DepthMap, RgbImage};
 use vo_eval::pointcloud::{
     check_max_depth, check_voxel, CloudFrame, CloudOutputs, CloudSettings, SequenceClouds,
     DEFAULT_MAX_DEPTH, DEFAULT_VOXEL, MODEL_UNITS,
 };
-use vo_eval::{predict_depth_files, LoadedModel, RunOptions};
+use vo_eval::{predict_depth_frames, LoadedModel, RunOptions};
 use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::Se3;
 
@@ -50,12 +50,36 @@ pub fn units(mode: vo_eval::ScaleMode, factor: f64) -> String {
     }
 }
 
+/// Frames `start..start + len` of a source: one depth pass's worth.
+struct Chunk<'a> {
+    src: &'a dyn FrameSource,
+    start: usize,
+    len: usize,
+}
+
+impl FrameSource for Chunk<'_> {
+    fn frame_count(&self) -> usize {
+        self.len
+    }
+    fn frame_name(&self, i: usize) -> String {
+        self.src.frame_name(self.start + i)
+    }
+    fn frame_size(&self, i: usize) -> vo_data::Result<(usize, usize)> {
+        self.src.frame_size(self.start + i)
+    }
+    fn frame(&self, i: usize) -> vo_data::Result<RgbImage> {
+        self.src.frame(self.start + i)
+    }
+}
+
 /// What to back-project.
 pub struct CloudJob<'a> {
     /// Folder of the PLY files (created).
     pub dir: &'a Path,
-    /// The frames, in order.
-    pub frames: &'a [PathBuf],
+    /// The frames, in order (files or a video's decoded frames).
+    pub frames: &'a dyn FrameSource,
+    /// Each frame's output file stem.
+    pub stems: &'a [String],
     /// Their depth at the network's size when already predicted (else predicted here).
     pub depths: Option<&'a [DepthMap]>,
     /// Multiplies the depth before back-projection (the `--scale` factor when `depths` are
@@ -80,10 +104,11 @@ pub fn write_clouds(
 ) -> Result<CloudOutputs> {
     std::fs::create_dir_all(job.dir).with_context(|| format!("creating {}", job.dir.display()))?;
     let (h, w) = model.input_size();
-    let Some(first) = job.frames.first() else {
-        anyhow::bail!("no frames to back-project");
-    };
-    let (iw, ih) = vo_data::image_io::image_size(first)?;
+    let n = job.frames.frame_count();
+    if n == 0 || job.stems.len() != n {
+        anyhow::bail!("no frames to back-project ({n} frames, {} names)", job.stems.len());
+    }
+    let (iw, ih) = job.frames.frame_size(0)?;
     // The clouds are at the network's resolution: that is the depth the model predicts.
     let k = job.k_full.resized(
         w as f64 / iw as f64,
@@ -108,39 +133,45 @@ pub fn write_clouds(
         progress: false,
         ..*opts
     };
-    for (c, chunk) in job.frames.chunks(CHUNK).enumerate() {
+    for start in (0..n).step_by(CHUNK) {
+        let chunk = Chunk {
+            src: job.frames,
+            start,
+            len: CHUNK.min(n - start),
+        };
         let predicted;
         let depths = match job.depths {
-            Some(d) => &d[c * CHUNK..c * CHUNK + chunk.len()],
+            Some(d) => &d[start..start + chunk.len],
             None => {
-                predicted = predict_depth_files(model, chunk, &quiet)?;
+                predicted = predict_depth_frames(model, &chunk, &quiet)?;
                 &predicted[..]
             }
         };
-        for (j, (path, depth)) in chunk.iter().zip(depths).enumerate() {
-            let i = c * CHUNK + j;
+        for (j, depth) in depths.iter().enumerate() {
+            let i = start + j;
             let scaled;
             let depth = if job.depth_factor == 1.0 {
                 depth
             } else {
                 scaled = DepthMap {
-                    data: depth.data.iter().map(|&v| v * job.depth_factor as f32).collect(),
+                    data: depth
+                        .data
+                        .iter()
+                        .map(|&v| v * job.depth_factor as f32)
+                        .collect(),
                     ..depth.clone()
                 };
                 &scaled
             };
             let frame = CloudFrame {
-                name: path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_else(|| format!("{i:06}")),
+                name: job.stems[i].clone(),
                 depth,
-                image: load_rgb(path)?.resized(h, w),
+                image: job.frames.frame(i)?.resized(h, w),
                 k,
             };
             clouds
                 .add(&frame, job.t_world_cam.and_then(|t| t.get(i)))
-                .with_context(|| format!("point cloud of {}", path.display()))?;
+                .with_context(|| format!("point cloud of {}", job.frames.frame_name(i)))?;
         }
     }
     let out = clouds.finish()?;

@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use vo_data::layout::Layout;
 use vo_data::loader::{LoaderConfig, StaticRemoval};
 use vo_models::{DepthArch, DepthNetConfig, PoseNetConfig, VoModelConfig};
 
@@ -166,6 +167,11 @@ pub struct TrainConfig {
     /// optimiser at step 0 (`vo train --init`, issue 20); `None`: seeded random weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<PathBuf>,
+    /// How `data_root` is organised (issue 20): `kitti` (KITTI odometry or a synthetic world),
+    /// `sfmlearner` or `folders`; the last two take their training and validation scenes from
+    /// the layout (docs/protocols.md §6), not from `train_sequences` / `validation.sequence`.
+    #[serde(default)]
+    pub layout: Layout,
 }
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
@@ -398,6 +404,7 @@ impl TrainConfig {
             data_root: None,
             train_sequences: kitti_train_sequences(),
             init: None,
+            layout: Layout::Kitti,
         };
         Ok(match name {
             "paper" => paper,
