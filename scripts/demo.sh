@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make demo`: the whole system on the built-in synthetic world, start to finish:
 #   vo synth (once) -> vo train --preset tiny -> vo eval-pose --seq 09 / 10 -> vo eval-depth
-#   --split eigen -> vo export-trajectory --seq 09 --plot -> one results table (vo report).
+#   --split eigen -> vo export-trajectory --seq 09 --plot -> one results table (vo report) and the
+#   run report page (vo report --html: OUT/report.html).
 # Every command writes --json into the output folder; `vo report` turns them into the table.
 #
 # Knobs (environment):
@@ -15,7 +16,7 @@
 #   DEMO_STEPS         training steps           [the preset's budget]
 #   DEMO_TRAIN_ARGS    extra vo train flags, e.g. "--lr 1e-3 --reest-steps 1"
 #   DEMO_EVAL_ARGS     extra flags for eval-pose / eval-depth / export-trajectory (e.g. "--batch-size 4")
-#   DEMO_PLOT          0 = skip the trajectory export and plot (scripts/ablation.sh)
+#   DEMO_PLOT          0 = skip the trajectory export and the figures (scripts/ablation.sh)
 #   DEMO_QUIET         1 = no progress bars
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -71,9 +72,11 @@ if [[ -n "$STEPS" ]]; then TRAIN_ARGS+=(--steps "$STEPS"); fi
 
 for SEQ in 09 10; do
     stage "pose evaluation on held-out sequence $SEQ"
+    PLOT=()
+    if [[ "${DEMO_PLOT:-1}" != 0 ]]; then PLOT=(--plot "$OUT/train/eval/$SEQ"); fi
     logged "eval_pose_$SEQ" eval-pose --seq "$SEQ" --data "$WORLD" --checkpoint "$OUT/train" \
-        --json "$OUT/pose_$SEQ.json" "${EVAL_EXTRA[@]}"
-    echo "wrote $OUT/pose_$SEQ.json (table in $OUT/logs/eval_pose_$SEQ.log)"
+        --json "$OUT/pose_$SEQ.json" "${PLOT[@]}" "${EVAL_EXTRA[@]}"
+    echo "wrote $OUT/pose_$SEQ.json${PLOT:+ and the figures in $OUT/train/eval/$SEQ} (table in $OUT/logs/eval_pose_$SEQ.log)"
 done
 
 stage "depth evaluation on the world's Eigen-style split"
@@ -94,6 +97,12 @@ stage "results"
     "$OUT/train" "$OUT/pose_09.json" "$OUT/pose_10.json" "$OUT/depth_eigen.json" \
     | tee "$OUT/results.txt"
 
+stage "run report page"
+logged report_html report "$OUT/train" "$OUT/pose_09.json" "$OUT/pose_10.json" \
+    "$OUT/depth_eigen.json" --title "vo demo: preset $PRESET on the '$SYNTH_PRESET' world" \
+    --html "$OUT/report.html"
+echo "wrote $OUT/report.html"
+
 TRAJ="$OUT/traj_09.txt (KITTI format), plot $OUT/traj_09.png"
 if [[ "${DEMO_PLOT:-1}" == 0 ]]; then TRAJ="(skipped: DEMO_PLOT=0)"; fi
 cat <<EOF
@@ -105,5 +114,6 @@ demo finished in $((SECONDS - START)) s. Files:
   depth report              $OUT/depth_eigen.json
   trajectory 09             $TRAJ
   results table             $OUT/results.txt (JSON: $OUT/results.json)
+  run report page           $OUT/report.html (open it in a browser; figures in $OUT/train/eval/)
   logs                      $OUT/logs/
 EOF

@@ -5,7 +5,6 @@
 use clap::{Parser, Subcommand};
 
 mod cmd;
-mod plot;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -91,6 +91,11 @@ fn miniature_demo_writes_every_artefact() {
     }
     let png = image::open(out.join("traj_09.png")).expect("traj_09.png is a PNG");
     assert!(png.width() >= 100 && png.height() >= 100);
+    // Issue 19: the figures of each evaluated sequence and the run report page.
+    assert!(out.join("train/eval/09/drift.json").is_file());
+    let page = std::fs::read_to_string(out.join("report.html")).expect("report.html written");
+    assert!(page.contains("<h3>sequence 10</h3>") && page.contains("<h3>depth: eigen"));
+    assert!(stdout.contains("report.html"), "the page's path is printed");
 
     let r = json(&out.join("results.json"));
     let runs = r.as_array().unwrap();

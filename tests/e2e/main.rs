@@ -9,6 +9,7 @@ mod eval_model;
 mod eval_pose_files;
 mod fixture_run;
 mod outputs;
+mod report_html;
 mod synth;
 mod train;
 mod train_signals;

@@ -177,15 +177,21 @@ pub fn predict(
         .with_context(|| format!("running the model on sequence {}", seq.name()))
 }
 
-/// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline.
-pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
+/// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline;
+/// `plot` is `--plot` with the seconds per frame.
+pub fn run(
+    args: Args,
+    opts: &EvalOptions,
+    json: Option<&Path>,
+    plot: Option<(&Path, f64)>,
+) -> Result<()> {
     let model = load(&args.model)?;
     let run_opts = run_options(&args.model, &model)?;
     let root = odometry_root(args.data.as_deref(), &model)?;
     let seq_name = args.seq.as_deref().unwrap_or("09");
     let seq = open_sequence(&root, seq_name)?;
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", json)],
+        &[("--json", json), ("--plot", plot.map(|p| p.0))],
         &[
             ("checkpoint weights", Some(&model.weights)),
             ("ground truth", Some(seq.poses_path())),
@@ -212,6 +218,17 @@ pub fn run(args: Args, opts: &EvalOptions, json: Option<&Path>) -> Result<()> {
         // The error already names the path.
         report.write_json(path)?;
         println!("wrote {}", path.display());
+    }
+    if let Some((dir, frame_dt_s)) = plot {
+        let set = vo_eval::plot::PoseSet {
+            what: format!("sequence {seq_name}"),
+            model: poses.trajectory(poses.steps)?,
+            baseline: Some(vo_eval::constant_velocity_baseline(&gt)?.t_world_cam),
+            gt,
+            alignment: opts.alignment,
+            frame_dt_s,
+        };
+        super::eval_pose::write_plots(dir, &set)?;
     }
     Ok(())
 }

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::ValueEnum;
+use vo_eval::plot::pose_set::{DRIFT_JSON, FIGURE_SIZE};
+use vo_eval::plot::{write_figure, Format, PoseSet};
 use vo_metrics::traj::TUM_MAX_DT;
 use vo_metrics::{
     associate, evaluate, read_trajectory, Alignment, EvalOptions, FormatHint, RpeUnit,
@@ -94,6 +96,15 @@ pub struct Args {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Draw the trajectory: a FILE.png|.svg gets the top-down view; any other path is a folder
+    /// that gets every figure as PNG (top-down, side, per-frame ATE along the path, KITTI drift
+    /// against segment length and speed), drift.json (their numbers) and the trajectories
+    /// (gt.txt, model.txt, baseline.txt in model mode; read by `vo report --html`).
+    #[arg(long, value_name = "DIR|FILE.png|FILE.svg")]
+    pub plot: Option<PathBuf>,
+    /// Seconds per frame behind the speeds of the drift figures (KITTI: 10 Hz).
+    #[arg(long, value_name = "S", default_value_t = vo_metrics::kitti::KITTI_FRAME_DT_S)]
+    pub frame_dt: f64,
     /// Model mode (used when neither --gt nor --pred is given).
     #[command(flatten)]
     pub model: super::eval_model::Args,
@@ -110,7 +121,8 @@ pub fn run(args: Args) -> Result<()> {
                 rpe_delta: args.rpe_delta,
                 rpe_unit: args.rpe_unit.into(),
             };
-            super::eval_model::run(args.model, &opts, args.json.as_deref())
+            let plot = args.plot.as_deref().map(|p| (p, args.frame_dt));
+            super::eval_model::run(args.model, &opts, args.json.as_deref(), plot)
         }
         _ => bail!("give --gt and --pred (the ground-truth and estimated trajectory files)"),
     }
@@ -126,7 +138,7 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     // Metric errors already name the file (and line, column): no extra context, so the
     // message stays on one line.
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", args.json.as_deref())],
+        &[("--json", args.json.as_deref()), ("--plot", args.plot.as_deref())],
         &[
             ("ground truth (--gt)", Some(gt_path)),
             ("estimate (--pred)", Some(pred_path)),
@@ -156,6 +168,52 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     if let Some(out) = &args.json {
         report.write_json(out)?;
         println!("wrote {}", out.display());
+    }
+    if let Some(plot) = &args.plot {
+        let set = PoseSet {
+            what: pred_path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "estimate".into()),
+            gt: assoc.t_world_cam_gt.clone(),
+            model: assoc.t_world_cam_pred.clone(),
+            baseline: None,
+            alignment: args.align.into(),
+            frame_dt_s: args.frame_dt,
+        };
+        write_plots(plot, &set)?;
+    }
+    Ok(())
+}
+
+/// `--plot`: the top-down view for a .png/.svg file, else every figure into the folder.
+pub fn write_plots(plot: &Path, set: &PoseSet) -> Result<()> {
+    if !(set.frame_dt_s.is_finite() && set.frame_dt_s > 0.0) {
+        bail!("--frame-dt must be a positive number of seconds");
+    }
+    let figs = set.figures()?;
+    if Format::of_path(plot).is_ok() {
+        write_figure(plot, |f| figs.topdown.render(f, FIGURE_SIZE))?;
+        println!("wrote {}", plot.display());
+        return Ok(());
+    }
+    set.save(plot)?;
+    let (wrote, skipped) = figs.write_dir(plot, set.alignment, set.frame_dt_s)?;
+    println!(
+        "wrote {} figures and {} into {} (drift: {}; rotation in deg/100 m, speeds at {} s \
+         per frame)",
+        wrote.len() - 1,
+        DRIFT_JSON,
+        plot.display(),
+        if figs.drift.devkit_lengths {
+            "devkit 100..800 m segments".to_string()
+        } else {
+            "sequence under 100 m: segments of 0.1..0.8 × its path".to_string()
+        },
+        set.frame_dt_s
+    );
+    for s in skipped {
+        println!("  not drawn: {s}");
     }
     Ok(())
 }

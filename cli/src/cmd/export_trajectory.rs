@@ -5,10 +5,13 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use plotters::prelude::{BLACK, RED};
+use vo_eval::plot::{colors, topdown_view, write_figure};
 use vo_metrics::{ate, write_kitti, write_tum, Alignment, Associated};
 
 use super::eval_model::{self, ModelSource};
+
+/// Pixel size of the top-down plot.
+const PLOT_SIZE: (u32, u32) = (900, 800);
 
 /// Output trajectory format.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -106,20 +109,21 @@ pub fn run(args: Args) -> Result<()> {
                     "sequence {}: ATE {:.4} m (sim3-aligned, scale {:.3})",
                     args.seq, a.stats.rmse, a.sim3.scale
                 );
-                crate::plot::plot_topdown(
-                    plot,
+                let chart = topdown_view(
+                    title,
                     &[
-                        ("ground truth", &gt_pts, BLACK),
-                        ("estimate (sim3-aligned)", &est, RED),
+                        ("ground truth", &gt_pts, colors::GT),
+                        ("estimate (sim3-aligned)", &est, colors::MODEL),
                     ],
-                    &title,
-                )?;
+                );
+                write_figure(plot, |f| chart.render(f, PLOT_SIZE))?;
                 println!("ATE (sim3) {:.6} m", a.stats.rmse);
             }
             None => {
                 est = traj.iter().map(pos).collect();
                 let title = format!("sequence {}: estimate (no ground truth)", args.seq);
-                crate::plot::plot_topdown(plot, &[("estimate", &est, RED)], &title)?;
+                let chart = topdown_view(title, &[("estimate", &est, colors::MODEL)]);
+                write_figure(plot, |f| chart.render(f, PLOT_SIZE))?;
             }
         }
         println!("wrote {}", plot.display());

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use vo_eval::summary::{comparison_table, detailed_table, target_lines, RunReport};
 
 /// Arguments of `vo report`.
@@ -29,6 +29,12 @@ pub struct Args {
     /// Also write the summary as JSON to this file.
     #[arg(long, value_name = "OUT")]
     pub json: Option<PathBuf>,
+    /// Also write one self-contained HTML page about the (single) training run: configuration
+    /// and its differences from the paper, loss and lr curves, validation ATE, image strips,
+    /// trajectories and drift from RUN/eval/*/ (`vo eval-pose --plot RUN/eval/XX`), results,
+    /// timing [default OUT: RUN/report.html]. Put it after the inputs, or use --html=OUT.
+    #[arg(long, value_name = "OUT", num_args = 0..=1)]
+    pub html: Option<Option<PathBuf>>,
 }
 
 /// Splits `LABEL=PATH`; a bare path (or one whose `=` belongs to an existing path) gets `run`.
@@ -64,8 +70,42 @@ pub fn run(args: Args) -> Result<()> {
         .iter()
         .map(|p| ("report being read", Some(p.as_path())))
         .collect();
-    vo_geometry::io::refuse_overwriting_inputs(&[("--json", args.json.as_deref())], &inputs)?;
-    let runs = collect(&args.inputs)?;
+    let mut all_inputs: Vec<String> = args.inputs.clone();
+    let html = match &args.html {
+        Some(out) => Some(html_target(&args.inputs, out.as_deref())?),
+        None => None,
+    };
+    if let Some((run, _)) = &html {
+        // The reports saved inside the run (`vo eval-pose --json RUN/eval/…`) join its label.
+        let label = args
+            .inputs
+            .iter()
+            .map(|s| split_input(s))
+            .find(|(_, p)| p == run)
+            .map(|(l, _)| l)
+            .unwrap_or_else(|| "run".into());
+        let given: Vec<PathBuf> = read.iter().filter_map(|p| p.canonicalize().ok()).collect();
+        for p in vo_eval::html::data::eval_reports(run) {
+            if !p.canonicalize().is_ok_and(|c| given.contains(&c)) {
+                all_inputs.push(format!("{label}={}", p.display()));
+            }
+        }
+    }
+    let html_out = html.as_ref().map(|h| h.1.as_path());
+    // The page reads the run's own files too: none of them may be its output.
+    let run_files: Vec<PathBuf> = html
+        .iter()
+        .flat_map(|(run, _)| {
+            ["config.json", "metrics.csv", "validation.csv"].map(|f| run.join(f))
+        })
+        .collect();
+    let mut inputs = inputs;
+    inputs.extend(run_files.iter().map(|p| ("run file being read", Some(p.as_path()))));
+    vo_geometry::io::refuse_overwriting_inputs(
+        &[("--json", args.json.as_deref()), ("--html", html_out)],
+        &inputs,
+    )?;
+    let runs = collect(&all_inputs)?;
     if let Some(t) = &args.title {
         println!("{t}");
         println!("{}", "=".repeat(t.chars().count()));
@@ -81,7 +121,41 @@ pub fn run(args: Args) -> Result<()> {
         vo_geometry::io::write_atomic(out, (text + "\n").as_bytes())?;
         println!("wrote {}", out.display());
     }
+    if let Some((run, out)) = &html {
+        let report = runs
+            .iter()
+            .find(|r| r.train.is_some())
+            .context("--html needs a training run directory among the inputs")?;
+        let title = args
+            .title
+            .clone()
+            .unwrap_or_else(|| format!("vo run report: {}", run.display()));
+        let page = vo_eval::html::build_page(&vo_eval::html::PageInput {
+            title,
+            run_dir: run,
+            paper: &paper_config()?,
+            report,
+        })?;
+        vo_geometry::io::write_atomic(out, page.as_bytes())?;
+        println!("wrote {} (self-contained HTML report of {})", out.display(), run.display());
+    }
     Ok(())
+}
+
+/// The run directory the page is about (the one input that is a directory) and the page's path.
+fn html_target(inputs: &[String], out: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
+    let dirs: Vec<PathBuf> = inputs
+        .iter()
+        .map(|s| split_input(s).1)
+        .filter(|p| p.is_dir())
+        .collect();
+    let run = match dirs.as_slice() {
+        [one] => one.clone(),
+        [] => bail!("--html needs a training run directory among the inputs (config.json, metrics.csv)"),
+        _ => bail!("--html describes one training run: {} run directories given", dirs.len()),
+    };
+    let out = out.map(Path::to_path_buf).unwrap_or_else(|| run.join("report.html"));
+    Ok((run, out))
 }
 
 #[cfg(test)]

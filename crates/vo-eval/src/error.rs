@@ -39,6 +39,9 @@ pub enum EvalError {
     /// The request does not fit the model or the data.
     #[error("{0}")]
     Input(String),
+    /// A figure could not be drawn or written.
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
     /// No run directory with a checkpoint exists under the runs folder.
     #[error(
         "{}: no trained run found (train one with `vo train`, or pass --checkpoint RUN_DIR|FILE)",

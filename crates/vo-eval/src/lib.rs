@@ -13,6 +13,9 @@
 //! - `report`: the model-mode report of `vo eval-pose` — §7.
 //! - `validation`: the trainer's periodic snippet ATE on a held-out sequence (native or chained
 //!   3-frame windows) through the same predictor, and the typed `validation.csv` row — §7.
+//! - `plot`: the figures (trajectories, training curves, KITTI drift, the ATE-coloured path)
+//!   as PNG bytes or SVG text, for the CLI's files and the report page (issue 19).
+//! - `html`: `vo report --html`, the self-contained run report page (issue 19).
 //! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
 //!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
@@ -21,7 +24,9 @@
 pub mod checkpoint;
 pub mod depth;
 pub mod error;
+pub mod html;
 pub mod model;
+pub mod plot;
 pub mod poses;
 pub mod report;
 pub mod summary;

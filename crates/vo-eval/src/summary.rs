@@ -21,7 +21,7 @@ use serde_json::Value;
 
 pub use input::{read_report, DepthReportIn, PoseReportIn, ReportIn};
 pub use table::{comparison_table, detailed_table, target_lines};
-pub use train::{differs_from_paper, train_summary};
+pub use train::{differences_from_paper, differs_from_paper, train_summary, Difference};
 
 /// The demo's pose target: the model's snippet ATE at most this fraction of the baseline's.
 pub const TARGET_SNIPPET_RATIO: f64 = 0.5;

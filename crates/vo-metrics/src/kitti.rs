@@ -146,6 +146,145 @@ pub fn kitti_drift(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<K
     })
 }
 
+/// The devkit's speed bins for its error-against-speed figure: centres 2, 4, … 24 m/s, each
+/// averaging the segments within ±2 m/s of it.
+pub const KITTI_SPEED_CENTRES_MPS: [f64; 12] =
+    [2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 22.0, 24.0];
+/// Half-width of a speed bin (m/s).
+pub const KITTI_SPEED_HALF_WIDTH_MPS: f64 = 2.0;
+/// The devkit draws a speed bin only with more than this many segments.
+pub const KITTI_SPEED_MIN_SEGMENTS: usize = 2;
+/// KITTI's frame interval (10 Hz), which the devkit assumes for speeds.
+pub const KITTI_FRAME_DT_S: f64 = 0.1;
+
+impl Segment {
+    /// Frames the segment spans, both ends included (the devkit's `num_frames`).
+    pub fn frames(&self) -> usize {
+        self.last - self.first + 1
+    }
+
+    /// The devkit's segment speed: length over `frames · frame_dt_s` (m/s).
+    pub fn speed_mps(&self, frame_dt_s: f64) -> f64 {
+        self.length_m / (self.frames() as f64 * frame_dt_s)
+    }
+}
+
+/// Mean drift over the segments within one speed bin.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SpeedDrift {
+    /// Bin centre (m/s).
+    pub speed_mps: f64,
+    /// Segments in the bin.
+    pub segments: usize,
+    /// Mean translation error (%).
+    pub t_err_pct: f64,
+    /// Mean rotation error (deg/100 m).
+    pub r_err_deg_per_100m: f64,
+}
+
+/// Total ground-truth path length (metres), as the segments measure it.
+pub fn path_length_m(t_world_cam_gt: &[Se3]) -> f64 {
+    t_world_cam_gt
+        .windows(2)
+        .map(|w| (w[1].translation - w[0].translation).norm())
+        .sum()
+}
+
+/// Segment lengths for a sequence too short for the devkit's 100 m: a tenth, two tenths … eight
+/// tenths of its path (rounded to 0.1 m), so its drift can still be drawn (the figures say so).
+pub fn short_sequence_lengths(path_length_m: f64) -> Vec<f64> {
+    (1..=8)
+        .map(|k| (path_length_m * k as f64 / 10.0 * 10.0).round() / 10.0)
+        .filter(|&l| l > 0.0)
+        .collect()
+}
+
+/// Every segment of the given lengths starting every `KITTI_STEP`-th frame, with the devkit's
+/// arithmetic (`kitti_drift` with `KITTI_LENGTHS` evaluates the same segments).
+pub fn drift_segments(
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred: &[Se3],
+    lengths: &[f64],
+) -> Result<Vec<Segment>> {
+    if t_world_cam_gt.len() != t_world_cam_pred.len() {
+        return Err(MetricsError::input(format!(
+            "KITTI drift needs paired poses ({} and {})",
+            t_world_cam_gt.len(),
+            t_world_cam_pred.len()
+        )));
+    }
+    let n = t_world_cam_gt.len();
+    let mut dist = vec![0.0; n];
+    for i in 1..n {
+        dist[i] = dist[i - 1]
+            + (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
+    }
+    let mut segments = Vec::new();
+    for first in (0..n).step_by(KITTI_STEP) {
+        for &len in lengths {
+            let last = first + dist[first..].partition_point(|&d| d <= dist[first] + len);
+            if last >= n {
+                continue;
+            }
+            let delta_gt =
+                inverse(&t_world_cam_gt[first].to_matrix4())? * t_world_cam_gt[last].to_matrix4();
+            let delta_pred = inverse(&t_world_cam_pred[first].to_matrix4())?
+                * t_world_cam_pred[last].to_matrix4();
+            let e = Se3::from_matrix4(&(inverse(&delta_pred)? * delta_gt));
+            let cos = ((e.rotation.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+            segments.push(Segment {
+                first,
+                last,
+                length_m: len,
+                t_err: e.translation.norm() / len,
+                r_err: cos.acos() / len,
+            });
+        }
+    }
+    Ok(segments)
+}
+
+/// Mean drift of `segments` per length in `lengths` (the report's `per_length` rows).
+pub fn mean_by_length(segments: &[Segment], lengths: &[f64]) -> Vec<LengthDrift> {
+    lengths
+        .iter()
+        .map(|&len| {
+            let of_len: Vec<&Segment> = segments.iter().filter(|s| s.length_m == len).collect();
+            let (t, r) = means(&of_len);
+            LengthDrift {
+                length_m: len,
+                segments: of_len.len(),
+                t_err_pct: t,
+                r_err_deg_per_100m: r,
+            }
+        })
+        .collect()
+}
+
+/// Mean drift of `segments` per devkit speed bin holding more than
+/// `KITTI_SPEED_MIN_SEGMENTS` segments; speeds use `frame_dt_s` per frame.
+pub fn mean_by_speed(segments: &[Segment], frame_dt_s: f64) -> Vec<SpeedDrift> {
+    KITTI_SPEED_CENTRES_MPS
+        .iter()
+        .filter_map(|&c| {
+            let near: Vec<&Segment> = segments
+                .iter()
+                .filter(|s| (s.speed_mps(frame_dt_s) - c).abs() <= KITTI_SPEED_HALF_WIDTH_MPS)
+                .collect();
+            if near.len() <= KITTI_SPEED_MIN_SEGMENTS {
+                return None;
+            }
+            let (t, r) = means(&near);
+            Some(SpeedDrift {
+                speed_mps: c,
+                segments: near.len(),
+                t_err_pct: t?,
+                r_err_deg_per_100m: r?,
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -185,5 +324,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("3 and 2"), "{e}");
+    }
+    #[test]
+    fn exposed_segments_and_means_equal_the_devkit_drift() {
+        let gt = line(251, 1.0);
+        let pred = line(251, 1.1);
+        let d = kitti_drift(&gt, &pred).unwrap();
+        let segs = drift_segments(&gt, &pred, &KITTI_LENGTHS).unwrap();
+        assert_eq!(segs, d.segments);
+        assert_eq!(mean_by_length(&segs, &KITTI_LENGTHS), d.per_length);
+        // 1 m per frame at 10 Hz: a 100 m segment spans 102 frames → 100/10.2 m/s ≈ 9.8 m/s.
+        assert!((segs[0].speed_mps(KITTI_FRAME_DT_S) - 100.0 / 10.2).abs() < 1e-12);
+        let by_speed = mean_by_speed(&segs, KITTI_FRAME_DT_S);
+        // Every segment is at 9.80 (100 m) or 9.90 m/s (200 m): bins 8 and 10 m/s hold all 20,
+        // 12 m/s (more than 2 m/s away) none.
+        let centres: Vec<f64> = by_speed.iter().map(|b| b.speed_mps).collect();
+        assert_eq!(centres, vec![8.0, 10.0]);
+        assert!(by_speed.iter().all(|b| b.segments == 20));
+        assert!((path_length_m(&gt) - 250.0).abs() < 1e-9);
+        assert_eq!(short_sequence_lengths(50.0), vec![5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0]);
+        let short = drift_segments(&line(51, 1.0), &line(51, 1.1), &short_sequence_lengths(50.0));
+        assert!(!short.unwrap().is_empty());
     }
 }

@@ -154,7 +154,7 @@ pub enum ReportIn {
 }
 
 /// Reads and parses a JSON file.
-pub(super) fn read_json(path: &Path) -> Result<Value, ReportError> {
+pub(crate) fn read_json(path: &Path) -> Result<Value, ReportError> {
     let text = std::fs::read_to_string(path).map_err(|source| ReportError::ReadReport {
         path: path.to_path_buf(),
         source,

@@ -148,9 +148,20 @@ const BOOKKEEPING: [&str; 12] = [
     "loader.workers",
 ];
 
-/// `path=value` for every leaf of `cfg` that differs from `paper` (the `paper` preset's
-/// configuration; fields missing from an older config.json take the paper's value).
-pub fn differs_from_paper(cfg: &Value, paper: &Value) -> Vec<String> {
+/// One setting in which a run differs from the paper's.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Difference {
+    /// Dotted path of the setting (`loss.smooth_weight`).
+    pub key: String,
+    /// The run's value (compact JSON).
+    pub run: String,
+    /// The paper preset's value (compact JSON); None for a setting the paper does not have.
+    pub paper: Option<String>,
+}
+
+/// Every leaf of `cfg` that differs from `paper` (the `paper` preset's configuration; fields
+/// missing from an older config.json take the paper's value), bookkeeping left out.
+pub fn differences_from_paper(cfg: &Value, paper: &Value) -> Vec<Difference> {
     let mut want = BTreeMap::new();
     flatten("", paper, &mut want);
     let mut got = BTreeMap::new();
@@ -160,13 +171,23 @@ pub fn differs_from_paper(cfg: &Value, paper: &Value) -> Vec<String> {
             .iter()
             .any(|b| k == *b || k.starts_with(&format!("{b}.")))
     };
-    let mut out = Vec::new();
-    for (k, v) in &got {
-        if !skip(k) && want.get(k) != Some(v) {
-            out.push(format!("{k}={v}"));
-        }
-    }
-    out
+    got.into_iter()
+        .filter(|(k, v)| !skip(k) && want.get(k) != Some(v))
+        .map(|(k, v)| Difference {
+            paper: want.get(&k).cloned(),
+            key: k,
+            run: v,
+        })
+        .collect()
+}
+
+/// `path=value` for every setting in which `cfg` differs from `paper` (see
+/// `differences_from_paper`).
+pub fn differs_from_paper(cfg: &Value, paper: &Value) -> Vec<String> {
+    differences_from_paper(cfg, paper)
+        .into_iter()
+        .map(|d| format!("{}={}", d.key, d.run))
+        .collect()
 }
 
 /// Leaves of a JSON tree as `a.b.c` → compact JSON text.
