@@ -216,6 +216,7 @@ pub fn run(
     print!("{}", report.table());
     if let Some(path) = json {
         // The error already names the path.
+        super::eval_pose::create_parent(path)?;
         report.write_json(path)?;
         println!("wrote {}", path.display());
     }

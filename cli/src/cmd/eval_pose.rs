@@ -138,7 +138,10 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     // Metric errors already name the file (and line, column): no extra context, so the
     // message stays on one line.
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", args.json.as_deref()), ("--plot", args.plot.as_deref())],
+        &[
+            ("--json", args.json.as_deref()),
+            ("--plot", args.plot.as_deref()),
+        ],
         &[
             ("ground truth (--gt)", Some(gt_path)),
             ("estimate (--pred)", Some(pred_path)),
@@ -166,6 +169,7 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     report.pred = Some(pred_path.display().to_string());
     print!("{}", report.table());
     if let Some(out) = &args.json {
+        create_parent(out)?;
         report.write_json(out)?;
         println!("wrote {}", out.display());
     }
@@ -182,6 +186,15 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
             frame_dt_s: args.frame_dt,
         };
         write_plots(plot, &set)?;
+    }
+    Ok(())
+}
+
+/// Creates the folder a `--json` file goes into (e.g. `RUN/eval/`).
+pub fn create_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("cannot create folder {}: {e}", dir.display()))?;
     }
     Ok(())
 }

@@ -95,12 +95,14 @@ pub fn run(args: Args) -> Result<()> {
     // The page reads the run's own files too: none of them may be its output.
     let run_files: Vec<PathBuf> = html
         .iter()
-        .flat_map(|(run, _)| {
-            ["config.json", "metrics.csv", "validation.csv"].map(|f| run.join(f))
-        })
+        .flat_map(|(run, _)| ["config.json", "metrics.csv", "validation.csv"].map(|f| run.join(f)))
         .collect();
     let mut inputs = inputs;
-    inputs.extend(run_files.iter().map(|p| ("run file being read", Some(p.as_path()))));
+    inputs.extend(
+        run_files
+            .iter()
+            .map(|p| ("run file being read", Some(p.as_path()))),
+    );
     vo_geometry::io::refuse_overwriting_inputs(
         &[("--json", args.json.as_deref()), ("--html", html_out)],
         &inputs,
@@ -137,7 +139,11 @@ pub fn run(args: Args) -> Result<()> {
             report,
         })?;
         vo_geometry::io::write_atomic(out, page.as_bytes())?;
-        println!("wrote {} (self-contained HTML report of {})", out.display(), run.display());
+        println!(
+            "wrote {} (self-contained HTML report of {})",
+            out.display(),
+            run.display()
+        );
     }
     Ok(())
 }
@@ -151,10 +157,17 @@ fn html_target(inputs: &[String], out: Option<&Path>) -> Result<(PathBuf, PathBu
         .collect();
     let run = match dirs.as_slice() {
         [one] => one.clone(),
-        [] => bail!("--html needs a training run directory among the inputs (config.json, metrics.csv)"),
-        _ => bail!("--html describes one training run: {} run directories given", dirs.len()),
+        [] => bail!(
+            "--html needs a training run directory among the inputs (config.json, metrics.csv)"
+        ),
+        _ => bail!(
+            "--html describes one training run: {} run directories given",
+            dirs.len()
+        ),
     };
-    let out = out.map(Path::to_path_buf).unwrap_or_else(|| run.join("report.html"));
+    let out = out
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| run.join("report.html"));
     Ok((run, out))
 }
 

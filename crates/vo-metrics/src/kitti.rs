@@ -148,8 +148,9 @@ pub fn kitti_drift(t_world_cam_gt: &[Se3], t_world_cam_pred: &[Se3]) -> Result<K
 
 /// The devkit's speed bins for its error-against-speed figure: centres 2, 4, … 24 m/s, each
 /// averaging the segments within ±2 m/s of it.
-pub const KITTI_SPEED_CENTRES_MPS: [f64; 12] =
-    [2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 22.0, 24.0];
+pub const KITTI_SPEED_CENTRES_MPS: [f64; 12] = [
+    2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 22.0, 24.0,
+];
 /// Half-width of a speed bin (m/s).
 pub const KITTI_SPEED_HALF_WIDTH_MPS: f64 = 2.0;
 /// The devkit draws a speed bin only with more than this many segments.
@@ -342,8 +343,15 @@ mod tests {
         assert_eq!(centres, vec![8.0, 10.0]);
         assert!(by_speed.iter().all(|b| b.segments == 20));
         assert!((path_length_m(&gt) - 250.0).abs() < 1e-9);
-        assert_eq!(short_sequence_lengths(50.0), vec![5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0]);
-        let short = drift_segments(&line(51, 1.0), &line(51, 1.1), &short_sequence_lengths(50.0));
+        assert_eq!(
+            short_sequence_lengths(50.0),
+            vec![5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0]
+        );
+        let short = drift_segments(
+            &line(51, 1.0),
+            &line(51, 1.1),
+            &short_sequence_lengths(50.0),
+        );
         assert!(!short.unwrap().is_empty());
     }
 }

@@ -133,7 +133,12 @@ pub fn eval_dirs(run: &Path) -> Vec<(String, PathBuf)> {
             rd.flatten()
                 .map(|e| e.path())
                 .filter(|p| p.join(GT_FILE).is_file() && p.join(MODEL_FILE).is_file())
-                .map(|p| (p.file_name().unwrap_or_default().to_string_lossy().into(), p))
+                .map(|p| {
+                    (
+                        p.file_name().unwrap_or_default().to_string_lossy().into(),
+                        p,
+                    )
+                })
                 .collect()
         })
         .unwrap_or_default();

@@ -52,7 +52,10 @@ fn median(v: &[f64]) -> f64 {
 
 /// Title, run directory, steps.
 pub fn header(input: &PageInput, m: &MetricsTable) -> String {
-    let last = m.column("step").and_then(|s| s.last().copied()).unwrap_or(0.0);
+    let last = m
+        .column("step")
+        .and_then(|s| s.last().copied())
+        .unwrap_or(0.0);
     format!(
         "<h1>{}</h1>\n<p class=\"note\">run directory <code>{}</code> · {} steps in metrics.csv · \
          written by <code>vo report --html</code>; every figure is inline, the page needs no \
@@ -73,7 +76,13 @@ pub fn config(cfg: &Value, paper: &Value) -> String {
     ));
     let rows: Vec<Vec<String>> = diffs
         .into_iter()
-        .map(|d| vec![d.key, d.run, d.paper.unwrap_or_else(|| "(not in paper)".into())])
+        .map(|d| {
+            vec![
+                d.key,
+                d.run,
+                d.paper.unwrap_or_else(|| "(not in paper)".into()),
+            ]
+        })
         .collect();
     body.push_str(&table(&["setting", "this run", "paper"], &rows));
     let pretty = serde_json::to_string_pretty(cfg).unwrap_or_default();
@@ -92,16 +101,16 @@ pub fn training(m: &MetricsTable) -> Result<String, HtmlError> {
     for (i, t) in terms.iter().enumerate() {
         let pts = m.against_step(t);
         if !pts.is_empty() {
-            loss.series
-                .push(Series::line(*t, pts, colors::CYCLE[i % colors::CYCLE.len()]));
+            loss.series.push(Series::line(
+                *t,
+                pts,
+                colors::CYCLE[i % colors::CYCLE.len()],
+            ));
         }
     }
     let mut lr = LineChart::new("learning rate (schedule applied)", "step", "lr");
-    lr.series.push(Series::line(
-        "lr",
-        m.against_step("lr"),
-        colors::CYCLE[0],
-    ));
+    lr.series
+        .push(Series::line("lr", m.against_step("lr"), colors::CYCLE[0]));
     let mut body = String::from(
         "<input type=\"checkbox\" id=\"log-toggle\"> <label for=\"log-toggle\">log-scale y \
          axis</label>\n<div class=\"curves figs\">\n",
@@ -135,12 +144,11 @@ pub fn validation(path: &Path) -> Result<String, HtmlError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let rows = crate::validation::parse_validation_csv(&text).map_err(|source| {
-        HtmlError::Validation {
+    let rows =
+        crate::validation::parse_validation_csv(&text).map_err(|source| HtmlError::Validation {
             path: path.to_path_buf(),
             source,
-        }
-    })?;
+        })?;
     let mut body = String::new();
     if let Some(first) = rows.first() {
         // The method's CSV name (`chained-3frame`), not its Rust name.
@@ -191,7 +199,9 @@ pub fn images(run: &Path) -> Result<String, HtmlError> {
         return Ok(section(
             "images",
             "Training images",
-            &para("no image strips in images/ (vo train writes one per validation unless turned off)"),
+            &para(
+                "no image strips in images/ (vo train writes one per validation unless turned off)",
+            ),
         ));
     }
     let split = strips.len().saturating_sub(STRIPS_EMBEDDED);
@@ -243,10 +253,14 @@ pub fn trajectories(run: &Path) -> Result<String, HtmlError> {
             path: dir.clone(),
             source: Box::new(e),
         };
-        let set = PoseSet::load(&dir, &format!("sequence {name}"), Alignment::Sim3, 0.1)
-            .map_err(wrap)?;
+        let set =
+            PoseSet::load(&dir, &format!("sequence {name}"), Alignment::Sim3, 0.1).map_err(wrap)?;
         let figs = set.figures().map_err(wrap)?;
-        let _ = write!(body, "<h3>sequence {}</h3><div class=\"figs\">\n", escape(&name));
+        let _ = write!(
+            body,
+            "<h3>sequence {}</h3><div class=\"figs\">\n",
+            escape(&name)
+        );
         for (_, fig) in figs.named() {
             body.push_str(&figure_html(fig)?);
         }
@@ -259,9 +273,9 @@ pub fn trajectories(run: &Path) -> Result<String, HtmlError> {
 /// a chart with nothing to draw becomes a note.
 fn figure_html(fig: Figure) -> Result<String, HtmlError> {
     let out = match fig {
-        Figure::Lines(c) => c.render(Format::Svg, CHART).map(|b| {
-            format!("<div>{}</div>\n", String::from_utf8_lossy(&b))
-        }),
+        Figure::Lines(c) => c
+            .render(Format::Svg, CHART)
+            .map(|b| format!("<div>{}</div>\n", String::from_utf8_lossy(&b))),
         Figure::Path(p) => p
             .render(Format::Png, CHART)
             .map(|b| format!("<div>{}</div>\n", png_img(&b, &p.title))),
@@ -287,10 +301,19 @@ pub fn results(report: &RunReport) -> String {
     }
     for p in &report.poses {
         let rows = vec![
-            vec!["snippet ATE (mean ± std)".into(), format!("{} ± {}", opt(p.snippet_mean), opt(p.snippet_std))],
-            vec!["snippet windows".into(), format!("{} ({})", p.windows, p.snippet_source)],
+            vec![
+                "snippet ATE (mean ± std)".into(),
+                format!("{} ± {}", opt(p.snippet_mean), opt(p.snippet_std)),
+            ],
+            vec![
+                "snippet windows".into(),
+                format!("{} ({})", p.windows, p.snippet_source),
+            ],
             vec![format!("full ATE rmse ({})", p.ate_align), fmt(p.ate_rmse)],
-            vec![format!("KITTI t_err % ({})", p.kitti_align), opt(p.t_err_pct)],
+            vec![
+                format!("KITTI t_err % ({})", p.kitti_align),
+                opt(p.t_err_pct),
+            ],
             vec!["baseline snippet ATE".into(), opt(p.baseline_snippet_mean)],
             vec!["model / baseline".into(), opt(p.ratio_to_baseline)],
         ];
@@ -335,14 +358,25 @@ pub fn timing(m: &MetricsTable) -> Result<String, HtmlError> {
         vec!["mean data wait s/step".into(), fmt(mean(&wait))],
         vec![
             "data wait share of step time".into(),
-            format!("{:.1} %", 100.0 * wait.iter().sum::<f64>() / total.max(1e-12)),
+            format!(
+                "{:.1} %",
+                100.0 * wait.iter().sum::<f64>() / total.max(1e-12)
+            ),
         ],
         vec!["total step time s".into(), fmt(total)],
     ];
     let mut body = table(&["measure (metrics.csv)", "value"], &rows);
     let mut c = LineChart::new("time per step", "step", "seconds");
-    c.series.push(Series::line("step_time_s", m.against_step("step_time_s"), colors::MODEL));
-    c.series.push(Series::line("data_wait_s", m.against_step("data_wait_s"), colors::BASELINE));
+    c.series.push(Series::line(
+        "step_time_s",
+        m.against_step("step_time_s"),
+        colors::MODEL,
+    ));
+    c.series.push(Series::line(
+        "data_wait_s",
+        m.against_step("data_wait_s"),
+        colors::BASELINE,
+    ));
     if c.series.iter().any(|s| !s.points.is_empty()) {
         body.push_str(&svg(&c)?);
     }

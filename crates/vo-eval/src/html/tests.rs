@@ -43,8 +43,18 @@ fn curve(n: usize, scale: f64) -> Vec<Se3> {
 
 fn check_attr_script_and_no_network(html: &str) {
     assert!(html.contains("data-vo-check"), "no self-check script");
-    for external in ["src=\"http", "href=\"http", "url(http", "<link", "@import", "src=\"//"] {
-        assert!(!html.contains(external), "page refers to the network: {external}");
+    for external in [
+        "src=\"http",
+        "href=\"http",
+        "url(http",
+        "<link",
+        "@import",
+        "src=\"//",
+    ] {
+        assert!(
+            !html.contains(external),
+            "page refers to the network: {external}"
+        );
     }
 }
 
@@ -76,7 +86,10 @@ fn page_of_a_bare_run_has_every_section_and_says_what_is_missing() {
     }
     assert!(html.contains("<title>tiny &lt;run&gt;</title>"));
     // The one difference, with both values; the loss and lr curves in both scales.
-    assert!(html.contains("<td>optimizer.lr</td><td>0.0005</td><td>0.0002</td>"), "{html}");
+    assert!(
+        html.contains("<td>optimizer.lr</td><td>0.0005</td><td>0.0002</td>"),
+        "{html}"
+    );
     assert!(html.contains("class=\"linear\"") && html.contains("class=\"log\""));
     assert!(html.contains("no image strips") && html.contains("no saved trajectories"));
     assert!(!html.contains("<img"));
@@ -112,7 +125,10 @@ fn page_embeds_the_latest_strips_and_draws_saved_trajectories() {
     })
     .unwrap();
     // Latest three strips embedded (newest first), the first one only listed.
-    let imgs: Vec<&str> = html.match_indices("<img alt=\"validation strip").map(|m| m.1).collect();
+    let imgs: Vec<&str> = html
+        .match_indices("<img alt=\"validation strip")
+        .map(|m| m.1)
+        .collect();
     assert_eq!(imgs.len(), 3);
     let at = |s: &str| html.find(s).unwrap();
     assert!(at("step 4</h3>") < at("step 3</h3>") && at("step 3</h3>") < at("step 2</h3>"));
@@ -145,8 +161,18 @@ fn bad_run_files_are_errors_naming_the_file() {
     std::fs::copy(fixture().join("validation.csv"), run.join("validation.csv")).unwrap();
     std::fs::write(run.join("metrics.csv"), "step,total\n1,abc\n").unwrap();
     let e = page(&run).unwrap_err();
-    assert!(matches!(e, HtmlError::Report(ReportError::NotANumber { line: 2, column: 2, .. })));
-    assert!(e.to_string().contains("metrics.csv line 2, column 2"), "{e}");
+    assert!(matches!(
+        e,
+        HtmlError::Report(ReportError::NotANumber {
+            line: 2,
+            column: 2,
+            ..
+        })
+    ));
+    assert!(
+        e.to_string().contains("metrics.csv line 2, column 2"),
+        "{e}"
+    );
     std::fs::write(run.join("metrics.csv"), "step,total\n1,0.5\n").unwrap();
     std::fs::create_dir_all(run.join("eval/09")).unwrap();
     std::fs::write(run.join("eval/09/gt.txt"), "1 0 0\n").unwrap();

@@ -87,10 +87,22 @@ pub fn drift_figures(
         LineChart::new(format!("{what}: {kind} ({lengths_note})"), x, y)
     };
     let mut f = DriftFigures {
-        t_vs_length: chart("translation error", "segment length [m]", "translation error [%]"),
-        r_vs_length: chart("rotation error", "segment length [m]", "rotation error [deg/100 m]"),
+        t_vs_length: chart(
+            "translation error",
+            "segment length [m]",
+            "translation error [%]",
+        ),
+        r_vs_length: chart(
+            "rotation error",
+            "segment length [m]",
+            "rotation error [deg/100 m]",
+        ),
         t_vs_speed: chart("translation error", "speed [km/h]", "translation error [%]"),
-        r_vs_speed: chart("rotation error", "speed [km/h]", "rotation error [deg/100 m]"),
+        r_vs_speed: chart(
+            "rotation error",
+            "speed [km/h]",
+            "rotation error [deg/100 m]",
+        ),
         lengths,
         devkit_lengths,
         curves: Vec::new(),
@@ -104,13 +116,20 @@ pub fn drift_figures(
         };
         let by_speed = |g: fn(&SpeedDrift) -> f64| -> Vec<(f64, f64)> {
             // The devkit's figure is in km/h.
-            c.per_speed.iter().map(|d| (d.speed_mps * 3.6, g(d))).collect()
+            c.per_speed
+                .iter()
+                .map(|d| (d.speed_mps * 3.6, g(d)))
+                .collect()
         };
         let s = |pts| Series::marked(i.label, pts, i.color);
         f.t_vs_length.series.push(s(by_len(|d| d.t_err_pct)));
-        f.r_vs_length.series.push(s(by_len(|d| d.r_err_deg_per_100m)));
+        f.r_vs_length
+            .series
+            .push(s(by_len(|d| d.r_err_deg_per_100m)));
         f.t_vs_speed.series.push(s(by_speed(|d| d.t_err_pct)));
-        f.r_vs_speed.series.push(s(by_speed(|d| d.r_err_deg_per_100m)));
+        f.r_vs_speed
+            .series
+            .push(s(by_speed(|d| d.r_err_deg_per_100m)));
     }
     f.curves = curves;
     Ok(f)

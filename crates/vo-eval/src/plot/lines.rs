@@ -121,6 +121,9 @@ impl LineChart {
         let y_fmt = move |v: &f64| {
             if log_y {
                 format!("{:.1e}", 10f64.powf(*v))
+            } else if *v != 0.0 && v.abs() < 1e-2 {
+                // Learning rates and small losses: three decimals would all read 0.000.
+                format!("{v:.2e}")
             } else {
                 format!("{v:.3}")
             }

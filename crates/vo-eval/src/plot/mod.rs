@@ -177,10 +177,7 @@ fn encode_png(rgb: Vec<u8>, (w, h): (u32, u32)) -> std::result::Result<Vec<u8>, 
 
 /// Writes a figure to `path` (format by extension), drawn in memory first so that a failed
 /// figure never leaves half a file; errors name the path.
-pub fn write_figure(
-    path: &Path,
-    render: impl FnOnce(Format) -> Result<Vec<u8>>,
-) -> Result<()> {
+pub fn write_figure(path: &Path, render: impl FnOnce(Format) -> Result<Vec<u8>>) -> Result<()> {
     let format = Format::of_path(path)?;
     let bytes = render(format).map_err(|e| PlotError::ForFile {
         path: path.to_path_buf(),
@@ -213,7 +210,18 @@ pub(crate) fn bounds(
     if !any {
         return None;
     }
-    let (mut w, mut h) = ((x1 - x0).max(1e-6), (y1 - y0).max(1e-6));
+    // A constant series (a flat learning rate) gets a range of ±10 % of its value, not ±1e-6.
+    let flat = |lo: f64, hi: f64| {
+        let span = hi - lo;
+        if span > 1e-9 * lo.abs().max(hi.abs()) {
+            span
+        } else {
+            (0.2 * lo.abs()).max(1e-6)
+        }
+    };
+    let (mut w, mut h) = (flat(x0, x1), flat(y0, y1));
+    (x0, x1) = ((x0 + x1 - w) / 2.0, (x0 + x1 + w) / 2.0);
+    (y0, y1) = ((y0 + y1 - h) / 2.0, (y0 + y1 + h) / 2.0);
     if equal {
         let m = w.max(h);
         let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);

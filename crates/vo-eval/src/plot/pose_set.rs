@@ -114,7 +114,10 @@ impl PoseSet {
             paths.push((l.as_str(), p.as_slice(), colors::BASELINE));
         }
         let ate_path = |who: &str, pts: &[[f64; 3]], err: Vec<f64>| ErrorPath {
-            title: format!("{}: per-frame ATE of the {who} ({align}-aligned)", self.what),
+            title: format!(
+                "{}: per-frame ATE of the {who} ({align}-aligned)",
+                self.what
+            ),
             points: xz(pts),
             errors: err,
             reference: xz(&gt_p),
@@ -147,7 +150,10 @@ impl PoseSet {
 
     /// Saves the trajectories to `dir` (`gt.txt`, `model.txt`, `baseline.txt`; KITTI format).
     pub fn save(&self, dir: &Path) -> Result<Vec<PathBuf>> {
-        let mut out = vec![(dir.join(GT_FILE), &self.gt), (dir.join(MODEL_FILE), &self.model)];
+        let mut out = vec![
+            (dir.join(GT_FILE), &self.gt),
+            (dir.join(MODEL_FILE), &self.model),
+        ];
         if let Some(b) = &self.baseline {
             out.push((dir.join(BASELINE_FILE), b));
         }
@@ -171,7 +177,11 @@ impl PoseSet {
             what: what.to_string(),
             gt: read(GT_FILE)?,
             model: read(MODEL_FILE)?,
-            baseline: if b.exists() { Some(read(BASELINE_FILE)?) } else { None },
+            baseline: if b.exists() {
+                Some(read(BASELINE_FILE)?)
+            } else {
+                None
+            },
             alignment,
             frame_dt_s,
         })

@@ -35,7 +35,9 @@ fn line_charts_write_png_and_svg_and_reject_other_extensions() {
     let bad = dir.path().join("t.jpg");
     let err = write_figure(&bad, |f| chart.render(f, (900, 800))).unwrap_err();
     assert!(matches!(err, PlotError::Extension { .. }));
-    assert!(err.to_string().contains("t.jpg: plot file must end in .png or .svg"));
+    assert!(err
+        .to_string()
+        .contains("t.jpg: plot file must end in .png or .svg"));
     assert!(!bad.exists());
 }
 
@@ -46,7 +48,10 @@ fn empty_or_mismatched_figures_are_readable_errors_naming_the_file() {
     let chart = topdown_view("nothing", &[("gt", &[], colors::GT)]);
     let err = write_figure(&p, |f| chart.render(f, (300, 200))).unwrap_err();
     let msg = err.to_string();
-    assert!(msg.contains("e.png") && msg.contains("nothing to plot"), "{msg}");
+    assert!(
+        msg.contains("e.png") && msg.contains("nothing to plot"),
+        "{msg}"
+    );
     assert!(!msg.contains("Error("), "Debug formatting leaked: {msg}");
     let path = ErrorPath {
         title: "bad".into(),
@@ -58,7 +63,10 @@ fn empty_or_mismatched_figures_are_readable_errors_naming_the_file() {
     let msg = write_figure(&p, |f| path.render(f, (300, 200)))
         .unwrap_err()
         .to_string();
-    assert!(msg.contains("e.png") && msg.contains("2 points but 1 errors"), "{msg}");
+    assert!(
+        msg.contains("e.png") && msg.contains("2 points but 1 errors"),
+        "{msg}"
+    );
     assert!(!p.exists());
 }
 
@@ -73,7 +81,10 @@ fn log_scale_drops_non_positive_values_and_labels_powers() {
     let log = c.log_scale();
     assert_eq!(log.drawn()[0].len(), 3);
     let svg = String::from_utf8(log.render(Format::Svg, (400, 300)).unwrap()).unwrap();
-    assert!(svg.contains("e-1") || svg.contains("e-2"), "no power labels");
+    assert!(
+        svg.contains("e-1") || svg.contains("e-2"),
+        "no power labels"
+    );
 }
 
 #[test]
@@ -153,15 +164,25 @@ fn drift_figures_carry_the_reports_per_length_numbers() {
         .collect();
     assert_eq!(drawn, want);
     // 1.2 m/frame at 10 Hz ≈ 12 m/s = 43.2 km/h: the speed figure's points sit there.
-    let speeds: Vec<f64> = figs.drift.t_vs_speed.series[0].points.iter().map(|p| p.0).collect();
-    assert!(!speeds.is_empty() && speeds.iter().all(|s| (s - 43.2).abs() <= 7.3), "{speeds:?}");
+    let speeds: Vec<f64> = figs.drift.t_vs_speed.series[0]
+        .points
+        .iter()
+        .map(|p| p.0)
+        .collect();
+    assert!(
+        !speeds.is_empty() && speeds.iter().all(|s| (s - 43.2).abs() <= 7.3),
+        "{speeds:?}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let (wrote, skipped) = figs
         .write_dir(dir.path(), set.alignment, set.frame_dt_s)
         .unwrap();
     assert!(skipped.is_empty(), "{skipped:?}");
     assert_eq!(wrote.len(), 8, "7 figures (no baseline) and drift.json");
-    for p in wrote.iter().filter(|p| p.extension().is_some_and(|e| e == "png")) {
+    for p in wrote
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+    {
         assert_eq!(png_size(&std::fs::read(p).unwrap()), pose_set::FIGURE_SIZE);
     }
     let j: serde_json::Value =
@@ -179,6 +200,9 @@ fn drift_figures_carry_the_reports_per_length_numbers() {
             _ => false,
         };
         assert!(close(r["t_err_pct"].as_f64(), want.t_err_pct), "{r}");
-        assert!(close(r["r_err_deg_per_100m"].as_f64(), want.r_err_deg_per_100m), "{r}");
+        assert!(
+            close(r["r_err_deg_per_100m"].as_f64(), want.r_err_deg_per_100m),
+            "{r}"
+        );
     }
 }
