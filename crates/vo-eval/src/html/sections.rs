@@ -86,9 +86,9 @@ pub fn config(cfg: &Value, paper: &Value) -> String {
         .collect();
     body.push_str(&table(&["setting", "this run", "paper"], &rows));
     let pretty = serde_json::to_string_pretty(cfg).unwrap_or_default();
-    let _ = write!(
+    let _ = writeln!(
         body,
-        "<details><summary>config.json</summary><pre>{}</pre></details>\n",
+        "<details><summary>config.json</summary><pre>{}</pre></details>",
         escape(&pretty)
     );
     section("config", "Configuration", &body)
@@ -120,9 +120,9 @@ pub fn training(m: &MetricsTable) -> Result<String, HtmlError> {
         .into_iter()
         .filter(|c| c.series.iter().any(|s| !s.points.is_empty()));
     for c in drawable {
-        let _ = write!(
+        let _ = writeln!(
             body,
-            "<div><div class=\"linear\">{}</div><div class=\"log\">{}</div></div>\n",
+            "<div><div class=\"linear\">{}</div><div class=\"log\">{}</div></div>",
             svg(c)?,
             svg(&c.log_scale())?
         );
@@ -217,7 +217,7 @@ pub fn images(run: &Path) -> Result<String, HtmlError> {
             source,
         })?;
         let alt = format!("validation strip at step {step}");
-        let _ = write!(body, "<h3>step {step}</h3>{}\n", png_img(&png, &alt));
+        let _ = writeln!(body, "<h3>step {step}</h3>{}", png_img(&png, &alt));
     }
     if split > 0 {
         let names: Vec<String> = strips[..split]
@@ -256,9 +256,9 @@ pub fn trajectories(run: &Path) -> Result<String, HtmlError> {
         let set =
             PoseSet::load(&dir, &format!("sequence {name}"), Alignment::Sim3, 0.1).map_err(wrap)?;
         let figs = set.figures().map_err(wrap)?;
-        let _ = write!(
+        let _ = writeln!(
             body,
-            "<h3>sequence {}</h3><div class=\"figs\">\n",
+            "<h3>sequence {}</h3><div class=\"figs\">",
             escape(&name)
         );
         for (_, fig) in figs.named() {
@@ -334,9 +334,9 @@ pub fn results(report: &RunReport) -> String {
         body.push_str(&para(&d.file));
         body.push_str(&table(&["metric", "value"], &rows));
     }
-    let _ = write!(
+    let _ = writeln!(
         body,
-        "<details><summary>the `vo report` table</summary><pre>{}</pre></details>\n",
+        "<details><summary>the `vo report` table</summary><pre>{}</pre></details>",
         escape(&detailed_table(report))
     );
     section("results", "Results", &body)
