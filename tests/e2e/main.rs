@@ -16,6 +16,7 @@ mod outputs;
 mod scale;
 mod ply;
 mod strips;
+mod report_html;
 mod synth;
 mod train;
 mod train_signals;

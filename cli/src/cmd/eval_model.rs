@@ -255,18 +255,49 @@ fn run_scaled(
     Ok(report)
 }
 
-/// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline.
-pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>) -> Result<()> {
+/// `--plot`: every figure of the model's trajectory `t_world_cam` (and the constant-velocity
+/// baseline) against `gt`; `plot` is the folder or file with the seconds per frame.
+fn write_model_plots(
+    plot: Option<(&Path, f64)>,
+    what: String,
+    t_world_cam: Vec<Se3>,
+    gt: &[Se3],
+    alignment: vo_metrics::Alignment,
+) -> Result<()> {
+    let Some((dir, frame_dt_s)) = plot else {
+        return Ok(());
+    };
+    let set = vo_eval::plot::PoseSet {
+        what,
+        model: t_world_cam,
+        baseline: Some(vo_eval::constant_velocity_baseline(gt)?.t_world_cam),
+        gt: gt.to_vec(),
+        alignment,
+        frame_dt_s,
+    };
+    super::eval_pose::write_plots(dir, &set)?;
+    Ok(())
+}
+
+/// `vo eval-pose --seq`: every pose protocol on the model, per step, beside the baseline, with
+/// the trajectory brought to `mode`'s scale; `plot` is `--plot` with the seconds per frame.
+pub fn run(
+    args: Args,
+    opts: &EvalOptions,
+    mode: ScaleMode,
+    json: Option<&Path>,
+    plot: Option<(&Path, f64)>,
+) -> Result<()> {
     let model = load(&args.model)?;
     let run_opts = run_options(&args.model, &model)?;
     if let Some((dir, layout)) = scene_layout(args.data.as_deref(), &model)? {
-        return run_scene(&args, &model, &run_opts, (&dir, layout), opts, json);
+        return run_scene(&args, &model, &run_opts, (&dir, layout), opts, (json, plot));
     }
     let root = odometry_root(args.data.as_deref(), &model)?;
     let seq_name = args.seq.as_deref().unwrap_or("09");
     let seq = open_sequence(&root, seq_name)?;
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", json)],
+        &[("--json", json), ("--plot", plot.map(|p| p.0))],
         &[
             ("checkpoint weights", Some(&model.weights)),
             ("ground truth", Some(seq.poses_path())),
@@ -290,10 +321,15 @@ pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>)
         )?;
         out!("{}", report.table())?;
         if let Some(path) = json {
+            super::eval_pose::create_parent(path)?;
             report.write_json(path)?;
             outln!("wrote {}", path.display())?;
         }
-        return Ok(());
+        // The figures show the trajectory as the report scored it: scaled, aligned scale-free.
+        let factor = report.scale.as_ref().and_then(|n| n.factor).unwrap_or(1.0);
+        let traj = scale_positions(&poses.trajectory(poses.steps)?, factor);
+        let alignment = scale_free(opts.alignment);
+        return write_model_plots(plot, format!("sequence {seq_name}"), traj, &gt, alignment);
     }
     let mut report = evaluate_model_poses(
         &poses,
@@ -312,10 +348,17 @@ pub fn run(args: Args, opts: &EvalOptions, mode: ScaleMode, json: Option<&Path>)
     out!("{}", report.table())?;
     if let Some(path) = json {
         // The error already names the path.
+        super::eval_pose::create_parent(path)?;
         report.write_json(path)?;
         outln!("wrote {}", path.display())?;
     }
-    Ok(())
+    write_model_plots(
+        plot,
+        format!("sequence {seq_name}"),
+        poses.trajectory(poses.steps)?,
+        &gt,
+        opts.alignment,
+    )
 }
 
 /// The data folder and its layout when it is an SfMLearner or folders dataset (issue 20), None
@@ -345,7 +388,7 @@ fn run_scene(
     run_opts: &RunOptions,
     (dir, layout): (&Path, Layout),
     opts: &EvalOptions,
-    json: Option<&Path>,
+    (json, plot): (Option<&Path>, Option<(&Path, f64)>),
 ) -> Result<()> {
     let split = vo_data::layout::open_split(dir, layout)
         .with_context(|| format!("--data {} ({} layout)", dir.display(), layout.name()))?;
@@ -367,7 +410,7 @@ fn run_scene(
     };
     let poses_file = dir.join(&scene.name).join("poses.txt");
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", json)],
+        &[("--json", json), ("--plot", plot.map(|p| p.0))],
         &[
             ("checkpoint weights", Some(&model.weights)),
             ("ground truth", Some(&poses_file)),
@@ -399,10 +442,17 @@ fn run_scene(
         &model.weights.display().to_string(),
     )
     .context("scoring the model's poses")?;
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     if let Some(path) = json {
         report.write_json(path)?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display())?;
     }
+    write_model_plots(
+        plot,
+        format!("scene {}", scene.name),
+        poses.trajectory(poses.steps)?,
+        gt,
+        opts.alignment,
+    )?;
     Ok(())
 }

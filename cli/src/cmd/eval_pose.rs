@@ -9,6 +9,8 @@ use anyhow::{bail, Result};
 use clap::ValueEnum;
 use vo_eval::scale::{note, scale_free, scale_positions, trajectory_factor, ScaleInputs};
 use vo_eval::ScaleMode;
+use vo_eval::plot::pose_set::{DRIFT_JSON, FIGURE_SIZE};
+use vo_eval::plot::{write_figure, Format, PoseSet};
 use vo_metrics::traj::TUM_MAX_DT;
 use vo_metrics::{
     associate, evaluate, read_trajectory, Alignment, EvalOptions, FormatHint, RpeUnit,
@@ -103,6 +105,15 @@ pub struct Args {
     /// origin [default: gt].
     #[arg(long, value_name = "MODE", default_value = "gt", value_parser = ScaleMode::parse)]
     pub scale: ScaleMode,
+    /// Draw the trajectory: a FILE.png|.svg gets the top-down view; any other path is a folder
+    /// that gets every figure as PNG (top-down, side, per-frame ATE along the path, KITTI drift
+    /// against segment length and speed), drift.json (their numbers) and the trajectories
+    /// (gt.txt, model.txt, baseline.txt in model mode; read by `vo report --html`).
+    #[arg(long, value_name = "DIR|FILE.png|FILE.svg")]
+    pub plot: Option<PathBuf>,
+    /// Seconds per frame behind the speeds of the drift figures (KITTI: 10 Hz).
+    #[arg(long, value_name = "S", default_value_t = vo_metrics::kitti::KITTI_FRAME_DT_S)]
+    pub frame_dt: f64,
     /// Model mode (used when neither --gt nor --pred is given).
     #[command(flatten)]
     pub model: super::eval_model::Args,
@@ -119,7 +130,8 @@ pub fn run(args: Args) -> Result<()> {
                 rpe_delta: args.rpe_delta,
                 rpe_unit: args.rpe_unit.into(),
             };
-            super::eval_model::run(args.model, &opts, args.scale, args.json.as_deref())
+            let plot = args.plot.as_deref().map(|p| (p, args.frame_dt));
+            super::eval_model::run(args.model, &opts, args.scale, args.json.as_deref(), plot)
         }
         _ => bail!("give --gt and --pred (the ground-truth and estimated trajectory files)"),
     }
@@ -135,7 +147,10 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     // Metric errors already name the file (and line, column): no extra context, so the
     // message stays on one line.
     vo_geometry::io::refuse_overwriting_inputs(
-        &[("--json", args.json.as_deref())],
+        &[
+            ("--json", args.json.as_deref()),
+            ("--plot", args.plot.as_deref()),
+        ],
         &[
             ("ground truth (--gt)", Some(gt_path)),
             ("estimate (--pred)", Some(pred_path)),
@@ -165,8 +180,65 @@ fn run_files(gt_path: &Path, pred_path: &Path, args: &Args) -> Result<()> {
     report.scale = Some(scale_note);
     out!("{}", report.table())?;
     if let Some(out) = &args.json {
+        create_parent(out)?;
         report.write_json(out)?;
         outln!("wrote {}", out.display())?;
+    }
+    if let Some(plot) = &args.plot {
+        let set = PoseSet {
+            what: pred_path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "estimate".into()),
+            gt: assoc.t_world_cam_gt.clone(),
+            model: assoc.t_world_cam_pred.clone(),
+            baseline: None,
+            // As the report scored it: scale-free after a fixed --scale factor.
+            alignment: opts.alignment,
+            frame_dt_s: args.frame_dt,
+        };
+        write_plots(plot, &set)?;
+    }
+    Ok(())
+}
+
+/// Creates the folder a `--json` file goes into (e.g. `RUN/eval/`).
+pub fn create_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("cannot create folder {}: {e}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// `--plot`: the top-down view for a .png/.svg file, else every figure into the folder.
+pub fn write_plots(plot: &Path, set: &PoseSet) -> Result<()> {
+    if !(set.frame_dt_s.is_finite() && set.frame_dt_s > 0.0) {
+        bail!("--frame-dt must be a positive number of seconds");
+    }
+    let figs = set.figures()?;
+    if Format::of_path(plot).is_ok() {
+        write_figure(plot, |f| figs.topdown.render(f, FIGURE_SIZE))?;
+        outln!("wrote {}", plot.display())?;
+        return Ok(());
+    }
+    set.save(plot)?;
+    let (wrote, skipped) = figs.write_dir(plot, set.alignment, set.frame_dt_s)?;
+    outln!(
+        "wrote {} figures and {} into {} (drift: {}; rotation in deg/100 m, speeds at {} s \
+         per frame)",
+        wrote.len() - 1,
+        DRIFT_JSON,
+        plot.display(),
+        if figs.drift.devkit_lengths {
+            "devkit 100..800 m segments".to_string()
+        } else {
+            "sequence under 100 m: segments of 0.1..0.8 × its path".to_string()
+        },
+        set.frame_dt_s
+    )?;
+    for s in skipped {
+        outln!("  not drawn: {s}")?;
     }
     Ok(())
 }

@@ -20,6 +20,9 @@
 //! - `vis`: the validation image strip (one forward pass on a few held-out snippets: target,
 //!   disparity with its scale bar, GT disparity on the synthetic world, final warps, masks,
 //!   photometric error), its colour maps and panel layout — §9.
+//! - `plot`: the figures (trajectories, training curves, KITTI drift, the ATE-coloured path)
+//!   as PNG bytes or SVG text, for the CLI's files and the report page (issue 19).
+//! - `html`: `vo report --html`, the self-contained run report page (issue 19).
 //! - `summary`: the results table of `vo report` — its records (`vo report --json`), reading
 //!   the pose and depth reports and run directories into them, the targets, the tables — §7.
 //!
@@ -31,8 +34,10 @@
 pub mod checkpoint;
 pub mod depth;
 pub mod error;
+pub mod html;
 pub mod import;
 pub mod model;
+pub mod plot;
 pub mod pointcloud;
 pub mod poses;
 pub mod report;
