@@ -89,7 +89,7 @@ fn write_trajectory_clouds(
         .collect();
     let job = super::ply::CloudJob {
         dir,
-        frames: frames.as_slice(),
+        frames: &frames,
         stems: &stems,
         depths: None,
         // The trajectory was brought to --scale: the depth follows it by the same factor.

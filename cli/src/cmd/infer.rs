@@ -724,8 +724,8 @@ pub fn run(args: Args) -> Result<()> {
         check_frame_sizes(paths, (iw, ih))?;
     }
     let source: &dyn FrameSource = match &frames {
-        Frames::Files(p) => p.as_slice(),
-        Frames::Video(v) => v.frames.as_slice(),
+        Frames::Files(p) => p,
+        Frames::Video(v) => &v.frames,
     };
     let mut depths = predict_depth_frames(&model, source, &opts)?;
     let k_net = k_full.scaled(w as f64 / iw as f64, h as f64 / ih as f64);

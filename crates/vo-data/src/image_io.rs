@@ -203,6 +203,26 @@ impl FrameSource for [RgbImage] {
     }
 }
 
+/// A vector of frames is its slice (so `&Vec<_>` is a `&dyn FrameSource`; a slice is unsized).
+impl<T> FrameSource for Vec<T>
+where
+    [T]: FrameSource,
+    T: Sync,
+{
+    fn frame_count(&self) -> usize {
+        self.as_slice().frame_count()
+    }
+    fn frame_name(&self, i: usize) -> String {
+        self.as_slice().frame_name(i)
+    }
+    fn frame_size(&self, i: usize) -> Result<(usize, usize)> {
+        self.as_slice().frame_size(i)
+    }
+    fn frame(&self, i: usize) -> Result<RgbImage> {
+        self.as_slice().frame(i)
+    }
+}
+
 /// Writes a planar RGB image as an 8-bit PNG (values clamped to [0, 1]).
 pub fn save_rgb(path: &Path, img: &RgbImage) -> Result<()> {
     let (w, h) = (img.width, img.height);

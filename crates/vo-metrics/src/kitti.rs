@@ -112,59 +112,10 @@ pub fn kitti_drift_partial(
             t_world_cam_pred_at.len()
         )));
     }
-    let n = t_world_cam_gt.len();
-    let mut dist = Vec::with_capacity(n);
-    let mut acc = 0.0;
-    for i in 0..n {
-        if i > 0 {
-            acc += (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
-        }
-        dist.push(acc);
-    }
-    let mut segments = Vec::new();
-    for first in (0..n).step_by(KITTI_STEP) {
-        for &len in &KITTI_LENGTHS {
-            // dist is non-decreasing: the first index beyond dist[first] + len.
-            let target = dist[first] + len;
-            let last = first + dist[first..].partition_point(|&d| d <= target);
-            if last >= n {
-                continue;
-            }
-            let (Some(pred_first), Some(pred_last)) =
-                (t_world_cam_pred_at[first], t_world_cam_pred_at[last])
-            else {
-                continue;
-            };
-            // The devkit's arithmetic is on 4×4 matrices (see `inverse`).
-            let (gt_first, gt_last) = (t_world_cam_gt[first], t_world_cam_gt[last]);
-            let delta_gt = inverse(&gt_first.to_matrix4())? * gt_last.to_matrix4();
-            let delta_pred = inverse(&pred_first.to_matrix4())? * pred_last.to_matrix4();
-            let e = Se3::from_matrix4(&(inverse(&delta_pred)? * delta_gt));
-            let cos = ((e.rotation.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-            segments.push(Segment {
-                first,
-                last,
-                length_m: len,
-                t_err: e.translation.norm() / len,
-                r_err: cos.acos() / len,
-            });
-        }
-    }
+    let segments = segments_at(t_world_cam_gt, t_world_cam_pred_at, &KITTI_LENGTHS)?;
     let all: Vec<&Segment> = segments.iter().collect();
     let (t_err_pct, r_err_deg_per_100m) = means(&all);
-    let per_length = KITTI_LENGTHS
-        .iter()
-        .map(|&len| {
-            let of_len: Vec<&Segment> = segments.iter().filter(|s| s.length_m == len).collect();
-            let (t, r) = means(&of_len);
-            LengthDrift {
-                length_m: len,
-                segments: of_len.len(),
-                t_err_pct: t,
-                r_err_deg_per_100m: r,
-            }
-        })
-        .collect();
+    let per_length = mean_by_length(&segments, &KITTI_LENGTHS);
     Ok(KittiDrift {
         segments,
         t_err_pct,
@@ -241,23 +192,45 @@ pub fn drift_segments(
             t_world_cam_pred.len()
         )));
     }
+    let pred_at: Vec<Option<Se3>> = t_world_cam_pred.iter().copied().map(Some).collect();
+    segments_at(t_world_cam_gt, &pred_at, lengths)
+}
+
+/// The one segment loop (docs/protocols.md §7): first frames every `KITTI_STEP`-th ground-truth
+/// frame, each length measured along the whole ground truth, a segment kept only when the
+/// estimate holds both its ends (`t_world_cam_pred_at[i]`: the estimate at GT frame i).
+fn segments_at(
+    t_world_cam_gt: &[Se3],
+    t_world_cam_pred_at: &[Option<Se3>],
+    lengths: &[f64],
+) -> Result<Vec<Segment>> {
     let n = t_world_cam_gt.len();
-    let mut dist = vec![0.0; n];
-    for i in 1..n {
-        dist[i] = dist[i - 1]
-            + (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
+    let mut dist = Vec::with_capacity(n);
+    let mut acc = 0.0;
+    for i in 0..n {
+        if i > 0 {
+            acc += (t_world_cam_gt[i].translation - t_world_cam_gt[i - 1].translation).norm();
+        }
+        dist.push(acc);
     }
     let mut segments = Vec::new();
     for first in (0..n).step_by(KITTI_STEP) {
         for &len in lengths {
-            let last = first + dist[first..].partition_point(|&d| d <= dist[first] + len);
+            // dist is non-decreasing: the first index beyond dist[first] + len.
+            let target = dist[first] + len;
+            let last = first + dist[first..].partition_point(|&d| d <= target);
             if last >= n {
                 continue;
             }
-            let delta_gt =
-                inverse(&t_world_cam_gt[first].to_matrix4())? * t_world_cam_gt[last].to_matrix4();
-            let delta_pred = inverse(&t_world_cam_pred[first].to_matrix4())?
-                * t_world_cam_pred[last].to_matrix4();
+            let (Some(pred_first), Some(pred_last)) =
+                (t_world_cam_pred_at[first], t_world_cam_pred_at[last])
+            else {
+                continue;
+            };
+            // The devkit's arithmetic is on 4×4 matrices (see `inverse`).
+            let (gt_first, gt_last) = (t_world_cam_gt[first], t_world_cam_gt[last]);
+            let delta_gt = inverse(&gt_first.to_matrix4())? * gt_last.to_matrix4();
+            let delta_pred = inverse(&pred_first.to_matrix4())? * pred_last.to_matrix4();
             let e = Se3::from_matrix4(&(inverse(&delta_pred)? * delta_gt));
             let cos = ((e.rotation.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
             segments.push(Segment {
