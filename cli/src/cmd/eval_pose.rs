@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::ValueEnum;
-use vo_eval::scale::{note, scale_free, scale_positions, trajectory_factor, ScaleInputs};
-use vo_eval::ScaleMode;
 use vo_eval::plot::pose_set::{DRIFT_JSON, FIGURE_SIZE};
 use vo_eval::plot::{write_figure, Format, PoseSet};
+use vo_eval::scale::{note, scale_free, scale_positions, trajectory_factor, ScaleInputs};
+use vo_eval::ScaleMode;
 use vo_metrics::traj::TUM_MAX_DT;
 use vo_metrics::{
     associate, evaluate, read_trajectory, Alignment, EvalOptions, FormatHint, RpeUnit,

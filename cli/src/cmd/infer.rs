@@ -732,12 +732,7 @@ pub fn run(args: Args) -> Result<()> {
     let (factor, scale_how) = infer_scale(mode, &depths, &k_net)?;
     scale_depths(&mut depths, factor);
     let stems = frames.stems();
-    write_depths(
-        &stems,
-        &depths,
-        (iw, ih),
-        (&depth_dir, &disp_dir, &npy_dir),
-    )?;
+    write_depths(&stems, &depths, (iw, ih), (&depth_dir, &disp_dir, &npy_dir))?;
     outln!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {}, float32 .npy to {} and disparity \
          images to {}; scale {mode} (factor {factor:.6}), {}",

@@ -106,7 +106,10 @@ pub fn write_clouds(
     let (h, w) = model.input_size();
     let n = job.frames.frame_count();
     if n == 0 || job.stems.len() != n {
-        anyhow::bail!("no frames to back-project ({n} frames, {} names)", job.stems.len());
+        anyhow::bail!(
+            "no frames to back-project ({n} frames, {} names)",
+            job.stems.len()
+        );
     }
     let (iw, ih) = job.frames.frame_size(0)?;
     // The clouds are at the network's resolution: that is the depth the model predicts.
