@@ -1,7 +1,8 @@
 //! A run directory written by `vo` before the one-house refactor (issue 22), in
 //! `tests/fixtures/run_tiny_v0` (tiny preset at width 1/32, 3 steps, seed 3, on the tiny world of
 //! seed 1), must keep loading and keep giving the numbers it gave then: checkpoints outlive
-//! refactors. The expected reports were written by that build's `vo eval-pose` / `vo eval-depth`.
+//! refactors. The expected reports were written by that build's `vo eval-pose` / `vo eval-depth`
+//! (the pose report rewritten once since, for the padding fix: tests/fixtures/README.md).
 
 use crate::common::{json, run_vo};
 use std::path::{Path, PathBuf};

@@ -656,20 +656,38 @@ fn write_infer_clouds(
     )))
 }
 
-/// The frames' TUM stamps: a video's own frame times, else [`frame_times`] of the folder.
-fn stamps_of(args: &Args, frames: &Frames) -> Result<FrameTimes> {
-    match (frames, &args.images) {
-        (Frames::Video(v), _) => {
-            if args.fps.is_some() {
-                bail!("--fps stamps the frames of --images; a --video has its own frame times");
-            }
-            Ok(FrameTimes {
-                stamps: v.times.clone(),
-                source: "the video's frame times (ffmpeg's presentation timestamps)".to_string(),
-            })
-        }
-        (Frames::Files(p), Some(dir)) => frame_times(dir, p.len(), args.fps),
+/// The frames' TUM stamps: a video's own frame times, else the folder's (`file_times`).
+fn stamps_of(frames: &Frames, file_times: Option<FrameTimes>) -> Result<FrameTimes> {
+    match (frames, file_times) {
+        (Frames::Video(v), _) => Ok(FrameTimes {
+            stamps: v.times.clone(),
+            source: "the video's frame times (ffmpeg's presentation timestamps)".to_string(),
+        }),
+        (Frames::Files(_), Some(t)) => Ok(t),
         (Frames::Files(_), None) => bail!("give --images DIR or --video FILE"),
+    }
+}
+
+/// The flags that need no model, checked before loading it (a typo costs nothing); returns the
+/// TUM stamps of an image folder (a video's come with its frames).
+fn check_flags(args: &Args) -> Result<Option<FrameTimes>> {
+    if args.ply {
+        args.ply_options.check()?;
+    }
+    if let Some(s) = &args.intrinsics {
+        parse_intrinsics(s)?;
+    }
+    if let Some(f) = args.fps {
+        if args.video.is_some() {
+            bail!("--fps stamps the frames of --images; a --video has its own frame times");
+        }
+        if !(f.is_finite() && f > 0.0) {
+            bail!("--fps {f}: must be a positive number of frames per second");
+        }
+    }
+    match (&args.images, &args.video) {
+        (Some(dir), None) => Ok(Some(frame_times(dir, list_frames(dir)?.len(), args.fps)?)),
+        _ => Ok(None),
     }
 }
 
@@ -678,11 +696,9 @@ pub fn run(args: Args) -> Result<()> {
     let mode = args
         .scale
         .require_no_gt("vo infer", "none or camera-height:H")?;
-    if args.ply {
-        args.ply_options.check()?;
-    }
+    let file_times = check_flags(&args)?;
     let (frames, (iw, ih), model, opts) = open_frames(&args)?;
-    let times = stamps_of(&args, &frames)?;
+    let times = stamps_of(&frames, file_times)?;
     let (h, w) = model.input_size();
     aspect_note((iw, ih), (h, w));
     let (k_full, k_source) = frame_intrinsics(&args, iw, ih)?;

@@ -301,15 +301,27 @@ pub fn write_image_strip(
     step: u64,
 ) -> Result<Option<PathBuf>> {
     let cfg = trainer.config();
-    let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
+    // The held-out frames: the validation sequence of a KITTI-style root, else the first
+    // held-out scene of an SfMLearner / folders layout (which has no GT depth).
+    let (paths, k_full): (Vec<PathBuf>, _) = if cfg.layout == Layout::Kitti {
+        let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
+        ((0..seq.len()).map(|i| seq.image_path(i)).collect(), seq.intrinsics())
+    } else {
+        let split = open_split(data_root, cfg.layout)?;
+        match split.val.into_iter().next() {
+            Some(scene) => (scene.image_paths, scene.intrinsics),
+            None => return Ok(None),
+        }
+    };
     let n = cfg.model.pose.num_frames;
-    let targets = strip_targets(seq.len(), n, cfg.validation.image_strips);
+    let targets = strip_targets(paths.len(), n, cfg.validation.image_strips);
     if targets.is_empty() {
         return Ok(None);
     }
     let (h, w) = (cfg.loader.height, cfg.loader.width);
-    let first = seq.load_image(0)?;
-    let k = seq.intrinsics().resized(
+    let load = |i: usize| vo_data::image_io::load_rgb(&paths[i]);
+    let first = load(0)?;
+    let k = k_full.resized(
         w as f64 / first.width as f64,
         h as f64 / first.height as f64,
         cfg.loader.principal_point,
@@ -317,12 +329,17 @@ pub fn write_image_strip(
     let mut frames = Vec::with_capacity(targets.len());
     for &t in &targets {
         let imgs = (t - n / 2..=t + n / 2)
-            .map(|i| seq.load_image(i).map(|img| img.resized(h, w)))
+            .map(|i| load(i).map(|img| img.resized(h, w)))
             .collect::<std::result::Result<Vec<_>, _>>()?;
+        let gt_depth = if cfg.layout == Layout::Kitti {
+            strip_gt_depth(&paths[t], t, h, w)?
+        } else {
+            None
+        };
         frames.push(StripFrame {
             index: t,
             frames: imgs,
-            gt_depth: strip_gt_depth(&seq.image_path(t), t, h, w)?,
+            gt_depth,
         });
     }
     let net = StripNet {
