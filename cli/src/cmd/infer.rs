@@ -501,12 +501,6 @@ fn open_frames(args: &Args) -> Result<(Frames, (usize, usize), LoadedModel, RunO
         );
         return Ok((Frames::Video(decoded), size, model, opts));
     }
-    if args.stride.is_some() || args.start.is_some() || args.duration.is_some() {
-        bail!(
-            "--stride, --start and --duration select frames of a --video; --images takes every \
-             frame"
-        );
-    }
     let dir = args
         .images
         .as_ref()
@@ -671,6 +665,14 @@ fn stamps_of(frames: &Frames, file_times: Option<FrameTimes>) -> Result<FrameTim
 /// The flags that need no model, checked before loading it (a typo costs nothing); returns the
 /// TUM stamps of an image folder (a video's come with its frames).
 fn check_flags(args: &Args) -> Result<Option<FrameTimes>> {
+    if args.video.is_none()
+        && (args.stride.is_some() || args.start.is_some() || args.duration.is_some())
+    {
+        bail!(
+            "--stride, --start and --duration select frames of a --video; --images takes every \
+             frame"
+        );
+    }
     if args.ply {
         args.ply_options.check()?;
     }

@@ -203,8 +203,14 @@ fn writers_round_trip_real_files() {
         write_trajectory(&out, &traj, fmt).unwrap();
         let back = read_trajectory(&out, FormatHint::Auto).unwrap();
         assert_eq!(back.len(), traj.len());
+        // Written rotations are re-orthonormalised (docs/protocols.md §8, "What vo writes, vo
+        // reads"): they move by the input's own deviation from SO(3), which the reader bounds by
+        // ORTHONORMAL_TOL; translations are written as they are.
         for (a, b) in traj.t_world_cam.iter().zip(&back.t_world_cam) {
-            assert!(a.max_abs_diff(b) < 1e-9);
+            assert!(a.max_abs_diff(b) < vo_geometry::validate::ORTHONORMAL_TOL);
+            assert!((a.translation - b.translation).norm() < 1e-9);
+            let r = b.rotation;
+            assert!((r.transpose() * r - nalgebra::Matrix3::identity()).abs().max() < 1e-12);
         }
     }
 }
