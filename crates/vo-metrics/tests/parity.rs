@@ -210,7 +210,12 @@ fn writers_round_trip_real_files() {
             assert!(a.max_abs_diff(b) < vo_geometry::validate::ORTHONORMAL_TOL);
             assert!((a.translation - b.translation).norm() < 1e-9);
             let r = b.rotation;
-            assert!((r.transpose() * r - nalgebra::Matrix3::identity()).abs().max() < 1e-12);
+            assert!(
+                (r.transpose() * r - nalgebra::Matrix3::identity())
+                    .abs()
+                    .max()
+                    < 1e-12
+            );
         }
     }
 }

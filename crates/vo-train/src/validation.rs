@@ -305,7 +305,10 @@ pub fn write_image_strip(
     // held-out scene of an SfMLearner / folders layout (which has no GT depth).
     let (paths, k_full): (Vec<PathBuf>, _) = if cfg.layout == Layout::Kitti {
         let seq = OdometrySequence::open(data_root, &cfg.validation.sequence)?;
-        ((0..seq.len()).map(|i| seq.image_path(i)).collect(), seq.intrinsics())
+        (
+            (0..seq.len()).map(|i| seq.image_path(i)).collect(),
+            seq.intrinsics(),
+        )
     } else {
         let split = open_split(data_root, cfg.layout)?;
         match split.val.into_iter().next() {

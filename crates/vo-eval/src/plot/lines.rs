@@ -118,6 +118,7 @@ impl LineChart {
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(&e)?;
         let log_y = self.log_y;
+        let decimals = tick_decimals(y0, y1);
         let y_fmt = move |v: &f64| {
             if log_y {
                 format!("{:.1e}", 10f64.powf(*v))
@@ -125,7 +126,7 @@ impl LineChart {
                 // Learning rates and small losses: three decimals would all read 0.000.
                 format!("{v:.2e}")
             } else {
-                format!("{v:.3}")
+                format!("{v:.decimals$}")
             }
         };
         chart
@@ -194,4 +195,34 @@ fn view(
         })
         .collect();
     c
+}
+
+/// Decimals for the y labels of `y0..y1`: enough that the ~10 ticks of a narrow range read
+/// apart (0.0458..0.0477 with three decimals printed 0.046, 0.047, 0.047, …), at least 3.
+fn tick_decimals(y0: f64, y1: f64) -> usize {
+    let span = (y1 - y0).abs();
+    if span > 0.0 && span.is_finite() {
+        ((-(span / 10.0).log10()).ceil() as i64 + 1).clamp(3, 8) as usize
+    } else {
+        3
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tick_decimals;
+
+    #[test]
+    fn narrow_ranges_get_ticks_that_read_apart() {
+        assert_eq!(tick_decimals(0.0, 10.0), 3);
+        assert_eq!(tick_decimals(1.0, 1.0), 3);
+        let d = tick_decimals(0.0458, 0.0477);
+        assert_eq!(d, 5);
+        let ticks: Vec<String> = (0..10)
+            .map(|i| format!("{:.d$}", 0.0458 + 0.0002 * i as f64))
+            .collect();
+        let mut unique = ticks.clone();
+        unique.dedup();
+        assert_eq!(unique.len(), ticks.len(), "{ticks:?}");
+    }
 }
