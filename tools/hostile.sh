@@ -309,7 +309,7 @@ done
 case_vo any "eval-pose GT GT --snippet-len 99999 (reported as n/a over 0 windows)" eval-pose --gt "$GT" --pred "$GT" --snippet-len 99999
 case_vo fail "eval-pose --json = --gt (overwrite an input)" eval-pose --gt p/good.txt --pred "$GT" --json p/good.txt
 case_vo fail "eval-pose --json DIR" eval-pose --gt "$GT" --pred "$GT" --json p
-case_vo fail "eval-pose --json in a missing dir" eval-pose --gt "$GT" --pred "$GT" --json no/such/dir/x.json
+case_vo any "eval-pose --json in a missing dir (created, as RUN/eval/ is: issue 19)" eval-pose --gt "$GT" --pred "$GT" --json no/such/dir/x.json
 case_vo fail "eval-pose --json under a file" eval-pose --gt "$GT" --pred "$GT" --json plain_file/x.json
 case_vo fail "eval-pose --json /proc/version (not writable)" eval-pose --gt "$GT" --pred "$GT" --json /proc/version
 case_sh fail "eval-pose GT GT > /dev/full" '$VO eval-pose --gt '"$GT"' --pred '"$GT"' >/dev/full'
