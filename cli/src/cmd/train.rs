@@ -423,100 +423,80 @@ fn parse_layout(text: &str) -> Result<Layout, String> {
 }
 
 /// Runs `vo train`.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let (run_dir, start) = match &args.resume {
-        Some(dir) => {
-            if args.has_overrides() {
-                bail!(
-                    "--resume continues a run with its saved configuration: only --steps (and \
-                     --quiet) may be given with it"
+/// `--data` (or the built-in world) and its layout into `config`; an SfMLearner or folders
+/// dataset also names its scenes there.
+fn apply_data(args: &Args, config: &mut TrainConfig) -> anyhow::Result<()> {
+    if args.data.is_some() || config.data_root.is_none() {
+        let (root, layout) = data_and_layout(args)?;
+        if layout != Layout::Kitti {
+            // config.json names the scenes the layout gave (read here, so that a bad
+            // dataset fails before the run folder exists).
+            let split = vo_data::layout::open_split(&root, layout)
+                .with_context(|| format!("--data {}", root.display()))?;
+            config.train_sequences = split.train.iter().map(|s| s.name.clone()).collect();
+            if let Some(v) = split.val.first() {
+                config.validation.sequence = v.name.clone();
+            }
+            let no_gt = split.train.iter().any(|s| s.t_world_cam.is_none());
+            if no_gt
+                && args.static_motion.is_none()
+                && matches!(config.static_removal, StaticRemovalConfig::Motion { .. })
+            {
+                eprintln!(
+                    "note: the {} layout's scenes have no GT poses to find static frames \
+                     by motion: keeping every frame",
+                    layout.name()
                 );
+                config.static_removal = StaticRemovalConfig::None;
             }
-            (dir.clone(), RunStart::Resume { steps: args.steps })
         }
-        None => {
-            let default_preset = args.preset.as_deref().unwrap_or("tiny");
-            if !PRESETS.contains(&default_preset) {
-                bail!(
-                    "unknown preset '{default_preset}' (expected one of: {})",
-                    PRESETS.join(", ")
-                );
-            }
-            let mut config = match &args.config {
-                Some(f) => {
-                    let c = TrainConfig::from_file(f, default_preset)?;
-                    if let Some(p) = &args.preset {
-                        if &c.preset != p {
-                            bail!(
-                                "--preset {p} contradicts the config file's preset '{}' ({})",
-                                c.preset,
-                                f.display()
-                            );
-                        }
-                    }
-                    c
+        config.data_root = Some(root);
+        config.layout = layout;
+    }
+    Ok(())
+}
+
+/// The configuration and run folder of a new run: preset or `--config`, `--init`, the flags,
+/// the dataset and its layout, validated before any folder exists.
+fn new_run(args: &Args) -> anyhow::Result<(PathBuf, RunStart)> {
+    let default_preset = args.preset.as_deref().unwrap_or("tiny");
+    if !PRESETS.contains(&default_preset) {
+        bail!(
+            "unknown preset '{default_preset}' (expected one of: {})",
+            PRESETS.join(", ")
+        );
+    }
+    let mut config = match &args.config {
+        Some(f) => {
+            let c = TrainConfig::from_file(f, default_preset)?;
+            if let Some(p) = &args.preset {
+                if &c.preset != p {
+                    bail!(
+                        "--preset {p} contradicts the config file's preset '{}' ({})",
+                        c.preset,
+                        f.display()
+                    );
                 }
-                None => TrainConfig::preset(default_preset)?,
-            };
-            if let Some(init) = &args.init {
-                config.init_from(init)?;
             }
-            args.apply(&mut config)?;
-            if args.data.is_some() || config.data_root.is_none() {
-                let (root, layout) = data_and_layout(&args)?;
-                if layout != Layout::Kitti {
-                    // config.json names the scenes the layout gave (read here, so that a bad
-                    // dataset fails before the run folder exists).
-                    let split = vo_data::layout::open_split(&root, layout)
-                        .with_context(|| format!("--data {}", root.display()))?;
-                    config.train_sequences = split.train.iter().map(|s| s.name.clone()).collect();
-                    if let Some(v) = split.val.first() {
-                        config.validation.sequence = v.name.clone();
-                    }
-                    let no_gt = split.train.iter().any(|s| s.t_world_cam.is_none());
-                    if no_gt
-                        && args.static_motion.is_none()
-                        && matches!(config.static_removal, StaticRemovalConfig::Motion { .. })
-                    {
-                        eprintln!(
-                            "note: the {} layout's scenes have no GT poses to find static frames \
-                             by motion: keeping every frame",
-                            layout.name()
-                        );
-                        config.static_removal = StaticRemovalConfig::None;
-                    }
-                }
-                config.data_root = Some(root);
-                config.layout = layout;
-            }
-            config.validate()?;
-            let dir = args
-                .out
-                .clone()
-                .unwrap_or_else(|| default_run_dir(&config.preset));
-            (dir, RunStart::New(Box::new(config)))
+            c
         }
+        None => TrainConfig::preset(default_preset)?,
     };
-    outln!(
-        "{} run {}",
-        if args.resume.is_some() {
-            "resuming"
-        } else {
-            "training"
-        },
-        run_dir.display()
-    )?;
-    let stop = StopSignals::install()?;
-    let summary = train_run_until(
-        RunOptions {
-            run_dir: run_dir.clone(),
-            start,
-            progress: !args.quiet,
-            device: Device::Cpu,
-        },
-        &stop.requested,
-    )
-    .with_context(|| format!("training run {}", run_dir.display()))?;
+    if let Some(init) = &args.init {
+        config.init_from(init)?;
+    }
+    args.apply(&mut config)?;
+    apply_data(args, &mut config)?;
+    config.validate()?;
+    let dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| default_run_dir(&config.preset));
+    Ok((dir, RunStart::New(Box::new(config))))
+}
+
+/// The finished run's numbers on stdout.
+fn print_summary(summary: &vo_train::RunSummary) -> anyhow::Result<()> {
     let fmt = |l: &vo_train::LossValues| {
         format!(
             "total {:.5} (photometric {:.5}, ssim {:.5}, smoothness {:.5}, mask {:.5})",
@@ -562,6 +542,43 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     outln!("checkpoint: {}", summary.checkpoint.display())?;
     outln!("run directory: {}", summary.run_dir.display())?;
+    Ok(())
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (run_dir, start) = match &args.resume {
+        Some(dir) => {
+            if args.has_overrides() {
+                bail!(
+                    "--resume continues a run with its saved configuration: only --steps (and \
+                     --quiet) may be given with it"
+                );
+            }
+            (dir.clone(), RunStart::Resume { steps: args.steps })
+        }
+        None => new_run(&args)?,
+    };
+    outln!(
+        "{} run {}",
+        if args.resume.is_some() {
+            "resuming"
+        } else {
+            "training"
+        },
+        run_dir.display()
+    )?;
+    let stop = StopSignals::install()?;
+    let summary = train_run_until(
+        RunOptions {
+            run_dir: run_dir.clone(),
+            start,
+            progress: !args.quiet,
+            device: Device::Cpu,
+        },
+        &stop.requested,
+    )
+    .with_context(|| format!("training run {}", run_dir.display()))?;
+    print_summary(&summary)?;
     if summary.interrupted {
         let (name, code) = stop.received();
         eprintln!(
