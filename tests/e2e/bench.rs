@@ -39,6 +39,13 @@ fn bench_tiny_writes_positive_finite_keys() {
     }
     assert_eq!(v["preset"], "tiny");
     assert!(v["threads"].as_u64().unwrap() >= 1);
+    // Which vector width the numbers came from (issue 24).
+    assert!(["avx2", "none"].contains(&v["kernels"]["conv_direct"].as_str().unwrap()));
+    assert!(["avx512", "avx2", "scalar"].contains(&v["kernels"]["gemm"].as_str().unwrap()));
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    if cpuinfo.contains("model name") {
+        assert!(!v["cpu"].as_str().unwrap().is_empty(), "{v}");
+    }
     // candle's spinning elementwise pool stays off unless the user asked for it.
     let pool = std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "1".into());
     assert_eq!(v["candle_pool_threads"], pool.as_str());

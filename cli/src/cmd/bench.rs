@@ -433,8 +433,11 @@ fn measure(
     eprintln!("peak RSS: {peak:.0} MiB");
 
     let lc = &config.loader;
+    let isa = vo_kernels::isa::kernel_isa();
     Ok(json!({
         "preset": config.preset,
+        "cpu": vo_kernels::isa::cpu_model(),
+        "kernels": {"conv_direct": isa.conv_direct, "gemm": isa.gemm},
         "threads": threads,
         "candle_pool_threads": std::env::var("CANDLE_NUM_THREADS").ok(),
         "train_step_s": median(&train.timings.wall),

@@ -17,6 +17,8 @@
 //! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `isa`: which instruction set each kernel family runs with here, and the CPU's name
+//!   (`vo bench`'s JSON, issue 24).
 //! - `rng`: the seedable PCG32 generator every random choice in vo draws from (re-exported as
 //!   `vo_geometry::rng`); `testutil` (feature `testutil`): seeded tensors, closeness and
 //!   finite-difference gradient checks for the tests of this crate and the crates above.
@@ -26,6 +28,7 @@ pub mod capture;
 pub mod common;
 pub mod conv;
 pub mod finite;
+pub mod isa;
 pub mod photometric;
 pub mod profile;
 pub mod project;

@@ -124,6 +124,12 @@ fn fast_path(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> bool {
     fits(x) && fits(weight) && bias.into_iter().all(fits)
 }
 
+/// Whether this CPU runs the direct convolution tiles (AVX2 + FMA, detected once); without them
+/// every convolution takes im2col + gemm.
+pub fn direct_available() -> bool {
+    direct::available()
+}
+
 /// 2-D convolution (dilation 1, groups 1) with correct gradients at every stride and H/W parity.
 ///
 /// `x [B,Cin,H,W]`, `weight [Cout,Cin,kh,kw]`, optional `bias [Cout]`; output

@@ -1,0 +1,78 @@
+//! Which instruction set each kernel runs with on this CPU, and the CPU's name, for `vo bench`'s
+//! JSON (issue 24: a timing means little without the vector width behind it).
+
+/// The instruction set each kernel family uses here, as run-time detection chose it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KernelIsa {
+    /// The direct convolution tiles (`conv::direct`): `avx2` (AVX2 + FMA) or `none` (every
+    /// convolution then goes through im2col + gemm).
+    pub conv_direct: &'static str,
+    /// The gemm crate's matrix products (im2col convolutions, deep layers, candle's matmul):
+    /// `avx512` (its x86-v4 kernels), `avx2`, or `scalar`.
+    pub gemm: &'static str,
+}
+
+/// The kernels' instruction sets on this CPU.
+pub fn kernel_isa() -> KernelIsa {
+    KernelIsa {
+        conv_direct: if crate::conv::direct_available() {
+            "avx2"
+        } else {
+            "none"
+        },
+        gemm: gemm_isa(),
+    }
+}
+
+/// What the gemm crate dispatches to (it is built with its `x86-v4` feature).
+fn gemm_isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            return "avx512";
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return "avx2";
+        }
+    }
+    "scalar"
+}
+
+/// The CPU's model name (`/proc/cpuinfo`'s first `model name`), when the system says.
+pub fn cpu_model() -> Option<String> {
+    let text = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    model_name(&text)
+}
+
+/// The first `model name : …` value of a cpuinfo text.
+fn model_name(cpuinfo: &str) -> Option<String> {
+    cpuinfo.lines().find_map(|l| {
+        let (key, value) = l.split_once(':')?;
+        (key.trim() == "model name").then(|| value.trim().to_string())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reported_isa_is_what_the_cpu_detects() {
+        let isa = kernel_isa();
+        #[cfg(target_arch = "x86_64")]
+        {
+            let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+            assert_eq!(isa.conv_direct == "avx2", avx2);
+            assert_eq!(isa.gemm == "avx512", is_x86_feature_detected!("avx512f"));
+        }
+        assert!(["avx512", "avx2", "scalar"].contains(&isa.gemm));
+    }
+
+    #[test]
+    fn the_model_name_is_read_from_cpuinfo() {
+        let text = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B13\n\
+                    processor\t: 1\nmodel name\t: AMD EPYC 7B13\n";
+        assert_eq!(model_name(text).as_deref(), Some("AMD EPYC 7B13"));
+        assert_eq!(model_name("processor : 0\n"), None);
+    }
+}
