@@ -346,25 +346,28 @@ fn frame_intrinsics(args: &Args, iw: usize, ih: usize) -> Result<(Intrinsics, St
     Ok(match (&args.intrinsics, &args.calib) {
         (Some(s), _) => (parse_intrinsics(s)?, "--intrinsics".to_string()),
         (None, Some(c)) => (calib_intrinsics(c)?, c.display().to_string()),
-        (None, None) if folder_intrinsics(args).is_some() => {
-            let f = folder_intrinsics(args).expect("checked");
-            (
+        (None, None) => match folder_intrinsics(args) {
+            Some(f) => (
                 vo_data::layout::read_intrinsics_file(&f)?,
                 f.display().to_string(),
-            )
-        }
-        (None, None) => {
-            let f = 0.58 * iw as f64;
-            eprintln!(
-                "note: no --intrinsics or --calib; assuming a KITTI-like field of view \
-                 (fx = fy = {f:.1}, principal point at the centre): poses are only as good as this guess"
-            );
-            (
-                Intrinsics::new(f, f, (iw as f64 - 1.0) / 2.0, (ih as f64 - 1.0) / 2.0),
-                "default (KITTI-like field of view)".to_string(),
-            )
-        }
+            ),
+            None => default_intrinsics(iw, ih),
+        },
     })
+}
+
+/// A KITTI-like field of view (fx = fy = 0.58·width, principal point at the centre), with a
+/// note that poses are only as good as this guess.
+fn default_intrinsics(iw: usize, ih: usize) -> (Intrinsics, String) {
+    let f = 0.58 * iw as f64;
+    eprintln!(
+        "note: no --intrinsics or --calib; assuming a KITTI-like field of view (fx = fy = \
+         {f:.1}, principal point at the centre): poses are only as good as this guess"
+    );
+    (
+        Intrinsics::new(f, f, (iw as f64 - 1.0) / 2.0, (ih as f64 - 1.0) / 2.0),
+        "default (KITTI-like field of view)".to_string(),
+    )
 }
 
 /// Loads the model and sets its input size to `--height`/`--width` (default: training's);

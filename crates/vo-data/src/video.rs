@@ -310,8 +310,12 @@ impl VideoReader {
             if !k.is_multiple_of(self.opts.stride) {
                 continue;
             }
-            let (w, h) = self.size.expect("set by the first frame");
-            let image = RgbImage::from_rgb24(w, h, &bytes).expect("buffer is 3·w·h bytes");
+            let Some(image) = self
+                .size
+                .and_then(|(w, h)| RgbImage::from_rgb24(w, h, &bytes))
+            else {
+                return Err(self.decode_error("a frame's bytes do not match its size".into()));
+            };
             return Ok(Some(VideoFrame {
                 decoded_index: self.decoded - 1,
                 time: info.time,

@@ -74,11 +74,8 @@ pub fn open(root: &Path) -> Result<SceneSplit> {
             "no sequence folder (frames and cam.txt or intrinsics.txt)",
         ));
     }
-    let val = if seqs.len() >= 2 {
-        vec![seqs.pop().expect("two or more")]
-    } else {
-        Vec::new()
-    };
+    // The last sequence by name is held out, when there is another to train on.
+    let val = seqs.split_off(seqs.len() - usize::from(seqs.len() >= 2));
     Ok(SceneSplit { train: seqs, val })
 }
 
