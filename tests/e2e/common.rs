@@ -61,3 +61,17 @@ pub fn tiny_world(dir: &Path) -> String {
     assert!(o.status.success(), "vo synth failed: {}", stderr(&o));
     world.to_str().unwrap().to_string()
 }
+
+/// Copies the folder `from` into `to`, recursively (a fixture run into a test's temp folder).
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), &dst).unwrap();
+        }
+    }
+}

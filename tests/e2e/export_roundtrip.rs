@@ -5,20 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::common::{run_vo, stderr, tiny_world};
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            std::fs::copy(e.path(), &dst).unwrap();
-        }
-    }
-}
+use crate::common::{copy_dir, run_vo, stderr, tiny_world};
 
 /// Exports `run` on sequence 09 of `world` with every format and pair rule at r = 6, and scores
 /// each file with `vo eval-pose` (KITTI against the GT file; TUM against itself, since the GT

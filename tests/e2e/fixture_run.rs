@@ -4,24 +4,11 @@
 //! refactors. The expected reports were written by that build's `vo eval-pose` / `vo eval-depth`
 //! (the pose report rewritten once since, for the padding fix: tests/fixtures/README.md).
 
-use crate::common::{json, run_vo};
-use std::path::{Path, PathBuf};
+use crate::common::{copy_dir, json, run_vo};
+use std::path::PathBuf;
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let dst = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &dst);
-        } else {
-            std::fs::copy(entry.path(), &dst).unwrap();
-        }
-    }
 }
 
 /// Every number in `want` is in `got` at the same place, within a relative 1e-6; strings that

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use crate::common::{json, run_vo, shared_data, stderr, text, tiny_world};
+use crate::common::{copy_dir, json, run_vo, shared_data, stderr, text, tiny_world};
 use vo_metrics::{read_trajectory, FormatHint, FrameKeys};
 
 fn ok_in(cwd: &Path, args: &[&str]) -> std::process::Output {
@@ -172,19 +172,6 @@ fn fixture_setup(cwd: &Path) -> (String, String) {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     (run.to_str().unwrap().into(), world.to_str().unwrap().into())
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            std::fs::copy(e.path(), &dst).unwrap();
-        }
-    }
 }
 
 #[test]
