@@ -108,7 +108,8 @@ fn interrupt_and_resume(
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(code), "{signal}: {err}");
     assert!(
-        err.contains(&format!("SIG{signal}: stopped after step "))
+        err.contains(&format!("SIG{signal} received: finishing this step"))
+            && err.contains(&format!("SIG{signal}: stopped after step "))
             && err.contains(&format!("resume with:\n  vo train --resume {run_s}")),
         "{err}"
     );
@@ -183,18 +184,60 @@ fn signals_stop_at_a_checkpoint_and_resume_bit_identically() {
 fn a_second_signal_exits_at_once() {
     let tmp = tempfile::tempdir().unwrap();
     let world = tiny_world(tmp.path());
-    let run = tmp.path().join("run");
+    // A step takes ~0.1 s here; once in a while the stop the first signal asked for completes
+    // before the second one lands. That attempt is a clean graceful stop (checked), and the
+    // next one is tried.
+    for attempt in 0..5 {
+        let run = tmp.path().join(format!("run{attempt}"));
+        match signal_twice(&world, &run) {
+            Outcome::ExitedAtOnce => return,
+            Outcome::StoppedFirst => eprintln!("attempt {attempt}: the graceful stop won"),
+        }
+    }
+    panic!("in 5 attempts the second signal never arrived before the graceful stop ended");
+}
+
+/// What a run did with two SIGTERMs, the second sent once the first was acknowledged.
+enum Outcome {
+    /// Exit 143 with no resume message: the second signal ended it.
+    ExitedAtOnce,
+    /// The first signal's stop finished before the second arrived.
+    StoppedFirst,
+}
+
+fn signal_twice(world: &str, run: &Path) -> Outcome {
     let run_s = run.to_str().unwrap();
-    let mut args = train_args(&world, run_s);
+    let mut args = train_args(world, run_s);
     args[6] = "1000";
-    let child = spawn_train(&args);
-    wait_for("the first metrics row", || metric_rows(&run) >= 1);
+    let mut child = spawn_train(&args);
+    wait_for("the first metrics row", || metric_rows(run) >= 1);
     send(&child, "TERM");
-    send(&child, "TERM");
-    let o = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(143), "{err}");
-    assert!(!err.contains("resume with"), "{err}");
+    // The second signal goes only once the first was handled: two sent back to back can merge
+    // into one pending signal (POSIX signals do not queue), which is a single graceful stop.
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut err = String::new();
+    loop {
+        let mut line = String::new();
+        let n = std::io::BufRead::read_line(&mut stderr, &mut line).unwrap();
+        assert!(n > 0, "stderr closed before the acknowledgement: {err}");
+        err.push_str(&line);
+        if line.contains("SIGTERM received: finishing this step") {
+            break;
+        }
+    }
+    assert!(err.contains("send it again to exit at once"), "{err}");
+    let _ = Command::new("kill")
+        .args(["-s", "TERM", &child.id().to_string()])
+        .status();
+    std::io::Read::read_to_string(&mut stderr, &mut err).unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(143), "{err}");
+    if err.contains("resume with") {
+        assert!(err.contains("SIGTERM: stopped after step "), "{err}");
+        Outcome::StoppedFirst
+    } else {
+        Outcome::ExitedAtOnce
+    }
 }
 
 #[test]

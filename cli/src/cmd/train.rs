@@ -618,7 +618,30 @@ impl StopSignals {
             signal_hook::flag::register(sig, requested.clone())
                 .context("installing the signal handlers")?;
         }
-        Ok(StopSignals { requested, signal })
+        let stop = StopSignals { requested, signal };
+        stop.acknowledge_in_background();
+        Ok(stop)
+    }
+
+    /// Says on stderr, as soon as the first signal lands, that the run is stopping and that a
+    /// second signal exits at once. Without it a user waiting out a long step sees nothing, and
+    /// a second signal sent before the first was handled would merge with it (POSIX signals do
+    /// not queue).
+    fn acknowledge_in_background(&self) {
+        let requested = self.requested.clone();
+        let signal = self.signal.clone();
+        std::thread::spawn(move || {
+            while !requested.load(Ordering::SeqCst) {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            let name = match signal.load(Ordering::SeqCst) as i32 {
+                SIGTERM => "SIGTERM",
+                _ => "SIGINT",
+            };
+            eprintln!(
+                "{name} received: finishing this step and checkpointing (send it again to exit at once)"
+            );
+        });
     }
 
     /// Name and exit code (128 + number) of the signal that stopped the run.
