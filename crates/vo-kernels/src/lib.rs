@@ -17,6 +17,8 @@
 //! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `device`: `DeviceSpec` (`--device cpu|cuda|cuda:N`, issue 23): parsing, opening, and the
+//!   name reports record.
 //! - `isa`: which instruction set each kernel family runs with here, and the CPU's name
 //!   (`vo bench`'s JSON, issue 24).
 //! - `rng`: the seedable PCG32 generator every random choice in vo draws from (re-exported as
@@ -27,6 +29,7 @@ pub mod amsgrad;
 pub mod capture;
 pub mod common;
 pub mod conv;
+pub mod device;
 pub mod finite;
 pub mod isa;
 pub mod photometric;
