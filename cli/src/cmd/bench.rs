@@ -11,6 +11,7 @@ use candle_core::Device;
 use serde_json::json;
 use vo_data::loader::{Loader, LoaderConfig, SnippetDataset, StaticRemoval};
 use vo_data::synth::{generate, Preset, SequenceSpec};
+use vo_kernels::device::{describe, DeviceSpec};
 use vo_train::bench::{median, synthetic_batch, PhaseTimes, ProfiledStep};
 use vo_train::{resolve_data_root, TrainConfig, Trainer, PRESETS};
 
@@ -53,6 +54,9 @@ pub struct Args {
     /// Write the results as JSON to this file.
     #[arg(long, value_name = "OUT")]
     pub json: Option<PathBuf>,
+    /// The device the training step and inference run on (the loader always decodes on the CPU).
+    #[arg(long, value_name = "DEVICE", default_value = "cpu", help = super::eval_model::DEVICE_HELP)]
+    pub device: DeviceSpec,
 }
 
 /// The process's peak resident set size (VmHWM) in MiB, if /proc tells it.
@@ -189,6 +193,7 @@ fn loader_throughput(
         config.loader.clone(),
         config.seed,
         0,
+        // The loader's own rate: decoding on the host, no upload.
         Device::Cpu,
     )
     .context("cannot start the loader")?;
@@ -203,6 +208,7 @@ fn loader_throughput(
 
 /// Runs `vo bench`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let device = super::eval_model::open_device(args.device)?;
     if args.iters == 0 {
         bail!("--iters must be at least 1");
     }
@@ -222,17 +228,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let config = TrainConfig::preset(&args.preset)?;
     let threads = candle_core::utils::get_num_threads();
-    let device = Device::Cpu;
     let load_before = load_average();
     let lc = &config.loader;
     eprintln!(
-        "vo bench: preset {} ({}x{}, batch {}, {} frames, r = {}), {} threads, {} warm-up + {} timed iterations",
+        "vo bench: preset {} ({}x{}, batch {}, {} frames, r = {}) on {}, {} threads, {} warm-up + {} timed iterations",
         config.preset,
         lc.height,
         lc.width,
         lc.batch_size,
         lc.num_frames,
         config.model.steps,
+        describe(&device),
         threads,
         args.warmup,
         args.iters
@@ -436,6 +442,7 @@ fn measure(
     let isa = vo_kernels::isa::kernel_isa();
     Ok(json!({
         "preset": config.preset,
+        "device": describe(device),
         "cpu": vo_kernels::isa::cpu_model(),
         "kernels": {"conv_direct": isa.conv_direct, "gemm": isa.gemm},
         "threads": threads,

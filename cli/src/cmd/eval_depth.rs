@@ -18,6 +18,7 @@ use vo_eval::{
 };
 use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::npy::read_npy;
+use vo_kernels::device::{describe, DeviceSpec};
 use vo_metrics::DepthEvalOptions;
 
 use super::eval_model::{self, BUILTIN_WORLD};
@@ -63,6 +64,9 @@ pub struct Args {
     /// Also write the metrics as JSON to this file.
     #[arg(long, value_name = "OUT")]
     pub json: Option<PathBuf>,
+    /// The device the depth network runs on.
+    #[arg(long, value_name = "DEVICE", default_value = "cpu", help = eval_model::DEVICE_HELP)]
+    pub device: DeviceSpec,
 }
 
 /// A raw folder: a synthetic world's (or a fetch_kitti.sh target's) `raw/`, or the folder itself.
@@ -169,6 +173,7 @@ fn print_table(
     score: &DepthScore,
     opts: &DepthEvalOptions,
     (mode, scaling): (ScaleMode, &DepthScaling),
+    device: Option<&str>,
 ) -> Result<()> {
     let m = &score.mean;
     outln!(
@@ -195,6 +200,9 @@ fn print_table(
         mode.units(),
         scaling.how
     )?;
+    if let Some(d) = device {
+        outln!("device: {d}")?;
+    }
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
     let vals = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
     outln!(
@@ -281,17 +289,22 @@ fn apply_scale(
 
 /// Runs `vo eval-depth`.
 pub fn run(args: Args) -> Result<()> {
+    let device = eval_model::open_device(args.device)?;
     if args.batch_size == 0 {
         bail!("--batch-size must be at least 1");
     }
     let model = match &args.pred_depth {
         Some(_) => None,
-        None => Some(eval_model::load(&eval_model::ModelSource {
-            checkpoint: args.checkpoint.clone(),
-            steps: None,
-            batch_size: args.batch_size,
-            pairs: PairSource::default(),
-        })?),
+        None => Some(eval_model::load(
+            &eval_model::ModelSource {
+                checkpoint: args.checkpoint.clone(),
+                steps: None,
+                batch_size: args.batch_size,
+                pairs: PairSource::default(),
+                device: args.device,
+            },
+            &device,
+        )?),
     };
     let raw = raw_folder(&args, model.as_ref())?;
     let split_path = split_file(&args, &raw)?;
@@ -366,7 +379,15 @@ pub fn run(args: Args) -> Result<()> {
             score.skipped[0]
         );
     }
-    print_table(&args, &split_path, &score, &opts, (mode, &scaling))?;
+    let device_name = model.as_ref().map(|m| describe(&m.device));
+    print_table(
+        &args,
+        &split_path,
+        &score,
+        &opts,
+        (mode, &scaling),
+        device_name.as_deref(),
+    )?;
     if let Some(out) = &args.json {
         let mut report = DepthReport::new(
             &args.split,
@@ -376,6 +397,7 @@ pub fn run(args: Args) -> Result<()> {
             opts.median_scaling,
         );
         report.set_scale(mode, &scaling);
+        report.device = device_name;
         let text = serde_json::to_string_pretty(&report)? + "\n";
         vo_geometry::io::write_atomic(out, text.as_bytes())?;
         outln!("wrote {}", out.display())?;

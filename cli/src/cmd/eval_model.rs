@@ -18,6 +18,7 @@ use vo_eval::{
 };
 use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::Se3;
+use vo_kernels::device::{describe, DeviceSpec};
 use vo_metrics::{Associated, EvalOptions};
 
 /// Where `vo train` puts its runs.
@@ -42,7 +43,15 @@ pub struct ModelSource {
     /// pair, averaged) or nearest (the snippet centred on the pair's first frame).
     #[arg(long, value_name = "SOURCE", default_value = "mean", value_parser = PairSource::parse)]
     pub pairs: PairSource,
+    /// The device the networks run on.
+    #[arg(long, value_name = "DEVICE", default_value = "cpu", help = DEVICE_HELP)]
+    pub device: DeviceSpec,
 }
+
+/// `--help` of every model command's `--device`.
+pub const DEVICE_HELP: &str = "The device the networks run on: cpu, cuda (= cuda:0) or cuda:N, \
+the N-th NVIDIA GPU. A GPU needs a vo built with `--features cuda` (scripts/cuda-env.sh); \
+nothing picks one unless asked.";
 
 /// The model-mode flags of `vo eval-pose` (flattened into its `Args`).
 #[derive(clap::Args, Debug, Clone)]
@@ -60,13 +69,15 @@ pub struct Args {
     pub model: ModelSource,
 }
 
-/// The device the networks run on.
-pub fn device() -> Device {
-    Device::Cpu
+/// Opens `--device` (once per process: candle keeps the tensors of two opens of one GPU apart),
+/// before anything is read, so a device this build or machine lacks costs nothing.
+pub fn open_device(spec: DeviceSpec) -> Result<Device> {
+    spec.open().map_err(|e| anyhow::anyhow!("--device {e}"))
 }
 
-/// Loads the model named by `--checkpoint`, or the latest run at any depth under `runs/`.
-pub fn load(src: &ModelSource) -> Result<LoadedModel> {
+/// Loads the model named by `--checkpoint`, or the latest run at any depth under `runs/`, onto
+/// `device` (from [`open_device`]).
+pub fn load(src: &ModelSource, device: &Device) -> Result<LoadedModel> {
     let path = match &src.checkpoint {
         Some(p) => p.clone(),
         None => {
@@ -78,18 +89,19 @@ pub fn load(src: &ModelSource) -> Result<LoadedModel> {
             run
         }
     };
-    let model = load_model(&path, &device()).context("cannot load the model")?;
+    let model = load_model(&path, device).context("cannot load the model")?;
     let step = model
         .step
         .map(|s| format!(", training step {s}"))
         .unwrap_or_default();
     eprintln!(
-        "model: {} ({}-frame pose network, {}×{} input, trained with r = {}{step})",
+        "model: {} ({}-frame pose network, {}×{} input, trained with r = {}{step}) on {}",
         model.weights.display(),
         model.num_frames(),
         model.input_size().0,
         model.input_size().1,
-        model.trained_steps()
+        model.trained_steps(),
+        describe(device)
     );
     Ok(model)
 }
@@ -237,6 +249,7 @@ fn run_scaled(
         ..*opts
     };
     let mut report = vo_metrics::evaluate(&assoc, &opts)?;
+    report.device = Some(describe(&model.device));
     report.gt = Some(seq.poses_path().display().to_string());
     report.pred = Some(format!(
         "{} on sequence {} (chained, r = {})",
@@ -288,7 +301,8 @@ pub fn run(
     json: Option<&Path>,
     plot: Option<(&Path, f64)>,
 ) -> Result<()> {
-    let model = load(&args.model)?;
+    let device = open_device(args.model.device)?;
+    let model = load(&args.model, &device)?;
     let run_opts = run_options(&args.model, &model)?;
     if let Some((dir, layout)) = scene_layout(args.data.as_deref(), &model)? {
         return run_scene(&args, &model, &run_opts, (&dir, layout), opts, (json, plot));
@@ -339,6 +353,7 @@ pub fn run(
         &model.weights.display().to_string(),
     )
     .context("scoring the model's poses")?;
+    report.report.device = Some(describe(&model.device));
     report.report.scale = Some(note(
         mode,
         None,
@@ -434,7 +449,7 @@ fn run_scene(
     );
     let poses = predict_sequence_poses(model, &scene.image_paths, &scene.intrinsics, run_opts)
         .with_context(|| format!("running the model on scene {}", scene.name))?;
-    let report = evaluate_model_poses(
+    let mut report = evaluate_model_poses(
         &poses,
         gt,
         opts,
@@ -442,6 +457,7 @@ fn run_scene(
         &model.weights.display().to_string(),
     )
     .context("scoring the model's poses")?;
+    report.report.device = Some(describe(&model.device));
     out!("{}", report.table())?;
     if let Some(path) = json {
         report.write_json(path)?;

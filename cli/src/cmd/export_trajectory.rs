@@ -157,6 +157,7 @@ fn write_tum_with_header(
 
 /// Runs `vo export-trajectory`.
 pub fn run(args: Args) -> Result<()> {
+    let device = eval_model::open_device(args.model.device)?;
     if let Some(p) = &args.plot {
         let ext = p
             .extension()
@@ -169,7 +170,7 @@ pub fn run(args: Args) -> Result<()> {
     if args.ply.is_some() {
         args.ply_options.check()?;
     }
-    let model = eval_model::load(&args.model)?;
+    let model = eval_model::load(&args.model, &device)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let root = eval_model::odometry_root(args.data.as_deref(), &model)?;
     let seq = eval_model::open_sequence(&root, &args.seq)?;

@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use candle_core::Device;
 use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png, FrameSource};
@@ -168,6 +169,8 @@ struct InferSummary {
     intrinsics_source: String,
     network_input: [usize; 2],
     checkpoint: String,
+    /// Where the networks ran (issue 23): `cpu`, `cuda:N (GPU name)`.
+    device: String,
     steps: Option<usize>,
     /// How consecutive pairs were chained (absent when no poses were written).
     pairs: Option<String>,
@@ -372,8 +375,8 @@ fn default_intrinsics(iw: usize, ih: usize) -> (Intrinsics, String) {
 
 /// Loads the model and sets its input size to `--height`/`--width` (default: training's);
 /// returns the model and its run options.
-fn load_at_size(args: &Args) -> Result<(LoadedModel, RunOptions)> {
-    let mut model = eval_model::load(&args.model)?;
+fn load_at_size(args: &Args, device: &Device) -> Result<(LoadedModel, RunOptions)> {
+    let mut model = eval_model::load(&args.model, device)?;
     let opts = eval_model::run_options(&args.model, &model)?;
     let (h, w) = (
         args.height.unwrap_or(model.config.loader.height),
@@ -487,11 +490,14 @@ fn video_options(args: &Args) -> VideoOptions {
 
 /// Reads the frames (listing a folder, or decoding the video at the network's input size) and
 /// loads the model; returns the frames, their own size, the model and its run options.
-fn open_frames(args: &Args) -> Result<(Frames, (usize, usize), LoadedModel, RunOptions)> {
+fn open_frames(
+    args: &Args,
+    device: &Device,
+) -> Result<(Frames, (usize, usize), LoadedModel, RunOptions)> {
     if let Some(video) = &args.video {
         let vopts = video_options(args);
         vopts.validate()?;
-        let (model, opts) = load_at_size(args)?;
+        let (model, opts) = load_at_size(args, device)?;
         let decoded = decode_resized(video, &vopts, model.input_size(), true)?;
         let size = decoded.frame_size;
         eprintln!(
@@ -510,7 +516,7 @@ fn open_frames(args: &Args) -> Result<(Frames, (usize, usize), LoadedModel, RunO
         .context("give --images DIR or --video FILE")?;
     let paths = list_frames(dir)?;
     let size = image_size(&paths[0])?;
-    let (model, opts) = load_at_size(args)?;
+    let (model, opts) = load_at_size(args, device)?;
     eprintln!(
         "{} frames of {}×{} from {}",
         paths.len(),
@@ -698,11 +704,12 @@ fn check_flags(args: &Args) -> Result<Option<FrameTimes>> {
 
 /// Runs `vo infer`.
 pub fn run(args: Args) -> Result<()> {
+    let device = eval_model::open_device(args.model.device)?;
     let mode = args
         .scale
         .require_no_gt("vo infer", "none or camera-height:H")?;
     let file_times = check_flags(&args)?;
-    let (frames, (iw, ih), model, opts) = open_frames(&args)?;
+    let (frames, (iw, ih), model, opts) = open_frames(&args, &device)?;
     let times = stamps_of(&frames, file_times)?;
     let (h, w) = model.input_size();
     aspect_note((iw, ih), (h, w));
@@ -789,6 +796,7 @@ pub fn run(args: Args) -> Result<()> {
         intrinsics_source: k_source,
         network_input: [w, h],
         checkpoint: model.weights.display().to_string(),
+        device: vo_kernels::device::describe(&model.device),
         steps: has_poses.then_some(opts.steps),
         pairs: has_poses.then(|| opts.pairs.describe().to_string()),
         depth_dir: depth_dir.display().to_string(),

@@ -4,16 +4,17 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use candle_core::Device;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use vo_data::layout::Layout;
 use vo_data::synth::{generate, Preset};
 use vo_geometry::warp::Padding;
+use vo_kernels::device::{describe, DeviceSpec};
 use vo_models::DepthArch;
 use vo_train::config::StaticRemovalConfig;
 
+use super::eval_model::open_device;
 use signal_hook::consts::{SIGINT, SIGTERM};
 use vo_train::{
     resolve_data_root, train_run_until, LrSchedule, RunOptions, RunStart, TrainConfig, PRESETS,
@@ -175,7 +176,16 @@ pub struct Args {
     /// optimiser at step 0; takes its networks and input size (override e.g. --reest-steps).
     #[arg(long, value_name = "RUN", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
+    /// The device to train on.
+    #[arg(long, value_name = "DEVICE", help = DEVICE_HELP)]
+    pub device: Option<DeviceSpec>,
 }
+
+/// `--help` of `vo train --device`.
+const DEVICE_HELP: &str = "The device to train on: cpu, cuda (= cuda:0) or cuda:N, the N-th \
+NVIDIA GPU. A GPU needs a vo built with `--features cuda` (scripts/cuda-env.sh); nothing picks \
+one unless asked. Recorded in config.json [default: cpu, or the config file's `device`; with \
+--resume: the device the run recorded, unless given]";
 
 impl Args {
     /// True when any flag other than --steps / --quiet would change the configuration.
@@ -224,6 +234,9 @@ impl Args {
     fn apply(&self, c: &mut TrainConfig) -> anyhow::Result<()> {
         if let Some(v) = self.steps {
             c.steps = v;
+        }
+        if let Some(v) = self.device {
+            c.device = v;
         }
         if let Some(v) = self.seed {
             c.seed = v;
@@ -546,26 +559,36 @@ fn print_summary(summary: &vo_train::RunSummary) -> anyhow::Result<()> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    // A device named on the command line is opened before any data is read or rendered.
+    let asked = args.device.map(open_device).transpose()?;
     let (run_dir, start) = match &args.resume {
         Some(dir) => {
             if args.has_overrides() {
                 bail!(
-                    "--resume continues a run with its saved configuration: only --steps (and \
-                     --quiet) may be given with it"
+                    "--resume continues a run with its saved configuration: only --steps, \
+                     --device (and --quiet) may be given with it"
                 );
             }
             (dir.clone(), RunStart::Resume { steps: args.steps })
         }
         None => new_run(&args)?,
     };
+    let device = match asked {
+        Some(d) => d,
+        None => open_device(match &start {
+            RunStart::New(config) => config.device,
+            RunStart::Resume { .. } => TrainConfig::recorded_device(&run_dir)?,
+        })?,
+    };
     outln!(
-        "{} run {}",
+        "{} run {} on {}",
         if args.resume.is_some() {
             "resuming"
         } else {
             "training"
         },
-        run_dir.display()
+        run_dir.display(),
+        describe(&device)
     )?;
     let stop = StopSignals::install()?;
     let summary = train_run_until(
@@ -573,7 +596,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             run_dir: run_dir.clone(),
             start,
             progress: !args.quiet,
-            device: Device::Cpu,
+            device,
         },
         &stop.requested,
     )

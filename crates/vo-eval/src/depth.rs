@@ -171,6 +171,10 @@ pub struct DepthReport {
     /// How the scale was found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale_how: Option<String>,
+    /// The device the depth network ran on (issue 23; set by the caller); absent for a
+    /// prediction file and in older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 impl DepthReport {
@@ -202,6 +206,7 @@ impl DepthReport {
             scale_mode: None,
             units: None,
             scale_how: None,
+            device: None,
         }
     }
 

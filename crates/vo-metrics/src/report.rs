@@ -214,6 +214,10 @@ pub struct PoseReport {
     /// Estimate source.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pred: Option<String>,
+    /// The device the networks ran on, when a model made the estimate (set by the caller,
+    /// issue 23: `cpu`, `cuda:0 (GPU name)`); absent for trajectory files and older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
     /// Number of associated pose pairs.
     pub pairs: usize,
     /// SfMLearner snippet ATE.
@@ -272,6 +276,7 @@ pub fn evaluate(assoc: &Associated, opts: &EvalOptions) -> Result<PoseReport> {
     let report = PoseReport {
         gt: None,
         pred: None,
+        device: None,
         pairs: assoc.len(),
         snippet_ate: SnippetAteReport::new(
             &snip,
@@ -350,6 +355,9 @@ impl PoseReport {
         if let (Some(g), Some(p)) = (&self.gt, &self.pred) {
             let _ = writeln!(out, "ground truth: {g}");
             let _ = writeln!(out, "estimate:     {p}");
+        }
+        if let Some(d) = &self.device {
+            let _ = writeln!(out, "device:       {d}");
         }
         let _ = writeln!(out, "associated pose pairs: {}", self.pairs);
         if let Some(sc) = &self.scale {

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use vo_data::layout::Layout;
 use vo_data::loader::{LoaderConfig, StaticRemoval};
+use vo_kernels::device::DeviceSpec;
 use vo_models::{DepthArch, DepthNetConfig, PoseNetConfig, VoModelConfig};
 
 use crate::amsgrad::AmsGradConfig;
@@ -172,6 +173,11 @@ pub struct TrainConfig {
     /// the layout (docs/protocols.md §6), not from `train_sequences` / `validation.sequence`.
     #[serde(default)]
     pub layout: Layout,
+    /// The device the run trains on (`vo train --device`, issue 23): the one its last
+    /// invocation opened, and what `--resume` opens unless told otherwise; runs from before
+    /// issue 23 have no such field and ran on the CPU.
+    #[serde(default)]
+    pub device: DeviceSpec,
 }
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
@@ -405,6 +411,7 @@ impl TrainConfig {
             train_sequences: kitti_train_sequences(),
             init: None,
             layout: Layout::Kitti,
+            device: DeviceSpec::Cpu,
         };
         Ok(match name {
             "paper" => paper,
@@ -614,6 +621,28 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The device recorded in `run_dir/config.json`, which `vo train --resume` opens unless
+    /// `--device` overrides it: `cpu` for runs from before issue 23 (no `device` field) and for
+    /// a folder without a config.json (whose resume then fails on its own terms).
+    pub fn recorded_device(run_dir: &Path) -> Result<DeviceSpec> {
+        let path = run_dir.join(crate::rundir::CONFIG_FILE);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(DeviceSpec::Cpu),
+            Err(source) => return Err(ConfigError::Read { path, source }),
+        };
+        let parse = |msg: String| ConfigError::Parse {
+            path: path.clone(),
+            msg,
+        };
+        let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| parse(e.to_string()))?;
+        match v.get("device") {
+            None => Ok(DeviceSpec::Cpu),
+            Some(d) => DeviceSpec::deserialize(d).map_err(|e| parse(format!("`device`: {e}"))),
+        }
+    }
+
     /// Pretty JSON (the run's `config.json`).
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("TrainConfig serialises")
@@ -687,6 +716,46 @@ fn merge_json(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_device_defaults_to_cpu_is_recorded_and_read_back() {
+        // A run from before issue 23 has no `device`: it loads, as a CPU run.
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/run_tiny_v0");
+        let old = std::fs::read_to_string(fixture.join("config.json")).unwrap();
+        assert!(!old.contains("\"device\""));
+        let cfg: TrainConfig = serde_json::from_str(&old).unwrap();
+        assert_eq!(cfg.device, DeviceSpec::Cpu);
+        assert_eq!(TrainConfig::recorded_device(&fixture).unwrap(), DeviceSpec::Cpu);
+        // Every preset is a CPU run, and config.json names it.
+        let tiny = TrainConfig::preset("tiny").unwrap();
+        assert_eq!(tiny.device, DeviceSpec::Cpu);
+        let v: serde_json::Value = serde_json::from_str(&tiny.to_json()).unwrap();
+        assert_eq!(v["device"], "cpu");
+        // A config file may name a GPU; a bad name is refused with what is expected.
+        let c = TrainConfig::from_json_str(r#"{"device": "cuda:2"}"#, "tiny").unwrap();
+        assert_eq!(c.device, DeviceSpec::Cuda(2));
+        let e = TrainConfig::from_json_str(r#"{"device": "gpu"}"#, "tiny").unwrap_err();
+        assert!(e.to_string().contains("unknown device 'gpu'"), "{e}");
+
+        let tmp = tempfile::tempdir().unwrap();
+        assert_eq!(TrainConfig::recorded_device(tmp.path()).unwrap(), DeviceSpec::Cpu);
+        let cfg_file = tmp.path().join("config.json");
+        std::fs::write(&cfg_file, c.to_json()).unwrap();
+        assert_eq!(TrainConfig::recorded_device(tmp.path()).unwrap(), DeviceSpec::Cuda(2));
+        std::fs::write(&cfg_file, r#"{"device": "cuda:x"}"#).unwrap();
+        let e = TrainConfig::recorded_device(tmp.path()).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!(
+                "config file {}: `device`: device 'cuda:x': 'x' is not a GPU number (expected \
+                 cuda:N, N = 0, 1, …)",
+                cfg_file.display()
+            )
+        );
+        std::fs::write(&cfg_file, "{").unwrap();
+        let e = TrainConfig::recorded_device(tmp.path()).unwrap_err().to_string();
+        assert!(e.starts_with(&format!("config file {}: ", cfg_file.display())), "{e}");
+    }
 
     #[test]
     fn a_value_of_the_wrong_kind_names_its_field_and_the_file() {

@@ -10,6 +10,7 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use vo_data::layout::{open_split, Layout};
 use vo_data::loader::{Loader, SnippetDataset};
+use vo_kernels::device::DeviceSpec;
 
 use crate::checkpoint::{has_checkpoint, load_checkpoint, write_atomic};
 use crate::config::TrainConfig;
@@ -271,8 +272,10 @@ fn start_trainer(opts: &RunOptions) -> Result<Start> {
     let root = &opts.run_dir;
     Ok(match &opts.start {
         RunStart::New(config) => {
-            let config = (**config).clone();
+            let mut config = (**config).clone();
             config.validate()?;
+            // config.json names the device the run actually opened.
+            config.device = DeviceSpec::of(&opts.device);
             let mut trainer = Trainer::new(config, opts.device.clone())?;
             trainer.load_init_weights()?;
             Start {
@@ -304,6 +307,9 @@ fn start_trainer(opts: &RunOptions) -> Result<Start> {
                 }
                 ck.state.config.steps = *s;
             }
+            // A resume may move the run to another device (`--device`): its config says where
+            // it runs now.
+            ck.state.config.device = DeviceSpec::of(&opts.device);
             Start {
                 trainer: Trainer::from_checkpoint(&ck, opts.device.clone())?,
                 next_batch: ck.state.next_batch,
@@ -515,10 +521,16 @@ pub(crate) mod tests {
         let (straight, split) = (tmp.path().join("straight"), tmp.path().join("split"));
         let a = run(&straight, RunStart::New(Box::new(tiny_config(6)))).unwrap();
         assert_eq!((a.start_step, a.end_step), (0, 6));
-        let b = run(&split, RunStart::New(Box::new(tiny_config(3)))).unwrap();
+        // config.json names the device the run opened, whatever the configuration said.
+        let mut on_gpu = tiny_config(3);
+        on_gpu.device = DeviceSpec::Cuda(1);
+        let b = run(&split, RunStart::New(Box::new(on_gpu))).unwrap();
         assert_eq!(b.end_step, 3);
+        let recorded = || TrainConfig::recorded_device(&split).unwrap();
+        assert_eq!(recorded(), DeviceSpec::Cpu);
         let c = run(&split, RunStart::Resume { steps: Some(6) }).unwrap();
         assert_eq!((c.start_step, c.end_step), (3, 6));
+        assert_eq!(recorded(), DeviceSpec::Cpu);
         let ra = read_metrics(&straight.join(METRICS_FILE)).unwrap();
         let rb = read_metrics(&split.join(METRICS_FILE)).unwrap();
         assert_eq!(ra.len(), 6);

@@ -251,14 +251,17 @@ fn reports_of_every_version_read() {
     assert!(p.per_step_mean.is_empty() && p.baseline_ate_rmse.is_none());
     assert!(p.ratio_to_baseline.is_none() && runs[0].targets.is_empty());
 
-    // Older reports lack the window source, the alignments, the split and median_scaling.
+    // Older reports lack the window source, the alignments, the split, median_scaling and the
+    // device.
     let mut old = file_mode.clone();
     old["snippet_ate"].as_object_mut().unwrap().remove("source");
     old["ate"].as_object_mut().unwrap().remove("align");
     old.as_object_mut().unwrap().remove("kitti");
+    old.as_object_mut().unwrap().remove("device");
     let mut old_depth = fixture("run_tiny_v0.eval_depth.json");
     old_depth.as_object_mut().unwrap().remove("median_scaling");
     old_depth.as_object_mut().unwrap().remove("split");
+    old_depth.as_object_mut().unwrap().remove("device");
     let inputs = [
         write(tmp.path(), "old.json", &old),
         write(tmp.path(), "old_depth.json", &old_depth),
