@@ -38,6 +38,7 @@ fn bench_tiny_writes_positive_finite_keys() {
         assert!(x.is_finite() && x > 0.0, "{key} = {x}");
     }
     assert_eq!(v["preset"], "tiny");
+    assert_eq!(v["device"], "cpu");
     assert!(v["threads"].as_u64().unwrap() >= 1);
     // Which vector width the numbers came from (issue 24).
     assert!(["avx2", "none"].contains(&v["kernels"]["conv_direct"].as_str().unwrap()));

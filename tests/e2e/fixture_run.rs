@@ -74,6 +74,8 @@ fn a_run_directory_from_before_the_refactor_loads_and_scores_as_it_did() {
         pose_json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let printed = String::from_utf8_lossy(&o.stdout);
+    assert!(printed.contains("\ndevice:       cpu\n"), "{printed}");
     same_numbers(
         &json(&fixtures().join("run_tiny_v0.eval_pose.json")),
         &json(&pose_json),
@@ -91,6 +93,8 @@ fn a_run_directory_from_before_the_refactor_loads_and_scores_as_it_did() {
         depth_json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let printed = String::from_utf8_lossy(&o.stdout);
+    assert!(printed.contains("\ndevice: cpu\n"), "{printed}");
     same_numbers(
         &json(&fixtures().join("run_tiny_v0.eval_depth.json")),
         &json(&depth_json),

@@ -5,6 +5,7 @@ mod bench;
 mod common;
 mod defaults;
 mod demo;
+mod device;
 mod eval_model;
 mod eval_pose_files;
 mod export_roundtrip;

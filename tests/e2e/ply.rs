@@ -97,6 +97,7 @@ fn infer_and_export_trajectory_write_readable_point_clouds() {
         "{comments:?}"
     );
     let summary = json(&out.join("infer.json"));
+    assert_eq!(summary["device"], "cpu");
     assert_eq!(summary["point_clouds"]["frames"], n);
     assert_eq!(summary["point_clouds"]["fused_points"], fused.len());
 

@@ -58,6 +58,11 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
     assert_eq!(config["steps"], 3);
     assert_eq!(config["loader"]["height"], 32);
     assert_eq!(config["loss"]["scales"], 3);
+    assert_eq!(config["device"], "cpu");
+    assert!(
+        out.contains(&format!("training run {run_s} on cpu\n")),
+        "{out}"
+    );
 
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let lines: Vec<&str> = metrics.lines().collect();
@@ -92,8 +97,10 @@ fn train_three_steps_writes_a_well_formed_run_and_resumes() {
         serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).unwrap()).unwrap();
     assert_eq!(state["state"]["step"], 3);
 
-    // Resume to 4 steps: one more row, step 4.
-    let o = run_vo(&["train", "--resume", run_s, "--steps", "4", "--quiet"]);
+    // Resume to 4 steps: one more row, step 4 (--device may be given with --resume).
+    let o = run_vo(&[
+        "train", "--resume", run_s, "--steps", "4", "--device", "cpu", "--quiet",
+    ]);
     assert!(o.status.success(), "resume failed: {}", stderr(&o));
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 5);

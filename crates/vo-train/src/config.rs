@@ -720,12 +720,16 @@ mod tests {
     #[test]
     fn the_device_defaults_to_cpu_is_recorded_and_read_back() {
         // A run from before issue 23 has no `device`: it loads, as a CPU run.
-        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/run_tiny_v0");
+        let fixture =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/run_tiny_v0");
         let old = std::fs::read_to_string(fixture.join("config.json")).unwrap();
         assert!(!old.contains("\"device\""));
         let cfg: TrainConfig = serde_json::from_str(&old).unwrap();
         assert_eq!(cfg.device, DeviceSpec::Cpu);
-        assert_eq!(TrainConfig::recorded_device(&fixture).unwrap(), DeviceSpec::Cpu);
+        assert_eq!(
+            TrainConfig::recorded_device(&fixture).unwrap(),
+            DeviceSpec::Cpu
+        );
         // Every preset is a CPU run, and config.json names it.
         let tiny = TrainConfig::preset("tiny").unwrap();
         assert_eq!(tiny.device, DeviceSpec::Cpu);
@@ -738,12 +742,20 @@ mod tests {
         assert!(e.to_string().contains("unknown device 'gpu'"), "{e}");
 
         let tmp = tempfile::tempdir().unwrap();
-        assert_eq!(TrainConfig::recorded_device(tmp.path()).unwrap(), DeviceSpec::Cpu);
+        assert_eq!(
+            TrainConfig::recorded_device(tmp.path()).unwrap(),
+            DeviceSpec::Cpu
+        );
         let cfg_file = tmp.path().join("config.json");
         std::fs::write(&cfg_file, c.to_json()).unwrap();
-        assert_eq!(TrainConfig::recorded_device(tmp.path()).unwrap(), DeviceSpec::Cuda(2));
+        assert_eq!(
+            TrainConfig::recorded_device(tmp.path()).unwrap(),
+            DeviceSpec::Cuda(2)
+        );
         std::fs::write(&cfg_file, r#"{"device": "cuda:x"}"#).unwrap();
-        let e = TrainConfig::recorded_device(tmp.path()).unwrap_err().to_string();
+        let e = TrainConfig::recorded_device(tmp.path())
+            .unwrap_err()
+            .to_string();
         assert_eq!(
             e,
             format!(
@@ -753,8 +765,13 @@ mod tests {
             )
         );
         std::fs::write(&cfg_file, "{").unwrap();
-        let e = TrainConfig::recorded_device(tmp.path()).unwrap_err().to_string();
-        assert!(e.starts_with(&format!("config file {}: ", cfg_file.display())), "{e}");
+        let e = TrainConfig::recorded_device(tmp.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with(&format!("config file {}: ", cfg_file.display())),
+            "{e}"
+        );
     }
 
     #[test]
