@@ -4,8 +4,9 @@
 /// The instruction set each kernel family uses here, as run-time detection chose it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct KernelIsa {
-    /// The direct convolution tiles (`conv::direct`): `avx2` (AVX2 + FMA) or `none` (every
-    /// convolution then goes through im2col + gemm).
+    /// The direct convolution tiles (`conv::direct`) under the default policy: `avx512` (the
+    /// channel-vector tiles on AVX-512F; the pixel-vector tiles stay AVX2), `avx2` (AVX2 + FMA)
+    /// or `none` (every convolution then goes through im2col + gemm).
     pub conv_direct: &'static str,
     /// The gemm crate's matrix products (im2col convolutions, deep layers, candle's matmul):
     /// `avx512` (its x86-v4 kernels), `avx2`, or `scalar`.
@@ -15,13 +16,20 @@ pub struct KernelIsa {
 /// The kernels' instruction sets on this CPU.
 pub fn kernel_isa() -> KernelIsa {
     KernelIsa {
-        conv_direct: if crate::conv::direct_available() {
-            "avx2"
-        } else {
-            "none"
-        },
+        conv_direct: conv_direct_isa(),
         gemm: gemm_isa(),
     }
+}
+
+/// What [`crate::conv::DirectIsa::Auto`] runs on this CPU.
+fn conv_direct_isa() -> &'static str {
+    if !crate::conv::direct_available() {
+        return "none";
+    }
+    // Auto always resolves (to AVX2 at worst).
+    crate::conv::DirectIsa::Auto
+        .effective()
+        .map_or("avx2", crate::conv::DirectIsa::name)
 }
 
 /// What the gemm crate dispatches to (it is built with its `x86-v4` feature).
@@ -62,7 +70,10 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         {
             let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-            assert_eq!(isa.conv_direct == "avx2", avx2);
+            let avx512 = avx2 && is_x86_feature_detected!("avx512f");
+            assert_eq!(isa.conv_direct == "avx512", avx512);
+            assert_eq!(isa.conv_direct == "avx2", avx2 && !avx512);
+            assert_eq!(isa.conv_direct == "none", !avx2);
             assert_eq!(isa.gemm == "avx512", is_x86_feature_detected!("avx512f"));
         }
         assert!(["avx512", "avx2", "scalar"].contains(&isa.gemm));

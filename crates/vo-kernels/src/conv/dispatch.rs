@@ -39,6 +39,86 @@ pub enum DirectPolicy {
     Never,
 }
 
+/// Which instruction set the direct kernels' channel-vector tiles (whole 16-channel blocks)
+/// use (issue 24); the pixel-vector tiles are AVX2 + FMA in every case.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DirectIsa {
+    /// AVX-512 where the CPU has AVX-512F (with AVX2 + FMA), else AVX2 (the default).
+    Auto,
+    /// The hand-unrolled AVX2 + FMA tiles (two registers per 16 channels).
+    Avx2,
+    /// The generic 16-lane tiles on pairs of AVX2 registers (AVX2 + FMA): the AVX-512 tiles'
+    /// code with AVX2 registers and the AVX2 tiles' sizes.
+    Avx2Pair16,
+    /// The generic 16-lane tiles on AVX-512 registers (AVX-512F, AVX2, FMA).
+    Avx512,
+}
+
+/// A [`ConvPolicy`] that this CPU cannot run.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConvPolicyError {
+    /// The policy forces direct tiles whose instruction set the CPU lacks.
+    #[error("the conv policy forces the {isa} direct kernels, but this CPU lacks {needs}")]
+    IsaUnavailable {
+        /// The forced variant ([`DirectIsa::name`]).
+        isa: &'static str,
+        /// The CPU features it needs.
+        needs: &'static str,
+    },
+}
+
+impl DirectIsa {
+    /// The variant's name as `vo bench` reports it: `auto`, `avx2`, `avx2pair16`, `avx512`.
+    pub fn name(self) -> &'static str {
+        match self {
+            DirectIsa::Auto => "auto",
+            DirectIsa::Avx2 => "avx2",
+            DirectIsa::Avx2Pair16 => "avx2pair16",
+            DirectIsa::Avx512 => "avx512",
+        }
+    }
+
+    /// The concrete variant that runs: `Auto` resolved by run-time feature detection, or an
+    /// error when a forced variant needs features this CPU lacks.
+    pub fn effective(self) -> Result<DirectIsa, ConvPolicyError> {
+        let isa = match self {
+            DirectIsa::Auto if direct::avx512_available() && direct::available() => {
+                DirectIsa::Avx512
+            }
+            DirectIsa::Auto => DirectIsa::Avx2,
+            forced => forced,
+        };
+        let needs = match isa {
+            DirectIsa::Avx512 => "AVX-512F (with AVX2 + FMA)",
+            _ => "AVX2 + FMA",
+        };
+        match self {
+            // Auto on a CPU without AVX2 resolves to AVX2 and the direct kernels stay unused.
+            DirectIsa::Auto => Ok(isa),
+            _ if isa.tiles().supported() => Ok(isa),
+            _ => Err(ConvPolicyError::IsaUnavailable {
+                isa: isa.name(),
+                needs,
+            }),
+        }
+    }
+
+    /// The kernels' tiles for a concrete variant (`Auto` is taken as AVX2).
+    fn tiles(self) -> direct::Isa {
+        match self {
+            DirectIsa::Auto | DirectIsa::Avx2 => direct::Isa::Avx2,
+            DirectIsa::Avx2Pair16 => direct::Isa::Avx2Pair16,
+            DirectIsa::Avx512 => direct::Isa::Avx512,
+        }
+    }
+
+    /// The tiles the direct kernels run with under this setting, when this CPU runs them.
+    fn usable_tiles(self) -> Option<direct::Isa> {
+        let isa = self.effective().ok()?.tiles();
+        isa.supported().then_some(isa)
+    }
+}
+
 /// The tuning of the fused convolutions: which path each product takes and how large its
 /// column chunks are. [`ConvPolicy::DEFAULT`] holds the values measured on this project's
 /// machine; tests move them to run every path on small shapes.
@@ -58,6 +138,9 @@ pub struct ConvPolicy {
     /// Whether the direct kernels may use their channel-vector tiles on whole 16-channel
     /// blocks (default `true`); `false` keeps the pixel-vector tiles.
     pub wide: bool,
+    /// The channel-vector tiles' instruction set (default [`DirectIsa::Auto`]); forcing one the
+    /// CPU lacks makes the conv functions return [`ConvPolicyError::IsaUnavailable`].
+    pub isa: DirectIsa,
 }
 
 impl ConvPolicy {
@@ -68,7 +151,13 @@ impl ConvPolicy {
         tiny_m: TINY_M,
         direct: DirectPolicy::Measured,
         wide: true,
+        isa: DirectIsa::Auto,
     };
+
+    /// `Ok` when this CPU can run the policy (its forced [`DirectIsa`], if any).
+    pub fn validate(&self) -> Result<(), ConvPolicyError> {
+        self.isa.effective().map(|_| ())
+    }
 }
 
 impl Default for ConvPolicy {
@@ -96,7 +185,7 @@ const DIRECT_MIN_WO: usize = 48;
 
 /// Whether a product with `m` output channels over `g` (as a conv) runs in [`direct`].
 fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
-    let eligible = direct::available() && g.stride <= 2;
+    let eligible = g.policy.isa.usable_tiles().is_some() && g.stride <= 2;
     match g.policy.direct {
         DirectPolicy::Always => return eligible,
         DirectPolicy::Never => return false,
@@ -126,7 +215,7 @@ const DIRECT_S2_WIDE_ADJOINT_MIN_W: usize = 100;
 
 /// Whether the weight gradient of conv `g` with `m` output channels runs in [`direct`].
 fn direct_filter(g: &Geom, m: usize) -> bool {
-    let eligible = direct::available() && g.stride <= 2;
+    let eligible = g.policy.isa.usable_tiles().is_some() && g.stride <= 2;
     match g.policy.direct {
         DirectPolicy::Always => return eligible,
         DirectPolicy::Never => return false,
@@ -155,6 +244,8 @@ fn direct_shape(g: &Geom, m: usize) -> direct::Shape {
         ho: g.ho,
         wo: g.wo,
         wide: g.policy.wide,
+        // Only reached where `direct_conv` / `direct_filter` found the tiles usable.
+        isa: g.policy.isa.usable_tiles().unwrap_or(direct::Isa::Avx2),
     }
 }
 

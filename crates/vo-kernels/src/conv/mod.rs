@@ -15,7 +15,8 @@
 //! - `gemm`: the im2col / im2row / col2im column builders and the gemm products;
 //! - `small`: direct shifted multiply-adds for the 1–4 channel heads (portable);
 //! - `direct`: register-blocked f32 kernels for the high-resolution layers, with the AVX2 + FMA
-//!   tiles in `direct::avx2` behind runtime feature detection;
+//!   tiles in `direct::avx2` and AVX-512 channel-vector tiles (issue 24, [`DirectIsa`]) behind
+//!   runtime feature detection;
 //! - `scratch`: the pool of recycled work buffers.
 //!
 //! Which layout each product uses was measured with gemm on this project's shapes: few output
@@ -40,7 +41,7 @@ mod small;
 #[cfg(test)]
 mod tests;
 
-pub use dispatch::{ConvPolicy, DirectPolicy};
+pub use dispatch::{ConvPolicy, ConvPolicyError, DirectIsa, DirectPolicy};
 
 use crate::common::dims4;
 use candle_core::{bail, DType, Result, Shape, Tensor};
@@ -153,6 +154,7 @@ pub fn conv2d_with(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
+    policy.validate().map_err(candle_core::Error::wrap)?;
     const OP: &str = "conv2d";
     let [_, cin, h, w] = dims4(x, OP, "input")?;
     let (_, wcin, kh, kw) = match weight.dims() {
@@ -199,6 +201,7 @@ pub fn conv2d_relu_with(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
+    policy.validate().map_err(candle_core::Error::wrap)?;
     if fast_path(x, weight, bias) {
         // Shapes are checked by the kernel with the same messages as `conv2d`.
         return fused::conv2d(policy, x, weight, bias, stride, padding, true);
@@ -230,6 +233,7 @@ pub fn conv_transpose2d_with(
     padding: usize,
     output_padding: usize,
 ) -> Result<Tensor> {
+    policy.validate().map_err(candle_core::Error::wrap)?;
     const OP: &str = "conv_transpose2d";
     let [_, cin, h, w] = dims4(x, OP, "input")?;
     let (wcin, kh, kw) = match weight.dims() {
@@ -288,6 +292,7 @@ pub fn conv_transpose2d_relu_with(
     padding: usize,
     output_padding: usize,
 ) -> Result<Tensor> {
+    policy.validate().map_err(candle_core::Error::wrap)?;
     let (s, p, op) = (stride, padding, output_padding);
     if fast_path(x, weight, bias) {
         return fused::conv_transpose2d(policy, x, weight, bias, s, p, op, true);

@@ -2,15 +2,15 @@
 //! pixels, or 6 taps × 16 channels for whole 16-channel blocks.
 
 #[cfg(target_arch = "x86_64")]
-use super::avx2;
-use super::{available, give_buffer, pad_plain, take_buffer, Plan, Shape, CO, CW};
+use super::{avx2, tiles16};
+use super::{ give_buffer, pad_plain, take_buffer, Plan, Shape, CO, CW};
 use rayon::prelude::*;
 
 /// The weight gradient of conv `g`: `dw [m, c, kh, kw] = Σ_b Σ_p src[b, :, p] · img[b, :, p + tap]`
 /// (`src` is the gradient of the conv's output). Tiles of 6 output channels × 2 taps keep 12
 /// vector accumulators over a block of output rows, then fold them into a per-thread sum.
 pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
-    assert!(available(), "directconv::filter without AVX2/FMA");
+    assert!(g.isa.supported(), "directconv::filter without {:?}", g.isa);
     assert_eq!(
         src.len(),
         g.batch * g.m * g.ho * g.wo,
@@ -82,8 +82,8 @@ pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
     sum
 }
 
-/// Taps per tile of the channel-vector weight gradient.
-const TAPS_W: usize = 6;
+/// Taps per tile of the AVX2 channel-vector weight gradient.
+pub(super) const TAPS_W: usize = 6;
 /// Output pixels per pass of the channel-vector weight gradient: the pass's gradient
 /// (`16 × 128` floats, 8 KiB) stays in L1 while every tap group sweeps it.
 const FILTER_PASS_PX: usize = 128;
@@ -112,16 +112,17 @@ fn filter_wide(g: &Plan, src: &[f32], img: &[f32]) -> Vec<f32> {
                 }
             }
         });
-    let groups = taps.div_ceil(TAPS_W);
+    let tw = g.isa.filter_taps();
+    let groups = taps.div_ceil(tw);
     // A short last group repeats its last tap; the copy's sums are dropped.
-    let offs: Vec<usize> = (0..groups * TAPS_W)
+    let offs: Vec<usize> = (0..groups * tw)
         .map(|t| {
             let t = t.min(taps - 1);
             let (ci, k) = (t / kk, t % kk);
             (ci * hp + k / g.kw) * wp + k % g.kw
         })
         .collect();
-    let per_block = groups * TAPS_W * CW;
+    let per_block = groups * tw * CW;
     let sum = (0..g.batch * g.ho)
         .into_par_iter()
         .fold(
@@ -134,18 +135,15 @@ fn filter_wide(g: &Plan, src: &[f32], img: &[f32]) -> Vec<f32> {
                     for blk in 0..blocks {
                         let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
                         let gr = &grad[at..at + n * CW];
-                        for (grp, o) in offs.chunks_exact(TAPS_W).enumerate() {
-                            let a = &mut acc[blk * per_block + grp * TAPS_W * CW..][..TAPS_W * CW];
-                            // SAFETY: AVX2/FMA checked by `filter`; the tile reads n pixels
-                            // at stride s from each tap's padded row (wp covers wo columns).
+                        for (grp, o) in offs.chunks_exact(tw).enumerate() {
+                            let a = &mut acc[blk * per_block + grp * tw * CW..][..tw * CW];
+                            // SAFETY: the ISA's features were checked by `filter`; the tile
+                            // reads n pixels at stride s from each tap's padded row (wp
+                            // covers wo columns).
                             #[cfg(target_arch = "x86_64")]
                             unsafe {
                                 let src = base.add(x0 * g.stride);
-                                if g.stride == 1 {
-                                    avx2::filter_wide_tile::<1>(src, o, gr, a)
-                                } else {
-                                    avx2::filter_wide_tile::<2>(src, o, gr, a)
-                                }
+                                tiles16::filter(g.isa, g.stride, src, o, gr, a)
                             }
                         }
                     }

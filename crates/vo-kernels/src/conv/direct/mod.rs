@@ -23,17 +23,28 @@
 //! stride-2 adjoints onto 16-channel blocks run each phase as a channel-vector correlation
 //! ([`adjoint2_wide`]).
 //!
+//! The channel-vector tiles also come as one generic 16-lane algorithm (`tiles16` over
+//! `lanes`, issue 24): on AVX-512 one register holds a channel block, and [`Isa`] picks the
+//! tiles per conv (AVX-512 where the CPU has it, else the AVX2 tiles here; the generic tiles on
+//! AVX2 register pairs run the AVX-512 algorithm on AVX2 CPUs, which is how it is tested there).
+//!
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false. The
-//! plans, padding and task split here are portable; only the tiles in `avx2` (behind runtime
-//! AVX2 + FMA detection) are x86-64 specific. `phases` holds the adjoint's phase
-//! decomposition, `filter` the weight gradients.
+//! plans, padding and task split here are portable; only the tiles in `avx2`, `lanes` and
+//! `tiles16` (behind runtime feature detection) are x86-64 specific. `phases` holds the
+//! adjoint's phase decomposition, `filter` the weight gradients.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 mod filter;
+#[cfg(all(test, target_arch = "x86_64"))]
+mod isa_tests;
+#[cfg(target_arch = "x86_64")]
+mod lanes;
 mod phases;
 #[cfg(test)]
 mod tests;
+#[cfg(target_arch = "x86_64")]
+mod tiles16;
 
 pub(crate) use filter::filter;
 #[cfg(target_arch = "x86_64")]
@@ -58,6 +69,68 @@ pub(crate) struct Shape {
     /// Whether the channel-vector kernels may take this conv where they apply
     /// ([`crate::conv::ConvPolicy::wide`]); `false` keeps the pixel-vector tiles.
     pub wide: bool,
+    /// The channel-vector tiles' instruction set ([`crate::conv::ConvPolicy::isa`], resolved).
+    pub isa: Isa,
+}
+
+/// Which tiles run the channel-vector kernels (the pixel-vector tiles are AVX2 in every case).
+/// Each variant sums every output element in the same order, so forward and adjoint outputs
+/// are bit-identical across variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Isa {
+    /// The hand-unrolled AVX2 + FMA tiles in `avx2` (16 channels in two registers).
+    Avx2,
+    /// The generic 16-lane tiles on pairs of AVX2 registers, with the AVX2 tiles' sizes.
+    Avx2Pair16,
+    /// The generic 16-lane tiles on AVX-512 registers, with tiles sized for 32 registers.
+    Avx512,
+    /// Tests only: [`Isa::Avx512`]'s tile sizes on AVX2 register pairs, so that the AVX-512
+    /// algorithm (everything but the register type) runs on AVX2 CPUs.
+    #[cfg(test)]
+    Avx2PairAs512,
+}
+
+impl Isa {
+    /// Whether this CPU runs these tiles.
+    pub(crate) fn supported(self) -> bool {
+        match self {
+            Isa::Avx512 => available() && avx512_available(),
+            _ => available(),
+        }
+    }
+
+    /// Pixels per tile of the channel-vector forward and adjoint kernels.
+    fn px(self) -> usize {
+        match self {
+            Isa::Avx2 | Isa::Avx2Pair16 => PX,
+            Isa::Avx512 => PX_512,
+            #[cfg(test)]
+            Isa::Avx2PairAs512 => PX_512,
+        }
+    }
+
+    /// Taps per tile of the channel-vector weight gradient.
+    fn filter_taps(self) -> usize {
+        match self {
+            Isa::Avx2 | Isa::Avx2Pair16 => filter::TAPS_W,
+            Isa::Avx512 => TAPS_512,
+            #[cfg(test)]
+            Isa::Avx2PairAs512 => TAPS_512,
+        }
+    }
+}
+
+/// Whether this CPU has AVX-512F (detected once; the AVX-512 tiles also need [`available`]).
+pub(crate) fn avx512_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *OK.get_or_init(|| is_x86_feature_detected!("avx512f"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// Whether this CPU runs the direct kernels (AVX2 and FMA, detected once).
@@ -90,6 +163,12 @@ const PX: usize = 6;
 /// Bytes of one pass's weights in the channel-vector kernel: they stay in L1 while the pass
 /// sweeps the row's pixel tiles.
 const WIDE_PASS_BYTES: usize = 12 * 1024;
+/// Pixels per tile of the AVX-512 channel-vector kernel: 12 accumulators are 12 independent
+/// FMA chains, more than the 8 that cover a 4-cycle FMA latency on two FMA ports (6, the AVX2
+/// tile's count, would cap it at 75 %), in 14 of the 32 registers. Unmeasured on AVX-512.
+const PX_512: usize = 12;
+/// Taps per tile of the AVX-512 channel-vector weight gradient (as [`PX_512`]).
+const TAPS_512: usize = 12;
 
 /// One kernel call: a correlation of `img [B, c, h, w]` with `[m, c, kh, kw]` taps, adding
 /// onto `out [B, m, ho, wo]`; output `(y, x)` reads padded input `(s·y + ky, s·x + kx)`, padded
@@ -110,6 +189,8 @@ struct Plan {
     wo: usize,
     /// [`Shape::wide`] of the conv this plan belongs to.
     allow_wide: bool,
+    /// [`Shape::isa`] of the conv this plan belongs to.
+    isa: Isa,
 }
 
 /// The padded, phase-split input of one plan: `[B, c, hp, stride, ws]`.
@@ -151,6 +232,7 @@ impl Shape {
             ho: self.ho,
             wo: self.wo,
             allow_wide: self.wide,
+            isa: self.isa,
         }
     }
 }
@@ -307,7 +389,7 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
 /// bias pre-fill and no read-back of the output. `None` when another kernel would run.
 pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Option<Vec<f32>> {
     let plan = g.plan();
-    if !available() || !plan.wide() || !(bias.is_empty() || bias.len() == g.m) {
+    if !g.isa.supported() || !plan.wide() || !(bias.is_empty() || bias.len() == g.m) {
         return None;
     }
     g.assert_geometry();
@@ -321,7 +403,7 @@ pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Opt
 /// The adjoint of conv `g` plus `bias [c]` (or empty) into a fresh buffer, as [`conv_fresh`]:
 /// `None` when the channel-vector kernels do not take it.
 pub(crate) fn adjoint_fresh(g: &Shape, src: &[f32], w: &[f32], bias: &[f32]) -> Option<Vec<f32>> {
-    if !available() || !(bias.is_empty() || bias.len() == g.c) {
+    if !g.isa.supported() || !(bias.is_empty() || bias.len() == g.c) {
         return None;
     }
     assert_eq!(
@@ -370,7 +452,9 @@ fn fresh(n: usize, write: impl FnOnce(OutPtr)) -> Option<Vec<f32>> {
 /// per channel block it sums into a `[pixel][16]` row buffer, pass by pass over input channels
 /// (a pass's weights stay in L1), then adds the buffer, transposed, onto `out`.
 fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>) {
-    let wo_pad = g.wo.div_ceil(PX) * PX;
+    assert!(g.isa.supported(), "directconv tiles {:?} on this CPU", g.isa);
+    let px = g.isa.px();
+    let wo_pad = g.wo.div_ceil(px) * px;
     let padded = pad_plain(g, img, wo_pad);
     let (hp, wp) = (padded.hp, padded.wp);
     let kk = g.kh * g.kw;
@@ -397,19 +481,15 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>)
                 for c0 in (0..g.c).step_by(chunk) {
                     let (t0, t1) = (c0 * kk, (c0 + chunk).min(g.c) * kk);
                     let wts = &packed[(blk * taps + t0) * CW..(blk * taps + t1) * CW];
-                    for x0 in (0..wo_pad).step_by(PX) {
-                        // SAFETY: AVX2/FMA checked by the caller's `available`; the tile's
-                        // loads stay inside the padded rows (wp covers wo_pad columns), and
-                        // it writes only its own PX·CW entries of this task's buffer.
+                    for x0 in (0..wo_pad).step_by(px) {
+                        // SAFETY: the ISA's features were asserted above; the tile's loads
+                        // stay inside the padded rows (wp covers wo_pad columns), and it
+                        // writes only its own px·CW entries of this task's buffer.
                         #[cfg(target_arch = "x86_64")]
                         unsafe {
                             let src = base.add(x0 * g.stride);
                             let a = acc.as_mut_ptr().add(x0 * CW);
-                            if g.stride == 1 {
-                                avx2::wide_tile::<1>(src, &offs[t0..t1], wts, a)
-                            } else {
-                                avx2::wide_tile::<2>(src, &offs[t0..t1], wts, a)
-                            }
+                            tiles16::wide(g.isa, g.stride, src, &offs[t0..t1], wts, a)
                         }
                     }
                 }
@@ -475,7 +555,7 @@ unsafe impl Sync for OutPtr {}
 /// `out [B, m, ho, wo] += w ⋆ img` (out already holds the bias). Panics if [`available`] is
 /// false or the slices do not match `g`.
 pub(crate) fn conv(g: &Shape, img: &[f32], w: &[f32], out: &mut [f32]) {
-    assert!(available(), "directconv::conv without AVX2/FMA");
+    assert!(g.isa.supported(), "directconv::conv without {:?}", g.isa);
     assert_eq!(out.len(), g.batch * g.m * g.ho * g.wo, "directconv output");
     g.assert_geometry();
     run(&g.plan(), img, w, out);
@@ -484,7 +564,7 @@ pub(crate) fn conv(g: &Shape, img: &[f32], w: &[f32], out: &mut [f32]) {
 /// The adjoint of conv `g` (its input gradient; a transposed conv's forward):
 /// `img [B, c, h, w] += wᵀ ⋆ src [B, m, ho, wo]` (img already holds the bias).
 pub(crate) fn adjoint(g: &Shape, src: &[f32], w: &[f32], img: &mut [f32]) {
-    assert!(available(), "directconv::adjoint without AVX2/FMA");
+    assert!(g.isa.supported(), "directconv::adjoint without {:?}", g.isa);
     assert_eq!(
         img.len(),
         g.batch * g.c * g.h * g.w,

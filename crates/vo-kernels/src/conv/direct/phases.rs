@@ -2,8 +2,8 @@
 //! correlations: stride 1 with the flipped taps, stride 2 split into its four output phases.
 
 #[cfg(target_arch = "x86_64")]
-use super::avx2;
-use super::{give_buffer, pad_plain, start_sums, OutPtr, Plan, Shape, CO, CW, PX, WIDE_PASS_BYTES};
+use super::{avx2, tiles16};
+use super::{give_buffer, pad_plain, start_sums, OutPtr, Plan, Shape, CO, CW, WIDE_PASS_BYTES};
 use rayon::prelude::*;
 
 /// The plan of a stride-1 conv's adjoint: output pixel y reads taps ky from gradient row
@@ -24,6 +24,7 @@ pub(super) fn adjoint1_plan(g: &Shape) -> Plan {
         ho: g.h,
         wo: g.w,
         allow_wide: g.wide,
+        isa: g.isa,
     }
 }
 
@@ -132,6 +133,7 @@ pub(super) fn phase_plan(g: &Shape) -> Option<(Plan, Phases, Phases, isize, isiz
         ho: g.h.div_ceil(2),
         wo: g.w.div_ceil(2),
         allow_wide: g.wide,
+        isa: g.isa,
     };
     Some((plan, rows, cols, top, left))
 }
@@ -210,7 +212,9 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
     let Some((plan, rows, cols, top, left)) = phase_plan(g) else {
         return;
     };
-    let wo_pad = plan.wo.div_ceil(PX) * PX;
+    assert!(g.isa.supported(), "directconv tiles {:?} on this CPU", g.isa);
+    let px = g.isa.px();
+    let wo_pad = plan.wo.div_ceil(px) * px;
     let padded = pad_plain(&plan, src, wo_pad);
     let (hp, wp) = (padded.hp, padded.wp);
     let blocks = g.c / CW;
@@ -258,15 +262,16 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
                         for c0 in (0..g.m).step_by(chunk) {
                             let (t0, t1) = (c0 * per, (c0 + chunk).min(g.m) * per);
                             let wts = &packed[(blk * n + t0) * CW..(blk * n + t1) * CW];
-                            for x0 in (0..wo_pad).step_by(PX) {
-                                // SAFETY: AVX2/FMA checked by `adjoint`'s `available`; the
-                                // tile's loads stay inside the padded rows (wp covers wo_pad
-                                // columns plus the phase's taps) and it writes only its own
-                                // PX·CW entries of this task's buffer.
+                            for x0 in (0..wo_pad).step_by(px) {
+                                // SAFETY: the ISA's features were asserted above; the tile's
+                                // loads stay inside the padded rows (wp covers wo_pad columns
+                                // plus the phase's taps) and it writes only its own px·CW
+                                // entries of this task's buffer.
                                 #[cfg(target_arch = "x86_64")]
                                 unsafe {
+                                    let (src, o) = (base.add(x0), &offs[t0..t1]);
                                     let a = sum.as_mut_ptr().add(x0 * CW);
-                                    avx2::wide_tile::<1>(base.add(x0), &offs[t0..t1], wts, a)
+                                    tiles16::wide(g.isa, 1, src, o, wts, a)
                                 }
                             }
                         }

@@ -1,12 +1,12 @@
 use super::*;
 use crate::testutil::Pcg32;
 
-fn rand(rng: &mut Pcg32, n: usize) -> Vec<f32> {
+pub(super) fn rand(rng: &mut Pcg32, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
 }
 
 /// Every element within 1e-5 (relative), NaN included as a mismatch.
-fn assert_close(got: &[f32], want: &[f32], what: &str) {
+pub(super) fn assert_close(got: &[f32], want: &[f32], what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: lengths");
     for (i, (a, b)) in got.iter().zip(want).enumerate() {
         assert!(
@@ -17,7 +17,7 @@ fn assert_close(got: &[f32], want: &[f32], what: &str) {
 }
 
 /// The definition, in f64.
-fn reference(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Vec<f64> {
+pub(super) fn reference(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Vec<f64> {
     let mut out = vec![0.0f64; g.batch * g.m * g.ho * g.wo];
     for b in 0..g.batch {
         for co in 0..g.m {
@@ -48,7 +48,7 @@ fn reference(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Vec<f64> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn shape(
+pub(super) fn shape(
     batch: usize,
     c: usize,
     h: usize,
@@ -71,6 +71,7 @@ fn shape(
         ho: (h + 2 * padding - k) / stride + 1,
         wo: (w + 2 * padding - k) / stride + 1,
         wide: true,
+        isa: Isa::Avx2,
     }
 }
 
