@@ -147,8 +147,9 @@ fn every_variant_computes_the_avx2_tiles_floats() {
                         let gi = Shape { isa, ..g };
                         let what = format!("{isa:?} {g:?}");
                         let got = forward_all(&gi, &img, &wt, &bias);
-                        for (a, b) in got.iter().zip(&base) {
-                            assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()));
+                        for (j, (a, b)) in got.iter().zip(&base).enumerate() {
+                            let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                            assert!(same && a.len() == b.len(), "{what}: forward output {j}");
                         }
                         for (i, (a, b)) in got[0].iter().zip(&want).enumerate() {
                             let ok = (*a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs());
