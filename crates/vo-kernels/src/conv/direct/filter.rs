@@ -3,7 +3,7 @@
 
 #[cfg(target_arch = "x86_64")]
 use super::{avx2, tiles16};
-use super::{ give_buffer, pad_plain, take_buffer, Plan, Shape, CO, CW};
+use super::{give_buffer, pad_plain, take_buffer, Plan, Shape, CO, CW};
 use rayon::prelude::*;
 
 /// The weight gradient of conv `g`: `dw [m, c, kh, kw] = Σ_b Σ_p src[b, :, p] · img[b, :, p + tap]`

@@ -42,7 +42,10 @@ unsafe fn check_lanes<L: Lanes16>(name: &str) {
     let mut buf = [f32::NAN; 20];
     L::zero().store(buf.as_mut_ptr().add(2));
     assert!(buf[2..18].iter().all(|&v| v == 0.0), "{name} zero");
-    assert!(buf[..2].iter().chain(&buf[18..]).all(|v| v.is_nan()), "{name} zero wrote outside");
+    assert!(
+        buf[..2].iter().chain(&buf[18..]).all(|v| v.is_nan()),
+        "{name} zero wrote outside"
+    );
     let x = 3.25f32;
     L::broadcast(&x).store(buf.as_mut_ptr().add(1));
     assert!(buf[1..17].iter().all(|&v| v == x), "{name} broadcast");
@@ -51,7 +54,10 @@ unsafe fn check_lanes<L: Lanes16>(name: &str) {
     let mut out = [f32::NAN; 19];
     L::load(src.as_ptr().add(3)).store(out.as_mut_ptr().add(1));
     assert_eq!(&out[1..17], &src[3..19], "{name} load/store");
-    assert!(out[0].is_nan() && out[17].is_nan(), "{name} store wrote outside");
+    assert!(
+        out[0].is_nan() && out[17].is_nan(),
+        "{name} store wrote outside"
+    );
     // a·b + c rounded once: lane 0 is a case where a rounded product would give 0.
     let e = (2.0f32).powi(-12);
     let a: Vec<f32> = (0..16).map(|i| 1.0 + e + i as f32 * 0.37).collect();
@@ -206,7 +212,8 @@ fn every_variant_computes_the_avx2_adjoints_floats() {
                     let gi = Shape { isa, ..g };
                     let got = run(&gi);
                     let same = |a: &[f32], b: &[f32]| {
-                        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+                        a.len() == b.len()
+                            && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
                     };
                     assert!(same(&got.0, &base.0), "{isa:?} {g:?}: accumulated");
                     assert!(same(&got.1, &base.1), "{isa:?} {g:?}: stored");
@@ -232,7 +239,12 @@ fn output_and_grads(
     r: &Tensor,
 ) -> (Vec<f32>, [Vec<f32>; 3]) {
     let vars = [x, w, b].map(|t| Var::from_tensor(t).unwrap());
-    let y = f(vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor()).unwrap();
+    let y = f(
+        vars[0].as_tensor(),
+        vars[1].as_tensor(),
+        vars[2].as_tensor(),
+    )
+    .unwrap();
     let grads = (&y * r).unwrap().sum_all().unwrap().backward().unwrap();
     let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let g = vars.map(|v| flat(grads.get(v.as_tensor()).expect("gradient")));
@@ -287,15 +299,29 @@ fn fused_relu_ops_match_across_variants() {
                 fast::conv_transpose2d_relu_with(&policy(isa), x, w, Some(b), s, p, s - 1)
             }
         };
-        let rt = tensor(&mut rng, deconv(DirectIsa::Avx2)(&xt, &wtt, &bt).unwrap().dims());
+        let rt = tensor(
+            &mut rng,
+            deconv(DirectIsa::Avx2)(&xt, &wtt, &bt).unwrap().dims(),
+        );
         let base_t = output_and_grads(&deconv(DirectIsa::Avx2), (&xt, &wtt, &bt), &rt);
         for &isa in &isas {
             let what = format!("{isa:?} {h}x{w} k{k} s{s} p{p} {cin}->{cout}");
             for (got, want, kind) in [
-                (output_and_grads(&conv(isa), (&x, &wt, &b), &r), &base, "conv"),
-                (output_and_grads(&deconv(isa), (&xt, &wtt, &bt), &rt), &base_t, "deconv"),
+                (
+                    output_and_grads(&conv(isa), (&x, &wt, &b), &r),
+                    &base,
+                    "conv",
+                ),
+                (
+                    output_and_grads(&deconv(isa), (&xt, &wtt, &bt), &rt),
+                    &base_t,
+                    "deconv",
+                ),
             ] {
-                assert!(got.0.iter().any(|&v| v == 0.0), "{what} {kind}: ReLU masked nothing");
+                assert!(
+                    got.0.iter().any(|&v| v == 0.0),
+                    "{what} {kind}: ReLU masked nothing"
+                );
                 assert_eq!(got.0, want.0, "{what} {kind}: output");
                 for (i, (a, b)) in got.1.iter().zip(&want.1).enumerate() {
                     assert_close(a, b, &format!("{what} {kind}: gradient {i}"));
@@ -370,7 +396,10 @@ fn isa_variants_timing() {
         (4, 32, 64, 208, 5, 2, 2, 64),
         (4, 16, 128, 416, 3, 2, 1, 32),
     ];
-    let rounds: usize = std::env::var("VO_ROUNDS").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
+    let rounds: usize = std::env::var("VO_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(8);
     let mut isas = vec![Isa::Avx2, Isa::Avx2Pair16, Isa::Avx2PairAs512];
     if Isa::Avx512.supported() {
         isas.push(Isa::Avx512);
@@ -397,7 +426,9 @@ fn isa_variants_timing() {
                 };
                 time(0, &mut || conv(&g, &img, &wt, &mut out));
                 time(1, &mut || adjoint(&g, &src, &wt, &mut back));
-                time(2, &mut || drop(std::hint::black_box(filter(&g, &src, &img))));
+                time(2, &mut || {
+                    drop(std::hint::black_box(filter(&g, &src, &img)))
+                });
             }
         }
         let mut line = format!("{b} {c}x{h}x{w} k{k} s{s} -> {m}:");

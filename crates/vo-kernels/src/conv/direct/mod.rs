@@ -452,7 +452,11 @@ fn fresh(n: usize, write: impl FnOnce(OutPtr)) -> Option<Vec<f32>> {
 /// per channel block it sums into a `[pixel][16]` row buffer, pass by pass over input channels
 /// (a pass's weights stay in L1), then adds the buffer, transposed, onto `out`.
 fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>) {
-    assert!(g.isa.supported(), "directconv tiles {:?} on this CPU", g.isa);
+    assert!(
+        g.isa.supported(),
+        "directconv tiles {:?} on this CPU",
+        g.isa
+    );
     let px = g.isa.px();
     let wo_pad = g.wo.div_ceil(px) * px;
     let padded = pad_plain(g, img, wo_pad);

@@ -212,7 +212,11 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
     let Some((plan, rows, cols, top, left)) = phase_plan(g) else {
         return;
     };
-    assert!(g.isa.supported(), "directconv tiles {:?} on this CPU", g.isa);
+    assert!(
+        g.isa.supported(),
+        "directconv tiles {:?} on this CPU",
+        g.isa
+    );
     let px = g.isa.px();
     let wo_pad = plan.wo.div_ceil(px) * px;
     let padded = pad_plain(&plan, src, wo_pad);
