@@ -120,6 +120,16 @@ impl DepthNet {
             DepthNet::ResNet50(n) => n.forward(x, train),
         }
     }
+
+    /// Forward-only inference (issue 24): the full-resolution disparity `[B,1,H,W]` of
+    /// `x [B,3,H,W]` in eval mode, nothing kept for a backward (see
+    /// [`DispNet::infer_disparity`], [`ResNet50Depth::infer_disparity`]).
+    pub fn infer_disparity(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            DepthNet::DispNet(n) => n.infer_disparity(x),
+            DepthNet::ResNet50(n) => n.infer_disparity(x),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -169,6 +169,56 @@ impl DispDecoder {
         Ok(DepthOutput { disparities })
     }
 
+    /// Forward-only inference (issue 24): the finest disparity `[B,1,H,W]` alone, on detached
+    /// weights and with BatchNorm folded in eval mode. Each encoder skip is dropped once its level
+    /// has read it and each coarser disparity once the next level has, so only the live
+    /// activations are held; the values equal [`DispDecoder::forward`]'s finest scale in eval
+    /// mode (bit for bit without BatchNorm, up to float reordering with it).
+    pub fn infer_finest(&self, enc: EncoderFeatures) -> Result<Tensor> {
+        let EncoderFeatures { features, image_hw } = enc;
+        if features.len() != self.levels.len() {
+            return Err(ModelError::Input(format!(
+                "disparity decoder of {} levels got {} encoder features",
+                self.levels.len(),
+                features.len()
+            )));
+        }
+        let mut skips: Vec<Option<Tensor>> = features.into_iter().map(Some).collect();
+        let mut feat = skips
+            .last_mut()
+            .and_then(Option::take)
+            .ok_or_else(|| ModelError::Input("disparity decoder: no encoder features".into()))?;
+        let mut coarser: Option<Tensor> = None;
+        let mut finest = None;
+        for level in &self.levels {
+            let skip = if level.number > 1 {
+                skips[level.number - 2].take()
+            } else {
+                None
+            };
+            let (th, tw) = match &skip {
+                Some(s) => (s.dim(2)?, s.dim(3)?),
+                None => image_hw,
+            };
+            let up = ops::crop_to(&level.upconv.infer(&feat)?, th, tw)?;
+            let mut parts = vec![up];
+            parts.extend(skip);
+            if let Some(d) = coarser.take() {
+                parts.push(ops::crop_to(&self.upsample_disp(&d)?, th, tw)?);
+            }
+            let cat = Tensor::cat(&parts, 1)?;
+            drop(parts);
+            feat = level.iconv.infer(&cat)?;
+            drop(cat);
+            if let Some(head) = &level.head {
+                let d = disp_activation(&head.infer(&feat)?, self.disp_scale)?;
+                finest = Some(d.clone());
+                coarser = Some(d);
+            }
+        }
+        finest.ok_or_else(|| ModelError::Config("disparity decoder has no disparity head".into()))
+    }
+
     /// The coarser disparity at twice its resolution, upsampled as the features are.
     fn upsample_disp(&self, d: &Tensor) -> Result<Tensor> {
         Ok(match self.upsampling {
@@ -245,6 +295,14 @@ impl Upconv {
             Upconv::NearestConvBn(conv) => conv.forward(&ops::upsample_nearest2x(x)?, train),
         }
     }
+
+    /// [`Upconv::forward`] in eval mode, forward-only.
+    fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Upconv::Deconv(deconv) => deconv.infer(x),
+            Upconv::NearestConvBn(conv) => conv.infer(&ops::upsample_nearest2x(x)?),
+        }
+    }
 }
 
 impl Iconv {
@@ -253,6 +311,14 @@ impl Iconv {
         match self {
             Iconv::Conv(conv) => conv.forward(x),
             Iconv::ConvBn(conv) => conv.forward(x, train),
+        }
+    }
+
+    /// [`Iconv::forward`] in eval mode, forward-only.
+    fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Iconv::Conv(conv) => conv.infer(x),
+            Iconv::ConvBn(conv) => conv.infer(x),
         }
     }
 }

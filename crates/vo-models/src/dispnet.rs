@@ -123,7 +123,31 @@ impl DispNet {
 
     /// Disparities at scales 1, 1/2, 1/4, 1/8 (finest first), each `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`.
     pub fn forward(&self, x: &Tensor) -> Result<DepthOutput> {
-        let (_, c, h, w) = x.dims4().map_err(|_| {
+        self.check_input(x)?;
+        self.run(x, &mut ActivityLog::off())
+    }
+
+    /// Forward-only inference (issue 24): the full-resolution disparity `[B,1,H,W]` alone, on
+    /// detached weights, each encoder activation freed once nothing reads it; equal to
+    /// `forward(x).disparities[0]`.
+    pub fn infer_disparity(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = self.check_input(x)?;
+        let mut features = Vec::with_capacity(self.encoder.len());
+        let mut feat = x.clone();
+        for stage in &self.encoder {
+            feat = stage.b.infer(&stage.a.infer(&feat)?)?;
+            features.push(feat.clone());
+        }
+        drop(feat);
+        self.decoder.infer_finest(EncoderFeatures {
+            features,
+            image_hw: (h, w),
+        })
+    }
+
+    /// Checks that `x` is a `[B, in_channels, H ≥ 2, W ≥ 2]` image; returns its dims.
+    fn check_input(&self, x: &Tensor) -> Result<(usize, usize, usize, usize)> {
+        let (b, c, h, w) = x.dims4().map_err(|_| {
             ModelError::Input(format!(
                 "DispNet expects a [B, C, H, W] image, got {:?}",
                 x.dims()
@@ -140,7 +164,7 @@ impl DispNet {
                 "DispNet input {h}x{w} is too small (at least 2x2)"
             )));
         }
-        self.run(x, &mut ActivityLog::off())
+        Ok((b, c, h, w))
     }
 
     /// The forward pass, counting each hidden layer's never-positive channels into `log`.

@@ -176,11 +176,30 @@ impl Conv2d {
 
     /// Applies the convolution then the configured activation (ReLU fused into the kernel).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (bias, stride, padding) = (self.bias.as_ref(), self.cfg.stride, self.cfg.padding);
-        match self.cfg.activation {
-            None => Ok(ops::conv2d(x, &self.weight, bias, stride, padding)?),
-            Some(Activation::Relu) => Ok(ops::conv2d_relu(x, &self.weight, bias, stride, padding)?),
-            Some(act) => act.apply(ops::conv2d(x, &self.weight, bias, stride, padding)?),
+        self.apply(x, &self.weight, self.bias.as_ref(), self.cfg.activation)
+    }
+
+    /// [`Conv2d::forward`] on detached weights (issue 24, forward-only inference): no op
+    /// records a backward even when the weights are a trainer's variables, so each activation
+    /// is freed as soon as the next layer has read it.
+    pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        let bias = self.bias.as_ref().map(Tensor::detach);
+        self.apply(x, &self.weight.detach(), bias.as_ref(), self.cfg.activation)
+    }
+
+    /// The convolution with this layer's geometry on the given weights, then `activation`.
+    fn apply(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        activation: Option<Activation>,
+    ) -> Result<Tensor> {
+        let (stride, padding) = (self.cfg.stride, self.cfg.padding);
+        match activation {
+            None => Ok(ops::conv2d(x, weight, bias, stride, padding)?),
+            Some(Activation::Relu) => Ok(ops::conv2d_relu(x, weight, bias, stride, padding)?),
+            Some(act) => act.apply(ops::conv2d(x, weight, bias, stride, padding)?),
         }
     }
 
@@ -284,8 +303,18 @@ impl ConvTranspose2d {
 
     /// Applies the transposed convolution then the configured activation (ReLU fused).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, &self.weight, &self.bias)
+    }
+
+    /// [`ConvTranspose2d::forward`] on detached weights: nothing is kept for a backward.
+    pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, &self.weight.detach(), &self.bias.detach())
+    }
+
+    /// The transposed convolution on the given weights, then the configured activation.
+    fn apply(&self, x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
         let c = &self.cfg;
-        let (w, b) = (&self.weight, Some(&self.bias));
+        let b = Some(bias);
         let (s, p, op) = (c.stride, c.padding, c.output_padding);
         match c.activation {
             None => Ok(ops::conv_transpose2d(x, w, b, s, p, op)?),
@@ -374,6 +403,39 @@ impl ConvBn {
             Some(act) => act.apply(y),
             None => Ok(y),
         }
+    }
+
+    /// Forward-only inference (issue 24): the eval-mode BatchNorm folded into the convolution,
+    /// `W' = W·γ/√(σ²+ε)`, `b' = β − μ·γ/√(σ²+ε)`, so the layer is one fused conv (+ ReLU)
+    /// instead of a conv and four element-wise passes. Equal to `forward(x, false)` up to float
+    /// reordering; the weights are detached, so nothing is kept for a backward.
+    pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        let (weight, bias) = self.folded()?;
+        self.conv
+            .apply(x, &weight, Some(&bias), self.activation)
+    }
+
+    /// The conv weight and bias with the eval-mode BatchNorm folded in (see [`ConvBn::infer`]).
+    fn folded(&self) -> Result<(Tensor, Tensor)> {
+        let mean = self.bn.running_mean().detach();
+        let var = self.bn.running_var().detach();
+        let inv_std = (var + self.bn.eps())?.sqrt()?.recip()?;
+        let gain = match self.bn.weight_and_bias() {
+            Some((gamma, _)) => (gamma.detach() * &inv_std)?,
+            None => inv_std,
+        };
+        let shift = (mean * &gain)?.neg()?;
+        let bias = match self.bn.weight_and_bias() {
+            Some((_, beta)) => (beta.detach() + shift)?,
+            None => shift,
+        };
+        let c = gain.dim(0)?;
+        let weight = self
+            .conv
+            .weight
+            .detach()
+            .broadcast_mul(&gain.reshape((c, 1, 1, 1))?)?;
+        Ok((weight, bias))
     }
 }
 

@@ -12,7 +12,7 @@ use crate::posenet::{PoseNet, PoseNetConfig};
 use vo_geometry::warp::Padding;
 
 use crate::reestimation::{
-    compositional_reestimation_with, ReestimationOptions, ReestimationOutput,
+    compositional_reestimation_with, reestimate_poses, ReestimationOptions, ReestimationOutput,
 };
 
 /// Configuration of the full model (serialised into checkpoints and run configs).
@@ -49,6 +49,37 @@ pub struct VoForward {
     pub depth: DepthOutput,
     /// Poses, increments, masks and final warps of the re-estimation loop.
     pub reestimation: ReestimationOutput,
+}
+
+/// What [`VoModel::infer_depth`] returns: the full-resolution prediction only.
+#[derive(Debug, Clone)]
+pub struct DepthInference {
+    /// Disparity `[B, 1, H, W]` (1/depth) at the input's resolution.
+    pub disparity: Tensor,
+}
+
+impl DepthInference {
+    /// Depth `1/disp`, `[B, 1, H, W]`.
+    pub fn depth(&self) -> Result<Tensor> {
+        Ok(self.disparity.recip()?)
+    }
+}
+
+/// What [`VoModel::infer_poses`] returns: every step's accumulated transforms, nothing else.
+#[derive(Debug, Clone)]
+pub struct PoseInference {
+    /// `Tⁱ_{t→s}` after each step, per source in temporal order: `[step][source]` → `[B, 4, 4]`.
+    pub t_tgt_to_src: Vec<Vec<Tensor>>,
+}
+
+impl PoseInference {
+    /// The final `Tʳ_{t→s}` per source.
+    pub fn final_t_tgt_to_src(&self) -> &[Tensor] {
+        self.t_tgt_to_src
+            .last()
+            .map(|v| v.as_slice())
+            .unwrap_or(&[])
+    }
 }
 
 /// Depth network (under `depth.`) and pose network (under `pose.`).
@@ -124,6 +155,50 @@ impl VoModel {
             depth,
             reestimation,
         })
+    }
+
+    /// Forward-only depth (issue 24, the path `vo infer` and the evaluations run): the
+    /// full-resolution disparity of `images [B,3,H,W]` in eval mode, without the coarser
+    /// scales' outputs, with nothing recorded for a backward and every activation freed once
+    /// read. Equal to `forward(…, false).depth.disparities[0]`.
+    pub fn infer_depth(&self, images: &Tensor) -> Result<DepthInference> {
+        Ok(DepthInference {
+            disparity: self.depth.infer_disparity(images)?,
+        })
+    }
+
+    /// Forward-only poses (issue 24): `steps` re-estimation steps on `B` snippets (`target`,
+    /// `sources` as [`VoModel::forward`]; `intrinsics [B,3,3]`) with the model's warp padding.
+    /// The target's depth is `target_depth [B,1,H,W]` when the caller already has it (`vo
+    /// infer` predicts every frame's depth anyway), else predicted here by
+    /// [`VoModel::infer_depth`]. No mask decoder, no final warp, nothing kept for a backward.
+    /// Equal to `forward(…, false).reestimation.t_tgt_to_src` when `steps = config.steps`.
+    pub fn infer_poses(
+        &self,
+        target: &Tensor,
+        sources: &[Tensor],
+        intrinsics: &Tensor,
+        steps: usize,
+        target_depth: Option<&Tensor>,
+    ) -> Result<PoseInference> {
+        let predicted;
+        let depth = match target_depth {
+            Some(d) => d,
+            None => {
+                predicted = self.infer_depth(target)?.depth()?;
+                &predicted
+            }
+        };
+        let t_tgt_to_src = reestimate_poses(
+            &self.pose,
+            target,
+            sources,
+            depth,
+            intrinsics,
+            steps,
+            self.config.warp_padding,
+        )?;
+        Ok(PoseInference { t_tgt_to_src })
     }
 }
 
@@ -284,6 +359,116 @@ mod tests {
         let da = model_a.depth.forward(&x, false).unwrap();
         let db = model_b.depth.forward(&x, false).unwrap();
         assert_eq!(values(&da.disparities[0]), values(&db.disparities[0]));
+    }
+
+    /// A smooth 2-snippet batch at 32×64 and its intrinsics.
+    fn batch2(dev: &Device) -> (Tensor, Vec<Tensor>, Tensor) {
+        let img = |seed: f64| {
+            let v: Vec<f32> = (0..2 * 3 * 32 * 64)
+                .map(|i| ((i as f64 * 0.37 + seed).sin() * 0.8) as f32)
+                .collect();
+            Tensor::from_vec(v, (2, 3, 32, 64), dev).unwrap()
+        };
+        let k1 = [40f32, 0., 32., 0., 40., 16., 0., 0., 1.];
+        let k = Tensor::from_vec([k1, k1].concat(), (2, 3, 3), dev).unwrap();
+        (img(0.0), vec![img(1.0), img(2.0)], k)
+    }
+
+    #[test]
+    fn inference_equals_the_eval_forward_bit_for_bit_and_records_no_graph() {
+        let dev = Device::Cpu;
+        for padding in [Padding::Zeros, Padding::Border] {
+            let cfg = VoModelConfig {
+                warp_padding: padding,
+                ..small_cfg()
+            };
+            // Seeded weights are variables: the training forward records a graph.
+            let (_, model) = VoModel::new_seeded(&cfg, 11, DType::F32, &dev).unwrap();
+            let (t, s, k) = batch2(&dev);
+            let eval = model.forward(&t, &s, &k, false).unwrap();
+            let depth = model.infer_depth(&t).unwrap();
+            assert!(eval.depth.disparities[0].track_op() && !depth.disparity.track_op());
+            // DispNet has no BatchNorm: the same kernels on the same values, bit for bit.
+            assert_eq!(values(&depth.disparity), values(&eval.depth.disparities[0]));
+            let poses = model.infer_poses(&t, &s, &k, 2, None).unwrap();
+            let given = model
+                .infer_poses(&t, &s, &k, 2, Some(&depth.depth().unwrap()))
+                .unwrap();
+            assert_eq!(poses.t_tgt_to_src.len(), 2);
+            for (step, per_src) in eval.reestimation.t_tgt_to_src.iter().enumerate() {
+                for (src, want) in per_src.iter().enumerate() {
+                    let got = &poses.t_tgt_to_src[step][src];
+                    assert!(!got.track_op(), "step {step} source {src} kept a graph");
+                    assert_eq!(values(got), values(want), "{padding:?} step {step} src {src}");
+                    assert_eq!(values(&given.t_tgt_to_src[step][src]), values(want));
+                }
+            }
+            assert_eq!(poses.final_t_tgt_to_src().len(), 2);
+            // One step is the first step of two.
+            let one = model.infer_poses(&t, &s, &k, 1, None).unwrap();
+            assert_eq!(
+                values(&one.final_t_tgt_to_src()[1]),
+                values(&poses.t_tgt_to_src[0][1])
+            );
+        }
+    }
+
+    #[test]
+    fn resnet_inference_folds_batchnorm_within_float_reordering() {
+        let dev = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.depth.arch = DepthArch::ResNet50;
+        let (_, model) = VoModel::new_seeded(&cfg, 5, DType::F32, &dev).unwrap();
+        let (t, s, k) = batch2(&dev);
+        // Training-mode passes move the running statistics off their 0 / 1 init, so the fold
+        // has real statistics to fold.
+        for _ in 0..3 {
+            model.depth.forward(&t, true).unwrap();
+        }
+        let eval = model.forward(&t, &s, &k, false).unwrap();
+        let got = model.infer_depth(&t).unwrap().disparity;
+        let want = &eval.depth.disparities[0];
+        assert_eq!(got.dims(), want.dims());
+        // Disparities lie in [0.01, 5.01]: 1e-4 relative is float reordering, not a change.
+        let (g, w) = (values(&got), values(want));
+        let worst = g
+            .iter()
+            .zip(&w)
+            .map(|(a, b)| (a - b).abs() / b.abs().max(1e-2))
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-4, "folded BatchNorm differs by {worst:e} relative");
+        let poses = model.infer_poses(&t, &s, &k, 2, None).unwrap();
+        for (a, b) in poses
+            .final_t_tgt_to_src()
+            .iter()
+            .zip(eval.reestimation.final_t_tgt_to_src())
+        {
+            let d = values(a)
+                .iter()
+                .zip(values(b))
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(d < 1e-5, "poses differ by {d:e}");
+        }
+    }
+
+    #[test]
+    fn inference_input_errors_are_typed() {
+        let dev = Device::Cpu;
+        let (_, model) = VoModel::new_seeded(&small_cfg(), 1, DType::F32, &dev).unwrap();
+        let (t, s, k) = batch2(&dev);
+        let e = model.infer_poses(&t, &s, &k, 0, None).unwrap_err();
+        assert!(matches!(e, ModelError::Config(_)) && e.to_string().contains("1 step"), "{e}");
+        let e = model.infer_poses(&t, &s[..1], &k, 1, None).unwrap_err();
+        assert!(matches!(e, ModelError::Input(_)) && e.to_string().contains("sources"), "{e}");
+        let bad_depth = Tensor::ones((2, 1, 16, 64), DType::F32, &dev).unwrap();
+        let e = model
+            .infer_poses(&t, &s, &k, 1, Some(&bad_depth))
+            .unwrap_err();
+        assert!(e.to_string().contains("target_depth must be [2, 1, 32, 64]"), "{e}");
+        let gray = Tensor::ones((1, 1, 32, 64), DType::F32, &dev).unwrap();
+        let e = model.infer_depth(&gray).unwrap_err();
+        assert!(e.to_string().contains("input channels"), "{e}");
     }
 
     #[test]

@@ -224,6 +224,28 @@ impl PoseNet {
         })
     }
 
+    /// Forward-only inference (issue 24): the `T_{t→s}` 6-vectors `[B, N−1, 6]` alone. The mask
+    /// decoder does not run, the weights are detached (nothing is kept for a backward) and each
+    /// encoder activation is freed as soon as the next conv has read it; equal to
+    /// `forward(target, sources, false).pose_tgt_to_src`.
+    pub fn infer_poses(&self, target: &Tensor, sources: &[Tensor]) -> Result<Tensor> {
+        let (b, _, _) = self.check_inputs(target, sources)?;
+        let mut frames = Vec::with_capacity(sources.len() + 1);
+        frames.push(target.clone());
+        frames.extend(sources.iter().cloned());
+        let mut feat = Tensor::cat(&frames, 1)?;
+        drop(frames);
+        for conv in &self.convs {
+            feat = conv.infer(&feat)?;
+        }
+        Ok(self
+            .pred
+            .infer(&feat)?
+            .mean((2, 3))?
+            .affine(POSE_SCALE, 0.0)?
+            .reshape((b, self.num_frames - 1, 6))?)
+    }
+
     /// Checks the snippet's frame count and shapes; returns the target's `(B, H, W)`.
     fn check_inputs(&self, target: &Tensor, sources: &[Tensor]) -> Result<(usize, usize, usize)> {
         let n_src = self.num_frames - 1;

@@ -127,6 +127,40 @@ pub fn compositional_reestimation_with(
     )
 }
 
+/// Forward-only re-estimation (issue 24): `Tⁱ_{t→s}` per step and source (`[step][source]` →
+/// `[B, 4, 4]`) and nothing else: no mask decoder, no warp after the last step, the pose
+/// network on detached weights ([`PoseNet::infer_poses`]); each step's warps are freed once the
+/// next step has read them. Equal to [`compositional_reestimation_with`]'s `t_tgt_to_src` under
+/// [`ReestimationOptions::POSES_ONLY`] with the same `padding`.
+pub fn reestimate_poses(
+    pose_net: &PoseNet,
+    target: &Tensor,
+    sources: &[Tensor],
+    target_depth: &Tensor,
+    intrinsics: &Tensor,
+    steps: usize,
+    padding: Padding,
+) -> Result<Vec<Vec<Tensor>>> {
+    let out = reestimate_with(
+        |current, _| {
+            Ok(PoseOutput {
+                pose_tgt_to_src: pose_net.infer_poses(target, current)?,
+                masks: None,
+            })
+        },
+        target,
+        sources,
+        target_depth,
+        intrinsics,
+        steps,
+        ReestimationOptions {
+            padding,
+            ..ReestimationOptions::POSES_ONLY
+        },
+    )?;
+    Ok(out.t_tgt_to_src)
+}
+
 /// The loop itself over any pose predictor `(current sources, is_last_step) → PoseOutput`.
 pub(crate) fn reestimate_with<F>(
     mut predict: F,

@@ -84,6 +84,12 @@ impl Bottleneck {
         let y = self.conv3.forward(&y, train)?;
         Ok((y + self.shortcut.forward(x, train)?)?.relu()?)
     }
+
+    /// [`Bottleneck::forward`] in eval mode, forward-only (BatchNorm folded into each conv).
+    fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv3.infer(&self.conv2.infer(&self.conv1.infer(x)?)?)?;
+        Ok((y + self.shortcut.infer(x)?)?.relu()?)
+    }
 }
 
 /// ResNet50 encoder + upsample/conv decoder; weights `conv1`, `block{1..4}.unit{1..}`,
@@ -150,6 +156,33 @@ impl ResNet50Depth {
     /// Disparities at scales 1, 1/2, 1/4, 1/8 (finest first), each `[B,1,⌈H/2^s⌉,⌈W/2^s⌉]`.
     /// `train` selects batch statistics (and updates the running ones) in every BatchNorm.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<DepthOutput> {
+        let (h, w) = self.check_input(x)?;
+        let enc = self.encode(x, (h, w), train)?;
+        self.decoder.forward(&enc, train)
+    }
+
+    /// Forward-only inference (issue 24): the full-resolution disparity `[B,1,H,W]` alone, with
+    /// every BatchNorm in eval mode folded into its conv; equal to
+    /// `forward(x, false).disparities[0]` up to float reordering.
+    pub fn infer_disparity(&self, x: &Tensor) -> Result<Tensor> {
+        let image_hw = self.check_input(x)?;
+        let conv1 = self.conv1.infer(x)?;
+        let pool1 = ops::max_pool2d(&conv1, 3, 2, 1)?;
+        let mut features = vec![conv1, pool1.clone()];
+        let mut feat = pool1;
+        for block in &self.blocks {
+            for unit in block {
+                feat = unit.infer(&feat)?;
+            }
+            features.push(feat.clone());
+        }
+        drop(feat);
+        self.decoder
+            .infer_finest(EncoderFeatures { features, image_hw })
+    }
+
+    /// Checks that `x` is a `[B, in_channels, H, W]` image; returns `(H, W)`.
+    fn check_input(&self, x: &Tensor) -> Result<(usize, usize)> {
         let (_, c, h, w) = x.dims4().map_err(|_| {
             ModelError::Input(format!(
                 "ResNet50 depth expects a [B, C, H, W] image, got {:?}",
@@ -162,8 +195,7 @@ impl ResNet50Depth {
                 self.in_channels
             )));
         }
-        let enc = self.encode(x, (h, w), train)?;
-        self.decoder.forward(&enc, train)
+        Ok((h, w))
     }
 
     /// conv1, pool1 and each block's output, finest first.
