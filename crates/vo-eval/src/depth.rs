@@ -27,7 +27,8 @@ pub fn predict_depth(model: &LoadedModel, images: &[RgbImage]) -> Result<Vec<Dep
         .map(|img| image_tensor(img, h, w, &model.device))
         .collect::<Result<Vec<_>>>()?;
     let x = Tensor::cat(&batch, 0)?;
-    let depth = model.model.depth.forward(&x, false)?.depth(0)?;
+    // Forward only (issue 24): the finest disparity, nothing kept for a backward.
+    let depth = model.model.infer_depth(&x)?.depth()?;
     let flat = depth
         .to_dtype(DType::F32)?
         .flatten_all()?

@@ -12,7 +12,7 @@ use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde::Serialize;
 use vo_data::image_io::FrameSource;
-use vo_data::RgbImage;
+use vo_data::{DepthMap, RgbImage};
 use vo_geometry::intrinsics::{Intrinsics, PrincipalPoint};
 use vo_geometry::warp::Padding;
 use vo_geometry::{chain_t_k_to_next, Se3};
@@ -20,7 +20,8 @@ use vo_metrics::{
     median, snippet_ate, snippet_ate_window, window_positions,
     window_positions_from_pose_tgt_to_src, Associated, SnippetAte,
 };
-use vo_models::{compositional_reestimation_with, ReestimationOptions, VoModel};
+use vo_models::reestimation::reestimate_poses;
+use vo_models::VoModel;
 
 use crate::error::{EvalError, Result};
 use crate::model::{check_input_size, image_tensor, progress_bar, LoadedModel, RunOptions};
@@ -284,6 +285,31 @@ impl<'a> PosePredictor<'a> {
         batch_size: usize,
         progress: bool,
     ) -> Result<Vec<SnippetPoses>> {
+        let batch = SnippetBatching {
+            steps,
+            batch_size,
+            progress,
+        };
+        self.predict_snippets_core(frames, k_full, targets, batch, None)
+    }
+
+    /// The one prediction loop (issue 24: forward only, `batch.batch_size` snippets per pass):
+    /// each target's depth comes from `depths` (one map per frame at the network's size, as
+    /// [`crate::depth::predict_depth_frames`] gives them) when the caller has them, else it is
+    /// predicted with the snippet.
+    fn predict_snippets_core<F: FrameSource + ?Sized>(
+        &self,
+        frames: &F,
+        k_full: &Intrinsics,
+        targets: &[usize],
+        batch: SnippetBatching,
+        depths: Option<&[DepthMap]>,
+    ) -> Result<Vec<SnippetPoses>> {
+        let SnippetBatching {
+            steps,
+            batch_size,
+            progress,
+        } = batch;
         let n_model = self.num_frames();
         let half = n_model / 2;
         let n = frames.frame_count();
@@ -302,6 +328,9 @@ impl<'a> PosePredictor<'a> {
         }
         let (h, w) = (self.height, self.width);
         check_input_size(h, w)?;
+        if let Some(d) = depths {
+            check_depths(d, n, (h, w))?;
+        }
         let size = frames.frame_size(0)?;
         let k = k_full.resized(
             w as f64 / size.0 as f64,
@@ -310,10 +339,6 @@ impl<'a> PosePredictor<'a> {
         );
         let dev = self.device;
         let k_t = k.to_tensor(dev)?.unsqueeze(0)?;
-        let opts = ReestimationOptions {
-            padding: self.padding,
-            ..ReestimationOptions::POSES_ONLY
-        };
         let pb = progress_bar(progress, targets.len(), "snippets");
         // Targets ascend, so a frame below the chunk's first snippet is never read again.
         let mut cache: BTreeMap<usize, Tensor> = BTreeMap::new();
@@ -336,30 +361,26 @@ impl<'a> PosePredictor<'a> {
                 cache.insert(i, image_tensor(img, h, w, dev)?);
             }
             let b = chunk.len();
-            let target = Tensor::cat(
-                &chunk.iter().map(|c| cache[c].clone()).collect::<Vec<_>>(),
-                0,
-            )?;
-            let mut sources = Vec::with_capacity(n_model - 1);
-            for off in (0..n_model).filter(|&off| off != half) {
-                let frames: Vec<Tensor> = chunk
-                    .iter()
-                    .map(|c| cache[&(c - half + off)].clone())
-                    .collect();
-                sources.push(Tensor::cat(&frames, 0)?);
-            }
-            let depth = self.model.depth.forward(&target, false)?.depth(0)?;
+            let (target, sources) = snippet_batch(&cache, chunk, n_model);
+            let (target, sources) = (target?, sources?);
+            // Forward only: the finest depth, then poses alone (VoModel::infer_poses's path,
+            // with this predictor's warp padding).
+            let depth = match depths {
+                Some(d) => depth_batch(d, chunk, (h, w), dev)?,
+                None => self.model.infer_depth(&target)?.depth()?,
+            };
             let k_b = k_t.repeat((b, 1, 1))?;
-            let out = compositional_reestimation_with(
+            let t_tgt_to_src = reestimate_poses(
                 &self.model.pose,
                 &target,
                 &sources,
                 &depth,
                 &k_b,
                 steps,
-                opts,
+                self.padding,
             )?;
-            snippets.extend(snippet_poses(&out.t_tgt_to_src, chunk)?);
+            drop((target, sources, depth));
+            snippets.extend(snippet_poses(&t_tgt_to_src, chunk)?);
             pb.inc(b as u64);
         }
         pb.finish_and_clear();
@@ -383,6 +404,31 @@ impl<'a> PosePredictor<'a> {
         k_full: &Intrinsics,
         opts: &RunOptions,
     ) -> Result<SequencePoses> {
+        self.sequence_core(frames, k_full, opts, None)
+    }
+
+    /// [`Self::predict_sequence_from`] with every frame's depth already predicted (`depths`: one
+    /// unscaled map per frame at the network's size, from
+    /// [`crate::depth::predict_depth_frames`]): the depth network does not run again on the
+    /// snippets' targets (issue 24).
+    pub fn predict_sequence_with_depths<F: FrameSource + ?Sized>(
+        &self,
+        frames: &F,
+        k_full: &Intrinsics,
+        opts: &RunOptions,
+        depths: &[DepthMap],
+    ) -> Result<SequencePoses> {
+        self.sequence_core(frames, k_full, opts, Some(depths))
+    }
+
+    /// Every full snippet of `frames`, depths from `depths` when given.
+    fn sequence_core<F: FrameSource + ?Sized>(
+        &self,
+        frames: &F,
+        k_full: &Intrinsics,
+        opts: &RunOptions,
+        depths: Option<&[DepthMap]>,
+    ) -> Result<SequencePoses> {
         let n_model = self.num_frames();
         let half = n_model / 2;
         let n = frames.frame_count();
@@ -392,14 +438,12 @@ impl<'a> PosePredictor<'a> {
             )));
         }
         let targets: Vec<usize> = (half..n - half).collect();
-        let snippets = self.predict_snippets_from(
-            frames,
-            k_full,
-            &targets,
-            opts.steps,
-            opts.batch_size,
-            opts.progress,
-        )?;
+        let batch = SnippetBatching {
+            steps: opts.steps,
+            batch_size: opts.batch_size,
+            progress: opts.progress,
+        };
+        let snippets = self.predict_snippets_core(frames, k_full, &targets, batch, depths)?;
         Ok(SequencePoses {
             frames: n,
             snippet_len: n_model,
@@ -408,6 +452,68 @@ impl<'a> PosePredictor<'a> {
             snippets,
         })
     }
+}
+
+/// How [`PosePredictor`]'s loop runs: steps, snippets per forward pass, progress bar.
+#[derive(Debug, Clone, Copy)]
+struct SnippetBatching {
+    steps: usize,
+    batch_size: usize,
+    progress: bool,
+}
+
+/// The batch's targets `[b,3,H,W]` and its N−1 sources (temporal order) from the frame cache.
+fn snippet_batch(
+    cache: &BTreeMap<usize, Tensor>,
+    chunk: &[usize],
+    n_model: usize,
+) -> (Result<Tensor>, Result<Vec<Tensor>>) {
+    let half = n_model / 2;
+    let cat = |offset: usize| -> Result<Tensor> {
+        let frames: Vec<Tensor> = chunk
+            .iter()
+            .map(|c| cache[&(c - half + offset)].clone())
+            .collect();
+        Ok(Tensor::cat(&frames, 0)?)
+    };
+    let target = cat(half);
+    let sources = (0..n_model).filter(|&off| off != half).map(cat).collect();
+    (target, sources)
+}
+
+/// Checks that `depths` holds one `h`×`w` map per frame of an `n`-frame sequence.
+fn check_depths(depths: &[DepthMap], n: usize, (h, w): (usize, usize)) -> Result<()> {
+    if depths.len() != n {
+        return Err(EvalError::Input(format!(
+            "{} depth maps given for a {n}-frame sequence (one per frame)",
+            depths.len()
+        )));
+    }
+    if let Some((i, d)) = depths
+        .iter()
+        .enumerate()
+        .find(|(_, d)| (d.width, d.height) != (w, h) || d.data.len() != w * h)
+    {
+        return Err(EvalError::Input(format!(
+            "depth map {i} is {}×{} but the network's input is {w}×{h}",
+            d.width, d.height
+        )));
+    }
+    Ok(())
+}
+
+/// The depths of the batch's targets as `[b,1,h,w]` (checked by [`check_depths`]).
+fn depth_batch(
+    depths: &[DepthMap],
+    chunk: &[usize],
+    (h, w): (usize, usize),
+    dev: &Device,
+) -> Result<Tensor> {
+    let data: Vec<f32> = chunk
+        .iter()
+        .flat_map(|&c| depths[c].data.iter().copied())
+        .collect();
+    Ok(Tensor::from_vec(data, (chunk.len(), 1, h, w), dev)?)
 }
 
 /// One [`SnippetPoses`] per target of a batch from the network's `[step][source]` `[B, 4, 4]`
@@ -459,6 +565,18 @@ pub fn predict_sequence_poses_from<F: FrameSource + ?Sized>(
     opts: &RunOptions,
 ) -> Result<SequencePoses> {
     PosePredictor::for_loaded(model).predict_sequence_from(frames, k_full, opts)
+}
+
+/// [`predict_sequence_poses_from`] with every frame's depth already predicted (see
+/// [`PosePredictor::predict_sequence_with_depths`]).
+pub fn predict_sequence_poses_with_depths<F: FrameSource + ?Sized>(
+    model: &LoadedModel,
+    frames: &F,
+    k_full: &Intrinsics,
+    opts: &RunOptions,
+    depths: &[DepthMap],
+) -> Result<SequencePoses> {
+    PosePredictor::for_loaded(model).predict_sequence_with_depths(frames, k_full, opts, depths)
 }
 
 /// Frame `i` of `frames`, which must be `size` like the first frame.
