@@ -44,7 +44,7 @@ impl AmsGradCoeffs {
     }
 }
 
-/// One AMSGrad update in place (CPU, f32/f64): `state` (contiguous from offset 0, 3·n
+/// One AMSGrad update in place (CPU f32/f64, CUDA f32 with `cuda`): `state` (contiguous from offset 0, 3·n
 /// elements) takes the new moments, then `param` (n elements) moves. `grad` has the
 /// variable's shape. Two parallel passes and no temporaries (12 allocating tensor ops before).
 pub fn amsgrad_update(
@@ -137,6 +137,17 @@ impl InplaceOp2 for MomentsUpdate {
             _ => bail!("amsgrad: state must be f32 or f64"),
         }
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &mut candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        crate::cuda::amsgrad::moments(&self.0, s1, l1, s2, l2)
+    }
 }
 
 /// In place on the variable: `p -= step_size · m / (sqrt(v̂_max)/sqrt(1−β2^t) + eps)`.
@@ -192,6 +203,17 @@ impl InplaceOp2 for ParamUpdate {
             ),
             _ => bail!("amsgrad: variables must be f32 or f64"),
         }
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &mut candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        crate::cuda::amsgrad::param(&self.0, s1, l1, s2, l2)
     }
 }
 

@@ -8,8 +8,8 @@ use rayon::prelude::*;
 /// Elements per parallel task.
 const CHUNK: usize = 1 << 15;
 
-/// True when every element of `t` is finite. CPU f32/f64 runs the fused op; every other
-/// device or dtype runs [`all_finite_reference`].
+/// True when every element of `t` is finite. CPU f32/f64 and CUDA f32 (feature `cuda`) run the
+/// fused op; every other device or dtype runs [`all_finite_reference`].
 pub fn all_finite(t: &Tensor) -> Result<bool> {
     if t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64) {
         // One parallel read, no temporaries: the composite allocated a copy of every
@@ -17,7 +17,23 @@ pub fn all_finite(t: &Tensor) -> Result<bool> {
         let flag = t.contiguous()?.apply_op1_no_bwd(&AllFinite)?;
         return Ok(flag.to_dtype(DType::F64)?.to_scalar::<f64>()? == 1.0);
     }
+    #[cfg(feature = "cuda")]
+    if crate::cuda::runs_fused(t) {
+        return Ok(all_finite_flag(t)?.to_scalar::<f32>()? == 1.0);
+    }
     all_finite_reference(t)
+}
+
+/// [`all_finite`] as a scalar tensor on `t`'s device, 1 or 0, so that a trainer can combine the
+/// flags of many tensors and read them once (CPU f32/f64 and CUDA f32 run the fused op, whose
+/// CUDA flag never leaves the device; anything else reads the reference's answer back).
+pub fn all_finite_flag(t: &Tensor) -> Result<Tensor> {
+    let fused_cpu = t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64);
+    if fused_cpu || crate::cuda::runs_fused(t) {
+        return t.contiguous()?.apply_op1_no_bwd(&AllFinite);
+    }
+    let ok = all_finite_reference(t)?;
+    Tensor::new(if ok { 1f32 } else { 0f32 }, t.device())?.to_dtype(t.dtype())
 }
 
 /// Plain-candle `all_finite`: NaN or ±Inf anywhere make the sum of squares non-finite.
@@ -62,6 +78,15 @@ impl CustomOp1 for AllFinite {
             _ => bail!("all-finite: only f32 and f64 are supported"),
         };
         Ok((out, Shape::from(())))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::finite::all_finite(s, l)
     }
 }
 

@@ -17,6 +17,8 @@
 //! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `cuda`: the CUDA paths of the ops above (feature `cuda`, issue 23): NVRTC-compiled kernels
+//!   of our own; `cuda::runs_fused` says which tensors take them.
 //! - `isa`: which instruction set each kernel family runs with here, and the CPU's name
 //!   (`vo bench`'s JSON, issue 24).
 //! - `rng`: the seedable PCG32 generator every random choice in vo draws from (re-exported as
@@ -27,6 +29,7 @@ pub mod amsgrad;
 pub mod capture;
 pub mod common;
 pub mod conv;
+pub mod cuda;
 pub mod finite;
 pub mod isa;
 pub mod photometric;

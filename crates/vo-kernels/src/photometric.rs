@@ -14,9 +14,9 @@ use rayon::prelude::*;
 const OP: &str = "fused photometric loss";
 
 /// SSIM stabiliser of the means (same constant as vo-train's `losses`).
-const SSIM_C1: f64 = 0.01 * 0.01;
+pub(crate) const SSIM_C1: f64 = 0.01 * 0.01;
 /// SSIM stabiliser of the (co)variances.
-const SSIM_C2: f64 = 0.03 * 0.03;
+pub(crate) const SSIM_C2: f64 = 0.03 * 0.03;
 
 /// Errors of the fused photometric loss.
 #[derive(Debug, thiserror::Error)]
@@ -43,14 +43,15 @@ pub struct PhotometricTerms {
 
 /// The masked L1 and DSSIM of `warped` [B,C,h,w] against the constant `target` [B,C,h,w],
 /// weighted by `weight` = E·V [B,1,h,w]; gradients flow to `warped` and `weight`.
-/// On a non-CPU device this runs [`photometric_terms_reference`].
+/// Off the CPU this runs [`photometric_terms_reference`], except CUDA f32 with the `cuda`
+/// feature, which runs the same fused op on the GPU.
 pub fn photometric_terms(
     target: &Tensor,
     warped: &Tensor,
     weight: &Tensor,
 ) -> std::result::Result<PhotometricTerms, PhotometricError> {
     check_inputs(target, warped, weight)?;
-    if !target.device().is_cpu() {
+    if !target.device().is_cpu() && !crate::cuda::runs_fused(target) {
         return Ok(photometric_terms_reference(target, warped, weight)?);
     }
     let out = target.contiguous()?.apply_op3(
@@ -492,6 +493,19 @@ impl CustomOp3 for PhotometricLoss {
         Ok((out, Shape::from(2)))
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::photometric::forward((s1, l1), (s2, l2), (s3, l3))
+    }
+
     fn bwd(
         &self,
         target: &Tensor,
@@ -500,6 +514,11 @@ impl CustomOp3 for PhotometricLoss {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // On CUDA the upstream gradient stays on the device (no host read per step).
+        #[cfg(feature = "cuda")]
+        if crate::cuda::runs_fused(target) {
+            return crate::cuda::photometric::backward(target, warped, weight, grad_res);
+        }
         let g: Vec<f64> = grad_res.to_dtype(DType::F64)?.to_vec1()?;
         let with_weight = weight.track_op();
         let op = PhotometricGrad {

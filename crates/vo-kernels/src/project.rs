@@ -85,7 +85,8 @@ pub fn cam_to_pixel(points: &Tensor, proj: &Tensor, height: usize, width: usize)
 /// back-projection, transform, division and clamp of §3 in one pass, and one pass back to the
 /// depth and `proj` (`k_inv` is a constant, as in [`pixel_to_cam`]'s callers). The composite
 /// was a dozen full-size tensor ops (and their gradients) per warp, 12 warps per training step.
-/// Other devices run [`project_pixels_reference`].
+/// CUDA f32 (feature `cuda`) runs the same op on the GPU; other devices run
+/// [`project_pixels_reference`].
 pub fn project_pixels(depth: &Tensor, k_inv: &Tensor, proj: &Tensor) -> Result<Tensor> {
     check_float("depth", depth)?;
     check_same_dtype("depth", depth, "proj", proj)?;
@@ -100,6 +101,10 @@ pub fn project_pixels(depth: &Tensor, k_inv: &Tensor, proj: &Tensor) -> Result<T
     let [bp, r, c] = dims_n::<3>("proj", proj, "[B, 3, 4]")?;
     if (bp, r, c) != (b, 3, 4) {
         bail!("proj: expected shape [{b}, 3, 4], got {:?}", proj.dims());
+    }
+    #[cfg(feature = "cuda")]
+    if crate::cuda::runs_fused(depth) {
+        return crate::cuda::project::project_pixels(depth, k_inv, proj);
     }
     if !depth.device().is_cpu() {
         return project_pixels_reference(depth, k_inv, proj);
@@ -316,7 +321,8 @@ impl CustomOp2 for Project {
 /// (within `VALID_TOLERANCE_PX`), as `[B, 1, Ho, Wo]` (a constant). CPU f32/f64 runs one fused
 /// pass; anything else runs [`sample_validity_reference`].
 pub fn sample_validity(coords: &Tensor, height: usize, width: usize) -> Result<Tensor> {
-    if !coords.device().is_cpu() || !matches!(coords.dtype(), DType::F32 | DType::F64) {
+    let fused = coords.device().is_cpu() && matches!(coords.dtype(), DType::F32 | DType::F64);
+    if !fused && !crate::cuda::runs_fused(coords) {
         return sample_validity_reference(coords, height, width);
     }
     coords
@@ -389,6 +395,15 @@ impl CustomOp1 for Validity {
             _ => bail!("sample validity: coords must be f32 or f64"),
         };
         Ok((out, shape))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::project::validity((self.height, self.width), s, l)
     }
 }
 

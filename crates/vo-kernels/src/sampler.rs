@@ -57,7 +57,8 @@ fn check_sample_inputs(image: &Tensor, coords: &Tensor) -> Result<([usize; 4], [
 
 /// Samples `image [B, C, Hi, Wi]` bilinearly at pixel coordinates `coords [B, Ho, Wo, 2]` (x, y);
 /// out-of-image neighbours contribute 0. Gradients reach the image and the coordinates.
-/// Fused CPU kernel; other devices fall back to `bilinear_sample_reference`.
+/// Fused kernel on the CPU and on CUDA f32 (feature `cuda`); anything else falls back to
+/// `bilinear_sample_reference`.
 pub fn bilinear_sample(image: &Tensor, coords: &Tensor) -> Result<SampleOutput> {
     bilinear_sample_padded(image, coords, Padding::Zeros)
 }
@@ -69,7 +70,7 @@ pub fn bilinear_sample_padded(
     padding: Padding,
 ) -> Result<SampleOutput> {
     let (di, _) = check_sample_inputs(image, coords)?;
-    if !image.device().is_cpu() {
+    if !image.device().is_cpu() && !crate::cuda::runs_fused(image) {
         return bilinear_sample_reference_padded(image, coords, padding);
     }
     let image = image.contiguous()?;
@@ -266,6 +267,17 @@ impl CustomOp2 for BilinearSample {
         Ok((out, out_shape))
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::sampler::sample(self.padding, s1, l1, s2, l2)
+    }
+
     fn bwd(
         &self,
         image: &Tensor,
@@ -379,6 +391,17 @@ impl CustomOp2 for BilinearGradImage {
         };
         Ok((out, shape))
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::sampler::grad_image((self.height, self.width, self.padding), s1, l1, s2, l2)
+    }
 }
 
 /// Backward to the coordinates: `(image, coords, grad_out)` → `[B,Ho,Wo,2]`.
@@ -468,8 +491,20 @@ impl CustomOp3 for BilinearGradCoords {
         };
         Ok((out, shape))
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        crate::cuda::sampler::grad_coords(self.padding, (s1, l1), (s2, l2), (s3, l3))
+    }
 }
 
-#[cfg(test)]
 #[cfg(test)]
 mod tests;

@@ -181,7 +181,10 @@ impl AmsGrad {
         for s in self.slots.iter_mut() {
             let Some(g) = grads.get(&s.var) else { continue };
             let g = g.detach();
-            if fused && s.var.device().is_cpu() && g.dims() == s.var.dims() {
+            // The in-place kernels run on the CPU and, with `cuda`, on CUDA f32 (issue 23).
+            let on_kernels =
+                s.var.device().is_cpu() || vo_kernels::cuda::runs_fused(s.var.as_tensor());
+            if fused && on_kernels && g.dims() == s.var.dims() {
                 amsgrad_update(s.var.as_tensor(), &s.state, &g, coeffs)?;
             } else {
                 let (param, state) =

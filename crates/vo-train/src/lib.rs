@@ -15,6 +15,10 @@
 pub mod amsgrad;
 pub mod bench;
 pub mod checkpoint;
+// TEMPORARY (h23cuda): H23DP's collective/mod.rs replaces this at the merge.
+#[cfg(feature = "nccl")]
+#[path = "collective_stub_h23cuda.rs"]
+pub mod collective;
 pub mod config;
 pub mod fused_loss;
 #[cfg(test)]
