@@ -7,20 +7,7 @@ use candle_core::cuda::cudarc::driver::PushKernelArg;
 use candle_core::{CudaStorage, Layout, Result, Shape};
 
 /// The module's CUDA C source.
-const SRC: &str = r#"
-extern "C" __global__ void vo_flag_one(float* flag) { flag[0] = 1.0f; }
-
-// Exponent bits all ones: NaN or ±Inf (no header needed for the test).
-extern "C" __global__ void vo_all_finite(const float* x, unsigned long long n, float* flag) {
-    unsigned long long stride = (unsigned long long)gridDim.x * blockDim.x;
-    for (unsigned long long i = (unsigned long long)blockIdx.x * blockDim.x + threadIdx.x; i < n;
-         i += stride) {
-        if ((__float_as_uint(x[i]) & 0x7f800000u) == 0x7f800000u) {
-            flag[0] = 0.0f;
-        }
-    }
-}
-"#;
+const SRC: &str = include_str!("kernels/finite.cu");
 
 /// The finiteness kernels.
 pub(crate) static MODULE: KernelModule = KernelModule::new("vo_finite", SRC);

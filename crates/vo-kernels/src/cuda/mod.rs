@@ -8,8 +8,11 @@
 //! CPU paths to the last bit or within a few ulps (each op's tests state the tolerance).
 //! Only f32 storage runs these kernels; f64 CUDA tensors take the plain-candle references.
 //!
-//! What is checked without a GPU: every module compiles with NVRTC (`tests::
-//! every_kernel_source_compiles_with_nvrtc`). The CUDA-vs-CPU comparisons need a device and skip
+//! The sources live in `kernels/*.cu`. What is checked without a GPU: every module compiles with
+//! NVRTC (`tests::every_kernel_source_compiles_with_nvrtc`, feature `cuda`), and every kernel's
+//! arithmetic, run on the CPU by the host C++ compiler through a shim that emulates the CUDA
+//! launch (one thread per CUDA thread, a barrier per block), matches the CPU op (`emulate`,
+//! in every build). The CUDA-vs-CPU comparisons need a device and skip
 //! without one (they fail instead when `VO_REQUIRE_GPU=1`); scripts/gpu-check.sh runs them.
 //!
 //! Modules: `sampler` (bilinear sampler and its two gradients, validity), `project` (the fused
@@ -22,6 +25,8 @@ use candle_core::Tensor;
 
 #[cfg(feature = "cuda")]
 pub(crate) mod amsgrad;
+#[cfg(test)]
+mod emulate;
 #[cfg(feature = "cuda")]
 pub(crate) mod finite;
 #[cfg(feature = "cuda")]
@@ -49,8 +54,29 @@ pub fn runs_fused(t: &Tensor) -> bool {
     }
 }
 
+/// Threads per block of the kernels' launches (their block reductions are written for it).
+pub const BLOCK: u32 = 256;
+
+/// The `#define`s of kernels/project.cu, from the CPU module's constants.
+#[cfg(any(test, feature = "cuda"))]
+pub(crate) fn project_prelude() -> String {
+    use crate::project::{MIN_PROJECTED_DEPTH, VALID_TOLERANCE_PX};
+    format!(
+        "#define MIN_DEPTH {MIN_PROJECTED_DEPTH:e}\n#define TOL {VALID_TOLERANCE_PX:e}\n\
+         #define BLOCK {BLOCK}\n"
+    )
+}
+
+/// The `#define`s of kernels/photometric.cu, from the CPU module's constants.
+#[cfg(any(test, feature = "cuda"))]
+pub(crate) fn photometric_prelude() -> String {
+    use crate::photometric::{SSIM_C1, SSIM_C2};
+    format!("#define C1 {SSIM_C1:e}\n#define C2 {SSIM_C2:e}\n#define BLOCK {BLOCK}\n")
+}
+
 #[cfg(feature = "cuda")]
 mod imp {
+    use super::BLOCK;
     use candle_core::cuda::cudarc::driver::{CudaView, CudaViewMut, LaunchConfig};
     use candle_core::cuda::cudarc::nvrtc::{compile_ptx_with_opts, CompileOptions};
     use candle_core::{bail, Layout, Result};
@@ -176,9 +202,6 @@ mod imp {
             &super::finite::MODULE,
         ]
     }
-
-    /// Threads per block of the one-dimensional launches.
-    pub const BLOCK: u32 = 256;
 
     /// A one-dimensional launch over `n` threads.
     pub fn grid_1d(n: usize) -> LaunchConfig {
