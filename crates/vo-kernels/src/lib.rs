@@ -17,6 +17,8 @@
 //! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `cuda`: the CUDA paths of the ops above (feature `cuda`, issue 23): NVRTC-compiled kernels
+//!   of our own; `cuda::runs_fused` says which tensors take them.
 //! - `device`: `DeviceSpec` (`--device cpu|cuda|cuda:N`, issue 23): parsing, opening, and the
 //!   name reports record.
 //! - `isa`: which instruction set each kernel family runs with here, and the CPU's name
@@ -29,6 +31,7 @@ pub mod amsgrad;
 pub mod capture;
 pub mod common;
 pub mod conv;
+pub mod cuda;
 pub mod device;
 pub mod finite;
 pub mod isa;
