@@ -29,6 +29,7 @@ fn bench_tiny_writes_positive_finite_keys() {
     for key in [
         "train_step_s",
         "infer_snippet_s",
+        "infer_snippet_training_forward_s",
         "loader_snippets_per_s",
         "peak_rss_mb",
     ] {
@@ -41,7 +42,7 @@ fn bench_tiny_writes_positive_finite_keys() {
     assert_eq!(v["device"], "cpu");
     assert!(v["threads"].as_u64().unwrap() >= 1);
     // Which vector width the numbers came from (issue 24).
-    assert!(["avx2", "none"].contains(&v["kernels"]["conv_direct"].as_str().unwrap()));
+    assert!(["avx512", "avx2", "none"].contains(&v["kernels"]["conv_direct"].as_str().unwrap()));
     assert!(["avx512", "avx2", "scalar"].contains(&v["kernels"]["gemm"].as_str().unwrap()));
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     if cpuinfo.contains("model name") {

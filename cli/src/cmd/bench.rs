@@ -349,12 +349,14 @@ fn profile_step(
 }
 
 /// Times inference on the batch's first snippet: depth, then r pose steps with their warps, as
-/// `vo infer` and the evaluations run it.
+/// `vo infer` and the evaluations run it (the forward-only path, issue 24), and beside it the
+/// training graph's forward in eval mode (all disparity scales, the mask decoder, the final
+/// warps) that inference ran before, so the JSON shows what the forward-only path saves.
 fn time_inference(
     args: &Args,
     trainer: &Trainer,
     batch: &vo_data::loader::Batch,
-) -> anyhow::Result<Timings> {
+) -> anyhow::Result<InferenceTimings> {
     let one = |t: &candle_core::Tensor| t.narrow(0, 0, 1);
     let target = one(&batch.target)?;
     let sources = batch
@@ -366,22 +368,45 @@ fn time_inference(
     // Weights loaded as plain tensors, so no op records a backward graph (the trainer's
     // variables would).
     let model = &trainer.inference_model()?;
-    let infer = time_iters(args.warmup, args.iters, || {
-        let out = model.forward(&target, &sources, &k, false)?;
-        // Read the final pose back, as a caller would: the work is done when it is on the host.
-        let last = out.reestimation.final_t_tgt_to_src();
+    let steps = model.config.steps;
+    // Read the final pose back, as a caller would: the work is done when it is on the host.
+    let read_back = |last: &[candle_core::Tensor]| -> candle_core::Result<()> {
         if let Some(t) = last.first() {
             t.flatten_all()?.to_vec1::<f32>()?;
         }
         Ok(())
+    };
+    let forward_only = time_iters(args.warmup, args.iters, || {
+        let depth = model.infer_depth(&target)?.depth()?;
+        let out = model.infer_poses(&target, &sources, &k, steps, Some(&depth))?;
+        read_back(out.final_t_tgt_to_src())?;
+        Ok(())
+    })?;
+    let training_forward = time_iters(args.warmup, args.iters, || {
+        let out = model.forward(&target, &sources, &k, false)?;
+        read_back(out.reestimation.final_t_tgt_to_src())?;
+        Ok(())
     })?;
     eprintln!(
-        "inference: median {:.4} s per snippet, min {:.4} s, CPU {:.3} s",
-        median(&infer.wall),
-        min_of(&infer.wall),
-        median(&infer.cpu)
+        "inference: median {:.4} s per snippet, min {:.4} s, CPU {:.3} s (the training graph's \
+         forward: median {:.4} s)",
+        median(&forward_only.wall),
+        min_of(&forward_only.wall),
+        median(&forward_only.cpu),
+        median(&training_forward.wall)
     );
-    Ok(infer)
+    Ok(InferenceTimings {
+        forward_only,
+        training_forward,
+    })
+}
+
+/// [`time_inference`]'s two measurements.
+struct InferenceTimings {
+    /// The forward-only path (`VoModel::infer_depth` + `infer_poses`): what `vo infer` runs.
+    forward_only: Timings,
+    /// `VoModel::forward` in eval mode, for comparison.
+    training_forward: Timings,
 }
 
 /// The loader's throughput (snippets per second) and dataset size on `root`, if given.
@@ -431,7 +456,8 @@ fn measure(
     };
 
     reset_peak_rss();
-    let infer = time_inference(args, &trainer, &batch)?;
+    let inference = time_inference(args, &trainer, &batch)?;
+    let infer = &inference.forward_only;
     peak = peak.max(peak_rss_mb().unwrap_or(0.0));
     drop(trainer);
 
@@ -458,6 +484,7 @@ fn measure(
         "infer_snippet_min_s": min_of(&infer.wall),
         "infer_snippet_times_s": infer.wall,
         "infer_snippet_cpu_s": median(&infer.cpu),
+        "infer_snippet_training_forward_s": median(&inference.training_forward.wall),
         "loss": train.last_loss,
         "profile": profile,
         "iters": args.iters,

@@ -15,7 +15,8 @@ use vo_data::{DepthMap, RgbImage};
 use vo_eval::scale::{scale_positions, trajectory_factor, ScaleInputs};
 use vo_eval::ScaleMode;
 use vo_eval::{
-    check_input_size, predict_depth_frames, predict_sequence_poses_from, LoadedModel, RunOptions,
+    check_input_size, predict_depth_frames, predict_sequence_poses_with_depths, LoadedModel,
+    RunOptions,
 };
 use vo_geometry::intrinsics::Intrinsics;
 use vo_geometry::npy::write_npy_f32;
@@ -578,11 +579,13 @@ struct PosesWritten {
 }
 
 /// Writes the relative poses and the chained trajectory (KITTI, and TUM stamped with `times`),
-/// positions scaled by `factor`; `k` are the intrinsics at the frames' size.
+/// positions scaled by `factor`; `k` are the intrinsics at the frames' size. `depths` are every
+/// frame's network-size depths as predicted (before `--scale`): the re-estimation warps with
+/// them instead of running the depth network again on each snippet's target (issue 24).
 fn write_poses<F: FrameSource + ?Sized>(
     args: &Args,
     model: &LoadedModel,
-    frames: &F,
+    (frames, depths): (&F, &[DepthMap]),
     (k, opts): (&Intrinsics, &RunOptions),
     (factor, times): (f64, &FrameTimes),
 ) -> Result<PosesWritten> {
@@ -594,7 +597,7 @@ fn write_poses<F: FrameSource + ?Sized>(
         );
         return Ok(PosesWritten::default());
     }
-    let poses = predict_sequence_poses_from(model, frames, k, opts)?;
+    let poses = predict_sequence_poses_with_depths(model, frames, k, opts, depths)?;
     let rel = poses.relative_t_k_to_next(poses.steps)?;
     // Line k: frame k+1's camera in frame k's coordinates (the camera motion).
     let motion: Vec<_> = rel.iter().map(|t| t.inverse()).collect();
@@ -758,6 +761,15 @@ pub fn run(args: Args) -> Result<()> {
     let mut depths = predict_depth_frames(&model, source, &opts)?;
     let k_net = k_full.scaled(w as f64 / iw as f64, h as f64 / ih as f64);
     let (factor, scale_how) = infer_scale(mode, &depths, &k_net)?;
+    // Poses first: they warp with the depths as the network predicted them (unscaled).
+    let k_pred = frames.predictor_intrinsics(&k_full, &model);
+    let poses = write_poses(
+        &args,
+        &model,
+        (source, &depths),
+        (&k_pred, &opts),
+        (factor, &times),
+    )?;
     scale_depths(&mut depths, factor);
     let stems = frames.stems();
     write_depths(&stems, &depths, (iw, ih), (&depth_dir, &disp_dir, &npy_dir))?;
@@ -770,8 +782,6 @@ pub fn run(args: Args) -> Result<()> {
         disp_dir.display(),
         mode.units()
     )?;
-    let k_pred = frames.predictor_intrinsics(&k_full, &model);
-    let poses = write_poses(&args, &model, source, (&k_pred, &opts), (factor, &times))?;
     let point_clouds = write_infer_clouds(
         &args,
         &model,

@@ -58,7 +58,8 @@ pub use model::{
 };
 pub use poses::{
     constant_velocity_baseline, predict_sequence_poses, predict_sequence_poses_from,
-    ConstantVelocity, PairSource, PosePredictor, SequencePoses, SnippetMethod, SnippetPoses,
+    predict_sequence_poses_with_depths, ConstantVelocity, PairSource, PosePredictor, SequencePoses,
+    SnippetMethod, SnippetPoses,
 };
 pub use report::{evaluate_model_poses, BaselineReport, ModelPoseReport, StepAte};
 pub use scale::{ScaleError, ScaleMode};

@@ -712,6 +712,57 @@ mod tests {
         assert_eq!(PosePredictor::for_loaded(&loaded).padding, Padding::Border);
     }
 
+    #[test]
+    fn poses_from_already_predicted_depths_equal_poses_predicting_them() {
+        // `vo infer` predicts every frame's depth first and hands it to the pose loop (issue
+        // 24); the trajectory must be the one the loop gets when it runs the depth network on
+        // each target itself.
+        let run = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures/run_tiny_v0");
+        let loaded = crate::load_model(&run, &candle_core::Device::Cpu).unwrap();
+        let (h, w) = loaded.input_size();
+        let frames: Vec<RgbImage> = (0..6)
+            .map(|f| RgbImage {
+                width: w,
+                height: h,
+                data: (0..3 * h * w)
+                    .map(|i| (0.5 + 0.4 * ((i as f64 * 0.013 + f as f64 * 0.3).sin())) as f32)
+                    .collect(),
+            })
+            .collect();
+        let k = Intrinsics::new(
+            0.9 * w as f64,
+            0.9 * w as f64,
+            w as f64 / 2.0,
+            h as f64 / 2.0,
+        );
+        let opts = RunOptions {
+            steps: loaded.trained_steps(),
+            batch_size: 2,
+            progress: false,
+            pairs: PairSource::Mean,
+        };
+        let depths = crate::depth::predict_depth_frames(&loaded, &frames, &opts).unwrap();
+        let own = predict_sequence_poses_from(&loaded, &frames, &k, &opts).unwrap();
+        let given =
+            predict_sequence_poses_with_depths(&loaded, &frames, &k, &opts, &depths).unwrap();
+        let (a, b) = (
+            own.trajectory(opts.steps).unwrap(),
+            given.trajectory(opts.steps).unwrap(),
+        );
+        assert_eq!(a.len(), 6);
+        let diff = max_pose_diff(&a, &b);
+        assert!(diff < 1e-5, "trajectories differ by {diff:e}");
+        // A depth list of the wrong length is an error, not a panic.
+        let err = predict_sequence_poses_with_depths(&loaded, &frames, &k, &opts, &depths[..3])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("3 depth maps given for a 6-frame sequence"),
+            "{err}"
+        );
+    }
+
     fn max_pose_diff(a: &[Se3], b: &[Se3]) -> f64 {
         a.iter()
             .zip(b)

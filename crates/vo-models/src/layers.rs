@@ -411,8 +411,7 @@ impl ConvBn {
     /// reordering; the weights are detached, so nothing is kept for a backward.
     pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
         let (weight, bias) = self.folded()?;
-        self.conv
-            .apply(x, &weight, Some(&bias), self.activation)
+        self.conv.apply(x, &weight, Some(&bias), self.activation)
     }
 
     /// The conv weight and bias with the eval-mode BatchNorm folded in (see [`ConvBn::infer`]).

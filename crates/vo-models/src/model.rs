@@ -399,7 +399,11 @@ mod tests {
                 for (src, want) in per_src.iter().enumerate() {
                     let got = &poses.t_tgt_to_src[step][src];
                     assert!(!got.track_op(), "step {step} source {src} kept a graph");
-                    assert_eq!(values(got), values(want), "{padding:?} step {step} src {src}");
+                    assert_eq!(
+                        values(got),
+                        values(want),
+                        "{padding:?} step {step} src {src}"
+                    );
                     assert_eq!(values(&given.t_tgt_to_src[step][src]), values(want));
                 }
             }
@@ -436,7 +440,10 @@ mod tests {
             .zip(&w)
             .map(|(a, b)| (a - b).abs() / b.abs().max(1e-2))
             .fold(0.0, f64::max);
-        assert!(worst < 1e-4, "folded BatchNorm differs by {worst:e} relative");
+        assert!(
+            worst < 1e-4,
+            "folded BatchNorm differs by {worst:e} relative"
+        );
         let poses = model.infer_poses(&t, &s, &k, 2, None).unwrap();
         for (a, b) in poses
             .final_t_tgt_to_src()
@@ -458,14 +465,24 @@ mod tests {
         let (_, model) = VoModel::new_seeded(&small_cfg(), 1, DType::F32, &dev).unwrap();
         let (t, s, k) = batch2(&dev);
         let e = model.infer_poses(&t, &s, &k, 0, None).unwrap_err();
-        assert!(matches!(e, ModelError::Config(_)) && e.to_string().contains("1 step"), "{e}");
+        assert!(
+            matches!(e, ModelError::Config(_)) && e.to_string().contains("1 step"),
+            "{e}"
+        );
         let e = model.infer_poses(&t, &s[..1], &k, 1, None).unwrap_err();
-        assert!(matches!(e, ModelError::Input(_)) && e.to_string().contains("sources"), "{e}");
+        assert!(
+            matches!(e, ModelError::Input(_)) && e.to_string().contains("sources"),
+            "{e}"
+        );
         let bad_depth = Tensor::ones((2, 1, 16, 64), DType::F32, &dev).unwrap();
         let e = model
             .infer_poses(&t, &s, &k, 1, Some(&bad_depth))
             .unwrap_err();
-        assert!(e.to_string().contains("target_depth must be [2, 1, 32, 64]"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("target_depth must be [2, 1, 32, 64]"),
+            "{e}"
+        );
         let gray = Tensor::ones((1, 1, 32, 64), DType::F32, &dev).unwrap();
         let e = model.infer_depth(&gray).unwrap_err();
         assert!(e.to_string().contains("input channels"), "{e}");

@@ -87,7 +87,9 @@ impl Bottleneck {
 
     /// [`Bottleneck::forward`] in eval mode, forward-only (BatchNorm folded into each conv).
     fn infer(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv3.infer(&self.conv2.infer(&self.conv1.infer(x)?)?)?;
+        let y = self
+            .conv3
+            .infer(&self.conv2.infer(&self.conv1.infer(x)?)?)?;
         Ok((y + self.shortcut.infer(x)?)?.relu()?)
     }
 }

@@ -318,10 +318,7 @@ fn fused_relu_ops_match_across_variants() {
                     "deconv",
                 ),
             ] {
-                assert!(
-                    got.0.iter().any(|&v| v == 0.0),
-                    "{what} {kind}: ReLU masked nothing"
-                );
+                assert!(got.0.contains(&0.0), "{what} {kind}: ReLU masked nothing");
                 assert_eq!(got.0, want.0, "{what} {kind}: output");
                 for (i, (a, b)) in got.1.iter().zip(&want.1).enumerate() {
                     assert_close(a, b, &format!("{what} {kind}: gradient {i}"));
