@@ -3,6 +3,7 @@
 
 mod bench;
 mod common;
+mod data_parallel;
 mod defaults;
 mod demo;
 mod device;

@@ -8,6 +8,7 @@ pub mod export_trajectory;
 pub mod export_weights;
 pub mod import;
 pub mod infer;
+pub mod launch;
 pub mod ply;
 pub mod report;
 pub mod synth;

@@ -176,9 +176,88 @@ pub struct Args {
     /// optimiser at step 0; takes its networks and input size (override e.g. --reest-steps).
     #[arg(long, value_name = "RUN", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
+    /// Data-parallel workers (issue 23): each takes batch-size / N snippets of every batch and
+    /// they share one update per step. Without --rank, starts N worker processes here [default: 1].
+    #[arg(long, value_name = "N")]
+    pub world_size: Option<usize>,
+    /// This process's rank, 0..N (a worker of a run started by hand or by a cluster launcher;
+    /// rank 0 writes the run folder).
+    #[arg(long, value_name = "R", requires = "world_size")]
+    pub rank: Option<usize>,
+    /// Where the workers meet: HOST:PORT (rank 0 listens there; other machines connect) or
+    /// FILE (rank 0 writes its local address into it; one machine) [default with the
+    /// launcher: RUN_DIR/.rendezvous].
+    #[arg(long, value_name = "FILE|HOST:PORT", requires = "world_size")]
+    pub rendezvous: Option<String>,
+    /// Seconds a worker waits for another before failing with an error naming its rank
+    /// [default: 600].
+    #[arg(long, value_name = "S", requires = "world_size")]
+    pub peer_timeout: Option<f64>,
     /// The device to train on.
     #[arg(long, value_name = "DEVICE", help = DEVICE_HELP)]
     pub device: Option<DeviceSpec>,
+}
+
+/// How this `vo train` process takes part in a run (issue 23).
+#[derive(Debug)]
+enum Role {
+    /// A single-worker run.
+    Single,
+    /// The local launcher of `world` workers.
+    Launcher {
+        /// Workers to start.
+        world: usize,
+    },
+    /// One worker of a group.
+    Worker {
+        /// This rank.
+        rank: usize,
+        /// The group size.
+        world: usize,
+        /// Where the group meets.
+        rendezvous: vo_train::collective::Rendezvous,
+        /// The peer timeout.
+        timeout: std::time::Duration,
+    },
+}
+
+impl Args {
+    /// The validated --world-size / --rank / --rendezvous / --peer-timeout combination.
+    fn role(&self) -> anyhow::Result<Role> {
+        let Some(world) = self.world_size else {
+            return Ok(Role::Single);
+        };
+        if world == 0 {
+            bail!("--world-size must be at least 1, got 0");
+        }
+        let timeout = match self.peer_timeout {
+            None => vo_train::collective::DEFAULT_PEER_TIMEOUT,
+            Some(s) if s.is_finite() && s > 0.0 => std::time::Duration::from_secs_f64(s),
+            Some(s) => bail!("--peer-timeout must be a positive number of seconds, got {s}"),
+        };
+        match self.rank {
+            None if world == 1 => Ok(Role::Single),
+            None => Ok(Role::Launcher { world }),
+            Some(rank) if rank >= world => {
+                bail!("--rank {rank} must be below --world-size {world} (ranks are 0..{world})")
+            }
+            Some(_) if world == 1 => Ok(Role::Single),
+            Some(rank) => {
+                let Some(at) = &self.rendezvous else {
+                    bail!(
+                        "--rank needs --rendezvous FILE|HOST:PORT when --world-size is above 1 \
+                         (where the workers meet)"
+                    );
+                };
+                Ok(Role::Worker {
+                    rank,
+                    world,
+                    rendezvous: vo_train::collective::Rendezvous::parse(at),
+                    timeout,
+                })
+            }
+        }
+    }
 }
 
 /// `--help` of `vo train --device`.
@@ -499,6 +578,7 @@ fn new_run(args: &Args) -> anyhow::Result<(PathBuf, RunStart)> {
         config.init_from(init)?;
     }
     args.apply(&mut config)?;
+    config.world_size = args.world_size.unwrap_or(1);
     apply_data(args, &mut config)?;
     config.validate()?;
     let dir = args
@@ -559,20 +639,48 @@ fn print_summary(summary: &vo_train::RunSummary) -> anyhow::Result<()> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    // A device named on the command line is opened before any data is read or rendered.
-    let asked = args.device.map(open_device).transpose()?;
+    let role = args.role()?;
+    // A device named on the command line is opened before any data is read or rendered. The
+    // launcher opens none: each worker opens its own from the same flags (or the recorded spec).
+    let asked = match role {
+        Role::Launcher { .. } => {
+            // A GPU is opened by the workers only (one context each). A device this build
+            // cannot open at all is still refused here, before any data is rendered.
+            if let Some(spec) = args.device {
+                if spec == DeviceSpec::Cpu || !cfg!(feature = "cuda") {
+                    open_device(spec)?;
+                }
+            }
+            None
+        }
+        _ => args.device.map(open_device).transpose()?,
+    };
     let (run_dir, start) = match &args.resume {
         Some(dir) => {
             if args.has_overrides() {
                 bail!(
                     "--resume continues a run with its saved configuration: only --steps, \
-                     --device (and --quiet) may be given with it"
+                     --device (and --quiet, and the --world-size / --rank / --rendezvous / \
+                     --peer-timeout of its workers) may be given with it"
                 );
             }
             (dir.clone(), RunStart::Resume { steps: args.steps })
         }
         None => new_run(&args)?,
     };
+    if let Role::Launcher { world } = role {
+        let code = super::launch::launch(&super::launch::Launch {
+            world,
+            run_dir: run_dir.clone(),
+            rendezvous: args.rendezvous.clone(),
+            pass_out: args.resume.is_none() && args.out.is_none(),
+        })?;
+        if code != 0 {
+            let _ = std::io::stdout().flush();
+            std::process::exit(code);
+        }
+        return Ok(());
+    }
     let device = match asked {
         Some(d) => d,
         None => open_device(match &start {
@@ -591,16 +699,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         describe(&device)
     )?;
     let stop = StopSignals::install()?;
-    let summary = train_run_until(
-        RunOptions {
-            run_dir: run_dir.clone(),
-            start,
-            progress: !args.quiet,
-            device,
-        },
-        &stop.requested,
-    )
-    .with_context(|| format!("training run {}", run_dir.display()))?;
+    let opts = RunOptions {
+        run_dir: run_dir.clone(),
+        start,
+        progress: !args.quiet,
+        device,
+    };
+    let summary = match role {
+        Role::Worker {
+            rank,
+            world,
+            rendezvous,
+            timeout,
+        } => {
+            let mut group =
+                vo_train::collective::TcpGroup::connect(rank, world, &rendezvous, timeout)
+                    .with_context(|| format!("worker rank {rank} of {world}"))?;
+            vo_train::train_run_group(opts, &stop.requested, &mut group).with_context(|| {
+                format!(
+                    "training run {} (rank {rank} of {world})",
+                    run_dir.display()
+                )
+            })?
+        }
+        _ => train_run_until(opts, &stop.requested)
+            .with_context(|| format!("training run {}", run_dir.display()))?,
+    };
     print_summary(&summary)?;
     if summary.interrupted {
         let (name, code) = stop.received();

@@ -404,12 +404,46 @@ struct HostBatch {
     snippets: Vec<SnippetId>,
 }
 
-/// Batch `k` as host data; `order_cache` holds the last epoch's order.
+/// Which share of every batch a loader yields (data-parallel training, issue 23): of a batch of
+/// B snippets, shard `index` of `count` takes slots `[index·B/count, (index+1)·B/count)`. Each
+/// slot's augmentation is seeded by `(seed, k, slot)` with its slot in the whole batch, so the
+/// shards together are exactly the batch one loader yields.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard, `0..count`.
+    pub index: usize,
+    /// The number of shards; must divide the batch size.
+    pub count: usize,
+}
+
+impl Shard {
+    /// The whole batch.
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    /// The batch slots of this shard.
+    pub fn slots(&self, batch_size: usize) -> std::ops::Range<usize> {
+        let per = batch_size / self.count;
+        self.index * per..(self.index + 1) * per
+    }
+
+    fn check(&self, batch_size: usize) -> Result<()> {
+        if self.count == 0 || self.index >= self.count || !batch_size.is_multiple_of(self.count) {
+            return Err(DataError::Config(format!(
+                "shard {} of {} does not split a batch of {batch_size} evenly",
+                self.index, self.count
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Batch `k` (its `slots`) as host data; `order_cache` holds the last epoch's order.
 fn host_batch(
     ds: &SnippetDataset,
     cfg: &LoaderConfig,
     seed: u64,
     k: u64,
+    slots: std::ops::Range<usize>,
     order_cache: &mut Option<(u64, Vec<usize>)>,
 ) -> Result<HostBatch> {
     let bpe = (ds.len() / cfg.batch_size) as u64;
@@ -419,13 +453,14 @@ fn host_batch(
     }
     let order = &order_cache.as_ref().expect("just filled").1;
     let (b, n, plane) = (cfg.batch_size, cfg.num_frames, 3 * cfg.height * cfg.width);
+    let taken = slots.len();
     let mut hb = HostBatch {
-        target: Vec::with_capacity(b * plane),
-        sources: vec![Vec::with_capacity(b * plane); n - 1],
-        intrinsics: Vec::with_capacity(b * 9),
-        snippets: Vec::with_capacity(b),
+        target: Vec::with_capacity(taken * plane),
+        sources: vec![Vec::with_capacity(taken * plane); n - 1],
+        intrinsics: Vec::with_capacity(taken * 9),
+        snippets: Vec::with_capacity(taken),
     };
-    for slot in 0..b {
+    for slot in slots {
         let idx = order[pos * b + slot];
         let mut rng = Pcg32::new(
             splitmix(seed ^ splitmix(k ^ splitmix(slot as u64))),
@@ -462,7 +497,8 @@ pub struct Batch {
 }
 
 fn to_batch(hb: HostBatch, cfg: &LoaderConfig, device: &Device) -> Result<Batch> {
-    let shape = (cfg.batch_size, 3, cfg.height, cfg.width);
+    let b = hb.snippets.len();
+    let shape = (b, 3, cfg.height, cfg.width);
     Ok(Batch {
         target: Tensor::from_vec(hb.target, shape, device)?,
         sources: hb
@@ -470,7 +506,7 @@ fn to_batch(hb: HostBatch, cfg: &LoaderConfig, device: &Device) -> Result<Batch>
             .into_iter()
             .map(|s| Tensor::from_vec(s, shape, device))
             .collect::<candle_core::Result<Vec<_>>>()?,
-        intrinsics: Tensor::from_vec(hb.intrinsics, (cfg.batch_size, 3, 3), device)?,
+        intrinsics: Tensor::from_vec(hb.intrinsics, (b, 3, 3), device)?,
         snippets: hb.snippets,
     })
 }
@@ -507,8 +543,22 @@ pub fn batch_at(
     k: u64,
     device: &Device,
 ) -> Result<Batch> {
+    batch_shard_at(ds, cfg, seed, k, Shard::WHOLE, device)
+}
+
+/// `shard`'s share of batch `k`, computed directly (a sharded loader yields exactly this).
+pub fn batch_shard_at(
+    ds: &SnippetDataset,
+    cfg: &LoaderConfig,
+    seed: u64,
+    k: u64,
+    shard: Shard,
+    device: &Device,
+) -> Result<Batch> {
     check_config(ds, cfg)?;
-    to_batch(host_batch(ds, cfg, seed, k, &mut None)?, cfg, device)
+    shard.check(cfg.batch_size)?;
+    let slots = shard.slots(cfg.batch_size);
+    to_batch(host_batch(ds, cfg, seed, k, slots, &mut None)?, cfg, device)
 }
 
 struct Worker {
@@ -524,6 +574,7 @@ pub struct Loader {
     seed: u64,
     next: u64,
     start_batch: u64,
+    shard: Shard,
     device: Device,
     workers: Vec<Worker>,
     stop: Arc<AtomicBool>,
@@ -540,7 +591,20 @@ impl Loader {
         start_batch: u64,
         device: Device,
     ) -> Result<Self> {
+        Self::new_shard(dataset, cfg, seed, start_batch, Shard::WHOLE, device)
+    }
+
+    /// A loader of `shard`'s share of every batch (one worker of a data-parallel run).
+    pub fn new_shard(
+        dataset: Arc<SnippetDataset>,
+        cfg: LoaderConfig,
+        seed: u64,
+        start_batch: u64,
+        shard: Shard,
+        device: Device,
+    ) -> Result<Self> {
         check_config(&dataset, &cfg)?;
+        shard.check(cfg.batch_size)?;
         let stop = Arc::new(AtomicBool::new(false));
         let mut workers = Vec::new();
         if cfg.workers > 0 && cfg.prefetch > 0 {
@@ -556,7 +620,8 @@ impl Loader {
                         let mut k = start_batch + w as u64;
                         while !stop.load(Ordering::Relaxed) {
                             let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                                host_batch(&ds, &cfg, seed, k, &mut cache)
+                                let slots = shard.slots(cfg.batch_size);
+                                host_batch(&ds, &cfg, seed, k, slots, &mut cache)
                             }))
                             .unwrap_or_else(|_| Err(DataError::WorkerGone(w)));
                             let failed = r.is_err();
@@ -580,6 +645,7 @@ impl Loader {
             seed,
             next: start_batch,
             start_batch,
+            shard,
             device,
             workers,
             stop,
@@ -598,6 +664,7 @@ impl Loader {
                 &self.cfg,
                 self.seed,
                 self.next,
+                self.shard.slots(self.cfg.batch_size),
                 &mut self.order_cache,
             )
         } else {
@@ -884,6 +951,47 @@ mod tests {
             &batch_at(&ds, &cfg(3, true, true, 0), 9, 2, &Device::Cpu).unwrap(),
             &first[2]
         ));
+    }
+
+    #[test]
+    fn shards_together_are_the_whole_batch_and_bad_shards_are_errors() {
+        let (_dir, ds) = odometry_fixture(6);
+        let c = cfg(4, true, true, 0);
+        for k in [0, 3] {
+            let whole = batch_at(&ds, &c, 9, k, &Device::Cpu).unwrap();
+            let mut loaders: Vec<Loader> = (0..2)
+                .map(|i| {
+                    let shard = Shard { index: i, count: 2 };
+                    Loader::new_shard(ds.clone(), cfg(4, true, true, 1), 9, k, shard, Device::Cpu)
+                        .unwrap()
+                })
+                .collect();
+            let parts: Vec<Batch> = loaders
+                .iter_mut()
+                .map(|l| l.next_batch().unwrap())
+                .collect();
+            for (i, p) in parts.iter().enumerate() {
+                let direct =
+                    batch_shard_at(&ds, &c, 9, k, Shard { index: i, count: 2 }, &Device::Cpu);
+                assert!(same(p, &direct.unwrap()), "shard {i} of batch {k}");
+                assert_eq!(p.target.dims()[0], 2);
+            }
+            let cat = |f: fn(&Batch) -> &Tensor| {
+                values(&Tensor::cat(&[f(&parts[0]), f(&parts[1])], 0).unwrap())
+            };
+            assert_eq!(cat(|b| &b.target), values(&whole.target));
+            assert_eq!(cat(|b| &b.sources[1]), values(&whole.sources[1]));
+            assert_eq!(cat(|b| &b.intrinsics), values(&whole.intrinsics));
+            let ids: Vec<SnippetId> = parts.iter().flat_map(|p| p.snippets.clone()).collect();
+            assert_eq!(ids, whole.snippets);
+        }
+        let err = batch_shard_at(&ds, &c, 9, 0, Shard { index: 0, count: 3 }, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("shard 0 of 3 does not split a batch of 4 evenly"),
+            "{err}"
+        );
     }
 
     #[test]

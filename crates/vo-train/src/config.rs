@@ -173,11 +173,24 @@ pub struct TrainConfig {
     /// the layout (docs/protocols.md §6), not from `train_sequences` / `validation.sequence`.
     #[serde(default)]
     pub layout: Layout,
+    /// Data-parallel workers the run trains with (issue 23): each takes `loader.batch_size /
+    /// world_size` snippets of every global batch (docs/protocols.md §5 "Several workers");
+    /// 1 (not written to config.json) is the single-worker run.
+    #[serde(default = "one_worker", skip_serializing_if = "is_one_worker")]
+    pub world_size: usize,
     /// The device the run trains on (`vo train --device`, issue 23): the one its last
     /// invocation opened, and what `--resume` opens unless told otherwise; runs from before
     /// issue 23 have no such field and ran on the CPU.
     #[serde(default)]
     pub device: DeviceSpec,
+}
+
+fn one_worker() -> usize {
+    1
+}
+
+fn is_one_worker(n: &usize) -> bool {
+    *n == 1
 }
 
 /// How the learning rate moves over a run of `steps` optimiser steps; the base rate is
@@ -399,6 +412,7 @@ impl TrainConfig {
             seed: 0,
             checkpoint_every: 5_000,
             checkpoint_every_minutes: DEFAULT_CHECKPOINT_MINUTES,
+            world_size: 1,
             validate_every: 5_000,
             validation: ValidationConfig {
                 sequence: "09".into(),
@@ -552,6 +566,13 @@ impl TrainConfig {
         }
         if self.loader.batch_size == 0 {
             return bad("loader.batch_size must be ≥ 1".into());
+        }
+        if self.world_size == 0 || !self.loader.batch_size.is_multiple_of(self.world_size) {
+            return bad(format!(
+                "the batch size {} must be a multiple of the world size {} (every worker takes \
+                 an equal share of each batch)",
+                self.loader.batch_size, self.world_size
+            ));
         }
         // Before anything is allocated: a huge size is an error naming the estimate (issue 21).
         let (h, w) = (self.loader.height, self.loader.width);

@@ -11,11 +11,15 @@
 //!   `metrics.csv`, `validation.csv`.
 //! - `trainer`: one guarded training step on a `Device`; `run`: the whole loop and resume.
 //! - `validation`: snippet ATE on a held-out sequence (native or chained 3-frame poses) — §7.
+//! - `collective`, `distributed`: data-parallel training over a group of workers (threads, TCP;
+//!   NCCL to come behind the `nccl` feature) — §5 "Several workers", issue 23.
 
 pub mod amsgrad;
 pub mod bench;
 pub mod checkpoint;
+pub mod collective;
 pub mod config;
+pub mod distributed;
 pub mod fused_loss;
 #[cfg(test)]
 mod inference;
@@ -28,5 +32,8 @@ pub mod validation;
 pub use amsgrad::{AmsGrad, AmsGradConfig};
 pub use config::{LrSchedule, TrainConfig, PRESETS};
 pub use losses::{LossTerms, LossValues, LossWeights};
-pub use run::{resolve_data_root, train_run, train_run_until, RunOptions, RunStart, RunSummary};
+pub use run::{
+    resolve_data_root, train_run, train_run_group, train_run_until, RunOptions, RunStart,
+    RunSummary,
+};
 pub use trainer::{TrainError, TrainState, Trainer};

@@ -9,10 +9,11 @@ use std::time::{Duration, Instant};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use vo_data::layout::{open_split, Layout};
-use vo_data::loader::{Loader, SnippetDataset};
+use vo_data::loader::{Loader, Shard, SnippetDataset};
 use vo_kernels::device::DeviceSpec;
 
 use crate::checkpoint::{has_checkpoint, load_checkpoint, write_atomic};
+use crate::collective::Collective;
 use crate::config::TrainConfig;
 use crate::losses::LossValues;
 use crate::rundir::{MetricsRow, RunDir, RunLock, CONFIG_FILE};
@@ -102,11 +103,38 @@ pub fn train_run(opts: RunOptions) -> Result<RunSummary> {
 /// validation when one is due), a checkpoint of it is written and the summary says
 /// `interrupted`, so `--resume` continues exactly as if never stopped.
 pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary> {
+    run_loop(opts, stop, None)
+}
+
+/// One worker of a data-parallel run (docs/protocols.md §5 "Several workers"; issue 23): every
+/// rank calls it with the same options and its member of `comm`. Each trains on its shard of
+/// every batch and they share one update per step ([`crate::distributed`]); rank 0 alone locks
+/// and writes the run directory (the others read its checkpoint on `--resume`). A stop request
+/// on any rank stops every rank after the same step. A group of one is the single-worker run.
+pub fn train_run_group(
+    opts: RunOptions,
+    stop: &AtomicBool,
+    comm: &mut dyn Collective,
+) -> Result<RunSummary> {
+    if comm.world_size() == 1 {
+        return run_loop(opts, stop, None);
+    }
+    run_loop(opts, stop, Some(comm))
+}
+
+/// The step loop of a single worker (`comm` = `None`) or of one rank of a group.
+fn run_loop(
+    opts: RunOptions,
+    stop: &AtomicBool,
+    mut comm: Option<&mut dyn Collective>,
+) -> Result<RunSummary> {
     let root = &opts.run_dir;
+    let (rank, world) = comm.as_ref().map_or((0, 1), |c| (c.rank(), c.world_size()));
+    let writer = rank == 0;
     // A resume reads the checkpoint the holder may be writing: it locks first. A new run locks
     // only once its inputs are checked (below), so a failed start creates no folder.
     let resume_lock = match opts.start {
-        RunStart::Resume { .. } if root.is_dir() => Some(RunLock::acquire(root)?),
+        RunStart::Resume { .. } if writer && root.is_dir() => Some(RunLock::acquire(root)?),
         _ => None,
     };
     // Everything that can fail on user input (config, data, model) is checked before the run
@@ -117,19 +145,42 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
         resume_step,
     } = start_trainer(&opts)?;
     let cfg = trainer.config().clone();
-    let (data_root, mut loader) = open_data(&cfg, root, next_batch, &opts.device)?;
+    if cfg.world_size != world {
+        return Err(TrainError::Resume {
+            path: root.clone(),
+            msg: format!(
+                "the run trains with {} worker(s) (--world-size {}), this group has {world}",
+                cfg.world_size, cfg.world_size
+            ),
+        });
+    }
+    let shard = Shard {
+        index: rank,
+        count: world,
+    };
+    let (data_root, mut loader) = open_data(&cfg, root, next_batch, shard, &opts.device)?;
+    if let Some(c) = comm.as_deref_mut() {
+        // Every rank has loaded its start (a resume: the checkpoint) before rank 0 writes.
+        crate::distributed::broadcast_weights(&trainer, c)?;
+    }
     // Taken before anything in the folder is written, and held until the run returns.
     let _lock = match resume_lock {
-        Some(l) => l,
-        None => RunLock::acquire(root)?,
+        Some(l) => Some(l),
+        None if writer => Some(RunLock::acquire(root)?),
+        None => None,
     };
-    let mut run = open_run_dir(root, &cfg, resume_step)?;
-    for w in run.warnings() {
-        eprintln!("{w}");
-    }
+    let mut run = if writer {
+        let run = open_run_dir(root, &cfg, resume_step)?;
+        for w in run.warnings() {
+            eprintln!("{w}");
+        }
+        Some(run)
+    } else {
+        None
+    };
 
     let start_step = trainer.step();
-    let pb = progress_bar(opts.progress, start_step, cfg.steps);
+    let pb = progress_bar(opts.progress && writer, start_step, cfg.steps);
     let mut totals = LoopTotals::default();
     let mut validation = None;
     let mut checkpoint_dir = None;
@@ -140,11 +191,24 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
         let batch = loader.next_batch()?;
         let data_wait = loader.wait_seconds() - wait0;
         let t0 = Instant::now();
-        let outcome = trainer.train_step(&batch);
+        let (outcome, stop_all) = match comm.as_deref_mut() {
+            Some(c) => {
+                match crate::distributed::data_parallel_step(
+                    &mut trainer,
+                    &batch,
+                    c,
+                    stop.load(Ordering::SeqCst),
+                ) {
+                    Ok((o, s)) => (Ok(o), Some(s)),
+                    Err(e) => (Err(e), None),
+                }
+            }
+            None => (trainer.train_step(&batch), None),
+        };
         let step_time = t0.elapsed().as_secs_f64();
         let outcome = match outcome {
             Ok(o) => o,
-            Err(TrainError::Diverged { count, step }) => {
+            Err(TrainError::Diverged { count, step }) if writer => {
                 pb.abandon();
                 // Skipped steps change no parameter: the trainer still holds the last finite
                 // update's, so the checkpoint keeps them (and the run stays resumable).
@@ -161,14 +225,16 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
             }
         };
         let step = trainer.step();
-        run.log_metrics(&MetricsRow {
-            step,
-            loss: outcome.loss,
-            lr: trainer.learning_rate(),
-            step_time_s: step_time,
-            data_wait_s: data_wait,
-            skipped: outcome.skipped,
-        })?;
+        if let Some(run) = run.as_mut() {
+            run.log_metrics(&MetricsRow {
+                step,
+                loss: outcome.loss,
+                lr: trainer.learning_rate(),
+                step_time_s: step_time,
+                data_wait_s: data_wait,
+                skipped: outcome.skipped,
+            })?;
+        }
         totals.record(&outcome, step_time);
         if outcome.skipped {
             pb.println(format!(
@@ -182,21 +248,24 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
         // Validation comes before the step's checkpoint: a run killed between the two resumes
         // from the previous checkpoint and redoes (and re-logs) this validation, so every
         // validation row is written exactly once.
-        if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
-            let probe = Probe {
-                trainer: &trainer,
-                data_root: &data_root,
-                pb: &pb,
-                step,
-            };
-            validation = Some(probe.validate(&mut run, &batch.target)?.row(step));
+        if let Some(run) = run.as_mut() {
+            if cfg.validate_every > 0 && (at_end || step % cfg.validate_every == 0) {
+                let probe = Probe {
+                    trainer: &trainer,
+                    data_root: &data_root,
+                    pb: &pb,
+                    step,
+                };
+                validation = Some(probe.validate(run, &batch.target)?.row(step));
+            }
         }
-        let stopping = !at_end && stop.load(Ordering::SeqCst);
-        if at_end
+        // A group stops when any rank was asked to, all after the same step.
+        let stopping = !at_end && stop_all.unwrap_or_else(|| stop.load(Ordering::SeqCst));
+        let due = at_end
             || stopping
             || (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0)
-            || timer.due(Instant::now())
-        {
+            || timer.due(Instant::now());
+        if due && writer {
             checkpoint_dir = Some(trainer.save_checkpoint(root, loader.next_index())?);
             timer.saved(Instant::now());
         }
@@ -207,9 +276,11 @@ pub fn train_run_until(opts: RunOptions, stop: &AtomicBool) -> Result<RunSummary
     }
     pb.finish_and_clear();
     // A resume with nothing left to do still reports the existing checkpoint; a new run of 0
-    // steps writes its initial state, so it can be resumed rather than be a dead end.
+    // steps writes its initial state, so it can be resumed rather than be a dead end. The other
+    // ranks report where rank 0 writes it.
     let checkpoint = match checkpoint_dir {
         Some(d) => d,
+        None if !writer => root.join(crate::checkpoint::CHECKPOINT_DIR),
         None if resume_step.is_some() => load_checkpoint::<TrainState>(root)?.dir,
         None => trainer.save_checkpoint(root, loader.next_index())?,
     };
@@ -325,6 +396,7 @@ fn open_data(
     cfg: &TrainConfig,
     root: &Path,
     next_batch: u64,
+    shard: Shard,
     device: &Device,
 ) -> Result<(PathBuf, Loader)> {
     let data_root = cfg.data_root.clone().ok_or_else(|| TrainError::Resume {
@@ -345,11 +417,12 @@ fn open_data(
             &cfg.static_removal.to_loader(),
         )?,
     };
-    let loader = Loader::new(
+    let loader = Loader::new_shard(
         Arc::new(dataset),
         cfg.loader.clone(),
         cfg.seed,
         next_batch,
+        shard,
         device.clone(),
     )?;
     if cfg.validate_every > 0 {

@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarMap};
 use serde::{Deserialize, Serialize};
@@ -98,6 +99,9 @@ pub enum TrainError {
     /// Validation failed.
     #[error("validation: {0}")]
     Validation(String),
+    /// The data-parallel group failed (a worker died, timed out or is out of step).
+    #[error("data-parallel group: {0}")]
+    Collective(#[from] crate::collective::CollectiveError),
 }
 
 /// Result alias for the trainer.
@@ -134,6 +138,16 @@ thread_local! {
     /// Test hook: the checkpoint of this step fails as a full disk would, after a partial write.
     pub(crate) static FULL_DISK_AT_STEP: std::cell::Cell<Option<u64>> =
         const { std::cell::Cell::new(None) };
+}
+
+/// What one rank's half of a step computed: its loss, gradients and finiteness.
+pub(crate) struct LocalGradients {
+    /// The loss terms of the batch.
+    pub(crate) loss: LossValues,
+    /// The gradients, when the loss was finite.
+    pub(crate) grads: Option<GradStore>,
+    /// True when the loss and every trainable gradient are finite.
+    pub(crate) finite: bool,
 }
 
 /// Depth and pose networks with their optimiser.
@@ -306,6 +320,13 @@ impl Trainer {
     /// One step: loss, backward, and the update unless the loss or a gradient is not finite
     /// (then nothing changes but the streak; `nan_patience` such steps in a row is an error).
     pub fn train_step(&mut self, batch: &Batch) -> Result<StepOutcome> {
+        let local = self.local_gradients(batch)?;
+        self.apply_update(local.loss, local.grads.as_ref(), local.finite)
+    }
+
+    /// The loss of `batch`, its gradients (when the loss is finite) and whether the loss and
+    /// every trainable variable's gradient are finite; changes nothing.
+    pub(crate) fn local_gradients(&self, batch: &Batch) -> Result<LocalGradients> {
         let terms = self.loss(batch)?;
         let loss = terms.values()?;
         let mut finite = loss.is_finite();
@@ -332,26 +353,44 @@ impl Trainer {
                 }
             }
         }
+        Ok(LocalGradients {
+            loss,
+            grads,
+            finite,
+        })
+    }
+
+    /// Counts the step and applies `grads` with AMSGrad when `finite` (else only the NaN streak
+    /// moves; `nan_patience` such steps in a row is [`TrainError::Diverged`]).
+    pub(crate) fn apply_update(
+        &mut self,
+        loss: LossValues,
+        grads: Option<&GradStore>,
+        finite: bool,
+    ) -> Result<StepOutcome> {
         let lr =
             self.config.optimizer.lr * self.config.lr_schedule.factor(self.step, self.config.steps);
         self.optimizer.set_learning_rate(lr);
         self.step += 1;
-        if finite {
-            self.optimizer
-                .step(grads.as_ref().expect("finite loss has gradients"))?;
-            self.nan_streak = 0;
-        } else {
-            self.nan_streak += 1;
-            if self.nan_streak >= self.config.nan_patience {
-                return Err(TrainError::Diverged {
-                    count: self.nan_streak,
-                    step: self.step,
-                });
+        let grads = grads.filter(|_| finite);
+        match grads {
+            Some(g) => {
+                self.optimizer.step(g)?;
+                self.nan_streak = 0;
+            }
+            None => {
+                self.nan_streak += 1;
+                if self.nan_streak >= self.config.nan_patience {
+                    return Err(TrainError::Diverged {
+                        count: self.nan_streak,
+                        step: self.step,
+                    });
+                }
             }
         }
         Ok(StepOutcome {
             loss,
-            skipped: !finite,
+            skipped: grads.is_none(),
         })
     }
 
