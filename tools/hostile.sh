@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Hostile-input table (issue 21): runs a built `vo` on some 170 bad inputs and faults across every
+# Hostile-input table (issue 21): runs a built `vo` on some 300 bad inputs and faults across every
 # subcommand and prints a markdown table to stdout:
 #
 #   | # | command / input | exit | first stderr line | verdict |
@@ -443,6 +443,38 @@ case_sh any "train: kill -9 at 3 s, then --resume continues" '
 case_sh fail "train: a second train on a locked run dir" '
     $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --out locked --steps 400 & p=$!
     sleep 2; $VO train --resume locked --steps 401 --quiet; rc=$?; kill -9 $p; wait $p 2>/dev/null; exit $rc'
+
+# --device and data-parallel workers (issue 23); the batch of the tiny preset is 4.
+for a in "--device cuda" "--device gpu" "--device cuda:x" "--device cuda:-1" "--device cuda:+1" \
+    "--world-size 0" "--world-size 3" "--world-size 2 --rank 2 --rendezvous rdv_f" \
+    "--world-size 2 --rank 1" "--rank 0" \
+    "--world-size 2 --rank 0 --rendezvous rdv_f --peer-timeout -1" \
+    "--world-size 2 --rank 0 --rendezvous rdv_f --peer-timeout nan" \
+    "--world-size 2 --device cuda:1"; do
+    # shellcheck disable=SC2086
+    case_vo fail "train $a" "${T[@]}" --out "tw_$N" --steps 1 $a
+done
+case_vo any "train --world-size 2 --rendezvous rdv_f (valid: the launcher's workers meet at rdv_f)" \
+    "${T[@]}" --out tw_launch_file --steps 1 --world-size 2 --rendezvous rdv_f
+case_vo fail "train --world-size 2 --rank 1 --rendezvous 127.0.0.1:9 (no rank 0; 3 s timeout)" \
+    "${T[@]}" --out tw_alone --steps 1 --world-size 2 --rank 1 --rendezvous 127.0.0.1:9 --peer-timeout 3
+case_vo fail "train --world-size 2 --rank 0 --rendezvous rdv_alone (no rank 1; 3 s timeout)" \
+    "${T[@]}" --out tw_alone0 --steps 1 --world-size 2 --rank 0 --rendezvous rdv_alone --peer-timeout 3
+case_sh fail "train: two workers by hand, rank 1 killed -9 at 3 s (rank 0 must fail naming it)" '
+    port=$(python3 -c "import socket; s=socket.socket(); s.bind((\"127.0.0.1\", 0)); print(s.getsockname()[1])")
+    args="train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --steps 4000 --world-size 2 --rendezvous 127.0.0.1:$port --peer-timeout 30"
+    $VO $args --rank 0 --out dp_kill & p=$!
+    sleep 0.5; $VO $args --rank 1 --out dp_kill >/dev/null & q=$!
+    sleep 3; kill -9 $q; wait $p; rc=$?; echo "rank 0 exit $rc" >&2; exit $rc'
+case_sh fail "train: launcher, 2 workers, then --resume with --world-size 1" '
+    $VO train --data '"$S"'/world --preset tiny --width-mult 0.03125 --quiet --checkpoint-minutes 0 --steps 1 --world-size 2 --out dp_two >/dev/null || exit 0
+    $VO train --resume dp_two --steps 2 --quiet'
+for c in "eval-pose --seq 09 --data $ODOM --checkpoint $RUN --device cuda" \
+    "infer --images $ODOM/sequences/09/image_2 --checkpoint $RUN --device cuda --out inf_cuda" \
+    "bench --preset tiny --skip-loader --device cuda" "eval-depth --data $RAW --checkpoint $RUN --device cuda"; do
+    # shellcheck disable=SC2086
+    case_vo fail "$c" $c
+done
 
 # ---------------------------------------------------------------- report
 "$VO" eval-pose --gt "$GT" --pred "$GT" --json ep.json >/dev/null 2>&1
