@@ -389,9 +389,12 @@ case_vo any "export-trajectory --steps 6 --pairs nearest" export-trajectory --ch
 case_vo any "eval-pose --gt GT --pred r6.txt" eval-pose --gt "$GT" --pred r6.txt
 
 # ---------------------------------------------------------------- synth
-for a in "--preset bogus" "--out plain_file/x" "--out /proc/x" "--seed -1" "--seed abc" "--seed 1e3"; do
+# Each case gives its flags once (clap refuses a flag given twice, which would hide the check).
+for a in "--out s_x --preset bogus" "--preset tiny --out plain_file/x" "--preset tiny --out /proc/x" \
+    "--preset tiny --out s_x --seed -1" "--preset tiny --out s_x --seed abc" \
+    "--preset tiny --out s_x --seed 1e3"; do
     # shellcheck disable=SC2086
-    case_vo fail "synth $a" synth --quiet --out s_x $a
+    case_vo fail "synth $a" synth --quiet $a
 done
 case_vo fail "synth (no --out)" synth
 case_sh fail "synth --help > /dev/full" '$VO synth --help >/dev/full'
@@ -493,9 +496,11 @@ case_vo fail "report ep.json --json ep.json (overwrite its input)" report ep.jso
 case_sh fail "report ep.json > /dev/full" '$VO report ep.json >/dev/full'
 
 # ---------------------------------------------------------------- bench and top level
-for a in "--preset bogus" "--iters 0" "--iters -1" "--threads 0" "--threads -2"; do
+# Each case gives its flag once (clap refuses a flag given twice, which would hide the check).
+for a in "--preset bogus --iters 1" "--preset tiny --iters 0" "--preset tiny --iters -1" \
+    "--preset tiny --iters 1 --threads 0" "--preset tiny --iters 1 --threads -2"; do
     # shellcheck disable=SC2086
-    case_vo fail "bench --skip-loader --preset tiny --iters 1 --warmup 0 $a" bench --skip-loader --preset tiny --iters 1 --warmup 0 $a
+    case_vo fail "bench --skip-loader --warmup 0 $a" bench --skip-loader --warmup 0 $a
 done
 case_vo fail "bench --skip-loader --data DIR (the flags conflict)" bench --skip-loader --data "$ODOM"
 case_vo fail "bench --preset tiny --data nope" bench --preset tiny --iters 1 --warmup 0 --data nope
