@@ -145,9 +145,20 @@ fn open_cuda(spec: DeviceSpec, _ordinal: usize) -> Result<Device, DeviceError> {
 /// `CUDA_ERROR_INVALID_DEVICE`. Compiled only with `--features cuda`; not run here (no GPU).
 #[cfg(feature = "cuda")]
 fn open_cuda(spec: DeviceSpec, ordinal: usize) -> Result<Device, DeviceError> {
+    use candle_core::cuda_backend::cudarc::driver::sys::CUresult;
     use candle_core::cuda_backend::cudarc::driver::CudaContext;
     let open_err = |msg: String| DeviceError::Open { spec, msg };
-    let count = CudaContext::device_count().map_err(|e| open_err(e.to_string()))?;
+    // The driver's code by name, with what to check for the common ones: its own text (through
+    // cuGetErrorString) is not always there, and the error's Display is a Debug dump.
+    let driver_err = |e: candle_core::cuda_backend::cudarc::driver::DriverError| {
+        open_err(match e.0 {
+            CUresult::CUDA_ERROR_NO_DEVICE => {
+                "the driver sees no CUDA device (CUDA_ERROR_NO_DEVICE; check nvidia-smi)".into()
+            }
+            code => format!("{code:?}"),
+        })
+    };
+    let count = CudaContext::device_count().map_err(driver_err)?;
     let count = usize::try_from(count).unwrap_or(0);
     if ordinal >= count {
         return Err(DeviceError::NoSuchGpu { spec, count });
