@@ -48,8 +48,19 @@ roots+=($(python3 -c 'import site; print(" ".join(site.getsitepackages()))' 2>/d
 libdirs=()
 for lib in libcudart.so.13 libcublas.so.13 libcublasLt.so.13 libcurand.so.10 libnvrtc.so.13 libnccl.so.2; do
     d=$(find "${roots[@]}" -name "$lib" 2>/dev/null | head -n1)
-    if [[ -n "$d" ]]; then libdirs+=("$(dirname "$d")"); else note "missing library: $lib"; fi
+    if [[ -n "$d" ]]; then
+        libdirs+=("$(dirname "$d")")
+    elif [[ $lib == libcurand.so.10 && -e "$CARRY/stubs/libcurand.so.10" ]]; then
+        # PyTorch's CUDA 13 wheels have no cuRAND; vo links it but never calls it on the GPU.
+        libdirs+=("$(cd "$CARRY/stubs" && pwd)")
+        note "libcurand.so.10: not on this machine; using the carried stub (see gpu-pack.sh)"
+    else
+        note "missing library: $lib"
+    fi
 done
+# NVRTC compiles vo's kernels to PTX that the driver must be able to JIT: an NVRTC newer than
+# the driver's CUDA writes a PTX ISA the driver refuses (CUDA_ERROR_UNSUPPORTED_PTX_VERSION).
+note "nvrtc: $(find "${roots[@]}" -name 'libnvrtc-builtins.so.*' 2>/dev/null | head -n1 | sed 's/.*builtins.so.//') (driver: $(nvidia-smi --query-gpu=driver_version --format=csv,noheader 2>/dev/null | head -n1))"
 LD_LIBRARY_PATH=$(printf '%s\n' "${libdirs[@]}" | awk '!seen[$0]++' | paste -sd:)${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 export LD_LIBRARY_PATH
 log "LD_LIBRARY_PATH=$LD_LIBRARY_PATH"

@@ -42,6 +42,26 @@ xz -T2 -6 -c "$CARGO_TARGET_DIR/release/vo" >"$CARRY/vo.xz"
 xz -T2 -6 -c "$kt" >"$CARRY/vo_kernels_tests.xz"
 xz -T2 -6 -c "$tt" >"$CARRY/vo_train_tests.xz"
 cp ../shared/bench/torch_step.py "$CARRY/"
+# A libcurand stub, for a GPU machine whose CUDA libraries come from PyTorch's wheels: those of
+# PyTorch 2.15 ship no libcurand (135 MB; too big to carry), while the binary links it because
+# candle makes a cuRAND generator per device. vo never draws random numbers on the GPU (weights
+# are initialised from its seeded CPU generator), so the stub's functions (those the binary
+# imports, with the library's symbol version) succeed and do nothing; any generate call would
+# return an error. gpu-check.sh uses it only when no real libcurand.so.10 is found.
+mkdir -p "$CARRY/stubs"
+syms=$(nm -D --undefined-only "$CARGO_TARGET_DIR/release/vo" | awk '{print $NF}' | grep -E '^curand' | sed 's/@.*//' | sort -u)
+{
+    for s in $syms; do
+        case $s in
+        curandGenerate*) echo "int $s(void) { return 201; }" ;;
+        *) echo "int $s(void) { return 0; }" ;;
+        esac
+    done
+} >"$CARRY/stubs/curand-stub.c"
+echo 'libcurand.so.10 { global: *; };' >"$CARRY/stubs/curand.map"
+gcc -shared -fPIC -Wl,-soname,libcurand.so.10 -Wl,--version-script="$CARRY/stubs/curand.map" \
+    -o "$CARRY/stubs/libcurand.so.10" "$CARRY/stubs/curand-stub.c"
+rm -f "$CARRY/stubs/curand.map"
 git rev-parse HEAD >"$CARRY/commit.txt"
 size=$(du -sm "$CARRY" | cut -f1)
 ls -l "$CARRY"
