@@ -35,10 +35,19 @@ note "card: $(nvidia-smi --query-gpu=name,driver_version,memory.total --format=c
 note "cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2) x $(nproc)"
 
 # Unpack (xz, or python3's lzma where xz is missing).
+unxz() {
+    if command -v xz >/dev/null; then xz -dc "$1" >"$2"
+    else python3 -c 'import lzma,sys,shutil; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2],"wb"))' "$1" "$2"; fi
+}
 for f in vo vo_kernels_tests vo_train_tests; do
-    if command -v xz >/dev/null; then xz -dc "$CARRY/$f.xz" >"$W/$f"
-    else python3 -c 'import lzma,sys,shutil; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2],"wb"))' "$CARRY/$f.xz" "$W/$f"; fi
+    unxz "$CARRY/$f.xz" "$W/$f"
     chmod +x "$W/$f"
+done
+# NVRTC 13.0, carried (gpu-pack.sh): it writes the PTX ISA a CUDA 13.0 driver (580) can JIT, where
+# a newer NVRTC on the machine (PyTorch 2.15's wheels bring 13.2) would write PTX it refuses.
+mkdir -p "$W/nvrtc"
+for f in "$CARRY"/nvrtc/*.xz; do
+    [[ -e "$f" ]] && unxz "$f" "$W/nvrtc/$(basename "$f" .xz)"
 done
 
 # The run-time libraries: the driver's libcuda, then CUDA 13's from the system toolkit or
@@ -60,7 +69,12 @@ for lib in libcudart.so.13 libcublas.so.13 libcublasLt.so.13 libcurand.so.10 lib
 done
 # NVRTC compiles vo's kernels to PTX that the driver must be able to JIT: an NVRTC newer than
 # the driver's CUDA writes a PTX ISA the driver refuses (CUDA_ERROR_UNSUPPORTED_PTX_VERSION).
-note "nvrtc: $(find "${roots[@]}" -name 'libnvrtc-builtins.so.*' 2>/dev/null | head -n1 | sed 's/.*builtins.so.//') (driver: $(nvidia-smi --query-gpu=driver_version --format=csv,noheader 2>/dev/null | head -n1))"
+if [[ -e "$W/nvrtc/libnvrtc.so.13" ]]; then
+    libdirs=("$W/nvrtc" "${libdirs[@]}")
+    note "nvrtc: the carried $(ls "$W/nvrtc" | sed -n 's/libnvrtc-builtins.so.//p') (the machine's: $(find "${roots[@]}" -name 'libnvrtc-builtins.so.*' 2>/dev/null | head -n1 | sed 's/.*builtins.so.//'); driver $(nvidia-smi --query-gpu=driver_version --format=csv,noheader 2>/dev/null | head -n1))"
+else
+    note "nvrtc: the machine's $(find "${roots[@]}" -name 'libnvrtc-builtins.so.*' 2>/dev/null | head -n1 | sed 's/.*builtins.so.//') (none carried; driver $(nvidia-smi --query-gpu=driver_version --format=csv,noheader 2>/dev/null | head -n1))"
+fi
 LD_LIBRARY_PATH=$(printf '%s\n' "${libdirs[@]}" | awk '!seen[$0]++' | paste -sd:)${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 export LD_LIBRARY_PATH
 log "LD_LIBRARY_PATH=$LD_LIBRARY_PATH"
@@ -158,7 +172,7 @@ PY
 
 # 5. The AVX-512 kernels, if this CPU has them.
 if grep -qw avx512f /proc/cpuinfo; then
-    timeout "$(left)" "$W/vo_kernels_tests" avx512 >>"$LOG" 2>&1
+    VO_REQUIRE_AVX512=1 timeout "$(left)" "$W/vo_kernels_tests" isa_tests >>"$LOG" 2>&1
     rc=$?
     note "AVX-512 kernel tests: $([[ $rc == 0 ]] && echo PASS || echo "FAIL rc=$rc") — $(grep -E '^test result' "$LOG" | tail -n1)"
 else

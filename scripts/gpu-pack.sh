@@ -5,6 +5,8 @@
 #   vo_kernels_tests.xz   vo-kernels' unit tests (the CUDA-vs-CPU op tests, the AVX-512 tests)
 #   vo_train_tests.xz     vo-train's unit tests (the single-rank NCCL group)
 #   torch_step.py         the PyTorch anchor (../shared/bench, which does not travel)
+#   nvrtc/*.xz            NVRTC 13.0 (its PTX is what a CUDA 13.0 driver can JIT)
+#   stubs/libcurand.so.10 a stub for machines without cuRAND (vo links it, never calls it)
 # xz, not zstd: the GPU machine's python3 can always unpack xz (lzma), and it may lack zstd.
 # Then, with the device tool: run `bash scripts/gpu-check.sh` with carry [".gpu-carry"].
 #
@@ -62,6 +64,12 @@ echo 'libcurand.so.10 { global: *; };' >"$CARRY/stubs/curand.map"
 gcc -shared -fPIC -Wl,-soname,libcurand.so.10 -Wl,--version-script="$CARRY/stubs/curand.map" \
     -o "$CARRY/stubs/libcurand.so.10" "$CARRY/stubs/curand-stub.c"
 rm -f "$CARRY/stubs/curand.map"
+# NVRTC 13.0 (about 30 MiB compressed; see gpu-check.sh): the library vo's kernels are compiled
+# with at run time, at the version whose PTX the GPU machines' driver (580, CUDA 13.0) accepts.
+mkdir -p "$CARRY/nvrtc"
+for l in libnvrtc.so.13 libnvrtc-builtins.so.13.0; do
+    xz -T2 -6 -c "$(readlink -f "$CUDA_HOME/lib/$l")" >"$CARRY/nvrtc/$l.xz"
+done
 git rev-parse HEAD >"$CARRY/commit.txt"
 size=$(du -sm "$CARRY" | cut -f1)
 ls -l "$CARRY"
