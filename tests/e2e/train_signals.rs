@@ -184,9 +184,8 @@ fn signals_stop_at_a_checkpoint_and_resume_bit_identically() {
 fn a_second_signal_exits_at_once() {
     let tmp = tempfile::tempdir().unwrap();
     let world = tiny_world(tmp.path());
-    // A step takes ~0.1 s here; once in a while the stop the first signal asked for completes
-    // before the second one lands. That attempt is a clean graceful stop (checked), and the
-    // next one is tried.
+    // Once in a while the stop the first signal asked for may still complete before the second
+    // one lands. That attempt is a clean graceful stop (checked), and the next one is tried.
     for attempt in 0..5 {
         let run = tmp.path().join(format!("run{attempt}"));
         match signal_twice(&world, &run) {
@@ -209,6 +208,10 @@ fn signal_twice(world: &str, run: &Path) -> Outcome {
     let run_s = run.to_str().unwrap();
     let mut args = train_args(world, run_s);
     args[6] = "1000";
+    // Batches of 32 make a step ~0.35 s (against ~0.07 s at the preset's size), so the step the
+    // first signal lets finish outlasts reading its acknowledgement and sending the second one
+    // even on a loaded machine (CI once saw the graceful stop win with the preset's batches).
+    args.extend(["--batch-size", "32"]);
     let mut child = spawn_train(&args);
     wait_for("the first metrics row", || metric_rows(run) >= 1);
     send(&child, "TERM");
