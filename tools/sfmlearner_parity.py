@@ -253,7 +253,9 @@ def main():
     m.add_argument("out")
     c = sub.add_parser("check-export")
     c.add_argument("export_dir")
-    c.add_argument("--fixture", default="tests/fixtures/sfmlearner_tiny")
+    # The committed fixture, found from this script's place, so the check runs from any folder.
+    here = os.path.dirname(os.path.abspath(__file__))
+    c.add_argument("--fixture", default=os.path.join(here, "..", "tests", "fixtures", "sfmlearner_tiny"))
     a = ap.parse_args()
     if a.cmd == "make-fixture":
         make_fixture(a.out)
