@@ -208,6 +208,52 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
     eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
 }
 
+/// Deep products with at most [`direct::THIN_MAX_N`] output pixels over the batch (DispNet's
+/// c512 layers at 1×4 in inference) run in `direct::thin`, which streams each weight row once.
+/// From this depth `k = c·kh·kw`, so the heads stay in gemm.
+const THIN_MIN_K: usize = 512;
+
+/// A conv with few output pixels through `direct::thin` (f32, AVX-512 tiles, policy not
+/// `Never`): the patches of all images as rows, one product, the output put back per image.
+fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Option<Vec<T>> {
+    let (k, l) = (g.k(), g.l());
+    let n = g.batch * l;
+    let isa = g.policy.isa.usable_tiles()?;
+    if g.policy.direct == DirectPolicy::Never
+        || n > direct::THIN_MAX_N
+        || k < THIN_MIN_K
+        || m < DIRECT_MIN_C
+        || g.is_identity()
+    {
+        return None;
+    }
+    let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
+    let img_len = g.c * g.image_len();
+    let mut rows = Scratch::<f32>::new(n * k);
+    for (b, img_b) in img.chunks(img_len.max(1)).enumerate().take(g.batch) {
+        im2row(g, img_b, 0..g.ho, &mut rows[b * l * k..(b + 1) * l * k]);
+    }
+    let mut prod = vec![0f32; m * n];
+    let bias_m = if bias.len() == m {
+        bias.to_vec()
+    } else {
+        vec![0f32; m]
+    };
+    if !direct::thin(isa, (m, n, k), w, &rows, &bias_m, &mut prod) {
+        return None;
+    }
+    if g.batch == 1 {
+        return Some(from_f32_vec(prod));
+    }
+    let mut out = vec![0f32; g.batch * m * l];
+    for (co, row) in prod.chunks(n).enumerate() {
+        for b in 0..g.batch {
+            out[(b * m + co) * l..(b * m + co + 1) * l].copy_from_slice(&row[b * l..(b + 1) * l]);
+        }
+    }
+    Some(from_f32_vec(out))
+}
+
 /// Image width from which a stride-2 adjoint runs in [`direct`].
 const DIRECT_S2_ADJOINT_MIN_W: usize = 200;
 /// [`DIRECT_S2_ADJOINT_MIN_W`] for adjoints onto whole 16-channel blocks.
@@ -303,6 +349,10 @@ pub(super) fn conv_like<T: WithDType>(
         conv_direct(g, m, img, w, &mut out);
         done(Counter::Conv, g, m, start);
         return out;
+    }
+    if let Some(thin) = thin_conv(g, m, img, w, bias) {
+        done(Counter::Conv, g, m, start);
+        return thin;
     }
     let img_len = g.c * g.image_len();
     let small = m <= g.policy.small_m && !g.is_identity();

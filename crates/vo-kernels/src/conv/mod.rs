@@ -299,3 +299,15 @@ pub fn conv_transpose2d_relu_with(
     }
     conv_transpose2d_with(policy, x, weight, bias, s, p, op)?.relu()
 }
+
+/// Tests only: `out (m×n) = w (m×k) · cols (k×n)` through the gemm path conv uses.
+#[cfg(test)]
+pub(crate) fn gemm_probe(m: usize, n: usize, k: usize, w: &[f32], cols: &[f32], out: &mut [f32]) {
+    gemm::gemm_into(
+        out,
+        n,
+        false,
+        gemm::MatRef::row_major(w, m, k),
+        gemm::MatRef::row_major(cols, k, n),
+    )
+}

@@ -976,3 +976,53 @@ fn direct_vs_gemm_timing() {
         println!("{line}");
     }
 }
+
+/// Deep layers with few output pixels (batch 1 at 1×4 and 2×3, batch 2 at 1×4, a stride-2
+/// conv onto 1×4, with and without bias, a fused ReLU; 2×7 stays in gemm): the thin-product
+/// path of AVX-512 CPUs against the gemm path, values and gradients. Elsewhere both sides run
+/// gemm, and the test says so.
+#[test]
+fn thin_products_match_the_gemm_path() {
+    if !direct::Isa::Avx512.supported() {
+        eprintln!("thin products: skipped (no AVX-512F; this CPU's conv takes gemm)");
+    }
+    let mut rng = Pcg32::new(77, 1);
+    // (b, c, h, w, stride, m, bias, relu)
+    for (b, c, h, w, s, m, bias, relu) in [
+        (1, 64, 1, 4, 1, 32, true, false),
+        (1, 64, 1, 4, 1, 48, false, true),
+        (2, 64, 1, 4, 1, 16, true, false),
+        (1, 64, 2, 7, 2, 32, true, true),
+        (1, 57, 2, 3, 1, 5, true, false),
+        (1, 64, 2, 7, 1, 32, true, false),
+    ] {
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[b, c, h, w], DType::F32)).unwrap();
+        let wt = Var::from_tensor(&rand_tensor(&mut rng, &[m, c, 3, 3], DType::F32)).unwrap();
+        let bs = Var::from_tensor(&rand_tensor(&mut rng, &[m], DType::F32)).unwrap();
+        let run = |policy: &ConvPolicy| {
+            let y = fused::conv2d(
+                policy,
+                x.as_tensor(),
+                wt.as_tensor(),
+                bias.then_some(bs.as_tensor()),
+                s,
+                1,
+                relu,
+            )
+            .unwrap();
+            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = |v: &Var| grads.get(v.as_tensor()).cloned();
+            (y, g(&x).unwrap(), g(&wt).unwrap())
+        };
+        let (y0, gx0, gw0) = run(&ConvPolicy::DEFAULT);
+        let (y1, gx1, gw1) = run(&direct_policy(false));
+        let what = format!("b {b} c {c} {h}x{w} s {s} -> {m}");
+        assert!(
+            rel_err(&y0, &y1) < 1e-5,
+            "{what}: forward {}",
+            rel_err(&y0, &y1)
+        );
+        assert!(rel_err(&gx0, &gx1) < 1e-4, "{what}: input gradient");
+        assert!(rel_err(&gw0, &gw1) < 1e-4, "{what}: weight gradient");
+    }
+}

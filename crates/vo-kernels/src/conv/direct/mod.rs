@@ -44,6 +44,8 @@ mod phases;
 #[cfg(test)]
 mod tests;
 #[cfg(target_arch = "x86_64")]
+mod thin;
+#[cfg(target_arch = "x86_64")]
 mod tiles16;
 
 pub(crate) use filter::filter;
@@ -382,6 +384,34 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
             }
         }
     }
+}
+
+/// The most output pixels (over the whole batch) a [`thin`] product takes in a conv: 0.51–0.55×
+/// gemm's time at 4 pixels, even at 14–16 (AMD Zen 5, weights from memory, 2026-12-25).
+pub(crate) const THIN_MAX_N: usize = 8;
+
+/// `out [m, n] = bias [m] + w [m, k] · rows [n, k]ᵀ` for a product with few output pixels
+/// (`thin`: the deep layers at batch 1), if this CPU has the AVX-512 tiles; `false` (nothing
+/// written) otherwise, and for `n > THIN_MAX_N`.
+pub(crate) fn thin(
+    isa: Isa,
+    (m, n, k): (usize, usize, usize),
+    w: &[f32],
+    rows: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Measured only with AVX-512 registers (docs/performance.md, 2026-12-25); AVX2 CPUs
+        // keep gemm. The AVX2-pair variant runs in the tests.
+        if isa == Isa::Avx512 && isa.supported() && n <= thin::MAX_N {
+            thin::thin_product(isa, (m, n, k), w, rows, bias, out);
+            return true;
+        }
+    }
+    let _ = (isa, m, n, k, w, rows, bias, out);
+    false
 }
 
 /// `w ⋆ img + bias` (`bias [m]`, or empty for none) into a fresh buffer when the
