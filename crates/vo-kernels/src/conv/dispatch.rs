@@ -208,19 +208,26 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
     eligible && out_c >= DIRECT_MIN_C && out_w >= DIRECT_MIN_WO && !g.is_identity()
 }
 
-/// Deep products with at most [`direct::THIN_MAX_N`] output pixels over the batch (DispNet's
-/// c512 layers at 1×4 in inference) run in `direct::thin`, which streams each weight row once.
-/// From this depth `k = c·kh·kw`, so the heads stay in gemm.
+/// Deep products with at most [`direct::THIN_MAX_N`] output pixels (DispNet's c512 layers at
+/// 1×4) run in `direct::thin` at batch 1, which streams each weight row once. From this depth
+/// `k = c·kh·kw`, so the heads stay in gemm.
 const THIN_MIN_K: usize = 512;
 
-/// A conv with few output pixels through `direct::thin` (f32, AVX-512 tiles, policy not
-/// `Never`): the patches of all images as rows, one product, the output put back per image.
+/// A batch-1 conv with few output pixels through `direct::thin` (f32, AVX-512 tiles, policy not
+/// `Never`): the image's patches as rows, one product.
+///
+/// Batch 1 only: that is inference, where it wins (0.51–0.55× gemm at 4 pixels); a batch of 4
+/// at 1×4 is 16 pixels, where it is even with gemm. Taking it in training as well moved the
+/// weights of a 2-worker run 9e-6 (relative) from the 1-worker run's after 3 steps, against
+/// 4e-8 with gemm on both: the forward values differ from gemm's in the last bits and AMSGrad's
+/// first steps (≈ lr·sign g) amplify that into the comparison, so training keeps one path.
 fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Option<Vec<T>> {
     let (k, l) = (g.k(), g.l());
-    let n = g.batch * l;
     let isa = g.policy.isa.usable_tiles()?;
     if g.policy.direct == DirectPolicy::Never
-        || n > direct::THIN_MAX_N
+        || g.batch != 1
+        || l == 0
+        || l > direct::THIN_MAX_N
         || k < THIN_MIN_K
         || m < DIRECT_MIN_C
         || g.is_identity()
@@ -228,28 +235,16 @@ fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
         return None;
     }
     let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
-    let img_len = g.c * g.image_len();
-    let mut rows = Scratch::<f32>::new(n * k);
-    for (b, img_b) in img.chunks(img_len.max(1)).enumerate().take(g.batch) {
-        im2row(g, img_b, 0..g.ho, &mut rows[b * l * k..(b + 1) * l * k]);
-    }
-    let mut prod = vec![0f32; m * n];
     let bias_m = if bias.len() == m {
         bias.to_vec()
     } else {
         vec![0f32; m]
     };
-    if !direct::thin(isa, (m, n, k), w, &rows, &bias_m, &mut prod) {
+    let mut rows = Scratch::<f32>::new(l * k);
+    im2row(g, img, 0..g.ho, &mut rows);
+    let mut out = vec![0f32; m * l];
+    if !direct::thin(isa, (m, l, k), w, &rows[..l * k], &bias_m, &mut out) {
         return None;
-    }
-    if g.batch == 1 {
-        return Some(from_f32_vec(prod));
-    }
-    let mut out = vec![0f32; g.batch * m * l];
-    for (co, row) in prod.chunks(n).enumerate() {
-        for b in 0..g.batch {
-            out[(b * m + co) * l..(b * m + co + 1) * l].copy_from_slice(&row[b * l..(b + 1) * l]);
-        }
     }
     Some(from_f32_vec(out))
 }

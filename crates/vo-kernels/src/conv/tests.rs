@@ -977,8 +977,7 @@ fn direct_vs_gemm_timing() {
     }
 }
 
-/// Deep layers with few output pixels (batch 1 at 1×4 and 2×3, batch 2 at 1×4, a stride-2
-/// conv onto 1×4, with and without bias, a fused ReLU; 2×7 stays in gemm): the thin-product
+/// Deep layers with few output pixels (batch 1 at 1×4 and 2×3, a stride-2 conv onto 1×4, with and without bias, a fused ReLU; 2×7 stays in gemm): the thin-product
 /// path of AVX-512 CPUs against the gemm path, values and gradients. Elsewhere both sides run
 /// gemm, and the test says so.
 #[test]
@@ -991,7 +990,6 @@ fn thin_products_match_the_gemm_path() {
     for (b, c, h, w, s, m, bias, relu) in [
         (1, 64, 1, 4, 1, 32, true, false),
         (1, 64, 1, 4, 1, 48, false, true),
-        (2, 64, 1, 4, 1, 16, true, false),
         (1, 64, 2, 7, 2, 32, true, true),
         (1, 57, 2, 3, 1, 5, true, false),
         (1, 64, 2, 7, 1, 32, true, false),
@@ -1025,4 +1023,18 @@ fn thin_products_match_the_gemm_path() {
         assert!(rel_err(&gx0, &gx1) < 1e-4, "{what}: input gradient");
         assert!(rel_err(&gw0, &gw1) < 1e-4, "{what}: weight gradient");
     }
+}
+
+/// Regression: a batch of more than one image never takes the thin path (training keeps one
+/// kernel path; the data-parallel test saw 9e-6 relative weight drift when shards of 2 took it
+/// and the whole batch of 4 took gemm): batch 2 at 1×4 equals the gemm path bit for bit.
+#[test]
+fn thin_products_are_for_batch_one_only() {
+    let mut rng = Pcg32::new(5, 17);
+    let x = rand_tensor(&mut rng, &[2, 64, 1, 4], DType::F32);
+    let wt = rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32);
+    let b = rand_tensor(&mut rng, &[32], DType::F32);
+    let default = conv2d(&x, &wt, Some(&b), 1, 1).unwrap();
+    let gemm = conv2d_p(&direct_policy(false), &x, &wt, Some(&b), 1, 1).unwrap();
+    assert_eq!(max_abs(&(&default - &gemm).unwrap()), 0.0);
 }

@@ -386,8 +386,8 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
     }
 }
 
-/// The most output pixels (over the whole batch) a [`thin`] product takes in a conv: 0.51–0.55×
-/// gemm's time at 4 pixels, even at 14–16 (AMD Zen 5, weights from memory, 2026-12-25).
+/// The most output pixels for which a conv runs as a [`thin`] product: 0.51–0.55× gemm's time
+/// at 4 pixels, even at 14, 1.00–1.09× at 16 (AMD Zen 5, weights from memory, 2026-12-25).
 pub(crate) const THIN_MAX_N: usize = 8;
 
 /// `out [m, n] = bias [m] + w [m, k] · rows [n, k]ᵀ` for a product with few output pixels
@@ -405,7 +405,7 @@ pub(crate) fn thin(
     {
         // Measured only with AVX-512 registers (docs/performance.md, 2026-12-25); AVX2 CPUs
         // keep gemm. The AVX2-pair variant runs in the tests.
-        if isa == Isa::Avx512 && isa.supported() && n <= thin::MAX_N {
+        if isa == Isa::Avx512 && isa.supported() && n <= THIN_MAX_N {
             thin::thin_product(isa, (m, n, k), w, rows, bias, out);
             return true;
         }
