@@ -227,25 +227,20 @@ fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     if g.policy.direct == DirectPolicy::Never
         || g.batch != 1
         || l == 0
-        || l > direct::THIN_MAX_N
+        || !direct::thin_applies(isa, l)
         || k < THIN_MIN_K
         || m < DIRECT_MIN_C
+        || tiny(g, m)
         || g.is_identity()
     {
         return None;
     }
     let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
-    let bias_m = if bias.len() == m {
-        bias.to_vec()
-    } else {
-        vec![0f32; m]
-    };
+    let bias = if bias.len() == m { bias } else { &[] };
     let mut rows = Scratch::<f32>::new(l * k);
     im2row(g, img, 0..g.ho, &mut rows);
     let mut out = vec![0f32; m * l];
-    if !direct::thin(isa, (m, l, k), w, &rows[..l * k], &bias_m, &mut out) {
-        return None;
-    }
+    direct::thin(isa, (m, l, k), w, &rows[..l * k], bias, &mut out);
     Some(from_f32_vec(out))
 }
 
@@ -332,6 +327,10 @@ pub(super) fn conv_like<T: WithDType>(
             }
         }
     }
+    if let Some(thin) = thin_conv(g, m, img, w, bias) {
+        done(Counter::Conv, g, m, start);
+        return thin;
+    }
     let mut out = bias_filled(g.batch * m, l, bias);
     if direct_conv(g, m, false) {
         if let (Some(img), Some(w), Some(o)) = (as_f32(img), as_f32(w), as_f32_mut(&mut out)) {
@@ -344,10 +343,6 @@ pub(super) fn conv_like<T: WithDType>(
         conv_direct(g, m, img, w, &mut out);
         done(Counter::Conv, g, m, start);
         return out;
-    }
-    if let Some(thin) = thin_conv(g, m, img, w, bias) {
-        done(Counter::Conv, g, m, start);
-        return thin;
     }
     let img_len = g.c * g.image_len();
     let small = m <= g.policy.small_m && !g.is_identity();

@@ -390,9 +390,15 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
 /// at 4 pixels, even at 14, 1.00–1.09× at 16 (AMD Zen 5, weights from memory, 2026-12-25).
 pub(crate) const THIN_MAX_N: usize = 8;
 
-/// `out [m, n] = bias [m] + w [m, k] · rows [n, k]ᵀ` for a product with few output pixels
-/// (`thin`: the deep layers at batch 1), if this CPU has the AVX-512 tiles; `false` (nothing
-/// written) otherwise, and for `n > THIN_MAX_N`.
+/// Whether [`thin`] takes a product of `n` output pixels with tiles `isa`: where it was
+/// measured to win, AVX-512 registers and `n ≤ THIN_MAX_N` (the AVX2-pair variant runs in the
+/// tests only).
+pub(crate) fn thin_applies(isa: Isa, n: usize) -> bool {
+    cfg!(target_arch = "x86_64") && isa == Isa::Avx512 && isa.supported() && n <= THIN_MAX_N
+}
+
+/// `out [m, n] = bias + w [m, k] · rows [n, k]ᵀ` (`bias` empty for none), for a product that
+/// [`thin_applies`] to.
 pub(crate) fn thin(
     isa: Isa,
     (m, n, k): (usize, usize, usize),
@@ -400,18 +406,15 @@ pub(crate) fn thin(
     rows: &[f32],
     bias: &[f32],
     out: &mut [f32],
-) -> bool {
+) {
+    assert!(
+        thin_applies(isa, n),
+        "thin product outside its measured range"
+    );
     #[cfg(target_arch = "x86_64")]
-    {
-        // Measured only with AVX-512 registers (docs/performance.md, 2026-12-25); AVX2 CPUs
-        // keep gemm. The AVX2-pair variant runs in the tests.
-        if isa == Isa::Avx512 && isa.supported() && n <= THIN_MAX_N {
-            thin::thin_product(isa, (m, n, k), w, rows, bias, out);
-            return true;
-        }
-    }
-    let _ = (isa, m, n, k, w, rows, bias, out);
-    false
+    thin::thin_product(isa, (m, n, k), w, rows, bias, out);
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (m, k, w, rows, bias, out);
 }
 
 /// `w ⋆ img + bias` (`bias [m]`, or empty for none) into a fresh buffer when the

@@ -1,21 +1,19 @@
 //! Products with few columns (issue 24, "inference without training's bookkeeping" and "the deep
 //! layers"): `out [m, n] = bias + w [m, k] · rowsᵀ`, where `rows [n, k]` are the im2row patches of
-//! n ≤ [`MAX_N`] output pixels. At batch 1 the deep DispNet layers have 4–14 output pixels
-//! (c512–1024 at 1×4 and 2×7) and weights of 9–19 MB: the product is bound by streaming the
-//! weights, and gemm, which packs them into panels first, runs at 13–55 GFLOP/s there
-//! (docs/performance.md, 2026-12-25). Here each weight row is read once, 16 floats at a time,
-//! against the patches of every pixel (which stay in L1/L2): a tile of `R` weight rows × `J`
-//! pixels keeps R·J 16-lane partial sums and reduces them across lanes once at the end.
+//! a few output pixels. At batch 1 the deep DispNet layers have 4–14 output pixels (c512–1024 at
+//! 1×4 and 2×7) and weights of 9–19 MB: the product is bound by streaming the weights, and gemm,
+//! which packs them into panels first, runs at 13–55 GFLOP/s there (docs/performance.md,
+//! 2026-12-25). Here each weight row is read once, 16 floats at a time, against the patches of
+//! every pixel (which stay in L1/L2): a tile of `R` weight rows × `J` pixels keeps R·J 16-lane
+//! partial sums and reduces them across lanes once at the end. How few pixels make it worth it
+//! is the dispatch's call ([`super::THIN_MAX_N`]); any `n` is computed correctly.
 
 use super::lanes::{Avx2Pair, Avx512, Lanes16};
 use super::Isa;
 use rayon::prelude::*;
 
-/// The most output pixels a thin product takes; wider products run better in gemm.
-pub(crate) const MAX_N: usize = 16;
-
-/// `out [m, n] = bias [m] + w [m, k] · rows [n, k]ᵀ` (all row-major). Needs `isa.supported()`;
-/// `n ≤ MAX_N`.
+/// `out [m, n] = bias [m] + w [m, k] · rows [n, k]ᵀ` (all row-major; `bias` empty for none).
+/// Needs `isa.supported()`.
 pub(crate) fn thin_product(
     isa: Isa,
     (m, n, k): (usize, usize, usize),
@@ -26,31 +24,47 @@ pub(crate) fn thin_product(
 ) {
     assert!(isa.supported(), "thin_product: tiles not supported here");
     assert!(
-        n <= MAX_N && w.len() >= m * k && rows.len() >= n * k && bias.len() >= m,
+        w.len() >= m * k && rows.len() >= n * k && (bias.is_empty() || bias.len() >= m),
         "thin_product shapes"
     );
     assert!(out.len() >= m * n, "thin_product output");
+    if m * n == 0 {
+        return;
+    }
     let r = tile_rows(isa);
     out[..m * n]
         .par_chunks_mut(r * n)
         .enumerate()
         .for_each(|(blk, out_blk)| {
-            let co0 = blk * r;
-            let rows_here = out_blk.len() / n.max(1);
+            let task = Task {
+                co0: blk * r,
+                rows: out_blk.len() / n,
+                n,
+                k,
+            };
             // SAFETY: the tiles were checked above; every index stays inside the slices
-            // (co0 + rows_here ≤ m, n ≤ MAX_N, k per row).
+            // (co0 + rows ≤ m, n pixels of k each).
             unsafe {
                 match isa {
-                    Isa::Avx512 => block_512(co0, rows_here, n, k, w, rows, out_blk),
-                    _ => block_pair(co0, rows_here, n, k, w, rows, out_blk),
+                    Isa::Avx512 => block_512(task, w, rows, out_blk),
+                    _ => block_pair(task, w, rows, out_blk),
                 }
             }
-            for (i, o) in out_blk.chunks_mut(n).enumerate() {
-                for v in o.iter_mut() {
-                    *v += bias[co0 + i];
+            if !bias.is_empty() {
+                for (o, &b) in out_blk.chunks_mut(n).zip(&bias[task.co0..]) {
+                    o.iter_mut().for_each(|v| *v += b);
                 }
             }
         });
+}
+
+/// One parallel task: weight rows `co0..co0 + rows` against `n` patches of `k` values.
+#[derive(Clone, Copy)]
+struct Task {
+    co0: usize,
+    rows: usize,
+    n: usize,
+    k: usize,
 }
 
 /// Weight rows per parallel task (a multiple of every tile's rows).
@@ -61,50 +75,37 @@ fn tile_rows(isa: Isa) -> usize {
     }
 }
 
-/// A block of weight rows on AVX-512, in tiles of about 24 accumulators shaped by the pixel
-/// count: 6 rows × 4 pixels up to 4 pixels, 3 rows × 7 up to 7 (and 14 in two groups), else 4 × 6.
+/// A task on AVX-512, in tiles of about 24 accumulators shaped by the pixel count: 6 rows × 4
+/// pixels up to 4 pixels, 3 rows × 7 up to 7 (and 14 in two groups), else 4 × 6.
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn block_512(
-    co0: usize,
-    rows_here: usize,
-    n: usize,
-    k: usize,
-    w: &[f32],
-    rows: &[f32],
-    out: &mut [f32],
-) {
-    match n {
-        0..=4 => block::<Avx512, 6, 4>(co0, rows_here, n, k, w, rows, out),
-        5..=7 | 13..=14 => block::<Avx512, 3, 7>(co0, rows_here, n, k, w, rows, out),
-        _ => block::<Avx512, 4, 6>(co0, rows_here, n, k, w, rows, out),
+unsafe fn block_512(t: Task, w: &[f32], rows: &[f32], out: &mut [f32]) {
+    match t.n {
+        0..=4 => block::<Avx512, 6, 4>(t, w, rows, out),
+        5..=7 | 13..=14 => block::<Avx512, 3, 7>(t, w, rows, out),
+        _ => block::<Avx512, 4, 6>(t, w, rows, out),
     }
 }
 
-/// A block of weight rows on AVX2 register pairs: tiles of 2 rows × 3 pixels (12 registers).
+/// A task on AVX2 register pairs: tiles of 2 rows × 3 pixels (12 registers).
 #[target_feature(enable = "avx2,fma")]
-unsafe fn block_pair(
-    co0: usize,
-    rows_here: usize,
-    n: usize,
-    k: usize,
-    w: &[f32],
-    rows: &[f32],
-    out: &mut [f32],
-) {
-    block::<Avx2Pair, 2, 3>(co0, rows_here, n, k, w, rows, out)
+unsafe fn block_pair(t: Task, w: &[f32], rows: &[f32], out: &mut [f32]) {
+    block::<Avx2Pair, 2, 3>(t, w, rows, out)
 }
 
-/// `out [rows_here, n] = w [co0.., k] · rowsᵀ` by tiles of up to `R` weight rows × `J` pixels.
+/// `out [t.rows, n] = w [co0.., k] · rowsᵀ` by tiles of up to `R` weight rows × `J` pixels.
 #[inline(always)]
 unsafe fn block<L: Lanes16, const R: usize, const J: usize>(
-    co0: usize,
-    rows_here: usize,
-    n: usize,
-    k: usize,
+    t: Task,
     w: &[f32],
     rows: &[f32],
     out: &mut [f32],
 ) {
+    let Task {
+        co0,
+        rows: rows_here,
+        n,
+        k,
+    } = t;
     let kv = k / 16 * 16;
     for p0 in (0..n).step_by(J) {
         let pj = J.min(n - p0);
@@ -215,9 +216,8 @@ mod tests {
             ("c512 1x4 -> 512", 512, 4608, 4),
             ("c512 1x4 -> 512, batch 4", 512, 4608, 16),
             ("c512 2x7 s2 -> 512, batch 4", 512, 4608, 16),
-            ("c1024 4x13 -> 512 (n 52, gemm's)", 512, 9216, 52),
+            ("c1024 4x13 -> 512 (gemm's)", 512, 9216, 52),
         ] {
-            let nn = n.min(MAX_N);
             // Eight copies of the weights in turn, so they come from memory as in a pass.
             let ws: Vec<Vec<f32>> = (0..8).map(|_| rand(&mut rng, m * k)).collect();
             let rows = rand(&mut rng, n * k);
@@ -232,22 +232,17 @@ mod tests {
                 let w = &ws[(round + 4) % 8];
                 for isa in isas().into_iter().rev().take(1) {
                     let t = std::time::Instant::now();
-                    thin_product(isa, (m, nn, k), w, &rows, &bias, &mut out);
+                    thin_product(isa, (m, n, k), w, &rows, &bias, &mut out);
                     tt.push(t.elapsed().as_secs_f64());
                 }
             }
             tg.sort_by(f64::total_cmp);
             tt.sort_by(f64::total_cmp);
             println!(
-                "{label:34}: gemm {:.2} ms, thin {:.2} ms ({:.2}x){}",
+                "{label:34}: gemm {:.2} ms, thin {:.2} ms ({:.2}x)",
                 tg[12] * 1e3,
                 tt[12] * 1e3,
                 tt[12] / tg[12],
-                if n > MAX_N {
-                    " (thin on 16 of the columns)"
-                } else {
-                    ""
-                }
             );
         }
     }
