@@ -98,14 +98,13 @@ impl MomentsUpdate {
             .zip(v_max.par_chunks_mut(CHUNK))
             .zip(g.par_chunks(CHUNK))
             .for_each(|(((m, v), v_max), g)| {
-                for i in 0..g.len() {
-                    let gi = g[i];
-                    m[i] = b1 * m[i] + c1 * gi;
-                    let vi = b2 * v[i] + c2 * gi * gi;
-                    v[i] = vi;
-                    if vi > v_max[i] {
-                        v_max[i] = vi;
-                    }
+                // Whole-slice zips and a select instead of a conditional store: the loop
+                // vectorises, and the max no longer mispredicts.
+                for (((m, v), v_max), &gi) in m.iter_mut().zip(v.iter_mut()).zip(v_max).zip(g) {
+                    *m = b1 * *m + c1 * gi;
+                    let vi = b2 * *v + c2 * gi * gi;
+                    *v = vi;
+                    *v_max = if vi > *v_max { vi } else { *v_max };
                 }
             });
         Ok(())
@@ -169,8 +168,8 @@ impl ParamUpdate {
             .zip(m.par_chunks(CHUNK))
             .zip(v_max.par_chunks(CHUNK))
             .for_each(|((p, m), v_max)| {
-                for i in 0..p.len() {
-                    p[i] -= step * m[i] / (Real::sqrt(v_max[i]) * ib2 + eps);
+                for ((p, &m), &v_max) in p.iter_mut().zip(m).zip(v_max) {
+                    *p -= step * m / (Real::sqrt(v_max) * ib2 + eps);
                 }
             });
         Ok(())

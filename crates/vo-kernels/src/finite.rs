@@ -54,7 +54,8 @@ impl AllFinite {
     fn run<T: Real>(data: &[T], is_finite: impl Fn(T) -> bool + Sync) -> CpuStorage {
         let ok = data
             .par_chunks(CHUNK)
-            .all(|c| c.iter().all(|&x| is_finite(x)));
+            // A fold over the whole chunk (no early exit inside it) vectorises.
+            .all(|c| c.iter().fold(true, |ok, &x| ok & is_finite(x)));
         T::into_storage(vec![<T as Real>::from_f64(if ok { 1.0 } else { 0.0 })])
     }
 }

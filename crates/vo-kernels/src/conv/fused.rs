@@ -14,19 +14,32 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+/// Independent partial sums per channel in [`channel_sum`].
+const SUM_LANES: usize = 16;
+
 /// Sum of `[B, C, N]` over B and N: the bias gradient.
 fn channel_sum<T: WithDType>(batch: usize, c: usize, src: &[T]) -> Vec<T> {
     let n = src.len().checked_div(batch * c).unwrap_or(0);
     (0..c)
         .into_par_iter()
         .map(|ci| {
-            let mut acc = T::zero();
+            // Sixteen running sums, not one: one sum is a chain of dependent adds that runs at
+            // the adder's latency; sixteen vectorise and hide it.
+            let mut lanes = [T::zero(); SUM_LANES];
+            let mut tail = T::zero();
             for b in 0..batch {
-                for &v in &src[(b * c + ci) * n..(b * c + ci + 1) * n] {
-                    acc += v;
+                let plane = &src[(b * c + ci) * n..(b * c + ci + 1) * n];
+                let mut chunks = plane.chunks_exact(SUM_LANES);
+                for chunk in &mut chunks {
+                    for (acc, &v) in lanes.iter_mut().zip(chunk) {
+                        *acc += v;
+                    }
+                }
+                for &v in chunks.remainder() {
+                    tail += v;
                 }
             }
-            acc
+            lanes.iter().fold(tail, |acc, &v| acc + v)
         })
         .collect()
 }
@@ -99,22 +112,31 @@ impl CustomOp2 for ReluMask {
     }
 }
 
+/// Elements per parallel task of the ReLU passes.
+const RELU_CHUNK: usize = 1 << 14;
+
 /// `g` where `r > 0`, else 0.
 fn relu_mask<T: WithDType>(g: &[T], r: &[T]) -> Vec<T> {
-    g.par_iter()
-        .zip(r.par_iter())
-        .with_min_len(1 << 14)
-        .map(|(&g, &r)| if r > T::zero() { g } else { T::zero() })
-        .collect()
+    let mut out = vec![T::zero(); g.len()];
+    out.par_chunks_mut(RELU_CHUNK)
+        .zip(g.par_chunks(RELU_CHUNK))
+        .zip(r.par_chunks(RELU_CHUNK))
+        .for_each(|((o, g), r)| {
+            // A select over whole slices (no per-element closure, no branch) vectorises.
+            for ((o, &g), &r) in o.iter_mut().zip(g).zip(r) {
+                *o = if r > T::zero() { g } else { T::zero() };
+            }
+        });
+    out
 }
 
-/// ReLU in place.
+/// ReLU in place; NaN stays NaN.
 fn relu_in_place<T: WithDType>(v: &mut [T]) {
-    v.par_chunks_mut(1 << 14).for_each(|c| {
+    v.par_chunks_mut(RELU_CHUNK).for_each(|c| {
         for x in c {
-            if *x <= T::zero() {
-                *x = T::zero();
-            }
+            // Stored unconditionally: a conditional store neither vectorises nor predicts (about
+            // half the pre-activations are negative), and it cost 4 % of a `paper` step.
+            *x = if *x <= T::zero() { T::zero() } else { *x };
         }
     });
 }
@@ -454,4 +476,68 @@ pub(super) fn conv_transpose2d(
         relu,
     };
     x.contiguous()?.apply_op3(&weight.contiguous()?, &bias, op)
+}
+
+#[cfg(test)]
+mod elementwise_tests {
+    use super::*;
+
+    /// Values around zero, NaN and infinities, over a length that is not a multiple of the
+    /// chunk or of the sum lanes.
+    fn samples(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| match i % 11 {
+                0 => f32::NAN,
+                1 => -0.0,
+                2 => f32::INFINITY,
+                3 => f32::NEG_INFINITY,
+                _ => ((i * 37 % 101) as f32 - 50.0) / 7.0,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn relu_in_place_keeps_nan_and_clamps_the_rest() {
+        let x = samples(RELU_CHUNK + 13);
+        let mut y = x.clone();
+        relu_in_place(&mut y);
+        for (a, b) in x.iter().zip(&y) {
+            if a.is_nan() {
+                assert!(b.is_nan(), "NaN must stay NaN");
+            } else {
+                assert_eq!(*b, if *a <= 0.0 { 0.0 } else { *a });
+            }
+        }
+    }
+
+    #[test]
+    fn relu_mask_passes_gradients_where_the_output_is_positive() {
+        let r = samples(2 * RELU_CHUNK + 5);
+        let g: Vec<f32> = (0..r.len()).map(|i| i as f32 * 0.25 - 3.0).collect();
+        let out = relu_mask(&g, &r);
+        assert_eq!(out.len(), g.len());
+        for ((o, g), r) in out.iter().zip(&g).zip(&r) {
+            assert_eq!(*o, if *r > 0.0 { *g } else { 0.0 });
+        }
+    }
+
+    #[test]
+    fn channel_sum_matches_a_sum_in_f64() {
+        let (batch, c, n) = (3, 5, 4 * SUM_LANES + 7);
+        let src: Vec<f32> = (0..batch * c * n)
+            .map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 97.0)
+            .collect();
+        let sums = channel_sum(batch, c, &src);
+        for (ci, s) in sums.iter().enumerate() {
+            let want: f64 = (0..batch)
+                .flat_map(|b| src[(b * c + ci) * n..(b * c + ci + 1) * n].iter())
+                .map(|&v| v as f64)
+                .sum();
+            assert!(
+                (*s as f64 - want).abs() <= 1e-5 * want.abs().max(1.0),
+                "channel {ci}: {s} against {want}"
+            );
+        }
+        assert!(channel_sum::<f32>(2, 3, &[]).iter().all(|&v| v == 0.0));
+    }
 }
