@@ -12,22 +12,25 @@
 //! would mix the gradients of two backward passes running on different threads (tests, or two
 //! trainers); a thread-local scopes a capture to exactly the `backward()` call it wraps.
 
-use candle_core::{bail, Result, Tensor, TensorId};
+use candle_core::{Result, Tensor, TensorId};
 use std::collections::HashMap;
 
 thread_local! {
     /// While [`backward_capturing`] runs: the gradients of the weights and biases (variables)
-    /// of every fused convolution, by variable, summed in place.
-    static PARAM_GRADS: std::cell::RefCell<Option<HashMap<TensorId, (Tensor, Tensor)>>> =
-        const { std::cell::RefCell::new(None) };
+    /// of every fused convolution, by variable, summed in place. One frame per capture open on
+    /// this thread, innermost last: a rayon worker waiting inside one backward pass may run
+    /// another thread's whole training step ([`crate::pool`]), whose capture then nests and
+    /// finishes before the outer one resumes.
+    static PARAM_GRADS: std::cell::RefCell<Vec<HashMap<TensorId, (Tensor, Tensor)>>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Keeps `grad` for `param` in [`PARAM_GRADS`] when capturing and `param` is a variable (and
 /// returns `None`, so candle neither zero-fills nor adds a gradient for it); else `Some(grad)`.
 pub(crate) fn stash_param_grad(param: &Tensor, grad: Tensor) -> Result<Option<Tensor>> {
     PARAM_GRADS.with(|cell| {
-        let mut store = cell.borrow_mut();
-        let Some(store) = store.as_mut().filter(|_| param.is_variable()) else {
+        let mut frames = cell.borrow_mut();
+        let Some(store) = frames.last_mut().filter(|_| param.is_variable()) else {
             return Ok(Some(grad));
         };
         match store.entry(param.id()) {
@@ -44,12 +47,27 @@ pub(crate) fn stash_param_grad(param: &Tensor, grad: Tensor) -> Result<Option<Te
     })
 }
 
-/// Ends a capture even when the backward pass fails.
-struct CaptureGuard;
+/// Closes this capture's frame even when the backward pass fails.
+struct CaptureGuard {
+    /// The frame's depth: the stack holds `depth + 1` frames while it is open.
+    depth: usize,
+}
+
+impl CaptureGuard {
+    /// Takes the frame's gradients (the frame stays until the guard drops).
+    fn take(&self) -> HashMap<TensorId, (Tensor, Tensor)> {
+        PARAM_GRADS.with(|cell| {
+            cell.borrow_mut()
+                .get_mut(self.depth)
+                .map(std::mem::take)
+                .unwrap_or_default()
+        })
+    }
+}
 
 impl Drop for CaptureGuard {
     fn drop(&mut self) {
-        PARAM_GRADS.with(|cell| cell.borrow_mut().take());
+        PARAM_GRADS.with(|cell| cell.borrow_mut().truncate(self.depth));
     }
 }
 
@@ -61,18 +79,14 @@ impl Drop for CaptureGuard {
 /// each kernel returns is kept as it is, and only a variable used more than once is added.
 /// The result is the same store (same values) as `loss.backward()`.
 pub fn backward_capturing(loss: &Tensor) -> Result<candle_core::backprop::GradStore> {
-    PARAM_GRADS.with(|cell| {
-        if cell.borrow().is_some() {
-            bail!("capture::backward_capturing is already running on this thread");
-        }
-        *cell.borrow_mut() = Some(HashMap::new());
-        Ok(())
-    })?;
-    let guard = CaptureGuard;
+    let depth = PARAM_GRADS.with(|cell| {
+        let mut frames = cell.borrow_mut();
+        frames.push(HashMap::new());
+        frames.len() - 1
+    });
+    let guard = CaptureGuard { depth };
     let mut grads = loss.backward()?;
-    let captured = PARAM_GRADS
-        .with(|cell| cell.borrow_mut().take())
-        .unwrap_or_default();
+    let captured = guard.take();
     drop(guard);
     for (param, grad) in captured.into_values() {
         // The same variable may also feed ops other than the fused convolutions.
@@ -88,5 +102,5 @@ pub fn backward_capturing(loss: &Tensor) -> Result<candle_core::backprop::GradSt
 /// Whether a capture is open on this thread (tests check that none is left behind).
 #[cfg(test)]
 pub(crate) fn is_capturing() -> bool {
-    PARAM_GRADS.with(|c| c.borrow().is_some())
+    PARAM_GRADS.with(|c| !c.borrow().is_empty())
 }

@@ -36,6 +36,7 @@ pub mod device;
 pub mod finite;
 pub mod isa;
 pub mod photometric;
+pub mod pool;
 pub mod profile;
 pub mod project;
 pub mod rng;

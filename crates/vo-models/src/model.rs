@@ -161,9 +161,12 @@ impl VoModel {
     /// full-resolution disparity of `images [B,3,H,W]` in eval mode, without the coarser
     /// scales' outputs, with nothing recorded for a backward and every activation freed once
     /// read. Equal to `forward(…, false).depth.disparities[0]`.
+    /// Runs on rayon's pool ([`vo_kernels::pool::on_pool`]): its ~30 kernels are joined there.
     pub fn infer_depth(&self, images: &Tensor) -> Result<DepthInference> {
-        Ok(DepthInference {
-            disparity: self.depth.infer_disparity(images)?,
+        vo_kernels::pool::on_pool(|| {
+            Ok(DepthInference {
+                disparity: self.depth.infer_disparity(images)?,
+            })
         })
     }
 
@@ -173,6 +176,7 @@ impl VoModel {
     /// infer` predicts every frame's depth anyway), else predicted here by
     /// [`VoModel::infer_depth`]. No mask decoder, no final warp, nothing kept for a backward.
     /// Equal to `forward(…, false).reestimation.t_tgt_to_src` when `steps = config.steps`.
+    /// Runs on rayon's pool, as [`VoModel::infer_depth`].
     pub fn infer_poses(
         &self,
         target: &Tensor,
@@ -189,15 +193,17 @@ impl VoModel {
                 &predicted
             }
         };
-        let t_tgt_to_src = reestimate_poses(
-            &self.pose,
-            target,
-            sources,
-            depth,
-            intrinsics,
-            steps,
-            self.config.warp_padding,
-        )?;
+        let t_tgt_to_src = vo_kernels::pool::on_pool(|| {
+            reestimate_poses(
+                &self.pose,
+                target,
+                sources,
+                depth,
+                intrinsics,
+                steps,
+                self.config.warp_padding,
+            )
+        })?;
         Ok(PoseInference { t_tgt_to_src })
     }
 }

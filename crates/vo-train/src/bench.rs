@@ -169,6 +169,12 @@ impl ProfiledStep {
 
     /// One training step on `batch`, timed phase by phase; returns the loss before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<(LossValues, PhaseTimes)> {
+        // On rayon's pool, as `Trainer::train_step` runs.
+        vo_kernels::pool::on_pool(|| self.step_on_pool(batch))
+    }
+
+    /// [`ProfiledStep::step`]'s body.
+    fn step_on_pool(&mut self, batch: &Batch) -> Result<(LossValues, PhaseTimes)> {
         vo_kernels::profile::take_kernel_times();
         let t0 = Instant::now();
         let depth = self.model.depth.forward(&batch.target, true)?;

@@ -319,24 +319,40 @@ impl Trainer {
 
     /// One step: loss, backward, and the update unless the loss or a gradient is not finite
     /// (then nothing changes but the streak; `nan_patience` such steps in a row is an error).
+    ///
+    /// Runs on rayon's pool ([`vo_kernels::pool::on_pool`]; about 2 % of a `paper` step on 2
+    /// cores): the step's ~300 kernels are forked and joined there.
     pub fn train_step(&mut self, batch: &Batch) -> Result<StepOutcome> {
-        let local = self.local_gradients(batch)?;
-        self.apply_update(local.loss, local.grads.as_ref(), local.finite)
+        // Read on the calling thread: the step itself runs on another.
+        let poisoned = self.poisoned_for_tests();
+        vo_kernels::pool::on_pool(|| {
+            let local = self.gradients(batch, poisoned)?;
+            self.apply_update(local.loss, local.grads.as_ref(), local.finite)
+        })
     }
 
     /// The loss of `batch`, its gradients (when the loss is finite) and whether the loss and
-    /// every trainable variable's gradient are finite; changes nothing.
+    /// every trainable variable's gradient are finite; changes nothing. On the calling thread:
+    /// the data-parallel workers each call it from their own.
     pub(crate) fn local_gradients(&self, batch: &Batch) -> Result<LocalGradients> {
+        self.gradients(batch, self.poisoned_for_tests())
+    }
+
+    /// Whether a test has asked this step's loss to count as not finite.
+    fn poisoned_for_tests(&self) -> bool {
+        #[cfg(test)]
+        return POISON_LOSS_FROM_STEP
+            .get()
+            .is_some_and(|k| self.step + 1 >= k);
+        #[cfg(not(test))]
+        false
+    }
+
+    /// [`Trainer::local_gradients`], with the loss counted as not finite when `poisoned`.
+    fn gradients(&self, batch: &Batch, poisoned: bool) -> Result<LocalGradients> {
         let terms = self.loss(batch)?;
         let loss = terms.values()?;
-        let mut finite = loss.is_finite();
-        #[cfg(test)]
-        if POISON_LOSS_FROM_STEP
-            .get()
-            .is_some_and(|k| self.step + 1 >= k)
-        {
-            finite = false;
-        }
+        let mut finite = loss.is_finite() && !poisoned;
         let grads = if finite {
             // The fused convolutions' parameter gradients skip candle's zero-fill-and-add.
             Some(vo_kernels::capture::backward_capturing(&terms.total)?)

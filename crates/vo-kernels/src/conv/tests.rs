@@ -530,6 +530,90 @@ fn captured_parameter_gradients_match_candle_backward() {
     assert!(!crate::capture::is_capturing(), "capture left open");
 }
 
+/// An identity op whose backward runs a whole second capture (another graph's backward pass)
+/// on the same thread, as a rayon worker waiting inside one training step may run another
+/// thread's step: the inner capture must neither fail nor take the outer one's gradients.
+struct NestedCapture {
+    inner: std::sync::Arc<dyn Fn() -> Tensor + Send + Sync>,
+    got: std::sync::Arc<std::sync::Mutex<Option<candle_core::backprop::GradStore>>>,
+}
+
+impl candle_core::CustomOp1 for NestedCapture {
+    fn name(&self) -> &'static str {
+        "nested-capture"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        assert_eq!(l.contiguous_offsets(), Some((0, l.shape().elem_count())));
+        Ok((s.clone(), l.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let inner = backward_capturing(&(self.inner)())?;
+        *self.got.lock().unwrap() = Some(inner);
+        Ok(Some(grad.clone()))
+    }
+}
+
+/// Regression (issue 24, training on rayon's pool): a capture opened inside another's
+/// backward pass on the same thread returns its own gradients, and the outer one still gets
+/// exactly its own.
+#[test]
+fn a_capture_nested_in_a_backward_pass_keeps_each_its_own_gradients() {
+    let mut rng = Pcg32::new(9, 3);
+    let x = rand_tensor(&mut rng, &[1, 2, 6, 7], DType::F64);
+    let wa = Var::from_tensor(&rand_tensor(&mut rng, &[3, 2, 3, 3], DType::F64)).unwrap();
+    let wb = Var::from_tensor(&rand_tensor(&mut rng, &[3, 2, 3, 3], DType::F64)).unwrap();
+    let (xa, wa2, xb, wb2) = (x.clone(), wa.clone(), x.clone(), wb.clone());
+    let outer_loss = move |wrap: Option<NestedCapture>| {
+        let h = conv2d_relu(&xa, wa2.as_tensor(), None, 1, 1).unwrap();
+        let h = match wrap {
+            Some(op) => h.apply_op1(op).unwrap(),
+            None => h,
+        };
+        h.sqr().unwrap().sum_all().unwrap()
+    };
+    let inner_loss = move || {
+        conv2d(&xb, wb2.as_tensor(), None, 1, 1)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let want_outer = outer_loss(None).backward().unwrap();
+    let want_inner = inner_loss().backward().unwrap();
+    let got = std::sync::Arc::new(std::sync::Mutex::new(None));
+    let op = NestedCapture {
+        inner: std::sync::Arc::new(inner_loss),
+        got: got.clone(),
+    };
+    let outer = backward_capturing(&outer_loss(Some(op))).unwrap();
+    let inner = got.lock().unwrap().take().expect("the inner capture ran");
+    let ga = outer.get(wa.as_tensor()).expect("outer gradient");
+    assert!(rel_err(ga, want_outer.get(wa.as_tensor()).unwrap()) < 1e-12);
+    assert!(
+        outer.get(wb.as_tensor()).is_none(),
+        "the inner weight leaked out"
+    );
+    let gb = inner.get(wb.as_tensor()).expect("inner gradient");
+    assert!(rel_err(gb, want_inner.get(wb.as_tensor()).unwrap()) < 1e-12);
+    assert!(
+        inner.get(wa.as_tensor()).is_none(),
+        "the outer weight leaked in"
+    );
+    assert!(!crate::capture::is_capturing(), "capture left open");
+}
+
 /// Regression for the recycled work buffers: stale contents (here NaN) of a reused column
 /// or product buffer must never reach a result, on the batch-wide and per-image paths.
 #[test]

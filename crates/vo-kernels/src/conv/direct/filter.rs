@@ -48,37 +48,58 @@ pub(crate) fn filter(g: &Shape, src: &[f32], img: &[f32]) -> Vec<f32> {
     // Output rows per block: about 512 pixels, so the 6 gradient rows of a tile stay in L1.
     let rows = (512 / wr).clamp(1, g.ho);
     let per_image = g.ho.div_ceil(rows);
-    let mut sum = (0..g.batch * per_image)
-        .into_par_iter()
-        .with_min_len(4)
-        .fold(
-            || vec![0.0f32; blocks * CO * taps],
-            |mut acc, blk| {
-                let (b, y0) = (blk / per_image, blk % per_image * rows);
-                let ys = y0..(y0 + rows).min(g.ho);
-                // SAFETY: AVX2/FMA checked above; every load stays inside the padded input
-                // and gradient rows (see `Plan::pad` and the row padding above).
-                #[cfg(target_arch = "x86_64")]
-                unsafe {
-                    avx2::filter_block(&plan, &padded, &grad, b, ys, &mut acc)
-                }
-                #[cfg(not(target_arch = "x86_64"))]
-                let _ = (b, ys, &padded, &grad);
-                acc
-            },
-        )
-        .reduce(
-            || vec![0.0f32; blocks * CO * taps],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(&b) {
-                    *x += y;
-                }
-                a
-            },
-        );
+    let mut sum = ordered_sum(g.batch * per_image, blocks * CO * taps, |acc, blk| {
+        let (b, y0) = (blk / per_image, blk % per_image * rows);
+        let ys = y0..(y0 + rows).min(g.ho);
+        // SAFETY: AVX2/FMA checked above; every load stays inside the padded input and
+        // gradient rows (see `Plan::pad` and the row padding above).
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            avx2::filter_block(&plan, &padded, &grad, b, ys, acc)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (b, ys, &padded, &grad, acc);
+    });
     give_buffer(grad);
     give_buffer(padded.data);
     sum.truncate(g.m * taps);
+    sum
+}
+
+/// Parts of a weight gradient's sum over tasks: fixed, so that the order of the additions
+/// depends on the shape alone. A rayon `fold` + `reduce` splits where workers happen to steal,
+/// and the same step then summed in a different order from run to run (a resumed run drifted
+/// from the uninterrupted one in the last bits once the step ran on the pool).
+const SUM_PARTS: usize = 8;
+
+/// `Σ_task body(task)` into a zeroed buffer of `len`: tasks in [`SUM_PARTS`] contiguous runs,
+/// each summed in task order into its own buffer, the buffers then added in part order.
+/// Bit-identical for any thread count and any schedule.
+fn ordered_sum(tasks: usize, len: usize, body: impl Fn(&mut [f32], usize) + Sync) -> Vec<f32> {
+    let parts = tasks.clamp(1, SUM_PARTS);
+    let partials: Vec<Vec<f32>> = (0..parts)
+        .into_par_iter()
+        .map(|p| {
+            let mut acc = vec![0.0f32; len];
+            for task in p * tasks / parts..(p + 1) * tasks / parts {
+                body(&mut acc, task);
+            }
+            acc
+        })
+        .collect();
+    let mut partials = partials.into_iter();
+    let mut sum = partials.next().unwrap_or_else(|| vec![0.0; len]);
+    let rest: Vec<Vec<f32>> = partials.collect();
+    sum.par_chunks_mut(1 << 12)
+        .enumerate()
+        .for_each(|(i, chunk)| {
+            let at = i << 12;
+            for p in &rest {
+                for (x, y) in chunk.iter_mut().zip(&p[at..]) {
+                    *x += y;
+                }
+            }
+        });
     sum
 }
 
@@ -123,43 +144,27 @@ fn filter_wide(g: &Plan, src: &[f32], img: &[f32]) -> Vec<f32> {
         })
         .collect();
     let per_block = groups * tw * CW;
-    let sum = (0..g.batch * g.ho)
-        .into_par_iter()
-        .fold(
-            || vec![0.0f32; blocks * per_block],
-            |mut acc, task| {
-                let (b, y) = (task / g.ho, task % g.ho);
-                let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
-                for x0 in (0..g.wo).step_by(FILTER_PASS_PX) {
-                    let n = FILTER_PASS_PX.min(g.wo - x0);
-                    for blk in 0..blocks {
-                        let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
-                        let gr = &grad[at..at + n * CW];
-                        for (grp, o) in offs.chunks_exact(tw).enumerate() {
-                            let a = &mut acc[blk * per_block + grp * tw * CW..][..tw * CW];
-                            // SAFETY: the ISA's features were checked by `filter`; the tile
-                            // reads n pixels at stride s from each tap's padded row (wp
-                            // covers wo columns).
-                            #[cfg(target_arch = "x86_64")]
-                            unsafe {
-                                let src = base.add(x0 * g.stride);
-                                tiles16::filter(g.isa, g.stride, src, o, gr, a)
-                            }
-                        }
+    let sum = ordered_sum(g.batch * g.ho, blocks * per_block, |acc, task| {
+        let (b, y) = (task / g.ho, task % g.ho);
+        let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
+        for x0 in (0..g.wo).step_by(FILTER_PASS_PX) {
+            let n = FILTER_PASS_PX.min(g.wo - x0);
+            for blk in 0..blocks {
+                let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
+                let gr = &grad[at..at + n * CW];
+                for (grp, o) in offs.chunks_exact(tw).enumerate() {
+                    let a = &mut acc[blk * per_block + grp * tw * CW..][..tw * CW];
+                    // SAFETY: the ISA's features were checked by `filter`; the tile reads n
+                    // pixels at stride s from each tap's padded row (wp covers wo columns).
+                    #[cfg(target_arch = "x86_64")]
+                    unsafe {
+                        let src = base.add(x0 * g.stride);
+                        tiles16::filter(g.isa, g.stride, src, o, gr, a)
                     }
                 }
-                acc
-            },
-        )
-        .reduce(
-            || vec![0.0f32; blocks * per_block],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(&b) {
-                    *x += y;
-                }
-                a
-            },
-        );
+            }
+        }
+    });
     give_buffer(grad);
     give_buffer(padded.data);
     let mut dw = vec![0.0f32; g.m * taps];

@@ -456,3 +456,38 @@ fn filter_matches_the_definition() {
     }
     assert!(cases > 200, "only {cases} cases ran");
 }
+
+/// Regression (issue 24): the weight gradients are bit-identical for any thread count and from
+/// run to run (their sums were split wherever rayon's workers happened to steal, and a resumed
+/// training run drifted from the uninterrupted one in the last bits).
+#[test]
+fn weight_gradients_do_not_depend_on_threads_or_schedule() {
+    if !available() {
+        eprintln!("no AVX2/FMA: directconv not exercised");
+        return;
+    }
+    let mut rng = Pcg32::new(31, 5);
+    // The channel-vector path (16-channel blocks) and the 6-channel tiles, on enough rows
+    // that both are split into many tasks.
+    for (c, m) in [(5, 32), (3, 6)] {
+        let g = shape(4, c, 40, 64, 3, 1, 1, m);
+        let img = rand(&mut rng, g.batch * c * g.h * g.w);
+        let src = rand(&mut rng, g.batch * m * g.ho * g.wo);
+        let want = filter(&g, &src, &img);
+        for threads in [1, 2, 3, 5] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for _ in 0..4 {
+                let got = pool.install(|| filter(&g, &src, &img));
+                assert!(
+                    got.iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "c{c} m{m}: {threads} threads summed differently"
+                );
+            }
+        }
+    }
+}
