@@ -287,14 +287,20 @@ impl CustomOp2 for BilinearSample {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let [_, _, hi, wi] = dims_n::<4>("image", image, "[B, C, H, W]")?;
         let grad_res = grad_res.contiguous()?;
-        let grad_image = grad_res.apply_op2_no_bwd(
-            coords,
-            &BilinearGradImage {
-                height: hi,
-                width: wi,
-                padding: self.padding,
-            },
-        )?;
+        // The warp's image is a source frame (data) in training: no gradient to scatter, and
+        // none for candle to zero-fill and add.
+        let grad_image = if image.track_op() {
+            Some(grad_res.apply_op2_no_bwd(
+                coords,
+                &BilinearGradImage {
+                    height: hi,
+                    width: wi,
+                    padding: self.padding,
+                },
+            )?)
+        } else {
+            None
+        };
         let grad_coords = image.apply_op3_no_bwd(
             coords,
             &grad_res,
@@ -302,7 +308,7 @@ impl CustomOp2 for BilinearSample {
                 padding: self.padding,
             },
         )?;
-        Ok((Some(grad_image), Some(grad_coords)))
+        Ok((grad_image, Some(grad_coords)))
     }
 }
 

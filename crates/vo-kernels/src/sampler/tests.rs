@@ -264,3 +264,29 @@ fn timing_sampler_kitti_size() {
         );
     }
 }
+
+/// An image that is data (no variable behind it, as the warp's source frames) gets no
+/// gradient, and the coordinates' gradient is the same as with a variable image.
+#[test]
+fn a_data_image_gets_no_gradient_and_the_coordinates_the_same_one() {
+    let mut rng = Pcg32::new(12, 7);
+    let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
+    let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, DType::F64);
+    let coords = random_coords(&mut rng, b, ho, wo, hi, wi)
+        .to_dtype(DType::F64)
+        .unwrap();
+    let upstream = random_tensor(&mut rng, &[b, c, ho, wo], -1.0, 1.0, DType::F64);
+    let (_, _, want) = sampler_grads(bilinear_sample, &image, &coords, &upstream);
+    assert!(!image.track_op());
+    let cv = Var::from_tensor(&coords).unwrap();
+    let out = bilinear_sample(&image, cv.as_tensor()).unwrap();
+    let grads = (&out.sampled * &upstream)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert!(grads.get(&image).is_none(), "a gradient for a data image");
+    let got = grads.get(cv.as_tensor()).expect("coordinate gradient");
+    assert_eq!(max_abs_diff(got, &want), 0.0);
+}
