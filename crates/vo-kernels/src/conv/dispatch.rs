@@ -309,6 +309,7 @@ fn as_f32_mut<T: WithDType>(v: &mut [T]) -> Option<&mut [f32]> {
 }
 
 /// Per image: `out_b [m, L] = w [m, K] · im2col(img_b) + bias` (a conv; a deconv's input grad).
+#[cfg(test)]
 pub(super) fn conv_like<T: WithDType>(
     g: &Geom,
     m: usize,
@@ -316,17 +317,42 @@ pub(super) fn conv_like<T: WithDType>(
     w: &[T],
     bias: &[T],
 ) -> Vec<T> {
+    conv_like_relu(g, m, img, w, bias, false).0
+}
+
+/// [`conv_like`], and whether the kernel also applied the ReLU (asked by `relu`; only the
+/// channel-vector kernel does, on sums still in cache): when not, the caller applies it.
+pub(super) fn conv_like_relu<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    img: &[T],
+    w: &[T],
+    bias: &[T],
+    relu: bool,
+) -> (Vec<T>, bool) {
     let start = std::time::Instant::now();
-    let (k, l) = (g.k(), g.l());
     if direct_conv(g, m, false) {
         if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
             // The channel-vector kernel stores the output once: no bias pre-fill, no read-back.
-            if let Some(out) = direct::conv_fresh(&direct_shape(g, m), img, w, b) {
+            if let Some(out) = direct::conv_fresh_relu(&direct_shape(g, m), img, w, b, relu) {
                 done(Counter::Conv, g, m, start);
-                return from_f32_vec(out);
+                return (from_f32_vec(out), relu);
             }
         }
     }
+    (conv_like_rest(g, m, img, w, bias, start), false)
+}
+
+/// [`conv_like`] on every path but the channel-vector kernel's fresh store.
+fn conv_like_rest<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    img: &[T],
+    w: &[T],
+    bias: &[T],
+    start: std::time::Instant,
+) -> Vec<T> {
+    let (k, l) = (g.k(), g.l());
     if let Some(thin) = thin_conv(g, m, img, w, bias) {
         done(Counter::Conv, g, m, start);
         return thin;

@@ -3,7 +3,7 @@
 //! bias gradient), and the argument checks. ReLU can be fused into the forward (and its mask
 //! into the backward), which saves the activation's pass and its autograd.
 
-use super::dispatch::{adjoint_like, conv_like, filter_like, ConvPolicy};
+use super::dispatch::{adjoint_like, conv_like_relu, filter_like, ConvPolicy};
 use super::Geom;
 use crate::capture;
 use crate::common::{contiguous_slice, dims4};
@@ -205,11 +205,11 @@ impl CustomOp3 for FusedConv {
             let x = contiguous_slice::<T>(s1, l1, self.name(), "argument 1")?;
             let w = contiguous_slice::<T>(s2, l2, self.name(), "argument 2")?;
             let b = contiguous_slice::<T>(s3, l3, self.name(), "argument 3")?;
-            let mut out = match self.kind {
-                Kind::Conv => conv_like(g, m, x, w, b),
-                Kind::Adjoint => adjoint_like(g, m, x, w, b),
+            let (mut out, relu_done) = match self.kind {
+                Kind::Conv => conv_like_relu(g, m, x, w, b, self.relu),
+                Kind::Adjoint => (adjoint_like(g, m, x, w, b), false),
             };
-            if self.relu {
+            if self.relu && !relu_done {
                 relu_in_place(&mut out);
             }
             T::to_cpu_storage_owned(out)

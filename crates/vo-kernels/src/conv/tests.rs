@@ -1122,3 +1122,65 @@ fn thin_products_are_for_batch_one_only() {
     let gemm = conv2d_p(&direct_policy(false), &x, &wt, Some(&b), 1, 1).unwrap();
     assert_eq!(max_abs(&(&default - &gemm).unwrap()), 0.0);
 }
+
+/// The ReLU applied inside the channel-vector kernel's store (f32, 16-channel blocks, rows from
+/// 48 pixels) gives the same bits as the conv followed by the ReLU pass, NaN included, with
+/// and without the direct kernels; and the same gradients.
+#[test]
+fn relu_in_the_direct_store_matches_conv_then_relu() {
+    let mut rng = Pcg32::new(17, 6);
+    let x = rand_tensor(&mut rng, &[2, 5, 9, 64], DType::F32);
+    let w = rand_tensor(&mut rng, &[32, 5, 3, 3], DType::F32);
+    let b = rand_tensor(&mut rng, &[32], DType::F32);
+    // A NaN in the input reaches a neighbourhood of outputs, which must stay NaN.
+    let mut xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    xv[3 * 64 + 10] = f32::NAN;
+    let x = Tensor::from_vec(xv, x.shape(), x.device()).unwrap();
+    for direct in [true, false] {
+        let policy = direct_policy(direct);
+        let fused = fused::conv2d(&policy, &x, &w, Some(&b), 1, 1, true).unwrap();
+        let plain = fused::conv2d(&policy, &x, &w, Some(&b), 1, 1, false)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let fused = fused.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            plain.iter().any(|v| v.is_nan()),
+            "the NaN reached no output"
+        );
+        for (f, p) in fused.iter().zip(&plain) {
+            let want = if p.is_nan() {
+                f32::NAN
+            } else if *p <= 0.0 {
+                0.0
+            } else {
+                *p
+            };
+            assert!(
+                f.to_bits() == want.to_bits() || (f.is_nan() && want.is_nan()),
+                "direct {direct}: {f} against {want}"
+            );
+        }
+    }
+    // Gradients through the fused op, against conv then candle's ReLU, on finite inputs.
+    let x = rand_tensor(&mut rng, &[2, 5, 9, 64], DType::F32);
+    let r = rand_tensor(&mut rng, &[2, 32, 9, 64], DType::F32);
+    let policy = direct_policy(true);
+    let fused = |x: &Tensor, w: &Tensor, b: &Tensor| {
+        fused::conv2d(&policy, x, w, Some(b), 1, 1, true).unwrap()
+    };
+    let plain = |x: &Tensor, w: &Tensor, b: &Tensor| {
+        fused::conv2d(&policy, x, w, Some(b), 1, 1, false)
+            .unwrap()
+            .relu()
+            .unwrap()
+    };
+    assert_grads_close(
+        &grads_of(fused, &x, &w, &b, &r),
+        &grads_of(plain, &x, &w, &b, &r),
+        1e-6,
+        "direct conv2d_relu",
+    );
+}

@@ -420,7 +420,20 @@ pub(crate) fn thin(
 /// `w ⋆ img + bias` (`bias [m]`, or empty for none) into a fresh buffer when the
 /// channel-vector kernel takes conv `g`: it then stores every output element once, with no
 /// bias pre-fill and no read-back of the output. `None` when another kernel would run.
+#[cfg(test)]
 pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Option<Vec<f32>> {
+    conv_fresh_relu(g, img, w, bias, false)
+}
+
+/// [`conv_fresh`], with the ReLU applied (when `relu`) to each row's sums while they are in
+/// cache, before the one store: no second pass over the output.
+pub(crate) fn conv_fresh_relu(
+    g: &Shape,
+    img: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+) -> Option<Vec<f32>> {
     let plan = g.plan();
     if !g.isa.supported() || !plan.wide() || !(bias.is_empty() || bias.len() == g.m) {
         return None;
@@ -429,7 +442,7 @@ pub(crate) fn conv_fresh(g: &Shape, img: &[f32], w: &[f32], bias: &[f32]) -> Opt
     assert_eq!(img.len(), g.batch * g.c * g.h * g.w, "directconv input");
     assert_eq!(w.len(), g.m * g.c * g.kh * g.kw, "directconv weight");
     fresh(g.batch * g.m * g.ho * g.wo, |ptr| {
-        run_wide(&plan, img, w, ptr, Some(bias))
+        run_wide(&plan, img, w, ptr, Some(bias), relu)
     })
 }
 
@@ -457,7 +470,7 @@ pub(crate) fn adjoint_fresh(g: &Shape, src: &[f32], w: &[f32], bias: &[f32]) -> 
                 return None;
             }
             let taps = phase_taps(g, w, (0, g.kh), (0, g.kw));
-            fresh(n, |ptr| run_wide(&plan, src, &taps, ptr, Some(bias)))
+            fresh(n, |ptr| run_wide(&plan, src, &taps, ptr, Some(bias), false))
         }
         2 if g.plan().wide_adjoint2() && phase_plan(g).is_some() => {
             fresh(n, |ptr| adjoint2_wide(g, src, w, ptr, Some(bias)))
@@ -484,7 +497,8 @@ fn fresh(n: usize, write: impl FnOnce(OutPtr)) -> Option<Vec<f32>> {
 /// (whole cache lines, never split) and broadcasts six input pixels. A task is one output row;
 /// per channel block it sums into a `[pixel][16]` row buffer, pass by pass over input channels
 /// (a pass's weights stay in L1), then adds the buffer, transposed, onto `out`.
-fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>) {
+/// `relu` (store mode only: with `bias`) clamps the finished sums before they are stored.
+fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>, relu: bool) {
     assert!(
         g.isa.supported(),
         "directconv tiles {:?} on this CPU",
@@ -528,6 +542,12 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>)
                             let a = acc.as_mut_ptr().add(x0 * CW);
                             tiles16::wide(g.isa, g.stride, src, &offs[t0..t1], wts, a)
                         }
+                    }
+                }
+                if relu && bias.is_some() {
+                    // NaN stays NaN, as in `fused::relu_in_place`.
+                    for v in acc[..g.wo * CW].iter_mut() {
+                        *v = if *v <= 0.0 { 0.0 } else { *v };
                     }
                 }
                 let at = (b * g.m + blk * CW) * plane_out + y * g.wo;
@@ -636,7 +656,7 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
         "directconv plan {g:?}"
     );
     if g.wide() {
-        run_wide(g, img, w, OutPtr(out.as_mut_ptr()), None);
+        run_wide(g, img, w, OutPtr(out.as_mut_ptr()), None, false);
         return;
     }
     let padded = g.pad(img);
