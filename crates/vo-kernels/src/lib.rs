@@ -17,6 +17,8 @@
 //! - `project`: depth-map projection into another view and the validity of sample points.
 //! - `photometric`: the fused masked L1 + DSSIM loss and its gradient.
 //! - `finite`: `all_finite`, the trainer's NaN/Inf guard over every gradient.
+//! - `pool`: `on_pool`, which runs a step or a forward on a worker of rayon's pool so its
+//!   kernels fork and join there (docs/performance.md, 2026-12-25 later).
 //! - `cuda`: the CUDA paths of the ops above (feature `cuda`, issue 23): NVRTC-compiled kernels
 //!   of our own; `cuda::runs_fused` says which tensors take them.
 //! - `device`: `DeviceSpec` (`--device cpu|cuda|cuda:N`, issue 23): parsing, opening, and the
