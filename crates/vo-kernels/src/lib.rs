@@ -46,3 +46,4 @@ pub mod sampler;
 pub mod tensor_ops;
 #[cfg(any(test, feature = "testutil"))]
 pub mod testutil;
+mod width;

@@ -9,6 +9,7 @@ use crate::common::{
     check_float, check_same_dtype, contiguous_part, dims4_of_layout, dims_n, Real,
 };
 use crate::project::{sample_validity, sample_validity_reference};
+use crate::width::{by_width, Width};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -146,7 +147,7 @@ struct Taps {
     b: f64,
 }
 
-#[inline]
+#[inline(always)]
 fn taps(x: f64, y: f64, height: usize, width: usize, padding: Padding) -> Option<Taps> {
     if !x.is_finite() || !y.is_finite() {
         return None;
@@ -179,6 +180,48 @@ struct BilinearSample {
     padding: Padding,
 }
 
+/// Output row `k` (batch item `k / Ho`, row `k % Ho`) of [`sample_fwd`], as a `[C, Wo]` block.
+#[inline(always)]
+fn fwd_row<T: Real>(
+    img: &[T],
+    coords: &[T],
+    di: [usize; 4],
+    dc: [usize; 4],
+    padding: Padding,
+    k: usize,
+) -> Vec<T> {
+    let [_, c, hi, wi] = di;
+    let [_, ho, wo, _] = dc;
+    let bi = k / ho;
+    let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
+    let planes = &img[bi * c * hi * wi..(bi + 1) * c * hi * wi];
+    let mut block = vec![<T as Real>::from_f64(0.0); c * wo];
+    for col in 0..wo {
+        let Some(t) = taps(
+            Real::to_f64(crow[2 * col]),
+            Real::to_f64(crow[2 * col + 1]),
+            hi,
+            wi,
+            padding,
+        ) else {
+            continue;
+        };
+        for ci in 0..c {
+            let plane = &planes[ci * hi * wi..(ci + 1) * hi * wi];
+            let mut acc = 0.0;
+            for j in 0..4 {
+                if let Some(idx) = t.index[j] {
+                    acc += t.weight[j] * Real::to_f64(plane[idx]);
+                }
+            }
+            block[ci * wo + col] = <T as Real>::from_f64(acc);
+        }
+    }
+    block
+}
+
+by_width!(fwd_row_at, fwd_row, <T: Real>, (img: &[T], coords: &[T], di: [usize; 4], dc: [usize; 4], padding: Padding, k: usize) -> Vec<T>);
+
 fn sample_fwd<T: Real>(
     img: &[T],
     coords: &[T],
@@ -186,40 +229,14 @@ fn sample_fwd<T: Real>(
     dc: [usize; 4],
     padding: Padding,
 ) -> Vec<T> {
-    let [b, c, hi, wi] = di;
+    let [b, c, _, _] = di;
     let [_, ho, wo, _] = dc;
+    let width = Width::detect();
     // One task per (batch, output row): the taps are computed once and reused for every channel;
     // each task fills a [C, Wo] block that is then copied into the channel planes.
     let rows: Vec<Vec<T>> = (0..b * ho)
         .into_par_iter()
-        .map(|k| {
-            let bi = k / ho;
-            let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
-            let planes = &img[bi * c * hi * wi..(bi + 1) * c * hi * wi];
-            let mut block = vec![<T as Real>::from_f64(0.0); c * wo];
-            for col in 0..wo {
-                let Some(t) = taps(
-                    Real::to_f64(crow[2 * col]),
-                    Real::to_f64(crow[2 * col + 1]),
-                    hi,
-                    wi,
-                    padding,
-                ) else {
-                    continue;
-                };
-                for ci in 0..c {
-                    let plane = &planes[ci * hi * wi..(ci + 1) * hi * wi];
-                    let mut acc = 0.0;
-                    for j in 0..4 {
-                        if let Some(idx) = t.index[j] {
-                            acc += t.weight[j] * Real::to_f64(plane[idx]);
-                        }
-                    }
-                    block[ci * wo + col] = <T as Real>::from_f64(acc);
-                }
-            }
-            block
-        })
+        .map(|k| fwd_row_at(width, img, coords, di, dc, padding, k))
         .collect();
     let mut out = vec![<T as Real>::from_f64(0.0); b * c * ho * wo];
     for (k, block) in rows.iter().enumerate() {
@@ -320,6 +337,48 @@ struct BilinearGradImage {
     padding: Padding,
 }
 
+/// Batch item `bi`'s `C` image planes of [`grad_image`].
+#[inline(always)]
+fn grad_image_item<T: Real>(
+    grad: &[T],
+    coords: &[T],
+    dg: [usize; 4],
+    (hi, wi): (usize, usize),
+    padding: Padding,
+    bi: usize,
+    planes: &mut [T],
+) {
+    let [_, c, ho, wo] = dg;
+    let g = &grad[bi * c * ho * wo..(bi + 1) * c * ho * wo];
+    let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
+    let mut acc = vec![0.0f64; c * hi * wi];
+    for p in 0..ho * wo {
+        let Some(t) = taps(
+            Real::to_f64(cb[2 * p]),
+            Real::to_f64(cb[2 * p + 1]),
+            hi,
+            wi,
+            padding,
+        ) else {
+            continue;
+        };
+        for ci in 0..c {
+            let gv = Real::to_f64(g[ci * ho * wo + p]);
+            let plane = &mut acc[ci * hi * wi..(ci + 1) * hi * wi];
+            for j in 0..4 {
+                if let Some(idx) = t.index[j] {
+                    plane[idx] += t.weight[j] * gv;
+                }
+            }
+        }
+    }
+    for (o, v) in planes.iter_mut().zip(acc) {
+        *o = <T as Real>::from_f64(v);
+    }
+}
+
+by_width!(grad_image_item_at, grad_image_item, <T: Real>, (grad: &[T], coords: &[T], dg: [usize; 4], size: (usize, usize), padding: Padding, bi: usize, planes: &mut [T]) -> ());
+
 fn grad_image<T: Real>(
     grad: &[T],
     coords: &[T],
@@ -327,39 +386,15 @@ fn grad_image<T: Real>(
     (hi, wi): (usize, usize),
     padding: Padding,
 ) -> Vec<T> {
-    let [b, c, ho, wo] = dg;
+    let [b, c, _, _] = dg;
+    let width = Width::detect();
     let mut out = vec![<T as Real>::from_f64(0.0); b * c * hi * wi];
     // One task per batch item: each owns its C output planes, so the scatter needs no locks,
     // and the taps of a pixel are computed once for all channels.
     out.par_chunks_mut((c * hi * wi).max(1))
         .enumerate()
         .for_each(|(bi, planes)| {
-            let g = &grad[bi * c * ho * wo..(bi + 1) * c * ho * wo];
-            let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
-            let mut acc = vec![0.0f64; c * hi * wi];
-            for p in 0..ho * wo {
-                let Some(t) = taps(
-                    Real::to_f64(cb[2 * p]),
-                    Real::to_f64(cb[2 * p + 1]),
-                    hi,
-                    wi,
-                    padding,
-                ) else {
-                    continue;
-                };
-                for ci in 0..c {
-                    let gv = Real::to_f64(g[ci * ho * wo + p]);
-                    let plane = &mut acc[ci * hi * wi..(ci + 1) * hi * wi];
-                    for j in 0..4 {
-                        if let Some(idx) = t.index[j] {
-                            plane[idx] += t.weight[j] * gv;
-                        }
-                    }
-                }
-            }
-            for (o, v) in planes.iter_mut().zip(acc) {
-                *o = <T as Real>::from_f64(v);
-            }
+            grad_image_item_at(width, grad, coords, dg, (hi, wi), padding, bi, planes)
         });
     out
 }
@@ -415,6 +450,48 @@ struct BilinearGradCoords {
     padding: Padding,
 }
 
+/// Output row `k` (batch item `k / Ho`, row `k % Ho`) of [`grad_coords`].
+#[inline(always)]
+fn grad_coords_row<T: Real>(
+    img: &[T],
+    coords: &[T],
+    grad: &[T],
+    (di, dc): ([usize; 4], [usize; 4]),
+    padding: Padding,
+    k: usize,
+    row_out: &mut [T],
+) {
+    let [_, c, hi, wi] = di;
+    let [_, ho, wo, _] = dc;
+    let bi = k / ho;
+    let row = k % ho;
+    let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
+    for col in 0..wo {
+        let Some(t) = taps(
+            Real::to_f64(crow[2 * col]),
+            Real::to_f64(crow[2 * col + 1]),
+            hi,
+            wi,
+            padding,
+        ) else {
+            continue;
+        };
+        let (mut gx, mut gy) = (0.0, 0.0);
+        for ci in 0..c {
+            let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
+            let g = Real::to_f64(grad[((bi * c + ci) * ho + row) * wo + col]);
+            let v: [f64; 4] =
+                std::array::from_fn(|j| t.index[j].map_or(0.0, |i| Real::to_f64(plane[i])));
+            gx += g * ((1.0 - t.b) * (v[1] - v[0]) + t.b * (v[3] - v[2]));
+            gy += g * ((1.0 - t.a) * (v[2] - v[0]) + t.a * (v[3] - v[1]));
+        }
+        row_out[2 * col] = <T as Real>::from_f64(gx);
+        row_out[2 * col + 1] = <T as Real>::from_f64(gy);
+    }
+}
+
+by_width!(grad_coords_row_at, grad_coords_row, <T: Real>, (img: &[T], coords: &[T], grad: &[T], dims: ([usize; 4], [usize; 4]), padding: Padding, k: usize, row_out: &mut [T]) -> ());
+
 fn grad_coords<T: Real>(
     img: &[T],
     coords: &[T],
@@ -422,37 +499,13 @@ fn grad_coords<T: Real>(
     (di, dc): ([usize; 4], [usize; 4]),
     padding: Padding,
 ) -> Vec<T> {
-    let [_, c, hi, wi] = di;
     let [b, ho, wo, _] = dc;
+    let width = Width::detect();
     let mut out = vec![<T as Real>::from_f64(0.0); b * ho * wo * 2];
     out.par_chunks_mut((wo * 2).max(1))
         .enumerate()
         .for_each(|(k, row_out)| {
-            let bi = k / ho;
-            let row = k % ho;
-            let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
-            for col in 0..wo {
-                let Some(t) = taps(
-                    Real::to_f64(crow[2 * col]),
-                    Real::to_f64(crow[2 * col + 1]),
-                    hi,
-                    wi,
-                    padding,
-                ) else {
-                    continue;
-                };
-                let (mut gx, mut gy) = (0.0, 0.0);
-                for ci in 0..c {
-                    let plane = &img[(bi * c + ci) * hi * wi..(bi * c + ci + 1) * hi * wi];
-                    let g = Real::to_f64(grad[((bi * c + ci) * ho + row) * wo + col]);
-                    let v: [f64; 4] =
-                        std::array::from_fn(|j| t.index[j].map_or(0.0, |i| Real::to_f64(plane[i])));
-                    gx += g * ((1.0 - t.b) * (v[1] - v[0]) + t.b * (v[3] - v[2]));
-                    gy += g * ((1.0 - t.a) * (v[2] - v[0]) + t.a * (v[3] - v[1]));
-                }
-                row_out[2 * col] = <T as Real>::from_f64(gx);
-                row_out[2 * col + 1] = <T as Real>::from_f64(gy);
-            }
+            grad_coords_row_at(width, img, coords, grad, (di, dc), padding, k, row_out)
         });
     out
 }

@@ -7,6 +7,7 @@
 //! bit-identical, only the vector width differs.
 
 use super::Geom;
+use crate::width::{by_width, Width};
 use candle_core::WithDType;
 use rayon::prelude::*;
 
@@ -37,62 +38,6 @@ fn dot<T: WithDType>(a: &[T], b: &[T]) -> T {
     acc.iter().fold(tail, |s, &v| s + v)
 }
 
-/// The vector width a row body is compiled for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Width {
-    /// The build's baseline (SSE2 on x86-64).
-    Base,
-    /// AVX2 (256-bit).
-    Avx2,
-    /// AVX-512F (512-bit).
-    Avx512,
-}
-
-impl Width {
-    /// The widest this CPU runs.
-    fn detect() -> Width {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if is_x86_feature_detected!("avx512f") {
-                return Width::Avx512;
-            }
-            if is_x86_feature_detected!("avx2") {
-                return Width::Avx2;
-            }
-        }
-        Width::Base
-    }
-}
-
-/// Defines `$name(width, args…)`, which runs `$body(args…)` compiled for `width` (the body
-/// is `#[inline(always)]`, so each wrapper gets its own copy under its target features).
-macro_rules! by_width {
-    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
-        fn $name<T: WithDType>(width: Width, $($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn wide512<T: WithDType>($($arg: $ty),*) {
-                    $body($($arg),*)
-                }
-                #[target_feature(enable = "avx2")]
-                fn wide256<T: WithDType>($($arg: $ty),*) {
-                    $body($($arg),*)
-                }
-                match width {
-                    // SAFETY: `Width::detect` found the feature on this CPU.
-                    Width::Avx512 => return unsafe { wide512($($arg),*) },
-                    // SAFETY: as above.
-                    Width::Avx2 => return unsafe { wide256($($arg),*) },
-                    Width::Base => {}
-                }
-            }
-            let _ = width;
-            $body($($arg),*)
-        }
-    };
-}
-
 /// One output row `o` (image `b`, channel `co`, row `oh`) of [`conv_direct`].
 #[inline(always)]
 fn conv_row<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], row: usize, o: &mut [T]) {
@@ -117,7 +62,7 @@ fn conv_row<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], row: usize, o:
     }
 }
 
-by_width!(conv_row_at, conv_row, (g: &Geom, m: usize, img: &[T], w: &[T], row: usize, o: &mut [T]));
+by_width!(conv_row_at, conv_row, <T: WithDType>, (g: &Geom, m: usize, img: &[T], w: &[T], row: usize, o: &mut [T]) -> ());
 
 /// Direct stride-1 conv of all images: `out [B, m, ho, wo] += w ⋆ img` (out holds the bias).
 pub(super) fn conv_direct<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], out: &mut [T]) {
@@ -152,7 +97,7 @@ fn adjoint_row<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], row: usize,
     }
 }
 
-by_width!(adjoint_row_at, adjoint_row, (g: &Geom, m: usize, src: &[T], w: &[T], row: usize, dst: &mut [T]));
+by_width!(adjoint_row_at, adjoint_row, <T: WithDType>, (g: &Geom, m: usize, src: &[T], w: &[T], row: usize, dst: &mut [T]) -> ());
 
 /// Direct stride-1 adjoint: `img [B, c, H, W] += wᵀ ⋆ src` (img holds the bias).
 pub(super) fn adjoint_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], img: &mut [T]) {
@@ -196,7 +141,7 @@ fn filter_pair<T: WithDType>(
     }
 }
 
-by_width!(filter_pair_at, filter_pair, (g: &Geom, m: usize, src: &[T], img: &[T], pair: usize, taps: &mut [T]));
+by_width!(filter_pair_at, filter_pair, <T: WithDType>, (g: &Geom, m: usize, src: &[T], img: &[T], pair: usize, taps: &mut [T]) -> ());
 
 /// Direct stride-1 weight gradient `[m, K]`: `Σ_b Σ_p src[b, co, p] · img[b, c, p + tap]`.
 pub(super) fn filter_direct<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]) -> Vec<T> {
@@ -214,22 +159,6 @@ mod tests {
     use super::*;
     use crate::conv::ConvPolicy;
     use crate::testutil::Pcg32;
-
-    /// The widths this CPU runs, the baseline first.
-    fn widths() -> Vec<Width> {
-        let best = Width::detect();
-        let mut v = vec![Width::Base];
-        if best != Width::Base {
-            v.push(Width::Avx2);
-        }
-        if best == Width::Avx512 {
-            v.push(Width::Avx512);
-        }
-        if v.len() < 3 {
-            eprintln!("widths {v:?} only: the others are not on this CPU");
-        }
-        v
-    }
 
     fn bits<T: WithDType>(v: &[T]) -> Vec<u64> {
         v.iter().map(|x| x.to_f64().to_bits()).collect()
@@ -277,7 +206,7 @@ mod tests {
                 (bits(&out), bits(&back), bits(&dw))
             };
             let base = run(Width::Base);
-            for width in widths() {
+            for width in crate::width::available() {
                 assert!(
                     run(width) == base,
                     "{width:?} differs from the baseline on {c}x{h}x{w} k{kh}x{kw}"

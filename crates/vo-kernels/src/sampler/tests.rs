@@ -290,3 +290,45 @@ fn a_data_image_gets_no_gradient_and_the_coordinates_the_same_one() {
     let got = grads.get(cv.as_tensor()).expect("coordinate gradient");
     assert_eq!(max_abs_diff(got, &want), 0.0);
 }
+
+/// The sampler's bodies compiled for every vector width give the baseline's bits (both
+/// paddings, points inside, outside, on the border and NaN).
+#[test]
+fn every_vector_width_gives_the_baselines_bits() {
+    let mut rng = Pcg32::new(5, 9);
+    let (b, c, hi, wi, ho, wo) = (2, 3, 7, 9, 5, 6);
+    let image = random_tensor(&mut rng, &[b, c, hi, wi], -1.0, 1.0, DType::F64);
+    let img = image.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let mut coords: Vec<f64> = (0..b * ho * wo * 2)
+        .map(|_| rng.range(-2.0, 10.0))
+        .collect();
+    coords[3] = f64::NAN;
+    coords[8] = 0.0;
+    coords[9] = (hi - 1) as f64;
+    let grad: Vec<f64> = (0..b * c * ho * wo).map(|_| rng.range(-1.0, 1.0)).collect();
+    let (di, dc, dg) = ([b, c, hi, wi], [b, ho, wo, 2], [b, c, ho, wo]);
+    for padding in [Padding::Zeros, Padding::Border] {
+        let run = |w: crate::width::Width| {
+            let rows: Vec<Vec<f64>> = (0..b * ho)
+                .map(|k| fwd_row_at(w, &img, &coords, di, dc, padding, k))
+                .collect();
+            let mut gi = vec![0.0; b * c * hi * wi];
+            for (bi, planes) in gi.chunks_mut(c * hi * wi).enumerate() {
+                grad_image_item_at(w, &grad, &coords, dg, (hi, wi), padding, bi, planes);
+            }
+            let mut gc = vec![0.0; b * ho * wo * 2];
+            for (k, row) in gc.chunks_mut(wo * 2).enumerate() {
+                grad_coords_row_at(w, &img, &coords, &grad, (di, dc), padding, k, row);
+            }
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (bits(&rows.concat()), bits(&gi), bits(&gc))
+        };
+        let base = run(crate::width::Width::Base);
+        for w in crate::width::available() {
+            assert!(
+                run(w) == base,
+                "{w:?} differs from the baseline ({padding:?})"
+            );
+        }
+    }
+}
