@@ -7,6 +7,7 @@
 //! Implements eqs. (8)–(9) of docs/protocols.md.
 
 use crate::common::{contiguous_part, dims4_of_layout, Real};
+use crate::width::{by_width, Width};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -172,6 +173,7 @@ impl Plane {
 
     /// 3×3 box sum with zeros outside the image; the box is symmetric, so this is also its
     /// own transpose (which the backward relies on).
+    #[inline(always)]
     fn box_sum(&self, src: &[f64], tmp: &mut [f64], out: &mut [f64]) {
         let w = self.w;
         for (r, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
@@ -198,6 +200,7 @@ impl Plane {
     }
 
     /// The normalised 3×3 window mean M.
+    #[inline(always)]
     fn mean(&self, src: &[f64], tmp: &mut [f64]) -> Vec<f64> {
         let mut out = vec![0.0; self.len()];
         self.box_sum(src, tmp, &mut out);
@@ -220,6 +223,7 @@ struct PlaneStats {
 }
 
 impl PlaneStats {
+    #[inline(always)]
     fn new<T: Real>(geo: &Plane, x: &[T], y: &[T]) -> Self {
         let x: Vec<f64> = x.iter().map(|&v| Real::to_f64(v)).collect();
         let y: Vec<f64> = y.iter().map(|&v| Real::to_f64(v)).collect();
@@ -247,7 +251,7 @@ impl PlaneStats {
     }
 
     /// SSIM = A·B/(C·D) at pixel p, with its four factors.
-    #[inline]
+    #[inline(always)]
     fn ssim(&self, p: usize) -> Ssim {
         let (mx, my) = (self.mx[p], self.my[p]);
         let sxx = self.mxx[p] - mx * mx;
@@ -278,7 +282,7 @@ struct Ssim {
 
 impl Ssim {
     /// (1 − S)/2 before the clamp.
-    #[inline]
+    #[inline(always)]
     fn raw_dssim(&self) -> f64 {
         self.s * -0.5 + 0.5
     }
@@ -286,7 +290,7 @@ impl Ssim {
 
 /// d clamp(r, 0, 1)/dr as candle's `clamp` (= maximum then minimum) backpropagates it: 1 inside,
 /// ½ exactly on a bound (the tie rule of candle's maximum/minimum), 0 outside.
-#[inline]
+#[inline(always)]
 fn clamp_slope(r: f64) -> f64 {
     if r > 0.0 && r < 1.0 {
         1.0
@@ -298,7 +302,7 @@ fn clamp_slope(r: f64) -> f64 {
 }
 
 /// d|x − y|/d(x − y) as candle's `abs` backpropagates it: +1 at 0.
-#[inline]
+#[inline(always)]
 fn abs_slope(d: f64) -> f64 {
     if d >= 0.0 {
         1.0
@@ -333,25 +337,32 @@ impl<T: Real> Inputs<'_, T> {
     }
 }
 
+/// Plane `k`'s `(Σ w|x − y|, Σ w·DSSIM)` of [`forward`].
+#[inline(always)]
+fn fwd_plane<T: Real>(inp: &Inputs<'_, T>, geo: &Plane, k: usize) -> (f64, f64) {
+    let (x, y, wt) = inp.plane(k);
+    let st = PlaneStats::new(geo, x, y);
+    let (mut l1, mut ds) = (0.0, 0.0);
+    for (p, wv) in wt.iter().enumerate() {
+        let wv = Real::to_f64(*wv);
+        l1 += wv * (st.x[p] - st.y[p]).abs();
+        ds += wv * st.ssim(p).raw_dssim().clamp(0.0, 1.0);
+    }
+    (l1, ds)
+}
+
+by_width!(fwd_plane_at, fwd_plane, <T: Real>, (inp: &Inputs<'_, T>, geo: &Plane, k: usize) -> (f64, f64));
+
 /// Forward: `[Σ w|x − y| / Nel, Σ w·DSSIM / Nel]`.
 fn forward<T: Real>(inp: &Inputs<'_, T>) -> Vec<T> {
     let [b, c, h, w] = inp.dims;
     let geo = Plane::new(h, w);
+    let width = Width::detect();
     // Per-plane sums are collected and added in order, so the result does not depend on the
     // thread count.
     let sums: Vec<(f64, f64)> = (0..b * c)
         .into_par_iter()
-        .map(|k| {
-            let (x, y, wt) = inp.plane(k);
-            let st = PlaneStats::new(&geo, x, y);
-            let (mut l1, mut ds) = (0.0, 0.0);
-            for (p, wv) in wt.iter().enumerate() {
-                let wv = Real::to_f64(*wv);
-                l1 += wv * (st.x[p] - st.y[p]).abs();
-                ds += wv * st.ssim(p).raw_dssim().clamp(0.0, 1.0);
-            }
-            (l1, ds)
-        })
+        .map(|k| fwd_plane_at(width, inp, &geo, k))
         .collect();
     let (l1, ds) = sums
         .iter()
@@ -362,6 +373,65 @@ fn forward<T: Real>(inp: &Inputs<'_, T>) -> Vec<T> {
         <T as Real>::from_f64(ds / nel),
     ]
 }
+
+/// Plane `k` of [`backward`]: its gradient into `gy`, and its share of the weight gradient
+/// (empty unless `with_weight`). `(grad_l1, grad_dssim, nel)` as there.
+#[inline(always)]
+fn bwd_plane<T: Real>(
+    inp: &Inputs<'_, T>,
+    geo: &Plane,
+    (grad_l1, grad_dssim, nel): (f64, f64, f64),
+    with_weight: bool,
+    k: usize,
+    gy: &mut [T],
+) -> Vec<f64> {
+    let n = geo.len();
+    let (x, y, wt) = inp.plane(k);
+    let st = PlaneStats::new(geo, x, y);
+    let mut g_mu = vec![0.0; n];
+    let mut g_yy = vec![0.0; n];
+    let mut g_xy = vec![0.0; n];
+    let mut share = if with_weight {
+        vec![0.0; n]
+    } else {
+        Vec::new()
+    };
+    for p in 0..n {
+        let wv = Real::to_f64(wt[p]);
+        let q = st.ssim(p);
+        let r = q.raw_dssim();
+        if with_weight {
+            share[p] = (grad_l1 * (st.x[p] - st.y[p]).abs() + grad_dssim * r.clamp(0.0, 1.0)) / nel;
+        }
+        let g = -0.5 * grad_dssim * wv / nel * clamp_slope(r);
+        if g == 0.0 {
+            continue;
+        }
+        let (mx, my) = (st.mx[p], st.my[p]);
+        let cd = q.c * q.d;
+        let ds_dmu =
+            2.0 * mx * q.b / cd - 2.0 * my * q.s / q.c - 2.0 * mx * q.a / cd + 2.0 * my * q.s / q.d;
+        let k = geo.inv_count[p];
+        g_mu[p] = g * ds_dmu * k;
+        g_yy[p] = g * (-q.s / q.d) * k;
+        g_xy[p] = g * (2.0 * q.a / cd) * k;
+    }
+    let mut tmp = vec![0.0; n];
+    let mut t_mu = vec![0.0; n];
+    let mut t_yy = vec![0.0; n];
+    let mut t_xy = vec![0.0; n];
+    geo.box_sum(&g_mu, &mut tmp, &mut t_mu);
+    geo.box_sum(&g_yy, &mut tmp, &mut t_yy);
+    geo.box_sum(&g_xy, &mut tmp, &mut t_xy);
+    for p in 0..n {
+        let (xv, yv) = (st.x[p], st.y[p]);
+        let l1 = -grad_l1 * Real::to_f64(wt[p]) * abs_slope(xv - yv) / nel;
+        gy[p] = <T as Real>::from_f64(t_mu[p] + 2.0 * yv * t_yy[p] + xv * t_xy[p] + l1);
+    }
+    share
+}
+
+by_width!(bwd_plane_at, bwd_plane, <T: Real>, (inp: &Inputs<'_, T>, geo: &Plane, g: (f64, f64, f64), with_weight: bool, k: usize, gy: &mut [T]) -> Vec<f64>);
 
 /// Backward: the gradient of `grad_l1·l1 + grad_dssim·dssim` w.r.t. warped (B·C·h·w values),
 /// followed, when `with_weight`, by the gradient w.r.t. weight (B·h·w values).
@@ -378,6 +448,7 @@ fn backward<T: Real>(
     let n = h * w;
     let geo = Plane::new(h, w);
     let nel = inp.nel();
+    let width = Width::detect();
     let mut out = vec![<T as Real>::from_f64(0.0); b * c * n + if with_weight { b * n } else { 0 }];
     let (gy_out, gw_out) = out.split_at_mut(b * c * n);
     // Each plane also returns its share of the weight gradient; the shares of one batch item's
@@ -386,51 +457,8 @@ fn backward<T: Real>(
         .par_chunks_mut(n)
         .enumerate()
         .map(|(k, gy)| {
-            let (x, y, wt) = inp.plane(k);
-            let st = PlaneStats::new(&geo, x, y);
-            let mut g_mu = vec![0.0; n];
-            let mut g_yy = vec![0.0; n];
-            let mut g_xy = vec![0.0; n];
-            let mut share = if with_weight {
-                vec![0.0; n]
-            } else {
-                Vec::new()
-            };
-            for p in 0..n {
-                let wv = Real::to_f64(wt[p]);
-                let q = st.ssim(p);
-                let r = q.raw_dssim();
-                if with_weight {
-                    share[p] = (grad_l1 * (st.x[p] - st.y[p]).abs()
-                        + grad_dssim * r.clamp(0.0, 1.0))
-                        / nel;
-                }
-                let g = -0.5 * grad_dssim * wv / nel * clamp_slope(r);
-                if g == 0.0 {
-                    continue;
-                }
-                let (mx, my) = (st.mx[p], st.my[p]);
-                let cd = q.c * q.d;
-                let ds_dmu = 2.0 * mx * q.b / cd - 2.0 * my * q.s / q.c - 2.0 * mx * q.a / cd
-                    + 2.0 * my * q.s / q.d;
-                let k = geo.inv_count[p];
-                g_mu[p] = g * ds_dmu * k;
-                g_yy[p] = g * (-q.s / q.d) * k;
-                g_xy[p] = g * (2.0 * q.a / cd) * k;
-            }
-            let mut tmp = vec![0.0; n];
-            let mut t_mu = vec![0.0; n];
-            let mut t_yy = vec![0.0; n];
-            let mut t_xy = vec![0.0; n];
-            geo.box_sum(&g_mu, &mut tmp, &mut t_mu);
-            geo.box_sum(&g_yy, &mut tmp, &mut t_yy);
-            geo.box_sum(&g_xy, &mut tmp, &mut t_xy);
-            for p in 0..n {
-                let (xv, yv) = (st.x[p], st.y[p]);
-                let l1 = -grad_l1 * Real::to_f64(wt[p]) * abs_slope(xv - yv) / nel;
-                gy[p] = <T as Real>::from_f64(t_mu[p] + 2.0 * yv * t_yy[p] + xv * t_xy[p] + l1);
-            }
-            share
+            let g = (grad_l1, grad_dssim, nel);
+            bwd_plane_at(width, inp, &geo, g, with_weight, k, gy)
         })
         .collect();
     if with_weight {
@@ -916,5 +944,57 @@ mod tests {
             let t = photometric_terms(&x, &y, &wt).unwrap();
             (t.l1.affine(0.15, 0.0).unwrap() + t.dssim.affine(0.85, 0.0).unwrap()).unwrap()
         });
+    }
+
+    /// The per-plane bodies compiled for every vector width give the baseline's bits, forward
+    /// and backward, with and without the weight's gradient.
+    #[test]
+    fn every_vector_width_gives_the_baselines_bits() {
+        let mut rng = Pcg32::new(77, 1);
+        let dims = [2, 3, 32, 104];
+        let n: usize = dims.iter().product();
+        let x: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let y: Vec<f32> = x.iter().map(|v| v + rng.range(-0.3, 0.3) as f32).collect();
+        let wt: Vec<f32> = (0..dims[0] * dims[2] * dims[3])
+            .map(|_| rng.range(0.0, 1.0) as f32)
+            .collect();
+        let inp = Inputs {
+            x: &x,
+            y: &y,
+            wt: &wt,
+            dims,
+        };
+        let geo = Plane::new(dims[2], dims[3]);
+        let planes = dims[0] * dims[1];
+        let run = |w: crate::width::Width, with_weight: bool| {
+            let mut fwd = Vec::new();
+            let mut bwd = Vec::new();
+            for k in 0..planes {
+                let (l1, ds) = fwd_plane_at(w, &inp, &geo, k);
+                fwd.extend([l1.to_bits(), ds.to_bits()]);
+                let mut gy = vec![0.0f32; geo.len()];
+                let share = bwd_plane_at(
+                    w,
+                    &inp,
+                    &geo,
+                    (0.15, 0.85, n as f64),
+                    with_weight,
+                    k,
+                    &mut gy,
+                );
+                bwd.extend(gy.iter().map(|v| v.to_bits() as u64));
+                bwd.extend(share.iter().map(|v| v.to_bits()));
+            }
+            (fwd, bwd)
+        };
+        for with_weight in [false, true] {
+            let base = run(crate::width::Width::Base, with_weight);
+            for w in crate::width::available() {
+                assert!(
+                    run(w, with_weight) == base,
+                    "{w:?} differs (with_weight {with_weight})"
+                );
+            }
+        }
     }
 }
