@@ -19,9 +19,7 @@
 /// Runs `f` on a worker thread of rayon's global pool and returns its result; inline when the
 /// calling thread already is one. Panics in `f` propagate to the caller.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    if rayon::current_thread_index().is_some() {
-        return f();
-    }
+    // From outside the pool a scope runs its body on a worker; from a worker, in place.
     rayon::scope(|_| f())
 }
 

@@ -175,6 +175,24 @@ fn taps(x: f64, y: f64, height: usize, width: usize, padding: Padding) -> Option
     })
 }
 
+/// [`taps`] of point `p` of an `(x, y)`-interleaved coordinate slice.
+#[inline(always)]
+fn point_taps<T: Real>(
+    coords: &[T],
+    p: usize,
+    height: usize,
+    width: usize,
+    padding: Padding,
+) -> Option<Taps> {
+    taps(
+        Real::to_f64(coords[2 * p]),
+        Real::to_f64(coords[2 * p + 1]),
+        height,
+        width,
+        padding,
+    )
+}
+
 /// Forward: `image [B,C,Hi,Wi]`, `coords [B,Ho,Wo,2]` → `[B,C,Ho,Wo]`.
 struct BilinearSample {
     padding: Padding,
@@ -197,13 +215,7 @@ fn fwd_row<T: Real>(
     let planes = &img[bi * c * hi * wi..(bi + 1) * c * hi * wi];
     let mut block = vec![<T as Real>::from_f64(0.0); c * wo];
     for col in 0..wo {
-        let Some(t) = taps(
-            Real::to_f64(crow[2 * col]),
-            Real::to_f64(crow[2 * col + 1]),
-            hi,
-            wi,
-            padding,
-        ) else {
+        let Some(t) = point_taps(crow, col, hi, wi, padding) else {
             continue;
         };
         for ci in 0..c {
@@ -353,13 +365,7 @@ fn grad_image_item<T: Real>(
     let cb = &coords[bi * ho * wo * 2..(bi + 1) * ho * wo * 2];
     let mut acc = vec![0.0f64; c * hi * wi];
     for p in 0..ho * wo {
-        let Some(t) = taps(
-            Real::to_f64(cb[2 * p]),
-            Real::to_f64(cb[2 * p + 1]),
-            hi,
-            wi,
-            padding,
-        ) else {
+        let Some(t) = point_taps(cb, p, hi, wi, padding) else {
             continue;
         };
         for ci in 0..c {
@@ -467,13 +473,7 @@ fn grad_coords_row<T: Real>(
     let row = k % ho;
     let crow = &coords[k * wo * 2..(k + 1) * wo * 2];
     for col in 0..wo {
-        let Some(t) = taps(
-            Real::to_f64(crow[2 * col]),
-            Real::to_f64(crow[2 * col + 1]),
-            hi,
-            wi,
-            padding,
-        ) else {
+        let Some(t) = point_taps(crow, col, hi, wi, padding) else {
             continue;
         };
         let (mut gx, mut gy) = (0.0, 0.0);
