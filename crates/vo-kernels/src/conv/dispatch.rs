@@ -1,7 +1,9 @@
 //! Which path each product of a conv takes, as measured on this project's shapes: the
-//! register-blocked direct kernels, the tiny-head multiply-adds, one batch-wide gemm, or per
-//! image im2col / im2row + gemm. [`ConvPolicy`] carries the thresholds that are tunable (and
-//! that tests move to force a path); the rest are constants here.
+//! register-blocked direct kernels, the tiny-head multiply-adds, the batch-1 deep-layer
+//! products that stream their weights once (`direct::thin` up to 8 output pixels,
+//! `direct::stream` up to 256), one batch-wide gemm, or per image im2col / im2row + gemm.
+//! [`ConvPolicy`] carries the thresholds that are tunable (and that tests move to force a
+//! path); the rest are constants here.
 
 use super::direct;
 use super::gemm::{
@@ -244,6 +246,94 @@ fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     Some(from_f32_vec(out))
 }
 
+/// A batch-1 conv of deep layers with a few dozen output pixels through `direct::stream` (f32,
+/// AVX-512 tiles, policy not `Never`): one image's padded columns, each weight read once.
+/// Returns the output and whether it is already clamped (it is when `relu`).
+///
+/// Batch 1 only, as [`thin_conv`], so that training keeps one path.
+fn stream_conv<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    img: &[T],
+    w: &[T],
+    bias: &[T],
+    relu: bool,
+) -> Option<Vec<T>> {
+    let (k, l) = (g.k(), g.l());
+    let isa = g.policy.isa.usable_tiles()?;
+    if g.policy.direct == DirectPolicy::Never
+        || g.batch != 1
+        || !direct::stream_applies(isa, l)
+        || k < THIN_MIN_K
+        || m < DIRECT_MIN_C
+        || tiny(g, m)
+        || g.is_identity()
+        || direct_conv(g, m, false)
+    {
+        return None;
+    }
+    let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
+    let bias = if bias.len() == m { bias } else { &[] };
+    #[cfg(test)]
+    STREAM_RUNS.with(|n| n.set(n.get() + 1));
+    let cols = g.padded_columns(img, direct::stream_width(l));
+    let mut out = vec![0f32; m * l];
+    direct::stream(isa, (m, l, k), (w, false), &cols, bias, relu, &mut out);
+    Some(from_f32_vec(out))
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Tests only: how many products this thread's conv calls ran in `direct::stream`.
+    pub(super) static STREAM_RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// A batch-1 adjoint of a deep layer with few source pixels through `direct::stream` (as
+/// [`stream_conv`]), computed transposed so that the weights stream along their rows:
+/// `colsᵀ [L, K] = srcᵀ [L, m] · w [m, K]`, each weight read once, then folded onto `out`
+/// (which holds the bias). Whether it ran.
+fn stream_adjoint<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], out: &mut [T]) -> bool {
+    let (k, l) = (g.k(), g.l());
+    let Some(isa) = g.policy.isa.usable_tiles() else {
+        return false;
+    };
+    if g.policy.direct == DirectPolicy::Never
+        || g.batch != 1
+        || !direct::stream_applies(isa, l)
+        || l > STREAM_ADJOINT_MAX_N
+        || m < STREAM_ADJOINT_MIN_M
+        || !k.is_multiple_of(16)
+        || g.c < DIRECT_MIN_C
+        || g.is_identity()
+        || direct_conv(g, m, true)
+    {
+        return false;
+    }
+    let (Some(src), Some(w), Some(out)) = (as_f32(src), as_f32(w), as_f32_mut(out)) else {
+        return false;
+    };
+    #[cfg(test)]
+    STREAM_RUNS.with(|n| n.set(n.get() + 1));
+    let mut cols_t = Scratch::<f32>::new(l * k);
+    direct::stream(isa, (l, k, m), (src, true), w, &[], false, &mut cols_t);
+    let mut cols = Scratch::<f32>::new(k * l);
+    for (r, row) in cols_t.chunks(k).enumerate() {
+        for (q, &v) in row.iter().enumerate() {
+            cols[q * l + r] = v;
+        }
+    }
+    g.fold(&cols, 0..g.ho, out);
+    true
+}
+
+/// Source channels from which a batch-1 adjoint runs in `direct::stream`.
+const STREAM_ADJOINT_MIN_M: usize = 256;
+
+/// Source pixels up to which a batch-1 adjoint runs in `direct::stream`: 0.70–0.80× gemm's
+/// time at 14 (c512, 2×7 → 4×14, weights from memory), 1.2–1.4× at 52 and 208, where the
+/// product is compute-bound and gemm's packed panels serve the many pixel rows better.
+const STREAM_ADJOINT_MAX_N: usize = 16;
+
 /// Image width from which a stride-2 adjoint runs in [`direct`].
 const DIRECT_S2_ADJOINT_MIN_W: usize = 200;
 /// [`DIRECT_S2_ADJOINT_MIN_W`] for adjoints onto whole 16-channel blocks.
@@ -339,6 +429,10 @@ pub(super) fn conv_like_relu<T: WithDType>(
                 return (from_f32_vec(out), relu);
             }
         }
+    }
+    if let Some(out) = stream_conv(g, m, img, w, bias, relu) {
+        done(Counter::Conv, g, m, start);
+        return (out, relu);
     }
     (conv_like_rest(g, m, img, w, bias, start), false)
 }
@@ -464,6 +558,10 @@ pub(super) fn adjoint_like<T: WithDType>(
     }
     if tiny(g, m) {
         adjoint_direct(g, m, src, w, &mut out);
+        done(Counter::Adjoint, g, m, start);
+        return out;
+    }
+    if stream_adjoint(g, m, src, w, &mut out) {
         done(Counter::Adjoint, g, m, start);
         return out;
     }

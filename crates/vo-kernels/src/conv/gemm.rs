@@ -269,6 +269,24 @@ impl Geom {
         MatRef::row_major(buf, self.k(), lc)
     }
 
+    /// One image's `[K, np]` columns (`np ≥ L`), the padding columns zero (so that no
+    /// stale value slows the product that reads them).
+    pub(super) fn padded_columns<T: WithDType>(&self, img: &[T], np: usize) -> Scratch<T> {
+        let start = std::time::Instant::now();
+        let (kk, l) = (self.kh * self.kw, self.l());
+        let mut all = Scratch::new(self.k() * np);
+        all.par_chunks_mut((kk * np).max(1))
+            .zip(img.par_chunks(self.image_len().max(1)))
+            .for_each(|(out, plane)| {
+                im2col_plane(self, plane, 0..self.ho, out, (np, 0));
+                for row in out.chunks_mut(np) {
+                    row[l..].fill(T::zero());
+                }
+            });
+        profile::count(Counter::Im2col, start);
+        all
+    }
+
     /// The batch's `[K, B·L]` columns, image `b`'s in columns `b·L..(b+1)·L`, each image
     /// written in place (no per-image buffer and copy).
     pub(super) fn batch_columns<T: WithDType>(&self, img: &[T]) -> Scratch<T> {

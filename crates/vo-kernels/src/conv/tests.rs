@@ -1061,7 +1061,8 @@ fn direct_vs_gemm_timing() {
     }
 }
 
-/// Deep layers with few output pixels (batch 1 at 1×4 and 2×3, a stride-2 conv onto 1×4, with and without bias, a fused ReLU; 2×7 stays in gemm): the thin-product
+/// Deep layers with few output pixels (batch 1 at 1×4 and 2×3, a stride-2 conv onto 1×4, with
+/// and without bias, a fused ReLU; 2×7 takes the stream product): the thin-product
 /// path of AVX-512 CPUs against the gemm path, values and gradients. Elsewhere both sides run
 /// gemm, and the test says so.
 #[test]
@@ -1107,6 +1108,81 @@ fn thin_products_match_the_gemm_path() {
         assert!(rel_err(&gx0, &gx1) < 1e-4, "{what}: input gradient");
         assert!(rel_err(&gw0, &gw1) < 1e-4, "{what}: weight gradient");
     }
+}
+
+/// Batch-1 deep layers with 9–256 output pixels (2×7, 4×13, a stride-2 conv onto 4×13, 9×20,
+/// with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 with 256 source
+/// channels: the stream products of AVX-512 CPUs against the gemm path, values and gradients,
+/// and the counter says the stream path ran. Elsewhere both sides run gemm, and the test says
+/// so.
+#[test]
+fn stream_products_match_the_gemm_path() {
+    use super::dispatch::STREAM_RUNS;
+    let avx512 = direct::Isa::Avx512.supported();
+    if !avx512 {
+        eprintln!("stream products: skipped (no AVX-512F; this CPU's conv takes gemm)");
+    }
+    let mut rng = Pcg32::new(78, 2);
+    // (c, h, w, stride, m, bias, relu, transposed)
+    for (c, h, w, s, m, bias, relu, transposed) in [
+        (64, 2, 7, 1, 32, true, false, false),
+        (64, 4, 13, 1, 40, false, true, false),
+        (64, 8, 26, 2, 24, true, true, false),
+        (64, 9, 20, 1, 16, true, false, false),
+        (256, 2, 7, 2, 16, true, false, true),
+        (256, 2, 7, 2, 32, false, true, true),
+    ] {
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[1, c, h, w], DType::F32)).unwrap();
+        let wdims = if transposed {
+            [c, m, 3, 3]
+        } else {
+            [m, c, 3, 3]
+        };
+        let wt = Var::from_tensor(&rand_tensor(&mut rng, &wdims, DType::F32)).unwrap();
+        let bs = Var::from_tensor(&rand_tensor(&mut rng, &[m], DType::F32)).unwrap();
+        let run = |policy: &ConvPolicy| {
+            let b = bias.then_some(bs.as_tensor());
+            let before = STREAM_RUNS.with(|n| n.get());
+            let y = if transposed {
+                fused::conv_transpose2d(policy, x.as_tensor(), wt.as_tensor(), b, s, 1, 1, relu)
+            } else {
+                fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, s, 1, relu)
+            }
+            .unwrap();
+            let streamed = STREAM_RUNS.with(|n| n.get()) > before;
+            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = |v: &Var| grads.get(v.as_tensor()).cloned();
+            (y, g(&x).unwrap(), g(&wt).unwrap(), streamed)
+        };
+        let (y0, gx0, gw0, streamed) = run(&ConvPolicy::DEFAULT);
+        let (y1, gx1, gw1, gemm_streamed) = run(&direct_policy(false));
+        let what = format!("c {c} {h}x{w} s {s} -> {m}, transposed {transposed}");
+        assert_eq!(streamed, avx512, "{what}: the stream path ran");
+        assert!(
+            !gemm_streamed,
+            "{what}: the gemm policy took the stream path"
+        );
+        assert!(
+            rel_err(&y0, &y1) < 1e-5,
+            "{what}: forward {}",
+            rel_err(&y0, &y1)
+        );
+        assert!(rel_err(&gx0, &gx1) < 1e-4, "{what}: input gradient");
+        assert!(rel_err(&gw0, &gw1) < 1e-4, "{what}: weight gradient");
+    }
+}
+
+/// Regression: a batch of more than one image never takes the stream path (as the thin one):
+/// batch 2 at 2×7 equals the gemm path bit for bit.
+#[test]
+fn stream_products_are_for_batch_one_only() {
+    let mut rng = Pcg32::new(6, 17);
+    let x = rand_tensor(&mut rng, &[2, 64, 2, 7], DType::F32);
+    let wt = rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32);
+    let b = rand_tensor(&mut rng, &[32], DType::F32);
+    let default = conv2d(&x, &wt, Some(&b), 1, 1).unwrap();
+    let gemm = conv2d_p(&direct_policy(false), &x, &wt, Some(&b), 1, 1).unwrap();
+    assert_eq!(max_abs(&(&default - &gemm).unwrap()), 0.0);
 }
 
 /// Regression: a batch of more than one image never takes the thin path (training keeps one

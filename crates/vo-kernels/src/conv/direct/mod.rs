@@ -41,6 +41,8 @@ mod isa_tests;
 #[cfg(target_arch = "x86_64")]
 mod lanes;
 mod phases;
+#[cfg(target_arch = "x86_64")]
+mod stream;
 #[cfg(test)]
 mod tests;
 #[cfg(target_arch = "x86_64")]
@@ -387,7 +389,8 @@ fn start_sums(acc: &mut [f32], bias: Option<&[f32]>, blk: usize) {
 }
 
 /// The most output pixels for which a conv runs as a [`thin`] product: 0.51–0.55× gemm's time
-/// at 4 pixels, even at 14, 1.00–1.09× at 16 (AMD Zen 5, weights from memory, 2026-12-25).
+/// at 4 pixels, even at 14, 1.00–1.09× at 16 (AMD Zen 5, weights from memory, 2026-12-25);
+/// from 9 pixels [`stream`] takes them.
 pub(crate) const THIN_MAX_N: usize = 8;
 
 /// Whether [`thin`] takes a product of `n` output pixels with tiles `isa`: where it was
@@ -415,6 +418,62 @@ pub(crate) fn thin(
     thin::thin_product(isa, (m, n, k), w, rows, bias, out);
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (m, k, w, rows, bias, out);
+}
+
+/// The most output pixels for which a batch-1 conv runs as a [`stream`] product: against gemm
+/// with the weights from memory (AMD Zen 5, `deep_bench` example, COLD) 0.55–0.65× at 14
+/// pixels (c512–1024, memory-bound), 0.80–0.85× at 52 and 0.85–0.92× at 208; even with gemm
+/// and the channel-vector kernel at 832 (16×52), which the latter keeps.
+pub(crate) const STREAM_MAX_N: usize = 256;
+
+/// Whether [`stream`] takes a product of `n` output pixels with tiles `isa`: AVX-512
+/// registers, more pixels than [`thin`] takes and at most [`STREAM_MAX_N`] (the AVX2-pair
+/// variant runs in the tests only: AVX2 machines keep gemm, not measured against it).
+pub(crate) fn stream_applies(isa: Isa, n: usize) -> bool {
+    cfg!(target_arch = "x86_64")
+        && isa == Isa::Avx512
+        && isa.supported()
+        && n > THIN_MAX_N
+        && n <= STREAM_MAX_N
+}
+
+/// The padded column row length [`stream`] needs for `n` output pixels.
+pub(crate) fn stream_width(n: usize) -> usize {
+    n.div_ceil(16) * 16
+}
+
+/// `out [m, n] = relu?(bias + w [m, k] · cols [k, np])` (`bias` empty for none; `np` =
+/// [`stream_width`]`(n)`, the padding columns' values never reach `out`; `w` stored `[k, m]`
+/// when `transposed`). Needs `isa.supported()`; [`stream_applies`] says where it was measured
+/// to win.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn stream(
+    isa: Isa,
+    (m, n, k): (usize, usize, usize),
+    (w, transposed): (&[f32], bool),
+    cols: &[f32],
+    bias: &[f32],
+    relu: bool,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    stream::stream_product(
+        isa,
+        stream::Product {
+            m,
+            n,
+            np: stream_width(n),
+            k,
+            w,
+            transposed,
+            cols,
+            bias,
+            relu,
+        },
+        out,
+    );
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (m, k, w, transposed, cols, bias, relu, out);
 }
 
 /// `w ⋆ img + bias` (`bias [m]`, or empty for none) into a fresh buffer when the
