@@ -1111,8 +1111,8 @@ fn thin_products_match_the_gemm_path() {
 }
 
 /// Batch-1 deep layers with 9–256 output pixels (2×7, 4×13, a stride-2 conv onto 4×13, 9×20,
-/// with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 with 256 source
-/// channels: the stream products of AVX-512 CPUs against the gemm path, values and gradients,
+/// with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 and 1×4 with 256
+/// source channels: the stream products of AVX-512 CPUs against the gemm path, values and gradients,
 /// and the counter says the stream path ran. Elsewhere both sides run gemm, and the test says
 /// so.
 #[test]
@@ -1131,6 +1131,7 @@ fn stream_products_match_the_gemm_path() {
         (64, 9, 20, 1, 16, true, false, false),
         (256, 2, 7, 2, 16, true, false, true),
         (256, 2, 7, 2, 32, false, true, true),
+        (256, 1, 4, 2, 16, true, true, true),
     ] {
         let x = Var::from_tensor(&rand_tensor(&mut rng, &[1, c, h, w], DType::F32)).unwrap();
         let wdims = if transposed {

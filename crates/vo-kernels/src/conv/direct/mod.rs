@@ -430,11 +430,13 @@ pub(crate) const STREAM_MAX_N: usize = 256;
 /// registers, more pixels than [`thin`] takes and at most [`STREAM_MAX_N`] (the AVX2-pair
 /// variant runs in the tests only: AVX2 machines keep gemm, not measured against it).
 pub(crate) fn stream_applies(isa: Isa, n: usize) -> bool {
-    cfg!(target_arch = "x86_64")
-        && isa == Isa::Avx512
-        && isa.supported()
-        && n > THIN_MAX_N
-        && n <= STREAM_MAX_N
+    stream_runs_on(isa) && n > THIN_MAX_N && n <= STREAM_MAX_N
+}
+
+/// Whether [`stream`] runs in production with tiles `isa`: AVX-512 registers, where it was
+/// measured.
+pub(crate) fn stream_runs_on(isa: Isa) -> bool {
+    cfg!(target_arch = "x86_64") && isa == Isa::Avx512 && isa.supported()
 }
 
 /// The padded column row length [`stream`] needs for `n` output pixels.
