@@ -140,7 +140,12 @@ fn every_variant_computes_the_avx2_tiles_floats() {
                     if h + 2 * padding < k || w + 2 * padding < k || padding >= k.max(2) {
                         continue;
                     }
-                    let (c, m) = if k % 2 == 0 { (13, 32) } else { (3, 16) };
+                    // One block, two (one paired tile) and three (a pair and a single).
+                    let (c, m) = match k {
+                        4 => (13, 32),
+                        5 | 7 => (5, 48),
+                        _ => (3, 16),
+                    };
                     let g = shape(2, c, h, w, k, stride, padding, m);
                     let img = rand(&mut rng, g.batch * c * h * w);
                     let wt = rand(&mut rng, m * c * k * k);

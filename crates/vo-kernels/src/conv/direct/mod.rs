@@ -583,45 +583,71 @@ fn run_wide(g: &Plan, img: &[f32], w: &[f32], ptr: OutPtr, bias: Option<&[f32]>,
         g.c.div_ceil((WIDE_PASS_BYTES / (kk * CW * 4)).clamp(1, g.c));
     let chunk = g.c.div_ceil(passes);
     let plane_out = g.ho * g.wo;
+    // Two blocks per tile where the registers allow: each input pixel is broadcast once for
+    // 32 channels (same sums, same order).
+    #[cfg(target_arch = "x86_64")]
+    let pairs = tiles16::has_wide2(g.isa);
+    #[cfg(not(target_arch = "x86_64"))]
+    let pairs = false;
+    let acc_len = wo_pad * CW;
     (0..g.batch * g.ho).into_par_iter().for_each_init(
-        || vec![0.0f32; wo_pad * CW],
+        || vec![0.0f32; 2 * acc_len],
         |acc, task| {
             let (b, y) = (task / g.ho, task % g.ho);
             let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
-            for blk in 0..blocks {
-                start_sums(acc, bias, blk);
+            let mut blk = 0;
+            while blk < blocks {
+                let two = pairs && blk + 1 < blocks;
+                let (acc0, acc1) = acc.split_at_mut(acc_len);
+                start_sums(acc0, bias, blk);
+                if two {
+                    start_sums(acc1, bias, blk + 1);
+                }
                 for c0 in (0..g.c).step_by(chunk) {
                     let (t0, t1) = (c0 * kk, (c0 + chunk).min(g.c) * kk);
-                    let wts = &packed[(blk * taps + t0) * CW..(blk * taps + t1) * CW];
+                    let wts = |blk: usize| &packed[(blk * taps + t0) * CW..(blk * taps + t1) * CW];
                     for x0 in (0..wo_pad).step_by(px) {
                         // SAFETY: the ISA's features were asserted above; the tile's loads
                         // stay inside the padded rows (wp covers wo_pad columns), and it
-                        // writes only its own px·CW entries of this task's buffer.
+                        // writes only its own px·CW entries of this task's buffers.
                         #[cfg(target_arch = "x86_64")]
                         unsafe {
                             let src = base.add(x0 * g.stride);
-                            let a = acc.as_mut_ptr().add(x0 * CW);
-                            tiles16::wide(g.isa, g.stride, src, &offs[t0..t1], wts, a)
+                            let a0 = acc0.as_mut_ptr().add(x0 * CW);
+                            let offs = &offs[t0..t1];
+                            if two {
+                                let a1 = acc1.as_mut_ptr().add(x0 * CW);
+                                let w = (wts(blk), wts(blk + 1));
+                                tiles16::wide2(g.isa, g.stride, src, offs, w, (a0, a1))
+                            } else {
+                                tiles16::wide(g.isa, g.stride, src, offs, wts(blk), a0)
+                            }
                         }
                     }
                 }
-                if relu && bias.is_some() {
-                    // NaN stays NaN, as in `fused::relu_in_place`.
-                    for v in acc[..g.wo * CW].iter_mut() {
-                        *v = if *v <= 0.0 { 0.0 } else { *v };
+                for (i, acc) in [&mut *acc0, &mut *acc1][..1 + two as usize]
+                    .iter_mut()
+                    .enumerate()
+                {
+                    if relu && bias.is_some() {
+                        // NaN stays NaN, as in `fused::relu_in_place`.
+                        for v in acc[..g.wo * CW].iter_mut() {
+                            *v = if *v <= 0.0 { 0.0 } else { *v };
+                        }
+                    }
+                    let at = (b * g.m + (blk + i) * CW) * plane_out + y * g.wo;
+                    // SAFETY: AVX2 checked by the caller; task (b, y) alone writes row y of
+                    // image b's planes, and the buffer holds wo_pad ≥ wo pixels.
+                    #[cfg(target_arch = "x86_64")]
+                    unsafe {
+                        if bias.is_some() {
+                            avx2::add_transposed::<true>(acc, g.wo, ptr.get().add(at), plane_out)
+                        } else {
+                            avx2::add_transposed::<false>(acc, g.wo, ptr.get().add(at), plane_out)
+                        }
                     }
                 }
-                let at = (b * g.m + blk * CW) * plane_out + y * g.wo;
-                // SAFETY: AVX2 checked by the caller; task (b, y) alone writes row y of image
-                // b's planes, and the buffer holds wo_pad ≥ wo pixels.
-                #[cfg(target_arch = "x86_64")]
-                unsafe {
-                    if bias.is_some() {
-                        avx2::add_transposed::<true>(acc, g.wo, ptr.get().add(at), plane_out)
-                    } else {
-                        avx2::add_transposed::<false>(acc, g.wo, ptr.get().add(at), plane_out)
-                    }
-                }
+                blk += 1 + two as usize;
             }
         },
     );

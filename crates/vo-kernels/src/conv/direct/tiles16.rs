@@ -40,6 +40,42 @@ unsafe fn wide_tile<L: Lanes16, const S: usize, const PX_N: usize>(
     }
 }
 
+/// [`wide_tile`] for two 16-channel blocks at once (`acc0` with weights `w0`, `acc1` with `w1`):
+/// each input pixel is broadcast once for 32 channels, so a tap costs 2 + `PX` loads for
+/// 2·`PX` FMAs instead of 1 + `PX` for `PX`. Every accumulator sums the same products in the
+/// same order as [`wide_tile`], so the outputs are the same floats.
+#[inline(always)]
+unsafe fn wide2_tile<L: Lanes16, const S: usize, const PX_N: usize>(
+    src: *const f32,
+    offs: &[usize],
+    (w0, w1): (&[f32], &[f32]),
+    (acc0, acc1): (*mut f32, *mut f32),
+) {
+    debug_assert!(w0.len() == offs.len() * CW && w1.len() == w0.len());
+    let mut a = [L::zero(); PX_N];
+    let mut b = [L::zero(); PX_N];
+    for j in 0..PX_N {
+        a[j] = L::load(acc0.add(j * CW));
+        b[j] = L::load(acc1.add(j * CW));
+    }
+    let (mut p0, mut p1) = (w0.as_ptr(), w1.as_ptr());
+    for &off in offs {
+        let p = src.add(off);
+        let (v0, v1) = (L::load(p0), L::load(p1));
+        for j in 0..PX_N {
+            let x = L::broadcast(p.add(j * S));
+            a[j] = L::fmadd(x, v0, a[j]);
+            b[j] = L::fmadd(x, v1, b[j]);
+        }
+        p0 = p0.add(CW);
+        p1 = p1.add(CW);
+    }
+    for j in 0..PX_N {
+        a[j].store(acc0.add(j * CW));
+        b[j].store(acc1.add(j * CW));
+    }
+}
+
 /// `acc [T taps][16] += Σ_x src[offs[t] + S·x] · grad[x][16]` over the `grad.len() / 16`
 /// pixels of a pass: per pixel one load of 16 gradient channels and `T` broadcasts.
 #[inline(always)]
@@ -83,6 +119,63 @@ unsafe fn wide_pair<const S: usize, const PX_N: usize>(
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn wide_512<const S: usize>(src: *const f32, offs: &[usize], w: &[f32], acc: *mut f32) {
     wide_tile::<Avx512, S, PX_512>(src, offs, w, acc)
+}
+
+/// [`wide2_tile`] on AVX-512 registers (24 accumulators of the 32).
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn wide2_512<const S: usize>(
+    src: *const f32,
+    offs: &[usize],
+    w: (&[f32], &[f32]),
+    acc: (*mut f32, *mut f32),
+) {
+    wide2_tile::<Avx512, S, PX_512>(src, offs, w, acc)
+}
+
+/// [`wide2_tile`] with the AVX-512 sizes on AVX2 register pairs (tests only: it spills, but
+/// runs the algorithm on AVX2 CPUs).
+#[cfg(test)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn wide2_pair<const S: usize>(
+    src: *const f32,
+    offs: &[usize],
+    w: (&[f32], &[f32]),
+    acc: (*mut f32, *mut f32),
+) {
+    wide2_tile::<Avx2Pair, S, PX_512>(src, offs, w, acc)
+}
+
+/// Whether [`wide2`] runs with `isa`: the variants with 32 registers' tile sizes.
+pub(super) fn has_wide2(isa: Isa) -> bool {
+    match isa {
+        Isa::Avx512 => true,
+        #[cfg(test)]
+        Isa::Avx2PairAs512 => true,
+        _ => false,
+    }
+}
+
+/// Two channel-vector tiles (blocks with weights `w.0`, `w.1` onto `acc.0`, `acc.1`) of
+/// `isa.px()` pixels at stride `s` at once, for an `isa` that [`has_wide2`]; bounds as
+/// [`wide`].
+#[inline]
+pub(super) unsafe fn wide2(
+    isa: Isa,
+    s: usize,
+    src: *const f32,
+    offs: &[usize],
+    w: (&[f32], &[f32]),
+    acc: (*mut f32, *mut f32),
+) {
+    match (isa, s == 1) {
+        (Isa::Avx512, true) => wide2_512::<1>(src, offs, w, acc),
+        (Isa::Avx512, false) => wide2_512::<2>(src, offs, w, acc),
+        #[cfg(test)]
+        (Isa::Avx2PairAs512, true) => wide2_pair::<1>(src, offs, w, acc),
+        #[cfg(test)]
+        (Isa::Avx2PairAs512, false) => wide2_pair::<2>(src, offs, w, acc),
+        _ => unreachable!("wide2 with {isa:?}"),
+    }
 }
 
 /// [`filter_tile`] on AVX2 register pairs.
