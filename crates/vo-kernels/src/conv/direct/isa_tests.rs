@@ -186,7 +186,7 @@ fn every_variant_computes_the_avx2_adjoints_floats() {
         return;
     }
     let variants = variants("every_variant_computes_the_avx2_adjoints_floats (Avx512)");
-    // Adjoints onto 16 or 32 channels: stride 1 runs the forward tile with the flipped taps,
+    // Adjoints onto 16, 32 or 48 channels: stride 1 runs the forward tile with the flipped taps,
     // stride 2 one stride-1 correlation per output phase, interleaved.
     let mut rng = Pcg32::new(42, 3);
     let mut cases = 0;
@@ -196,7 +196,12 @@ fn every_variant_computes_the_avx2_adjoints_floats() {
                 if h + 2 * padding < k || w + 2 * padding < k {
                     continue;
                 }
-                let c = if k % 2 == 0 { 32 } else { 16 };
+                // One block, two (one paired tile) and three (a pair and a single).
+                let c = match k {
+                    2 | 4 => 32,
+                    3 | 7 => 48,
+                    _ => 16,
+                };
                 let g = shape(2, c, h, w, k, stride, padding, 5);
                 let x = rand(&mut rng, g.batch * c * h * w);
                 let wt = rand(&mut rng, g.m * c * k * k);

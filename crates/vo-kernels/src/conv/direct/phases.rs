@@ -246,8 +246,20 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
         g.m.div_ceil((WIDE_PASS_BYTES / (most * CW * 4)).clamp(1, g.m));
     let chunk = g.m.div_ceil(passes);
     let plane = g.h * g.w;
+    // Two blocks per tile where the registers allow (as `run_wide`; same sums, same order).
+    #[cfg(target_arch = "x86_64")]
+    let pairs = tiles16::has_wide2(g.isa);
+    #[cfg(not(target_arch = "x86_64"))]
+    let pairs = false;
+    let acc_len = wo_pad * CW;
     (0..g.batch * plan.ho).into_par_iter().for_each_init(
-        || [vec![0.0f32; wo_pad * CW], vec![0.0f32; wo_pad * CW]],
+        // [column phase][block of the pair]
+        || {
+            [
+                [vec![0.0f32; acc_len], vec![0.0f32; acc_len]],
+                [vec![0.0f32; acc_len], vec![0.0f32; acc_len]],
+            ]
+        },
         |acc, task| {
             let (b, u) = (task / plan.ho, task % plan.ho);
             let base = padded.data[(b * g.m * hp + u) * wp..].as_ptr();
@@ -256,42 +268,59 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
                 if iy >= g.h {
                     continue;
                 }
-                for blk in 0..blocks {
-                    for (bb, sum) in acc.iter_mut().enumerate() {
-                        start_sums(sum, bias, blk);
+                let mut blk = 0;
+                while blk < blocks {
+                    let two = pairs && blk + 1 < blocks;
+                    for (bb, [sum0, sum1]) in acc.iter_mut().enumerate() {
+                        start_sums(sum0, bias, blk);
+                        if two {
+                            start_sums(sum1, bias, blk + 1);
+                        }
                         let Some(WidePhase { packed, offs, per }) = &phases[2 * a + bb] else {
                             continue;
                         };
                         let n = g.m * per;
                         for c0 in (0..g.m).step_by(chunk) {
                             let (t0, t1) = (c0 * per, (c0 + chunk).min(g.m) * per);
-                            let wts = &packed[(blk * n + t0) * CW..(blk * n + t1) * CW];
+                            let wts =
+                                |blk: usize| &packed[(blk * n + t0) * CW..(blk * n + t1) * CW];
                             for x0 in (0..wo_pad).step_by(px) {
                                 // SAFETY: the ISA's features were asserted above; the tile's
                                 // loads stay inside the padded rows (wp covers wo_pad columns
                                 // plus the phase's taps) and it writes only its own px·CW
-                                // entries of this task's buffer.
+                                // entries of this task's buffers.
                                 #[cfg(target_arch = "x86_64")]
                                 unsafe {
                                     let (src, o) = (base.add(x0), &offs[t0..t1]);
-                                    let a = sum.as_mut_ptr().add(x0 * CW);
-                                    tiles16::wide(g.isa, 1, src, o, wts, a)
+                                    let a0 = sum0.as_mut_ptr().add(x0 * CW);
+                                    if two {
+                                        let a1 = sum1.as_mut_ptr().add(x0 * CW);
+                                        let w = (wts(blk), wts(blk + 1));
+                                        tiles16::wide2(g.isa, 1, src, o, w, (a0, a1))
+                                    } else {
+                                        tiles16::wide(g.isa, 1, src, o, wts(blk), a0)
+                                    }
                                 }
                             }
                         }
                     }
-                    let at = (b * g.c + blk * CW) * plane + iy * g.w;
-                    // SAFETY: AVX2 checked by `adjoint`; task (b, u) alone writes image rows
-                    // 2u and 2u + 1 of image b, and each buffer holds wo_pad ≥ ⌈w/2⌉ pixels.
-                    #[cfg(target_arch = "x86_64")]
-                    unsafe {
-                        let o = ptr.get().add(at);
-                        if bias.is_some() {
-                            avx2::add_interleaved::<true>(&acc[0], &acc[1], g.w, o, plane)
-                        } else {
-                            avx2::add_interleaved::<false>(&acc[0], &acc[1], g.w, o, plane)
+                    for i in 0..1 + two as usize {
+                        let at = (b * g.c + (blk + i) * CW) * plane + iy * g.w;
+                        let (even, odd) = (&acc[0][i], &acc[1][i]);
+                        // SAFETY: AVX2 checked by `adjoint`; task (b, u) alone writes image
+                        // rows 2u and 2u + 1 of image b, and each buffer holds wo_pad ≥ ⌈w/2⌉
+                        // pixels.
+                        #[cfg(target_arch = "x86_64")]
+                        unsafe {
+                            let o = ptr.get().add(at);
+                            if bias.is_some() {
+                                avx2::add_interleaved::<true>(even, odd, g.w, o, plane)
+                            } else {
+                                avx2::add_interleaved::<false>(even, odd, g.w, o, plane)
+                            }
                         }
                     }
+                    blk += 1 + two as usize;
                 }
             }
         },
