@@ -144,24 +144,42 @@ fn filter_wide(g: &Plan, src: &[f32], img: &[f32]) -> Vec<f32> {
         })
         .collect();
     let per_block = groups * tw * CW;
+    // Two blocks per tile where the registers allow (as the forward; same sums, same order).
+    #[cfg(target_arch = "x86_64")]
+    let pairs = tiles16::has_wide2(g.isa);
+    #[cfg(not(target_arch = "x86_64"))]
+    let pairs = false;
     let sum = ordered_sum(g.batch * g.ho, blocks * per_block, |acc, task| {
         let (b, y) = (task / g.ho, task % g.ho);
         let base = padded.data[(b * g.c * hp + y * g.stride) * wp..].as_ptr();
         for x0 in (0..g.wo).step_by(FILTER_PASS_PX) {
             let n = FILTER_PASS_PX.min(g.wo - x0);
-            for blk in 0..blocks {
-                let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
-                let gr = &grad[at..at + n * CW];
+            let mut blk = 0;
+            while blk < blocks {
+                let two = pairs && blk + 1 < blocks;
+                let gr = |blk: usize| {
+                    let at = (((b * blocks + blk) * g.ho + y) * g.wo + x0) * CW;
+                    &grad[at..at + n * CW]
+                };
+                let (acc0, acc1) = acc.split_at_mut((blk + 1) * per_block);
                 for (grp, o) in offs.chunks_exact(tw).enumerate() {
-                    let a = &mut acc[blk * per_block + grp * tw * CW..][..tw * CW];
+                    let at = grp * tw * CW;
+                    let a = &mut acc0[blk * per_block + at..][..tw * CW];
                     // SAFETY: the ISA's features were checked by `filter`; the tile reads n
                     // pixels at stride s from each tap's padded row (wp covers wo columns).
                     #[cfg(target_arch = "x86_64")]
                     unsafe {
                         let src = base.add(x0 * g.stride);
-                        tiles16::filter(g.isa, g.stride, src, o, gr, a)
+                        if two {
+                            let a1 = &mut acc1[at..][..tw * CW];
+                            let grads = (gr(blk), gr(blk + 1));
+                            tiles16::filter2(g.isa, g.stride, src, o, grads, (a, a1))
+                        } else {
+                            tiles16::filter(g.isa, g.stride, src, o, gr(blk), a)
+                        }
                     }
                 }
+                blk += 1 + two as usize;
             }
         }
     });

@@ -304,9 +304,11 @@ pub(super) fn adjoint2_wide(g: &Shape, src: &[f32], w: &[f32], ptr: OutPtr, bias
                             }
                         }
                     }
-                    for i in 0..1 + two as usize {
+                    let [evens, odds] = &*acc;
+                    for (i, (even, odd)) in
+                        evens.iter().zip(odds).take(1 + two as usize).enumerate()
+                    {
                         let at = (b * g.c + (blk + i) * CW) * plane + iy * g.w;
-                        let (even, odd) = (&acc[0][i], &acc[1][i]);
                         // SAFETY: AVX2 checked by `adjoint`; task (b, u) alone writes image
                         // rows 2u and 2u + 1 of image b, and each buffer holds wo_pad ≥ ⌈w/2⌉
                         // pixels.

@@ -104,6 +104,43 @@ unsafe fn filter_tile<L: Lanes16, const S: usize, const T: usize>(
     }
 }
 
+/// [`filter_tile`] for two 16-channel blocks at once (gradients `grad.0` onto `acc.0`,
+/// `grad.1` onto `acc.1`): each input pixel is broadcast once for both, as in
+/// [`wide2_tile`]; every accumulator sums in [`filter_tile`]'s order.
+#[inline(always)]
+unsafe fn filter2_tile<L: Lanes16, const S: usize, const T: usize>(
+    src: *const f32,
+    offs: &[usize],
+    (g0, g1): (&[f32], &[f32]),
+    (acc0, acc1): (&mut [f32], &mut [f32]),
+) {
+    assert!(
+        offs.len() == T && acc0.len() == T * CW && acc1.len() == T * CW && g0.len() == g1.len(),
+        "filter tile pair"
+    );
+    let (ap, bp) = (acc0.as_mut_ptr(), acc1.as_mut_ptr());
+    let mut a = [L::zero(); T];
+    let mut b = [L::zero(); T];
+    let mut p = [src; T];
+    for t in 0..T {
+        a[t] = L::load(ap.add(t * CW));
+        b[t] = L::load(bp.add(t * CW));
+        p[t] = src.add(offs[t]);
+    }
+    for (x, (gv0, gv1)) in g0.chunks_exact(CW).zip(g1.chunks_exact(CW)).enumerate() {
+        let (u, v) = (L::load(gv0.as_ptr()), L::load(gv1.as_ptr()));
+        for t in 0..T {
+            let s = L::broadcast(p[t].add(S * x));
+            a[t] = L::fmadd(s, u, a[t]);
+            b[t] = L::fmadd(s, v, b[t]);
+        }
+    }
+    for t in 0..T {
+        a[t].store(ap.add(t * CW));
+        b[t].store(bp.add(t * CW));
+    }
+}
+
 /// [`wide_tile`] on AVX2 register pairs.
 #[target_feature(enable = "avx2,fma")]
 unsafe fn wide_pair<const S: usize, const PX_N: usize>(
@@ -175,6 +212,53 @@ pub(super) unsafe fn wide2(
         #[cfg(test)]
         (Isa::Avx2PairAs512, false) => wide2_pair::<2>(src, offs, w, acc),
         _ => unreachable!("wide2 with {isa:?}"),
+    }
+}
+
+/// [`filter2_tile`] on AVX-512 registers (24 accumulators of the 32).
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn filter2_512<const S: usize>(
+    src: *const f32,
+    offs: &[usize],
+    grad: (&[f32], &[f32]),
+    acc: (&mut [f32], &mut [f32]),
+) {
+    filter2_tile::<Avx512, S, TAPS_512>(src, offs, grad, acc)
+}
+
+/// [`filter2_tile`] with the AVX-512 sizes on AVX2 register pairs (tests only, as
+/// `wide2_pair`).
+#[cfg(test)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn filter2_pair<const S: usize>(
+    src: *const f32,
+    offs: &[usize],
+    grad: (&[f32], &[f32]),
+    acc: (&mut [f32], &mut [f32]),
+) {
+    filter2_tile::<Avx2Pair, S, TAPS_512>(src, offs, grad, acc)
+}
+
+/// Two weight-gradient tiles (blocks with gradients `grad.0`, `grad.1` onto `acc.0`, `acc.1`)
+/// of `isa.filter_taps()` taps at stride `s` at once, for an `isa` that [`has_wide2`]; bounds
+/// as [`filter`].
+#[inline]
+pub(super) unsafe fn filter2(
+    isa: Isa,
+    s: usize,
+    src: *const f32,
+    offs: &[usize],
+    grad: (&[f32], &[f32]),
+    acc: (&mut [f32], &mut [f32]),
+) {
+    match (isa, s == 1) {
+        (Isa::Avx512, true) => filter2_512::<1>(src, offs, grad, acc),
+        (Isa::Avx512, false) => filter2_512::<2>(src, offs, grad, acc),
+        #[cfg(test)]
+        (Isa::Avx2PairAs512, true) => filter2_pair::<1>(src, offs, grad, acc),
+        #[cfg(test)]
+        (Isa::Avx2PairAs512, false) => filter2_pair::<2>(src, offs, grad, acc),
+        _ => unreachable!("filter2 with {isa:?}"),
     }
 }
 
