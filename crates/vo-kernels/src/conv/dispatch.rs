@@ -330,8 +330,8 @@ fn stream_adjoint<T: WithDType>(g: &Geom, m: usize, src: &[T], w: &[T], out: &mu
 /// Source channels from which a batch-1 adjoint runs in `direct::stream`.
 const STREAM_ADJOINT_MIN_M: usize = 256;
 
-/// Source pixels up to which a batch-1 adjoint runs in `direct::stream`: 0.42–0.44× gemm's
-/// time at 4 (c512, 1×4 → 2×8) and 0.70–0.80× at 14 (2×7 → 4×14), with the weights from
+/// Source pixels up to which a batch-1 adjoint runs in `direct::stream`: 0.40–0.44× gemm's
+/// time at 4 (c512, 1×4 → 2×8) and 0.67–0.80× at 14 (2×7 → 4×14), with the weights from
 /// memory; 1.2–1.4× at 52 and 208, where the product is compute-bound and gemm's packed panels
 /// serve the many pixel rows better.
 const STREAM_ADJOINT_MAX_N: usize = 16;
