@@ -470,7 +470,12 @@ fn measure(
         "preset": config.preset,
         "device": describe(device),
         "cpu": vo_kernels::isa::cpu_model(),
-        "kernels": {"conv_direct": isa.conv_direct, "gemm": isa.gemm},
+        "kernels": {
+            "conv_direct": isa.conv_direct,
+            "gemm": isa.gemm,
+            "conv_deep_batch1": isa.conv_deep_batch1,
+            "by_width": isa.by_width,
+        },
         "threads": threads,
         "candle_pool_threads": std::env::var("CANDLE_NUM_THREADS").ok(),
         "train_step_s": median(&train.timings.wall),

@@ -11,6 +11,12 @@ pub struct KernelIsa {
     /// The gemm crate's matrix products (im2col convolutions, deep layers, candle's matmul):
     /// `avx512` (its x86-v4 kernels), `avx2`, or `scalar`.
     pub gemm: &'static str,
+    /// Batch-1 deep layers (inference): `avx512` when the weight-streaming products
+    /// (`conv::direct` `thin` and `stream`) take them, else `gemm`.
+    pub conv_deep_batch1: &'static str,
+    /// The bodies compiled per vector width (the 1–4-channel heads, the bilinear sampler, the
+    /// photometric loss): `avx512`, `avx2` or `baseline` (SSE2).
+    pub by_width: &'static str,
 }
 
 /// The kernels' instruction sets on this CPU.
@@ -18,6 +24,16 @@ pub fn kernel_isa() -> KernelIsa {
     KernelIsa {
         conv_direct: conv_direct_isa(),
         gemm: gemm_isa(),
+        conv_deep_batch1: if crate::conv::deep_streams() {
+            "avx512"
+        } else {
+            "gemm"
+        },
+        by_width: match crate::width::Width::detect() {
+            crate::width::Width::Avx512 => "avx512",
+            crate::width::Width::Avx2 => "avx2",
+            crate::width::Width::Base => "baseline",
+        },
     }
 }
 
@@ -75,7 +91,14 @@ mod tests {
             assert_eq!(isa.conv_direct == "avx2", avx2 && !avx512);
             assert_eq!(isa.conv_direct == "none", !avx2);
             assert_eq!(isa.gemm == "avx512", is_x86_feature_detected!("avx512f"));
+            assert_eq!(isa.conv_deep_batch1 == "avx512", avx512);
+            assert_eq!(
+                isa.by_width == "avx512",
+                is_x86_feature_detected!("avx512f")
+            );
         }
+        assert!(["avx512", "gemm"].contains(&isa.conv_deep_batch1));
+        assert!(["avx512", "avx2", "baseline"].contains(&isa.by_width));
         assert!(["avx512", "avx2", "scalar"].contains(&isa.gemm));
     }
 

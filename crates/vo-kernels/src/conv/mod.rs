@@ -131,6 +131,15 @@ pub fn direct_available() -> bool {
     direct::available()
 }
 
+/// Whether batch-1 deep layers run in the weight-streaming products under the default policy
+/// (AVX-512 CPUs), rather than gemm.
+pub fn deep_streams() -> bool {
+    DirectIsa::Auto
+        .effective()
+        .is_ok_and(|isa| isa == DirectIsa::Avx512)
+        && direct::stream_runs_on(direct::Isa::Avx512)
+}
+
 /// 2-D convolution (dilation 1, groups 1) with correct gradients at every stride and H/W parity.
 ///
 /// `x [B,Cin,H,W]`, `weight [Cout,Cin,kh,kw]`, optional `bias [Cout]`; output
