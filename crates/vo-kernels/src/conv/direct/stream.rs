@@ -31,8 +31,8 @@ const MAX_TILE_ROWS: usize = 8;
 /// Column vectors per task at most (256 floats).
 const CHUNK_VECTORS: usize = 16;
 
-/// Bytes of columns per reduction block: a quarter of a Zen 4/5 or Ice Lake core's L2, so the
-/// block stays there while a task's rows pass over it.
+/// Bytes of columns per reduction block: about a quarter of a Zen 4/5 or Ice Lake core's L2
+/// (1–1.25 MiB), so the block stays there while a task's rows pass over it.
 const BLOCK_BYTES: usize = 256 << 10;
 
 /// The product's sizes and operands.
@@ -49,8 +49,9 @@ pub(crate) struct Product<'a> {
     /// `[m, k]` weights, row-major; `[k, m]` (the product's rows contiguous) when
     /// `transposed`.
     pub w: &'a [f32],
-    /// Whether `w` is stored `[k, m]`: a transposed conv's product (`wᵀ · src`), whose weight
-    /// tensor is `[src channels, K]`.
+    /// Whether `w` is stored `[k, m]` (a reduction index's rows contiguous): the transposed
+    /// convs' `colsᵀ [L, K] = srcᵀ · weights`, where `w` is the source `[src channels, L]` and
+    /// `cols` the weight tensor `[src channels, K]`.
     pub transposed: bool,
     /// `[k, np]` columns; the padding columns only reach padding outputs.
     pub cols: &'a [f32],
