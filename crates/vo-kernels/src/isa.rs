@@ -5,7 +5,8 @@
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct KernelIsa {
     /// The direct convolution tiles (`conv::direct`) under the default policy: `avx512` (the
-    /// channel-vector tiles on AVX-512F; the pixel-vector tiles stay AVX2), `avx2` (AVX2 + FMA)
+    /// channel-vector tiles and the pixel-vector rows' 32-pixel tiles on AVX-512F, the
+    /// pixel-vector stride-2 adjoint AVX2), `avx2` (AVX2 + FMA)
     /// or `none` (every convolution then goes through im2col + gemm).
     pub conv_direct: &'static str,
     /// The gemm crate's matrix products (im2col convolutions, deep layers, candle's matmul):

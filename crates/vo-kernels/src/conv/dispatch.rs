@@ -42,7 +42,9 @@ pub enum DirectPolicy {
 }
 
 /// Which instruction set the direct kernels' channel-vector tiles (whole 16-channel blocks)
-/// use (issue 24); the pixel-vector tiles are AVX2 + FMA in every case.
+/// use (issue 24); the pixel-vector tiles are AVX2 + FMA, with 32-pixel AVX-512 tiles in the
+/// forward convs' and stride-1 adjoints' rows under `Avx512` (the same floats: their lanes are
+/// pixels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DirectIsa {
     /// AVX-512 where the CPU has AVX-512F (with AVX2 + FMA), else AVX2 (the default).

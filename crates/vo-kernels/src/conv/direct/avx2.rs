@@ -1,5 +1,6 @@
 //! The AVX2 + FMA tiles of the direct convs (x86-64 only; callers check
-//! [`super::available`] first). Every function is `unsafe`: it needs the CPU features and reads
+//! [`super::available`] first), and [`row_512`], the pixel-vector row with 32-pixel tiles on
+//! AVX-512 registers. Every function is `unsafe`: it needs the CPU features and reads
 //! and writes through raw pointers whose bounds its caller guarantees.
 
 use super::{Padded, Plan, CO, LANES, V};
@@ -41,6 +42,114 @@ pub(super) unsafe fn row(g: &Plan, p: &Padded, packed: &[f32], b: usize, y: usiz
                     tile::<1>(g, &at, offs, out);
                 }
             }
+        }
+    }
+}
+
+/// [`fma_chan`] on AVX-512 registers.
+macro_rules! fma_chan_512 {
+    ($wp:expr, $c:expr, [$($x:ident),+], [$($a:ident),+]) => {
+        let wv = _mm512_set1_ps(*$wp.add($c));
+        $($a = _mm512_fmadd_ps(wv, $x, $a);)+
+    };
+}
+
+/// [`row`] with 32-pixel tiles on AVX-512 registers (6 channels × 2 registers, [`tile_512`])
+/// where the row has them, and [`row`]'s AVX2 tiles for the rest. Every output pixel's sum runs
+/// over the same taps in the same order and is added onto `out` once per pass, as in [`row`],
+/// so the outputs are the same floats. Needs AVX-512F.
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(super) unsafe fn row_512(
+    g: &Plan,
+    p: &Padded,
+    packed: &[f32],
+    b: usize,
+    y: usize,
+    out: *mut f32,
+) {
+    const PX512: usize = 2 * 16;
+    let (kk, n_taps) = (g.kh * g.kw, g.c * g.kh * g.kw);
+    let wide = g.wo / PX512;
+    let rest0 = wide * PX512;
+    let full = (g.wo - rest0) / (V * LANES);
+    let singles = (g.wo - rest0 - full * V * LANES).div_ceil(LANES);
+    let base = p
+        .data
+        .as_ptr()
+        .add(b * g.c * p.plane + y * g.stride * p.row_step);
+    // As in `row`: one pass's input stays in L1 while every channel block reuses it.
+    let chunk = (8192 / (4 * g.kh * (V * LANES + g.kw))).clamp(1, g.c);
+    for c0 in (0..g.c).step_by(chunk) {
+        let offs = &p.offs[c0 * kk..(c0 + chunk).min(g.c) * kk];
+        let x0s = (0..wide)
+            .map(|t| (t * PX512, 2 * V))
+            .chain((0..full).map(|t| (rest0 + t * V * LANES, V)))
+            .chain((0..singles).map(|t| (rest0 + full * V * LANES + t * LANES, 1)));
+        for (x0, nv) in x0s {
+            for blk in 0..g.m.div_ceil(CO) {
+                let at = Tile {
+                    b,
+                    y,
+                    x0,
+                    co0: blk * CO,
+                    chans: (g.m - blk * CO).min(CO),
+                    src: base.add(x0),
+                    w: packed.as_ptr().add((blk * n_taps + c0 * kk) * CO),
+                };
+                if nv == 2 * V {
+                    tile_512(g, &at, offs, out)
+                } else if nv == V {
+                    tile::<V>(g, &at, offs, out)
+                } else {
+                    tile::<1>(g, &at, offs, out)
+                }
+            }
+        }
+    }
+}
+
+/// A 6-channel × 32-pixel tile of [`row_512`] (two AVX-512 registers per channel), added onto
+/// `out`; the tile lies inside the row (`x0 + 32 ≤ wo`).
+#[inline]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn tile_512(g: &Plan, at: &Tile, offs: &[usize], out: *mut f32) {
+    let z = _mm512_setzero_ps();
+    // Named accumulators, as in `sum2`.
+    let (mut a00, mut a01, mut a10, mut a11, mut a20, mut a21) = (z, z, z, z, z, z);
+    let (mut a30, mut a31, mut a40, mut a41, mut a50, mut a51) = (z, z, z, z, z, z);
+    let mut wp = at.w;
+    for &off in offs {
+        let src = at.src.add(off);
+        let x0 = _mm512_loadu_ps(src);
+        let x1 = _mm512_loadu_ps(src.add(16));
+        fma_chan_512!(wp, 0, [x0, x1], [a00, a01]);
+        fma_chan_512!(wp, 1, [x0, x1], [a10, a11]);
+        fma_chan_512!(wp, 2, [x0, x1], [a20, a21]);
+        fma_chan_512!(wp, 3, [x0, x1], [a30, a31]);
+        fma_chan_512!(wp, 4, [x0, x1], [a40, a41]);
+        fma_chan_512!(wp, 5, [x0, x1], [a50, a51]);
+        wp = wp.add(CO);
+    }
+    let acc = [
+        [a00, a01],
+        [a10, a11],
+        [a20, a21],
+        [a30, a31],
+        [a40, a41],
+        [a50, a51],
+    ];
+    let plane_out = g.ho * g.wo;
+    let o_row = at.y * g.wo;
+    // Constant indices only, as in `tile`.
+    #[allow(clippy::needless_range_loop)]
+    for c in 0..CO {
+        if c >= at.chans {
+            continue;
+        }
+        let o = out.add((at.b * g.m + at.co0 + c) * plane_out + o_row + at.x0);
+        for v in 0..2 {
+            let d = o.add(v * 16);
+            _mm512_storeu_ps(d, _mm512_add_ps(_mm512_loadu_ps(d), acc[c][v]));
         }
     }
 }

@@ -122,6 +122,56 @@ fn forward_all(g: &Shape, img: &[f32], wt: &[f32], bias: &[f32]) -> [Vec<f32>; 3
     [out, fresh, unbiased]
 }
 
+/// The pixel-vector tiles (output channels not a multiple of 16) with the AVX-512 policy run
+/// 32-pixel tiles on AVX-512 registers where a row has them: the same floats as the AVX2 tiles
+/// (rows of 32–70 pixels, so 32-pixel, 16-pixel and 8-pixel tiles all occur; 1–3 channel
+/// blocks of 6; both strides), and the reference values.
+#[test]
+fn pixel_tiles_on_avx512_give_the_avx2_floats() {
+    if !avx512_or_skip("pixel_tiles_on_avx512_give_the_avx2_floats") {
+        return;
+    }
+    let mut rng = Pcg32::new(43, 9);
+    let mut cases = 0;
+    for &(h, w) in &[(4, 32), (3, 47), (5, 70)] {
+        for (k, stride, padding) in [(3, 1, 1), (5, 1, 2), (3, 2, 1), (7, 2, 3)] {
+            for (c, m) in [(3, 5), (9, 13), (17, 6)] {
+                let g = Shape {
+                    wide: false,
+                    ..shape(1, c, h, w, k, stride, padding, m)
+                };
+                let img = rand(&mut rng, c * h * w);
+                let wt = rand(&mut rng, m * c * k * k);
+                let bias = rand(&mut rng, m);
+                let run = |isa: Isa| {
+                    let gi = Shape { isa, ..g };
+                    let plane = g.ho * g.wo;
+                    let mut out: Vec<f32> = (0..g.m * plane).map(|i| bias[i / plane]).collect();
+                    conv(&gi, &img, &wt, &mut out);
+                    out
+                };
+                let (base, got) = (run(Isa::Avx2), run(Isa::Avx512));
+                let what = format!("{g:?}");
+                assert!(
+                    base.iter()
+                        .zip(&got)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{what}: AVX-512 pixel tiles differ from AVX2's"
+                );
+                let want = reference(&g, &img, &wt, &bias);
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (*a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                        "{what} at {i}"
+                    );
+                }
+                cases += 1;
+            }
+        }
+    }
+    assert_eq!(cases, 36);
+}
+
 #[test]
 fn every_variant_computes_the_avx2_tiles_floats() {
     if !available() {

@@ -77,7 +77,8 @@ pub(crate) struct Shape {
     pub isa: Isa,
 }
 
-/// Which tiles run the channel-vector kernels (the pixel-vector tiles are AVX2 in every case).
+/// Which tiles run the channel-vector kernels (the pixel-vector tiles are AVX2, with 32-pixel
+/// AVX-512 tiles in [`run`]'s rows under [`Isa::Avx512`], same floats).
 /// Each variant sums every output element in the same order, so forward and adjoint outputs
 /// are bit-identical across variants.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -750,13 +751,19 @@ fn run(g: &Plan, img: &[f32], w: &[f32], out: &mut [f32]) {
     let padded = g.pad(img);
     let packed = g.pack(w);
     let ptr = OutPtr(out.as_mut_ptr());
+    let pixels_512 = g.isa == Isa::Avx512 && g.isa.supported();
     (0..g.batch * g.ho).into_par_iter().for_each(|task| {
         let (b, y) = (task / g.ho, task % g.ho);
         // SAFETY: AVX2 and FMA were checked by `available`; task (b, y) writes only grid row y
         // of image b (distinct output pixels), and the asserts above bound every index.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            avx2::row(g, &padded, &packed, b, y, ptr.get())
+            // The 32-pixel AVX-512 tiles give the same floats (the lanes are pixels).
+            if pixels_512 {
+                avx2::row_512(g, &padded, &packed, b, y, ptr.get())
+            } else {
+                avx2::row(g, &padded, &packed, b, y, ptr.get())
+            }
         }
         #[cfg(not(target_arch = "x86_64"))]
         let _ = (b, y, ptr.get(), &padded, &packed);
