@@ -217,6 +217,18 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
 /// `k = c·kh·kw`, so the heads stay in gemm.
 const THIN_MIN_K: usize = 512;
 
+/// Whether conv `g` with `m` output channels is a batch-1 deep layer that the
+/// weight-streaming products may take (policy not `Never`, `k` from [`THIN_MIN_K`], not a
+/// head); each product then checks its own pixel range.
+fn deep_batch1(g: &Geom, m: usize) -> bool {
+    g.policy.direct != DirectPolicy::Never
+        && g.batch == 1
+        && g.k() >= THIN_MIN_K
+        && m >= DIRECT_MIN_C
+        && !tiny(g, m)
+        && !g.is_identity()
+}
+
 /// A batch-1 conv with few output pixels through `direct::thin` (f32, AVX-512 tiles, policy not
 /// `Never`): the image's patches as rows, one product.
 ///
@@ -228,15 +240,7 @@ const THIN_MIN_K: usize = 512;
 fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -> Option<Vec<T>> {
     let (k, l) = (g.k(), g.l());
     let isa = g.policy.isa.usable_tiles()?;
-    if g.policy.direct == DirectPolicy::Never
-        || g.batch != 1
-        || l == 0
-        || !direct::thin_applies(isa, l)
-        || k < THIN_MIN_K
-        || m < DIRECT_MIN_C
-        || tiny(g, m)
-        || g.is_identity()
-    {
+    if !deep_batch1(g, m) || l == 0 || !direct::thin_applies(isa, l) {
         return None;
     }
     let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
@@ -263,15 +267,7 @@ fn stream_conv<T: WithDType>(
 ) -> Option<Vec<T>> {
     let (k, l) = (g.k(), g.l());
     let isa = g.policy.isa.usable_tiles()?;
-    if g.policy.direct == DirectPolicy::Never
-        || g.batch != 1
-        || !direct::stream_applies(isa, l)
-        || k < THIN_MIN_K
-        || m < DIRECT_MIN_C
-        || tiny(g, m)
-        || g.is_identity()
-        || direct_conv(g, m, false)
-    {
+    if !deep_batch1(g, m) || !direct::stream_applies(isa, l) || direct_conv(g, m, false) {
         return None;
     }
     let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);

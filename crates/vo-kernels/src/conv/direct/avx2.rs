@@ -7,51 +7,18 @@ use super::{Padded, Plan, CO, LANES, V};
 use std::arch::x86_64::*;
 use std::ops::Range;
 
-/// One output row `y` of image `b`, every channel block and pixel tile.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn row(g: &Plan, p: &Padded, packed: &[f32], b: usize, y: usize, out: *mut f32) {
-    let (kk, n_taps) = (g.kh * g.kw, g.c * g.kh * g.kw);
-    let full = g.wo / (V * LANES);
-    let singles = (g.wo - full * V * LANES).div_ceil(LANES);
-    let base = p
-        .data
-        .as_ptr()
-        .add(b * g.c * p.plane + y * g.stride * p.row_step);
-    // Input channels per pass: one tile's input (about 8 KiB) stays in L1 while every
-    // channel block reuses it; only the weights stream from L2, in order.
-    let chunk = (8192 / (4 * g.kh * (V * LANES + g.kw))).clamp(1, g.c);
-    for c0 in (0..g.c).step_by(chunk) {
-        let offs = &p.offs[c0 * kk..(c0 + chunk).min(g.c) * kk];
-        let x0s = (0..full)
-            .map(|t| (t * V * LANES, V))
-            .chain((0..singles).map(|t| (full * V * LANES + t * LANES, 1)));
-        for (x0, nv) in x0s {
-            for blk in 0..g.m.div_ceil(CO) {
-                let at = Tile {
-                    b,
-                    y,
-                    x0,
-                    co0: blk * CO,
-                    chans: (g.m - blk * CO).min(CO),
-                    src: base.add(x0),
-                    w: packed.as_ptr().add((blk * n_taps + c0 * kk) * CO),
-                };
-                if nv == V {
-                    tile::<V>(g, &at, offs, out);
-                } else {
-                    tile::<1>(g, &at, offs, out);
-                }
-            }
-        }
-    }
-}
-
 /// [`fma_chan`] on AVX-512 registers.
 macro_rules! fma_chan_512 {
     ($wp:expr, $c:expr, [$($x:ident),+], [$($a:ident),+]) => {
         let wv = _mm512_set1_ps(*$wp.add($c));
         $($a = _mm512_fmadd_ps(wv, $x, $a);)+
     };
+}
+
+/// One output row `y` of image `b`, every channel block and pixel tile.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn row(g: &Plan, p: &Padded, packed: &[f32], b: usize, y: usize, out: *mut f32) {
+    row_tiles::<false>(g, p, packed, b, y, out)
 }
 
 /// [`row`] with 32-pixel tiles on AVX-512 registers (6 channels × 2 registers, [`tile_512`])
@@ -67,9 +34,22 @@ pub(super) unsafe fn row_512(
     y: usize,
     out: *mut f32,
 ) {
-    const PX512: usize = 2 * 16;
+    row_tiles::<true>(g, p, packed, b, y, out)
+}
+
+/// The body of [`row`] (`WIDE` false) and [`row_512`] (`WIDE`: 32-pixel tiles first).
+#[inline(always)]
+unsafe fn row_tiles<const WIDE: bool>(
+    g: &Plan,
+    p: &Padded,
+    packed: &[f32],
+    b: usize,
+    y: usize,
+    out: *mut f32,
+) {
+    const PX512: usize = 2 * V * LANES;
     let (kk, n_taps) = (g.kh * g.kw, g.c * g.kh * g.kw);
-    let wide = g.wo / PX512;
+    let wide = if WIDE { g.wo / PX512 } else { 0 };
     let rest0 = wide * PX512;
     let full = (g.wo - rest0) / (V * LANES);
     let singles = (g.wo - rest0 - full * V * LANES).div_ceil(LANES);
@@ -77,7 +57,8 @@ pub(super) unsafe fn row_512(
         .data
         .as_ptr()
         .add(b * g.c * p.plane + y * g.stride * p.row_step);
-    // As in `row`: one pass's input stays in L1 while every channel block reuses it.
+    // Input channels per pass: one tile's input (about 8 KiB) stays in L1 while every
+    // channel block reuses it; only the weights stream from L2, in order.
     let chunk = (8192 / (4 * g.kh * (V * LANES + g.kw))).clamp(1, g.c);
     for c0 in (0..g.c).step_by(chunk) {
         let offs = &p.offs[c0 * kk..(c0 + chunk).min(g.c) * kk];

@@ -280,26 +280,12 @@ unsafe fn tiles<L: Lanes16, const R: usize, const J: usize, const T: bool>(
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::product_isas;
     use super::*;
     use crate::rng::Pcg32;
 
     fn rand(rng: &mut Pcg32, n: usize) -> Vec<f32> {
         (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
-    }
-
-    fn isas() -> Vec<Isa> {
-        let mut v = vec![];
-        for isa in [Isa::Avx2Pair16, Isa::Avx512] {
-            if isa.supported() {
-                v.push(isa);
-            } else {
-                eprintln!("skipped {isa:?}: not supported on this CPU");
-                if isa == Isa::Avx512 && std::env::var_os("VO_REQUIRE_AVX512").is_some() {
-                    panic!("VO_REQUIRE_AVX512 is set but this CPU lacks AVX-512F");
-                }
-            }
-        }
-        v
     }
 
     /// Every tile edge (rows not a multiple of a tile or a task, 1–5 vectors, reduction blocks
@@ -308,7 +294,7 @@ mod tests {
     #[test]
     fn stream_product_matches_the_definition() {
         let mut rng = Pcg32::new(41, 3);
-        for isa in isas() {
+        for isa in product_isas() {
             for (m, n, k, relu, transposed) in [
                 (1, 1, 1, false, false),
                 (7, 5, 37, true, false),
@@ -376,7 +362,7 @@ mod tests {
     /// weight stays NaN through the ReLU.
     #[test]
     fn stream_product_without_bias_keeps_nan() {
-        for isa in isas() {
+        for isa in product_isas() {
             let (m, n, k) = (3, 2, 20);
             let np = V;
             let mut w = vec![0.5f32; m * k];

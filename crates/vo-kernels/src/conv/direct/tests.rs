@@ -491,3 +491,21 @@ fn weight_gradients_do_not_depend_on_threads_or_schedule() {
         }
     }
 }
+
+/// The tile variants the thin and stream products' tests run: the AVX2-pair tiles and the
+/// AVX-512 ones where this CPU has them (skipped with a line otherwise, a failure under
+/// `VO_REQUIRE_AVX512`).
+pub(super) fn product_isas() -> Vec<Isa> {
+    let mut v = vec![];
+    for isa in [Isa::Avx2Pair16, Isa::Avx512] {
+        if isa.supported() {
+            v.push(isa);
+        } else {
+            eprintln!("skipped {isa:?}: not supported on this CPU");
+            if isa == Isa::Avx512 && std::env::var_os("VO_REQUIRE_AVX512").is_some() {
+                panic!("VO_REQUIRE_AVX512 is set but this CPU lacks AVX-512F");
+            }
+        }
+    }
+    v
+}

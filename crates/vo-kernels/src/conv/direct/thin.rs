@@ -144,6 +144,7 @@ unsafe fn block<L: Lanes16, const R: usize, const J: usize>(
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::product_isas;
     use super::*;
     use crate::rng::Pcg32;
 
@@ -151,27 +152,12 @@ mod tests {
         (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
     }
 
-    fn isas() -> Vec<Isa> {
-        let mut v = vec![];
-        for isa in [Isa::Avx2Pair16, Isa::Avx512] {
-            if isa.supported() {
-                v.push(isa);
-            } else {
-                eprintln!("skipped {isa:?}: not supported on this CPU");
-                if isa == Isa::Avx512 && std::env::var_os("VO_REQUIRE_AVX512").is_some() {
-                    panic!("VO_REQUIRE_AVX512 is set but this CPU lacks AVX-512F");
-                }
-            }
-        }
-        v
-    }
-
     /// Every tile edge (rows and pixels not multiples of the tile, k not a multiple of 16,
     /// one pixel, one row) against the f64 definition.
     #[test]
     fn thin_product_matches_the_definition() {
         let mut rng = Pcg32::new(31, 2);
-        for isa in isas() {
+        for isa in product_isas() {
             for (m, n, k) in [
                 (1, 1, 1),
                 (7, 5, 37),
@@ -230,7 +216,7 @@ mod tests {
                 gemm_probe(m, n, k, w, &rows, &mut out);
                 tg.push(t.elapsed().as_secs_f64());
                 let w = &ws[(round + 4) % 8];
-                for isa in isas().into_iter().rev().take(1) {
+                for isa in product_isas().into_iter().rev().take(1) {
                     let t = std::time::Instant::now();
                     thin_product(isa, (m, n, k), w, &rows, &bias, &mut out);
                     tt.push(t.elapsed().as_secs_f64());
