@@ -321,13 +321,21 @@ fn all_four_commands_run_on_a_trained_tiny_model_with_defaults() {
     assert_eq!(traj.len(), n09);
     let rel = std::fs::read_to_string(inf.join("relative_poses.txt")).unwrap();
     assert_eq!(rel.lines().count(), n09 - 1);
-    assert_eq!(
-        json(&inf.join("infer.json"))["images"]
-            .as_array()
-            .unwrap()
-            .len(),
-        n09
+    let summary = json(&inf.join("infer.json"));
+    assert_eq!(summary["images"].as_array().unwrap().len(), n09);
+    // Every phase's time is there, none negative, and they add up to at most the whole.
+    let t = &summary["timing"];
+    let phase = |k: &str| t[k].as_f64().unwrap_or_else(|| panic!("timing.{k}: {t}"));
+    let phases: f64 = ["load_s", "depth_s", "poses_s", "write_s", "clouds_s"]
+        .iter()
+        .map(|k| phase(k))
+        .inspect(|&v| assert!(v >= 0.0, "{t}"))
+        .sum();
+    assert!(
+        phase("depth_s") > 0.0 && phases <= phase("total_s") + 1e-6,
+        "{t}"
     );
+    assert!(phase("frames_per_s") > 0.0, "{t}");
     // Explicit intrinsics and another network size work; sizes it cannot take are explained.
     let img_s = images.to_str().unwrap();
     ok(

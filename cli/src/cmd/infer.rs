@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
+use rayon::prelude::*;
 use serde::Serialize;
 use vo_data::calib::{CamToCam, OdometryCalib};
 use vo_data::image_io::{image_size, save_rgb, write_depth_png, FrameSource};
@@ -195,6 +196,52 @@ struct InferSummary {
     /// The video the frames came from (absent for --images).
     #[serde(skip_serializing_if = "Option::is_none")]
     video: Option<VideoSummary>,
+    /// Wall-clock seconds of each phase.
+    timing: InferTiming,
+}
+
+/// Where `vo infer`'s time went (wall-clock seconds), so that a long video's throughput can be
+/// read off and compared between builds and machines.
+#[derive(Debug, Default, Serialize)]
+struct InferTiming {
+    /// Opening the frames (listing, or decoding the video) and loading the model.
+    load_s: f64,
+    /// The depth network over every frame.
+    depth_s: f64,
+    /// The pose network with re-estimation over every snippet, and the trajectory files.
+    poses_s: f64,
+    /// Writing the depth maps (16-bit PNG, .npy) and disparity images.
+    write_s: f64,
+    /// `--ply`'s point clouds (0 without it).
+    clouds_s: f64,
+    /// The whole command.
+    total_s: f64,
+    /// Frames per second over the whole command.
+    frames_per_s: f64,
+}
+
+impl InferTiming {
+    /// The one-line summary printed at the end.
+    fn line(&self, frames: usize) -> String {
+        let clouds = if self.clouds_s > 0.0 {
+            format!(", point clouds {:.2} s", self.clouds_s)
+        } else {
+            String::new()
+        };
+        format!(
+            "time: {:.2} s for {frames} frames ({:.1} frames/s): loading {:.2} s, depth {:.2} s, \
+             poses {:.2} s, writing {:.2} s{clouds}",
+            self.total_s, self.frames_per_s, self.load_s, self.depth_s, self.poses_s, self.write_s
+        )
+    }
+}
+
+/// Seconds since `*mark`, which moves to now.
+fn lap(mark: &mut std::time::Instant) -> f64 {
+    let now = std::time::Instant::now();
+    let s = now.duration_since(*mark).as_secs_f64();
+    *mark = now;
+    s
 }
 
 /// The video part of `infer.json`: which frames were read and when they were shown.
@@ -317,9 +364,13 @@ fn disparity_image(depth: &DepthMap) -> RgbImage {
             }
         })
         .collect();
-    let mut sorted = disp.clone();
-    sorted.sort_by(f32::total_cmp);
-    let p95 = sorted[((sorted.len() - 1) as f64 * 0.95) as usize].max(1e-12);
+    // The 95th percentile is one order statistic: a selection, not a sort.
+    let mut order = disp.clone();
+    let at = ((order.len() - 1) as f64 * 0.95) as usize;
+    let p95 = order
+        .select_nth_unstable_by(at, f32::total_cmp)
+        .1
+        .max(1e-12);
     let n = depth.width * depth.height;
     let mut data = vec![0.0f32; 3 * n];
     for (i, d) in disp.iter().enumerate() {
@@ -549,20 +600,25 @@ fn write_depths(
     (iw, ih): (usize, usize),
     (depth_dir, disp_dir, npy_dir): (&Path, &Path, &Path),
 ) -> Result<()> {
-    for (stem, d) in stems.iter().zip(depths) {
-        let full = DepthMap {
-            width: iw,
-            height: ih,
-            data: resize_bilinear(&d.data, d.height, d.width, ih, iw)?,
-        };
-        write_depth_png(&depth_dir.join(format!("{stem}.png")), &full)?;
-        write_depth_npy(&npy_dir.join(format!("{stem}.npy")), &full)?;
-        save_rgb(
-            &disp_dir.join(format!("{stem}.png")),
-            &disparity_image(&full),
-        )?;
-    }
-    Ok(())
+    // Frame by frame on every core: each frame's files are independent, and encoding and
+    // syncing them one at a time left a core idle for seconds on a long sequence.
+    stems
+        .par_iter()
+        .zip(depths)
+        .try_for_each(|(stem, d)| -> Result<()> {
+            let full = DepthMap {
+                width: iw,
+                height: ih,
+                data: resize_bilinear(&d.data, d.height, d.width, ih, iw)?,
+            };
+            write_depth_png(&depth_dir.join(format!("{stem}.png")), &full)?;
+            write_depth_npy(&npy_dir.join(format!("{stem}.npy")), &full)?;
+            save_rgb(
+                &disp_dir.join(format!("{stem}.png")),
+                &disparity_image(&full),
+            )?;
+            Ok(())
+        })
 }
 
 /// What [`write_poses`] wrote (all `None` when there are fewer frames than a snippet).
@@ -707,6 +763,9 @@ fn check_flags(args: &Args) -> Result<Option<FrameTimes>> {
 
 /// Runs `vo infer`.
 pub fn run(args: Args) -> Result<()> {
+    let start = std::time::Instant::now();
+    let mut mark = start;
+    let mut timing = InferTiming::default();
     let device = eval_model::open_device(args.model.device)?;
     let mode = args
         .scale
@@ -758,7 +817,9 @@ pub fn run(args: Args) -> Result<()> {
         Frames::Files(p) => p,
         Frames::Video(v) => &v.frames,
     };
+    timing.load_s = lap(&mut mark);
     let mut depths = predict_depth_frames(&model, source, &opts)?;
+    timing.depth_s = lap(&mut mark);
     let k_net = k_full.scaled(w as f64 / iw as f64, h as f64 / ih as f64);
     let (factor, scale_how) = infer_scale(mode, &depths, &k_net)?;
     // Poses first: they warp with the depths as the network predicted them (unscaled).
@@ -770,9 +831,11 @@ pub fn run(args: Args) -> Result<()> {
         (&k_pred, &opts),
         (factor, &times),
     )?;
+    timing.poses_s = lap(&mut mark);
     scale_depths(&mut depths, factor);
     let stems = frames.stems();
     write_depths(&stems, &depths, (iw, ih), (&depth_dir, &disp_dir, &npy_dir))?;
+    timing.write_s = lap(&mut mark);
     outln!(
         "wrote {} depth maps (16-bit PNG, depth·256) to {}, float32 .npy to {} and disparity \
          images to {}; scale {mode} (factor {factor:.6}), {}",
@@ -790,6 +853,7 @@ pub fn run(args: Args) -> Result<()> {
         (&k_pred, &opts),
         (poses.t_world_cam.as_deref(), mode, factor),
     )?;
+    timing.clouds_s = lap(&mut mark);
     let has_poses = poses.trajectory.is_some();
     let video = match (&frames, &args.video) {
         (Frames::Video(v), Some(path)) => Some(VideoSummary {
@@ -822,11 +886,17 @@ pub fn run(args: Args) -> Result<()> {
         timestamps: times.source,
         point_clouds,
         video,
+        timing: InferTiming {
+            total_s: start.elapsed().as_secs_f64(),
+            frames_per_s: depths.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
+            ..timing
+        },
     };
     let sp = args.out.join("infer.json");
     let text = serde_json::to_string_pretty(&summary)? + "\n";
     vo_geometry::io::write_atomic(&sp, text.as_bytes())?;
     outln!("wrote {}", sp.display())?;
+    outln!("{}", summary.timing.line(depths.len()))?;
     Ok(())
 }
 
@@ -846,6 +916,33 @@ mod tests {
         ] {
             let e = parse_intrinsics(bad).unwrap_err().to_string();
             assert!(e.contains(why) && e.contains("fx,fy,cx,cy"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn disparity_is_normalised_by_its_95th_percentile() {
+        // Disparities 1/100 … 1/1 in a shuffled order: the 95th percentile (order statistic
+        // ⌊0.95·99⌋ = 94 of the sorted disparities) is the disparity of depth 6.
+        let mut depths: Vec<f32> = (1..=100).map(|v| v as f32).collect();
+        depths.reverse();
+        depths.swap(3, 70);
+        depths.swap(10, 99);
+        let d = DepthMap {
+            width: 100,
+            height: 1,
+            data: depths.clone(),
+        };
+        let img = disparity_image(&d);
+        let colour = |x: usize| [0, 1, 2].map(|c| img.get(c, 0, x));
+        let top = colormap(1.0);
+        for (x, &depth) in depths.iter().enumerate() {
+            if depth <= 6.0 {
+                assert_eq!(colour(x), top, "depth {depth} is at or past the percentile");
+            } else {
+                let want = colormap((1.0 / depth) / (1.0 / 6.0));
+                assert_eq!(colour(x), want, "depth {depth}");
+                assert_ne!(colour(x), top, "depth {depth}");
+            }
         }
     }
 

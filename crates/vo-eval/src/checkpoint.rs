@@ -232,8 +232,8 @@ impl<S> LoadedCheckpoint<S> {
     }
 }
 
-/// Reads and verifies one checkpoint folder.
-fn load_dir<S: DeserializeOwned>(dir: &Path) -> std::result::Result<S, String> {
+/// Reads one checkpoint folder and verifies the tensor files `verify` against its manifest.
+fn load_dir<S: DeserializeOwned>(dir: &Path, verify: &[&str]) -> std::result::Result<S, String> {
     let state_path = dir.join(STATE_FILE);
     let text = fs::read(&state_path).map_err(|e| format!("{}: {e}", state_path.display()))?;
     let manifest: Manifest<S> = serde_json::from_slice(&text)
@@ -245,7 +245,7 @@ fn load_dir<S: DeserializeOwned>(dir: &Path) -> std::result::Result<S, String> {
             manifest.format
         ));
     }
-    for name in [MODEL_FILE, OPTIMIZER_FILE] {
+    for &name in verify {
         let want = manifest
             .files
             .iter()
@@ -275,6 +275,22 @@ pub fn has_checkpoint(run_dir: &Path) -> bool {
 /// Finds the newest complete checkpoint of `run_dir`: `checkpoint/`, else `checkpoint.old/`
 /// (left by a run killed mid-swap); the temporary folder is never read.
 pub fn load_checkpoint<S: DeserializeOwned>(run_dir: &Path) -> Result<LoadedCheckpoint<S>> {
+    find_checkpoint(run_dir, &[MODEL_FILE, OPTIMIZER_FILE])
+}
+
+/// [`load_checkpoint`] for a reader of the weights only (inference, evaluation, export): the
+/// newest checkpoint folder whose state and model file are intact. The optimiser state, three
+/// times the model's size, is neither read nor hashed (hashing it took ~0.5 s of every
+/// `vo infer` or `vo eval-*` on the paper's networks).
+pub fn load_checkpoint_weights<S: DeserializeOwned>(run_dir: &Path) -> Result<LoadedCheckpoint<S>> {
+    find_checkpoint(run_dir, &[MODEL_FILE])
+}
+
+/// The first of `checkpoint/`, `checkpoint.old/` whose files `verify` match its manifest.
+fn find_checkpoint<S: DeserializeOwned>(
+    run_dir: &Path,
+    verify: &[&str],
+) -> Result<LoadedCheckpoint<S>> {
     let mut reasons = Vec::new();
     for name in [CHECKPOINT_DIR, OLD_CHECKPOINT_DIR] {
         let dir = run_dir.join(name);
@@ -282,7 +298,7 @@ pub fn load_checkpoint<S: DeserializeOwned>(run_dir: &Path) -> Result<LoadedChec
             reasons.push(format!("{} does not exist", dir.display()));
             continue;
         }
-        match load_dir::<S>(&dir) {
+        match load_dir::<S>(&dir, verify) {
             Ok(state) => return Ok(LoadedCheckpoint { dir, state }),
             Err(why) => reasons.push(why),
         }
@@ -371,6 +387,45 @@ mod tests {
         fs::write(cur.join(MODEL_FILE), b"model at st").unwrap();
         let ck: LoadedCheckpoint<St> = load_checkpoint(dir.path()).unwrap();
         assert!(ck.dir.ends_with(OLD_CHECKPOINT_DIR));
+    }
+
+    #[test]
+    fn weights_only_loads_verify_the_model_and_skip_the_optimizer() {
+        let dir = tempfile::tempdir().unwrap();
+        save(dir.path(), 3);
+        save(dir.path(), 5);
+        let cur = dir.path().join(CHECKPOINT_DIR);
+        // A damaged optimiser state: training falls back to the previous checkpoint, a
+        // reader of the weights takes the current one, whose model is intact.
+        fs::write(cur.join(OPTIMIZER_FILE), b"optimizer at").unwrap();
+        fs::create_dir_all(dir.path().join(OLD_CHECKPOINT_DIR)).unwrap();
+        save_old_copy(dir.path(), 3);
+        assert_eq!(load_checkpoint::<St>(dir.path()).unwrap().state.step, 3);
+        let ck = load_checkpoint_weights::<St>(dir.path()).unwrap();
+        assert_eq!(ck.state.step, 5);
+        assert!(ck.dir.ends_with(CHECKPOINT_DIR));
+        // A damaged model is refused by both.
+        fs::write(cur.join(MODEL_FILE), b"model at st").unwrap();
+        assert_eq!(load_checkpoint::<St>(dir.path()).unwrap().state.step, 3);
+        let ck = load_checkpoint_weights::<St>(dir.path()).unwrap();
+        assert_eq!(ck.state.step, 3);
+        assert!(ck.dir.ends_with(OLD_CHECKPOINT_DIR));
+        fs::remove_dir_all(dir.path().join(OLD_CHECKPOINT_DIR)).unwrap();
+        let err = load_checkpoint_weights::<St>(dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("model.safetensors: 11 bytes"), "{err}");
+    }
+
+    /// Writes a complete checkpoint of `step` as `checkpoint.old/` (what a run killed between
+    /// the swap's renames leaves), keeping `checkpoint/` as it is.
+    fn save_old_copy(run: &Path, step: u64) {
+        let scratch = tempfile::tempdir().unwrap();
+        save(scratch.path(), step);
+        let old = run.join(OLD_CHECKPOINT_DIR);
+        for f in [MODEL_FILE, OPTIMIZER_FILE, STATE_FILE] {
+            fs::copy(scratch.path().join(CHECKPOINT_DIR).join(f), old.join(f)).unwrap();
+        }
     }
 
     #[test]

@@ -14,7 +14,8 @@ use vo_data::RgbImage;
 use vo_models::{VoModel, VoModelConfig};
 
 use crate::checkpoint::{
-    has_checkpoint, load_checkpoint, CHECKPOINT_DIR, MODEL_FILE, OLD_CHECKPOINT_DIR, STATE_FILE,
+    has_checkpoint, load_checkpoint_weights, CHECKPOINT_DIR, MODEL_FILE, OLD_CHECKPOINT_DIR,
+    STATE_FILE,
 };
 use crate::error::{ck_err, EvalError, Result};
 use crate::poses::PairSource;
@@ -175,7 +176,8 @@ fn locate(path: &Path) -> Result<(PathBuf, RunConfig, Option<u64>)> {
     }
     if path.is_dir() {
         if has_checkpoint(path) {
-            let ck = load_checkpoint::<RunState>(path).map_err(|e| ck_err(path, e.to_string()))?;
+            let ck = load_checkpoint_weights::<RunState>(path)
+                .map_err(|e| ck_err(path, e.to_string()))?;
             return Ok((ck.model_path(), ck.state.config, Some(ck.state.step)));
         }
         let state = path.join(STATE_FILE);
