@@ -57,6 +57,10 @@ fn main() -> Result<()> {
         (512, 4, 13, 3, 2, 512),
     ];
     let cold = std::env::var_os("COLD").is_some();
+    let batch: usize = std::env::var("BATCH")
+        .ok()
+        .and_then(|b| b.parse().ok())
+        .unwrap_or(1);
     let mut flush = vec![1f32; 64 << 20];
     let mut seed = 7u64;
     let only = std::env::var("CASE").ok();
@@ -67,7 +71,7 @@ fn main() -> Result<()> {
         {
             continue;
         }
-        let x = rand(&mut seed, &[1, cin, h, w])?;
+        let x = rand(&mut seed, &[batch, cin, h, w])?;
         let wt = if s == 0 {
             rand(&mut seed, &[cin, cout, k, k])?
         } else {
@@ -106,7 +110,7 @@ fn main() -> Result<()> {
         // A transposed conv's products are counted over its source pixels.
         let out = |d: usize| (d + 2 * (k / 2) - k).checked_div(s).map_or(d, |q| q + 1);
         let (ho, wo) = (out(h), out(w));
-        let gf = 2.0 * (cin * cout * k * k * ho * wo) as f64 / 1e9;
+        let gf = 2.0 * (batch * cin * cout * k * k * ho * wo) as f64 / 1e9;
         for (c, (name, _)) in configs.iter().enumerate() {
             let v = &mut t[c];
             v.sort_by(|a, b| a.total_cmp(b));

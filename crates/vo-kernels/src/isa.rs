@@ -12,8 +12,9 @@ pub struct KernelIsa {
     /// The gemm crate's matrix products (im2col convolutions, deep layers, candle's matmul):
     /// `avx512` (its x86-v4 kernels), `avx2`, or `scalar`.
     pub gemm: &'static str,
-    /// Batch-1 deep layers (inference): `avx512` when the weight-streaming products
-    /// (`conv::direct` `thin` and `stream`) take them, else `gemm`.
+    /// The deep layers with few pixels (batch-1 inference, and a batch's convs of at most 64
+    /// pixels an image): `avx512` when the weight-streaming products (`conv::direct` `thin`
+    /// and `stream`) take them, else `gemm`.
     pub conv_deep_batch1: &'static str,
     /// The bodies compiled per vector width (the 1–4-channel heads, the bilinear sampler, the
     /// photometric loss): `avx512`, `avx2` or `baseline` (SSE2).

@@ -1,7 +1,8 @@
 //! Which path each product of a conv takes, as measured on this project's shapes: the
-//! register-blocked direct kernels, the tiny-head multiply-adds, the batch-1 deep-layer
-//! products that stream their weights once (`direct::thin` up to 8 output pixels,
-//! `direct::stream` up to 256), one batch-wide gemm, or per image im2col / im2row + gemm.
+//! register-blocked direct kernels, the tiny-head multiply-adds, the deep-layer products that
+//! stream their weights once (at batch 1 `direct::thin` up to 8 output pixels and
+//! `direct::stream` up to 256; for a batch `direct::stream` with every image's columns side by
+//! side, up to 64 pixels an image), one batch-wide gemm, or per image im2col / im2row + gemm.
 //! [`ConvPolicy`] carries the thresholds that are tunable (and that tests move to force a
 //! path); the rest are constants here.
 
@@ -218,11 +219,15 @@ fn direct_conv(g: &Geom, m: usize, adjoint: bool) -> bool {
 const THIN_MIN_K: usize = 512;
 
 /// Whether conv `g` with `m` output channels is a batch-1 deep layer that the
-/// weight-streaming products may take (policy not `Never`, `k` from [`THIN_MIN_K`], not a
-/// head); each product then checks its own pixel range.
+/// weight-streaming products may take; each product then checks its own pixel range.
 fn deep_batch1(g: &Geom, m: usize) -> bool {
+    g.batch == 1 && deep_streamable(g, m)
+}
+
+/// Whether conv `g` with `m` output channels is a deep layer that the weight-streaming
+/// products may take (policy not `Never`, `k` from [`THIN_MIN_K`], not a head).
+fn deep_streamable(g: &Geom, m: usize) -> bool {
     g.policy.direct != DirectPolicy::Never
-        && g.batch == 1
         && g.k() >= THIN_MIN_K
         && m >= DIRECT_MIN_C
         && !tiny(g, m)
@@ -252,11 +257,13 @@ fn thin_conv<T: WithDType>(g: &Geom, m: usize, img: &[T], w: &[T], bias: &[T]) -
     Some(from_f32_vec(out))
 }
 
-/// A batch-1 conv of deep layers with a few dozen output pixels through `direct::stream` (f32,
-/// AVX-512 tiles, policy not `Never`): one image's padded columns, each weight read once.
+/// A deep conv with a few dozen output pixels through `direct::stream` (f32, AVX-512 tiles,
+/// policy not `Never`): at batch 1 one image's padded columns; for a batch ([`stream_batch`])
+/// every image's columns side by side in one product, so each weight is still read once.
 /// Returns the output and whether it is already clamped (it is when `relu`).
 ///
-/// Batch 1 only, as [`thin_conv`], so that training keeps one path.
+/// A column's sum does not depend on the other columns of the product, so every image gets
+/// the same floats whatever the batch it came in, as long as the batch takes this path.
 fn stream_conv<T: WithDType>(
     g: &Geom,
     m: usize,
@@ -267,17 +274,142 @@ fn stream_conv<T: WithDType>(
 ) -> Option<Vec<T>> {
     let (k, l) = (g.k(), g.l());
     let isa = g.policy.isa.usable_tiles()?;
-    if !deep_batch1(g, m) || !direct::stream_applies(isa, l) || direct_conv(g, m, false) {
+    let applies = if g.batch == 1 {
+        deep_batch1(g, m) && direct::stream_applies(isa, l)
+    } else {
+        stream_batch(g, m).is_some()
+    };
+    if !applies || direct_conv(g, m, false) {
         return None;
     }
     let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
     let bias = if bias.len() == m { bias } else { &[] };
     #[cfg(test)]
     STREAM_RUNS.with(|n| n.set(n.get() + 1));
-    let cols = g.padded_columns(img, direct::stream_width(l));
-    let mut out = vec![0f32; m * l];
-    direct::stream(isa, (m, l, k), (w, false), &cols, bias, relu, &mut out);
+    if g.batch == 1 {
+        let cols = g.padded_columns(img, direct::stream_width(l));
+        let mut out = vec![0f32; m * l];
+        direct::stream(isa, (m, l, k), (w, false), &cols, bias, relu, &mut out);
+        return Some(from_f32_vec(out));
+    }
+    let mut out = vec![0f32; g.batch * m * l];
+    let img_len = g.c * g.image_len();
+    let per = stream_group(l);
+    for (out_g, img_g) in out.chunks_mut(per * m * l).zip(img.chunks(per * img_len)) {
+        let gg = Geom {
+            batch: out_g.len() / (m * l),
+            ..*g
+        };
+        let bl = gg.batch * l;
+        let cols = gg.padded_columns(img_g, direct::stream_width(bl));
+        let mut out_all = Scratch::<f32>::new(m * bl);
+        direct::stream(isa, (m, bl, k), (w, false), &cols, bias, relu, &mut out_all);
+        // [m, B·L] → [B, m, L].
+        out_g.par_chunks_mut(l).enumerate().for_each(|(r, row)| {
+            let (b, co) = (r / m, r % m);
+            row.copy_from_slice(&out_all[co * bl + b * l..co * bl + (b + 1) * l]);
+        });
+    }
     Some(from_f32_vec(out))
+}
+
+/// Output pixels per image up to which a batch's deep convs run in `direct::stream`: the
+/// paper's 4×13, 2×7 and 1×4 layers. Paired calls alternating the two paths in one process:
+/// `vo infer`'s batches of 8, 0.75–0.98× gemm's time (0.89× over these layers); the training
+/// step's batches of 4, 0.77–1.06× (even over these layers). Weight gradients stay in gemm:
+/// the stream product took 1.0–1.3× its time there.
+const STREAM_BATCH_MAX_L: usize = 64;
+
+/// Columns up to which one product takes a batch's images side by side: at 832 (batch 4 at
+/// 8×26) the columns no longer stayed in cache and the product took 1.2× gemm's time. Larger
+/// batches run one product per group of images, so that the path (and every image's floats)
+/// does not depend on the batch size.
+const STREAM_BATCH_MAX_N: usize = 512;
+
+/// Source pixels per image up to which a batch's adjoint streams: in the paper's step and in
+/// inference at batch 8 the adjoints from 1×4 took 0.61–0.72× gemm's time, those from 2×7 and
+/// 4×13 1.0–1.3× (paired calls alternating the two paths in one process).
+const STREAM_BATCH_ADJOINT_MAX_L: usize = 8;
+
+/// Images per product of [`stream_conv`] and [`stream_adjoint_batch`] at `l` output pixels
+/// per image.
+fn stream_group(l: usize) -> usize {
+    (STREAM_BATCH_MAX_N / l.max(1)).max(1)
+}
+
+/// The tiles when a batch of ≥ 2 images of deep conv `g` with `m` output channels runs its
+/// forward (and, from few pixels, its adjoint) in `direct::stream`: each image at most
+/// [`STREAM_BATCH_MAX_L`] output pixels, whatever the batch size, so that data-parallel shards
+/// take the path of the whole batch.
+fn stream_batch(g: &Geom, m: usize) -> Option<direct::Isa> {
+    let isa = g.policy.isa.usable_tiles()?;
+    (g.batch >= 2
+        && deep_streamable(g, m)
+        && direct::stream_runs_on(isa)
+        && (1..=STREAM_BATCH_MAX_L).contains(&g.l()))
+    .then_some(isa)
+}
+
+/// A batch's adjoint (a deep conv's input gradient, or a transposed conv of a deep decoder
+/// layer) through `direct::stream` where [`stream_batch`] takes it: `cols [K, B·L] = wᵀ [K, m]
+/// · src [m, B·L]`, the weights read along their rows once (stored `[m, K]`, the product's
+/// transposed layout), then folded onto `out` (which holds the bias); one product per
+/// [`stream_group`] of images. Whether it ran.
+fn stream_adjoint_batch<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    src: &[T],
+    w: &[T],
+    out: &mut [T],
+) -> bool {
+    let Some(isa) = stream_batch(g, m) else {
+        return false;
+    };
+    if g.l() > STREAM_BATCH_ADJOINT_MAX_L || g.c < DIRECT_MIN_C || direct_conv(g, m, true) {
+        return false;
+    }
+    let (Some(src), Some(w), Some(out)) = (as_f32(src), as_f32(w), as_f32_mut(out)) else {
+        return false;
+    };
+    #[cfg(test)]
+    STREAM_RUNS.with(|n| n.set(n.get() + 1));
+    let (k, l) = (g.k(), g.l());
+    let img_len = g.c * g.image_len();
+    let per = stream_group(l);
+    for (out_g, src_g) in out.chunks_mut(per * img_len).zip(src.chunks(per * m * l)) {
+        let gg = Geom {
+            batch: out_g.len() / img_len,
+            ..*g
+        };
+        let bl = gg.batch * l;
+        let np = direct::stream_width(bl);
+        // [B, m, L] → [m, np], the padding columns zero.
+        let mut src_all = Scratch::<f32>::new(m * np);
+        src_all
+            .par_chunks_mut(np)
+            .enumerate()
+            .for_each(|(co, row)| {
+                for b in 0..gg.batch {
+                    let at = (b * m + co) * l;
+                    row[b * l..(b + 1) * l].copy_from_slice(&src_g[at..at + l]);
+                }
+                row[bl..].fill(0.0);
+            });
+        let mut cols_all = Scratch::<f32>::new(k * bl);
+        direct::stream(
+            isa,
+            (k, bl, m),
+            (w, true),
+            &src_all,
+            &[],
+            false,
+            &mut cols_all,
+        );
+        for (b, img_b) in out_g.chunks_mut(img_len).enumerate() {
+            gg.fold_from(&cols_all, b, img_b);
+        }
+    }
+    true
 }
 
 #[cfg(test)]
@@ -561,7 +693,7 @@ pub(super) fn adjoint_like<T: WithDType>(
         done(Counter::Adjoint, g, m, start);
         return out;
     }
-    if stream_adjoint(g, m, src, w, &mut out) {
+    if stream_adjoint(g, m, src, w, &mut out) || stream_adjoint_batch(g, m, src, w, &mut out) {
         done(Counter::Adjoint, g, m, start);
         return out;
     }

@@ -269,18 +269,24 @@ impl Geom {
         MatRef::row_major(buf, self.k(), lc)
     }
 
-    /// One image's `[K, np]` columns (`np ≥ L`), the padding columns zero (so that no
-    /// stale value slows the product that reads them).
+    /// The batch's `[K, np]` columns (`np ≥ B·L`): image `b`'s in columns `b·L..(b+1)·L`,
+    /// the padding columns after the last image zero (so that no stale value slows the
+    /// product that reads them).
     pub(super) fn padded_columns<T: WithDType>(&self, img: &[T], np: usize) -> Scratch<T> {
         let start = std::time::Instant::now();
         let (kk, l) = (self.kh * self.kw, self.l());
+        let bl = self.batch * l;
         let mut all = Scratch::new(self.k() * np);
         all.par_chunks_mut((kk * np).max(1))
-            .zip(img.par_chunks(self.image_len().max(1)))
-            .for_each(|(out, plane)| {
-                im2col_plane(self, plane, 0..self.ho, out, (np, 0));
+            .enumerate()
+            .for_each(|(ch, out)| {
+                for b in 0..self.batch {
+                    let at = (b * self.c + ch) * self.image_len();
+                    let plane = &img[at..at + self.image_len()];
+                    im2col_plane(self, plane, 0..self.ho, out, (np, b * l));
+                }
                 for row in out.chunks_mut(np) {
-                    row[l..].fill(T::zero());
+                    row[bl..].fill(T::zero());
                 }
             });
         profile::count(Counter::Im2col, start);

@@ -1110,11 +1110,13 @@ fn thin_products_match_the_gemm_path() {
     }
 }
 
-/// Batch-1 deep layers with 9–256 output pixels (2×7, 4×13, a stride-2 conv onto 4×13, 9×20,
-/// with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 and 1×4 with 256
-/// source channels: the stream products of AVX-512 CPUs against the gemm path, values and gradients,
-/// and the counter says the stream path ran. Elsewhere both sides run gemm, and the test says
-/// so.
+/// Deep layers through the stream products of AVX-512 CPUs against the gemm path, values and
+/// gradients: batch-1 convs with 9–256 output pixels (2×7, 4×13, a stride-2 conv onto 4×13,
+/// 9×20, with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 and 1×4
+/// with 256 source channels; batches of 2–11 images at 1×4, 2×7 and 4×13 (11 at 4×13 runs two
+/// products of 9 and 2 images), convs and transposed convs onto ≥ 64 channels, whose forward, input gradient and
+/// weight gradient all stream. The counter says the stream path ran in the forward and, for
+/// batches, in the backward. Elsewhere both sides run gemm, and the test says so.
 #[test]
 fn stream_products_match_the_gemm_path() {
     use super::dispatch::STREAM_RUNS;
@@ -1123,17 +1125,24 @@ fn stream_products_match_the_gemm_path() {
         eprintln!("stream products: skipped (no AVX-512F; this CPU's conv takes gemm)");
     }
     let mut rng = Pcg32::new(78, 2);
-    // (c, h, w, stride, m, bias, relu, transposed)
-    for (c, h, w, s, m, bias, relu, transposed) in [
-        (64, 2, 7, 1, 32, true, false, false),
-        (64, 4, 13, 1, 40, false, true, false),
-        (64, 8, 26, 2, 24, true, true, false),
-        (64, 9, 20, 1, 16, true, false, false),
-        (256, 2, 7, 2, 16, true, false, true),
-        (256, 2, 7, 2, 32, false, true, true),
-        (256, 1, 4, 2, 16, true, true, true),
+    // (batch, c, h, w, stride, m, bias, relu, transposed), whether the forward and the
+    // backward stream
+    for ((batch, c, h, w, s, m, bias, relu, transposed), streams) in [
+        ((1, 64, 2, 7, 1, 32, true, false, false), (true, false)),
+        ((1, 64, 4, 13, 1, 40, false, true, false), (true, false)),
+        ((1, 64, 8, 26, 2, 24, true, true, false), (true, false)),
+        ((1, 64, 9, 20, 1, 16, true, false, false), (true, false)),
+        ((1, 256, 2, 7, 2, 16, true, false, true), (true, false)),
+        ((1, 256, 2, 7, 2, 32, false, true, true), (true, false)),
+        ((1, 256, 1, 4, 2, 16, true, true, true), (true, false)),
+        ((2, 64, 1, 4, 1, 32, true, false, false), (true, true)),
+        ((4, 64, 2, 7, 1, 40, false, true, false), (true, false)),
+        ((3, 64, 8, 26, 2, 24, true, true, false), (true, false)),
+        ((11, 64, 4, 13, 1, 16, true, false, false), (true, false)),
+        ((4, 64, 2, 7, 2, 64, true, false, true), (false, true)),
+        ((2, 64, 1, 4, 2, 80, false, true, true), (true, true)),
     ] {
-        let x = Var::from_tensor(&rand_tensor(&mut rng, &[1, c, h, w], DType::F32)).unwrap();
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[batch, c, h, w], DType::F32)).unwrap();
         let wdims = if transposed {
             [c, m, 3, 3]
         } else {
@@ -1150,17 +1159,24 @@ fn stream_products_match_the_gemm_path() {
                 fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, s, 1, relu)
             }
             .unwrap();
-            let streamed = STREAM_RUNS.with(|n| n.get()) > before;
+            let forward = STREAM_RUNS.with(|n| n.get()) - before;
             let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+            let backward = STREAM_RUNS.with(|n| n.get()) - before - forward;
             let g = |v: &Var| grads.get(v.as_tensor()).cloned();
-            (y, g(&x).unwrap(), g(&wt).unwrap(), streamed)
+            (y, g(&x).unwrap(), g(&wt).unwrap(), (forward, backward))
         };
-        let (y0, gx0, gw0, streamed) = run(&ConvPolicy::DEFAULT);
-        let (y1, gx1, gw1, gemm_streamed) = run(&direct_policy(false));
-        let what = format!("c {c} {h}x{w} s {s} -> {m}, transposed {transposed}");
-        assert_eq!(streamed, avx512, "{what}: the stream path ran");
-        assert!(
-            !gemm_streamed,
+        let (y0, gx0, gw0, (forward, backward)) = run(&ConvPolicy::DEFAULT);
+        let (y1, gx1, gw1, gemm_runs) = run(&direct_policy(false));
+        let what = format!("batch {batch} c {c} {h}x{w} s {s} -> {m}, transposed {transposed}");
+        let want = (streams.0 && avx512, streams.1 && avx512);
+        assert_eq!(
+            (forward > 0, backward > 0),
+            want,
+            "{what}: where the stream path ran"
+        );
+        assert_eq!(
+            gemm_runs,
+            (0, 0),
             "{what}: the gemm policy took the stream path"
         );
         assert!(
@@ -1173,31 +1189,56 @@ fn stream_products_match_the_gemm_path() {
     }
 }
 
-/// Regression: a batch of more than one image never takes the stream path (as the thin one):
-/// batch 2 at 2×7 equals the gemm path bit for bit.
+/// Regression (training keeps one kernel path per layer: the data-parallel test saw 9e-6
+/// relative weight drift when shards of 2 took the thin path and the whole batch of 4 took
+/// gemm): a deep layer's images get the same floats whatever the batch of two or more they
+/// come in, forward and input gradient (a batch of 4 against its halves, at 1×4, 2×7 and 4×13,
+/// and a transposed conv from 2×7); from 9 pixels (where batch 1 streams too) also the same
+/// as alone.
 #[test]
-fn stream_products_are_for_batch_one_only() {
+fn deep_layers_give_each_image_the_same_floats_in_any_batch() {
     let mut rng = Pcg32::new(6, 17);
-    let x = rand_tensor(&mut rng, &[2, 64, 2, 7], DType::F32);
-    let wt = rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32);
-    let b = rand_tensor(&mut rng, &[32], DType::F32);
-    let default = conv2d(&x, &wt, Some(&b), 1, 1).unwrap();
-    let gemm = conv2d_p(&direct_policy(false), &x, &wt, Some(&b), 1, 1).unwrap();
-    assert_eq!(max_abs(&(&default - &gemm).unwrap()), 0.0);
-}
-
-/// Regression: a batch of more than one image never takes the thin path (training keeps one
-/// kernel path; the data-parallel test saw 9e-6 relative weight drift when shards of 2 took it
-/// and the whole batch of 4 took gemm): batch 2 at 1×4 equals the gemm path bit for bit.
-#[test]
-fn thin_products_are_for_batch_one_only() {
-    let mut rng = Pcg32::new(5, 17);
-    let x = rand_tensor(&mut rng, &[2, 64, 1, 4], DType::F32);
-    let wt = rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32);
-    let b = rand_tensor(&mut rng, &[32], DType::F32);
-    let default = conv2d(&x, &wt, Some(&b), 1, 1).unwrap();
-    let gemm = conv2d_p(&direct_policy(false), &x, &wt, Some(&b), 1, 1).unwrap();
-    assert_eq!(max_abs(&(&default - &gemm).unwrap()), 0.0);
+    for (h, w, transposed) in [(1, 4, false), (2, 7, false), (4, 13, false), (2, 7, true)] {
+        let x = rand_tensor(&mut rng, &[4, 64, h, w], DType::F32);
+        let wt = if transposed {
+            rand_tensor(&mut rng, &[64, 64, 3, 3], DType::F32)
+        } else {
+            rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32)
+        };
+        let b = rand_tensor(&mut rng, &[if transposed { 64 } else { 32 }], DType::F32);
+        let run = |x: &Tensor| {
+            let x = Var::from_tensor(x).unwrap();
+            let p = &ConvPolicy::DEFAULT;
+            let y = if transposed {
+                fused::conv_transpose2d(p, x.as_tensor(), &wt, Some(&b), 2, 1, 1, false)
+            } else {
+                fused::conv2d(p, x.as_tensor(), &wt, Some(&b), 1, 1, false)
+            }
+            .unwrap();
+            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+            let gx = grads.get(x.as_tensor()).unwrap().clone();
+            (y, gx)
+        };
+        let (y4, gx4) = run(&x);
+        let what = format!("{h}x{w} transposed {transposed}");
+        for half in [0, 2] {
+            let (y2, gx2) = run(&x.narrow(0, half, 2).unwrap());
+            let same = |a: &Tensor, b: &Tensor| max_abs(&(a - b).unwrap()) == 0.0;
+            assert!(
+                same(&y4.narrow(0, half, 2).unwrap(), &y2),
+                "{what}: forward"
+            );
+            assert!(
+                same(&gx4.narrow(0, half, 2).unwrap(), &gx2),
+                "{what}: input gradient"
+            );
+        }
+        if h * w >= 9 && direct::Isa::Avx512.supported() {
+            let (y1, _) = run(&x.narrow(0, 3, 1).unwrap());
+            let d = max_abs(&(&y4.narrow(0, 3, 1).unwrap() - &y1).unwrap());
+            assert_eq!(d, 0.0, "{what}: batch 1");
+        }
+    }
 }
 
 /// The ReLU applied inside the channel-vector kernel's store (f32, 16-channel blocks, rows from
