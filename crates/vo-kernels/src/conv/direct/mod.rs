@@ -425,7 +425,7 @@ pub(crate) fn thin(
 /// with the weights from memory (AMD Zen 5, `deep_bench` example, COLD) 0.51–0.65× at 14
 /// pixels (c512–1024, memory-bound), 0.62–0.92× at 52 and 0.73–0.92× at 208; even with gemm
 /// and the channel-vector kernel at 832 (16×52), which the latter keeps (docs/performance.md,
-/// 2026-12-25, latest).
+/// 2026-12-25, weight streaming).
 pub(crate) const STREAM_MAX_N: usize = 256;
 
 /// Whether [`stream`] takes a product of `n` output pixels with tiles `isa`: AVX-512

@@ -1,10 +1,10 @@
-//! Batch-1 products of the deep layers that stream their weights once (issue 24, "the deep
-//! layers" and "inference without training's bookkeeping"): `out [m, n] = bias + w [m, k] · cols
-//! [k, np]`, where `cols` are one image's im2col columns padded to whole 16-pixel vectors
-//! (`np`). At batch 1 DispNet's c256–1024 layers have 14–208 output pixels and weights of
+//! Products of the deep layers that stream their weights once (issue 24, "the deep layers" and
+//! "inference without training's bookkeeping"): `out [m, n] = bias + w [m, k] · cols [k, np]`,
+//! where `cols` are the im2col columns of one image, or of a batch's images side by side,
+//! padded to whole 16-pixel vectors (`np`). At batch 1 DispNet's c256–1024 layers have 14–208 output pixels and weights of
 //! 2.4–19 MB, read from memory (the whole network's weights are ~130 MB): gemm packs the weights
 //! into panels first, reading and writing them once more, and ran these at 46–110 GFLOP/s with
-//! the weights cold (docs/performance.md, 2026-12-25, latest).
+//! the weights cold (docs/performance.md, 2026-12-25, weight streaming).
 //!
 //! Here a tile of `R` weight rows × `J` pixel vectors keeps its R·J partial sums in registers;
 //! each weight is broadcast straight from the weight tensor (no packing) and meets `16·J`
