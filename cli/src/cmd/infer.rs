@@ -214,7 +214,7 @@ struct InferTiming {
     write_s: f64,
     /// `--ply`'s point clouds (0 without it).
     clouds_s: f64,
-    /// The whole command.
+    /// The whole command, up to writing `infer.json`.
     total_s: f64,
     /// Frames per second over the whole command.
     frames_per_s: f64,
@@ -854,6 +854,7 @@ pub fn run(args: Args) -> Result<()> {
         (poses.t_world_cam.as_deref(), mode, factor),
     )?;
     timing.clouds_s = lap(&mut mark);
+    let total_s = start.elapsed().as_secs_f64();
     let has_poses = poses.trajectory.is_some();
     let video = match (&frames, &args.video) {
         (Frames::Video(v), Some(path)) => Some(VideoSummary {
@@ -887,8 +888,8 @@ pub fn run(args: Args) -> Result<()> {
         point_clouds,
         video,
         timing: InferTiming {
-            total_s: start.elapsed().as_secs_f64(),
-            frames_per_s: depths.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
+            total_s,
+            frames_per_s: depths.len() as f64 / total_s.max(1e-9),
             ..timing
         },
     };
