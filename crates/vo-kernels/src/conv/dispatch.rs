@@ -8,7 +8,8 @@
 
 use super::direct;
 use super::gemm::{
-    batch_major, bias_filled, filter_per_image, gemm_into, gemm_strided, im2row, MatRef,
+    batch_major, batch_major_padded, bias_filled, filter_per_image, gemm_into, gemm_strided,
+    im2row, MatRef,
 };
 use super::scratch::Scratch;
 use super::small::{adjoint_direct, conv_direct, filter_direct};
@@ -383,18 +384,7 @@ fn stream_adjoint_batch<T: WithDType>(
         };
         let bl = gg.batch * l;
         let np = direct::stream_width(bl);
-        // [B, m, L] → [m, np], the padding columns zero.
-        let mut src_all = Scratch::<f32>::new(m * np);
-        src_all
-            .par_chunks_mut(np)
-            .enumerate()
-            .for_each(|(co, row)| {
-                for b in 0..gg.batch {
-                    let at = (b * m + co) * l;
-                    row[b * l..(b + 1) * l].copy_from_slice(&src_g[at..at + l]);
-                }
-                row[bl..].fill(0.0);
-            });
+        let src_all = batch_major_padded(src_g, gg.batch, m, l, np);
         let mut cols_all = Scratch::<f32>::new(k * bl);
         direct::stream(
             isa,

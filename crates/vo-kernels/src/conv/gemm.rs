@@ -296,17 +296,7 @@ impl Geom {
     /// The batch's `[K, B·L]` columns, image `b`'s in columns `b·L..(b+1)·L`, each image
     /// written in place (no per-image buffer and copy).
     pub(super) fn batch_columns<T: WithDType>(&self, img: &[T]) -> Scratch<T> {
-        let start = std::time::Instant::now();
-        let (kk, l) = (self.kh * self.kw, self.l());
-        let bl = self.batch * l;
-        let mut all = Scratch::new(self.k() * bl);
-        for (b, img_b) in img.chunks((self.c * self.image_len()).max(1)).enumerate() {
-            all.par_chunks_mut((kk * bl).max(1))
-                .zip(img_b.par_chunks(self.image_len().max(1)))
-                .for_each(|(out, plane)| im2col_plane(self, plane, 0..self.ho, out, (bl, b * l)));
-        }
-        profile::count(Counter::Im2col, start);
-        all
+        self.padded_columns(img, self.batch * self.l())
     }
 
     /// Adds columns `b·L..(b+1)·L` of the batch's `[K, B·L]` columns onto image `b`.
@@ -436,13 +426,26 @@ fn im2row_kw<T: WithDType, const KW: usize>(
 
 /// `[B, m, L]` -> `[m, B·L]` (each channel's pixels of all images side by side), in parallel.
 pub(super) fn batch_major<T: WithDType>(src: &[T], batch: usize, m: usize, l: usize) -> Scratch<T> {
-    let mut all = Scratch::<T>::new(m * batch * l);
-    all.par_chunks_mut((batch * l).max(1))
+    batch_major_padded(src, batch, m, l, batch * l)
+}
+
+/// [`batch_major`] with rows of `width ≥ B·L`, the padding after the last image zero.
+pub(super) fn batch_major_padded<T: WithDType>(
+    src: &[T],
+    batch: usize,
+    m: usize,
+    l: usize,
+    width: usize,
+) -> Scratch<T> {
+    let mut all = Scratch::<T>::new(m * width);
+    all.par_chunks_mut(width.max(1))
         .enumerate()
         .for_each(|(co, row)| {
-            for (b, seg) in row.chunks_mut(l.max(1)).enumerate() {
+            let (images, padding) = row.split_at_mut(batch * l);
+            for (b, seg) in images.chunks_mut(l.max(1)).enumerate() {
                 seg.copy_from_slice(&src[(b * m + co) * l..(b * m + co + 1) * l]);
             }
+            padding.fill(T::zero());
         });
     all
 }
