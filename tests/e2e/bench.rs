@@ -45,6 +45,7 @@ fn bench_tiny_writes_positive_finite_keys() {
     assert!(["avx512", "avx2", "none"].contains(&v["kernels"]["conv_direct"].as_str().unwrap()));
     assert!(["avx512", "avx2", "scalar"].contains(&v["kernels"]["gemm"].as_str().unwrap()));
     assert!(["avx512", "gemm"].contains(&v["kernels"]["conv_deep_batch1"].as_str().unwrap()));
+    assert!(["avx512", "none"].contains(&v["kernels"]["conv_winograd"].as_str().unwrap()));
     assert!(["avx512", "avx2", "baseline"].contains(&v["kernels"]["by_width"].as_str().unwrap()));
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     if cpuinfo.contains("model name") {

@@ -474,6 +474,7 @@ fn measure(
             "conv_direct": isa.conv_direct,
             "gemm": isa.gemm,
             "conv_deep_batch1": isa.conv_deep_batch1,
+            "conv_winograd": isa.conv_winograd,
             "by_width": isa.by_width,
         },
         "threads": threads,

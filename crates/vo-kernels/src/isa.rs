@@ -16,6 +16,10 @@ pub struct KernelIsa {
     /// pixels an image): `avx512` when the weight-streaming products (`conv::direct` `thin`
     /// and `stream`) take them, else `gemm`.
     pub conv_deep_batch1: &'static str,
+    /// The 3×3 stride-1 convs of the 8×26 and 16×52 layers (forward and input gradient):
+    /// `avx512` when Winograd's F(2×2, 3×3) takes them (`conv::direct::winograd`, on the
+    /// weight-streaming tiles), else `none` (the direct kernels and gemm).
+    pub conv_winograd: &'static str,
     /// The bodies compiled per vector width (the 1–4-channel heads, the bilinear sampler, the
     /// photometric loss): `avx512`, `avx2` or `baseline` (SSE2).
     pub by_width: &'static str,
@@ -30,6 +34,12 @@ pub fn kernel_isa() -> KernelIsa {
             "avx512"
         } else {
             "gemm"
+        },
+        // The same tiles, and the same policy default, as the weight-streaming products.
+        conv_winograd: if crate::conv::deep_streams() && crate::conv::ConvPolicy::DEFAULT.winograd {
+            "avx512"
+        } else {
+            "none"
         },
         by_width: match crate::width::Width::detect() {
             crate::width::Width::Avx512 => "avx512",
@@ -94,12 +104,14 @@ mod tests {
             assert_eq!(isa.conv_direct == "none", !avx2);
             assert_eq!(isa.gemm == "avx512", is_x86_feature_detected!("avx512f"));
             assert_eq!(isa.conv_deep_batch1 == "avx512", avx512);
+            assert_eq!(isa.conv_winograd == "avx512", avx512);
             assert_eq!(
                 isa.by_width == "avx512",
                 is_x86_feature_detected!("avx512f")
             );
         }
         assert!(["avx512", "gemm"].contains(&isa.conv_deep_batch1));
+        assert!(["avx512", "none"].contains(&isa.conv_winograd));
         assert!(["avx512", "avx2", "baseline"].contains(&isa.by_width));
         assert!(["avx512", "avx2", "scalar"].contains(&isa.gemm));
     }

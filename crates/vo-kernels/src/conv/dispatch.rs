@@ -2,7 +2,9 @@
 //! register-blocked direct kernels, the tiny-head multiply-adds, the deep-layer products that
 //! stream their weights once (at batch 1 `direct::thin` up to 8 output pixels and
 //! `direct::stream` up to 256; for a batch `direct::stream` with every image's columns side by
-//! side, up to 64 pixels an image), one batch-wide gemm, or per image im2col / im2row + gemm.
+//! side, up to 64 pixels an image), Winograd's F(2×2, 3×3) for the forward and input gradient of
+//! the 3×3 stride-1 layers at 8×26 and 16×52 (`direct::winograd`), one batch-wide gemm, or per
+//! image im2col / im2row + gemm.
 //! [`ConvPolicy`] carries the thresholds that are tunable (and that tests move to force a
 //! path); the rest are constants here.
 
@@ -147,6 +149,10 @@ pub struct ConvPolicy {
     /// The channel-vector tiles' instruction set (default [`DirectIsa::Auto`]); forcing one the
     /// CPU lacks makes the conv functions return [`ConvPolicyError::IsaUnavailable`].
     pub isa: DirectIsa,
+    /// Whether 3×3 stride-1 convs may run their forward and input gradient by Winograd's
+    /// F(2×2, 3×3) where it was measured to win (default `true`; `direct::winograd`); `false`
+    /// keeps the direct kernels and gemm.
+    pub winograd: bool,
 }
 
 impl ConvPolicy {
@@ -158,6 +164,7 @@ impl ConvPolicy {
         direct: DirectPolicy::Measured,
         wide: true,
         isa: DirectIsa::Auto,
+        winograd: true,
     };
 
     /// `Ok` when this CPU can run the policy (its forced [`DirectIsa`], if any).
@@ -404,6 +411,12 @@ fn stream_adjoint_batch<T: WithDType>(
 
 #[cfg(test)]
 thread_local! {
+    /// Tests only: how many products this thread's conv calls ran by Winograd.
+    pub(super) static WINOGRAD_RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+#[cfg(test)]
+thread_local! {
     /// Tests only: how many products this thread's conv calls ran in `direct::stream`.
     pub(super) static STREAM_RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
@@ -543,6 +556,16 @@ pub(super) fn conv_like_relu<T: WithDType>(
     relu: bool,
 ) -> (Vec<T>, bool) {
     let start = std::time::Instant::now();
+    if let Some(isa) = winograd(g, m) {
+        if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
+            let b = if b.len() == m { b } else { &[] };
+            #[cfg(test)]
+            WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
+            let out = direct::winograd::conv(isa, &conv3(g, m), img, w, b, relu);
+            done(Counter::Conv, g, m, start);
+            return (from_f32_vec(out), relu);
+        }
+    }
     if direct_conv(g, m, false) {
         if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
             // The channel-vector kernel stores the output once: no bias pre-fill, no read-back.
@@ -662,6 +685,16 @@ pub(super) fn adjoint_like<T: WithDType>(
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
+    if let Some(isa) = winograd(g, m) {
+        if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
+            let b = if b.len() == g.c { b } else { &[] };
+            #[cfg(test)]
+            WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
+            let out = direct::winograd::adjoint(isa, &conv3(g, m), src, w, b);
+            done(Counter::Adjoint, g, m, start);
+            return from_f32_vec(out);
+        }
+    }
     if direct_conv(g, m, true) {
         if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
             if let Some(out) = direct::adjoint_fresh(&direct_shape(g, m), src, w, b) {
@@ -781,6 +814,50 @@ pub(super) fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]
         });
     done(Counter::Filter, g, m, start);
     out
+}
+
+/// Channels (in and out) from which a 3×3 s1 conv may run by Winograd: the layers measured
+/// have 64–512.
+const WINOGRAD_MIN_CH: usize = 32;
+
+/// Pixels per image (`[lo, hi]`) of the convs whose forward and input gradient run by
+/// Winograd, in a batch of two or more and alone: the paper's 8×26 and 16×52 layers in batches,
+/// 16×52 alone. Calls alternating with the direct kernels / gemm in one process
+/// (`winograd_timing`, medians of 21, in two phases of the VM's speed): in batches of 4 and 8,
+/// 0.55–0.88× their time at 8×26 and 16×52; at 32×104 0.66–0.94× in one phase and 1.05–1.18×
+/// in the other, at 64×208 0.72–1.44× (their transformed inputs are 4× the image, and memory
+/// does not keep up when the cores run fast); alone, 0.58–0.93× at 16×52 but 1.0–1.4× at 8×26
+/// (52 tiles do not repay the filters' transform).
+const WINOGRAD_PX: [(usize, usize); 2] = [(208, 832), (832, 832)];
+
+/// The tiles when the forward and input gradient of conv `g` with `m` output channels run by
+/// Winograd's F(2×2, 3×3) (`direct::winograd`; the weight gradient stays on the direct
+/// kernels and gemm): a 3×3, stride-1, padding-1 conv of at least
+/// [`WINOGRAD_MIN_CH`] channels each way, at the image sizes where it was measured to win
+/// (which depend on whether the batch has one image), the policy allowing it, and the
+/// weight-streaming tiles on AVX-512 registers (where it was measured).
+fn winograd(g: &Geom, m: usize) -> Option<direct::Isa> {
+    let isa = g.policy.isa.usable_tiles()?;
+    let shape = g.kh == 3 && g.kw == 3 && g.stride == 1 && g.padding == 1 && g.ho == g.h;
+    let (lo, hi) = WINOGRAD_PX[usize::from(g.batch == 1)];
+    (g.policy.winograd
+        && g.policy.direct != DirectPolicy::Never
+        && shape
+        && direct::stream_runs_on(isa)
+        && m.min(g.c) >= WINOGRAD_MIN_CH
+        && (lo..=hi).contains(&g.image_len()))
+    .then_some(isa)
+}
+
+/// The Winograd shape of conv `g` (3×3, stride 1, padding 1) with `m` output channels.
+fn conv3(g: &Geom, m: usize) -> direct::winograd::Conv3 {
+    direct::winograd::Conv3 {
+        batch: g.batch,
+        c: g.c,
+        h: g.h,
+        w: g.w,
+        m,
+    }
 }
 
 /// Output pixels per image below which a product runs over the whole batch at once.

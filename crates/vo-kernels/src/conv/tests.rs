@@ -1302,3 +1302,164 @@ fn relu_in_the_direct_store_matches_conv_then_relu() {
         "direct conv2d_relu",
     );
 }
+
+/// The Winograd path (3×3 s1 p1 convs of ≥ 32 channels, at the measured image sizes) against
+/// gemm: forward (bias, fused ReLU), input gradient and weight gradient through candle's
+/// backward, for convs and stride-1 transposed convs, even and odd sizes; the counter says
+/// where it ran (forward and input gradients from 8×26 to 16×52 pixels, a batch of one image
+/// only at 16×52, never with fewer channels). Without AVX-512 both sides run the
+/// other kernels, and the test says so.
+#[test]
+fn winograd_convs_match_the_gemm_path() {
+    use super::dispatch::WINOGRAD_RUNS;
+    let avx512 = direct::Isa::Avx512.supported();
+    if !avx512 {
+        eprintln!("winograd convs: skipped (no AVX-512F; this CPU's conv takes other kernels)");
+    }
+    let mut rng = Pcg32::new(79, 3);
+    // (batch, c, h, w, m, bias, relu, transposed), whether the forward and the backward run
+    // by Winograd
+    for ((batch, c, h, w, m, bias, relu, transposed), runs) in [
+        ((2, 32, 8, 26, 32, true, false, false), (true, true)),
+        ((1, 32, 8, 26, 32, true, false, false), (false, false)),
+        ((1, 40, 16, 52, 48, true, true, false), (true, true)),
+        ((3, 33, 9, 27, 32, false, true, false), (true, true)),
+        ((2, 32, 32, 104, 32, true, false, false), (false, false)),
+        ((2, 16, 16, 52, 32, true, false, false), (false, false)),
+        ((2, 48, 8, 26, 32, true, false, true), (true, true)),
+    ] {
+        let x = Var::from_tensor(&rand_tensor(&mut rng, &[batch, c, h, w], DType::F32)).unwrap();
+        let wdims = if transposed {
+            [c, m, 3, 3]
+        } else {
+            [m, c, 3, 3]
+        };
+        let wt = Var::from_tensor(&rand_tensor(&mut rng, &wdims, DType::F32)).unwrap();
+        let bs = Var::from_tensor(&rand_tensor(&mut rng, &[m], DType::F32)).unwrap();
+        let run = |policy: &ConvPolicy| {
+            let b = bias.then_some(bs.as_tensor());
+            let before = WINOGRAD_RUNS.with(|n| n.get());
+            let y = if transposed {
+                fused::conv_transpose2d(policy, x.as_tensor(), wt.as_tensor(), b, 1, 1, 0, relu)
+            } else {
+                fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, 1, 1, relu)
+            }
+            .unwrap();
+            let forward = WINOGRAD_RUNS.with(|n| n.get()) - before;
+            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+            let backward = WINOGRAD_RUNS.with(|n| n.get()) - before - forward;
+            let g = |v: &Var| grads.get(v.as_tensor()).cloned();
+            (y, g(&x).unwrap(), g(&wt).unwrap(), (forward, backward))
+        };
+        let (y0, gx0, gw0, (forward, backward)) = run(&ConvPolicy::DEFAULT);
+        let (y1, gx1, gw1, gemm_runs) = run(&direct_policy(false));
+        let what = format!("batch {batch} c {c} {h}x{w} -> {m}, transposed {transposed}");
+        assert_eq!(
+            (forward > 0, backward > 0),
+            (runs.0 && avx512, runs.1 && avx512),
+            "{what}: where Winograd ran"
+        );
+        assert_eq!(gemm_runs, (0, 0), "{what}: the gemm policy took Winograd");
+        assert!(
+            rel_err(&y0, &y1) < 1e-5,
+            "{what}: forward {}",
+            rel_err(&y0, &y1)
+        );
+        assert!(rel_err(&gx0, &gx1) < 1e-4, "{what}: input gradient");
+        assert!(rel_err(&gw0, &gw1) < 1e-4, "{what}: weight gradient");
+    }
+}
+
+/// Times each product of the paper's 3×3 stride-1 convs by Winograd against the path the
+/// dispatch takes without it, calls alternating between the two (run with `cargo test
+/// --release -p vo-kernels winograd_timing -- --ignored --nocapture`; `VO_SHAPES` as
+/// `b,c,h,w,3,1,1,m;…` replaces the list, `VO_ROUNDS` the calls of each).
+#[test]
+#[ignore]
+fn winograd_timing() {
+    let mut rng = Pcg32::new(9, 9);
+    let mut shapes = vec![];
+    for b in [4, 1, 8] {
+        for (c, h, w, m) in [
+            (17, 128, 416, 16),
+            (65, 64, 208, 32),
+            (129, 32, 104, 64),
+            (256, 16, 52, 128),
+            (128, 16, 52, 128),
+            (512, 8, 26, 256),
+            (256, 8, 26, 256),
+            (1024, 4, 13, 512),
+            (512, 4, 13, 512),
+            (1024, 2, 7, 512),
+            (512, 2, 7, 512),
+            (512, 1, 4, 512),
+        ] {
+            shapes.push((b, c, h, w, 3, 1, 1, m));
+        }
+    }
+    let shapes = crate::profile::shapes_from_env(&shapes);
+    let rounds: usize = std::env::var("VO_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(9);
+    for (b, c, h, w, k, stride, padding, m) in shapes {
+        let g = Geom {
+            batch: b,
+            c,
+            h,
+            w,
+            kh: k,
+            kw: k,
+            stride,
+            padding,
+            ho: (h + 2 * padding - k) / stride + 1,
+            wo: (w + 2 * padding - k) / stride + 1,
+            policy: ConvPolicy::DEFAULT,
+        };
+        let img: Vec<f32> = (0..b * c * h * w)
+            .map(|_| rng.range(-1.0, 1.0) as f32)
+            .collect();
+        let wt: Vec<f32> = (0..m * g.k())
+            .map(|_| rng.range(-1.0, 1.0) as f32)
+            .collect();
+        let src: Vec<f32> = (0..b * m * g.l())
+            .map(|_| rng.range(-1.0, 1.0) as f32)
+            .collect();
+        let bias = vec![0.0f32; m.max(c)];
+        let mut line = format!("b{b} c{c} {h}x{w} -> {m}:");
+        for product in 0..2 {
+            let mut times = [vec![], vec![]];
+            for _ in 0..rounds {
+                for (on, t) in times.iter_mut().enumerate() {
+                    let g = Geom {
+                        policy: ConvPolicy {
+                            winograd: on == 1,
+                            ..ConvPolicy::DEFAULT
+                        },
+                        ..g
+                    };
+                    let start = std::time::Instant::now();
+                    if product == 0 {
+                        std::hint::black_box(conv_like(&g, m, &img, &wt, &bias[..m]));
+                    } else {
+                        std::hint::black_box(adjoint_like(&g, m, &src, &wt, &bias[..c]));
+                    }
+                    t.push(start.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            for t in times.iter_mut() {
+                t.sort_by(f64::total_cmp);
+            }
+            let (off, on) = (times[0][rounds / 2], times[1][rounds / 2]);
+            line += &format!(
+                " {} {:.2}/{:.2} ms ({:.2}, min {:.2})",
+                ["fwd", "adj"][product],
+                off,
+                on,
+                on / off,
+                times[1][0] / times[0][0]
+            );
+        }
+        println!("{line}");
+    }
+}

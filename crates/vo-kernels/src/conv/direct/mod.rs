@@ -31,7 +31,9 @@
 //! Callers go through [`available`] and fall back to im2col + gemm where it is false. The
 //! plans, padding and task split here are portable; only the tiles in `avx2`, `lanes` and
 //! `tiles16` (behind runtime feature detection) are x86-64 specific. `phases` holds the
-//! adjoint's phase decomposition, `filter` the weight gradients.
+//! adjoint's phase decomposition, `filter` the weight gradients; `stream` and `thin` the deep
+//! layers' weight-streaming products, and `winograd` the F(2×2, 3×3) forward and input gradient
+//! of the mid-depth 3×3 stride-1 layers, built on `stream`'s tiles.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -49,6 +51,8 @@ mod tests;
 mod thin;
 #[cfg(target_arch = "x86_64")]
 mod tiles16;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod winograd;
 
 pub(crate) use filter::filter;
 #[cfg(target_arch = "x86_64")]

@@ -145,6 +145,51 @@ pub(crate) fn stream_product(isa: Isa, p: Product<'_>, out: &mut [f32]) {
         });
 }
 
+/// Rows of slack an accumulator of [`product_serial`] needs past its `m` rows.
+pub(super) const SLACK_ROWS: usize = MAX_TILE_ROWS;
+
+/// `acc [m + SLACK_ROWS, 16 · vectors] = w · cols[.., ..16 · vectors]` (or `+=` when not
+/// `first`), on the calling thread and with the whole reduction in one block: the products of
+/// the Winograd convolutions, which are already split into cache-sized blocks and run one
+/// product per task. `cols` rows are `p.np` apart (`16 · vectors ≤ np`); `p.bias`, `p.relu` and
+/// `p.transposed` are ignored (the weights are read `[m, k]`). Needs `isa.supported()`.
+pub(super) fn product_serial(
+    isa: Isa,
+    p: Product<'_>,
+    vectors: usize,
+    first: bool,
+    acc: &mut [f32],
+) {
+    assert!(isa.supported(), "product_serial: tiles not supported here");
+    assert!(
+        vectors * V <= p.np
+            && p.w.len() >= p.m * p.k
+            && p.cols.len() >= p.k.saturating_sub(1) * p.np + vectors * V
+            && acc.len() >= (p.m + SLACK_ROWS) * vectors * V,
+        "product_serial shapes"
+    );
+    if p.m == 0 || vectors == 0 {
+        return;
+    }
+    let block = Block {
+        row0: 0,
+        rows: p.m,
+        k0: 0,
+        kn: p.k,
+        first,
+        v0: 0,
+        vectors,
+    };
+    // SAFETY: the tiles were checked above; rows < m of k weights, k rows of np columns, and
+    // `acc` holds (m + SLACK_ROWS) × np (the last tile's slack rows).
+    unsafe {
+        match isa {
+            Isa::Avx512 => block_512::<false>(p, block, acc),
+            _ => block_pair::<false>(p, block, acc),
+        }
+    }
+}
+
 /// The output's base pointer, shared by tasks that write disjoint parts of it.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
