@@ -1193,12 +1193,20 @@ fn stream_products_match_the_gemm_path() {
 /// relative weight drift when shards of 2 took the thin path and the whole batch of 4 took
 /// gemm): a deep layer's images get the same floats whatever the batch of two or more they
 /// come in, forward and input gradient (a batch of 4 against its halves, at 1×4, 2×7 and 4×13,
-/// and a transposed conv from 2×7); from 9 pixels (where batch 1 streams too) also the same
-/// as alone.
+/// and a transposed conv from 2×7, and the Winograd layers at 8×26 and 16×52); from 9 pixels
+/// (where batch 1 streams too) also the same as alone, except at 8×26, which Winograd takes in
+/// batches only.
 #[test]
 fn deep_layers_give_each_image_the_same_floats_in_any_batch() {
     let mut rng = Pcg32::new(6, 17);
-    for (h, w, transposed) in [(1, 4, false), (2, 7, false), (4, 13, false), (2, 7, true)] {
+    for (h, w, transposed) in [
+        (1, 4, false),
+        (2, 7, false),
+        (4, 13, false),
+        (2, 7, true),
+        (8, 26, false),
+        (16, 52, false),
+    ] {
         let x = rand_tensor(&mut rng, &[4, 64, h, w], DType::F32);
         let wt = if transposed {
             rand_tensor(&mut rng, &[64, 64, 3, 3], DType::F32)
@@ -1233,7 +1241,7 @@ fn deep_layers_give_each_image_the_same_floats_in_any_batch() {
                 "{what}: input gradient"
             );
         }
-        if h * w >= 9 && direct::Isa::Avx512.supported() {
+        if h * w >= 9 && (h, w) != (8, 26) && direct::Isa::Avx512.supported() {
             let (y1, _) = run(&x.narrow(0, 3, 1).unwrap());
             let d = max_abs(&(&y4.narrow(0, 3, 1).unwrap() - &y1).unwrap());
             assert_eq!(d, 0.0, "{what}: batch 1");
