@@ -556,15 +556,9 @@ pub(super) fn conv_like_relu<T: WithDType>(
     relu: bool,
 ) -> (Vec<T>, bool) {
     let start = std::time::Instant::now();
-    if let Some(isa) = winograd(g, m) {
-        if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
-            let b = if b.len() == m { b } else { &[] };
-            #[cfg(test)]
-            WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
-            let out = direct::winograd::conv(isa, &conv3(g, m), img, w, b, relu);
-            done(Counter::Conv, g, m, start);
-            return (from_f32_vec(out), relu);
-        }
+    if let Some(out) = winograd_conv(g, m, img, w, bias, relu) {
+        done(Counter::Conv, g, m, start);
+        return (from_f32_vec(out), relu);
     }
     if direct_conv(g, m, false) {
         if let (Some(img), Some(w), Some(b)) = (as_f32(img), as_f32(w), as_f32(bias)) {
@@ -685,15 +679,9 @@ pub(super) fn adjoint_like<T: WithDType>(
     let start = std::time::Instant::now();
     let (k, l) = (g.k(), g.l());
     let img_len = g.c * g.image_len();
-    if let Some(isa) = winograd(g, m) {
-        if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
-            let b = if b.len() == g.c { b } else { &[] };
-            #[cfg(test)]
-            WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
-            let out = direct::winograd::adjoint(isa, &conv3(g, m), src, w, b);
-            done(Counter::Adjoint, g, m, start);
-            return from_f32_vec(out);
-        }
+    if let Some(out) = winograd_adjoint(g, m, src, w, bias) {
+        done(Counter::Adjoint, g, m, start);
+        return from_f32_vec(out);
     }
     if direct_conv(g, m, true) {
         if let (Some(src), Some(w), Some(b)) = (as_f32(src), as_f32(w), as_f32(bias)) {
@@ -818,6 +806,7 @@ pub(super) fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]
 
 /// Channels (in and out) from which a 3×3 s1 conv may run by Winograd: the layers measured
 /// have 64–512.
+#[cfg(target_arch = "x86_64")]
 const WINOGRAD_MIN_CH: usize = 32;
 
 /// Pixels per image (`[lo, hi]`) of the convs whose forward and input gradient run by
@@ -828,6 +817,7 @@ const WINOGRAD_MIN_CH: usize = 32;
 /// in the other, at 64×208 0.72–1.44× (their transformed inputs are 4× the image, and memory
 /// does not keep up when the cores run fast); alone, 0.58–0.93× at 16×52 but 1.0–1.4× at 8×26
 /// (52 tiles do not repay the filters' transform).
+#[cfg(target_arch = "x86_64")]
 const WINOGRAD_PX: [(usize, usize); 2] = [(208, 832), (832, 832)];
 
 /// The tiles when the forward and input gradient of conv `g` with `m` output channels run by
@@ -836,6 +826,7 @@ const WINOGRAD_PX: [(usize, usize); 2] = [(208, 832), (832, 832)];
 /// [`WINOGRAD_MIN_CH`] channels each way, at the image sizes where it was measured to win
 /// (which depend on whether the batch has one image), the policy allowing it, and the
 /// weight-streaming tiles on AVX-512 registers (where it was measured).
+#[cfg(target_arch = "x86_64")]
 fn winograd(g: &Geom, m: usize) -> Option<direct::Isa> {
     let isa = g.policy.isa.usable_tiles()?;
     let shape = g.kh == 3 && g.kw == 3 && g.stride == 1 && g.padding == 1 && g.ho == g.h;
@@ -850,6 +841,7 @@ fn winograd(g: &Geom, m: usize) -> Option<direct::Isa> {
 }
 
 /// The Winograd shape of conv `g` (3×3, stride 1, padding 1) with `m` output channels.
+#[cfg(target_arch = "x86_64")]
 fn conv3(g: &Geom, m: usize) -> direct::winograd::Conv3 {
     direct::winograd::Conv3 {
         batch: g.batch,
@@ -857,6 +849,64 @@ fn conv3(g: &Geom, m: usize) -> direct::winograd::Conv3 {
         h: g.h,
         w: g.w,
         m,
+    }
+}
+
+/// The forward of conv `g` (`m` output channels, `bias [m]` or empty, the ReLU applied when
+/// `relu`) by Winograd where [`winograd`] takes it (f32 only; x86-64 only).
+fn winograd_conv<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    img: &[T],
+    w: &[T],
+    bias: &[T],
+    relu: bool,
+) -> Option<Vec<f32>> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let isa = winograd(g, m)?;
+        let (img, w, bias) = (as_f32(img)?, as_f32(w)?, as_f32(bias)?);
+        let bias = if bias.len() == m { bias } else { &[] };
+        #[cfg(test)]
+        WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
+        Some(direct::winograd::conv(
+            isa,
+            &conv3(g, m),
+            img,
+            w,
+            bias,
+            relu,
+        ))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, m, img, w, bias, relu);
+        None
+    }
+}
+
+/// The input gradient of conv `g` from `src` (`bias [c]` or empty) by Winograd where
+/// [`winograd`] takes it (f32 only; x86-64 only).
+fn winograd_adjoint<T: WithDType>(
+    g: &Geom,
+    m: usize,
+    src: &[T],
+    w: &[T],
+    bias: &[T],
+) -> Option<Vec<f32>> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let isa = winograd(g, m)?;
+        let (src, w, bias) = (as_f32(src)?, as_f32(w)?, as_f32(bias)?);
+        let bias = if bias.len() == g.c { bias } else { &[] };
+        #[cfg(test)]
+        WINOGRAD_RUNS.with(|n| n.set(n.get() + 1));
+        Some(direct::winograd::adjoint(isa, &conv3(g, m), src, w, bias))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, m, src, w, bias);
+        None
     }
 }
 
