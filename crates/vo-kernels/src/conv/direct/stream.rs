@@ -148,18 +148,11 @@ pub(crate) fn stream_product(isa: Isa, p: Product<'_>, out: &mut [f32]) {
 /// Rows of slack an accumulator of [`product_serial`] needs past its `m` rows.
 pub(super) const SLACK_ROWS: usize = MAX_TILE_ROWS;
 
-/// `acc [m + SLACK_ROWS, 16 · vectors] = w · cols[.., ..16 · vectors]` (or `+=` when not
-/// `first`), on the calling thread and with the whole reduction in one block: the products of
-/// the Winograd convolutions, which are already split into cache-sized blocks and run one
-/// product per task. `cols` rows are `p.np` apart (`16 · vectors ≤ np`); `p.bias`, `p.relu` and
+/// `acc [m + SLACK_ROWS, 16 · vectors] = w · cols[.., ..16 · vectors]`, on the calling thread
+/// and with the whole reduction in one block: the products of the Winograd convolutions, which
+/// are already split into cache-sized blocks and run one product per task. `cols` rows are `p.np` apart (`16 · vectors ≤ np`); `p.bias`, `p.relu` and
 /// `p.transposed` are ignored (the weights are read `[m, k]`). Needs `isa.supported()`.
-pub(super) fn product_serial(
-    isa: Isa,
-    p: Product<'_>,
-    vectors: usize,
-    first: bool,
-    acc: &mut [f32],
-) {
+pub(super) fn product_serial(isa: Isa, p: Product<'_>, vectors: usize, acc: &mut [f32]) {
     assert!(isa.supported(), "product_serial: tiles not supported here");
     assert!(
         vectors * V <= p.np
@@ -176,7 +169,7 @@ pub(super) fn product_serial(
         rows: p.m,
         k0: 0,
         kn: p.k,
-        first,
+        first: true,
         v0: 0,
         vectors,
     };
@@ -396,6 +389,54 @@ mod tests {
                             (got - want).abs() <= 1e-5 * (k as f64).sqrt() * (1.0 + want.abs()),
                             "{isa:?} m {m} n {n} k {k} transposed {transposed} at ({co}, {px}): \
                              {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The serial product (Winograd's per-position products): rows not a multiple of a tile,
+    /// column rows longer than the vectors computed (their tail holds NaN, never read), one
+    /// to five vectors, against the f64 definition.
+    #[test]
+    fn product_serial_matches_the_definition() {
+        let mut rng = Pcg32::new(43, 5);
+        for isa in product_isas() {
+            for (m, k, vectors, np) in [
+                (1, 1, 1, 32),
+                (7, 33, 2, 48),
+                (25, 200, 5, 96),
+                (13, 9, 3, 48),
+            ] {
+                let w = rand(&mut rng, m * k);
+                let mut cols = vec![f32::NAN; k * np];
+                for q in 0..k {
+                    let row = &mut cols[q * np..q * np + vectors * V];
+                    row.copy_from_slice(&rand(&mut rng, vectors * V));
+                }
+                let mut acc = vec![f32::NAN; (m + SLACK_ROWS) * vectors * V];
+                let p = Product {
+                    m,
+                    n: np,
+                    np,
+                    k,
+                    w: &w,
+                    transposed: false,
+                    cols: &cols,
+                    bias: &[],
+                    relu: false,
+                };
+                product_serial(isa, p, vectors, &mut acc);
+                for r in 0..m {
+                    for c in 0..vectors * V {
+                        let want: f64 = (0..k)
+                            .map(|q| w[r * k + q] as f64 * cols[q * np + c] as f64)
+                            .sum();
+                        let got = acc[r * vectors * V + c] as f64;
+                        assert!(
+                            (got - want).abs() <= 1e-5 * (k as f64).sqrt() * (1.0 + want.abs()),
+                            "{isa:?} m {m} k {k} at ({r}, {c}): {got} vs {want}"
                         );
                     }
                 }

@@ -455,7 +455,7 @@ fn forward_with(isa: Isa, s: &Conv3, img: &[f32], u: &[f32], bias: &[f32], relu:
                     bias: &[],
                     relu: false,
                 };
-                product_serial(isa, p, vectors, true, acc);
+                product_serial(isa, p, vectors, acc);
             });
         let prod = &prod[..XI * pplane];
         // Aᵀ P A per tile, onto the output planes of this block's images.
