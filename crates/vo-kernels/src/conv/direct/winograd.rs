@@ -17,7 +17,9 @@
 //!
 //! The transforms' coefficients are 0, ±1 and ±½, so they add rounding of the same order as the
 //! direct sums' (tested against the f64 definition); the floats differ from the direct kernels'
-//! in the last bits, as any reordering of the sums does. Blocks are whole rows of tiles, and each
+//! in the last bits, as any reordering of the sums does. A non-finite input makes NaN of every
+//! output of the tiles whose 4×4 patch holds it (the transforms subtract infinities), a 4×4
+//! neighbourhood where the direct sum's is 3×3. Blocks are whole rows of tiles, and each
 //! tile's sums run in the same order whatever the block, so an image gets the same floats in
 //! any batch that takes this path.
 
@@ -725,6 +727,61 @@ mod tests {
                     &want,
                     m * 9,
                 );
+            }
+        }
+    }
+
+    /// A NaN or an infinity in the input reaches every output whose 3×3 window holds it (as
+    /// NaN: the transforms subtract infinities), and no output of a tile whose 4×4 patch does
+    /// not hold it; outputs beyond stay finite and equal to the definition's.
+    #[test]
+    fn non_finite_inputs_stay_non_finite_and_local() {
+        let mut rng = Pcg32::new(3, 8);
+        for isa in product_isas() {
+            for bad in [f32::NAN, f32::INFINITY] {
+                let s = Conv3 {
+                    batch: 2,
+                    c: 5,
+                    h: 9,
+                    w: 12,
+                    m: 3,
+                };
+                let mut img = rand(&mut rng, 2 * 5 * 9 * 12);
+                let (b, c, y, x) = (1, 2, 4, 7);
+                img[((b * 5 + c) * 9 + y) * 12 + x] = bad;
+                let g = rand(&mut rng, 3 * 5 * 9);
+                let got = conv(isa, &s, &img, &g, &[], false);
+                let mut clean = img.clone();
+                clean[((b * 5 + c) * 9 + y) * 12 + x] = 0.0;
+                let want = conv_ref(&s, &clean, &g);
+                for bb in 0..2 {
+                    for co in 0..3 {
+                        for oy in 0..9 {
+                            for ox in 0..12 {
+                                let i = ((bb * 3 + co) * 9 + oy) * 12 + ox;
+                                let window = bb == b && oy.abs_diff(y) <= 1 && ox.abs_diff(x) <= 1;
+                                // The tile's 4×4 patch: rows 2⌊oy/2⌋ − 1 ..= 2⌊oy/2⌋ + 2.
+                                let (ty, tx) = (oy / 2 * 2, ox / 2 * 2);
+                                let patch = bb == b
+                                    && (ty as isize - 1..=ty as isize + 2).contains(&(y as isize))
+                                    && (tx as isize - 1..=tx as isize + 2).contains(&(x as isize));
+                                if window {
+                                    assert!(
+                                        !got[i].is_finite(),
+                                        "{isa:?} {bad}: ({bb}, {co}, {oy}, {ox}) finite"
+                                    );
+                                } else if !patch {
+                                    let w = want[i];
+                                    assert!(
+                                        (got[i] as f64 - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                        "{isa:?} {bad}: ({bb}, {co}, {oy}, {ox}) {} vs {w}",
+                                        got[i]
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
             }
         }
     }
