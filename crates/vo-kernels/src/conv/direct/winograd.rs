@@ -163,7 +163,7 @@ fn filter_transform(g: &[f32], m: usize, c: usize, adjoint: bool) -> Scratch<f32
     u
 }
 
-/// Image `b`'s row `y` of channel plane `plane` (`h × w`), or `None` outside the image.
+/// Row `y` of the channel plane `plane` (`h × w`), or `None` outside the image.
 #[inline]
 fn row_of(plane: &[f32], y: isize, h: usize, w: usize) -> Option<&[f32]> {
     (y >= 0 && (y as usize) < h).then(|| &plane[y as usize * w..(y as usize + 1) * w])
