@@ -79,6 +79,33 @@ macro_rules! by_width {
             $body($($arg),*)
         }
     };
+    // A body without a type parameter (the Winograd transforms, f32 only).
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name(width: $crate::width::Width, $($arg: $ty),*) -> $ret {
+            use $crate::width::Width;
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide512($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                fn wide256($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                match width {
+                    // SAFETY: the caller's width is one this CPU runs.
+                    Width::Avx512 => return unsafe { wide512($($arg),*) },
+                    // SAFETY: as above.
+                    Width::Avx2 => return unsafe { wide256($($arg),*) },
+                    Width::Base => {}
+                }
+            }
+            let _ = width;
+            $body($($arg),*)
+        }
+    };
 }
 
 pub(crate) use by_width;

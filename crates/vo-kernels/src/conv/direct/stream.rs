@@ -183,18 +183,19 @@ pub(super) fn product_serial(isa: Isa, p: Product<'_>, vectors: usize, acc: &mut
     }
 }
 
-/// The output's base pointer, shared by tasks that write disjoint parts of it.
+/// An output's base pointer, shared by tasks that write disjoint parts of it (here and in
+/// `winograd`).
 #[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
+pub(super) struct SharedOut(pub(super) *mut f32);
 
-// SAFETY: only used by `stream_product`, whose tasks write disjoint elements.
+// SAFETY: only used for outputs whose tasks write disjoint elements.
 unsafe impl Send for SharedOut {}
 // SAFETY: as above.
 unsafe impl Sync for SharedOut {}
 
 impl SharedOut {
     /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut f32 {
+    pub(super) fn get(self) -> *mut f32 {
         self.0
     }
 }

@@ -23,9 +23,10 @@
 //! tile's sums run in the same order whatever the block, so an image gets the same floats in
 //! any batch that takes this path.
 
-use super::stream::{product_serial, Product, SLACK_ROWS};
+use super::stream::{product_serial, Product, SharedOut, SLACK_ROWS};
 use super::Isa;
 use crate::conv::scratch::Scratch;
+use crate::width::{by_width, Width};
 use rayon::prelude::*;
 
 /// Lanes per vector of the products.
@@ -91,22 +92,6 @@ thread_local! {
     static TEST_ROWS_PER_BLOCK: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
 }
 
-/// A pointer shared by tasks that write disjoint elements behind it.
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-
-// SAFETY: only used for buffers whose tasks write disjoint elements.
-unsafe impl Send for Shared {}
-// SAFETY: as above.
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// `U [16, rows, cols]`: `G f Gᵀ` of every 3×3 filter of `g [m, c, 3, 3]`: rows `m`, columns
 /// `c` for the forward; for the input gradient (`adjoint`) rows `c`, columns `m` and the taps
 /// flipped. Each task transforms one row into a local buffer, then stores its 16 plane rows
@@ -115,7 +100,7 @@ fn filter_transform(g: &[f32], m: usize, c: usize, adjoint: bool) -> Scratch<f32
     let (rows, cols) = if adjoint { (c, m) } else { (m, c) };
     let plane = rows * cols;
     let mut u = Scratch::<f32>::new(XI * plane);
-    let at = Shared(u.as_mut_ptr());
+    let at = SharedOut(u.as_mut_ptr());
     (0..rows).into_par_iter().for_each_init(
         || vec![0f32; XI * cols],
         |local, r| {
@@ -212,14 +197,14 @@ fn split_row(x: Option<&[f32]>, even: &mut [f32], odd: &mut [f32]) {
 
 /// The 16 transformed values `Bᵀ d B` of every tile of one tile row of one channel, where the
 /// 4×4 patch of tile `t` is rows `rows[0..4]`, columns `2t − 1 .. 2t + 3` (zero outside),
-/// written to `dst(ξ)[..nt]` in whole chunks (`dst(ξ)` holds `nt` rounded up to a chunk); `e`
+/// written to `dst[ξ][..nt]` in whole chunks (`dst[ξ]` holds `nt` rounded up to a chunk); `e`
 /// holds [`row_scratch`]`(nt)` floats.
 #[inline(always)]
-fn input_row_transform<'a>(
+fn input_row_transform(
     rows: [Option<&[f32]>; 4],
     nt: usize,
     e: &mut [f32],
-    mut dst: impl FnMut(usize) -> &'a mut [f32],
+    dst: &mut [&mut [f32]; 16],
 ) {
     let n = split_len(nt);
     for (row, halves) in rows.into_iter().zip(e.chunks_exact_mut(2 * n)) {
@@ -257,95 +242,23 @@ fn input_row_transform<'a>(
                 v[3][l] = a1[l] - a3[l];
             }
             for (i, v) in v.iter().enumerate() {
-                dst(i * 4 + j)[t0..t0 + L].copy_from_slice(v);
+                dst[i * 4 + j][t0..t0 + L].copy_from_slice(v);
             }
         }
     }
 }
 
-/// [`input_row_transform`] compiled for the tiles' registers (AVX-512F, or AVX2 for the AVX2
-/// pair tiles): the baseline build's 4-lane vectors ran it at a third of the speed.
-fn input_row<'a>(
-    isa: Isa,
-    rows: [Option<&[f32]>; 4],
-    nt: usize,
-    e: &mut [f32],
-    dst: impl FnMut(usize) -> &'a mut [f32],
-) {
-    #[target_feature(enable = "avx512f,avx2,fma")]
-    unsafe fn wide<'a>(
-        rows: [Option<&[f32]>; 4],
-        nt: usize,
-        e: &mut [f32],
-        dst: impl FnMut(usize) -> &'a mut [f32],
-    ) {
-        input_row_transform(rows, nt, e, dst)
-    }
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn narrow<'a>(
-        rows: [Option<&[f32]>; 4],
-        nt: usize,
-        e: &mut [f32],
-        dst: impl FnMut(usize) -> &'a mut [f32],
-    ) {
-        input_row_transform(rows, nt, e, dst)
-    }
-    // SAFETY: the products that follow need the same features (`isa.supported()`, asserted by
-    // every entry point).
-    unsafe {
-        if isa == Isa::Avx512 {
-            wide(rows, nt, e, dst)
-        } else {
-            narrow(rows, nt, e, dst)
-        }
-    }
-}
+// The transforms compiled for the tiles' registers: the baseline build's 4-lane vectors ran
+// them at a third of the speed.
+by_width!(input_row, input_row_transform, (rows: [Option<&[f32]>; 4], nt: usize, e: &mut [f32], dst: &mut [&mut [f32]; 16]) -> ());
+by_width!(output_row, output_row_transform, (p: &[&[f32]; 16], nt: usize, w: usize, area: &mut [f32], rows: usize, bias: f32, relu: bool) -> ());
 
-/// [`output_row_transform`] compiled for the tiles' registers (as [`input_row`]).
-#[allow(clippy::too_many_arguments)]
-fn output_row(
-    isa: Isa,
-    p: &[&[f32]; 16],
-    nt: usize,
-    w: usize,
-    area: &mut [f32],
-    rows: usize,
-    bias: f32,
-    relu: bool,
-) {
-    #[target_feature(enable = "avx512f,avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn wide(
-        p: &[&[f32]; 16],
-        nt: usize,
-        w: usize,
-        area: &mut [f32],
-        rows: usize,
-        bias: f32,
-        relu: bool,
-    ) {
-        output_row_transform(p, nt, w, area, rows, bias, relu)
-    }
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn narrow(
-        p: &[&[f32]; 16],
-        nt: usize,
-        w: usize,
-        area: &mut [f32],
-        rows: usize,
-        bias: f32,
-        relu: bool,
-    ) {
-        output_row_transform(p, nt, w, area, rows, bias, relu)
-    }
-    // SAFETY: as in `input_row`.
-    unsafe {
-        if isa == Isa::Avx512 {
-            wide(p, nt, w, area, rows, bias, relu)
-        } else {
-            narrow(p, nt, w, area, rows, bias, relu)
-        }
+/// The vector width the transforms are compiled for with tiles `isa` (which the CPU runs).
+fn width(isa: Isa) -> Width {
+    if isa == Isa::Avx512 {
+        Width::Avx512
+    } else {
+        Width::Avx2
     }
 }
 
@@ -384,7 +297,7 @@ fn transform_inputs(
     let (h, w, th, nt) = (s.h, s.w, s.th(), s.nt());
     let plane = chans * tp;
     let tiles = blk.tiles(nt);
-    let at = Shared(v.as_mut_ptr());
+    let at = SharedOut(v.as_mut_ptr());
     (0..chans).into_par_iter().for_each_init(
         || vec![0f32; row_scratch(nt)],
         |e, c| {
@@ -395,13 +308,14 @@ fn transform_inputs(
                 let rows = std::array::from_fn(|i| row_of(src, y0 + i as isize, h, w));
                 let off = (q - blk.q0) * nt;
                 let len = nt.div_ceil(L) * L;
-                input_row(isa, rows, nt, e, |xi| {
+                let mut dst: [&mut [f32]; 16] = std::array::from_fn(|xi| {
                     // SAFETY: plane ξ, row c, tiles off..off + len ≤ tiles + L ≤ tp: inside
-                    // `v`; task c alone writes row c of every plane, one slice at a time.
+                    // `v`, one slice per plane; task c alone writes row c of every plane.
                     unsafe {
                         std::slice::from_raw_parts_mut(at.get().add(xi * plane + c * tp + off), len)
                     }
                 });
+                input_row(width(isa), rows, nt, e, &mut dst);
             }
             for xi in 0..XI {
                 // SAFETY: as above, the padding tiles of row c.
@@ -479,7 +393,16 @@ fn forward_with(isa: Isa, s: &Conv3, img: &[f32], u: &[f32], bias: &[f32], relu:
                         &prod[xi * pplane + co * pw + off..xi * pplane + co * pw + off + nt + L]
                     });
                     let rows = (h - 2 * r).min(2);
-                    output_row(isa, &p, nt, w, &mut plane[2 * r * w..], rows, bv, relu);
+                    output_row(
+                        width(isa),
+                        &p,
+                        nt,
+                        w,
+                        &mut plane[2 * r * w..],
+                        rows,
+                        bv,
+                        relu,
+                    );
                 }
             });
     }
