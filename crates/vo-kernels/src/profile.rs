@@ -87,6 +87,15 @@ pub(crate) fn conv_trace() -> bool {
 #[cfg(test)]
 pub(crate) type ConvCase = (usize, usize, usize, usize, usize, usize, usize, usize);
 
+/// Rounds of a timing test: `VO_ROUNDS`, or `default` when it is unset or not a number.
+#[cfg(test)]
+pub(crate) fn rounds_from_env(default: usize) -> usize {
+    std::env::var("VO_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 /// The shapes in `VO_SHAPES="b,c,h,w,k,s,p,m;…"`, or `default` when it is unset (timing tests
 /// only: a malformed list panics).
 #[cfg(test)]

@@ -962,6 +962,32 @@ fn bad_inputs_are_typed_errors() {
     }
 }
 
+/// The geometry (default policy) of timing case `(b, c, h, w, k, stride, padding, m)` and random
+/// operands: the image, the weights and an output-shaped source.
+fn timing_operands(
+    rng: &mut Pcg32,
+    (b, c, h, w, k, stride, padding, m): crate::profile::ConvCase,
+) -> (Geom, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let g = Geom {
+        batch: b,
+        c,
+        h,
+        w,
+        kh: k,
+        kw: k,
+        stride,
+        padding,
+        ho: (h + 2 * padding - k) / stride + 1,
+        wo: (w + 2 * padding - k) / stride + 1,
+        policy: ConvPolicy::DEFAULT,
+    };
+    let mut rand = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
+    let img = rand(b * c * h * w);
+    let wt = rand(m * g.k());
+    let src = rand(b * m * g.l());
+    (g, img, wt, src)
+}
+
 /// Times the direct kernels against im2col + gemm on the paper preset's shapes (run with
 /// `cargo test --release -p vo-kernels direct_vs_gemm -- --ignored --nocapture`).
 #[test]
@@ -984,28 +1010,7 @@ fn direct_vs_gemm_timing() {
     // VO_SHAPES="b,c,h,w,k,s,p,m;…" replaces the list.
     let shapes = crate::profile::shapes_from_env(&shapes);
     for (b, c, h, w, k, stride, padding, m) in shapes {
-        let g = Geom {
-            batch: b,
-            c,
-            h,
-            w,
-            kh: k,
-            kw: k,
-            stride,
-            padding,
-            ho: (h + 2 * padding - k) / stride + 1,
-            wo: (w + 2 * padding - k) / stride + 1,
-            policy: ConvPolicy::DEFAULT,
-        };
-        let img: Vec<f32> = (0..b * c * h * w)
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
-        let wt: Vec<f32> = (0..m * g.k())
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
-        let src: Vec<f32> = (0..b * m * g.l())
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
+        let (g, img, wt, src) = timing_operands(&mut rng, (b, c, h, w, k, stride, padding, m));
         let bias = vec![0.0f32; m.max(c)];
         let flop = 2.0 * (b * c * k * k * m * g.l()) as f64;
         let mut line = format!("{b} {c}x{h}x{w} k{k} s{stride} -> {m}:");
@@ -1110,6 +1115,41 @@ fn thin_products_match_the_gemm_path() {
     }
 }
 
+/// A 3×3 conv (or transposed conv with output padding `out_pad`) of `x` with padding 1 under
+/// `policy`, and its gradients through candle's backward of `Σ y²`: `(y, dx, dw, (forward,
+/// backward))`, the last two how much `counter` rose in each pass.
+#[allow(clippy::too_many_arguments)]
+fn run_counted(
+    counter: &'static std::thread::LocalKey<std::cell::Cell<usize>>,
+    policy: &ConvPolicy,
+    (x, wt, b): (&Var, &Var, Option<&Tensor>),
+    (stride, out_pad): (usize, usize),
+    transposed: bool,
+    relu: bool,
+) -> (Tensor, Tensor, Tensor, (usize, usize)) {
+    let before = counter.with(|n| n.get());
+    let y = if transposed {
+        fused::conv_transpose2d(
+            policy,
+            x.as_tensor(),
+            wt.as_tensor(),
+            b,
+            stride,
+            1,
+            out_pad,
+            relu,
+        )
+    } else {
+        fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, stride, 1, relu)
+    }
+    .unwrap();
+    let forward = counter.with(|n| n.get()) - before;
+    let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
+    let backward = counter.with(|n| n.get()) - before - forward;
+    let g = |v: &Var| grads.get(v.as_tensor()).cloned().unwrap();
+    (y, g(x), g(wt), (forward, backward))
+}
+
 /// Deep layers through the stream products of AVX-512 CPUs against the gemm path, values and
 /// gradients: batch-1 convs with 9–256 output pixels (2×7, 4×13, a stride-2 conv onto 4×13,
 /// 9×20, with and without bias and fused ReLU) and batch-1 transposed convs from 2×7 and 1×4
@@ -1151,19 +1191,8 @@ fn stream_products_match_the_gemm_path() {
         let wt = Var::from_tensor(&rand_tensor(&mut rng, &wdims, DType::F32)).unwrap();
         let bs = Var::from_tensor(&rand_tensor(&mut rng, &[m], DType::F32)).unwrap();
         let run = |policy: &ConvPolicy| {
-            let b = bias.then_some(bs.as_tensor());
-            let before = STREAM_RUNS.with(|n| n.get());
-            let y = if transposed {
-                fused::conv_transpose2d(policy, x.as_tensor(), wt.as_tensor(), b, s, 1, 1, relu)
-            } else {
-                fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, s, 1, relu)
-            }
-            .unwrap();
-            let forward = STREAM_RUNS.with(|n| n.get()) - before;
-            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
-            let backward = STREAM_RUNS.with(|n| n.get()) - before - forward;
-            let g = |v: &Var| grads.get(v.as_tensor()).cloned();
-            (y, g(&x).unwrap(), g(&wt).unwrap(), (forward, backward))
+            let operands = (&x, &wt, bias.then_some(bs.as_tensor()));
+            run_counted(&STREAM_RUNS, policy, operands, (s, 1), transposed, relu)
         };
         let (y0, gx0, gw0, (forward, backward)) = run(&ConvPolicy::DEFAULT);
         let (y1, gx1, gw1, gemm_runs) = run(&direct_policy(false));
@@ -1345,19 +1374,8 @@ fn winograd_convs_match_the_gemm_path() {
         let wt = Var::from_tensor(&rand_tensor(&mut rng, &wdims, DType::F32)).unwrap();
         let bs = Var::from_tensor(&rand_tensor(&mut rng, &[m], DType::F32)).unwrap();
         let run = |policy: &ConvPolicy| {
-            let b = bias.then_some(bs.as_tensor());
-            let before = WINOGRAD_RUNS.with(|n| n.get());
-            let y = if transposed {
-                fused::conv_transpose2d(policy, x.as_tensor(), wt.as_tensor(), b, 1, 1, 0, relu)
-            } else {
-                fused::conv2d(policy, x.as_tensor(), wt.as_tensor(), b, 1, 1, relu)
-            }
-            .unwrap();
-            let forward = WINOGRAD_RUNS.with(|n| n.get()) - before;
-            let grads = (&y * &y).unwrap().sum_all().unwrap().backward().unwrap();
-            let backward = WINOGRAD_RUNS.with(|n| n.get()) - before - forward;
-            let g = |v: &Var| grads.get(v.as_tensor()).cloned();
-            (y, g(&x).unwrap(), g(&wt).unwrap(), (forward, backward))
+            let operands = (&x, &wt, bias.then_some(bs.as_tensor()));
+            run_counted(&WINOGRAD_RUNS, policy, operands, (1, 0), transposed, relu)
         };
         let (y0, gx0, gw0, (forward, backward)) = run(&ConvPolicy::DEFAULT);
         let (y1, gx1, gw1, gemm_runs) = run(&direct_policy(false));
@@ -1406,33 +1424,9 @@ fn winograd_timing() {
         }
     }
     let shapes = crate::profile::shapes_from_env(&shapes);
-    let rounds: usize = std::env::var("VO_ROUNDS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(9);
+    let rounds = crate::profile::rounds_from_env(9);
     for (b, c, h, w, k, stride, padding, m) in shapes {
-        let g = Geom {
-            batch: b,
-            c,
-            h,
-            w,
-            kh: k,
-            kw: k,
-            stride,
-            padding,
-            ho: (h + 2 * padding - k) / stride + 1,
-            wo: (w + 2 * padding - k) / stride + 1,
-            policy: ConvPolicy::DEFAULT,
-        };
-        let img: Vec<f32> = (0..b * c * h * w)
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
-        let wt: Vec<f32> = (0..m * g.k())
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
-        let src: Vec<f32> = (0..b * m * g.l())
-            .map(|_| rng.range(-1.0, 1.0) as f32)
-            .collect();
+        let (g, img, wt, src) = timing_operands(&mut rng, (b, c, h, w, k, stride, padding, m));
         let bias = vec![0.0f32; m.max(c)];
         let mut line = format!("b{b} c{c} {h}x{w} -> {m}:");
         for product in 0..2 {

@@ -453,10 +453,7 @@ fn isa_variants_timing() {
         (4, 32, 64, 208, 5, 2, 2, 64),
         (4, 16, 128, 416, 3, 2, 1, 32),
     ];
-    let rounds: usize = std::env::var("VO_ROUNDS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(8);
+    let rounds = crate::profile::rounds_from_env(8);
     let mut isas = vec![Isa::Avx2, Isa::Avx2Pair16, Isa::Avx2PairAs512];
     if Isa::Avx512.supported() {
         isas.push(Isa::Avx512);
