@@ -804,10 +804,11 @@ pub(super) fn filter_like<T: WithDType>(g: &Geom, m: usize, src: &[T], img: &[T]
     out
 }
 
-/// Channels (in and out) from which a 3×3 s1 conv may run by Winograd: the layers measured
-/// have 64–512.
+/// Channels (in and out) from which a 3×3 s1 conv may run by Winograd: the fewest measured to
+/// win (c128 → 128 at 16×52). At 16×52 with 32–64 channels it took 1.1–1.5× the direct
+/// kernels' time (the transforms' share grows as the products shrink).
 #[cfg(target_arch = "x86_64")]
-const WINOGRAD_MIN_CH: usize = 32;
+const WINOGRAD_MIN_CH: usize = 128;
 
 /// Pixels per image (`[lo, hi]`) of the convs whose forward and input gradient run by
 /// Winograd, in a batch of two or more and alone: the paper's 8×26 and 16×52 layers in batches,

@@ -1228,21 +1228,23 @@ fn stream_products_match_the_gemm_path() {
 #[test]
 fn deep_layers_give_each_image_the_same_floats_in_any_batch() {
     let mut rng = Pcg32::new(6, 17);
-    for (h, w, transposed) in [
-        (1, 4, false),
-        (2, 7, false),
-        (4, 13, false),
-        (2, 7, true),
-        (8, 26, false),
-        (16, 52, false),
+    // (h, w, transposed, input channels, output channels)
+    for (h, w, transposed, c, m) in [
+        (1, 4, false, 64, 32),
+        (2, 7, false, 64, 32),
+        (4, 13, false, 64, 32),
+        (2, 7, true, 64, 64),
+        (8, 26, false, 128, 128),
+        (16, 52, false, 128, 128),
     ] {
-        let x = rand_tensor(&mut rng, &[4, 64, h, w], DType::F32);
-        let wt = if transposed {
-            rand_tensor(&mut rng, &[64, 64, 3, 3], DType::F32)
+        let x = rand_tensor(&mut rng, &[4, c, h, w], DType::F32);
+        let wdims = if transposed {
+            [c, m, 3, 3]
         } else {
-            rand_tensor(&mut rng, &[32, 64, 3, 3], DType::F32)
+            [m, c, 3, 3]
         };
-        let b = rand_tensor(&mut rng, &[if transposed { 64 } else { 32 }], DType::F32);
+        let wt = rand_tensor(&mut rng, &wdims, DType::F32);
+        let b = rand_tensor(&mut rng, &[m], DType::F32);
         let run = |x: &Tensor| {
             let x = Var::from_tensor(x).unwrap();
             let p = &ConvPolicy::DEFAULT;
@@ -1340,7 +1342,7 @@ fn relu_in_the_direct_store_matches_conv_then_relu() {
     );
 }
 
-/// The Winograd path (3×3 s1 p1 convs of ≥ 32 channels, at the measured image sizes) against
+/// The Winograd path (3×3 s1 p1 convs of ≥ 128 channels, at the measured image sizes) against
 /// gemm: forward (bias, fused ReLU), input gradient and weight gradient through candle's
 /// backward, for convs and stride-1 transposed convs, even and odd sizes; the counter says
 /// where it ran (forward and input gradients from 8×26 to 16×52 pixels, a batch of one image
@@ -1357,13 +1359,13 @@ fn winograd_convs_match_the_gemm_path() {
     // (batch, c, h, w, m, bias, relu, transposed), whether the forward and the backward run
     // by Winograd
     for ((batch, c, h, w, m, bias, relu, transposed), runs) in [
-        ((2, 32, 8, 26, 32, true, false, false), (true, true)),
-        ((1, 32, 8, 26, 32, true, false, false), (false, false)),
-        ((1, 40, 16, 52, 48, true, true, false), (true, true)),
-        ((3, 33, 9, 27, 32, false, true, false), (true, true)),
-        ((2, 32, 32, 104, 32, true, false, false), (false, false)),
-        ((2, 16, 16, 52, 32, true, false, false), (false, false)),
-        ((2, 48, 8, 26, 32, true, false, true), (true, true)),
+        ((2, 128, 8, 26, 128, true, false, false), (true, true)),
+        ((1, 128, 8, 26, 128, true, false, false), (false, false)),
+        ((1, 136, 16, 52, 144, true, true, false), (true, true)),
+        ((3, 129, 9, 27, 128, false, true, false), (true, true)),
+        ((2, 128, 32, 104, 128, true, false, false), (false, false)),
+        ((2, 64, 16, 52, 128, true, false, false), (false, false)),
+        ((2, 144, 8, 26, 128, true, false, true), (true, true)),
     ] {
         let x = Var::from_tensor(&rand_tensor(&mut rng, &[batch, c, h, w], DType::F32)).unwrap();
         let wdims = if transposed {
